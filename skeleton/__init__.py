@@ -1,1 +1,23 @@
-"""skeleton."""
+"""skeleton: skeletons and motion for hgplvm.
+
+BVH and ASF/AMC input/output, rotation conversions in torch, batched differentiable forward kinematics
+and the dog skeletons with their body-part partition. Lengths are metres everywhere.
+Knows nothing of Gaussian processes.
+"""
+
+from __future__ import annotations
+
+from . import rotations
+from .errors import AcclaimError, BVHError, SkeletonFileError
+from .kinematics import forward_kinematics
+from .skeleton import Motion, Skeleton
+
+__all__ = [
+    "Skeleton",
+    "Motion",
+    "forward_kinematics",
+    "rotations",
+    "SkeletonFileError",
+    "BVHError",
+    "AcclaimError",
+]
