@@ -1,0 +1,469 @@
+"""The hierarchical GPLVM: a tree of :class:`~hgplvm.node.LatentNode` s over one data matrix.
+
+Objective (:meth:`HGPLVM.log_joint`, a *total* over frames, not per frame)::
+
+    sum_i log p(T_i | X_i)            one exact GP density per node (leaf targets: its columns of Y,
+                                      internal targets: the concatenated latents of its children)
+  + sum_roots log p(X_root)           N(0, I), or a GP over time stamps, or nothing ("none")
+  + sum_i log p(theta_i)              optional kernel hyperpriors
+
+Data are centred per column and, by default, each leaf is divided by the RMS of its centred columns
+(``scaling="leaf"``), so that every body part enters on the same footing whatever its unit or column count.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import gpytorch
+import numpy as np
+import torch
+
+from .node import LatentNode, NodePosterior
+from .spec import TreeSpec
+
+__all__ = ["HGPLVM", "Decoded", "DEFAULT_OPTIONS"]
+
+#: Model options and their defaults. They are saved with the model. See ``bench/RESULTS.md`` ("hgplvm:
+#: degeneracies") for the measurement behind the lengthscale defaults.
+DEFAULT_OPTIONS: dict[str, Any] = {
+    "scaling": "leaf",  # "leaf" | "column" | "none"
+    "noise_floor": 1e-6,
+    "lengthscale_floor": None,
+    "lengthscale_prior": {"type": "gamma", "concentration": 2.0, "rate": 2.0},
+    "time_lengthscale": None,  # gp_time root prior: lengthscale in time units (None: 5 median frame steps)
+    "time_noise": 1e-3,  # gp_time root prior: white-noise variance added to the time kernel
+}
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """Result of decoding: leaf outputs in the units of Y.
+
+    Attributes
+    ----------
+    mean : Tensor (B, D)
+        Posterior mean of every data column.
+    var : Tensor (B, D)
+        Posterior variance of every column (the leaf GP's latent-function variance plus its noise, in Y's
+        units squared), conditional on the parents' posterior-mean latents.
+    latents : dict of str -> Tensor (B, q)
+        The latent of every node used for decoding.
+    """
+
+    mean: torch.Tensor
+    var: torch.Tensor
+    latents: dict[str, torch.Tensor]
+
+
+def _as_tensor(Y: Any, dtype: torch.dtype, device: Any, what: str) -> torch.Tensor:
+    if isinstance(Y, torch.Tensor):
+        t = Y.detach().to(dtype=dtype, device=device)
+    else:
+        try:
+            t = torch.as_tensor(np.asarray(Y, dtype=np.float64), dtype=dtype, device=device)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{what} must be a numeric array: {e}") from None
+    return t
+
+
+class HGPLVM(gpytorch.Module):
+    """Hierarchical GP latent variable model.
+
+    Parameters
+    ----------
+    spec : TreeSpec or dict
+        The tree (see :mod:`hgplvm.spec`).
+    Y : array (N, D)
+        Training data, one row per frame. Must be finite.
+    times : array (N,), optional
+        Frame time stamps (for the ``gp_time`` root prior).
+    sequences : array (N,) of int, optional
+        Sequence id per frame: the time prior treats different sequences as independent.
+    init : {"pca", "none"}
+        PCA initialisation bottom-up (leaves from their data, parents from children's initial latents).
+    options : dict
+        Overrides of :data:`DEFAULT_OPTIONS`.
+    dtype, device
+        float64 by default; everything follows ``device``.
+    """
+
+    def __init__(
+        self,
+        spec: TreeSpec | Mapping[str, Any],
+        Y: Any,
+        *,
+        times: Any = None,
+        sequences: Any = None,
+        init: str = "pca",
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+        seed: int = 0,
+        **options: Any,
+    ) -> None:
+        super().__init__()
+        if not isinstance(spec, TreeSpec):
+            spec = TreeSpec.from_dict(spec)
+        unknown = set(options) - set(DEFAULT_OPTIONS)
+        if unknown:
+            raise ValueError(f"unknown model options {sorted(unknown)}; known: {sorted(DEFAULT_OPTIONS)}")
+        self.options = {**DEFAULT_OPTIONS, **options}
+        if self.options["scaling"] not in ("leaf", "column", "none"):
+            raise ValueError(f"scaling must be 'leaf', 'column' or 'none', got {self.options['scaling']!r}")
+        self.spec = spec
+        Yt = _as_tensor(Y, dtype, device, "Y")
+        if Yt.ndim != 2:
+            raise ValueError(f"Y must be a 2-D array (frames, columns), got shape {tuple(Yt.shape)}")
+        N, D = Yt.shape
+        bad = ~torch.isfinite(Yt)
+        if bad.any():
+            r, c = (int(v) for v in bad.nonzero()[0])
+            raise ValueError(f"Y contains {int(bad.sum())} non-finite values (first at row {r}, column {c})")
+        spec.validate_columns(D)
+        spec.validate_rows(N)
+        qmax = max(n.latent_dim for n in spec.nodes)
+        if N < max(3, qmax + 1):
+            raise ValueError(f"too few frames: N = {N}, need at least max(3, largest latent_dim + 1) = {max(3, qmax + 1)}")
+        self.register_buffer("Y_mean", Yt.mean(0))
+        Yc = Yt - self.Y_mean
+        scale = torch.ones(D, dtype=dtype, device=device)
+        if self.options["scaling"] == "column":
+            scale = Yc.std(0).clamp_min(1e-12)
+        elif self.options["scaling"] == "leaf":
+            for leaf in spec.leaves:
+                cols = list(spec[leaf].columns)
+                rms = Yc[:, cols].pow(2).mean().sqrt().clamp_min(1e-12)
+                scale[cols] = rms
+        self.register_buffer("Y_scale", scale)
+        self.register_buffer("Yn", Yc / scale)
+        self._times = None
+        if times is not None:
+            tt = _as_tensor(times, dtype, device, "times").reshape(-1)
+            if tt.shape[0] != N or not torch.isfinite(tt).all():
+                raise ValueError(f"times must be {N} finite values, got shape {tuple(tt.shape)}")
+            self.register_buffer("times", tt)
+            self._times = True
+        seq = np.zeros(N, dtype=np.int64) if sequences is None else np.asarray(sequences).reshape(-1)
+        if seq.shape[0] != N:
+            raise ValueError(f"sequences must have {N} entries, got {seq.shape[0]}")
+        self.register_buffer("sequences", torch.as_tensor(seq.astype(np.int64), device=device))
+        if spec.root_prior == "gp_time" and times is None:
+            raise ValueError("root_prior 'gp_time' needs frame time stamps: pass times=...")
+
+        self.nodes = torch.nn.ModuleDict()
+        roots = set(spec.roots)
+        for ns in spec.nodes:
+            n_rows = len(ns.rows) if ns.rows is not None else N
+            self.nodes[ns.name] = LatentNode(
+                ns.name, n_rows, ns.latent_dim, kernel=ns.kernel, standardise=ns.name not in roots,
+                noise=ns.noise, noise_floor=self.options["noise_floor"],
+                lengthscale_floor=self.options["lengthscale_floor"],
+                lengthscale_prior=self.options["lengthscale_prior"], dtype=dtype, device=device,
+            )
+        self._rows = {
+            ns.name: torch.as_tensor(ns.rows, device=device) for ns in spec.nodes if ns.rows is not None
+        }
+        self._cols = {leaf: torch.as_tensor(spec[leaf].columns, device=device) for leaf in spec.leaves}
+        self._cache: tuple[tuple[int, ...], dict[str, NodePosterior]] | None = None
+        if init == "pca":
+            self.initialise_pca(seed=seed)
+        elif init != "none":
+            raise ValueError(f"init must be 'pca' or 'none', got {init!r}")
+
+    # ------------------------------------------------------------------ structure
+    @property
+    def num_frames(self) -> int:
+        return int(self.Yn.shape[0])
+
+    @property
+    def num_columns(self) -> int:
+        return int(self.Yn.shape[1])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.Yn.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.Yn.device
+
+    def node(self, name: str) -> LatentNode:
+        if name not in self.nodes:
+            raise KeyError(f"no node named {name!r}; nodes: {list(self.nodes)}")
+        return self.nodes[name]  # type: ignore[return-value]
+
+    @property
+    def latents(self) -> dict[str, torch.Tensor]:
+        """Every node's effective latent positions (n_i, q_i), detached, by node name."""
+        return {k: n.X.detach() for k, n in self.nodes.items()}
+
+    def hyperparameters(self) -> dict[str, dict[str, torch.Tensor]]:
+        """Every node's kernel hyperparameters and noise, by node name."""
+        return {k: n.hyperparameters() for k, n in self.nodes.items()}
+
+    def leaf_columns(self, name: str) -> torch.Tensor:
+        return self._cols[name]
+
+    def _targets(self, name: str, X: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
+        ns = self.spec[name]
+        if ns.is_leaf:
+            T = self.Yn[:, self._cols[name]]
+        else:
+            get = (lambda c: self.nodes[c].X) if X is None else (lambda c: X[c])
+            T = torch.cat([get(c) for c in ns.children], dim=1)
+        if name in self._rows:
+            T = T[self._rows[name]]
+        return T
+
+    # ------------------------------------------------------------------ initialisation
+    @torch.no_grad()
+    def initialise_pca(self, seed: int = 0) -> None:
+        """PCA initialisation bottom-up; kernel hyperparameters set from the targets' variance."""
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        init: dict[str, torch.Tensor] = {}
+        for name in self.spec.bottom_up():
+            node = self.nodes[name]
+            T = self._targets(name, init)
+            Tc = T - T.mean(0)
+            q = node.latent_dim
+            U, S, _ = torch.linalg.svd(Tc, full_matrices=False)
+            k = min(q, S.shape[0])
+            X = U[:, :k] * S[:k]
+            if k < q or (S[:k] < 1e-9 * S[0]).any():
+                extra = torch.randn(X.shape[0], q, generator=gen, dtype=X.dtype).to(X.device) * 1e-2
+                extra[:, :k] += X / X.std(0).clamp_min(1e-9)
+                X = extra
+            X = (X - X.mean(0)) / X.std(0, unbiased=False).clamp_min(1e-9)
+            node.set_latents(X)
+            init[name] = node.X
+            var = float(Tc.pow(2).mean())
+            self._init_kernel(node, var)
+
+    @staticmethod
+    def _init_kernel(node: LatentNode, var: float) -> None:
+        k = node.kernel
+        kernels = k.kernels if isinstance(k, gpytorch.kernels.AdditiveKernel) else [k]
+        for kk in kernels:
+            if hasattr(kk, "base_kernel"):
+                kk.outputscale = var
+                kk.base_kernel.lengthscale = torch.ones_like(kk.base_kernel.lengthscale)
+            elif isinstance(kk, gpytorch.kernels.LinearKernel):
+                kk.variance = torch.full_like(kk.variance, var * 0.1)
+        if node.fixed_noise is None:
+            node.noise = max(0.01 * var, 2 * node.raw_noise_constraint.lower_bound.item())
+
+    # ------------------------------------------------------------------ objective
+    def log_likelihood(self) -> torch.Tensor:
+        """Sum over nodes of ``log p(T_i | X_i)`` (total over frames)."""
+        total = torch.zeros((), dtype=self.dtype, device=self.device)
+        for name, node in self.nodes.items():
+            total = total + node.log_density(self._targets(name))
+        return total
+
+    def _time_covariance(self, rows: torch.Tensor | None) -> torch.Tensor:
+        t = self.times if rows is None else self.times[rows]
+        s = self.sequences if rows is None else self.sequences[rows]
+        ls = self.options["time_lengthscale"]
+        if ls is None:
+            dt = torch.diff(torch.sort(self.times).values)
+            dt = dt[dt > 0]
+            ls = 5.0 * float(dt.median()) if dt.numel() else 1.0
+        d2 = (t[:, None] - t[None, :]) ** 2
+        K = torch.exp(-0.5 * d2 / ls**2) * (s[:, None] == s[None, :]).to(t.dtype)
+        noise = self.options["time_noise"]
+        return (1 - noise) * K + noise * torch.eye(t.shape[0], dtype=t.dtype, device=t.device)
+
+    def log_prior(self) -> torch.Tensor:
+        """Root priors plus kernel hyperpriors."""
+        total = torch.zeros((), dtype=self.dtype, device=self.device)
+        for r in self.spec.roots:
+            X = self.nodes[r].X
+            if self.spec.root_prior == "normal":
+                total = total - 0.5 * X.pow(2).sum() - 0.5 * X.numel() * math.log(2 * math.pi)
+            elif self.spec.root_prior == "gp_time":
+                from .linalg import gaussian_log_density
+
+                Kt = self._time_covariance(self._rows.get(r))
+                total = total + gaussian_log_density(Kt, X, where=f"time prior of root {r!r}")
+        for node in self.nodes.values():
+            total = total + node.log_hyperprior()
+        return total
+
+    def log_joint(self) -> torch.Tensor:
+        """The training objective: log likelihood + log prior, a total over all frames (scalar)."""
+        return self.log_likelihood() + self.log_prior()
+
+    # ------------------------------------------------------------------ posterior cache
+    def _version(self) -> tuple[int, ...]:
+        return tuple(p._version for p in self.parameters()) + tuple(id(p) for p in self.parameters())
+
+    def posteriors(self) -> dict[str, NodePosterior]:
+        """Cholesky factors and weights of every node at the current parameters (cached, no gradients)."""
+        v = self._version()
+        if self._cache is None or self._cache[0] != v:
+            self._cache = (v, {name: node.posterior(self._targets(name)) for name, node in self.nodes.items()})
+        return self._cache[1]
+
+    # ------------------------------------------------------------------ decoding
+    def _check_latent(self, name: str, x: Any) -> torch.Tensor:
+        q = self.nodes[name].latent_dim
+        t = _as_tensor(x, self.dtype, self.device, f"latent of node {name!r}") if not isinstance(x, torch.Tensor) else x
+        if t.dtype != self.dtype:
+            t = t.to(self.dtype)
+        if t.ndim == 1:
+            t = t[None]
+        if t.shape[-1] != q:
+            raise ValueError(f"latent of node {name!r} must have last dimension {q}, got shape {tuple(t.shape)}")
+        if not torch.isfinite(t).all():
+            raise ValueError(f"latent of node {name!r} contains NaN or inf")
+        return t
+
+    def children_means(
+        self, name: str, x: torch.Tensor, *, with_var: bool = False
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
+        """Posterior means of the children's latents given node ``name``'s latent ``x`` (..., q)."""
+        post = self.posteriors()[name]
+        mean, var = self.nodes[name].predict(post, x, with_var=with_var)
+        out: dict[str, torch.Tensor] = {}
+        start = 0
+        for c in self.spec[name].children:
+            q = self.nodes[c].latent_dim
+            out[c] = mean[..., start:start + q]
+            start += q
+        return out, var
+
+    def decode_latents(self, latents: Mapping[str, torch.Tensor], *, with_var: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Leaf outputs in Y's units from each leaf's latent: mean (..., D) and variance (..., D).
+
+        Differentiable with respect to the latents. ``latents`` must hold every leaf.
+        """
+        means: list[torch.Tensor] = []
+        vars_: list[torch.Tensor] = []
+        cols: list[torch.Tensor] = []
+        posts = self.posteriors()
+        for leaf in self.spec.leaves:
+            if leaf not in latents:
+                raise ValueError(f"decode_latents needs a latent for leaf {leaf!r}")
+            x = latents[leaf]
+            m, v = self.nodes[leaf].predict(posts[leaf], x, with_var=with_var, include_noise=True)
+            means.append(m)
+            if v is not None:
+                vars_.append(v[..., None].expand_as(m))
+            cols.append(self._cols[leaf])
+        order = torch.argsort(torch.cat(cols))
+        mean = torch.cat(means, dim=-1)[..., order] * self.Y_scale + self.Y_mean
+        var = None
+        if with_var:
+            var = torch.cat(vars_, dim=-1)[..., order] * self.Y_scale**2
+        return mean, var
+
+    def decode(self, root_latents: Any, *, root: str | None = None, with_var: bool = True) -> Decoded:
+        """Decode down the tree from root latents (B, q_root) to all D columns.
+
+        Each child's latent is its parent's posterior mean; leaf outputs are posterior means and variances
+        in Y's units. Batched over B and differentiable with respect to ``root_latents`` (a tensor).
+        """
+        root = self._pick_root(root)
+        lat: dict[str, torch.Tensor] = {root: self._check_latent(root, root_latents)}
+        for name in self._below(root):
+            if not self.spec[name].is_leaf:
+                ch, _ = self.children_means(name, lat[name])
+                lat.update(ch)
+        mean, var = self.decode_latents(lat, with_var=with_var)
+        return Decoded(mean, var if var is not None else torch.zeros_like(mean), lat)
+
+    def _pick_root(self, root: str | None) -> str:
+        roots = self.spec.roots
+        if root is None:
+            if len(roots) > 1:
+                raise ValueError(f"this model has several roots {list(roots)}: name one with root=...")
+            return roots[0]
+        if root not in roots:
+            raise ValueError(f"{root!r} is not a root; roots: {list(roots)}")
+        return root
+
+    def _below(self, root: str) -> list[str]:
+        """Nodes under ``root`` (itself included), parents before children."""
+        order = [n for n in self.spec.top_down()]
+        keep: set[str] = {root}
+        for n in order:
+            if n in keep:
+                keep.update(self.spec[n].children)
+        return [n for n in order if n in keep]
+
+    def latent_log_prior(self, latents: Mapping[str, torch.Tensor], *, root: str | None = None) -> torch.Tensor:
+        """The tree as a prior over one frame's latents: (...,) log density.
+
+        ``log p(x_root) + sum_internal log N(x_children | mean(x_node), var(x_node) + noise)`` for every node
+        under ``root``; differentiable in the latents. Used when projecting or fitting with all latents free.
+        """
+        root = self._pick_root(root)
+        posts = self.posteriors()
+        xr = latents[root]
+        if self.spec.root_prior == "none":
+            total = torch.zeros(xr.shape[:-1], dtype=xr.dtype, device=xr.device)
+        else:
+            # the time prior's marginal at one frame is N(0, I) as well (unit prior variance)
+            total = -0.5 * (xr**2).sum(-1) - 0.5 * xr.shape[-1] * math.log(2 * math.pi)
+        for name in self._below(root):
+            ns = self.spec[name]
+            if ns.is_leaf:
+                continue
+            t = torch.cat([latents[c] for c in ns.children], dim=-1)
+            total = total + self.nodes[name].predictive_log_density(posts[name], latents[name], t)
+        return total
+
+    def summary(self) -> str:
+        """A printable table of nodes, sizes and hyperparameters."""
+        lines = [f"HGPLVM: {self.num_frames} frames, {self.num_columns} columns, "
+                 f"{len(self.nodes)} nodes, roots {list(self.spec.roots)}"]
+        with torch.no_grad():
+            obj = float(self.log_joint())
+        lines.append(f"log joint {obj:.6g} total ({obj / self.num_frames:.4g} per frame)")
+        lines.append(f"{'node':<18}{'targets':>9}{'q':>4}  {'lengthscales':<28}{'outputscale':>12}{'noise':>11}")
+        for name in self.spec.top_down():
+            node = self.nodes[name]
+            ns = self.spec[name]
+            d = len(ns.columns) if ns.is_leaf else sum(self.nodes[c].latent_dim for c in ns.children)
+            ls = ", ".join(f"{v:.3g}" for v in node.lengthscale.detach().tolist())
+            lines.append(f"{name:<18}{d:>9}{node.latent_dim:>4}  {ls:<28}{float(node.outputscale.detach()):>12.4g}"
+                         f"{float(node.noise.detach()):>11.3g}")
+        return "\n".join(lines)
+
+    # ------------------------------------------------------------------ training / projection / io
+    def iter_fit(self, **kwargs: Any):
+        """Generator of :class:`~hgplvm.training.FitState`; see :func:`hgplvm.training.iter_fit`."""
+        from .training import iter_fit
+
+        return iter_fit(self, **kwargs)
+
+    def fit(self, **kwargs: Any):
+        """Train by joint MAP (drains :meth:`iter_fit`); returns the list of states."""
+        from .training import fit
+
+        return fit(self, **kwargs)
+
+    def project(self, Y_new: Any, mask: Any = None, **kwargs: Any):
+        """Latents of new frames; see :func:`hgplvm.projection.project`."""
+        from .projection import project
+
+        return project(self, Y_new, mask, **kwargs)
+
+    def save(self, path: Any) -> None:
+        """Save as one safetensors file (weights) carrying the JSON config in its header."""
+        from .io import save
+
+        save(self, path)
+
+    @classmethod
+    def load(cls, path: Any, *, device: torch.device | str | None = None) -> HGPLVM:
+        from .io import load
+
+        return load(path, device=device)
+
+    def extra_config(self) -> dict[str, Any]:
+        return {"has_times": self._times is not None}
+

@@ -1,0 +1,205 @@
+"""Projection of new frames into a trained model's latent spaces.
+
+For new rows ``y*`` (full, or partial with a mask of observed columns) every node's latent is found
+*jointly* by maximising, per row,
+
+    sum_leaves log N(y*_obs | mean_leaf(x_leaf), var_leaf(x_leaf))                (observed columns only)
+  + sum_internal log N(x_children | mean_node(x_node), var_node(x_node))         (the tree as a prior)
+  + log p(x_root)
+
+with L-BFGS, batched over all rows and starts at once. The starts are the training latents of the training
+frames nearest to each row on its observed columns (multi-start), and the best start per row is kept.
+A leaf whose columns are all missing is pulled only by its parent, which is how the hierarchy fills in a
+missing body part. ``free="root"`` instead optimises the root latent alone and decodes down the tree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+if TYPE_CHECKING:
+    from .model import HGPLVM
+
+__all__ = ["Projection", "project", "nearest_training_frames"]
+
+
+@dataclass(frozen=True)
+class Projection:
+    """Projected latents and the reconstruction of every column.
+
+    Attributes
+    ----------
+    latents : dict str -> Tensor (B, q)
+        Every node's latent (nodes under the chosen root).
+    mean, var : Tensor (B, D)
+        Decoded columns (Y units): observed and missing alike.
+    log_prob : Tensor (B,)
+        The maximised objective per row.
+    root : list of str
+        The root each row was projected under (several roots: the better one).
+    """
+
+    latents: dict[str, torch.Tensor]
+    mean: torch.Tensor
+    var: torch.Tensor
+    log_prob: torch.Tensor
+    root: list[str]
+
+
+def _prepare(model: HGPLVM, Y_new: Any, mask: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    Y = torch.as_tensor(np.asarray(Y_new, dtype=np.float64) if not isinstance(Y_new, torch.Tensor) else Y_new)
+    Y = Y.to(dtype=model.dtype, device=model.device)
+    if Y.ndim == 1:
+        Y = Y[None]
+    if Y.ndim != 2 or Y.shape[1] != model.num_columns:
+        raise ValueError(f"Y_new must be (B, {model.num_columns}), got shape {tuple(Y.shape)}")
+    if mask is None:
+        m = torch.ones_like(Y, dtype=torch.bool)
+    else:
+        m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask, device=model.device)
+        if m.dtype != torch.bool:
+            raise ValueError(f"mask must be boolean (True = observed), got dtype {m.dtype}")
+        if m.ndim == 1:
+            m = m[None].expand_as(Y)
+        if m.shape != Y.shape:
+            raise ValueError(f"mask must be (D,) or {tuple(Y.shape)}, got {tuple(m.shape)}")
+    bad = m & ~torch.isfinite(Y)
+    if bad.any():
+        r, c = (int(v) for v in bad.nonzero()[0])
+        raise ValueError(f"Y_new has a non-finite observed value at row {r}, column {c} (mask it out)")
+    if not m.any(1).all():
+        r = int((~m.any(1)).nonzero()[0])
+        raise ValueError(f"row {r} of Y_new has no observed column")
+    Yn = torch.where(m, (Y - model.Y_mean) / model.Y_scale, torch.zeros_like(Y))
+    return Yn, m
+
+
+def nearest_training_frames(
+    model: HGPLVM, Yn: torch.Tensor, mask: torch.Tensor, k: int, rows: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Indices (B, k) of the training frames nearest to each standardised row on its observed columns."""
+    T = model.Yn if rows is None else model.Yn[rows]
+    mf = mask.to(T.dtype)
+    d = (Yn**2 * mf).sum(1, keepdim=True) - 2 * (Yn * mf) @ T.T + mf @ (T**2).T
+    k = min(k, T.shape[0])
+    return torch.topk(d, k, dim=1, largest=False).indices
+
+
+def _objective(model: HGPLVM, root: str, lat: dict[str, torch.Tensor], Yn: torch.Tensor,
+               m: torch.Tensor, free: str) -> torch.Tensor:
+    posts = model.posteriors()
+    if free == "root":
+        # children follow their parents' posterior means; only the root prior and the leaves remain
+        lat = model.decode(lat[root], root=root, with_var=False).latents
+        xr = lat[root]
+        total = torch.zeros(xr.shape[:-1], dtype=xr.dtype, device=xr.device)
+        if model.spec.root_prior != "none":
+            total = total - 0.5 * (xr**2).sum(-1)
+    else:
+        total = model.latent_log_prior(lat, root=root)
+    for leaf in model.spec.leaves:
+        if leaf not in lat:
+            continue
+        cols = model.leaf_columns(leaf)
+        total = total + model.nodes[leaf].predictive_log_density(posts[leaf], lat[leaf], Yn[:, cols], m[:, cols])
+    return total
+
+
+def project(
+    model: HGPLVM,
+    Y_new: Any,
+    mask: Any = None,
+    *,
+    root: str | None = None,
+    starts: int = 4,
+    max_iter: int = 100,
+    free: str = "all",
+    progress: bool = False,
+) -> Projection:
+    """Find latents for new rows of Y.
+
+    Parameters
+    ----------
+    Y_new : array (B, D)
+        New frames in Y's units; values at unobserved entries are ignored (may be NaN).
+    mask : bool array (B, D) or (D,), optional
+        True where a column is observed. None: all observed.
+    root : str, optional
+        Project under this root; None tries every root and keeps the better objective per row.
+    starts : int
+        Multi-start from the latents of this many nearest training frames (on the observed columns).
+    max_iter : int
+        L-BFGS iterations (each with a strong-Wolfe line search), for all rows and starts at once.
+    free : {"all", "root"}
+        Optimise every node's latent jointly (default), or only the root's with the children decoded.
+    """
+    if free not in ("all", "root"):
+        raise ValueError(f"free must be 'all' or 'root', got {free!r}")
+    if starts < 1:
+        raise ValueError(f"starts must be >= 1, got {starts}")
+    Yn, m = _prepare(model, Y_new, mask)
+    roots = [model._pick_root(root)] if root is not None or len(model.spec.roots) == 1 else list(model.spec.roots)
+    best: Projection | None = None
+    for r in tqdm(roots, desc="project", disable=not progress or len(roots) == 1, leave=False):
+        res = _project_under(model, r, Yn, m, starts, max_iter, free)
+        if best is None:
+            best = res
+            continue
+        better = res.log_prob > best.log_prob
+        lat = {k: torch.where(better[:, None], res.latents[k], best.latents[k])
+               for k in res.latents if k in best.latents}
+        best = Projection(
+            lat,
+            torch.where(better[:, None], res.mean, best.mean),
+            torch.where(better[:, None], res.var, best.var),
+            torch.where(better, res.log_prob, best.log_prob),
+            [r if b else o for b, o in zip(better.tolist(), best.root, strict=True)],
+        )
+    assert best is not None
+    return best
+
+
+def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, starts: int,
+                   max_iter: int, free: str) -> Projection:
+    B = Yn.shape[0]
+    rows = model._rows.get(root)
+    idx = nearest_training_frames(model, Yn, m, starts, rows)  # (B, S) local to the root's rows
+    S = idx.shape[1]
+    global_idx = idx if rows is None else rows[idx]
+    names = model._below(root)
+    init: dict[str, torch.Tensor] = {}
+    for name in names:
+        X = model.nodes[name].X.detach()
+        sel = idx if name == root else global_idx
+        init[name] = X[sel.reshape(-1)].clone()
+    Yr = Yn.repeat_interleave(S, 0)
+    mr = m.repeat_interleave(S, 0)
+    free_names = [root] if free == "root" else names
+    params = {k: init[k].requires_grad_(True) for k in free_names}
+    opt = torch.optim.LBFGS(list(params.values()), lr=1.0, max_iter=max_iter, history_size=20,
+                            line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
+
+    def closure() -> torch.Tensor:
+        opt.zero_grad()
+        lat = {k: params.get(k, init[k]) for k in names}
+        loss = -_objective(model, root, lat, Yr, mr, free).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    with torch.no_grad():
+        lat = {k: params.get(k, init[k]).detach() for k in names}
+        if free == "root":
+            lat = model.decode(lat[root], root=root, with_var=False).latents
+        lp = _objective(model, root, lat, Yr, mr, free).reshape(B, S)
+        lp = torch.where(torch.isfinite(lp), lp, torch.full_like(lp, -torch.inf))
+        pick = lp.argmax(1)
+        sel = torch.arange(B, device=Yn.device) * S + pick
+        lat = {k: v[sel] for k, v in lat.items()}
+        mean, var = model.decode_latents(lat)
+    return Projection(lat, mean, var, lp.max(1).values, [root] * B)

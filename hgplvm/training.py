@@ -1,0 +1,215 @@
+"""Training by joint MAP of all latents and hyperparameters.
+
+:func:`iter_fit` is a generator yielding a small frozen :class:`FitState` after every optimiser step
+(like ``emcee.EnsembleSampler.sample``); :func:`fit` drains it. The best state seen is kept: when a step
+produces a non-finite objective, when the generator is closed early, or when the user interrupts
+(``KeyboardInterrupt``), the model is restored to its best parameters.
+
+The optimiser minimises the negative log joint *per frame* (better conditioned for L-BFGS); the states
+report the *total* log joint (``objective``) and the per-frame value.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+from tqdm.auto import tqdm
+
+from .linalg import NotPositiveDefiniteError
+
+if TYPE_CHECKING:
+    from .model import HGPLVM
+
+__all__ = ["FitState", "iter_fit", "fit", "TrainingWarning"]
+
+
+class TrainingWarning(UserWarning):
+    """Training stopped early or was restored to an earlier state."""
+
+
+@dataclass(frozen=True)
+class FitState:
+    """One optimiser step.
+
+    Attributes
+    ----------
+    step : int
+        Steps taken so far (1-based).
+    objective : float
+        Log joint (total over frames) after the step.
+    per_frame : float
+        ``objective / N``.
+    grad_norm : float
+        Norm of the gradient of the per-frame objective.
+    evaluations : int
+        Objective + gradient evaluations so far (line searches make several per step).
+    elapsed : float
+        Seconds since the start.
+    status : str
+        "running", or the reason training stopped: "converged", "max_iter", "max_time", "nonfinite".
+    """
+
+    step: int
+    objective: float
+    per_frame: float
+    grad_norm: float
+    evaluations: int
+    elapsed: float
+    status: str = "running"
+
+
+def _flat_grad(params: list[torch.nn.Parameter]) -> float:
+    sq = 0.0
+    for p in params:
+        if p.grad is not None:
+            sq += float(p.grad.pow(2).sum())
+    return math.sqrt(sq)
+
+
+def iter_fit(
+    model: HGPLVM,
+    *,
+    max_iter: int = 500,
+    optimizer: str = "lbfgs",
+    lr: float | None = None,
+    tol: float = 1e-7,
+    patience: int = 5,
+    gtol: float = 1e-6,
+    max_time: float | None = None,
+    history_size: int = 50,
+    train_latents: bool = True,
+    progress: bool = False,
+) -> Iterator[FitState]:
+    """Optimise ``model.log_joint()`` jointly over every parameter, yielding a :class:`FitState` per step.
+
+    Parameters
+    ----------
+    max_iter : int
+        Maximum optimiser steps (an L-BFGS step is one quasi-Newton iteration with a strong-Wolfe line search).
+    optimizer : {"lbfgs", "adam"}
+    lr : float, optional
+        Step size (L-BFGS default 1, Adam default 0.01).
+    tol : float
+        Stop ("converged") when the per-frame objective changes by less than ``tol * max(1, |f|)`` for
+        ``patience`` consecutive steps, or when the gradient norm falls below ``gtol``.
+    max_time : float, optional
+        Wall-clock budget in seconds.
+    train_latents : bool
+        False holds every latent fixed and fits only hyperparameters.
+    progress : bool
+        Show a tqdm progress bar.
+    """
+    if max_iter < 0:
+        raise ValueError(f"max_iter must be >= 0, got {max_iter}")
+    if optimizer not in ("lbfgs", "adam"):
+        raise ValueError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
+    params = [p for n, p in model.named_parameters() if train_latents or not n.endswith(".Z")]
+    N = model.num_frames
+    if optimizer == "lbfgs":
+        opt: torch.optim.Optimizer = torch.optim.LBFGS(
+            params, lr=1.0 if lr is None else lr, max_iter=1, history_size=history_size,
+            line_search_fn="strong_wolfe", tolerance_grad=0.0, tolerance_change=0.0,
+        )
+    else:
+        opt = torch.optim.Adam(params, lr=0.01 if lr is None else lr)
+
+    evals = 0
+    failed = False
+
+    def closure() -> torch.Tensor:
+        nonlocal evals, failed
+        opt.zero_grad(set_to_none=False)
+        evals += 1
+        try:
+            loss = -model.log_joint() / N
+        except NotPositiveDefiniteError:
+            failed = True
+            loss = None
+        if loss is None or not torch.isfinite(loss):
+            failed = True
+            # an infinite loss makes the line search back off; the gradient is left at zero
+            return torch.tensor(math.inf, dtype=model.dtype, device=model.device)
+        loss.backward()
+        return loss.detach()
+
+    with torch.no_grad():
+        f0 = float(-model.log_joint() / N)
+    if not math.isfinite(f0):
+        raise ValueError("the objective at the starting point is not finite; check the data and the spec")
+    best_f = f0
+    best_state = copy.deepcopy(model.state_dict())
+    start = time.perf_counter()
+    calm = 0
+    prev = f0
+    bar = tqdm(total=max_iter, desc="fit", disable=not progress, leave=False)
+    status = "max_iter"
+    step = 0
+    try:
+        for step in range(1, max_iter + 1):
+            failed = False
+            opt.step(closure)
+            with torch.no_grad():
+                try:
+                    f = float(-model.log_joint() / N)
+                except NotPositiveDefiniteError:
+                    f = math.nan
+            finite = math.isfinite(f) and all(bool(torch.isfinite(p).all()) for p in params)
+            if not finite:
+                model.load_state_dict(best_state)
+                warnings.warn(
+                    f"step {step} produced a non-finite objective; restored the best state "
+                    f"(objective {-best_f * N:.6g})", TrainingWarning, stacklevel=2,
+                )
+                status = "nonfinite"
+                break
+            if f < best_f:
+                best_f = f
+                best_state = copy.deepcopy(model.state_dict())
+            closure_grad = _flat_grad(params)
+            elapsed = time.perf_counter() - start
+            bar.update(1)
+            bar.set_postfix(objective=f"{-f * N:.5g}")
+            change = abs(prev - f)
+            calm = calm + 1 if change < tol * max(1.0, abs(f)) else 0
+            prev = f
+            done = None
+            if calm >= patience or closure_grad < gtol:
+                done = "converged"
+            elif max_time is not None and elapsed > max_time:
+                done = "max_time"
+            elif step == max_iter:
+                done = "max_iter"
+            yield FitState(step, -f * N, -f, closure_grad, evals, elapsed, done or "running")
+            if done:
+                status = done
+                break
+    except (KeyboardInterrupt, GeneratorExit):
+        model.load_state_dict(best_state)
+        raise
+    finally:
+        bar.close()
+    if status in ("max_iter", "max_time", "converged") and prev > best_f:
+        model.load_state_dict(best_state)
+    if max_iter == 0:
+        yield FitState(0, -f0 * N, -f0, math.nan, evals, 0.0, "max_iter")
+
+
+def fit(model: HGPLVM, **kwargs) -> list[FitState]:
+    """Drain :func:`iter_fit`; returns every state (the last one says why training stopped).
+
+    A ``KeyboardInterrupt`` restores the best parameters seen, warns, and returns the states so far.
+    """
+    states: list[FitState] = []
+    try:
+        for s in iter_fit(model, **kwargs):
+            states.append(s)
+    except KeyboardInterrupt:
+        warnings.warn("training interrupted; the best state seen was kept", TrainingWarning, stacklevel=2)
+    return states
