@@ -8,6 +8,7 @@ Knows nothing of Gaussian processes.
 from __future__ import annotations
 
 from . import rotations
+from .bvh import read_bvh, write_bvh
 from .errors import AcclaimError, BVHError, SkeletonFileError
 from .kinematics import forward_kinematics
 from .skeleton import Motion, Skeleton
@@ -16,6 +17,8 @@ __all__ = [
     "Skeleton",
     "Motion",
     "forward_kinematics",
+    "read_bvh",
+    "write_bvh",
     "rotations",
     "SkeletonFileError",
     "BVHError",
