@@ -8,6 +8,7 @@ Knows nothing of Gaussian processes.
 from __future__ import annotations
 
 from . import rotations
+from .asf_amc import read_amc_channels, read_asf_amc
 from .bvh import read_bvh, write_bvh
 from .errors import AcclaimError, BVHError, SkeletonFileError
 from .kinematics import forward_kinematics
@@ -19,6 +20,8 @@ __all__ = [
     "forward_kinematics",
     "read_bvh",
     "write_bvh",
+    "read_asf_amc",
+    "read_amc_channels",
     "rotations",
     "SkeletonFileError",
     "BVHError",

@@ -1,0 +1,436 @@
+"""Acclaim ASF (skeleton) / AMC (motion) reading, as used by the CMU motion-capture database.
+
+Conventions chosen (documented because the format leaves room)
+-------------------------------------------------------------
+- **Lengths.** The ASF ``:units length`` value ``u`` is taken as the CMU convention "the file's lengths are
+  inches times ``u``" (CMU files have ``u = 0.45``): metres = value / ``u`` * 0.0254. A femur of 7.41 file
+  units is then 0.418 m and subject 35's hips stand about 1 m high. ``length_scale=`` overrides it
+  (metres per file unit).
+- **Angles.** Degrees unless the ASF says ``angle rad`` (or the AMC ``:RADIANS``).
+- **Rotations.** A bone's ``axis a b c XYZ`` gives its frame ``C`` with the rotations applied in the order
+  written (``XYZ``: first X, then Y, then Z, i.e. ``C = Rz(c) Ry(b) Rx(a)``). The dof values of a frame give
+  ``M`` the same way (in the order the ``dof`` line lists them). The bone's rotation relative to its parent
+  is ``L = C M C^-1``; the root's is ``C_root M_root C_root^-1`` with ``C_root`` from ``orientation``.
+- **Joints.** The skeleton has one joint per bone, placed at the bone's *start* (its parent's end) and
+  carrying the bone's rotation, plus the root first; a joint's offset is its parent bone's vector
+  ``length * direction`` (zero for the root's children), and every leaf bone ends in an end site.
+  Joints are ordered depth first along ``:hierarchy``. With zero dofs every local rotation is the identity,
+  so the rest pose is the ASF's.
+- **Root.** ``root_translation = position + (TX, TY, TZ)`` in metres. The skeleton's channel layout says
+  which joints carry rotations (``Zrotation Yrotation Xrotation`` for every bone with dofs, none otherwise;
+  the root also ``X/Y/Zposition``), so that :func:`skeleton.write_bvh` can write the motion (converted).
+- **Raw channels.** :func:`read_amc_channels` returns the AMC numbers as a matrix in ASF bone order
+  (root's ``order`` first, then each bone of ``:bonedata`` in file order with its dofs in ``dof`` order):
+  the layout of GPmat's ``acclaimLoadChannels`` and of ``cmu35WalkJog.mat``.
+
+Errors raise :class:`skeleton.errors.AcclaimError` naming the file and line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .errors import AcclaimError
+from .rotations import axis_rotation
+from .skeleton import Motion, Skeleton
+
+__all__ = ["read_asf_amc", "read_asf", "read_amc_channels", "AcclaimSkeleton", "INCH"]
+
+INCH = 0.0254  # metres
+_DOFS = ("tx", "ty", "tz", "rx", "ry", "rz", "l")
+
+
+@dataclass(frozen=True)
+class AcclaimSkeleton:
+    """An ASF file, parsed.
+
+    Attributes
+    ----------
+    bones
+        Bone names in ``:bonedata`` order (without the root).
+    direction
+        ``(B, 3)`` unit directions (global rest frame).
+    length
+        ``(B,)`` lengths in file units.
+    axis
+        ``(B, 3)`` axis angles in the file's angle unit, and ``axis_order`` their order per bone.
+    dof
+        Per bone, its dof names in ``dof`` order (``"rx"``, ...).
+    root_order
+        The root's channel order, e.g. ``("tx", "ty", "tz", "rx", "ry", "rz")``.
+    root_axis, root_position, root_orientation
+        The root's orientation order, rest position (file units) and orientation (angles).
+    children
+        Per name (``"root"`` and bones), its children in ``:hierarchy`` order.
+    length_unit, degrees
+        ``:units length`` and whether angles are degrees.
+    """
+
+    bones: tuple[str, ...]
+    direction: np.ndarray
+    length: np.ndarray
+    axis: np.ndarray
+    axis_order: tuple[str, ...]
+    dof: tuple[tuple[str, ...], ...]
+    root_order: tuple[str, ...]
+    root_axis: str
+    root_position: np.ndarray
+    root_orientation: np.ndarray
+    children: dict[str, tuple[str, ...]]
+    length_unit: float
+    degrees: bool
+
+    @property
+    def channel_labels(self) -> tuple[str, ...]:
+        """Labels ``"bone.dof"`` of the raw channel columns in ASF bone order."""
+        out = [f"root.{c.upper()}" for c in self.root_order]
+        for b, d in zip(self.bones, self.dof, strict=True):
+            out.extend(f"{b}.{c}" for c in d)
+        return tuple(out)
+
+
+def _floats(toks: list[str], n: int, what: str, err, line: int) -> list[float]:
+    if len(toks) != n:
+        raise err(f"{what}: expected {n} numbers, got {len(toks)}", line)
+    try:
+        vals = [float(t) for t in toks]
+    except ValueError:
+        raise err(f"{what}: expected numbers, got {' '.join(toks)!r}", line) from None
+    if not all(np.isfinite(vals)):
+        raise err(f"{what}: values are not finite", line)
+    return vals
+
+
+def _order(tok: str, err, line: int) -> str:
+    o = tok.upper()
+    if len(o) != 3 or sorted(o) != ["X", "Y", "Z"]:
+        raise err(f"rotation order must be a permutation of XYZ, got {tok!r}", line)
+    return o
+
+
+def read_asf(path: str | PathLike[str]) -> AcclaimSkeleton:
+    """Parse an ASF file (see the module notes for the conventions)."""
+    p = Path(path)
+
+    def err(msg: str, line: int | None = None) -> AcclaimError:
+        return AcclaimError(msg, str(p), line)
+
+    try:
+        lines = p.read_text(encoding="utf-8", errors="strict").split("\n")
+    except UnicodeDecodeError as exc:
+        raise err(f"not UTF-8 text ({exc.reason})") from None
+    section = None
+    length_unit, degrees = 1.0, True
+    root_order: tuple[str, ...] = ("tx", "ty", "tz", "rx", "ry", "rz")
+    root_axis, root_pos, root_ori = "XYZ", [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+    bones: list[dict] = []
+    cur: dict | None = None
+    children: dict[str, tuple[str, ...]] = {}
+    in_hier = False
+    seen_sections: set[str] = set()
+    for ln, raw in enumerate(lines, start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        toks = line.split()
+        if toks[0].startswith(":"):
+            if cur is not None:
+                raise err(f"bone {cur.get('name')!r} not closed with 'end' before {toks[0]}", ln)
+            section = toks[0][1:].lower()
+            seen_sections.add(section)
+            continue
+        key = toks[0].lower()
+        if section == "units":
+            if key == "length":
+                length_unit = _floats(toks[1:], 1, "units length", err, ln)[0]
+                if length_unit <= 0:
+                    raise err(f"units length must be positive, got {length_unit}", ln)
+            elif key == "angle":
+                if len(toks) != 2 or toks[1].lower() not in ("deg", "rad"):
+                    raise err(f"units angle must be 'deg' or 'rad', got {line!r}", ln)
+                degrees = toks[1].lower() == "deg"
+        elif section == "root":
+            if key == "order":
+                ro = tuple(t.lower() for t in toks[1:])
+                if any(t not in _DOFS[:6] for t in ro) or len(set(ro)) != len(ro):
+                    raise err(f"root order must list distinct TX TY TZ RX RY RZ, got {' '.join(toks[1:])!r}", ln)
+                root_order = ro
+            elif key == "axis":
+                if len(toks) != 2:
+                    raise err("root axis: expected one rotation order", ln)
+                root_axis = _order(toks[1], err, ln)
+            elif key == "position":
+                root_pos = _floats(toks[1:], 3, "root position", err, ln)
+            elif key == "orientation":
+                root_ori = _floats(toks[1:], 3, "root orientation", err, ln)
+        elif section == "bonedata":
+            if key == "begin":
+                if cur is not None:
+                    raise err("'begin' inside a bone", ln)
+                cur = {"line": ln, "dof": (), "axis": [0.0, 0.0, 0.0], "order": "XYZ"}
+            elif key == "end":
+                if cur is None:
+                    raise err("'end' without 'begin'", ln)
+                for need in ("name", "direction", "length"):
+                    if need not in cur:
+                        raise err(f"bone starting on line {cur['line']} has no {need}", ln)
+                bones.append(cur)
+                cur = None
+            elif cur is None:
+                raise err(f"unexpected {toks[0]!r} outside a bone", ln)
+            elif key == "name":
+                if len(toks) != 2:
+                    raise err("bone name: expected one name", ln)
+                if toks[1] == "root" or any(b["name"] == toks[1] for b in bones):
+                    raise err(f"duplicate bone name {toks[1]!r}", ln)
+                cur["name"] = toks[1]
+            elif key == "direction":
+                d = np.array(_floats(toks[1:], 3, "direction", err, ln))
+                n = np.linalg.norm(d)
+                cur["direction"] = d / n if n > 0 else d
+            elif key == "length":
+                cur["length"] = _floats(toks[1:], 1, "length", err, ln)[0]
+            elif key == "axis":
+                cur["axis"] = _floats(toks[1:4], 3, "axis", err, ln)
+                if len(toks) != 5:
+                    raise err("axis: expected three angles and an order", ln)
+                cur["order"] = _order(toks[4], err, ln)
+            elif key == "dof":
+                d = tuple(t.lower() for t in toks[1:])
+                if any(t not in _DOFS for t in d) or len(set(d)) != len(d):
+                    raise err(f"dof must list distinct rx ry rz tx ty tz l, got {' '.join(toks[1:])!r}", ln)
+                cur["dof"] = d
+            # id, limits (and their continuation lines), bodymass, cofmass: not needed
+        elif section == "hierarchy":
+            if key == "begin":
+                in_hier = True
+            elif key == "end":
+                in_hier = False
+            elif in_hier:
+                if toks[0] in children:
+                    raise err(f"{toks[0]!r} listed twice in :hierarchy", ln)
+                children[toks[0]] = tuple(toks[1:])
+    if cur is not None:
+        raise err(f"bone {cur.get('name')!r} not closed (truncated?)", len(lines))
+    if "hierarchy" not in seen_sections or "bonedata" not in seen_sections:
+        raise err("missing :bonedata or :hierarchy section")
+    names = [b["name"] for b in bones]
+    known = set(names) | {"root"}
+    for par, kids in children.items():
+        for nm in (par, *kids):
+            if nm not in known:
+                raise err(f":hierarchy names an unknown bone {nm!r}")
+    return AcclaimSkeleton(
+        bones=tuple(names),
+        direction=np.array([b["direction"] for b in bones]).reshape(-1, 3),
+        length=np.array([b["length"] for b in bones], dtype=np.float64),
+        axis=np.array([b["axis"] for b in bones], dtype=np.float64).reshape(-1, 3),
+        axis_order=tuple(b["order"] for b in bones),
+        dof=tuple(b["dof"] for b in bones),
+        root_order=root_order,
+        root_axis=root_axis,
+        root_position=np.array(root_pos),
+        root_orientation=np.array(root_ori),
+        children=children,
+        length_unit=length_unit,
+        degrees=degrees,
+    )
+
+
+def _read_amc(path: Path, asf: AcclaimSkeleton) -> tuple[np.ndarray, bool]:
+    """Raw AMC channels ``(T, C)`` in ASF bone order, and whether the AMC declared degrees."""
+
+    def err(msg: str, line: int | None = None) -> AcclaimError:
+        return AcclaimError(msg, str(path), line)
+
+    try:
+        lines = path.read_text(encoding="utf-8", errors="strict").split("\n")
+    except UnicodeDecodeError as exc:
+        raise err(f"not UTF-8 text ({exc.reason})") from None
+    width = {"root": len(asf.root_order)}
+    start = {"root": 0}
+    col = len(asf.root_order)
+    for b, d in zip(asf.bones, asf.dof, strict=True):
+        start[b], width[b] = col, len(d)
+        col += len(d)
+    C = col
+    frames: list[np.ndarray] = []
+    filled: np.ndarray | None = None
+    degrees = asf.degrees
+    frame_line = 0
+    expected_frame = None
+
+    def close(ln: int) -> None:
+        if filled is not None and not filled.all():
+            missing = [lbl for lbl, f in zip(asf.channel_labels, filled, strict=True) if not f]
+            raise err(f"frame starting on line {frame_line} lacks {missing[0].split('.')[0]!r}", ln)
+
+    for ln, raw in enumerate(lines, start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.startswith(":"):
+            if line.upper() == ":RADIANS":
+                degrees = False
+            elif line.upper() == ":DEGREES":
+                degrees = True
+            continue
+        toks = line.split()
+        if len(toks) == 1 and toks[0].isdigit():
+            close(ln)
+            k = int(toks[0])
+            if expected_frame is not None and k != expected_frame:
+                raise err(f"frame {k} follows frame {expected_frame - 1}: frames must be consecutive", ln)
+            expected_frame = k + 1
+            frames.append(np.zeros(C))
+            filled = np.zeros(C, dtype=bool)
+            frame_line = ln
+            continue
+        if filled is None:
+            raise err(f"{toks[0]!r} before the first frame number", ln)
+        bone = toks[0]
+        if bone not in width:
+            raise err(f"unknown bone {bone!r}", ln)
+        vals = _floats(toks[1:], width[bone], f"bone {bone!r}", err, ln)
+        s = start[bone]
+        if filled[s : s + width[bone]].any():
+            raise err(f"bone {bone!r} given twice in one frame", ln)
+        frames[-1][s : s + width[bone]] = vals
+        filled[s : s + width[bone]] = True
+    close(len(lines))
+    if not frames:
+        raise err("no frames")
+    return np.stack(frames), degrees
+
+
+def read_amc_channels(
+    asf_path: str | PathLike[str], amc_path: str | PathLike[str]
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The raw AMC channel matrix in ASF bone order.
+
+    Returns
+    -------
+    values : np.ndarray
+        ``(T, C)`` exactly as in the file (file length units, file angle unit, usually degrees); for CMU
+        ``C = 62``.
+    labels : tuple of str
+        ``C`` labels ``"bone.dof"`` (``"root.TX"``, ``"lfemur.rx"``, ...).
+    """
+    asf = read_asf(asf_path)
+    values, _ = _read_amc(Path(amc_path), asf)
+    return values, asf.channel_labels
+
+
+def _rot(angles: np.ndarray, order: str) -> np.ndarray:
+    """Rotation applying ``angles[..., k]`` (radians) about ``order[k]`` first to last:
+    ``R_last @ ... @ R_first`` (``order`` may have 1-3 distinct axes)."""
+    a = torch.from_numpy(np.asarray(angles, dtype=np.float64))
+    with torch.no_grad():
+        R = torch.eye(3, dtype=torch.float64).expand(a.shape[:-1] + (3, 3))
+        for k, axis in enumerate(order):
+            R = axis_rotation(axis, a[..., k]) @ R
+    return R.numpy()
+
+
+def read_asf_amc(
+    asf_path: str | PathLike[str],
+    amc_path: str | PathLike[str],
+    fps: float = 120.0,
+    length_scale: float | None = None,
+) -> Motion:
+    """Read an Acclaim skeleton and motion (CMU mocap) as a :class:`Motion` in metres.
+
+    Parameters
+    ----------
+    asf_path, amc_path
+        The files.
+    fps
+        Frame rate (AMC does not store it; CMU captures at 120 fps).
+    length_scale
+        Metres per file length unit; default ``0.0254 / (ASF :units length)`` (see the module notes).
+
+    Returns
+    -------
+    Motion
+        ``rotations (T, J, 3, 3)`` with ``J = 1 + bones``, ``root_translation (T, 3)`` metres;
+        ``channel_values`` is ``None`` (use :func:`read_amc_channels` for the raw numbers).
+    """
+    asf = read_asf(asf_path)
+    amc = Path(amc_path)
+    values, degrees = _read_amc(amc, asf)
+    scale = INCH / asf.length_unit if length_scale is None else float(length_scale)
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"length_scale must be positive, got {length_scale}")
+    conv = np.pi / 180.0 if degrees else 1.0
+    ang_conv = np.pi / 180.0 if asf.degrees else 1.0
+    # joints: root then bones, depth first along :hierarchy
+    order: list[str] = []
+    parent_of: dict[str, str] = {}
+    stack = ["root"]
+    seen = set()
+    while stack:
+        nm = stack.pop()
+        if nm in seen:
+            raise AcclaimError(f":hierarchy has a cycle through {nm!r}", str(asf_path))
+        seen.add(nm)
+        order.append(nm)
+        kids = asf.children.get(nm, ())
+        for k in kids:
+            if k in parent_of:
+                raise AcclaimError(f"bone {k!r} has two parents in :hierarchy", str(asf_path))
+            parent_of[k] = nm
+        stack.extend(reversed(kids))
+    missing = [b for b in asf.bones if b not in seen]
+    if missing:
+        raise AcclaimError(f"bones not reachable from the root in :hierarchy: {missing}", str(asf_path))
+    bi = {b: i for i, b in enumerate(asf.bones)}
+    jidx = {nm: i for i, nm in enumerate(order)}
+    J, T = len(order), values.shape[0]
+    vec = {b: asf.length[bi[b]] * asf.direction[bi[b]] * scale for b in asf.bones}
+    parents = np.array([-1] + [jidx[parent_of[nm]] for nm in order[1:]])
+    offsets = np.zeros((J, 3))
+    offsets[0] = asf.root_position * scale
+    for nm in order[1:]:
+        par = parent_of[nm]
+        offsets[jidx[nm]] = 0.0 if par == "root" else vec[par]
+    leaves = [nm for nm in order[1:] if not asf.children.get(nm)]
+    esp = np.array([jidx[nm] for nm in leaves], dtype=np.int64)
+    eso = np.array([vec[nm] for nm in leaves]).reshape(-1, 3)
+    rot_ch = ("Zrotation", "Yrotation", "Xrotation")
+    channels = [("Xposition", "Yposition", "Zposition") + rot_ch]
+    for nm in order[1:]:
+        channels.append(rot_ch if any(d.startswith("r") for d in asf.dof[bi[nm]]) else ())
+    skeleton = Skeleton(tuple(order), parents, offsets, tuple(channels), esp, eso)
+
+    rotations = np.empty((T, J, 3, 3))
+    # root
+    root_trans = np.broadcast_to(asf.root_position * scale, (T, 3)).copy()
+    rot_cols = [(k, c) for k, c in enumerate(asf.root_order) if c.startswith("r")]
+    for k, c in enumerate(asf.root_order):
+        if c.startswith("t"):
+            root_trans[:, "xyz".index(c[1])] += values[:, k] * scale
+    C0 = _rot(asf.root_orientation * ang_conv, asf.root_axis)
+    if rot_cols:
+        M = _rot(values[:, [k for k, _ in rot_cols]] * conv, "".join(c[1] for _, c in rot_cols).upper())
+    else:
+        M = np.broadcast_to(np.eye(3), (T, 3, 3))
+    rotations[:, 0] = C0 @ M @ C0.T
+    start = len(asf.root_order)
+    for b, d in zip(asf.bones, asf.dof, strict=True):
+        j = jidx[b]
+        rcols = [(start + k, c) for k, c in enumerate(d) if c.startswith("r")]
+        if any(not c.startswith("r") for c in d):
+            raise AcclaimError(f"bone {b!r}: translation/length dofs are not supported", str(asf_path))
+        start += len(d)
+        if not rcols:
+            rotations[:, j] = np.eye(3)
+            continue
+        Cb = _rot(asf.axis[bi[b]] * ang_conv, asf.axis_order[bi[b]])
+        M = _rot(values[:, [k for k, _ in rcols]] * conv, "".join(c[1] for _, c in rcols).upper())
+        rotations[:, j] = Cb @ M @ Cb.T
+    return Motion(skeleton, rotations, root_trans, None, fps, amc.stem)
