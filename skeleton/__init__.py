@@ -7,7 +7,7 @@ Knows nothing of Gaussian processes.
 
 from __future__ import annotations
 
-from . import rotations
+from . import dogs, rotations
 from .asf_amc import read_amc_channels, read_asf_amc
 from .bvh import read_bvh, write_bvh
 from .errors import AcclaimError, BVHError, SkeletonFileError
@@ -23,6 +23,7 @@ __all__ = [
     "read_asf_amc",
     "read_amc_channels",
     "rotations",
+    "dogs",
     "SkeletonFileError",
     "BVHError",
     "AcclaimError",
