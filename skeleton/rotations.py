@@ -55,7 +55,10 @@ def as_tensor(x: Any, dtype: torch.dtype | None = None) -> torch.Tensor:
         elif not t.is_floating_point():
             t = t.to(torch.float64)
         return t
-    t = torch.as_tensor(np.asarray(x))
+    arr = np.asarray(x)
+    if not arr.flags.writeable:  # e.g. the frozen arrays of a Motion; torch wants writable memory
+        arr = arr.copy()
+    t = torch.as_tensor(arr)
     if dtype is not None:
         return t.to(dtype)
     if not t.is_floating_point():
