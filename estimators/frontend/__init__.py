@@ -1,0 +1,76 @@
+"""estimators.frontend: the pluggable keypoint frontend of the RGBD-Dog pipeline.
+
+From an RGBD image and a dog mask to camera-space 3D joints with confidences:
+
+- :mod:`.camera`: pinhole intrinsics (Kinect v2 depth camera by default), projection, back-projection;
+- :mod:`.crop`: the paper's crop to 256 x 256 and its exact inverse for points;
+- :mod:`.depth`: the paper's depth normalisation to [0, 255] and its exact inverse;
+- :mod:`.encoding`: network input and J_3D256 <-> camera space;
+- :mod:`.hourglass`: the stacked hourglass with integral 3D decoding;
+- :mod:`.render`, :mod:`.synthetic`: ellipsoid dogs ray cast in torch, random views, training data;
+- :mod:`.train`: the training loop with safetensors checkpoints;
+- :mod:`.protocol`: the ``Frontend`` protocol and its adapters (network, constant, file, noisy oracle);
+- :mod:`.evaluate`: rendered test images -> frontend -> (fitting) -> MPJPE.
+"""
+
+from __future__ import annotations
+
+from .camera import KINECT_V2_DEPTH, PinholeCamera
+from .crop import CropTransform, crop_rgbd, crop_transform
+from .depth import DepthNormalisation
+from .encoding import decode_joints, encode_image, encode_joints
+from .evaluate import FrontendEvaluation, FrontendScores, evaluate_frontend, score_joints, test_truth
+from .hourglass import HourglassConfig, StackedHourglass, decode_outputs, hourglass_loss
+from .protocol import (
+    ConstantFrontend,
+    Frontend,
+    FrontendOutput,
+    HourglassFrontend,
+    NoisyOracleFrontend,
+    PrecomputedFrontend,
+    mann_limbs,
+)
+from .render import BodyModel, mann_body, render
+from .synthetic import Appearance, PosePool, SyntheticRGBD, ViewSampling, mann_poses
+from .train import FrontendTrainer, TrainConfig, load_checkpoint, save_checkpoint, train
+
+__all__ = [
+    "PinholeCamera",
+    "KINECT_V2_DEPTH",
+    "CropTransform",
+    "crop_rgbd",
+    "crop_transform",
+    "DepthNormalisation",
+    "encode_image",
+    "encode_joints",
+    "decode_joints",
+    "HourglassConfig",
+    "StackedHourglass",
+    "decode_outputs",
+    "hourglass_loss",
+    "Frontend",
+    "FrontendOutput",
+    "HourglassFrontend",
+    "ConstantFrontend",
+    "PrecomputedFrontend",
+    "NoisyOracleFrontend",
+    "mann_limbs",
+    "BodyModel",
+    "mann_body",
+    "render",
+    "PosePool",
+    "ViewSampling",
+    "Appearance",
+    "SyntheticRGBD",
+    "mann_poses",
+    "TrainConfig",
+    "FrontendTrainer",
+    "train",
+    "save_checkpoint",
+    "load_checkpoint",
+    "evaluate_frontend",
+    "FrontendEvaluation",
+    "FrontendScores",
+    "score_joints",
+    "test_truth",
+]
