@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from .errors import BVHError
-from .rotations import euler_to_matrix, matrix_to_euler
+from .rotations import matrix_to_euler
 from .skeleton import CHANNEL_NAMES, Motion, Skeleton
 
 __all__ = ["read_bvh", "write_bvh", "parse_bvh", "format_bvh", "UNITS", "unit_scale"]
@@ -209,6 +209,24 @@ def _build_skeleton(nodes: list[_Node], scale: float, err, line: int) -> Skeleto
         raise err(f"invalid skeleton: {exc}", line) from None
 
 
+def _euler_matrix_np(angles: np.ndarray, order: str) -> np.ndarray:
+    """numpy twin of :func:`skeleton.rotations.euler_to_matrix` for the readers (no autograd needed;
+    numpy stays single-threaded, which is much faster than torch on a busy machine)."""
+    c, s = np.cos(angles), np.sin(angles)
+    out = None
+    for k, axis in enumerate(order):
+        m = np.zeros(angles.shape[:-1] + (3, 3))
+        i = "XYZ".index(axis)
+        a, b = (i + 1) % 3, (i + 2) % 3
+        m[..., i, i] = 1.0
+        m[..., a, a] = c[..., k]
+        m[..., b, b] = c[..., k]
+        m[..., a, b] = -s[..., k]
+        m[..., b, a] = s[..., k]
+        out = m if out is None else out @ m
+    return out
+
+
 def _channel_columns(skeleton: Skeleton) -> list[tuple[int, str, int]]:
     """``(joint, channel, column)`` for every channel, in file order."""
     out = []
@@ -236,9 +254,8 @@ def _motion_from_channels(
     by_order: dict[str, list[int]] = {}
     for j in range(J):
         by_order.setdefault(skeleton.euler_order(j), []).append(j)
-    with torch.no_grad():
-        for order, js in by_order.items():
-            rot[:, js] = euler_to_matrix(torch.from_numpy(np.deg2rad(angles[:, js])), order).numpy()
+    for order, js in by_order.items():
+        rot[:, js] = _euler_matrix_np(np.deg2rad(angles[:, js]), order)
     mask = skeleton.translating.copy()
     mask[0] = False
     return rot, trans[:, 0].copy(), (trans if mask.any() else None)
@@ -261,14 +278,15 @@ def parse_bvh(data: bytes | str, unit: str | float = "cm", name: str = "", path:
         return BVHError(msg, path, line)
 
     m = re.search(rb"(?m)^[ \t]*MOTION[ \t]*\r?$", data)
-    if m is None:
-        raise err("no MOTION line (truncated file or not a BVH file?)")
+    head_bytes = data if m is None else data[: m.start()]
     try:
-        header = data[: m.start()].decode("utf-8")
+        header = head_bytes.decode("utf-8")
     except UnicodeDecodeError as exc:
         bad_line = data[: exc.start].count(b"\n") + 1
         raise err(f"the hierarchy is not UTF-8 text ({exc.reason})", bad_line) from None
-    nodes, _ = _parse_hierarchy(header, err)
+    nodes, last_line = _parse_hierarchy(header, err)  # a truncated hierarchy fails here, naming its last line
+    if m is None:
+        raise err("no MOTION line after the hierarchy (truncated file?)", last_line)
     motion_line = header.count("\n") + 1
     skeleton = _build_skeleton(nodes, scale, err, motion_line)
 
@@ -343,7 +361,7 @@ def parse_bvh(data: bytes | str, unit: str | float = "cm", name: str = "", path:
                         f"non-numeric value {t[:30].decode('utf-8', 'replace')!r} in column {col + 1}",
                         first_row_line + k,
                     ) from None
-        raise  # pragma: no cover - numpy and float() disagree
+        raise err("the MOTION values could not be parsed as numbers", first_row_line) from None
     finite = np.isfinite(values)
     if not finite.all():
         f, col = np.argwhere(~finite)[0]
@@ -352,7 +370,10 @@ def parse_bvh(data: bytes | str, unit: str | float = "cm", name: str = "", path:
     rot, root, jt = _motion_from_channels(skeleton, values, scale)
     if not (np.isfinite(root).all() and (jt is None or np.isfinite(jt).all())):
         raise err("a position value overflows once converted to metres", first_row_line)
-    return Motion(skeleton, rot, root, jt, 1.0 / frame_time, name, values, scale)
+    try:
+        return Motion(skeleton, rot, root, jt, 1.0 / frame_time, name, values, scale)
+    except ValueError as exc:  # e.g. a frame time so small that the frame rate overflows
+        raise err(f"invalid motion: {exc}", ft_line) from None
 
 
 def read_bvh(path: str | PathLike[str], unit: str | float = "cm") -> Motion:
@@ -387,6 +408,16 @@ def read_bvh(path: str | PathLike[str], unit: str | float = "cm") -> Motion:
 # ---------------------------------------------------------------------------------------------- writing
 def _fmt(x: float) -> str:
     return f"{x:.15g}"
+
+
+def _frame_time_text(fps: float) -> str:
+    """The shortest decimal frame time that reads back as ``fps`` (e.g. MANN's ``0.0166667``)."""
+    dt = 1.0 / fps
+    for digits in range(6, 18):
+        txt = f"{dt:.{digits}g}"
+        if 1.0 / float(txt) == fps:
+            return txt
+    return repr(dt)
 
 
 def _rows(values: np.ndarray) -> Iterable[str]:
@@ -500,7 +531,7 @@ def format_bvh(motion: Motion, unit: str | float = "cm") -> str:
     values = values[:, perm]
     out.append("MOTION")
     out.append(f"Frames: {motion.num_frames}")
-    out.append(f"Frame Time: {1.0 / motion.fps:.10g}")
+    out.append(f"Frame Time: {_frame_time_text(motion.fps)}")
     out.extend(_rows(values))
     return "\n".join(out) + "\n"
 

@@ -308,6 +308,17 @@ class Skeleton:
         return f"Skeleton({self.num_joints} joints, {self.num_end_sites} end sites, root {self.names[0]!r})"
 
 
+def _rotation_error(R: np.ndarray) -> np.ndarray:
+    """``(...)``: how far ``(..., 3, 3)`` matrices are from rotations: unit columns, the first two
+    orthogonal and the third their cross product (so the determinant is +1). Elementwise, cheap."""
+    c0, c1, c2 = R[..., :, 0], R[..., :, 1], R[..., :, 2]
+    e = np.abs((c0 * c0).sum(-1) - 1.0)
+    e = np.maximum(e, np.abs((c1 * c1).sum(-1) - 1.0))
+    e = np.maximum(e, np.abs((c0 * c1).sum(-1)))
+    e = np.maximum(e, np.abs(np.cross(c0, c1) - c2).max(-1))
+    return e
+
+
 @dataclass(frozen=True, eq=False)
 class Motion:
     """A motion of a skeleton: local joint rotations and the root's position over ``T`` frames.
@@ -359,14 +370,13 @@ class Motion:
             t, j = np.argwhere(~np.isfinite(rot).all(axis=(2, 3)))[0]
             raise ValueError(f"rotation of joint {sk.names[j]!r} at frame {t} is not finite")
         if T:
-            err = np.abs(np.einsum("tjki,tjkl->tjil", rot, rot) - np.eye(3)).max(axis=(2, 3))
-            det = np.linalg.det(rot)
-            bad = (err > 1e-5) | (det < 0)
+            err = _rotation_error(rot)
+            bad = err > 1e-5
             if bad.any():
                 t, j = np.argwhere(bad)[0]
                 raise ValueError(
                     f"rotation of joint {sk.names[j]!r} at frame {t} is not a rotation matrix "
-                    f"(|R^T R - I| = {err[t, j]:.2e}, det = {det[t, j]:.4f})"
+                    f"(orthonormality / right-handedness error {err[t, j]:.2e})"
                 )
         root = _frozen_array(self.root_translation, np.float64, "(T, 3)", "root_translation")
         if root.shape != (T, 3):
