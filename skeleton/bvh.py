@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+import warnings
 from collections.abc import Iterable
 from itertools import chain
 from os import PathLike
@@ -211,20 +212,41 @@ def _build_skeleton(nodes: list[_Node], scale: float, err, line: int) -> Skeleto
 
 def _euler_matrix_np(angles: np.ndarray, order: str) -> np.ndarray:
     """numpy twin of :func:`skeleton.rotations.euler_to_matrix` for the readers (no autograd needed;
-    numpy stays single-threaded, which is much faster than torch on a busy machine)."""
-    c, s = np.cos(angles), np.sin(angles)
-    out = None
-    for k, axis in enumerate(order):
-        m = np.zeros(angles.shape[:-1] + (3, 3))
+    numpy stays single-threaded, which is much faster than torch on a busy machine). The product of the
+    three axis rotations is formed entry by entry, skipping their zeros and ones."""
+    a_first = np.ascontiguousarray(np.moveaxis(angles, -1, 0))  # (3, ...): contiguous per angle
+    c, s = np.cos(a_first), np.sin(a_first)
+
+    def axis_matrix(k: int, axis: str) -> list[list]:
         i = "XYZ".index(axis)
         a, b = (i + 1) % 3, (i + 2) % 3
-        m[..., i, i] = 1.0
-        m[..., a, a] = c[..., k]
-        m[..., b, b] = c[..., k]
-        m[..., a, b] = -s[..., k]
-        m[..., b, a] = s[..., k]
-        out = m if out is None else out @ m
-    return out
+        m: list[list] = [[0, 0, 0], [0, 0, 0], [0, 0, 0]]
+        m[i][i] = 1
+        m[a][a] = m[b][b] = c[k]
+        m[a][b] = -s[k]
+        m[b][a] = s[k]
+        return m
+
+    def mul(P: list[list], Q: list[list]) -> list[list]:
+        out: list[list] = [[0, 0, 0], [0, 0, 0], [0, 0, 0]]
+        for r in range(3):
+            for col in range(3):
+                acc = 0
+                for k in range(3):
+                    p, q = P[r][k], Q[k][col]
+                    if isinstance(p, int) and p == 0 or isinstance(q, int) and q == 0:
+                        continue
+                    term = q if (isinstance(p, int) and p == 1) else p if (isinstance(q, int) and q == 1) else p * q
+                    acc = term if (isinstance(acc, int) and acc == 0) else acc + term
+                out[r][col] = acc
+        return out
+
+    R = axis_matrix(0, order[0])
+    for k in (1, 2):
+        R = mul(R, axis_matrix(k, order[k]))
+    shape = angles.shape[:-1]
+    flat = [np.broadcast_to(np.asarray(R[r][col], dtype=np.float64), shape) for r in range(3) for col in range(3)]
+    return np.stack(flat, axis=-1).reshape(shape + (3, 3))
 
 
 def _channel_columns(skeleton: Skeleton) -> list[tuple[int, str, int]]:
@@ -266,6 +288,68 @@ def _next_line(data: bytes, start: int) -> tuple[bytes, int]:
     if end < 0:
         return data[start:], len(data)
     return data[start:end], end + 1
+
+
+def _fast_rows(lines: list[bytes], num_frames: int, C: int) -> np.ndarray | None:
+    """``(T, C)`` values when every row parses and the shape and finiteness are right, else ``None``."""
+    if num_frames == 0 or C == 0:
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            values = np.loadtxt(lines, dtype=np.float64, comments=None, ndmin=2)
+    except Exception:  # any rejection: the checked path says what and where
+        return None
+    if values.shape != (num_frames, C) or not np.isfinite(values).all():
+        return None
+    return values
+
+
+def _checked_rows(lines: list[bytes], num_frames: int, C: int, ft_line: int, err) -> np.ndarray:
+    """The MOTION rows parsed line by line (one split per line, one vectorised float conversion),
+    raising the error for the first bad line."""
+    first_row_line = ft_line + 1
+    lines = list(lines)
+    if lines and lines[-1] == b"":
+        lines.pop()
+    toks = [ln.split() for ln in lines]
+    counts = np.fromiter(map(len, toks), dtype=np.int64, count=len(toks))
+    row_idx = np.flatnonzero(counts)
+    if row_idx.size < num_frames:
+        last = first_row_line + (int(row_idx[-1]) if row_idx.size else -1)
+        raise err(
+            f"'Frames: {num_frames}' but the file has only {row_idx.size} frame rows (truncated?)",
+            max(last, ft_line),
+        )
+    if row_idx.size > num_frames:
+        raise err(
+            f"more frame rows than 'Frames: {num_frames}' (row {num_frames + 1})",
+            first_row_line + int(row_idx[num_frames]),
+        )
+    bad = np.flatnonzero(counts[row_idx] != C)
+    if bad.size:
+        k = int(row_idx[bad[0]])
+        raise err(f"frame {bad[0]} has {counts[k]} values, expected {C} channels", first_row_line + k)
+    flat = list(chain.from_iterable(toks))
+    try:
+        values = np.array(flat, dtype=np.float64).reshape(num_frames, C)
+    except ValueError:
+        for k in row_idx.tolist():
+            for col, t in enumerate(toks[k]):
+                try:
+                    float(t)
+                except ValueError:
+                    raise err(
+                        f"non-numeric value {t[:30].decode('utf-8', 'replace')!r} in column {col + 1}",
+                        first_row_line + k,
+                    ) from None
+        raise err("the MOTION values could not be parsed as numbers", first_row_line) from None
+    finite = np.isfinite(values)
+    if not finite.all():
+        f, col = np.argwhere(~finite)[0]
+        raise err(f"value {toks[int(row_idx[f])][col].decode('utf-8', 'replace')!r} in column {col + 1} is not finite",
+                  first_row_line + int(row_idx[f]))
+    return values
 
 
 def parse_bvh(data: bytes | str, unit: str | float = "cm", name: str = "", path: str | None = None) -> Motion:
@@ -324,52 +408,16 @@ def parse_bvh(data: bytes | str, unit: str | float = "cm", name: str = "", path:
     if not (np.isfinite(frame_time) and frame_time > 0):
         raise err(f"frame time must be positive, got {frame_time}", ft_line)
 
-    # MOTION rows: one Python split per line, one vectorised float conversion for all values
+    # MOTION rows: numpy's C parser on the whole block; only a file it rejects goes through the
+    # line-by-line checks, which find the first bad line for the error message
     C = skeleton.num_channels
-    first_row_line = ft_line + 1
     lines = data[pos:].split(b"\n")
-    if lines and lines[-1] == b"":
-        lines.pop()
-    toks = [ln.split() for ln in lines]
-    counts = np.fromiter(map(len, toks), dtype=np.int64, count=len(toks))
-    row_idx = np.flatnonzero(counts)
-    if row_idx.size < num_frames:
-        last = first_row_line + (int(row_idx[-1]) if row_idx.size else -1)
-        raise err(
-            f"'Frames: {num_frames}' but the file has only {row_idx.size} frame rows (truncated?)",
-            max(last, ft_line),
-        )
-    if row_idx.size > num_frames:
-        raise err(
-            f"more frame rows than 'Frames: {num_frames}' (row {num_frames + 1})",
-            first_row_line + int(row_idx[num_frames]),
-        )
-    bad = np.flatnonzero(counts[row_idx] != C)
-    if bad.size:
-        k = int(row_idx[bad[0]])
-        raise err(f"frame {bad[0]} has {counts[k]} values, expected {C} channels", first_row_line + k)
-    flat = list(chain.from_iterable(toks))
-    try:
-        values = np.array(flat, dtype=np.float64).reshape(num_frames, C)
-    except ValueError:
-        for k in row_idx.tolist():
-            for col, t in enumerate(toks[k]):
-                try:
-                    float(t)
-                except ValueError:
-                    raise err(
-                        f"non-numeric value {t[:30].decode('utf-8', 'replace')!r} in column {col + 1}",
-                        first_row_line + k,
-                    ) from None
-        raise err("the MOTION values could not be parsed as numbers", first_row_line) from None
-    finite = np.isfinite(values)
-    if not finite.all():
-        f, col = np.argwhere(~finite)[0]
-        raise err(f"value {toks[int(row_idx[f])][col].decode('utf-8', 'replace')!r} in column {col + 1} is not finite",
-                  first_row_line + int(row_idx[f]))
+    values = _fast_rows(lines, num_frames, C)
+    if values is None:
+        values = _checked_rows(lines, num_frames, C, ft_line, err)
     rot, root, jt = _motion_from_channels(skeleton, values, scale)
     if not (np.isfinite(root).all() and (jt is None or np.isfinite(jt).all())):
-        raise err("a position value overflows once converted to metres", first_row_line)
+        raise err("a position value overflows once converted to metres", ft_line + 1)
     try:
         return Motion(skeleton, rot, root, jt, 1.0 / frame_time, name, values, scale)
     except ValueError as exc:  # e.g. a frame time so small that the frame rate overflows
