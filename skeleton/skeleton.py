@@ -415,9 +415,6 @@ class Motion:
         """Number of frames ``T``."""
         return int(self.rotations.shape[0])
 
-    def __len__(self) -> int:
-        return self.num_frames
-
     def slice(self, start: int | None = None, stop: int | None = None, step: int = 1) -> Motion:
         """Frames ``start:stop:step`` (the frame rate is divided by ``step``)."""
         if int(step) != step or step < 1:
