@@ -19,7 +19,13 @@ from .camera import KINECT_V2_DEPTH, PinholeCamera
 from .crop import CropTransform, crop_rgbd, crop_transform
 from .depth import DepthNormalisation
 from .encoding import decode_joints, encode_image, encode_joints
-from .evaluate import FrontendEvaluation, FrontendScores, evaluate_frontend, score_joints, test_truth
+from .evaluate import (
+    FrontendEvaluation,
+    FrontendScores,
+    evaluate_frontend,
+    score_joints,
+    test_truth,
+)
 from .hourglass import HourglassConfig, StackedHourglass, decode_outputs, hourglass_loss
 from .protocol import (
     ConstantFrontend,
@@ -30,9 +36,9 @@ from .protocol import (
     PrecomputedFrontend,
     mann_limbs,
 )
-from .render import BodyModel, mann_body, render
+from .render import BodyModel, mann_body
 from .synthetic import Appearance, PosePool, SyntheticRGBD, ViewSampling, mann_poses
-from .train import FrontendTrainer, TrainConfig, load_checkpoint, save_checkpoint, train
+from .train import FrontendTrainer, TrainConfig, load_checkpoint, save_checkpoint
 
 __all__ = [
     "PinholeCamera",
@@ -57,7 +63,6 @@ __all__ = [
     "mann_limbs",
     "BodyModel",
     "mann_body",
-    "render",
     "PosePool",
     "ViewSampling",
     "Appearance",
@@ -65,7 +70,6 @@ __all__ = [
     "mann_poses",
     "TrainConfig",
     "FrontendTrainer",
-    "train",
     "save_checkpoint",
     "load_checkpoint",
     "evaluate_frontend",

@@ -21,7 +21,8 @@ Resampling choices (not stated in the paper): every channel is resampled by norm
 (bilinear, antialiased when shrinking) of ``channel * mask`` divided by the resampled mask, and a
 pixel of the result belongs to the mask when the resampled mask is at least 0.5. Depth on the
 silhouette's edge is therefore an average of the dog's own depths, never a blend with the
-background's 0.
+background's 0. The threshold (``mask_threshold``, 0.25 by default rather than 0.5) keeps
+structures of one pixel, such as a thin leg in a large box, from vanishing when the crop shrinks.
 """
 
 from __future__ import annotations
@@ -221,7 +222,9 @@ def _resize(num: torch.Tensor, den: torch.Tensor, out: int) -> tuple[torch.Tenso
     return F.interpolate(num, **kw), F.interpolate(den, **kw)
 
 
-def _crop_single(image: np.ndarray, mask: np.ndarray, t: CropTransform) -> tuple[np.ndarray, np.ndarray]:
+def _crop_single(
+    image: np.ndarray, mask: np.ndarray, t: CropTransform, threshold: float
+) -> tuple[np.ndarray, np.ndarray]:
     r0, r1, c0, c1 = (int(x) for x in t.box)
     side = int(t.side)
     top, left = (int(x) for x in t.pad)
@@ -239,13 +242,18 @@ def _crop_single(image: np.ndarray, mask: np.ndarray, t: CropTransform) -> tuple
     after = t.padded - t.size - before
     x, m = F.pad(x, (before, after, before, after)), F.pad(m, (before, after, before, after))
     x, m = _resize(x, m, t.size)
-    inside = m >= 0.5
+    inside = m >= threshold
     x = torch.where(inside, x / m.clamp_min(1e-6), torch.zeros(()))
     return x[0].permute(1, 2, 0).numpy(), inside[0, 0].numpy()
 
 
 def crop_rgbd(
-    image: np.ndarray, mask: np.ndarray, *, size: int = CROP_SIZE, padded: int = PADDED_SIZE
+    image: np.ndarray,
+    mask: np.ndarray,
+    *,
+    size: int = CROP_SIZE,
+    padded: int = PADDED_SIZE,
+    mask_threshold: float = 0.25,
 ) -> CroppedRGBD:
     """Crop an RGBD image (or a batch) to the network's input by the paper's algorithm.
 
@@ -257,6 +265,8 @@ def crop_rgbd(
         The dog's binary mask.
     size, padded : int
         Output side (256) and the side of the intermediate padding (293).
+    mask_threshold : float
+        Resampled mask coverage from which an output pixel belongs to the mask, in (0, 1].
 
     Returns
     -------
@@ -275,17 +285,19 @@ def crop_rgbd(
             f"crop_rgbd: image (H, W, C) or (B, H, W, C) must match mask (H, W) or (B, H, W); "
             f"got image {image.shape}, mask {mask.shape}"
         )
+    if not 0 < mask_threshold <= 1:
+        raise ValueError(f"crop_rgbd: mask_threshold must lie in (0, 1], got {mask_threshold}")
     transform = crop_transform(mask, size=size, padded=padded)
     if image.ndim == 3:
         if not np.isfinite(image[mask]).all():
             raise ValueError("crop_rgbd: the image has non-finite values inside the mask")
-        out, out_mask = _crop_single(image, mask, transform)
+        out, out_mask = _crop_single(image, mask, transform, mask_threshold)
         return CroppedRGBD(out, out_mask, transform)
     outs, masks = [], []
     for i in range(image.shape[0]):
         if not np.isfinite(image[i][mask[i]]).all():
             raise ValueError(f"crop_rgbd: image {i} has non-finite values inside the mask")
-        o, m = _crop_single(image[i], mask[i], transform[i])
+        o, m = _crop_single(image[i], mask[i], transform[i], mask_threshold)
         outs.append(o)
         masks.append(m)
     return CroppedRGBD(np.stack(outs), np.stack(masks), transform)

@@ -338,7 +338,7 @@ def render(
         Show a tqdm bar over chunks.
     """
     camera = camera or PinholeCamera()
-    points = np.asarray(points, dtype=np.float64)
+    points = np.array(points, dtype=np.float64)
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"render: points must have shape (T, P, 3), got {points.shape}")
     if points.shape[1] < body.num_points:
@@ -351,12 +351,12 @@ def render(
     t_all, e = points.shape[0], body.start.size
     if colours is None:
         colours = np.broadcast_to(body.colour, (t_all, e, 3))
-    colours = np.asarray(colours, dtype=np.float32)
+    colours = np.array(colours, dtype=np.float32)
     if colours.shape != (t_all, e, 3):
         raise ValueError(f"render: colours must have shape ({t_all}, {e}, 3), got {colours.shape}")
     if radii is None:
         radii = np.broadcast_to(body.radius, (t_all, e))
-    radii = np.ascontiguousarray(radii, dtype=np.float64)
+    radii = np.array(radii, dtype=np.float64)  # a writable copy for torch
     if radii.shape != (t_all, e) or not (radii > 0).all():
         raise ValueError(f"render: radii must be positive with shape ({t_all}, {e}), got {radii.shape}")
     depth = np.zeros((t_all, camera.height, camera.width), np.float32)
