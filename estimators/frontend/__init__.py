@@ -24,7 +24,7 @@ from .evaluate import (
     FrontendScores,
     evaluate_frontend,
     score_joints,
-    test_truth,
+    synthetic_truth,
 )
 from .hourglass import HourglassConfig, StackedHourglass, decode_outputs, hourglass_loss
 from .protocol import (
@@ -76,5 +76,5 @@ __all__ = [
     "FrontendEvaluation",
     "FrontendScores",
     "score_joints",
-    "test_truth",
+    "synthetic_truth",
 ]

@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 from .protocol import Frontend
 from .synthetic import SyntheticRGBD
 
-__all__ = ["FrontendScores", "FrontendEvaluation", "score_joints", "evaluate_frontend", "test_truth", "FitCallable"]
+__all__ = ["FrontendScores", "FrontendEvaluation", "score_joints", "evaluate_frontend", "synthetic_truth", "FitCallable"]
 
 FitCallable = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``fit(joints (N, J, 3), confidence (N, J)) -> fitted joints (N, J, 3)``, camera space, metres."""
@@ -109,7 +109,7 @@ def _batches(pose_index: np.ndarray, batch_size: int) -> list[np.ndarray]:
     return [np.arange(s, min(s + batch_size, pose_index.size)) for s in range(0, pose_index.size, batch_size)]
 
 
-def test_truth(data: SyntheticRGBD, pose_index: np.ndarray, *, seed: int = 0, batch_size: int = 16) -> np.ndarray:
+def synthetic_truth(data: SyntheticRGBD, pose_index: np.ndarray, *, seed: int = 0, batch_size: int = 16) -> np.ndarray:
     """The labels ``(N, J, 3)`` that :func:`evaluate_frontend` renders with the same arguments (no rendering)."""
     pose_index = np.asarray(pose_index, dtype=np.int64)
     return np.concatenate(
