@@ -13,7 +13,7 @@ mean error per joint.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 from .protocol import Frontend
 from .synthetic import SyntheticRGBD
 
-__all__ = ["FrontendScores", "FrontendEvaluation", "score_joints", "evaluate_frontend", "synthetic_truth", "FitCallable"]
+__all__ = ["FrontendScores", "FrontendEvaluation", "score_joints", "evaluate_frontend", "evaluate_frontends", "synthetic_truth", "FitCallable"]
 
 FitCallable = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``fit(joints (N, J, 3), confidence (N, J)) -> fitted joints (N, J, 3)``, camera space, metres."""
@@ -117,6 +117,62 @@ def synthetic_truth(data: SyntheticRGBD, pose_index: np.ndarray, *, seed: int = 
     )
 
 
+def evaluate_frontends(
+    frontends: Mapping[str, Frontend],
+    data: SyntheticRGBD,
+    pose_index: np.ndarray | None = None,
+    *,
+    seed: int = 0,
+    batch_size: int = 16,
+    fit: FitCallable | None = None,
+    progress: bool = False,
+) -> dict[str, FrontendEvaluation]:
+    """Render once, then predict, (fit) and score with every frontend of ``frontends``.
+
+    Parameters
+    ----------
+    frontends : mapping of name -> Frontend
+        Each receives each batch with ``frames=`` the batch's positions in ``pose_index``.
+    data : SyntheticRGBD
+        Test poses and view sampling.
+    pose_index : array (N,), optional
+        Pool frames to render (default: all of them, in order).
+    seed : int
+        Batch i is rendered with the seed ``(seed, i)``.
+    fit : callable, optional
+        ``fit(joints (N, J, 3), confidence (N, J)) -> (N, J, 3)``, applied to every frontend's output.
+    """
+    if not frontends:
+        raise ValueError("evaluate_frontends: no frontends given")
+    if pose_index is None:
+        pose_index = np.arange(data.pool.num_frames)
+    pose_index = np.asarray(pose_index, dtype=np.int64)
+    joints: dict[str, list[np.ndarray]] = {k: [] for k in frontends}
+    conf: dict[str, list[np.ndarray]] = {k: [] for k in frontends}
+    truth = []
+    batches = _batches(pose_index, batch_size)
+    for i, b in enumerate(tqdm(batches, disable=not progress, desc="evaluate frontend", unit="batch")):
+        frames = data.render(pose_index=pose_index[b], seed=[seed, i])
+        truth.append(frames.joints)
+        for name, frontend in frontends.items():
+            out = frontend.predict(frames.rgbd, frames.mask, data.camera, frames=b)
+            joints[name].append(out.joints)
+            conf[name].append(out.confidence)
+    t = np.concatenate(truth)
+    results = {}
+    for name in frontends:
+        j, c = np.concatenate(joints[name]), np.concatenate(conf[name])
+        scores = score_joints(j, t)
+        if fit is None:
+            results[name] = FrontendEvaluation(j, c, t, scores)
+            continue
+        fitted = np.asarray(fit(j, c), dtype=np.float64)
+        if fitted.shape != t.shape:
+            raise ValueError(f"evaluate_frontends: fit returned shape {fitted.shape}, expected {t.shape}")
+        results[name] = FrontendEvaluation(j, c, t, scores, fitted, score_joints(fitted, t))
+    return results
+
+
 def evaluate_frontend(
     frontend: Frontend,
     data: SyntheticRGBD,
@@ -127,37 +183,7 @@ def evaluate_frontend(
     fit: FitCallable | None = None,
     progress: bool = False,
 ) -> FrontendEvaluation:
-    """Render, predict, (fit) and score.
-
-    Parameters
-    ----------
-    frontend : Frontend
-        Receives each batch with ``frames=`` the batch's positions in ``pose_index``.
-    data : SyntheticRGBD
-        Test poses and view sampling.
-    pose_index : array (N,), optional
-        Pool frames to render (default: all of them, in order).
-    seed : int
-        Batch i is rendered with the seed ``(seed, i)``.
-    fit : callable, optional
-        ``fit(joints (N, J, 3), confidence (N, J)) -> (N, J, 3)``.
-    """
-    if pose_index is None:
-        pose_index = np.arange(data.pool.num_frames)
-    pose_index = np.asarray(pose_index, dtype=np.int64)
-    joints, conf, truth = [], [], []
-    batches = _batches(pose_index, batch_size)
-    for i, b in enumerate(tqdm(batches, disable=not progress, desc="evaluate frontend", unit="batch")):
-        frames = data.render(pose_index=pose_index[b], seed=[seed, i])
-        out = frontend.predict(frames.rgbd, frames.mask, data.camera, frames=b)
-        joints.append(out.joints)
-        conf.append(out.confidence)
-        truth.append(frames.joints)
-    j, c, t = np.concatenate(joints), np.concatenate(conf), np.concatenate(truth)
-    scores = score_joints(j, t)
-    if fit is None:
-        return FrontendEvaluation(j, c, t, scores)
-    fitted = np.asarray(fit(j, c), dtype=np.float64)
-    if fitted.shape != t.shape:
-        raise ValueError(f"evaluate_frontend: fit returned shape {fitted.shape}, expected {t.shape}")
-    return FrontendEvaluation(j, c, t, scores, fitted, score_joints(fitted, t))
+    """:func:`evaluate_frontends` with one frontend."""
+    return evaluate_frontends(
+        {"frontend": frontend}, data, pose_index, seed=seed, batch_size=batch_size, fit=fit, progress=progress
+    )["frontend"]

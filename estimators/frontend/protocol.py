@@ -188,16 +188,26 @@ class HourglassFrontend:
 
 
 class ConstantFrontend:
-    """A constant J_3D256 ``(J, 3)`` (e.g. the mean training target) decoded through each image's crop."""
+    """A constant J_3D256 ``(J, 3)`` (e.g. the mean training target) decoded through each image's crop.
+
+    With ``root_offset`` (metres) the root's depth is not the constant's but the image's median
+    depth over the mask plus ``root_offset`` (the mean pose placed at the observed distance).
+    """
 
     def __init__(
-        self, joints_256: np.ndarray, joint_names: Sequence[str] = (), *, normalisation: DepthNormalisation | None = None
+        self,
+        joints_256: np.ndarray,
+        joint_names: Sequence[str] = (),
+        *,
+        normalisation: DepthNormalisation | None = None,
+        root_offset: float | None = None,
     ) -> None:
         self.joints_256 = np.asarray(joints_256, dtype=np.float64)
         if self.joints_256.ndim != 2 or self.joints_256.shape[-1] != 3 or not np.isfinite(self.joints_256).all():
             raise ValueError(f"ConstantFrontend: joints_256 must be finite (J, 3), got {self.joints_256.shape}")
         self.joint_names = tuple(joint_names)
         self.normalisation = normalisation or DepthNormalisation()
+        self.root_offset = root_offset
 
     def predict(
         self, rgbd: np.ndarray, mask: np.ndarray, camera: PinholeCamera, *, frames: np.ndarray | None = None
@@ -205,7 +215,11 @@ class ConstantFrontend:
         rgbd, mask = _batch(rgbd, mask)
         _check_camera(camera, rgbd)
         transform = crop_transform(mask)
-        j256 = np.broadcast_to(self.joints_256, (rgbd.shape[0],) + self.joints_256.shape)
+        j256 = np.repeat(self.joints_256[None], rgbd.shape[0], axis=0)
+        if self.root_offset is not None:
+            n = self.normalisation
+            z = np.array([np.median(d[..., 3][m]) for d, m in zip(rgbd, mask, strict=True)]) + self.root_offset
+            j256[:, n.root, 2] = n.scale * z / n.max_root_depth
         dec = decode_joints(j256, transform, camera, self.normalisation)
         return FrontendOutput(dec.joints, np.where(dec.clipped, 0.0, 1.0), dec.clipped, self.joint_names)
 

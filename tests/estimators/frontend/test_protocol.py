@@ -156,3 +156,12 @@ def test_score_joints_counts_missing_joints():
     assert np.isclose(s.root_relative_mm, 0.0)
     with pytest.raises(ValueError, match="no finite"):
         score_joints(np.full((1, 2, 3), np.nan), np.zeros((1, 2, 3)))
+
+
+def test_constant_frontend_at_observed_depth(toy_data):
+    frames = toy_data.render(pose_index=[0, 4], seed=6)
+    j256 = np.full((5, 3), 128.0)
+    out = ConstantFrontend(j256, root_offset=0.1).predict(frames.rgbd, frames.mask, toy_data.camera)
+    for k in range(2):
+        observed = np.median(frames.rgbd[k, ..., 3][frames.mask[k]])
+        assert np.isclose(out.joints[k, 0, 2], observed + 0.1)
