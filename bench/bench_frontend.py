@@ -44,14 +44,7 @@ from estimators.frontend.protocol import (  # noqa: E402
 from estimators.frontend.synthetic import SyntheticRGBD, mann_poses  # noqa: E402
 from tests.conftest import shared_data_dir  # noqa: E402
 
-PARTS = {
-    "spine": ("Hips", "Spine", "Spine1"),
-    "head": ("Neck", "Head", "Head_end"),
-    "front legs": ("LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LeftHand_end",
-                   "RightShoulder", "RightArm", "RightForeArm", "RightHand", "RightHand_end"),
-    "back legs": ("LeftUpLeg", "LeftLeg", "LeftFoot", "LeftFoot_end", "RightUpLeg", "RightLeg", "RightFoot", "RightFoot_end"),
-    "tail": ("Tail", "Tail1", "Tail1_end"),
-}
+PARTS = ("spine", "head", "front_left_leg", "front_right_leg", "back_left_leg", "back_right_leg", "tail")
 
 
 def machine() -> str:
@@ -62,7 +55,7 @@ def bench_network(repeats: int) -> dict:
     configs = {
         "paper size, 27 MANN points (2 stacks, width 256)": HourglassConfig(num_joints=27),
         "paper size, 43 RGBD-Dog joints (2 stacks, width 256)": HourglassConfig(num_joints=43),
-        "cpu preset, 27 points (1 stack, width 32)": HourglassConfig(num_joints=27, num_stacks=1, width=32),
+        "cpu preset, 27 points (1 stack, width 64)": HourglassConfig(num_joints=27, num_stacks=1, width=64),
     }
     out = {}
     x = torch.rand(1, 4, 256, 256)
@@ -133,11 +126,12 @@ def bench_e2e(args: argparse.Namespace) -> dict:
     out = {"frames": int(idx.size), "clips": len(set(test.pool.clip)), "seconds": seconds, "fit": args.fit or None,
            "root_offset_m": root_offset}
     print(f"test: {idx.size} frames (every {args.test_step}th of {len(set(test.pool.clip))} test clips), seed {args.seed}, {seconds:.0f} s")
-    header = f"{'frontend':32s} {'MPJPE':>7s} {'root-rel':>8s} {'median':>7s} " + " ".join(f"{p:>10s}" for p in PARTS)
+    groups = mann_limbs(names, PARTS)
+    header = f"{'frontend':32s} {'MPJPE':>7s} {'root-rel':>8s} {'median':>7s} " + " ".join(f"{p[:10]:>10s}" for p in PARTS)
     print(header + (f" {'fitted':>7s}" if fit else ""))
     for name, ev in results.items():
         s = ev.scores
-        parts = {p: float(np.nanmean([s.per_joint_mm[names.index(j)] for j in js])) for p, js in PARTS.items()}
+        parts = {p: float(np.nanmean(s.per_joint_mm[list(idx)])) for p, idx in groups.items()}
         row = f"{name:32s} {s.mpjpe_mm:7.1f} {s.root_relative_mm:8.1f} {s.median_mm:7.1f} " + " ".join(f"{v:10.1f}" for v in parts.values())
         if fit:
             row += f" {ev.fitted_scores.mpjpe_mm:7.1f}"

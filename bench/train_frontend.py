@@ -2,7 +2,7 @@
 
 Two configurations:
 
-- ``--preset cpu`` (default): a small hourglass (1 stack, width 32, depth 4, 256 x 256 input) trained
+- ``--preset cpu`` (default): a small hourglass (1 stack, width 64, depth 4, 256 x 256 input) trained
   for ``--minutes`` on one CPU thread, Adam lr 1e-3, batch 8, renders made on the fly;
 - ``--preset full``: the paper's size (2 stacks, width 256, depth 4), RMSprop lr 2.5e-4, batch 16,
   for a GPU (``--device auto`` picks it), e.g.
@@ -37,7 +37,7 @@ from estimators.frontend.train import FrontendTrainer, TrainConfig  # noqa: E402
 from tests.conftest import shared_data_dir  # noqa: E402
 
 PRESETS = {
-    "cpu": (HourglassConfig(num_stacks=1, depth=4, width=32), dict(optimiser="adam", lr=1e-3, batch_size=8)),
+    "cpu": (HourglassConfig(num_stacks=1, depth=4, width=64), dict(optimiser="adam", lr=1e-3, batch_size=8)),
     "full": (HourglassConfig(num_stacks=2, depth=4, width=256), dict(optimiser="rmsprop", lr=2.5e-4, batch_size=16)),
 }
 
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     pool = mann_poses(shared_data_dir() / "mann-dog" / "train", step=args.frame_step, progress=not args.no_progress)
     data = SyntheticRGBD(pool)
     config = TrainConfig(steps=args.steps, seed=args.seed, checkpoint_every=50, validate_every=50, **opt)
-    validation = data.training_batch(16, seed=[args.seed, -1])
+    validation = data.training_batch(16, seed=[args.seed, 0])
     trainer = FrontendTrainer(data, config, network=network, checkpoint=args.out, device=args.device, validation=validation)
     start_step = trainer.step
     print(

@@ -74,7 +74,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         validate_every=args.validate_every,
     )
     network = HourglassConfig(num_stacks=args.stacks, depth=args.depth, width=args.width, num_blocks=args.blocks)
-    validation = data.training_batch(args.batch_size, seed=[args.seed, -1]) if args.validate_every else None
+    validation = data.training_batch(args.batch_size, seed=[args.seed, 0]) if args.validate_every else None
     trainer = FrontendTrainer(
         data, config, network=network, checkpoint=args.out, resume=not args.no_resume, device=args.device,
         validation=validation,

@@ -307,18 +307,24 @@ def save_joints(path: str | Path, joints: np.ndarray, confidence: np.ndarray, jo
         raise
 
 
-_MANN_LIMB_JOINTS = {
-    "front_left_leg": ("LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LeftHand_end"),
-    "front_right_leg": ("RightShoulder", "RightArm", "RightForeArm", "RightHand", "RightHand_end"),
-    "back_left_leg": ("LeftUpLeg", "LeftLeg", "LeftFoot", "LeftFoot_end"),
-    "back_right_leg": ("RightUpLeg", "RightLeg", "RightFoot", "RightFoot_end"),
-}
+_LEGS = ("front_left_leg", "front_right_leg", "back_left_leg", "back_right_leg")
 
 
-def mann_limbs(names: Sequence[str]) -> dict[str, tuple[int, ...]]:
-    """Indices of the four legs' points among MANN point ``names`` (joints and ``*_end`` sites)."""
+def mann_limbs(names: Sequence[str], parts: Sequence[str] = _LEGS) -> dict[str, tuple[int, ...]]:
+    """Indices of body parts' points among MANN point ``names`` (joints and ``<joint>_end`` sites).
+
+    Parts are those of :data:`skeleton.dogs.MANN_PARTS` (the four legs by default); an end site
+    belongs to the part of its joint.
+    """
+    from skeleton.dogs import MANN_PARTS
+
     names = list(names)
-    out = {limb: tuple(names.index(n) for n in joints if n in names) for limb, joints in _MANN_LIMB_JOINTS.items()}
+    out = {}
+    for part in parts:
+        if part not in MANN_PARTS:
+            raise ValueError(f"mann_limbs: unknown part {part!r}; known: {sorted(MANN_PARTS)}")
+        joints = MANN_PARTS[part]
+        out[part] = tuple(i for i, n in enumerate(names) if n in joints or n.removesuffix("_end") in joints)
     empty = [k for k, v in out.items() if not v]
     if empty:
         raise ValueError(f"mann_limbs: no joints of {empty} among the names given")
