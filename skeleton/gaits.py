@@ -1,0 +1,792 @@
+"""Procedural dog gaits: plausible walk, trot and canter for any quadruped skeleton with the dog's parts.
+
+This is the embedded default data of the product (it needs no motion-capture files). A gait is built on
+a *neutral pose* (local rotations of a dog standing, see :func:`neutral_pose`) in four steps:
+
+1. **Root.** It moves forward along its heading at ``speed`` (optionally turning at ``turn_rate``), bobs
+   up and down, and pitches, rolls and yaws a little with the stride.
+2. **Spine, head, tail.** Their joints bend about the body's lateral axis (spine flexion in the canter,
+   the head bob) and about its vertical axis (lateral bending of the spine, the tail wag), the angle of a
+   part shared among its joints.
+3. **Footfalls.** Each leg has a phase offset in the stride (walk: lateral sequence LH, LF, RH, RF a
+   quarter stride apart; trot: diagonal pairs half a stride apart; canter: a three-beat right-lead
+   canter) and a duty factor (the share of the stride its paw is on the ground). During stance the paw
+   is planted on the ground (y = 0) where the neutral paw is at mid-stance; during swing it travels to
+   the next footfall along an arc of height ``step_height``.
+4. **Legs.** Every leg joint flexes about the body's lateral axis only. The paw (the leg's last bone)
+   keeps its neutral angle to the body in stance and folds back by up to ``paw_fold`` in swing; the
+   flexion angles of the joints above it that put the paw's base where the paw needs it are found by
+   damped Gauss-Newton (planar, closed-form Jacobian, all frames at once), with a penalty that keeps
+   the leg near its neutral shape (:data:`FRONT_LEG_STIFFNESS`, :data:`HIND_LEG_STIFFNESS`).
+
+Neutral pose: for the MANN skeleton, the chordal mean local rotation of every joint over the upright
+frames (hip higher than 0.38 m, hip y axis within 25 degrees of vertical) of five MANN training clips of
+locomotion (:data:`NEUTRAL_CLIPS`), shipped as ``skeleton/data/mann_neutral_pose.json`` (fitted parameters only,
+with the MANN attribution; regenerate with ``python bench/make_skeleton_data.py``). Other skeletons use
+their rest pose if it stands (every leg's tip lies below its first joint by more than half the leg's
+length, as RGBD-Dog's does) and otherwise a pose built from the part partition (:func:`neutral_pose`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+from importlib import resources
+from typing import Any
+
+import numpy as np
+import torch
+
+from .kinematics import forward_kinematics
+from .skeleton import Motion, Skeleton
+
+__all__ = [
+    "GaitParameters",
+    "GAITS",
+    "LEG_PARTS",
+    "NEUTRAL_CLIPS",
+    "generate",
+    "neutral_pose",
+    "fit_neutral_pose",
+    "NeutralPose",
+]
+
+LEG_PARTS = ("back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg")
+
+#: MANN training clips whose upright frames give the built-in MANN neutral pose.
+NEUTRAL_CLIPS = (
+    "D1_007_KAN01_001",
+    "D1_009_KAN01_001",
+    "D1_010_KAN01_003",
+    "D1_ex01_KAN01_001",
+    "D1_ex04_KAN02_003",
+)
+
+MANN_ATTRIBUTION = (
+    "Neutral pose fitted from the MANN dog motion capture (Zhang, Starke, Komura, Saito, 'Mode-Adaptive "
+    "Neural Networks for Quadruped Motion Control', SIGGRAPH 2018), CC BY-NC 4.0."
+)
+
+
+@dataclass(frozen=True)
+class GaitParameters:
+    """The parameters of one gait (angles in radians, lengths in metres, frequencies in Hz).
+
+    Parameters
+    ----------
+    name
+        ``"walk"``, ``"trot"``, ``"canter"`` or a user's name.
+    speed
+        Forward speed (m/s).
+    stride_frequency
+        Strides per second at ``speed``.
+    duty_factor
+        Share of a stride each paw is on the ground.
+    phases
+        Leg part -> phase offset of its footfall, in strides.
+    step_height
+        Paw lift at mid swing.
+    bob, bob_per_stride
+        Amplitude of the root's vertical oscillation and its number of cycles per stride.
+    pitch, roll, yaw
+        Amplitudes of the root's oscillations (once per stride; pitch ``bob_per_stride`` times).
+    spine_bend, spine_flex
+        Lateral bending and flexion of the spine (whole spine, once per stride).
+    head_bob
+        Flexion of the neck and head (``bob_per_stride`` cycles per stride).
+    tail_wag, tail_frequency
+        Tail wag amplitude (whole tail) and frequency (Hz, independent of the stride).
+    tail_raise
+        Constant tail elevation added to the neutral pose (positive: up).
+    paw_fold
+        How far the paw (each leg's last bone) folds back at mid swing; in stance it keeps its neutral
+        angle to the body.
+    """
+
+    name: str
+    speed: float
+    stride_frequency: float
+    duty_factor: float
+    phases: Mapping[str, float]
+    step_height: float
+    bob: float
+    bob_per_stride: int
+    pitch: float
+    roll: float
+    yaw: float
+    spine_bend: float
+    spine_flex: float
+    head_bob: float
+    tail_wag: float
+    tail_frequency: float
+    tail_raise: float = 0.0
+    paw_fold: float = math.radians(40.0)
+
+    def __post_init__(self) -> None:
+        if not (self.speed >= 0 and math.isfinite(self.speed)):
+            raise ValueError(f"{self.name}: speed must be >= 0 m/s, got {self.speed}")
+        if not (self.stride_frequency > 0 and math.isfinite(self.stride_frequency)):
+            raise ValueError(f"{self.name}: stride_frequency must be positive, got {self.stride_frequency}")
+        if not 0.05 <= self.duty_factor <= 0.95:
+            raise ValueError(f"{self.name}: duty_factor must be in [0.05, 0.95], got {self.duty_factor}")
+        if set(self.phases) != set(LEG_PARTS):
+            raise ValueError(f"{self.name}: phases must name the legs {LEG_PARTS}, got {sorted(self.phases)}")
+        object.__setattr__(self, "phases", {k: float(v) for k, v in self.phases.items()})
+
+
+_deg = math.radians
+
+#: The built-in gaits (speeds and stride frequencies of a medium dog, about 0.5 m at the withers).
+GAITS: dict[str, GaitParameters] = {
+    "walk": GaitParameters(
+        "walk", speed=0.9, stride_frequency=1.6, duty_factor=0.6,
+        phases={"back_left_leg": 0.0, "front_left_leg": 0.25, "back_right_leg": 0.5, "front_right_leg": 0.75},
+        step_height=0.05, bob=0.008, bob_per_stride=2, pitch=_deg(1.5), roll=_deg(2.0), yaw=_deg(2.0),
+        spine_bend=_deg(4.0), spine_flex=_deg(0.0), head_bob=_deg(4.0), tail_wag=_deg(15.0),
+        tail_frequency=1.5,
+    ),
+    "trot": GaitParameters(
+        "trot", speed=1.8, stride_frequency=2.2, duty_factor=0.45,
+        phases={"back_left_leg": 0.0, "front_right_leg": 0.0, "back_right_leg": 0.5, "front_left_leg": 0.5},
+        step_height=0.07, bob=0.012, bob_per_stride=2, pitch=_deg(1.0), roll=_deg(1.5), yaw=_deg(1.5),
+        spine_bend=_deg(3.0), spine_flex=_deg(0.0), head_bob=_deg(3.0), tail_wag=_deg(10.0),
+        tail_frequency=2.0, tail_raise=_deg(5.0),
+    ),
+    "canter": GaitParameters(
+        "canter", speed=3.2, stride_frequency=2.6, duty_factor=0.3,
+        phases={"back_left_leg": 0.0, "back_right_leg": 0.18, "front_left_leg": 0.22, "front_right_leg": 0.42},
+        step_height=0.08, bob=0.025, bob_per_stride=1, pitch=_deg(5.0), roll=_deg(1.0), yaw=_deg(1.0),
+        spine_bend=_deg(2.0), spine_flex=_deg(6.0), head_bob=_deg(6.0), tail_wag=_deg(5.0),
+        tail_frequency=2.1, tail_raise=_deg(10.0),
+    ),
+}
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotations ``(..., 3, 3)`` about unit axes ``(..., 3)`` (broadcast) by ``angle`` ``(...)``."""
+    axis = np.asarray(axis, dtype=np.float64)
+    angle = np.asarray(angle, dtype=np.float64)
+    shape = np.broadcast_shapes(axis.shape[:-1], angle.shape)
+    a = np.broadcast_to(axis, shape + (3,))
+    t = np.broadcast_to(angle, shape)[..., None, None]
+    K = np.zeros(shape + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = a[..., 2], -a[..., 1], a[..., 0]
+    return np.eye(3) + np.sin(t) * K + (1 - np.cos(t)) * (K @ K)
+
+
+def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation ``(3, 3)`` taking direction ``a`` to direction ``b``."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    v = np.cross(a, b)
+    s, c = np.linalg.norm(v), float(a @ b)
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        return _axis_angle(perp / np.linalg.norm(perp), np.pi)
+    return _axis_angle(v / s, math.atan2(s, c))
+
+
+def _fk(skeleton: Skeleton, rotations: np.ndarray, root: np.ndarray, sites: bool = True):
+    with torch.no_grad():
+        P, G = forward_kinematics(
+            skeleton, torch.from_numpy(np.ascontiguousarray(rotations)),
+            torch.from_numpy(np.ascontiguousarray(root)), include_end_sites=sites, return_global_rotations=True,
+        )
+    return P.numpy(), G.numpy()
+
+
+def _default_parts(skeleton: Skeleton) -> dict[str, tuple[str, ...]]:
+    from . import dogs
+
+    if skeleton.names == dogs.MANN_JOINTS:
+        return dict(dogs.MANN_PARTS)
+    if skeleton.names == dogs.RGBD_DOG_JOINTS:
+        return dict(dogs.RGBD_DOG_PARTS)
+    raise ValueError("parts are needed for a skeleton other than MANN's or RGBD-Dog's")
+
+
+def _check_parts(skeleton: Skeleton, parts: Mapping[str, Sequence[str]]) -> dict[str, tuple[int, ...]]:
+    need = set(LEG_PARTS) | {"spine", "head", "tail"}
+    if not need <= set(parts):
+        raise ValueError(f"parts must include {sorted(need)}, got {sorted(parts)}")
+    out = {}
+    for p in need:
+        idx = tuple(sorted(skeleton.index(n) for n in parts[p]))
+        if not idx:
+            raise ValueError(f"part {p!r} has no joints")
+        out[p] = idx
+    if 0 not in out["spine"]:
+        raise ValueError(f"the root {skeleton.names[0]!r} must be in the 'spine' part")
+    return out
+
+
+@dataclass(frozen=True)
+class _Chain:
+    joints: tuple[int, ...]  # flexing joints, proximal to distal
+    points: tuple[int, ...]  # FK point indices (joints, then end sites at J + e): joint 0's, ..., the tip
+    parent: int  # parent of the first joint
+
+
+def _leg_chain(skeleton: Skeleton, joints: tuple[int, ...], part: str) -> _Chain:
+    """The leg's chain: its joints in order (each the previous one's child) and its tip."""
+    js = list(joints)
+    for a, b in zip(js[:-1], js[1:], strict=True):
+        if skeleton.parents[b] != a:
+            raise ValueError(f"leg part {part!r} must be a chain (parent of {skeleton.names[b]!r} is not "
+                             f"{skeleton.names[a]!r})")
+    last = js[-1]
+    sites = np.flatnonzero(skeleton.end_site_parents == last)
+    points = list(js)
+    if sites.size:
+        points.append(skeleton.num_joints + int(sites[0]))
+        flex = tuple(js)
+    else:
+        if len(js) < 2:
+            raise ValueError(f"leg part {part!r} needs two joints or an end site")
+        flex = tuple(js[:-1])
+    return _Chain(flex, tuple(points), int(skeleton.parents[js[0]]))
+
+
+# ---------------------------------------------------------------------------------------------- neutral
+@dataclass(frozen=True, eq=False)
+class NeutralPose:
+    """A neutral (standing) pose and, optionally, each joint's observed flexion axis and range.
+
+    Parameters
+    ----------
+    rotations
+        ``(J, 3, 3)`` local rotations, the root's relative to the heading.
+    flexion_axes
+        ``(J, 3)`` unit axes in each joint's own frame (``R = N @ Rot(axis, angle)``): the principal axis of
+        the joint's rotations away from the neutral pose in data; ``None``: the body's lateral axis.
+    flexion_ranges
+        ``(J, 2)`` radians: the 0.5th and 99.5th percentiles of the angle about that axis in data; ``None``:
+        the generic limits of the leg IK.
+    """
+
+    rotations: np.ndarray
+    flexion_axes: np.ndarray | None = None
+    flexion_ranges: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        R = np.array(self.rotations, dtype=np.float64)
+        if R.ndim != 3 or R.shape[1:] != (3, 3):
+            raise ValueError(f"neutral rotations must have shape (J, 3, 3), got {R.shape}")
+        err = np.abs(np.einsum("jki,jkl->jil", R, R) - np.eye(3)).max() if len(R) else 0.0
+        if err > 1e-6 or np.any(np.linalg.det(R) < 0):
+            raise ValueError("neutral rotations must be rotation matrices")
+        object.__setattr__(self, "rotations", R)
+        J = R.shape[0]
+        if (self.flexion_axes is None) != (self.flexion_ranges is None):
+            raise ValueError("flexion_axes and flexion_ranges go together")
+        if self.flexion_axes is not None:
+            ax = np.array(self.flexion_axes, dtype=np.float64)
+            rg = np.array(self.flexion_ranges, dtype=np.float64)
+            if ax.shape != (J, 3) or rg.shape != (J, 2):
+                raise ValueError(f"flexion_axes must be ({J}, 3) and flexion_ranges ({J}, 2)")
+            object.__setattr__(self, "flexion_axes", ax / np.linalg.norm(ax, axis=1, keepdims=True))
+            object.__setattr__(self, "flexion_ranges", rg)
+
+
+def fit_neutral_pose(
+    motions: Sequence[Motion], min_height: float = 0.38, max_tilt_deg: float = 25.0
+) -> NeutralPose:
+    """Neutral pose of upright frames: each joint's chordal mean local rotation, flexion axis and range.
+
+    Upright: root higher than ``min_height`` metres and its local y axis within ``max_tilt_deg`` of
+    vertical. The root's rotation is taken relative to the heading (:func:`skeleton.features.heading_angle`).
+    A joint's flexion axis is the principal axis (second moment) of the rotation vectors of
+    ``N^T R`` over those frames; its range, the 0.5th and 99.5th percentiles of their projections on it.
+    """
+    from .features import heading_angle, mean_rotations, yaw_matrix
+    from .rotations import matrix_to_axis_angle
+
+    rots = []
+    for m in motions:
+        R = np.array(m.rotations)
+        up = (m.root_translation[:, 1] > min_height) & (R[:, 0, 1, 1] > math.cos(math.radians(max_tilt_deg)))
+        R = R[up]
+        R[:, 0] = yaw_matrix(-heading_angle(R[:, 0])) @ R[:, 0]
+        rots.append(R)
+    R = np.concatenate(rots)
+    if len(R) == 0:
+        raise ValueError("no upright frames in the motions")
+    N = mean_rotations(R)
+    v = matrix_to_axis_angle(torch.from_numpy(np.einsum("jki,tjkl->tjil", N, R))).numpy()  # (T, J, 3)
+    M = np.einsum("tja,tjb->jab", v, v)
+    _, vecs = np.linalg.eigh(M)
+    axes = vecs[..., -1]  # (J, 3) principal axes
+    axes *= np.where(axes[np.arange(len(axes)), np.argmax(np.abs(axes), axis=1)] < 0, -1.0, 1.0)[:, None]
+    proj = np.einsum("tja,ja->tj", v, axes)
+    ranges = np.stack([np.percentile(proj, 0.5, axis=0), np.percentile(proj, 99.5, axis=0)], axis=1)
+    return NeutralPose(N, axes, ranges)
+
+
+def _builtin_mann_neutral() -> NeutralPose:
+    from .rotations import quaternion_to_matrix
+
+    data = json.loads(resources.files("skeleton").joinpath("data", "mann_neutral_pose.json").read_text())
+    names = data["joints"]
+    q = np.array([data["quaternions_wxyz"][n] for n in names])
+    return NeutralPose(
+        quaternion_to_matrix(torch.from_numpy(q)).numpy(),
+        np.array([data["flexion_axes"][n] for n in names]),
+        np.array([data["flexion_ranges_rad"][n] for n in names]),
+    )
+
+
+def _standing_rest(skeleton: Skeleton, parts: dict[str, tuple[int, ...]]) -> bool:
+    P = skeleton.rest_positions(include_end_sites=True)
+    for leg in LEG_PARTS:
+        ch = _leg_chain(skeleton, parts[leg], leg)
+        length = sum(np.linalg.norm(P[b] - P[a]) for a, b in zip(ch.points[:-1], ch.points[1:], strict=True))
+        if P[ch.points[0], 1] - P[ch.points[-1], 1] < 0.5 * length:
+            return False
+    return True
+
+
+#: Relative stiffness of a leg's joints in the leg IK, proximal to distal (further joints take the last
+#: value): the scapula barely swings, the carpus and hock flex most (as in MANN's upright frames, where the
+#: scapula joints stay within 20 degrees of their mean and the carpus and hock span 100 degrees).
+FRONT_LEG_STIFFNESS = (20.0, 1.0, 1.5, 0.3)
+HIND_LEG_STIFFNESS = (2.0, 1.0, 0.3)
+
+#: How far (in leg lengths) the root is lowered below the neutral pose's standing height, so that the
+#: legs are flexed and can both extend and shorten.
+CROUCH = 0.02
+
+#: Weight of the paw-angle residual in the leg IK relative to the paw-position residual (stance, swing).
+PAW_WEIGHT = (0.2, 0.2)
+
+#: Joint limits of the leg IK (radians), see ``_flexion_limits``.
+BASE_SWING = math.radians(40.0)
+STRAIGHT = math.radians(20.0)
+STRAIGHT_SWING = math.radians(40.0)
+MAX_FLEXION = math.radians(50.0)
+
+#: Largest stance sweep (paw travel relative to the body during stance) in leg lengths; the stride
+#: frequency is raised where ``speed * duty_factor / stride_frequency`` would exceed it.
+MAX_SWEEP = 0.6
+
+#: Sagittal angles (degrees from straight down, positive forward) of a leg's bones, proximal to distal,
+#: for the constructed neutral pose; further bones take the last value.
+FRONT_LEG_ANGLES = (35.0, -35.0, 0.0, 20.0, 60.0)
+HIND_LEG_ANGLES = (30.0, -40.0, 5.0, 60.0)
+
+
+def _constructed_neutral(skeleton: Skeleton, parts: dict[str, tuple[int, ...]]) -> np.ndarray:
+    """A standing pose from the part partition, for skeletons whose rest pose does not stand.
+
+    The rest pose's body axes (forward: root to the head's first joint; left: from the right legs' first
+    joints to the left ones') are turned onto the world's (x forward, y up, z left); spine joints keep
+    their rest rotation; the neck rises 45 degrees, the skull points 20 degrees below the horizontal; the
+    tail points back and 30 degrees down; the leg bones follow :data:`FRONT_LEG_ANGLES` /
+    :data:`HIND_LEG_ANGLES`. Each joint turns its first child bone (in its part) by the smallest rotation.
+    """
+    J = skeleton.num_joints
+    P = skeleton.rest_positions(include_end_sites=True)
+    fwd = P[parts["head"][0]] - P[0]
+    left = np.mean([P[parts[p][0]] for p in ("back_left_leg", "front_left_leg")], 0) - np.mean(
+        [P[parts[p][0]] for p in ("back_right_leg", "front_right_leg")], 0
+    )
+    f = fwd / np.linalg.norm(fwd)
+    up = np.cross(left, f)
+    up /= np.linalg.norm(up)
+    z = np.cross(f, up)
+    B = np.stack([f, up, z], axis=1)  # rest body axes as columns
+    R = np.broadcast_to(np.eye(3), (J, 3, 3)).copy()
+    R[0] = B.T
+    part_of = {j: p for p, js in parts.items() for j in js}
+
+    def direction(deg_fwd: float, down: bool = True) -> np.ndarray:
+        a = math.radians(deg_fwd)
+        return np.array([math.sin(a), -math.cos(a) if down else math.cos(a), 0.0])
+
+    targets: dict[int, np.ndarray] = {}
+    for leg in LEG_PARTS:
+        ch = _leg_chain(skeleton, parts[leg], leg)
+        table = FRONT_LEG_ANGLES if leg.startswith("front") else HIND_LEG_ANGLES
+        for k, j in enumerate(ch.joints):
+            targets[j] = direction(table[min(k, len(table) - 1)])
+    head = [j for j in parts["head"]]
+    for k, j in enumerate(head):
+        last = k == len(head) - 1 or not any(skeleton.parents[c] == j for c in head)
+        targets[j] = np.array([math.cos(math.radians(-20)), math.sin(math.radians(-20)), 0.0]) if last else (
+            np.array([1.0, 1.0, 0.0]) / math.sqrt(2)
+        )
+    for j in parts["tail"]:
+        targets[j] = np.array([-math.cos(math.radians(30)), -math.sin(math.radians(30)), 0.0])
+    G = np.zeros((J, 3, 3))
+    G[0] = R[0]
+    for j in range(1, J):
+        p = skeleton.parents[j]
+        if j in targets:
+            kids = [c for c in range(J) if skeleton.parents[c] == j and part_of.get(c) == part_of.get(j)]
+            if not kids:
+                kids = [c for c in range(J) if skeleton.parents[c] == j]
+            if kids:
+                off = skeleton.offsets[kids[0]]
+            else:
+                sites = np.flatnonzero(skeleton.end_site_parents == j)
+                off = skeleton.end_site_offsets[sites[0]] if sites.size else np.zeros(3)
+            if np.linalg.norm(off) > 1e-9:
+                R[j] = _min_rotation(off, G[p].T @ targets[j])
+        G[j] = G[p] @ R[j]
+    return R
+
+
+def neutral_pose(skeleton: Skeleton, parts: Mapping[str, Sequence[str]] | None = None) -> NeutralPose:
+    """The neutral (standing) pose of a skeleton (see the module docstring).
+
+    MANN: the shipped pose fitted from MANN data (with flexion axes and ranges); a skeleton whose rest
+    pose stands: its rest pose (identity rotations); otherwise a pose constructed from the part partition.
+    """
+    from . import dogs
+
+    if skeleton.names == dogs.MANN_JOINTS and np.array_equal(skeleton.parents, dogs.mann_skeleton().parents):
+        return _builtin_mann_neutral()
+    idx = _check_parts(skeleton, parts if parts is not None else _default_parts(skeleton))
+    if _standing_rest(skeleton, idx):
+        return NeutralPose(np.broadcast_to(np.eye(3), (skeleton.num_joints, 3, 3)))
+    return NeutralPose(_constructed_neutral(skeleton, idx))
+
+
+# ---------------------------------------------------------------------------------------------- generator
+def _root_path(t: np.ndarray, speed: float, turn_rate: float, heading: float, start: np.ndarray):
+    """Ground position ``(..., 2)`` (x, z) and travel heading ``(...)`` at times ``t`` (closed form)."""
+    th = heading + turn_rate * t
+    if abs(turn_rate) < 1e-12:
+        x = start[0] + speed * t * math.cos(heading)
+        z = start[1] - speed * t * math.sin(heading)
+    else:
+        x = start[0] + speed / turn_rate * (np.sin(th) - math.sin(heading))
+        z = start[1] + speed / turn_rate * (np.cos(th) - math.cos(heading))
+    return np.stack([x, z], axis=-1), th
+
+
+def _yaw(a: np.ndarray) -> np.ndarray:
+    return _axis_angle(np.array([0.0, 1.0, 0.0]), a)
+
+
+def _footfall(tm: np.ndarray, tip0: np.ndarray, path: tuple, psi: float) -> np.ndarray:
+    """Ground points ``(T, 3)`` under the neutral tip ``tip0`` (root heading frame) at times ``tm``."""
+    gp, th = _root_path(tm, *path)
+    off = _yaw(th - psi) @ np.array([tip0[0], 0.0, tip0[2]])
+    return np.stack([gp[:, 0] + off[:, 0], np.zeros_like(tm), gp[:, 1] + off[:, 2]], axis=-1)
+
+
+def _ground_frame(points: np.ndarray, tm: np.ndarray, path: tuple, inverse: bool = False) -> np.ndarray:
+    """World points ``(T, 3)`` in the body's ground frame at times ``tm`` (its position, travel heading),
+    or back to the world with ``inverse``."""
+    gp, th = _root_path(tm, *path)
+    origin = np.stack([gp[:, 0], np.zeros_like(tm), gp[:, 1]], axis=-1)
+    Ry = _yaw(th)
+    if inverse:
+        return np.einsum("tij,tj->ti", Ry, points) + origin
+    return np.einsum("tji,tj->ti", Ry, points - origin)
+
+
+def generate(
+    skeleton: Skeleton,
+    gait: str | GaitParameters = "trot",
+    *,
+    duration: float = 4.0,
+    fps: float = 60.0,
+    speed: float | None = None,
+    stride_frequency: float | None = None,
+    turn_rate: float = 0.0,
+    heading: float = 0.0,
+    start: Sequence[float] = (0.0, 0.0),
+    parts: Mapping[str, Sequence[str]] | None = None,
+    neutral: NeutralPose | np.ndarray | None = None,
+    variation: float = 0.1,
+    seed: int | np.random.Generator | None = 0,
+    name: str | None = None,
+    **overrides: Any,
+) -> Motion:
+    """A procedural gait of a quadruped (see the module docstring).
+
+    Parameters
+    ----------
+    skeleton
+        Any skeleton with the dog's parts (``parts``; default: MANN's or RGBD-Dog's partition).
+    gait
+        ``"walk"``, ``"trot"``, ``"canter"`` or :class:`GaitParameters`.
+    duration, fps
+        Length (s) and frame rate (Hz) of the motion.
+    speed
+        Forward speed (m/s); default the gait's. Without ``stride_frequency`` the stride frequency follows
+        ``f = f_gait * sqrt(speed / speed_gait)`` (faster dogs take longer and quicker strides).
+    stride_frequency
+        Strides per second (used as given). Otherwise the frequency is raised where needed so that
+        the stance sweep ``speed * duty_factor / f`` stays within :data:`MAX_SWEEP` leg lengths.
+    turn_rate
+        Rate of turning (rad/s, positive: to the left, about +y).
+    heading, start
+        Initial heading (rad) and ground position ``(x, z)`` (m).
+    parts
+        Part name -> joint names; needs the four legs, ``spine`` (with the root), ``head`` and ``tail``.
+    neutral
+        A :class:`NeutralPose` or ``(J, 3, 3)`` neutral local rotations (root relative to the heading);
+        default :func:`neutral_pose`.
+    variation
+        Relative size of the seeded random variation of amplitudes, frequencies and phases (0: none).
+    seed
+        Seed or generator of that variation.
+    name
+        The motion's name (default ``"<gait> <speed> m/s"``).
+    **overrides
+        Any other :class:`GaitParameters` field (e.g. ``duty_factor``, ``phases``, ``step_height``,
+        ``head_bob``, ``tail_wag``).
+
+    Returns
+    -------
+    Motion
+        ``round(duration * fps)`` frames: local rotations, root translation (metres, y up, ground y = 0).
+    """
+    if not isinstance(skeleton, Skeleton):
+        raise ValueError(f"skeleton must be a Skeleton, got {type(skeleton).__name__}")
+    if isinstance(gait, str):
+        if gait not in GAITS:
+            raise ValueError(f"unknown gait {gait!r}; choose from {list(GAITS)} or pass GaitParameters")
+        g = GAITS[gait]
+    elif isinstance(gait, GaitParameters):
+        g = gait
+    else:
+        raise ValueError(f"gait must be a name or GaitParameters, got {type(gait).__name__}")
+    bad = sorted(set(overrides) - set(GaitParameters.__dataclass_fields__) - {"name"})
+    if bad:
+        raise ValueError(f"unknown gait parameters {bad}")
+    user_frequency = stride_frequency is not None or "stride_frequency" in overrides
+    if speed is not None:
+        if not (speed >= 0 and math.isfinite(speed)):
+            raise ValueError(f"speed must be >= 0 m/s, got {speed}")
+        if stride_frequency is None:
+            stride_frequency = g.stride_frequency * math.sqrt(max(speed, 0.05 * g.speed) / g.speed)
+        overrides["speed"] = speed
+    if stride_frequency is not None:
+        overrides["stride_frequency"] = stride_frequency
+    g = replace(g, **overrides) if overrides else g
+    if not (duration > 0 and math.isfinite(duration)) or not (fps > 0 and math.isfinite(fps)):
+        raise ValueError(f"duration and fps must be positive, got {duration}, {fps}")
+    if not math.isfinite(turn_rate):
+        raise ValueError(f"turn_rate must be finite, got {turn_rate}")
+    n = int(round(duration * fps))
+    if n < 1:
+        raise ValueError(f"duration * fps gives no frames ({duration} s at {fps} Hz)")
+    rng = np.random.default_rng(seed)
+    parts_idx = _check_parts(skeleton, parts if parts is not None else _default_parts(skeleton))
+    J = skeleton.num_joints
+    if neutral is None:
+        pose = neutral_pose(skeleton, parts)
+    elif isinstance(neutral, NeutralPose):
+        pose = neutral
+    else:
+        pose = NeutralPose(neutral)
+    N = pose.rotations
+    if N.shape != (J, 3, 3):
+        raise ValueError(f"neutral must have shape ({J}, 3, 3), got {N.shape}")
+    chains = {leg: _leg_chain(skeleton, parts_idx[leg], leg) for leg in LEG_PARTS}
+
+    def vary(x: float) -> float:
+        return x * (1 + variation * rng.uniform(-1, 1))
+
+    amp = {k: vary(getattr(g, k)) for k in ("bob", "pitch", "roll", "yaw", "spine_bend", "spine_flex",
+                                             "head_bob", "tail_wag", "step_height", "paw_fold")}
+    tail_f = vary(g.tail_frequency)
+    tail_phase = rng.uniform(0, 2 * np.pi)
+    leg_phase = {leg: g.phases[leg] + 0.2 * variation * rng.uniform(-0.1, 0.1) for leg in LEG_PARTS}
+
+    # --- neutral geometry (root heading 0, root at the origin). The body faces psi in that frame (MANN's
+    # dog faces -x of its hip frame: psi = pi); Bpsi turns the body frame (x forward, y up, z left) into it.
+    P0, G0 = _fk(skeleton, N[None], np.zeros((1, 3)))
+    P0, G0 = P0[0], G0[0]
+    fwd = P0[parts_idx["head"][0]] - P0[0]
+    psi = math.atan2(-fwd[2], fwd[0])
+    Bpsi = _yaw(np.array(psi))
+    ex, ey, ez = Bpsi @ np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), Bpsi @ np.array([0, 0, 1.0])
+    # each leg joint's flexion axis in the neutral root-heading frame, pointing to the body's left
+    flex_axes: dict[int, np.ndarray] = {}
+    flex_ranges: dict[int, tuple[float, float]] | None = None if pose.flexion_axes is None else {}
+    for ch in chains.values():
+        for j in ch.joints:
+            if pose.flexion_axes is None:
+                flex_axes[j] = ez
+                continue
+            a = G0[j] @ pose.flexion_axes[j]
+            lo, hi = pose.flexion_ranges[j]
+            if a @ ez < 0:
+                a, lo, hi = -a, -hi, -lo
+            flex_axes[j] = a
+            flex_ranges[j] = (lo, hi)
+    tips = [chains[leg].points[-1] for leg in LEG_PARTS]
+    leg_len = np.mean([
+        sum(np.linalg.norm(P0[b] - P0[a]) for a, b in zip(c.points[:-1], c.points[1:], strict=True))
+        for c in chains.values()
+    ])
+    height0 = -P0[tips, 1].mean() - CROUCH * leg_len
+    f = g.stride_frequency
+    if not user_frequency:
+        f = max(f, g.speed * g.duty_factor / (MAX_SWEEP * leg_len))
+    t = np.arange(n) / fps
+    phi = 2 * np.pi * f * t
+
+    # --- root: the body travels along `travel`; the root's own heading is travel - psi
+    start_xz = np.asarray(start, dtype=np.float64)
+    if start_xz.shape != (2,) or not np.all(np.isfinite(start_xz)):
+        raise ValueError(f"start must be a ground position (x, z), got {start}")
+    ground, travel = _root_path(t, g.speed, turn_rate, heading, start_xz)
+    k = g.bob_per_stride
+    height = height0 + amp["bob"] * np.cos(k * phi)
+    pitch = amp["pitch"] * np.sin(k * phi + 0.5 * np.pi)
+    roll = amp["roll"] * np.sin(phi)
+    yaw = amp["yaw"] * np.sin(phi)
+    body = _yaw(travel - psi + yaw) @ _axis_angle(ez, pitch) @ _axis_angle(ex, roll)  # (n, 3, 3)
+    rots = np.broadcast_to(N, (n, J, 3, 3)).copy()
+    rots[:, 0] = body @ N[0]
+    root = np.stack([ground[:, 0], height, ground[:, 1]], axis=-1)
+
+    # --- spine, head and tail: bend about body axes, shared among the part's joints
+    def bend(joints: Sequence[int], axis: np.ndarray, angle: np.ndarray) -> None:
+        js = [j for j in joints if j != 0]
+        for j in js:
+            a = G0[skeleton.parents[j]].T @ axis  # body axis in the parent's neutral frame
+            rots[:, j] = _axis_angle(a, angle / len(js)) @ rots[:, j]
+
+    bend(parts_idx["spine"], ey, amp["spine_bend"] * np.sin(phi))
+    bend(parts_idx["spine"], ez, amp["spine_flex"] * np.sin(phi + 0.5 * np.pi))
+    bend(parts_idx["head"], ez, amp["head_bob"] * np.sin(k * phi))
+    tail = list(parts_idx["tail"])
+    for i, j in enumerate(tail):
+        a_up = G0[skeleton.parents[j]].T @ ey
+        a_lat = G0[skeleton.parents[j]].T @ ez
+        wag = amp["tail_wag"] / len(tail) * np.sin(2 * np.pi * tail_f * t + tail_phase - 0.6 * i)
+        # tail_raise > 0 lifts the tail: a rotation about -lateral turns a backward bone upward
+        rots[:, j] = _axis_angle(a_up, wag) @ _axis_angle(a_lat, np.full(n, -g.tail_raise / len(tail))) @ rots[:, j]
+
+    # --- body FK (legs neutral) gives each leg's base and its frame
+    P, G = _fk(skeleton, rots, root)
+
+    # --- legs
+    duty = g.duty_factor
+    path = (g.speed, turn_rate, heading, start_xz)
+    for leg in LEG_PARTS:
+        ch = chains[leg]
+        base = ch.points[0]
+        # the neutral chain's bone vectors in the body frame (x forward, y up, z left)
+        W = np.diff(P0[list(ch.points)], axis=0) @ Bpsi  # rows: Bpsi^T w
+        tip0 = P0[ch.points[-1]]
+        u = f * t + leg_phase[leg]  # strides
+        m = np.floor(u)
+        frac = u - m
+        # footfall m is planted where the neutral tip is under the body at mid-stance of stride m
+        F0 = _footfall((m + duty / 2 - leg_phase[leg]) / f, tip0, path, psi)
+        F1 = _footfall((m + 1 + duty / 2 - leg_phase[leg]) / f, tip0, path, psi)
+        stance = frac < duty
+        s = np.clip((frac - duty) / (1 - duty), 0, 1)
+        w = 0.5 * (1 - np.cos(np.pi * s))
+        # swing: from the lift-off point to the next footfall, smoothly in the body's ground frame
+        rel0 = _ground_frame(F0, (m + duty - leg_phase[leg]) / f, path)
+        rel1 = _ground_frame(F1, (m + 1 - leg_phase[leg]) / f, path)
+        swing = _ground_frame(rel0 + (rel1 - rel0) * w[:, None], t, path, inverse=True)
+        target = np.where(stance[:, None], F0, swing)
+        target[:, 1] = np.where(stance, 0.0, amp["step_height"] * np.sin(np.pi * s))
+        # in the neutral body frame of the chain: Q = G_parent(t) G0_parent^T, then Bpsi^T
+        Q = G[:, ch.parent] @ G0[ch.parent].T
+        local = np.einsum("tji,tj->ti", Q, target - P[:, base]) @ Bpsi
+        front = leg.startswith("front")
+        table = FRONT_LEG_STIFFNESS if front else HIND_LEG_STIFFNESS
+        stiff = np.array([table[min(i, len(table) - 1)] for i in range(len(ch.joints))])
+        # the paw (last bone) keeps its neutral angle to the body in stance and folds in swing: a front
+        # paw back (carpus flexion), a hind paw forward (hock flexion)
+        fold = np.where(stance, 0.0, (-1.0 if front else 1.0) * amp["paw_fold"] * np.sin(np.pi * s))
+        paw_weight = np.where(stance, PAW_WEIGHT[0], PAW_WEIGHT[1])
+        axes = np.array([flex_axes[j] for j in ch.joints]) @ Bpsi  # body frame
+        limits = _flexion_limits(W)
+        if flex_ranges is not None:
+            limits = (np.array([flex_ranges[j][0] for j in ch.joints]),
+                      np.array([flex_ranges[j][1] for j in ch.joints]))
+        theta = _chain_ik(W, axes, local, stiff, fold, paw_weight, limits)
+        for i, j in enumerate(ch.joints):
+            a = G0[skeleton.parents[j]].T @ flex_axes[j]  # the joint's axis in its parent's frame
+            rots[:, j] = _axis_angle(a, theta[:, i]) @ rots[:, j]
+
+    label = name if name is not None else f"{g.name} {g.speed:g} m/s"
+    return Motion(skeleton, rots, root, None, float(fps), label)
+
+
+def _flexion_limits(W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Limits ``(lo, hi)`` (rad) of the flexion of each joint of a leg chain with neutral bones ``W (m, 3)``
+    (body frame): the first joint swings by at most :data:`BASE_SWING`; a joint bent by at least
+    :data:`STRAIGHT` in the neutral pose keeps its bend direction (it may straighten to within
+    :data:`STRAIGHT` of straight and bend :data:`MAX_FLEXION` further); a nearly straight one turns by at most
+    :data:`STRAIGHT_SWING` either way."""
+    ang = np.arctan2(W[:, 0], -W[:, 1])  # from straight down, positive forward
+    m = len(ang)
+    lo, hi = np.full(m, -BASE_SWING), np.full(m, BASE_SWING)
+    for k in range(1, m):
+        beta = ang[k] - ang[k - 1]
+        beta = (beta + np.pi) % (2 * np.pi) - np.pi
+        if abs(beta) < STRAIGHT:
+            lo[k], hi[k] = -STRAIGHT_SWING, STRAIGHT_SWING
+        elif beta > 0:
+            lo[k], hi[k] = -(beta - STRAIGHT), MAX_FLEXION
+        else:
+            lo[k], hi[k] = -MAX_FLEXION, -beta - STRAIGHT
+    return lo, hi
+
+
+def _chain_ik(
+    W: np.ndarray,
+    axes: np.ndarray,
+    target: np.ndarray,
+    stiffness: np.ndarray,
+    paw_angle: np.ndarray,
+    paw_weight: np.ndarray,
+    limits: tuple[np.ndarray, np.ndarray],
+    reg: float = 1e-3,
+    iterations: int = 40,
+) -> np.ndarray:
+    """Flexion angles ``(T, m)`` of a leg chain (body frame: x forward, y up, z left).
+
+    Joint ``i`` turns about ``axes[i]`` (its axis in the neutral pose; it moves with the joints above
+    it) and bone ``i`` has the neutral vector ``W[i]``. Damped Gauss-Newton on the tip's (x, y) residual to
+    ``target`` ``(T, 3)`` (relative to the chain's base), ``paw_weight (T,) * L`` times the residual of
+    the last bone's sagittal angle to its neutral angle plus ``paw_angle (T,)``, and the penalty
+    ``reg * L^2 * sum_i stiffness_i theta_i^2`` (``L``: the chain's length); each step is clipped to
+    ``limits`` ``(lo (m,), hi (m,))`` and to 0.3 rad (projected Gauss-Newton). All frames at once.
+    """
+    m = W.shape[0]
+    T = target.shape[0]
+    L = float(np.sum(np.linalg.norm(W, axis=1)))
+    lam = reg * L * L * np.asarray(stiffness, dtype=np.float64)
+    kappa = np.asarray(paw_weight, dtype=np.float64) * L
+    phi0 = math.atan2(W[-1, 0], -W[-1, 1])
+    theta = np.zeros((T, m))
+    for _ in range(iterations):
+        D = np.broadcast_to(np.eye(3), (T, 3, 3))
+        ax = np.empty((T, m, 3))
+        bones = np.empty((T, m, 3))
+        for i in range(m):
+            ax[:, i] = D @ axes[i]
+            D = D @ _axis_angle(axes[i], theta[:, i])
+            bones[:, i] = D @ W[i]
+        after = np.cumsum(bones[:, ::-1], axis=1)[:, ::-1]  # tip minus joint i
+        Jt = np.cross(ax, after)[..., :2]  # (T, m, 2): d tip_xy / d theta_i
+        r = bones.sum(1)[:, :2] - target[:, :2]
+        d = bones[:, -1]
+        g = np.stack([-d[:, 1], d[:, 0]], -1) / (d[:, 0] ** 2 + d[:, 1] ** 2)[:, None]
+        Jp = kappa[:, None] * np.einsum("tmk,tk->tm", np.cross(ax, d[:, None, :])[..., :2], g)
+        phi = np.arctan2(d[:, 0], -d[:, 1])
+        rp = kappa * ((phi - phi0 - paw_angle + np.pi) % (2 * np.pi) - np.pi)
+        A = np.einsum("tik,tjk->tij", Jt, Jt) + Jp[:, :, None] * Jp[:, None, :] + np.diag(lam)
+        b = np.einsum("tik,tk->ti", Jt, r) + Jp * rp[:, None] + lam * theta
+        step = np.clip(np.linalg.solve(A, b[..., None])[..., 0], -0.3, 0.3)
+        theta = np.clip(theta - step, limits[0], limits[1])
+    return theta
