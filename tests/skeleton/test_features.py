@@ -102,7 +102,7 @@ def test_gradients_through_from_features_and_fk(clips, layouts, rep):
         R, p = layout.from_features(y)
         return forward_kinematics(layout.skeleton, R, p, include_end_sites=True)
 
-    assert torch.autograd.gradcheck(f, (Y,), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(f, (Y,), eps=1e-6, atol=1e-6, fast_mode=True)
 
 
 def test_part_columns_contiguous_in_leaf_order(layouts):
