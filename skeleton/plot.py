@@ -38,6 +38,7 @@ __all__ = [
     "animate",
     "joint_covariances",
     "ellipsoid_radius",
+    "ellipsoid_surface",
     "plot_ellipsoids",
     "OVERLAY_STYLES",
 ]
@@ -443,6 +444,25 @@ def ellipsoid_radius(level: float) -> float:
     return float(np.sqrt(chi2.ppf(level, df=3)))
 
 
+def ellipsoid_surface(mean: Any, cov: Any, level: float = 0.95, resolution: int = 12) -> np.ndarray:
+    """Points ``(U, V, 3)`` on the credible ellipsoid of one joint (world coordinates, metres).
+
+    Every point ``x`` satisfies ``(x - mean)^T cov^-1 (x - mean) = ellipsoid_radius(level)^2``; a
+    singular ``cov`` gives a flat (or degenerate) ellipsoid. ``U = resolution`` longitudes and
+    ``V = max(resolution // 2, 3)`` latitudes.
+    """
+    m = np.asarray(mean, dtype=np.float64).reshape(3)
+    C = np.asarray(cov, dtype=np.float64).reshape(3, 3)
+    w, V = np.linalg.eigh((C + C.T) / 2)
+    w = np.clip(w, 0.0, None)
+    u = np.linspace(0, 2 * np.pi, resolution)
+    v = np.linspace(0, np.pi, max(resolution // 2, 3))
+    sphere = np.stack([np.outer(np.cos(u), np.sin(v)), np.outer(np.sin(u), np.sin(v)),
+                       np.outer(np.ones_like(u), np.cos(v))], axis=-1)  # (U, V, 3) unit sphere
+    A = V * (ellipsoid_radius(level) * np.sqrt(w))  # columns: principal axes scaled to the radius
+    return sphere @ A.T + m
+
+
 def plot_ellipsoids(
     mean: Any,
     cov: Any,
@@ -492,20 +512,12 @@ def plot_ellipsoids(
     if (w < -1e-12 * max(1.0, np.abs(w).max())).any():
         j = int(np.flatnonzero((w < -1e-12 * max(1.0, np.abs(w).max())).any(1))[0])
         raise ValueError(f"cov of joint {j} is not positive semi-definite (eigenvalues {w[j]})")
-    w = np.clip(w, 0.0, None)
-    r = ellipsoid_radius(level)
     perm = list(_check_up(up))
     new = ax is None
     ax = _new_3d_axes(ax)
-    u = np.linspace(0, 2 * np.pi, resolution)
-    v = np.linspace(0, np.pi, max(resolution // 2, 3))
-    sphere = np.stack([np.outer(np.cos(u), np.sin(v)), np.outer(np.sin(u), np.sin(v)),
-                       np.outer(np.ones_like(u), np.cos(v))], axis=-1)  # (U, V, 3)
     pts = [M[:, perm]]
     for j in range(M.shape[0]):
-        A = V[j] * (r * np.sqrt(w[j]))  # columns scaled
-        E = sphere @ A.T + M[j]
-        E = E[..., perm]
+        E = ellipsoid_surface(M[j], C[j], level, resolution)[..., perm]
         ax.plot_surface(E[..., 0], E[..., 1], E[..., 2], color=color, alpha=alpha, linewidth=0, shade=True)
         pts.append(E.reshape(-1, 3))
     if skeleton is not None:
