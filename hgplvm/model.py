@@ -36,6 +36,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "lengthscale_prior": {"type": "gamma", "concentration": 2.0, "rate": 2.0},
     "time_lengthscale": None,  # gp_time root prior: lengthscale in time units (None: 5 median frame steps)
     "time_noise": 1e-3,  # gp_time root prior: white-noise variance added to the time kernel
+    "standardise_latents": True,  # pin non-root latents to zero mean, unit variance (see hgplvm.node)
 }
 
 
@@ -158,7 +159,8 @@ class HGPLVM(gpytorch.Module):
         for ns in spec.nodes:
             n_rows = len(ns.rows) if ns.rows is not None else N
             self.nodes[ns.name] = LatentNode(
-                ns.name, n_rows, ns.latent_dim, kernel=ns.kernel, standardise=ns.name not in roots,
+                ns.name, n_rows, ns.latent_dim, kernel=ns.kernel,
+                standardise=bool(self.options["standardise_latents"]) and ns.name not in roots,
                 noise=ns.noise, noise_floor=self.options["noise_floor"],
                 lengthscale_floor=self.options["lengthscale_floor"],
                 lengthscale_prior=self.options["lengthscale_prior"], dtype=dtype, device=device,

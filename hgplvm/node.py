@@ -79,11 +79,13 @@ def make_kernel(
 
 @dataclass(frozen=True)
 class NodePosterior:
-    """Cached quantities of a trained node: ``L`` = chol(K + noise I) (n, n), ``alpha`` = (K + noise I)^-1 T."""
+    """Cached quantities of a trained node: ``L`` = chol(K + noise I) (n, n), ``alpha`` = (K + noise I)^-1 T,
+    ``Kinv`` = (K + noise I)^-1 (for predictive variances by one matrix product)."""
 
     X: torch.Tensor
     L: torch.Tensor
     alpha: torch.Tensor
+    Kinv: torch.Tensor
 
 
 class LatentNode(gpytorch.Module):
@@ -228,7 +230,8 @@ class LatentNode(gpytorch.Module):
             X = self.X.detach()
             L, _ = cholesky(self.covariance(X), where=f"node {self.name!r}")
             alpha = torch.cholesky_solve(T.detach(), L)
-        return NodePosterior(X, L, alpha)
+            Kinv = torch.cholesky_inverse(L)
+        return NodePosterior(X, L, alpha, Kinv)
 
     def predict(
         self, post: NodePosterior, x: torch.Tensor, *, with_var: bool = True, include_noise: bool = False
@@ -244,8 +247,7 @@ class LatentNode(gpytorch.Module):
         var = None
         if with_var:
             kss = self.kernel(xf, diag=True)
-            v = torch.linalg.solve_triangular(post.L, Ks.T, upper=False)  # (n, B)
-            var = (kss - (v * v).sum(0)).clamp_min(1e-12)
+            var = (kss - ((Ks @ post.Kinv) * Ks).sum(-1)).clamp_min(1e-12)
             if include_noise:
                 var = var + self.noise.detach()
             var = var.reshape(batch)

@@ -177,29 +177,41 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
         X = model.nodes[name].X.detach()
         sel = idx if name == root else global_idx
         init[name] = X[sel.reshape(-1)].clone()
-    Yr = Yn.repeat_interleave(S, 0)
-    mr = m.repeat_interleave(S, 0)
     free_names = [root] if free == "root" else names
-    params = {k: init[k].requires_grad_(True) for k in free_names}
-    opt = torch.optim.LBFGS(list(params.values()), lr=1.0, max_iter=max_iter, history_size=20,
-                            line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
 
-    def closure() -> torch.Tensor:
-        opt.zero_grad()
-        lat = {k: params.get(k, init[k]) for k in names}
-        loss = -_objective(model, root, lat, Yr, mr, free).sum()
-        loss.backward()
-        return loss
+    def optimise(init: dict[str, torch.Tensor], Yr: torch.Tensor, mr: torch.Tensor, iters: int) -> dict[str, torch.Tensor]:
+        params = {k: init[k].clone().requires_grad_(True) for k in free_names}
+        opt = torch.optim.LBFGS(list(params.values()), lr=1.0, max_iter=iters, max_eval=iters * 2,
+                                history_size=20, line_search_fn="strong_wolfe",
+                                tolerance_grad=1e-9, tolerance_change=1e-12)
 
-    opt.step(closure)
+        def closure() -> torch.Tensor:
+            opt.zero_grad()
+            lat = {k: params.get(k, init[k]) for k in names}
+            loss = -_objective(model, root, lat, Yr, mr, free).sum()
+            loss.backward()
+            return loss
+
+        if iters > 0:
+            opt.step(closure)
+        return {k: params.get(k, init[k]).detach() for k in names}
+
+    def score(lat: dict[str, torch.Tensor], Yr: torch.Tensor, mr: torch.Tensor) -> torch.Tensor:
+        lp = _objective(model, root, lat, Yr, mr, free)
+        return torch.where(torch.isfinite(lp), lp, torch.full_like(lp, -torch.inf))
+
+    # phase 1: every start for a few iterations; phase 2: the best start per row to the end
+    first = max_iter if S == 1 else min(max_iter, max(5, max_iter // 5))
+    lat = optimise(init, Yn.repeat_interleave(S, 0), m.repeat_interleave(S, 0), first)
     with torch.no_grad():
-        lat = {k: params.get(k, init[k]).detach() for k in names}
+        lp = score(lat, Yn.repeat_interleave(S, 0), m.repeat_interleave(S, 0)).reshape(B, S)
+        sel = torch.arange(B, device=Yn.device) * S + lp.argmax(1)
+        lat = {k: v[sel] for k, v in lat.items()}
+    if max_iter > first:
+        lat = optimise(lat, Yn, m, max_iter - first)
+    with torch.no_grad():
         if free == "root":
             lat = model.decode(lat[root], root=root, with_var=False).latents
-        lp = _objective(model, root, lat, Yr, mr, free).reshape(B, S)
-        lp = torch.where(torch.isfinite(lp), lp, torch.full_like(lp, -torch.inf))
-        pick = lp.argmax(1)
-        sel = torch.arange(B, device=Yn.device) * S + pick
-        lat = {k: v[sel] for k, v in lat.items()}
+        best_lp = score(lat, Yn, m)
         mean, var = model.decode_latents(lat)
-    return Projection(lat, mean, var, lp.max(1).values, [root] * B)
+    return Projection(lat, mean, var, best_lp, [root] * B)

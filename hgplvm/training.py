@@ -114,7 +114,7 @@ def iter_fit(
     N = model.num_frames
     if optimizer == "lbfgs":
         opt: torch.optim.Optimizer = torch.optim.LBFGS(
-            params, lr=1.0 if lr is None else lr, max_iter=1, history_size=history_size,
+            params, lr=1.0 if lr is None else lr, max_iter=1, max_eval=25, history_size=history_size,
             line_search_fn="strong_wolfe", tolerance_grad=0.0, tolerance_change=0.0,
         )
     else:

@@ -1,0 +1,92 @@
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+from hgplvm.linalg import JitterWarning, NotPositiveDefiniteError, cholesky, gaussian_log_density
+
+
+def _direct(K: np.ndarray, T: np.ndarray) -> float:
+    n, d = T.shape
+    c, low = scipy.linalg.cho_factor(K, lower=True)
+    alpha = scipy.linalg.cho_solve((c, low), T)
+    logdet = 2 * np.log(np.diag(c)).sum()
+    return float(-0.5 * np.sum(T * alpha) - 0.5 * d * logdet - 0.5 * n * d * np.log(2 * np.pi))
+
+
+def _rbf(X, ls=0.7, var=1.3, noise=0.05):
+    d2 = ((X[:, None, :] - X[None, :, :]) ** 2).sum(-1)
+    return var * np.exp(-0.5 * d2 / ls**2) + noise * np.eye(X.shape[0])
+
+
+def test_exact_at_n1500_against_scipy():
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((1500, 2))
+    T = rng.standard_normal((1500, 7))
+    K = _rbf(X)
+    ours = float(gaussian_log_density(torch.tensor(K), torch.tensor(T)))
+    ref = _direct(K, T)
+    assert abs(ours - ref) <= 1e-8 * abs(ref)
+
+
+def test_model_node_density_exact_at_n1500():
+    from hgplvm import HGPLVM, TreeSpec
+
+    rng = np.random.default_rng(1)
+    Y = rng.standard_normal((1500, 5))
+    model = HGPLVM(TreeSpec.flat(5, 2), Y, scaling="none")
+    node = model.nodes["root"]
+    X = node.X.detach().numpy()
+    hp = node.hyperparameters()
+    ls = hp["base_kernel.lengthscale"].numpy().reshape(-1)
+    d2 = (((X[:, None, :] - X[None, :, :]) / ls) ** 2).sum(-1)
+    K = float(hp["outputscale"]) * np.exp(-0.5 * d2) + float(hp["noise"]) * np.eye(1500)
+    Yc = Y - Y.mean(0)
+    ours = float(node.log_density(model.Yn))
+    ref = _direct(K, Yc)
+    assert abs(ours - ref) <= 1e-8 * abs(ref)
+
+
+def test_analytic_backward_matches_autograd():
+    rng = np.random.default_rng(2)
+    X = torch.tensor(rng.standard_normal((40, 2)), requires_grad=True)
+    T = torch.tensor(rng.standard_normal((40, 3)), requires_grad=True)
+
+    def K_of(X):
+        d2 = torch.cdist(X, X) ** 2
+        return 1.1 * torch.exp(-0.5 * d2) + 0.1 * torch.eye(40, dtype=X.dtype)
+
+    gaussian_log_density(K_of(X), T).backward()
+    g_ours = X.grad.clone(), T.grad.clone()
+    X.grad = T.grad = None
+    K = K_of(X)
+    dist = torch.distributions.MultivariateNormal(torch.zeros(40, dtype=X.dtype), covariance_matrix=K)
+    dist.log_prob(T.T).sum().backward()
+    assert torch.allclose(g_ours[0], X.grad, rtol=1e-8, atol=1e-10)
+    assert torch.allclose(g_ours[1], T.grad, rtol=1e-8, atol=1e-10)
+
+
+def test_jitter_escalates_and_is_reported():
+    v = torch.ones(30, 1, dtype=torch.float64)
+    K = v @ v.T  # rank one: not positive definite
+    with pytest.warns(JitterWarning, match="added jitter"):
+        L, jitter = cholesky(K)
+    assert jitter > 0
+    assert torch.allclose(L @ L.T, K + jitter * torch.eye(30, dtype=K.dtype))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, j0 = cholesky(K + torch.eye(30, dtype=K.dtype))
+    assert j0 == 0.0
+
+
+def test_non_finite_or_hopeless_matrix_is_an_error():
+    K = torch.eye(4, dtype=torch.float64)
+    K[0, 0] = float("nan")
+    with pytest.raises(NotPositiveDefiniteError, match="NaN"):
+        cholesky(K)
+    with pytest.raises(NotPositiveDefiniteError, match="not positive definite"):
+        cholesky(-torch.eye(4, dtype=torch.float64), max_tries=3)
