@@ -12,7 +12,12 @@ stack's output).
 logits and a depth map, both 64 x 64. The heatmap's spatial softmax ``p`` is a distribution over the
 joint's position; the joint is decoded by integral regression (Sun et al. 2018) as the expectation
 of the pixel position under ``p`` and of the depth map under ``p``, so the decoding is differentiable
-and sub-pixel. The confidence of a joint is the probability mass of ``p`` within ``confidence_radius``
+and sub-pixel. With ``depth_skip`` (the default) every depth map is a residual over the observed
+depth: the input's depth channel, averaged over the mask in each 4 x 4 cell, is added to every
+joint's depth map, which then reads each joint's *camera depth* in the root's normalised units;
+decoding turns those into the paper's J_3D256 depth (the root's depth, and every other joint as an
+offset from the root). The depth channels of the output layers start at zero, so an untrained
+network already puts every joint on the observed surface. The confidence of a joint is the probability mass of ``p`` within ``confidence_radius``
 heatmap pixels of the expectation (1 for a sharp, unimodal heatmap, small for a spread-out or
 multi-modal one). Training uses an L1 loss on the decoded J_3D256 plus a cross-entropy of ``p``
 against a Gaussian around the true position, which keeps the heatmaps unimodal.
@@ -62,13 +67,16 @@ class HourglassConfig:
         Side of the square input (256); the heatmaps are ``input_size / 4``.
     confidence_radius : float
         Radius, in heatmap pixels, of the region whose probability mass is the confidence.
-    root_depth_skip : bool
+    depth_skip : bool
         Add the input's depth channel (averaged over the mask in each 4 x 4 cell; the image's mean
-        foreground depth off the mask) to the root joint's depth map, so that the network predicts
-        the root's depth as a residual on the observed depth. Needs the input layout of
+        foreground depth off the mask) to every joint's depth map, so that the network predicts
+        depth as a residual over the observed surface. Needs the input layout of
         :mod:`estimators.frontend.encoding` (depth channel in units of the root's normalised depth / 255).
     root : int
         Index of the root joint.
+    depth_ratio : float
+        ``max_root_depth / (2 max_offset)`` of the depth normalisation (8 / 4 = 2): converts a
+        difference of root-normalised depths into offset-normalised units.
     """
 
     num_joints: int = 27
@@ -79,8 +87,9 @@ class HourglassConfig:
     in_channels: int = 4
     input_size: int = 256
     confidence_radius: float = 2.0
-    root_depth_skip: bool = True
+    depth_skip: bool = True
     root: int = 0
+    depth_ratio: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("num_joints", "num_stacks", "depth", "width", "num_blocks", "in_channels", "input_size"):
@@ -95,6 +104,8 @@ class HourglassConfig:
             )
         if not 0 <= self.root < self.num_joints:
             raise ValueError(f"HourglassConfig.root must index a joint, got {self.root}")
+        if not self.depth_ratio > 0:
+            raise ValueError(f"HourglassConfig.depth_ratio must be positive, got {self.depth_ratio}")
         if not self.confidence_radius > 0:
             raise ValueError(f"HourglassConfig.confidence_radius must be positive, got {self.confidence_radius}")
 
@@ -190,7 +201,11 @@ class StackedHourglass(nn.Module):
                     nn.ReLU(inplace=True),
                 )
             )
-            self.heads.append(nn.Conv2d(w, out, 1))
+            head = nn.Conv2d(w, out, 1)
+            with torch.no_grad():  # depth channels start at zero: joints on the observed surface
+                head.weight[config.num_joints :].zero_()
+                head.bias[config.num_joints :].zero_()
+            self.heads.append(head)
             if s < config.num_stacks - 1:
                 self.features_back.append(nn.Conv2d(w, w, 1))
                 self.heads_back.append(nn.Conv2d(out, w, 1))
@@ -203,21 +218,31 @@ class StackedHourglass(nn.Module):
                 f"StackedHourglass: input must have shape (B, {c.in_channels}, {c.input_size}, {c.input_size}), "
                 f"got {tuple(x.shape)}"
             )
-        skip = self._root_depth(x) if c.root_depth_skip else None
+        skip = self._observed_depth(x) if c.depth_skip else None
         x = self.stem(x)
         outputs = []
         for s in range(c.num_stacks):
             y = self.features[s](self.hourglasses[s](x))
             head = self.heads[s](y)
             if skip is not None:
-                channel = c.num_joints + c.root
-                head = torch.cat([head[:, :channel], head[:, channel : channel + 1] + skip, head[:, channel + 1 :]], 1)
+                head = torch.cat([head[:, : c.num_joints], head[:, c.num_joints :] + skip], 1)
             outputs.append(head)
             if s < c.num_stacks - 1:
                 x = x + self.features_back[s](y) + self.heads_back[s](head)
         return outputs
 
-    def _root_depth(self, x: torch.Tensor) -> torch.Tensor:
+    def decode(self, output: torch.Tensor) -> Decoded3D:
+        """Decode one stack's output with this network's settings (see :func:`decode_outputs`)."""
+        c = self.config
+        return decode_outputs(
+            output,
+            confidence_radius=c.confidence_radius,
+            absolute_depth=c.depth_skip,
+            root=c.root,
+            depth_ratio=c.depth_ratio,
+        )
+
+    def _observed_depth(self, x: torch.Tensor) -> torch.Tensor:
         """Observed depth per heatmap cell ``(B, 1, h, h)`` in depth-map units (normalised / 255 - 0.5)."""
         d = x[:, 3:4]
         m = (d > 0).to(d.dtype)
@@ -266,11 +291,21 @@ def _grid(h: int, like: torch.Tensor) -> torch.Tensor:
     return torch.arange(h, dtype=like.dtype, device=like.device)
 
 
-def decode_outputs(output: torch.Tensor, confidence_radius: float = 2.0, depth_scale: float = 255.0) -> Decoded3D:
+def decode_outputs(
+    output: torch.Tensor,
+    confidence_radius: float = 2.0,
+    depth_scale: float = 255.0,
+    *,
+    absolute_depth: bool = False,
+    root: int = 0,
+    depth_ratio: float = 2.0,
+) -> Decoded3D:
     """Decode one stack's output ``(B, 2 J, h, h)`` by integral regression (see the module docstring).
 
     A heatmap pixel k covers input pixels ``4k .. 4k + 3``, so the expectation ``k`` maps to the input
-    pixel ``4 k + 1.5``.
+    pixel ``4 k + 1.5``. Depth: ``n_j = depth_scale * (E_p[D_j] + 0.5)``; with ``absolute_depth`` these
+    are every joint's depth in root units and the non-root joints become offsets,
+    ``n_j <- depth_ratio * (n_j - n_root) + depth_scale / 2``.
     """
     if output.ndim != 4 or output.shape[1] % 2 or output.shape[2] != output.shape[3]:
         raise ValueError(f"decode_outputs: expected (B, 2J, h, h), got {tuple(output.shape)}")
@@ -283,7 +318,11 @@ def decode_outputs(output: torch.Tensor, confidence_radius: float = 2.0, depth_s
     ey = (p.sum(dim=3) * k).sum(dim=-1)  # rows
     ez = (p * depth).sum(dim=(2, 3))
     stride = 4.0
-    joints = torch.stack([stride * ex + (stride - 1) / 2, stride * ey + (stride - 1) / 2, depth_scale * (ez + 0.5)], -1)
+    z = depth_scale * (ez + 0.5)
+    if absolute_depth:
+        offsets = depth_ratio * (z - z[:, root : root + 1]) + depth_scale / 2
+        z = torch.where(torch.arange(j, device=z.device) == root, z, offsets)
+    joints = torch.stack([stride * ex + (stride - 1) / 2, stride * ey + (stride - 1) / 2, z], -1)
     d2 = (k.view(1, 1, 1, h) - ex[..., None, None]) ** 2 + (k.view(1, 1, h, 1) - ey[..., None, None]) ** 2
     confidence = (p * (d2 <= confidence_radius**2)).sum(dim=(2, 3))
     return Decoded3D(joints, confidence, p)
@@ -297,6 +336,7 @@ def hourglass_loss(
     sigma: float = 1.0,
     depth_scale: float = 255.0,
     input_size: int = 256,
+    config: HourglassConfig | None = None,
 ) -> torch.Tensor:
     """Training loss summed over the stacks (intermediate supervision).
 
@@ -308,6 +348,8 @@ def hourglass_loss(
         True J_3D256 (crop pixels and normalised depth).
     heatmap_weight : float
         Weight of the heatmap cross-entropy against a Gaussian of ``sigma`` heatmap pixels.
+    config : HourglassConfig, optional
+        The network's config, for its depth decoding (plain decoding without one).
 
     Returns
     -------
@@ -320,7 +362,13 @@ def hourglass_loss(
     total = target.new_zeros(())
     norm = target.new_tensor([input_size, input_size, depth_scale])
     for out in outputs:
-        dec = decode_outputs(out, depth_scale=depth_scale)
+        if config is None:
+            dec = decode_outputs(out, depth_scale=depth_scale)
+        else:
+            dec = decode_outputs(
+                out, depth_scale=depth_scale, absolute_depth=config.depth_skip, root=config.root,
+                depth_ratio=config.depth_ratio,
+            )
         total = total + ((dec.joints - target).abs() / norm).mean()
         if heatmap_weight:
             h = out.shape[-1]

@@ -31,7 +31,7 @@ from .camera import PinholeCamera
 from .crop import crop_transform
 from .depth import DepthNormalisation
 from .encoding import decode_joints, encode_image
-from .hourglass import StackedHourglass, decode_outputs
+from .hourglass import StackedHourglass
 
 __all__ = [
     "Frontend",
@@ -166,11 +166,7 @@ class HourglassFrontend:
         with torch.no_grad():
             for s in range(0, inputs.shape[0], self.batch_size):
                 x = torch.from_numpy(np.ascontiguousarray(inputs[s : s + self.batch_size])).to(self.device)
-                dec = decode_outputs(
-                    self.model(x)[-1],
-                    confidence_radius=self.model.config.confidence_radius,
-                    depth_scale=self.normalisation.scale,
-                )
+                dec = self.model.decode(self.model(x)[-1])
                 joints.append(dec.joints.double().cpu().numpy())
                 conf.append(dec.confidence.double().cpu().numpy())
         return np.concatenate(joints), np.concatenate(conf)

@@ -249,7 +249,9 @@ class FrontendTrainer:
         else:
             torch.manual_seed(config.seed)
             base = network or HourglassConfig()
-            self.model = StackedHourglass(HourglassConfig(**{**asdict(base), "num_joints": int(data.labels.size)}))
+            ratio = normalisation.max_root_depth / (2 * normalisation.max_offset)
+            fields = {**asdict(base), "num_joints": int(data.labels.size), "root": normalisation.root, "depth_ratio": ratio}
+            self.model = StackedHourglass(HourglassConfig(**fields))
         self.model.to(self.device)
         self.optimiser = _make_optimiser(self.model, config)
         if opt_state is not None:
@@ -269,6 +271,7 @@ class FrontendTrainer:
             "sigma": config.sigma,
             "depth_scale": normalisation.scale,
             "input_size": self.model.config.input_size,
+            "config": self.model.config,
         }
 
     def validation_loss(self) -> float | None:

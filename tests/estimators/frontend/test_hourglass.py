@@ -52,19 +52,31 @@ def test_integral_decoding_of_a_known_peak():
     assert torch.allclose(flat.joints[0, 0, :2], torch.tensor([127.5, 127.5]))
 
 
-def test_root_depth_skip_reads_the_observed_depth():
+def test_depth_skip_puts_an_untrained_network_on_the_observed_surface():
     torch.manual_seed(0)
-    cfg = HourglassConfig(num_joints=2, num_stacks=1, depth=2, width=16, root_depth_skip=True)
-    net = StackedHourglass(cfg).eval()
-    x = torch.zeros(1, 4, 256, 256)
+    net = StackedHourglass(HourglassConfig(num_joints=3, num_stacks=2, depth=2, width=16)).eval()
+    x = torch.zeros(2, 4, 256, 256)
+    x[:, :3, 100:140, 80:160] = 0.5
     x[0, 3, 100:140, 80:160] = 0.5  # a flat dog at half the root range (4 m)
+    x[1, 3, 100:140, 80:160] = 0.25  # and at 2 m
     with torch.no_grad():
-        plain = StackedHourglass(HourglassConfig(**{**cfg.__dict__, "root_depth_skip": False}))
-        plain.load_state_dict(net.state_dict())
-        diff = net(x)[-1] - plain.eval()(x)[-1]
-    assert torch.allclose(diff[0, 2, 30, 30], torch.tensor(0.0), atol=1e-6)  # in the dog: 0.5 - 0.5
-    assert torch.allclose(diff[0, 3], torch.zeros(64, 64))  # only the root's depth map changes
-    assert torch.allclose(diff[0, 2, 0, 0], torch.tensor(0.0), atol=1e-6)  # off the dog: the dog's mean
+        for out in net(x):
+            dec = net.decode(out)
+            assert torch.allclose(dec.joints[0, :, 2], torch.tensor([127.5, 127.5, 127.5]), atol=1e-4)
+            assert torch.allclose(dec.joints[1, 0, 2], torch.tensor(63.75), atol=1e-4)
+            assert torch.allclose(dec.joints[1, 1:, 2], torch.tensor(127.5), atol=1e-4)  # offsets 0
+    plain = StackedHourglass(HourglassConfig(num_joints=3, num_stacks=1, depth=2, width=16, depth_skip=False)).eval()
+    with torch.no_grad():
+        assert torch.allclose(plain.decode(plain(x)[-1]).joints[..., 2], torch.tensor(127.5), atol=1e-4)
+
+
+def test_absolute_depth_decoding_gives_root_relative_offsets():
+    out = torch.zeros(1, 4, 8, 8)
+    out[0, 2] = 0.5 - 0.5  # root at 127.5 (4 m in root units)
+    out[0, 3] = 0.55 - 0.5  # joint 1 at 0.55 * 255 root units: 0.05 * 8 m = 0.4 m behind the root
+    dec = decode_outputs(out, absolute_depth=True, root=0, depth_ratio=2.0)
+    assert torch.isclose(dec.joints[0, 0, 2], torch.tensor(127.5))
+    assert torch.isclose(dec.joints[0, 1, 2], torch.tensor(2.0 * 0.05 * 255 + 127.5), atol=1e-4)
 
 
 def test_a_few_steps_lower_the_loss_on_a_fixed_batch():
