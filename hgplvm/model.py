@@ -158,8 +158,14 @@ class HGPLVM(gpytorch.Module):
         roots = set(spec.roots)
         for ns in spec.nodes:
             n_rows = len(ns.rows) if ns.rows is not None else N
-            self.nodes[ns.name] = LatentNode(
-                ns.name, n_rows, ns.latent_dim, kernel=ns.kernel,
+            node_cls: type[LatentNode] = LatentNode
+            extra: dict[str, Any] = {}
+            if ns.inducing is not None:
+                from .sparse import SparseLatentNode
+
+                node_cls, extra = SparseLatentNode, {"num_inducing": ns.inducing}
+            self.nodes[ns.name] = node_cls(
+                ns.name, n_rows, ns.latent_dim, kernel=ns.kernel, **extra,
                 standardise=bool(self.options["standardise_latents"]) and ns.name not in roots,
                 noise=ns.noise, noise_floor=self.options["noise_floor"],
                 lengthscale_floor=self.options["lengthscale_floor"],

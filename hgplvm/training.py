@@ -11,7 +11,6 @@ report the *total* log joint (``objective``) and the per-frame value.
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 import warnings
@@ -63,6 +62,10 @@ class FitState:
     evaluations: int
     elapsed: float
     status: str = "running"
+
+
+def _snapshot(model: HGPLVM) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
 def _flat_grad(params: list[torch.nn.Parameter]) -> float:
@@ -144,7 +147,7 @@ def iter_fit(
     if not math.isfinite(f0):
         raise ValueError("the objective at the starting point is not finite; check the data and the spec")
     best_f = f0
-    best_state = copy.deepcopy(model.state_dict())
+    best_state = _snapshot(model)
     start = time.perf_counter()
     calm = 0
     prev = f0
@@ -171,7 +174,7 @@ def iter_fit(
                 break
             if f < best_f:
                 best_f = f
-                best_state = copy.deepcopy(model.state_dict())
+                best_state = _snapshot(model)
             closure_grad = _flat_grad(params)
             elapsed = time.perf_counter() - start
             bar.update(1)
