@@ -37,6 +37,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "time_lengthscale": None,  # gp_time root prior: lengthscale in time units (None: 5 median frame steps)
     "time_noise": 1e-3,  # gp_time root prior: white-noise variance added to the time kernel
     "standardise_latents": True,  # pin non-root latents to zero mean, unit variance (see hgplvm.node)
+    "sparse_method": "vfe",  # nodes with "inducing" in the spec: "vfe" | "dtc" | "fitc" (see hgplvm.sparse)
 }
 
 
@@ -163,7 +164,8 @@ class HGPLVM(gpytorch.Module):
             if ns.inducing is not None:
                 from .sparse import SparseLatentNode
 
-                node_cls, extra = SparseLatentNode, {"num_inducing": ns.inducing}
+                node_cls, extra = SparseLatentNode, {"num_inducing": ns.inducing,
+                                                     "method": self.options["sparse_method"]}
             self.nodes[ns.name] = node_cls(
                 ns.name, n_rows, ns.latent_dim, kernel=ns.kernel, **extra,
                 standardise=bool(self.options["standardise_latents"]) and ns.name not in roots,
