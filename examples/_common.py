@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +32,7 @@ __all__ = [
     "load_dog_data",
     "dog_spec",
     "train_dog",
+    "get_dog_model",
     "pose_fn",
     "save_figure",
 ]
@@ -127,6 +129,21 @@ def train_dog(data: DogData, max_iter: int, seed: int = 0, progress: bool = True
     t0 = time.perf_counter()
     states = model.fit(max_iter=max_iter, progress=progress)
     return model, states, time.perf_counter() - t0
+
+
+def get_dog_model(path: Path, data: DogData, max_iter: int, seed: int = 0) -> HGPLVM:
+    """The model ``train_dog.py`` saved at ``path`` when it was trained on exactly ``data``'s frames,
+    else a new one trained here for ``max_iter`` steps."""
+    path = Path(path)
+    if path.is_file():
+        model = HGPLVM.load(path)
+        if model.num_frames == data.Y.shape[0] and np.allclose(model.Y_mean.numpy(), data.Y.mean(0)):
+            print(f"loaded {path}")
+            return model
+        print(f"{path} was trained on other frames; training a new model")
+    model, states, secs = train_dog(data, max_iter=max_iter, seed=seed, progress=sys.stderr.isatty())
+    print(f"trained {len(states)} steps in {secs:.1f} s ({states[-1].status})")
+    return model
 
 
 def pose_fn(layout: FeatureLayout):

@@ -21,31 +21,16 @@ Run::
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-from _common import ROOT, load_dog_data, parse_args, pose_fn, save_figure, train_dog
+from _common import ROOT, get_dog_model, load_dog_data, parse_args, pose_fn, save_figure
 from matplotlib.ticker import MaxNLocator
 
-from hgplvm import HGPLVM
 from hgplvm import plot as hplot
 from skeleton import plot as splot
-
-
-def get_model(path: Path, data, iters: int, seed: int) -> HGPLVM:
-    if path.is_file():
-        model = HGPLVM.load(path)
-        same = model.num_frames == data.Y.shape[0] and np.allclose(model.Y_mean.numpy(), data.Y.mean(0))
-        if same:
-            print(f"loaded {path}")
-            return model
-        print(f"{path} was trained on other frames; training a new model")
-    model, states, secs = train_dog(data, max_iter=iters, seed=seed, progress=sys.stderr.isatty())
-    print(f"trained {len(states)} steps in {secs:.1f} s ({states[-1].status})")
-    return model
 
 
 def main() -> None:
@@ -56,7 +41,7 @@ def main() -> None:
     args = parse_args(__doc__.splitlines()[0], extra=extra)
     frames, iters = (150, 30) if args.quick else (300, 150)
     data = load_dog_data(frames=frames, fps=15.0, seed=args.seed)
-    model = get_model(Path(args.model), data, iters, args.seed)
+    model = get_dog_model(Path(args.model), data, iters, args.seed)
     label_name = "MANN clip" if data.source == "MANN" else "gait"
 
     # 1. the root

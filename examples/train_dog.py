@@ -65,7 +65,7 @@ def main() -> None:
     save_figure(fig, args.out / "train_dog_tree.png", args.dpi)
 
     # reconstruction of one clip from its root latents (heading frame)
-    idx = np.flatnonzero(data.sequence == 0)[: 30 if args.quick else 60]
+    idx = np.flatnonzero(data.sequence == 0)[: 16 if args.quick else 60]
     f = pose_fn(data.layout)
     with torch.no_grad():
         dec = model.decode(X[idx]).mean.numpy()

@@ -76,12 +76,20 @@ def bone_parents(skeleton: Skeleton | Sequence[int] | np.ndarray, num_points: in
     return par
 
 
-def _check_points(points: Any, what: str, ndim: int = 2) -> np.ndarray:
+def _check_points(points: Any, what: str, ndim: int = 2, allow_missing: bool = False) -> np.ndarray:
+    """Validated ``(J, 3)`` / ``(T, J, 3)`` float array; with ``allow_missing`` a point may be NaN in all
+    three coordinates (a missing joint), never partly NaN or infinite."""
     P = np.asarray(points, dtype=np.float64)
     if P.ndim != ndim or P.shape[-1] != 3:
         shape = "(J, 3)" if ndim == 2 else "(T, J, 3)"
         raise ValueError(f"{what} must have shape {shape}, got {P.shape}")
-    if not np.all(np.isfinite(P)):
+    nan = np.isnan(P)
+    if allow_missing:
+        if np.isinf(P).any() or (nan.any(-1) & ~nan.all(-1)).any():
+            raise ValueError(f"{what} contains inf or a partly-NaN point (a missing joint is NaN in x, y and z)")
+        if nan.all():
+            raise ValueError(f"{what} has no finite point")
+    elif not np.all(np.isfinite(P)):
         raise ValueError(f"{what} contains NaN or inf")
     return P
 
@@ -119,6 +127,10 @@ def set_equal_3d(ax: Any, plot_points: np.ndarray, margin: float = 0.05, up: str
     ax.set_ylim(centre[1] - half, centre[1] + half)
     ax.set_zlim(centre[2] - half, centre[2] + half)
     ax.set_box_aspect((1, 1, 1))
+    from matplotlib.ticker import MaxNLocator
+
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_locator(MaxNLocator(4))
     lx, ly, lz = _AXIS_LABELS[up]
     ax.set_xlabel(lx)
     ax.set_ylabel(ly)
@@ -151,7 +163,8 @@ def plot_pose(
     Parameters
     ----------
     joints
-        ``(J, 3)`` (or ``(J + E, 3)`` with end sites) world positions, metres.
+        ``(J, 3)`` (or ``(J + E, 3)`` with end sites) world positions, metres. A point that is NaN in all
+        three coordinates is missing: it is not drawn, nor are its bones.
     skeleton
         A :class:`~skeleton.Skeleton` or the ``(J,)`` parents array (-1 for the root).
     ax
@@ -172,7 +185,7 @@ def plot_pose(
     -------
     mpl_toolkits.mplot3d.axes3d.Axes3D
     """
-    P = _check_points(joints, "joints")
+    P = _check_points(joints, "joints", allow_missing=True)
     par = bone_parents(skeleton, P.shape[0])
     perm = list(_check_up(up))
     new = ax is None
@@ -184,6 +197,7 @@ def plot_pose(
     hid = np.zeros(P.shape[0], dtype=bool) if hidden is None else np.asarray(hidden, dtype=bool).reshape(-1)
     if hid.shape[0] != P.shape[0]:
         raise ValueError(f"hidden must have {P.shape[0]} entries (one per point), got {hid.shape[0]}")
+    hid = hid | np.isnan(P).any(-1)  # missing points are not drawn
     first = True
     for j, p in enumerate(par):
         if p < 0 or hid[j] or hid[p]:
@@ -227,7 +241,8 @@ def plot_overlay(
     Parameters
     ----------
     poses
-        Name -> ``(J, 3)`` world positions (metres), all with the same number of points.
+        Name -> ``(J, 3)`` world positions (metres), all with the same number of points; NaN points
+        (all three coordinates) are missing and not drawn.
     skeleton
         A :class:`~skeleton.Skeleton` or the parents array.
     occluded
@@ -244,7 +259,7 @@ def plot_overlay(
     """
     if not poses:
         raise ValueError("poses is empty")
-    arrs = {k: _check_points(v, f"pose {k!r}") for k, v in poses.items()}
+    arrs = {k: _check_points(v, f"pose {k!r}", allow_missing=True) for k, v in poses.items()}
     sizes = {v.shape[0] for v in arrs.values()}
     if len(sizes) != 1:
         raise ValueError(f"all poses must have the same number of points, got { {k: v.shape[0] for k, v in arrs.items()} }")
@@ -268,7 +283,7 @@ def plot_overlay(
             plot_pose(P, par, ax=ax, set_limits=False, label=name, up=up,
                       occluded=occ if (occ is not None and name == on) else None, **st)
     allp = np.concatenate([v[:, list(_check_up(up))] for v in arrs.values()])
-    set_equal_3d(ax, allp, up=up)
+    set_equal_3d(ax, allp[~np.isnan(allp).any(-1)], up=up)
     if new:
         ax.view_init(elev=elev, azim=azim)
     if legend:
@@ -277,7 +292,7 @@ def plot_overlay(
         handles, labels = ax.get_legend_handles_labels()
         if occ is not None and occ.any():
             handles.append(Line2D([], [], marker="x", ls="", color="red", markersize=8, mew=2))
-            labels.append(f"occluded joint (not observed), on '{on}'")
+            labels.append(f"occluded joint (not in the input), marked on '{on}'")
         ax.legend(handles, labels, fontsize=7, loc="upper left")
     if title is not None:
         ax.set_title(title)
@@ -469,6 +484,7 @@ def plot_ellipsoids(
     skeleton: Skeleton | Sequence[int] | np.ndarray | None = None,
     *,
     level: float = 0.95,
+    magnify: float = 1.0,
     ax: Axes | None = None,
     color: Any = "tab:purple",
     alpha: float = 0.25,
@@ -495,6 +511,9 @@ def plot_ellipsoids(
         Draw the mean pose's bones too (a Skeleton or the parents array); None draws only ellipsoids.
     level
         Probability inside each ellipsoid.
+    magnify
+        Draw every ellipsoid this many times larger about its centre (small spreads are invisible at the
+        scale of a skeleton); the legend says so when it is not 1.
 
     Returns
     -------
@@ -516,8 +535,10 @@ def plot_ellipsoids(
     new = ax is None
     ax = _new_3d_axes(ax)
     pts = [M[:, perm]]
+    if not (np.isfinite(magnify) and magnify > 0):
+        raise ValueError(f"magnify must be positive, got {magnify}")
     for j in range(M.shape[0]):
-        E = ellipsoid_surface(M[j], C[j], level, resolution)[..., perm]
+        E = ellipsoid_surface(M[j], C[j] * magnify**2, level, resolution)[..., perm]
         ax.plot_surface(E[..., 0], E[..., 1], E[..., 2], color=color, alpha=alpha, linewidth=0, shade=True)
         pts.append(E.reshape(-1, 3))
     if skeleton is not None:
@@ -531,7 +552,8 @@ def plot_ellipsoids(
 
         handles, labels = ax.get_legend_handles_labels()
         handles.append(Patch(color=color, alpha=min(1.0, alpha * 2)))
-        labels.append(f"{100 * level:g}% credible region per joint")
+        labels.append(f"{100 * level:g}% credible region per joint"
+                      + (f" (drawn x{magnify:g})" if magnify != 1 else ""))
         ax.legend(handles, labels, fontsize=7, loc="upper left")
     if title is not None:
         ax.set_title(title)

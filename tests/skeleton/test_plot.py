@@ -76,8 +76,15 @@ def test_plot_pose_marks_occluded_and_hides_hidden(dog):
         splot.plot_pose(P, sk, occluded=[True])
     with pytest.raises(ValueError, match=r"\(J, 3\)"):
         splot.plot_pose(P[:, :2], sk)
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match="no finite point"):
         splot.plot_pose(np.full_like(P, np.nan), sk)
+    half = P.copy()
+    half[3, 0] = np.nan
+    with pytest.raises(ValueError, match="partly-NaN"):
+        splot.plot_pose(half, sk)
+    missing = P.copy()
+    missing[8] = np.nan  # a missing joint (NaN in x, y, z) is left out like a hidden one
+    assert len(_bone_lines(splot.plot_pose(missing, sk))) == sk.num_joints - 2
     with pytest.raises(ValueError, match="points"):
         splot.plot_pose(P[:5], sk)
 
