@@ -16,7 +16,9 @@ with w >= 0, Euler angles as a baseline) it prints
 - for the heading: the largest frame-to-frame jump of the heading and the smallest norm of the forward
   vector over all training frames, for three heading rules (hip x axis alone, lateral z axis alone, their sum).
 
-Run: ``python bench/bench_features.py`` (about a minute on 2 cores; ``--step 40`` halves it).
+The decision and its reasons are in the docstring of ``skeleton/features.py`` and in ``bench/RESULTS.md``.
+
+Run: ``python bench/bench_features.py`` (4-9 minutes on the shared 2-core machine; ``--step 40`` halves it).
 """
 
 from __future__ import annotations

@@ -7,11 +7,13 @@ Knows nothing of Gaussian processes.
 
 from __future__ import annotations
 
-from . import dogs, rotations
+from . import dogs, features, gaits, rotations, shape
 from .asf_amc import read_amc_channels, read_asf_amc
 from .bvh import read_bvh, write_bvh
 from .errors import AcclaimError, BVHError, SkeletonFileError
+from .features import FeatureLayout
 from .kinematics import forward_kinematics
+from .shape import ShapeModel, bone_lengths
 from .skeleton import Motion, Skeleton
 
 __all__ = [
@@ -24,6 +26,12 @@ __all__ = [
     "read_amc_channels",
     "rotations",
     "dogs",
+    "features",
+    "FeatureLayout",
+    "shape",
+    "ShapeModel",
+    "bone_lengths",
+    "gaits",
     "SkeletonFileError",
     "BVHError",
     "AcclaimError",

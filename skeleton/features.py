@@ -24,6 +24,8 @@ from it flips), and the lateral z axis turns vertical when it lies on its side (
 ``bench/bench_features.py``). The sum is degenerate only for a root turned upside down (its local y
 axis pointing straight down), which the MANN training clips never reach.
 ``heading_angle(Ry(a) @ R) = heading_angle(R) + a`` exactly, so the invariance holds for any motion.
+The heading is the root frame's: MANN's dog faces -x of its hip frame (its ``Spine`` joint turns about
+180 degrees), so it walks towards ``heading + pi``.
 
 Rotation representation (chosen by measurement)
 -----------------------------------------------
@@ -33,19 +35,32 @@ reference (the mean rotation of training data), 3 columns. ``"quaternion"``: the
 ``R_ref^T R`` with the sign fixed to ``w >= 0``, 4 columns, normalised back. ``"euler"``: the joint's
 own channel-order Euler angles in radians (a baseline only).
 
-The default is ``"sixd"`` because it has no cut: on the MANN training clips, a 10-component PCA of the
-features (part-RMS scaled) reconstructs held-out training frames with the lowest joint-position error of
-the four (see "skeleton: feature representation" in ``bench/RESULTS.md``), while axis-angle and
-quaternion relative to the mean jump at 180 degrees from the mean (hit by the root and the tail, which
-turn far from their means) and Euler angles wrap at +-180 degrees and lose a degree of freedom at gimbal
-lock. All four invert exactly (round trip < 1e-9 m after forward kinematics).
+The default is ``"sixd"``, chosen by measurement on the MANN training clips (``bench/bench_features.py``;
+figures in "skeleton: feature representation" of ``bench/RESULTS.md``; test clips never used):
+
+- all four invert exactly (features -> inverse -> FK within 3e-15 m);
+- a PCA of the features (columns centred, each part scaled by its RMS as the H-GPLVM's leaves see them;
+  5, 10, 20 components, or 3 per part; interleaved held-out frames and 5-fold held-out clips)
+  reconstructs held-out frames with a mean joint error of 66.6 mm for quaternions, 68.0 mm for 6-D,
+  69.4 mm for axis-angle and 94.4 mm for Euler angles, averaged over those 8 configurations:
+  quaternions are 2.1 % ahead of 6-D on average and in 5 of the 8, 6-D ahead in 3 (5 components; 3 per
+  part on held-out clips);
+- on the 7 % of frames where some joint is more than 2.5 rad from its mean rotation (the tail and the
+  right upper arm), 6-D is the best by 8 % (70.8 mm against 76.6 for quaternions, 81.4 for axis-angle);
+- axis-angle and quaternions relative to the mean jump at 180 degrees from the mean (195 joint-frame
+  pairs of the training clips whose columns jump by more than 1 while the joint turns less than 0.2 rad),
+  Euler angles at their +-180 degree wrap and gimbal lock (3039); 6-D never (0).
+
+No form wins everywhere; 6-D is the default for having no cut at a 2 % average cost on a linear model:
+a GP leaf is a smooth map of its latent and cannot follow a jump, and the frames near the cut are where
+the other forms lose. ``"quaternion"`` (with ``reference=`` training motions) is the runner-up.
 
 Joints without columns (a documented rule)
 ------------------------------------------
 A joint that has no children and no end sites moves no position, so its rotation is not represented.
 Joints named in ``exclude`` or in no part (e.g. RGBD-Dog's ears, whose weight W1 is 0 or 0.1 and which
-the dog model leaves out: ``rgbd_dog_parts(include_ears=False)``) have no columns either. The inverse gives both kinds their reference rotation (identity
-unless a reference is given). Local translations of non-root joints (RGBD-Dog's shoulders and inner
+the dog model leaves out: ``rgbd_dog_parts(include_ears=False)``) have no columns either. The inverse
+gives both kinds their reference rotation (identity unless a reference is given). Local translations of non-root joints (RGBD-Dog's shoulders and inner
 ears carry position channels) are not features: the inverse uses the rest offsets, and
 :meth:`FeatureLayout.to_features` refuses a motion whose joint translations differ from the offsets
 unless ``ignore_joint_translations=True``.

@@ -36,12 +36,12 @@ It rests on exactly this:
   assigned to it scale alike; that the tail scales with size; the bone directions (all the reference's).
 - This gives 11 synthetic skeletons; their PCA over log bone ratios (all bones weighted equally) is the
   model. Its mean is the reference skeleton itself (the data cannot place the reference dog among the
-  11). 4 components by default; in the group space size explains about 88 % of the variance and four
-  components about 99 %.
+  11). 4 components by default: on the MANN bones they explain 91 %, 5 %, 3 % and 1 % of the variance
+  (the first, overall size, lengthens every measured bone).
 
 The shipped file ``skeleton/data/dog_shape_<skeleton>.json`` holds only these fitted parameters
 (mean log ratios, components, variances) with the attribution; it is regenerated from the CSV by
-``python bench/make_shape_model.py``.
+``python bench/make_skeleton_data.py``.
 """
 
 from __future__ import annotations
@@ -690,7 +690,7 @@ def fit_dog_shape_model(
         "dogs": list(breeds),
         "measurement_groups": {g: list(c) for g, c in DOG_MEASUREMENT_GROUPS.items()},
         "bone_groups": {n: groups.get(n, "size") for n, L in zip(names, ref_len, strict=True) if L > 0},
-        "regenerate": "python bench/make_shape_model.py",
+        "regenerate": "python bench/make_skeleton_data.py",
     }
     model = ShapeModel.fit(dog_lengths, reference, n_components=n_components, metadata=meta)
     return model
