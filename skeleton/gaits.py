@@ -3,28 +3,40 @@
 This is the embedded default data of the product (it needs no motion-capture files). A gait is built on
 a *neutral pose* (local rotations of a dog standing, see :func:`neutral_pose`) in four steps:
 
-1. **Root.** It moves forward along its heading at ``speed`` (optionally turning at ``turn_rate``), bobs
-   up and down, and pitches, rolls and yaws a little with the stride.
+1. **Root.** The body travels forward (the direction from the root to the head, whatever the root's own
+   axes: MANN's dog faces -x of its hip frame) at ``speed``, optionally turning at ``turn_rate``; the
+   root bobs up and down and pitches, rolls and yaws a little with the stride.
 2. **Spine, head, tail.** Their joints bend about the body's lateral axis (spine flexion in the canter,
    the head bob) and about its vertical axis (lateral bending of the spine, the tail wag), the angle of a
    part shared among its joints.
 3. **Footfalls.** Each leg has a phase offset in the stride (walk: lateral sequence LH, LF, RH, RF a
    quarter stride apart; trot: diagonal pairs half a stride apart; canter: a three-beat right-lead
    canter) and a duty factor (the share of the stride its paw is on the ground). During stance the paw
-   is planted on the ground (y = 0) where the neutral paw is at mid-stance; during swing it travels to
-   the next footfall along an arc of height ``step_height``.
-4. **Legs.** Every leg joint flexes about the body's lateral axis only. The paw (the leg's last bone)
-   keeps its neutral angle to the body in stance and folds back by up to ``paw_fold`` in swing; the
-   flexion angles of the joints above it that put the paw's base where the paw needs it are found by
-   damped Gauss-Newton (planar, closed-form Jacobian, all frames at once), with a penalty that keeps
-   the leg near its neutral shape (:data:`FRONT_LEG_STIFFNESS`, :data:`HIND_LEG_STIFFNESS`).
+   is planted on the ground (y = 0) where the neutral paw is at mid-stance; during swing it moves, in
+   the body's ground frame, to the next footfall along an arc of height ``step_height``. The stride
+   frequency is raised where needed so that the stance sweep stays within :data:`MAX_SWEEP` leg lengths.
+4. **Legs.** Each leg joint flexes about one axis: the body's lateral axis, or for MANN the principal
+   axis of that joint's rotations in the data. The paw (the leg's last bone) keeps its neutral angle to
+   the body in stance and folds by up to ``paw_fold`` in swing (front paws back, hind paws forward). The
+   flexion angles are found by damped, projected Gauss-Newton on the paw's position and angle (closed-form
+   Jacobian, all frames at once), with a penalty that keeps the leg near its neutral shape
+   (:data:`FRONT_LEG_STIFFNESS`, :data:`HIND_LEG_STIFFNESS`) and joint limits: for MANN the 0.5th-99.5th
+   percentile of each joint's angle in the data, otherwise the generic limits of ``_flexion_limits``
+   (knees and elbows keep their bend direction).
 
 Neutral pose: for the MANN skeleton, the chordal mean local rotation of every joint over the upright
 frames (hip higher than 0.38 m, hip y axis within 25 degrees of vertical) of five MANN training clips of
-locomotion (:data:`NEUTRAL_CLIPS`), shipped as ``skeleton/data/mann_neutral_pose.json`` (fitted parameters only,
-with the MANN attribution; regenerate with ``python bench/make_skeleton_data.py``). Other skeletons use
-their rest pose if it stands (every leg's tip lies below its first joint by more than half the leg's
-length, as RGBD-Dog's does) and otherwise a pose built from the part partition (:func:`neutral_pose`).
+locomotion (:data:`NEUTRAL_CLIPS`), with each joint's flexion axis and range (:func:`fit_neutral_pose`),
+shipped as ``skeleton/data/mann_neutral_pose.json`` (fitted parameters only, with the MANN attribution;
+regenerate with ``python bench/make_skeleton_data.py``). Other skeletons use their rest pose if it stands
+(every leg's tip lies below its first joint by more than half the leg's length, as RGBD-Dog's does) and
+otherwise a pose built from the part partition (:func:`neutral_pose`).
+
+Checked by ``tests/skeleton/test_gaits.py``: on MANN every joint's rotation from the neutral pose stays
+within the per-axis range of the upright frames of eight MANN training clips (5 degrees margin); paws
+come within 2 cm of the ground and lift in every stride; no joint goes more than 1 cm below the ground
+and no paw more than 3 cm (the leg IK does not always reach: paws sink up to about 2 cm at the ends of
+the joint ranges) on MANN, RGBD-Dog and a skeleton with a constructed neutral pose.
 """
 
 from __future__ import annotations
