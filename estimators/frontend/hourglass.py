@@ -118,7 +118,11 @@ class HourglassConfig:
 
     @classmethod
     def from_json(cls, text: str) -> HourglassConfig:
-        return cls(**json.loads(text))
+        fields = json.loads(text)
+        unknown = sorted(set(fields) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"HourglassConfig: unknown fields {unknown} (a checkpoint of another version?)")
+        return cls(**fields)
 
 
 class Bottleneck(nn.Module):
