@@ -1,0 +1,342 @@
+"""Motion priors as decoders for fitting: latent variables of one frame -> feature row, and their prior.
+
+The fitting code (:mod:`estimators.fitting`) sees every prior through one small interface,
+:class:`Decoder`: named latent groups with their dimensions, ``features(z)`` (differentiable, batched),
+``neg_log_prior(z)``, the latents of training frames (the multi-start pool) and the features they decode
+to. Implementations:
+
+- :class:`TreeDecoder` for an :class:`hgplvm.HGPLVM` (any tree, a flat GPLVM is a one-node tree), with
+  ``free="root"`` (the root latent is optimised, every other node follows its parent's posterior mean) or
+  ``free="all"`` (every node's latent is optimised; the tree's predictive densities are the prior);
+- :class:`LinearDecoder` for the PCA prior (:class:`estimators.baselines.PCAPrior`);
+- :class:`PoolDecoder`: no latent at all, the pose is the start's training pose (nearest neighbour).
+
+Speed (see ``bench/bench_fitting.py``). A node's posterior mean at ``B`` points costs ``O(B n (q + d))``
+for ``n`` training frames; its predictive variance ``O(B n^2)``. :class:`GPMean` evaluates the mean of an
+RBF node with two matrix products and one ``exp`` (no gpytorch dispatch in the hot loop; checked against
+:meth:`hgplvm.LatentNode.predict` in the tests), other kernels fall back to ``node.predict``. The tree
+prior of ``free="all"`` uses each internal node's predictive variance *held fixed* at a reference point
+(:meth:`TreeDecoder.set_reference`, called by the fitting code at the start of a stage), so the hot loop
+never computes an ``O(n^2)`` variance.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+
+from hgplvm import HGPLVM
+
+__all__ = ["Decoder", "GPMean", "TreeDecoder", "LinearDecoder", "PoolDecoder", "make_decoder"]
+
+
+class _RBFMeanFn(torch.autograd.Function):
+    """``exp(xs Xs^T - |Xs|^2/2 - |xs|^2/2) @ A`` with a fused backward (gradient for ``xs`` only).
+
+    Forward: one ``addmm`` and an in-place ``exp`` for the kernel matrix ``K`` (B, n), one product with
+    ``A`` (n, d). Backward: ``G = (dM A^T) * K`` (B, n), then ``d xs = G Xs - xs * rowsum(G)``.
+    """
+
+    @staticmethod
+    def forward(ctx, xs, XsT, half_sq, A):  # type: ignore[override]
+        bias = -(half_sq[None, :] + 0.5 * (xs * xs).sum(-1, keepdim=True))
+        K = torch.addmm(bias, xs, XsT).exp_()
+        ctx.save_for_backward(xs, XsT, A, K)
+        return K @ A
+
+    @staticmethod
+    def backward(ctx, dM):  # type: ignore[override]
+        xs, XsT, A, K = ctx.saved_tensors
+        G = (dM @ A.T).mul_(K)
+        dxs = G @ XsT.T - xs * G.sum(-1, keepdim=True)
+        return dxs, None, None, None
+
+
+class GPMean:
+    """Posterior mean of one trained node at new latent points, fast for RBF kernels.
+
+    Parameters
+    ----------
+    model, name
+        The H-GPLVM and the node.
+    dtype
+        Computation dtype (float64 default; float32 halves the time with errors ~1e-6 of the signal).
+    """
+
+    def __init__(self, model: HGPLVM, name: str, dtype: torch.dtype = torch.float64) -> None:
+        node = model.nodes[name]
+        post = model.posteriors()[name]
+        self.node, self.post, self.dtype = node, post, dtype
+        self.fast = node.kernel_name == "rbf"
+        if self.fast:
+            with torch.no_grad():
+                ls = node.lengthscale.detach().reshape(-1)
+                self.inv_ls = (1.0 / ls).to(dtype)
+                Xs = (post.X / ls).to(dtype)
+                self.XsT = Xs.T.contiguous()  # (q, n)
+                self.half_sq = (0.5 * (Xs**2).sum(-1)).to(dtype)  # (n,)
+                self.A = (post.alpha * node.outputscale.detach()).to(dtype)  # (n, d)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """Mean ``(..., d)`` at ``x`` ``(..., q)``, in the dtype of ``x``; differentiable in ``x``."""
+        if not self.fast:
+            m, _ = self.node.predict(self.post, x.to(self.post.X.dtype), with_var=False)
+            return m.to(x.dtype)
+        batch = x.shape[:-1]
+        xs = x.reshape(-1, x.shape[-1]).to(self.dtype) * self.inv_ls
+        m = _RBFMeanFn.apply(xs, self.XsT, self.half_sq, self.A)
+        return m.reshape(*batch, -1).to(x.dtype)
+
+    def variance(self, x: torch.Tensor) -> torch.Tensor:
+        """Predictive variance ``(...,)`` including the node's noise (``O(n^2)`` per point; no gradient)."""
+        with torch.no_grad():
+            _, v = self.node.predict(self.post, x.detach().to(self.post.X.dtype), with_var=True, include_noise=True)
+        assert v is not None
+        return v.to(x.dtype)
+
+
+class Decoder:
+    """Interface of a motion prior for fitting (see the module docstring)."""
+
+    #: latent group name -> dimension, in packing order
+    dims: dict[str, int]
+    num_columns: int
+
+    def features(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:  # (B, D)
+        raise NotImplementedError
+
+    def neg_log_prior(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:  # (B,)
+        raise NotImplementedError
+
+    def pool_latents(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Latents ``{group: (M, q)}`` of training frames ``idx`` (M,)."""
+        raise NotImplementedError
+
+    def pool_features(self) -> torch.Tensor:
+        """``(N, D)`` features decoded at the training latents (what a start decodes to)."""
+        raise NotImplementedError
+
+    def set_reference(self, z: Mapping[str, torch.Tensor]) -> None:
+        """Fix anything held constant during a stage at the latents ``z`` (default: nothing)."""
+
+    def take_reference(self, idx: torch.Tensor) -> None:
+        """Keep the reference of rows ``idx`` only (after selecting starts)."""
+
+    def subset(self, idx: torch.Tensor) -> Decoder:
+        """A view whose per-row state (references) holds rows ``idx`` (for batched line searches)."""
+        return self
+
+    @property
+    def num_latent(self) -> int:
+        return sum(self.dims.values())
+
+
+def _unscale(model: Any, Yn: torch.Tensor) -> torch.Tensor:
+    return Yn * model.Y_scale.to(Yn.dtype) + model.Y_mean.to(Yn.dtype)
+
+
+class TreeDecoder(Decoder):
+    """An H-GPLVM as a decoder (see the module docstring).
+
+    Parameters
+    ----------
+    model
+        A trained :class:`hgplvm.HGPLVM` with one root.
+    free
+        ``"root"`` or ``"all"``.
+    dtype
+        Dtype of the GP products (float64 default).
+    prior_variance
+        ``"reference"`` (default): each internal node's predictive variance at the reference latents,
+        held fixed; ``"noise"``: the node's noise variance only (the variance at a training latent).
+    """
+
+    def __init__(self, model: HGPLVM, free: str = "all", *, dtype: torch.dtype = torch.float64,
+                 prior_variance: str = "reference") -> None:
+        if free not in ("root", "all"):
+            raise ValueError(f"free must be 'root' or 'all', got {free!r}")
+        if prior_variance not in ("reference", "noise"):
+            raise ValueError(f"prior_variance must be 'reference' or 'noise', got {prior_variance!r}")
+        if len(model.spec.roots) != 1:
+            raise ValueError(f"fitting needs a model with one root, this one has {list(model.spec.roots)}")
+        self.model, self.free, self.prior_variance = model, free, prior_variance
+        self.root = model.spec.roots[0]
+        spec = model.spec
+        self.order = list(spec.top_down())
+        self.internal = [n for n in self.order if not spec[n].is_leaf]
+        self.means = {n: GPMean(model, n, dtype) for n in self.order}
+        names = [self.root] if free == "root" else self.order
+        self.dims = {n: model.nodes[n].latent_dim for n in names}
+        self.num_columns = model.num_columns
+        cols = torch.cat([model.leaf_columns(leaf) for leaf in spec.leaves])
+        self._perm = torch.argsort(cols)
+        self._scale = model.Y_scale.detach()
+        self._mean = model.Y_mean.detach()
+        self._train = model.latents
+        self._noise = {n: float(model.nodes[n].noise.detach()) for n in self.internal}
+        self._var: dict[str, torch.Tensor] | None = None  # per internal node (B,)
+        self._pool: torch.Tensor | None = None
+
+    def _children(self, name: str, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        m = self.means[name](x)
+        out, start = {}, 0
+        for c in self.model.spec[name].children:
+            q = self.model.nodes[c].latent_dim
+            out[c] = m[..., start:start + q]
+            start += q
+        return out
+
+    def all_latents(self, z: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Every node's latent: the free ones from ``z``, the others as their parents' means."""
+        if self.free == "all":
+            return dict(z)
+        lat = {self.root: z[self.root]}
+        for n in self.internal:
+            lat.update(self._children(n, lat[n]))
+        return lat
+
+    def features(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        lat = self.all_latents(z)
+        outs = [self.means[leaf](lat[leaf]) for leaf in self.model.spec.leaves]
+        Yn = torch.cat(outs, dim=-1)[..., self._perm]
+        return Yn * self._scale.to(Yn.dtype) + self._mean.to(Yn.dtype)
+
+    def neg_log_prior(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        xr = z[self.root]
+        if self.model.spec.root_prior == "none":
+            total = torch.zeros(xr.shape[:-1], dtype=xr.dtype, device=xr.device)
+        else:
+            total = 0.5 * (xr * xr).sum(-1)
+        if self.free == "root":
+            return total
+        for n in self.internal:
+            ch = self._children(n, z[n])
+            r2 = sum(((z[c] - m) ** 2).sum(-1) for c, m in ch.items())
+            total = total + 0.5 * r2 / self._variance(n, z[n])
+        return total
+
+    def _variance(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        if self.prior_variance == "noise" or self._var is None:
+            return torch.full(x.shape[:-1], self._noise[name] + 1e-6, dtype=x.dtype, device=x.device)
+        v = self._var[name]
+        if v.shape != x.shape[:-1]:
+            raise RuntimeError(f"reference variance of node {name!r} has shape {tuple(v.shape)}, latents "
+                               f"{tuple(x.shape)}; call set_reference with these rows")
+        return v.to(x.dtype)
+
+    def set_reference(self, z: Mapping[str, torch.Tensor]) -> None:
+        if self.free == "root" or self.prior_variance == "noise":
+            self._var = None
+            return
+        self._var = {n: self.means[n].variance(z[n]) for n in self.internal}
+
+    def take_reference(self, idx: torch.Tensor) -> None:
+        if self._var is not None:
+            self._var = {k: v[idx] for k, v in self._var.items()}
+
+    def subset(self, idx: torch.Tensor) -> TreeDecoder:
+        if self._var is None:
+            return self
+        view = object.__new__(TreeDecoder)
+        view.__dict__.update(self.__dict__)
+        view._var = {k: v[idx] for k, v in self._var.items()}
+        return view
+
+    def pool_latents(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {n: self._train[n][idx].clone() for n in self.dims}
+
+    def pool_features(self) -> torch.Tensor:
+        if self._pool is None:
+            with torch.no_grad():
+                z = {n: self._train[n] for n in self.dims}
+                self._pool = torch.cat([self.features({k: v[i:i + 2048] for k, v in z.items()})
+                                        for i in range(0, self._train[self.root].shape[0], 2048)])
+        return self._pool
+
+
+class LinearDecoder(Decoder):
+    """A linear subspace (probabilistic PCA): ``features = mean + (c * sqrt(var)) @ components``, c ~ N(0, I).
+
+    Parameters
+    ----------
+    prior
+        An :class:`estimators.baselines.PCAPrior`.
+    """
+
+    def __init__(self, prior: Any) -> None:
+        self.prior = prior
+        self.dims = {"pca": int(prior.num_components)}
+        self.num_columns = int(prior.num_columns)
+        self._basis = (prior.components * prior.variances.sqrt()[:, None]).detach()  # (k, D) standardised
+        self._pool: torch.Tensor | None = None
+
+    def features(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        c = z["pca"]
+        return _unscale(self.prior, c @ self._basis.to(c.dtype))
+
+    def neg_log_prior(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        c = z["pca"]
+        return 0.5 * (c * c).sum(-1)
+
+    def pool_latents(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {"pca": self.prior.coefficients[idx].clone()}
+
+    def pool_features(self) -> torch.Tensor:
+        if self._pool is None:
+            self._pool = self.features({"pca": self.prior.coefficients})
+        return self._pool
+
+
+class PoolDecoder(Decoder):
+    """No latent: the pose is the start's own training pose (the nearest-neighbour baseline).
+
+    ``features`` needs the pool index of every row: :meth:`set_rows`.
+    """
+
+    def __init__(self, prior: Any) -> None:
+        self.prior = prior
+        self.dims = {}
+        self.num_columns = int(prior.num_columns)
+        self._pool = _unscale(prior, prior.Yn).detach()
+        self._rows: torch.Tensor | None = None
+
+    def set_rows(self, idx: torch.Tensor) -> None:
+        self._rows = idx
+
+    def features(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        if self._rows is None:
+            raise RuntimeError("PoolDecoder.features needs set_rows first")
+        return self._pool[self._rows]
+
+    def neg_log_prior(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        assert self._rows is not None
+        return torch.zeros(self._rows.shape[0], dtype=self._pool.dtype)
+
+    def subset(self, idx: torch.Tensor) -> PoolDecoder:
+        view = object.__new__(PoolDecoder)
+        view.__dict__.update(self.__dict__)
+        view._rows = None if self._rows is None else self._rows[idx]
+        return view
+
+    def pool_latents(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {}
+
+    def pool_features(self) -> torch.Tensor:
+        return self._pool
+
+
+def make_decoder(prior: Any, free: str, **options: Any) -> Decoder:
+    """The decoder of a prior: ``free`` is ``"root"`` / ``"all"`` (H-GPLVM), ``"latent"`` (any latent
+    prior: "all" for trees, the coefficients for PCA) or ``"none"`` (the nearest training pose)."""
+    if free == "none":
+        return PoolDecoder(prior)
+    if isinstance(prior, HGPLVM):
+        return TreeDecoder(prior, "all" if free == "latent" else free, **options)
+    from .baselines import PCAPrior
+
+    if isinstance(prior, PCAPrior):  # its coefficients are its only ("root") latent
+        return LinearDecoder(prior)
+    raise ValueError(f"cannot fit with a prior of type {type(prior).__name__}")
+

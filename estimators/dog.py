@@ -1,0 +1,443 @@
+"""The dog motion prior: the tree spec of RGBD-Dog's Figure 14 over a feature layout, training data and
+the model bundle that ties an H-GPLVM to its skeleton.
+
+Tree (RGBD-Dog, Fig. 14)::
+
+    root (X9) -- tail (X1)
+              -- legs (X8) -- back_left_leg (X2), front_left_leg (X3), back_right_leg (X4), front_right_leg (X5)
+              -- spine (X6)
+              -- head (X7)
+
+A :class:`DogModel` is what the fitting code consumes: a trained motion prior (an :class:`hgplvm.HGPLVM`
+of any tree, or a :class:`estimators.baselines.PCAPrior`) plus the :class:`skeleton.features.FeatureLayout`
+that turns its feature columns into poses. It saves to one safetensors file: the model's own file
+(readable by :meth:`hgplvm.HGPLVM.load` alone) with the skeleton and layout added to its JSON header
+under the key ``"estimators"``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hgplvm import HGPLVM, TreeSpec
+from skeleton import Motion, Skeleton, dogs, read_bvh
+from skeleton.features import DOG_LEAF_ORDER, FeatureLayout
+
+__all__ = [
+    "DOG_TREE",
+    "dog_tree_spec",
+    "flat_spec",
+    "DogModel",
+    "ModelBundleError",
+    "parts_for_skeleton",
+    "w1_for_skeleton",
+    "bvh_files",
+    "read_motions",
+    "training_frames",
+    "train_dog_model",
+    "procedural_motions",
+]
+
+#: Internal nodes of the dog tree and their children (leaves are the seven parts).
+DOG_TREE: dict[str, tuple[str, ...]] = {
+    "legs": ("back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg"),
+    "root": ("tail", "legs", "spine", "head"),
+}
+
+_BUNDLE_KEY = "estimators"
+_BUNDLE_VERSION = 1
+
+
+class ModelBundleError(ValueError):
+    """A model file lacks the skeleton/layout information, or it does not match the request."""
+
+
+def dog_tree_spec(
+    layout: FeatureLayout,
+    latent_dims: int | Mapping[str, int] = 3,
+    *,
+    root_prior: str = "normal",
+) -> TreeSpec:
+    """The 9-node dog tree over a feature layout's part columns.
+
+    Parameters
+    ----------
+    layout
+        A layout whose parts are exactly the dog leaves (``skeleton.features.DOG_LEAF_ORDER``).
+    latent_dims
+        One latent dimension for every node, or a mapping node name -> q; nodes not named get 3.
+        Node names: the seven leaves, ``"legs"`` and ``"root"``.
+    root_prior
+        ``"normal"`` (default), ``"gp_time"`` or ``"none"``.
+    """
+    if set(layout.part_columns) != set(DOG_LEAF_ORDER):
+        raise ValueError(f"layout parts must be the dog leaves {list(DOG_LEAF_ORDER)}, got {list(layout.part_columns)}")
+    names = list(DOG_LEAF_ORDER) + list(DOG_TREE)
+    if isinstance(latent_dims, Mapping):
+        unknown = set(latent_dims) - set(names)
+        if unknown:
+            raise ValueError(f"latent_dims names unknown nodes {sorted(unknown)}; nodes: {names}")
+        q = {n: int(latent_dims.get(n, 3)) for n in names}
+    else:
+        q = {n: int(latent_dims) for n in names}
+    nodes: list[dict[str, Any]] = []
+    for leaf in DOG_LEAF_ORDER:
+        start, stop = layout.part_columns[leaf]
+        if stop <= start:
+            raise ValueError(f"part {leaf!r} has no feature columns")
+        nodes.append({"name": leaf, "latent_dim": q[leaf], "columns": [[start, stop]]})
+    for name, children in DOG_TREE.items():
+        nodes.append({"name": name, "latent_dim": q[name], "children": list(children)})
+    return TreeSpec.from_dict({"nodes": nodes, "root_prior": root_prior})
+
+
+def flat_spec(layout: FeatureLayout, latent_dim: int, *, root_prior: str = "normal") -> TreeSpec:
+    """A one-node GPLVM over all of the layout's columns (the flat baseline)."""
+    return TreeSpec.flat(layout.num_columns, latent_dim, root_prior=root_prior)
+
+
+def parts_for_skeleton(sk: Skeleton) -> dict[str, tuple[str, ...]]:
+    """The dog part partition of a known dog skeleton (MANN or RGBD-Dog without ears)."""
+    if sk.names == dogs.mann_skeleton().names:
+        return dict(dogs.MANN_PARTS)
+    if sk.names == dogs.rgbd_dog_skeleton().names:
+        return dogs.rgbd_dog_parts(include_ears=False)
+    raise ValueError(
+        f"no built-in part partition for a skeleton with joints {list(sk.names)[:5]}...; pass parts=..."
+    )
+
+
+def w1_for_skeleton(sk: Skeleton, include_end_sites: bool) -> np.ndarray:
+    """Per-point weights W1 ``(J,)`` or ``(J + E,)``: the dog definitions, or ones for other skeletons."""
+    n = sk.num_joints + (sk.num_end_sites if include_end_sites else 0)
+    if sk.names == dogs.mann_skeleton().names:
+        w = dogs.mann_w1(include_end_sites=include_end_sites)
+        if w.shape[0] == n:
+            return w
+    if sk.names == dogs.rgbd_dog_skeleton().names:
+        w = dogs.rgbd_dog_w1()
+        if include_end_sites:
+            w = np.concatenate([w, np.ones(sk.num_end_sites)])
+        return w
+    return np.ones(n)
+
+
+# ---------------------------------------------------------------------------------------------- data
+def bvh_files(paths: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """BVH files of files and folders (a folder gives its ``*.bvh`` in name order)."""
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(p.glob("*.bvh"))
+            if not found:
+                raise ValueError(f"no .bvh files in folder {p}")
+            out += found
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise ValueError(f"no such BVH file or folder: {p}")
+    return out
+
+
+def read_motions(paths: Any, *, progress: bool = False) -> list[Motion]:
+    """Read BVH files (files or folders), centimetres to metres."""
+    from tqdm.auto import tqdm
+
+    files = bvh_files(paths)
+    return [read_bvh(f) for f in tqdm(files, desc="read BVH", disable=not progress, leave=False)]
+
+
+def training_frames(motions: Sequence[Motion], num_frames: int | None = 2000, every: int | None = None,
+                    ) -> list[Motion]:
+    """Frames spread evenly over motions: ``num_frames`` in total (evenly spaced over the concatenation of
+    all clips), or every ``every``-th frame of each clip. Returns the sub-sampled motions."""
+    if not motions:
+        raise ValueError("no motions to take training frames from")
+    if every is not None:
+        if every < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
+        return [m.subsample(every) for m in motions]
+    lengths = np.array([m.num_frames for m in motions])
+    total = int(lengths.sum())
+    if num_frames is None or num_frames >= total:
+        return list(motions)
+    if num_frames < 1:
+        raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+    pick = np.unique(np.round(np.linspace(0, total - 1, num_frames)).astype(np.int64))
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    out = []
+    for m, s, n in zip(motions, starts, lengths, strict=True):
+        idx = pick[(pick >= s) & (pick < s + n)] - s
+        if idx.size:
+            out.append(_take(m, idx))
+    return out
+
+
+def procedural_motions(num_clips: int = 9, *, duration: float = 2.0, fps: float = 30.0, seed: int = 0,
+                       skeleton: Skeleton | None = None, progress: bool = False) -> list[Motion]:
+    """The built-in data: procedural walk, trot and canter clips (``skeleton.gaits``) of the MANN dog.
+
+    Clip ``i`` is gait ``i % 3`` at a speed between 0.7 and 1.4 times the gait's, turning at a rate in
+    [-0.6, 0.6] rad/s, with the generator's seeded variation (seed ``seed + i``).
+    """
+    from tqdm.auto import tqdm
+
+    from skeleton import gaits
+
+    sk = skeleton if skeleton is not None else dogs.mann_skeleton()
+    rng = np.random.default_rng(seed)
+    names = list(gaits.GAITS)
+    out = []
+    for i in tqdm(range(num_clips), desc="procedural gaits", disable=not progress, leave=False):
+        g = names[i % len(names)]
+        speed = gaits.GAITS[g].speed * float(rng.uniform(0.7, 1.4))
+        out.append(gaits.generate(sk, g, duration=duration, fps=fps, speed=speed,
+                                  turn_rate=float(rng.uniform(-0.6, 0.6)), heading=float(rng.uniform(-np.pi, np.pi)),
+                                  seed=seed + i, name=f"{g}_{i:02d}"))
+    return out
+
+
+def _take(m: Motion, idx: np.ndarray) -> Motion:
+    jt = None if m.joint_translations is None else m.joint_translations[idx]
+    return Motion(m.skeleton, m.rotations[idx], m.root_translation[idx], jt, fps=m.fps, name=m.name)
+
+
+# ---------------------------------------------------------------------------------------------- bundle
+def _skeleton_to_dict(sk: Skeleton) -> dict[str, Any]:
+    return {
+        "names": list(sk.names),
+        "parents": sk.parents.tolist(),
+        "offsets": sk.offsets.tolist(),
+        "channels": [list(c) for c in sk.channels],
+        "end_site_parents": sk.end_site_parents.tolist(),
+        "end_site_offsets": sk.end_site_offsets.tolist(),
+    }
+
+
+def _skeleton_from_dict(d: Mapping[str, Any]) -> Skeleton:
+    return Skeleton(
+        tuple(d["names"]), np.asarray(d["parents"], dtype=np.int64), np.asarray(d["offsets"], dtype=np.float64),
+        tuple(tuple(c) for c in d["channels"]), np.asarray(d["end_site_parents"], dtype=np.int64).reshape(-1),
+        np.asarray(d["end_site_offsets"], dtype=np.float64).reshape(-1, 3),
+    )
+
+
+def layout_to_dict(layout: FeatureLayout) -> dict[str, Any]:
+    """JSON-able description of a feature layout (skeleton, parts, representation, reference, modelled)."""
+    return {
+        "skeleton": _skeleton_to_dict(layout.skeleton),
+        "parts": {k: list(v) for k, v in layout.parts.items()},
+        "representation": layout.representation,
+        "reference_rotations": np.asarray(layout.reference_rotations).tolist(),
+        "modelled": np.asarray(layout.modelled).tolist(),
+        "ignore_joint_translations": bool(layout.ignore_joint_translations),
+    }
+
+
+def layout_from_dict(d: Mapping[str, Any]) -> FeatureLayout:
+    sk = _skeleton_from_dict(d["skeleton"])
+    return FeatureLayout(sk, {k: tuple(v) for k, v in d["parts"].items()}, d["representation"],
+                         np.asarray(d["reference_rotations"], dtype=np.float64),
+                         np.asarray(d["modelled"], dtype=bool), bool(d.get("ignore_joint_translations", False)))
+
+
+@dataclass(eq=False)
+class DogModel:
+    """A trained motion prior with the feature layout of its skeleton.
+
+    Attributes
+    ----------
+    prior
+        An :class:`hgplvm.HGPLVM` (any tree; flat is one node) or :class:`estimators.baselines.PCAPrior`.
+    layout
+        The feature layout whose columns the prior models.
+    info
+        Free JSON-able information (training data, iterations, training time in seconds, ...).
+    """
+
+    prior: Any
+    layout: FeatureLayout
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        D = self.prior.num_columns
+        if D != self.layout.num_columns:
+            raise ModelBundleError(f"the prior models {D} columns but the layout has {self.layout.num_columns}")
+
+    @property
+    def skeleton(self) -> Skeleton:
+        return self.layout.skeleton
+
+    @property
+    def kind(self) -> str:
+        """``"hgplvm"`` (a tree of several nodes), ``"flat"`` (one GP node), ``"pca"`` or ``"poses"``."""
+        if isinstance(self.prior, HGPLVM):
+            return "hgplvm" if len(self.prior.nodes) > 1 else "flat"
+        from .baselines import PCAPrior
+
+        return "pca" if isinstance(self.prior, PCAPrior) else "poses"
+
+    def training_features(self) -> torch.Tensor:
+        """``(N, D)`` the training features in the layout's units (float64)."""
+        p = self.prior
+        return (p.Yn * p.Y_scale + p.Y_mean).detach()
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """One safetensors file: the prior's own file plus the layout under the header key "estimators"."""
+        from safetensors import safe_open
+        from safetensors.torch import save_file
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            self.prior.save(tmp)
+            with safe_open(tmp, framework="pt", device="cpu") as f:
+                meta = dict(f.metadata() or {})
+                tensors = {k: f.get_tensor(k) for k in f.keys()}
+            meta[_BUNDLE_KEY] = json.dumps({
+                "version": _BUNDLE_VERSION, "layout": layout_to_dict(self.layout), "info": self.info,
+                "kind": self.kind,
+            })
+            save_file(tensors, tmp, metadata=meta)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> DogModel:
+        """Read a file written by :meth:`save` (:class:`ModelBundleError` if it has no layout)."""
+        from safetensors import safe_open
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no model file at {path}")
+        try:
+            with safe_open(str(path), framework="pt", device="cpu") as f:
+                meta = dict(f.metadata() or {})
+        except Exception as e:  # noqa: BLE001 - any reader failure is a bad file
+            raise ModelBundleError(f"{path}: not a readable safetensors model file ({e})") from None
+        if _BUNDLE_KEY not in meta:
+            raise ModelBundleError(
+                f"{path}: the model file has no skeleton/feature layout (it was not written by "
+                "estimators.DogModel.save, e.g. `hgplvm train`)"
+            )
+        try:
+            cfg = json.loads(meta[_BUNDLE_KEY])
+            layout = layout_from_dict(cfg["layout"])
+        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
+            raise ModelBundleError(f"{path}: corrupt skeleton/layout header ({e})") from None
+        if cfg.get("kind") == "pca":
+            from .baselines import PCAPrior
+
+            prior: Any = PCAPrior.load(path)
+        else:
+            prior = HGPLVM.load(path)
+        return cls(prior, layout, dict(cfg.get("info", {})))
+
+
+def train_dog_model(
+    motions: Sequence[Motion],
+    *,
+    tree: str | Mapping[str, Any] | TreeSpec = "dog",
+    latent_dims: int | Mapping[str, int] = 3,
+    num_frames: int | None = 2000,
+    every: int | None = None,
+    max_iter: int = 300,
+    representation: str = "sixd",
+    parts: Mapping[str, Sequence[str]] | None = None,
+    model_options: Mapping[str, Any] | None = None,
+    seed: int = 0,
+    checkpoint: str | os.PathLike[str] | None = None,
+    checkpoint_every: int = 25,
+    progress: bool = False,
+) -> DogModel:
+    """Train a motion prior on motions: features -> H-GPLVM (dog tree, flat, or a given spec) -> L-BFGS.
+
+    Parameters
+    ----------
+    motions
+        Training motions (one skeleton).
+    tree
+        ``"dog"`` (the 9-node tree), ``"flat"`` (one node with ``latent_dims`` dimensions; an int), a spec
+        mapping (JSON) or a :class:`hgplvm.TreeSpec` over the layout's columns.
+    latent_dims
+        Latent dimension(s), see :func:`dog_tree_spec`.
+    num_frames, every
+        Frame selection, see :func:`training_frames`.
+    max_iter
+        L-BFGS iterations.
+    representation
+        Rotation representation of the features.
+    parts
+        Part partition (default: the skeleton's built-in dog parts).
+    model_options
+        Options of :class:`hgplvm.HGPLVM`.
+    checkpoint, checkpoint_every
+        Save the model so far to ``checkpoint`` every ``checkpoint_every`` iterations (long trainings).
+    """
+    if not motions:
+        raise ValueError("no training motions")
+    sk = motions[0].skeleton
+    for m in motions:
+        if not m.skeleton.same_topology(sk):
+            raise ValueError(f"motion {m.name!r} has another skeleton than {motions[0].name!r}")
+    parts = dict(parts) if parts is not None else parts_for_skeleton(sk)
+    frames = training_frames(motions, num_frames, every)
+    layout = FeatureLayout.for_skeleton(sk, parts, representation=representation, ignore_joint_translations=True)
+    Ys, seqs = [], []
+    for i, m in enumerate(frames):
+        Y, _ = layout.to_features(m)
+        Ys.append(Y)
+        seqs.append(np.full(Y.shape[0], i))
+    Y = np.concatenate(Ys)
+    if isinstance(tree, TreeSpec):
+        spec = tree
+    elif tree == "dog":
+        spec = dog_tree_spec(layout, latent_dims)
+    elif tree == "flat":
+        if not isinstance(latent_dims, int):
+            raise ValueError("a flat tree needs one integer latent_dims")
+        spec = flat_spec(layout, latent_dims)
+    elif isinstance(tree, Mapping):
+        spec = TreeSpec.from_dict(tree)
+    else:
+        raise ValueError(f"tree must be 'dog', 'flat', a spec mapping or a TreeSpec, got {tree!r}")
+    model = HGPLVM(spec, Y, sequences=np.concatenate(seqs), seed=seed, **dict(model_options or {}))
+    t0 = time.perf_counter()
+    info: dict[str, Any] = {}
+    last = None
+
+    def fill(last: Any, elapsed: float) -> None:
+        info.update({
+            "num_frames": int(Y.shape[0]),
+            "clips": sorted({m.name for m in frames}),
+            "max_iter": int(max_iter),
+            "iterations": int(last.step) if last else 0,
+            "status": last.status if last else "none",
+            "objective": float(last.objective) if last else None,
+            "train_seconds": elapsed,
+            "torch_threads": torch.get_num_threads(),
+        })
+
+    for state in model.iter_fit(max_iter=max_iter, progress=progress):
+        last = state
+        if checkpoint is not None and state.step % max(1, checkpoint_every) == 0:
+            fill(last, time.perf_counter() - t0)
+            DogModel(model, layout, dict(info)).save(checkpoint)
+    fill(last, time.perf_counter() - t0)
+    return DogModel(model, layout, info)

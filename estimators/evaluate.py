@@ -1,0 +1,311 @@
+"""The evaluation harness of docs/EVALUATION.md: simulated network output on held-out clips, every method
+through the same fitting code, metrics in millimetres, mean and spread over clips and seeds.
+
+Protocol
+--------
+- Ground truth: forward kinematics of every ``every``-th frame of each test clip, all joints plus end
+  sites (27 points for MANN), metres.
+- Per seed and clip, :func:`estimators.simulate.simulate_network` (its own seeded stream per (seed, clip)).
+- Methods (:func:`default_methods`): ``raw`` (the simulated joints; visible joints only), ``hgplvm`` (the
+  dog tree, every node's latent free: the default fit), ``hgplvm_root`` (root latent only), ``flat`` /
+  ``flat_total`` (one-node GPLVM with the root's / the tree's total latent dimension, trained on the same
+  frames), ``pca`` (PCA prior), ``nn`` (nearest training pose after rigid alignment).
+  All frames of all clips of one seed are fitted in one batched call per method.
+- Metrics per clip (:func:`estimators.metrics.score_frames`), then for each seed the mean over clips, then
+  the mean over seeds. Spread: the standard deviation over seeds (of the clip means) and over clips (of
+  the seed means). ``fps``: frames fitted per second of wall-clock time (all frames of a seed at once).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from skeleton import Motion
+
+from .dog import DogModel, read_motions
+from .fitting import fit_to_joints
+from .metrics import score_frames
+from .simulate import SETTINGS, NoiseModel, point_parts, simulate_network
+
+__all__ = ["Method", "evaluate", "default_methods", "format_table", "write_json", "METRICS", "test_frames"]
+
+#: Scalar metrics reported per method (mm; PCK as fractions; fps in frames/s).
+METRICS = ("mpjpe", "mpjpe_visible", "mpjpe_occluded", "pa_mpjpe", "pck50", "pck100", "bone_error", "fps")
+
+
+@dataclass
+class Method:
+    """One method of the harness: a model (None for ``raw``) and its fit options."""
+
+    name: str
+    model: DogModel | None
+    options: dict[str, Any] = field(default_factory=dict)
+    description: str = ""
+
+
+def test_frames(clips: Sequence[Motion], every: int = 20) -> list[Motion]:
+    """Every ``every``-th frame of each clip."""
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    return [m.subsample(every) for m in clips]
+
+
+def default_methods(model: DogModel, names: Sequence[str] = ("raw", "hgplvm", "hgplvm_root", "flat", "flat_total",
+                                                              "pca", "nn"),
+                    *, flat: DogModel | None = None, flat_total: DogModel | None = None, pca_dim: int | None = None,
+                    nn_library: DogModel | None = None, fit_options: Mapping[str, Any] | None = None,
+                    baseline_iter: int = 300, baseline_dir: str | os.PathLike[str] | None = None,
+                    progress: bool = False) -> list[Method]:
+    """The protocol's methods for a trained dog model.
+
+    Flat models not given are trained on ``model``'s own training frames (``baseline_iter`` L-BFGS steps)
+    and, with ``baseline_dir``, saved there (and reused when a file of the same name exists).
+    """
+    from .baselines import flat_model, pca_model, pose_library
+
+    fo = dict(fit_options or {})
+    prior = model.prior
+    q_root = prior.nodes[prior.spec.roots[0]].latent_dim if model.kind in ("hgplvm", "flat") else 3
+    q_total = sum(n.latent_dim for n in prior.nodes.values()) if model.kind in ("hgplvm", "flat") else 10
+    out: list[Method] = []
+
+    def flat_for(q: int, given: DogModel | None) -> DogModel:
+        if given is not None:
+            return given
+        path = Path(baseline_dir) / f"flat_q{q}_n{int(prior.num_frames)}.safetensors" if baseline_dir else None
+        if path is not None and path.is_file():
+            return DogModel.load(path)
+        m = flat_model(model, q, max_iter=baseline_iter, progress=progress)
+        if path is not None:
+            m.save(path)
+        return m
+
+    for name in names:
+        if name == "raw":
+            out.append(Method("raw", None, {}, "the simulated joints (visible only)"))
+        elif name == "hgplvm":
+            out.append(Method("hgplvm", model, {**fo, "free": "all"}, "H-GPLVM, every node's latent free"))
+        elif name == "hgplvm_root":
+            out.append(Method("hgplvm_root", model, {**fo, "free": "root"}, "H-GPLVM, root latent only"))
+        elif name == "flat":
+            out.append(Method("flat", flat_for(q_root, flat), {**fo, "free": "root"},
+                              f"flat GPLVM, q = {q_root} (the root's)"))
+        elif name == "flat_total":
+            out.append(Method("flat_total", flat_for(q_total, flat_total), {**fo, "free": "root"},
+                              f"flat GPLVM, q = {q_total} (the tree's total)"))
+        elif name == "pca":
+            k = int(pca_dim) if pca_dim is not None else q_total
+            out.append(Method("pca", pca_model(model, k), {**fo, "free": "root"}, f"PCA prior, {k} components"))
+        elif name == "nn":
+            lib = nn_library if nn_library is not None else pose_library(model)
+            out.append(Method("nn", lib, {**fo, "free": "none"},
+                              f"nearest of {lib.prior.num_frames} training poses, rigid alignment"))
+        else:
+            raise ValueError(f"unknown method {name!r}; choose from raw, hgplvm, hgplvm_root, flat, flat_total, pca, nn")
+    return out
+
+
+def _seed(seed: int, clip: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(clip)]))
+
+
+def evaluate(
+    methods: Sequence[Method],
+    clips: Sequence[Motion] | str | os.PathLike[str],
+    *,
+    every: int = 20,
+    seeds: Sequence[int] = (0, 1, 2),
+    noise: NoiseModel | str = "default",
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Run the protocol; returns the JSON-able results (see the module docstring).
+
+    Parameters
+    ----------
+    methods
+        From :func:`default_methods` (or hand-made).
+    clips
+        Test motions, or a folder / file of BVH clips.
+    every
+        Test on every ``every``-th frame.
+    seeds
+        Seeds of the simulation.
+    noise
+        A :class:`NoiseModel` or a name in :data:`estimators.simulate.SETTINGS`.
+    """
+    if isinstance(clips, (str, os.PathLike)):
+        clips = read_motions(clips, progress=progress)
+    if not clips:
+        raise ValueError("no test clips")
+    if isinstance(noise, str):
+        if noise not in SETTINGS:
+            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(SETTINGS)}")
+        noise_name, noise = noise, SETTINGS[noise]
+    else:
+        noise_name = "custom"
+    ref = next((m.model for m in methods if m.model is not None), None)
+    if ref is None:
+        raise ValueError("at least one method needs a model (for the skeleton and its parts)")
+    sk = ref.skeleton
+    for c in clips:
+        if not c.skeleton.same_topology(sk):
+            raise ValueError(f"clip {c.name!r} is not of the model's skeleton")
+    frames = test_frames(clips, every)
+    truths = [m.positions(include_end_sites=True) for m in frames]
+    pp = point_parts(ref.layout.parts, sk.names, sk.end_site_parents)
+    lengths = [t.shape[0] for t in truths]
+    # per method, per seed, per clip metrics
+    per: dict[str, list[list[dict[str, Any]]]] = {m.name: [] for m in methods}
+    fps: dict[str, list[float]] = {m.name: [] for m in methods}
+    flagged: dict[str, int] = {m.name: 0 for m in methods}
+    occluded_frames: list[int] = []
+    total = len(seeds) * len(methods)
+    bar = tqdm(total=total, desc="evaluate", disable=not progress)
+    for s in seeds:
+        sims = [simulate_network(t, pp, noise, seed=_seed(s, i)) for i, t in enumerate(truths)]
+        X = np.concatenate([x.joints for x in sims])
+        C = np.concatenate([x.confidence for x in sims])
+        G = np.concatenate([x.truth for x in sims])
+        O = np.concatenate([x.occluded for x in sims])
+        bounds = np.concatenate([[0], np.cumsum(lengths)])
+        occluded_frames.append(int(O.any(1).sum()))
+        for meth in methods:
+            bar.set_postfix(seed=s, method=meth.name)
+            if meth.model is None:
+                pred, valid, secs = X, ~O, math.nan
+            else:
+                t0 = time.perf_counter()
+                res = fit_to_joints(meth.model, X, C, **meth.options)
+                secs = time.perf_counter() - t0
+                pred, valid = res.joints, None
+                flagged[meth.name] += int(res.flagged.sum())
+            scores = []
+            for i in range(len(frames)):
+                a, b = bounds[i], bounds[i + 1]
+                scores.append(score_frames(pred[a:b], G[a:b], visible=~O[a:b], occluded=O[a:b], parts=pp,
+                                           skeleton=frames[i].skeleton,
+                                           pred_valid=None if valid is None else valid[a:b]))
+            per[meth.name].append(scores)
+            fps[meth.name].append(X.shape[0] / secs if secs == secs else math.nan)
+            bar.update(1)
+    bar.close()
+    out_methods: dict[str, Any] = {}
+    for meth in methods:
+        out_methods[meth.name] = _aggregate(per[meth.name], fps[meth.name])
+        out_methods[meth.name]["description"] = meth.description
+        out_methods[meth.name]["options"] = {k: (v if isinstance(v, (int, float, str, bool, type(None), list, tuple))
+                                                 else repr(v)) for k, v in meth.options.items()}
+        out_methods[meth.name]["flagged_frames"] = flagged[meth.name]
+        if meth.model is not None:
+            out_methods[meth.name]["model"] = _model_info(meth.model)
+    return {
+        "protocol": {
+            "clips": [c.name for c in clips], "every": every, "frames": int(sum(lengths)),
+            "points_per_frame": int(truths[0].shape[1]), "seeds": [int(s) for s in seeds],
+            "noise": noise_name, "noise_parameters": noise.to_dict(),
+            "occluded_frames_per_seed": occluded_frames,
+        },
+        "methods": out_methods,
+        "machine": {"platform": platform.platform(), "processor": platform.machine(), "cpus": os.cpu_count(),
+                    "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+                    "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
+    }
+
+
+def _model_info(m: DogModel) -> dict[str, Any]:
+    info: dict[str, Any] = {"kind": m.kind, "num_frames": int(m.prior.num_frames)}
+    if m.kind in ("hgplvm", "flat"):
+        info["latent_dims"] = {k: int(n.latent_dim) for k, n in m.prior.nodes.items()}
+    for k in ("train_seconds", "iterations", "status", "num_components"):
+        if k in m.info:
+            info[k] = m.info[k]
+    return info
+
+
+def _aggregate(per_seed: list[list[dict[str, Any]]], fps: list[float]) -> dict[str, Any]:
+    """Mean over clips per seed, then mean and spread over seeds (and the spread over clips)."""
+    out: dict[str, Any] = {}
+    spread: dict[str, Any] = {}
+
+    def table(get) -> np.ndarray:  # (seeds, clips), NaN where undefined
+        return np.array([[np.nan if get(c) is None else float(get(c)) for c in seed] for seed in per_seed])
+
+    def summarise(name: str, A: np.ndarray) -> None:
+        if np.isnan(A).all():
+            out[name] = None
+            return
+        seed_means = np.nanmean(A, axis=1)
+        clip_means = np.nanmean(A, axis=0)
+        out[name] = float(np.nanmean(seed_means))
+        spread[name] = {"std_seeds": float(np.nanstd(seed_means)), "std_clips": float(np.nanstd(clip_means)),
+                        "per_seed": [float(v) for v in seed_means]}
+
+    for k in METRICS[:-1]:
+        summarise(k, table(lambda c, k=k: c[k]))
+    f = np.array(fps, dtype=np.float64)
+    out["fps"] = None if np.isnan(f).all() else float(np.nanmean(f))
+    if out["fps"] is not None:
+        spread["fps"] = {"std_seeds": float(np.nanstd(f)), "per_seed": [float(v) for v in f]}
+    parts = list(per_seed[0][0]["parts"])
+    out["parts"] = {}
+    for p in parts:
+        A = table(lambda c, p=p: c["parts"].get(p))
+        out["parts"][p] = None if np.isnan(A).all() else float(np.nanmean(np.nanmean(A, axis=1)))
+    out["spread"] = spread
+    return out
+
+
+def format_table(results: Mapping[str, Any]) -> str:
+    """A printable table of the main metrics (mean +- std over seeds)."""
+    cols = [("mpjpe", "all"), ("mpjpe_visible", "visible"), ("mpjpe_occluded", "occluded"), ("pa_mpjpe", "PA"),
+            ("pck50", "PCK50"), ("pck100", "PCK100"), ("bone_error", "bone"), ("fps", "fps")]
+    head = f"{'method':<13}" + "".join(f"{c[1]:>15}" for c in cols)
+    lines = [head, "-" * len(head)]
+    for name, m in results["methods"].items():
+        row = f"{name:<13}"
+        for k, _ in cols:
+            v = m.get(k)
+            if v is None:
+                row += f"{'-':>15}"
+                continue
+            sd = m.get("spread", {}).get(k, {}).get("std_seeds", 0.0)
+            if k.startswith("pck"):
+                row += f"{100 * v:>9.1f}+-{100 * sd:<4.1f}"
+            elif k == "fps":
+                row += f"{v:>9.1f}+-{sd:<4.0f}"
+            else:
+                row += f"{v:>9.1f}+-{sd:<4.1f}"
+        lines.append(row)
+    p = results["protocol"]
+    lines.append(f"({p['frames']} frames of {len(p['clips'])} clips, every {p['every']}th, {p['points_per_frame']} "
+                 f"points, seeds {p['seeds']}, noise {p['noise']}; mm, PCK in %, mean +- std over seeds; "
+                 "simulated network output on motion capture)")
+    return "\n".join(lines)
+
+
+def write_json(results: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
+    """Write results as JSON atomically."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(results, fh, indent=2, default=float)
+            fh.write("\n")
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,988 @@
+"""Weighted fitting of a motion prior to 3D joints: :func:`fit_to_joints`.
+
+Model
+-----
+For every frame, the fitted joints are ``R @ FK(skeleton, pose(features(z))) + t``: latent variables ``z``
+of the prior decode to a feature row (:mod:`estimators.decoding`), the feature layout turns it into local
+rotations and the root height (:meth:`skeleton.features.FeatureLayout.from_features`), forward kinematics
+gives the joints in the model's heading frame, and a rigid transform ``(R, t)`` (model frame -> camera)
+places them in camera space. ``R`` is a rotation about the camera's up axis (``rotation="yaw"``; the
+camera is level) or any rotation (``rotation="full"``).
+
+Objective (per frame, minimised)::
+
+    sum_j W_j rho(|(x_j - y_j) / sigma|)  +  prior_weight * (-log p(z))  [+ shape prior]
+
+with ``W = W1 * W2 * confidence`` (:mod:`estimators.weights`), ``sigma`` the input noise (metres, scalar or
+per camera axis), ``rho`` squared (``0.5 r^2``), Huber or Geman-McClure (``loss``, threshold
+``loss_scale`` in units of sigma), and ``-log p(z)`` the prior's: the root's ``N(0, I)``, plus with
+``free="all"`` every internal node's predictive density of its children's latents.
+
+Stages, batched over all frames at once (a frame's problem is independent of the others):
+
+1. **starts**: every training pose (decoded at its training latents) is aligned to every frame in closed
+   form (weighted yaw + translation; ``rotation="full"``: a rotation-invariant pre-screen on pairwise
+   distances, then weighted Kabsch), the best candidates are re-aligned with robust weights and the
+   ``starts`` best kept;
+2. **coarse**: from every start, the coarse latent (root, or the PCA coefficients) and the rigid transform
+   are optimised; the best start per frame is kept;
+3. **fine** (``free="all"``): every node's latent and the transform, the tree as the prior.
+
+The optimiser is a per-frame L-BFGS run on the whole batch (:func:`batched_lbfgs`): one batched objective
+and gradient evaluation per iteration, an Armijo backtracking line search per frame, frames that have
+converged leave the batch.
+
+Sequences (``sequence=True``): each frame also starts from its neighbours' best starts, and
+``smoothness > 0`` adds ``smoothness * sum_t |x_t - x_{t-1}|^2 / sigma^2`` over the joints, optimised
+jointly over the whole sequence after the per-frame stages. ``init=`` a previous :class:`FitResult`
+warm-starts every frame from its last frame (streaming).
+
+Frames with fewer than ``min_visible`` points of positive weight are *flagged*: they are not fitted and
+get the pose and transform of the nearest fitted frame (``FitResult.flagged``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from skeleton import Motion, Skeleton, forward_kinematics
+
+from .decoding import Decoder, PoolDecoder, make_decoder
+from .weights import fitting_weights
+
+__all__ = ["fit_to_joints", "FitResult", "FitOptions", "batched_lbfgs", "LOSSES"]
+
+LOSSES = ("squared", "huber", "geman_mcclure")
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+# ---------------------------------------------------------------------------------------------- options
+@dataclass(frozen=True)
+class FitOptions:
+    """Options of :func:`fit_to_joints` (see there). Frozen; ``dataclasses.replace`` to change."""
+
+    free: str = "all"
+    rotation: str = "yaw"
+    up: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    sigma: float | tuple[float, float, float] = 0.03
+    loss: str = "huber"
+    loss_scale: float = 2.0
+    prior_weight: float = 1.0
+    w2_rule: str | Callable[[np.ndarray], np.ndarray] = "literal"
+    w2_scale: float = 0.5
+    starts: int = 4
+    candidates: int = 16
+    prune_iter: int = 10
+    coarse_iter: int = 40
+    fine_iter: int = 60
+    history: int = 8
+    tol: float = 1e-6
+    prior_variance: str = "reference"
+    min_visible: int = 6
+    sequence: bool = False
+    smoothness: float = 0.0
+    smooth_iter: int = 50
+    estimate_shape: bool = False
+    shape_rounds: int = 2
+    dtype: str = "float64"
+    gp_dtype: str = "float64"
+    chunk: int = 4096
+
+
+# ---------------------------------------------------------------------------------------------- result
+@dataclass(eq=False)
+class FitResult:
+    """What :func:`fit_to_joints` returns (numpy arrays, metres, camera space).
+
+    Attributes
+    ----------
+    joints : (T, P, 3)
+        Fitted joints (``P`` as the input: joints, or joints then end sites).
+    local_rotations : (T, J, 3, 3)
+        Local joint rotations; the root's is its rotation in camera space.
+    root_translation : (T, 3)
+        The root's position in camera space.
+    rotation, translation : (T, 3, 3), (T, 3)
+        The rigid transform model frame -> camera of each frame.
+    features : (T, D)
+        The decoded feature rows.
+    latents : dict str -> (T, q)
+        The prior's latents (every node for an H-GPLVM; ``"pca"`` for PCA; empty for nearest neighbour).
+    objective : (T,)
+        The minimised objective per frame (NaN for flagged frames).
+    flagged : (T,) bool
+        Frames with too few visible joints (not fitted; pose of the nearest fitted frame).
+    weights : (T, P)
+        ``W = W1 * W2 * confidence`` used.
+    start_index : (T,)
+        The training frame of each frame's best start.
+    skeleton : Skeleton
+        The skeleton of the fit (given, or estimated with the shape model).
+    shape_coefficients : (K,) or None
+    seconds : float
+        Wall-clock time of the fit.
+    fps : float
+        Frames per second of the fit.
+    """
+
+    joints: np.ndarray
+    local_rotations: np.ndarray
+    root_translation: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    features: np.ndarray
+    latents: dict[str, np.ndarray]
+    objective: np.ndarray
+    flagged: np.ndarray
+    weights: np.ndarray
+    start_index: np.ndarray
+    skeleton: Skeleton
+    shape_coefficients: np.ndarray | None = None
+    seconds: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.joints.shape[0])
+
+    @property
+    def fps(self) -> float:
+        return self.num_frames / self.seconds if self.seconds > 0 else math.inf
+
+    def to_motion(self, fps: float = 30.0, name: str = "fit") -> Motion:
+        """The fitted motion (camera space) as a :class:`skeleton.Motion`."""
+        return Motion(self.skeleton, self.local_rotations, self.root_translation, None, fps=fps, name=name)
+
+    def write_bvh(self, path: Any, fps: float = 30.0, unit: str = "cm") -> None:
+        """Write the fitted motion as BVH (camera space; open it in Blender or any BVH viewer)."""
+        from skeleton import write_bvh
+
+        write_bvh(path, self.to_motion(fps), unit=unit)
+
+    def save_npz(self, path: Any) -> None:
+        """Write every array to an ``.npz`` (atomically)."""
+        import os
+        import tempfile
+        from pathlib import Path
+
+        p = Path(path)
+        arrays = {
+            "joints": self.joints, "local_rotations": self.local_rotations,
+            "root_translation": self.root_translation, "rotation": self.rotation,
+            "translation": self.translation, "features": self.features, "objective": self.objective,
+            "flagged": self.flagged, "weights": self.weights, "start_index": self.start_index,
+            "offsets": self.skeleton.offsets, "joint_names": np.array(self.skeleton.names),
+        }
+        for k, v in self.latents.items():
+            arrays[f"latent_{k}"] = v
+        if self.shape_coefficients is not None:
+            arrays["shape_coefficients"] = self.shape_coefficients
+        fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp.npz", dir=p.parent if str(p.parent) else ".")
+        os.close(fd)
+        try:
+            np.savez(tmp, **arrays)
+            os.replace(tmp, p)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+
+# ---------------------------------------------------------------------------------------------- rotations
+def _hat(w: torch.Tensor) -> torch.Tensor:
+    z = torch.zeros_like(w[..., 0])
+    return torch.stack([z, -w[..., 2], w[..., 1], w[..., 2], z, -w[..., 0], -w[..., 1], w[..., 0], z],
+                       -1).reshape(w.shape[:-1] + (3, 3))
+
+
+def _rotvec(w: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)``; smooth at 0."""
+    t2 = (w * w).sum(-1)
+    small = t2 < 1e-8
+    t2s = torch.where(small, torch.ones_like(t2), t2)
+    t = t2s.sqrt()
+    a = torch.where(small, 1 - t2 / 6, torch.sin(t) / t)
+    b = torch.where(small, 0.5 - t2 / 24, (1 - torch.cos(t)) / t2s)
+    K = _hat(w)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def _align_up(up: torch.Tensor) -> torch.Tensor:
+    """The smallest rotation taking the model's up (+y) to ``up`` (3,)."""
+    y = torch.tensor([0.0, 1.0, 0.0], dtype=up.dtype)
+    v = torch.linalg.cross(y, up)
+    c = float((y * up).sum())
+    if float(v.norm()) < 1e-12:
+        return torch.eye(3, dtype=up.dtype) if c > 0 else torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=up.dtype))
+    ang = math.atan2(float(v.norm()), c)
+    return _rotvec(v / v.norm() * ang)
+
+
+# ---------------------------------------------------------------------------------------------- loss
+def _rho(s: torch.Tensor, loss: str, c: float) -> torch.Tensor:
+    """Robust loss of squared scaled residual norms ``s``."""
+    if loss == "squared":
+        return 0.5 * s
+    if loss == "huber":
+        r = (s + 1e-12).sqrt()
+        return torch.where(r <= c, 0.5 * s, c * (r - 0.5 * c))
+    if loss == "geman_mcclure":
+        return 0.5 * s * c * c / (s + c * c)
+    raise ValueError(f"unknown loss {loss!r}; choose from {LOSSES}")
+
+
+def _rho_weight(s: torch.Tensor, loss: str, c: float) -> torch.Tensor:
+    """IRLS weight ``rho'(s) / (1/2)`` of squared residuals (1 for the squared loss)."""
+    if loss == "squared":
+        return torch.ones_like(s)
+    if loss == "huber":
+        return torch.clamp(c / (s + 1e-12).sqrt(), max=1.0)
+    return (c * c / (s + c * c)) ** 2
+
+
+# ---------------------------------------------------------------------------------------------- optimiser
+def batched_lbfgs(
+    fun: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    x0: torch.Tensor,
+    *,
+    max_iter: int = 50,
+    history: int = 8,
+    tol: float = 1e-6,
+    max_ls: int = 12,
+    c1: float = 1e-4,
+    progress: bool = False,
+    desc: str = "fit",
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, int]]:
+    """Minimise ``B`` independent problems at once with a per-row L-BFGS.
+
+    Parameters
+    ----------
+    fun
+        ``fun(x (b, n), rows (b,) int64) -> f (b,)``: the objectives of rows ``rows`` at ``x``;
+        differentiable in ``x``. Rows are independent (the gradient of ``f.sum()`` is per row).
+    x0
+        ``(B, n)`` starting points.
+    max_iter, history
+        Iterations and L-BFGS memory.
+    tol
+        A row stops when its objective changes by less than ``tol * (1 + |f|)`` in an iteration or its
+        gradient's max-norm falls below ``tol``.
+    max_ls
+        Backtracking halvings of the Armijo line search (a row whose search fails stops).
+
+    Returns
+    -------
+    x : (B, n), f : (B,), stats : {"iterations", "evaluations" (rows evaluated, summed)}
+    """
+    B, n = x0.shape
+    dev, dt = x0.device, x0.dtype
+    evals = 0
+
+    def evaluate(x: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        nonlocal evals
+        evals += int(rows.shape[0])
+        with torch.enable_grad():
+            xv = x.detach().requires_grad_(True)
+            f = fun(xv, rows)
+            (g,) = torch.autograd.grad(f.sum(), xv)
+        f = f.detach()
+        bad = ~torch.isfinite(f) | ~torch.isfinite(g).all(-1)
+        if bad.any():
+            f = torch.where(bad, torch.full_like(f, math.inf), f)
+            g = torch.where(bad[:, None], torch.zeros_like(g), g)
+        return f, g
+
+    x = x0.detach().clone()
+    all_rows = torch.arange(B, device=dev)
+    if n == 0 or max_iter <= 0:
+        f, _ = evaluate(x, all_rows) if n else (fun(x, all_rows).detach(), None)
+        return x, f, {"iterations": 0, "evaluations": evals}
+    f, g = evaluate(x, all_rows)
+    S = torch.zeros(history, B, n, dtype=dt, device=dev)
+    Y = torch.zeros(history, B, n, dtype=dt, device=dev)
+    rho = torch.zeros(history, B, dtype=dt, device=dev)
+    valid = torch.zeros(history, B, dtype=torch.bool, device=dev)
+    gamma = torch.ones(B, dtype=dt, device=dev)
+    active = torch.isfinite(f)
+    head = 0
+    it = 0
+    bar = tqdm(total=max_iter, desc=desc, disable=not progress, leave=False)
+    for it in range(1, max_iter + 1):  # noqa: B007
+        rows = active.nonzero().squeeze(1)
+        if rows.numel() == 0:
+            break
+        gr = g[rows]
+        # two-loop recursion, newest pair first
+        q = gr.clone()
+        alphas = []
+        order = [(head - 1 - k) % history for k in range(history)]
+        for h in order:
+            vm = valid[h, rows].to(dt)
+            a = rho[h, rows] * (S[h, rows] * q).sum(-1) * vm
+            q = q - a[:, None] * Y[h, rows]
+            alphas.append(a)
+        r = q * gamma[rows, None]
+        for h, a in zip(reversed(order), reversed(alphas), strict=True):
+            vm = valid[h, rows].to(dt)
+            b = rho[h, rows] * (Y[h, rows] * r).sum(-1) * vm
+            r = r + (a - b)[:, None] * S[h, rows]
+        d = -r
+        gd = (gr * d).sum(-1)
+        reset = ~(gd < 0)
+        if reset.any():  # not a descent direction: steepest descent, memory cleared
+            d = torch.where(reset[:, None], -gr, d)
+            gd = torch.where(reset, -(gr * gr).sum(-1), gd)
+            valid[:, rows[reset]] = False
+        fresh = ~valid[:, rows].any(0)
+        step = torch.where(fresh, 1.0 / gr.abs().sum(-1).clamp_min(1.0), torch.ones_like(gd))
+        # Armijo backtracking, only the rows still searching are evaluated
+        x_r, f_r = x[rows], f[rows]
+        new_x, new_f, new_g = x_r.clone(), f_r.clone(), gr.clone()
+        ok = torch.zeros(rows.shape[0], dtype=torch.bool, device=dev)
+        todo = torch.arange(rows.shape[0], device=dev)
+        for _ in range(max_ls):
+            xt = x_r[todo] + step[todo, None] * d[todo]
+            ft, gt = evaluate(xt, rows[todo])
+            acc = ft <= f_r[todo] + c1 * step[todo] * gd[todo]
+            if acc.any():
+                sel = todo[acc]
+                new_x[sel], new_f[sel], new_g[sel] = xt[acc], ft[acc], gt[acc]
+                ok[sel] = True
+            todo = todo[~acc]
+            if todo.numel() == 0:
+                break
+            # quadratic interpolation of the step, kept within [0.1, 0.5] of the last one
+            st = step[todo]
+            denom = 2 * (ft[~acc] - f_r[todo] - st * gd[todo])
+            quad = torch.where(torch.isfinite(denom) & (denom > 0), -gd[todo] * st * st / denom, 0.5 * st)
+            step[todo] = torch.clamp(quad, 0.1 * st, 0.5 * st)
+        s = new_x - x_r
+        yv = new_g - gr
+        sy = (s * yv).sum(-1)
+        good = ok & (sy > 1e-12 * (s * s).sum(-1).sqrt() * (yv * yv).sum(-1).sqrt())
+        S[head, rows] = torch.where(good[:, None], s, S[head, rows])
+        Y[head, rows] = torch.where(good[:, None], yv, Y[head, rows])
+        rho[head, rows] = torch.where(good, 1.0 / sy.clamp_min(1e-300), rho[head, rows])
+        valid[head, rows] = good | (valid[head, rows] & ~ok)
+        gamma[rows] = torch.where(good, sy / (yv * yv).sum(-1).clamp_min(1e-300), gamma[rows])
+        head = (head + 1) % history
+        change = (f_r - new_f).abs()
+        x[rows], f[rows], g[rows] = new_x, new_f, new_g
+        done = ~ok | (change < tol * (1 + new_f.abs())) | (new_g.abs().amax(-1) < tol)
+        active[rows[done]] = False
+        bar.update(1)
+    bar.close()
+    return x, f, {"iterations": it, "evaluations": evals}
+
+
+# ---------------------------------------------------------------------------------------------- body
+class _Body:
+    """Features -> points in the model frame (``P`` = joints or joints + end sites)."""
+
+    def __init__(self, layout: Any, sk: Skeleton, num_points: int, dtype: torch.dtype) -> None:
+        self.layout, self.sk, self.dtype = layout, sk, dtype
+        self.sites = num_points > sk.num_joints
+        self.offsets = torch.as_tensor(sk.offsets, dtype=dtype)
+        self.site_offsets = torch.as_tensor(sk.end_site_offsets, dtype=dtype)
+
+    def set_skeleton(self, sk: Skeleton) -> None:
+        self.sk = sk
+        self.offsets = torch.as_tensor(sk.offsets, dtype=self.dtype)
+        self.site_offsets = torch.as_tensor(sk.end_site_offsets, dtype=self.dtype)
+
+    def pose(self, Y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        R, root = self.layout.from_features(Y)
+        return R, root
+
+    def points(self, Y: torch.Tensor, offsets: torch.Tensor | None = None,
+               site_offsets: torch.Tensor | None = None) -> torch.Tensor:
+        R, root = self.pose(Y)
+        return forward_kinematics(
+            self.sk, R, root, offsets=self.offsets if offsets is None else offsets,
+            include_end_sites=self.sites,
+            end_site_offsets=(self.site_offsets if site_offsets is None else site_offsets) if self.sites else None,
+        )
+
+
+# ---------------------------------------------------------------------------------------------- starts
+def _yaw_align(a: torch.Tensor, w: torch.Tensor, Q: torch.Tensor, u: torch.Tensor):
+    """Closed-form weighted alignment about the up axis ``u`` of every pool pose to every frame.
+
+    a (B, P, 3) frames (0 where missing), w (B, P), Q (N, P, 3) pool poses (up = u).
+    Returns the weighted squared residual (B, N), the angles (B, N), and the centroids a0 (B, 3).
+    """
+    W = w.sum(-1).clamp_min(1e-12)  # (B,)
+    a0 = (w[..., None] * a).sum(1) / W[:, None]
+    ac = (a - a0[:, None]) * (w[..., None] > 0)
+    wa = w[..., None] * ac  # (B, P, 3)
+    Qpar = (Q @ u)[..., None] * u  # (N, P, 3)
+    Qperp = Q - Qpar
+    Qx = torch.linalg.cross(u.expand_as(Q), Q)  # u x Q
+    flat = lambda t: t.reshape(t.shape[0], -1)  # noqa: E731
+    C = flat(wa) @ flat(Qperp).T
+    Sv = flat(wa) @ flat(Qx).T
+    Pv = flat(wa) @ flat(Qpar).T
+    theta = torch.atan2(Sv, C)
+    value = Pv + torch.sqrt(C * C + Sv * Sv)
+    q0 = torch.einsum("bp,npk->bnk", w, Q) / W[:, None, None]  # (B, N, 3)
+    wq2 = w @ (Q * Q).sum(-1).T  # (B, N)
+    Ea = (w * (ac * ac).sum(-1)).sum(-1)  # (B,)
+    E = Ea[:, None] + wq2 - W[:, None] * (q0 * q0).sum(-1) - 2 * value
+    return E.clamp_min(0.0), theta, a0
+
+
+def _kabsch(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor):
+    """Weighted Kabsch: rotation (M, 3, 3) and translation (M, 3) with R q + t ~ a; a, q (M, P, 3), w (M, P)."""
+    W = w.sum(-1).clamp_min(1e-12)
+    a0 = (w[..., None] * a).sum(1) / W[:, None]
+    q0 = (w[..., None] * q).sum(1) / W[:, None]
+    H = torch.einsum("mp,mpi,mpj->mij", w, q - q0[:, None], a - a0[:, None])
+    U, _, Vh = torch.linalg.svd(H)
+    d = torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
+    R = Vh.transpose(-1, -2) @ D @ U.transpose(-1, -2)
+    t = a0 - (R @ q0[..., None])[..., 0]
+    return R, t
+
+
+def _yaw_rotation(theta: torch.Tensor, u: torch.Tensor, U: torch.Tensor) -> torch.Tensor:
+    return _rotvec(theta[..., None] * u) @ U
+
+
+# ---------------------------------------------------------------------------------------------- fitting
+def _check_input(joints: Any, confidence: Any, sk: Skeleton) -> tuple[np.ndarray, np.ndarray | None]:
+    try:
+        X = np.array(joints, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"joints must be a numeric array (T, P, 3): {e}") from None
+    if X.ndim == 2 and X.shape[-1] == 3:
+        X = X[None]
+    J, E = sk.num_joints, sk.num_end_sites
+    allowed = f"{J} (joints)" + (f" or {J + E} (joints then end sites)" if E else "")
+    if X.ndim != 3 or X.shape[-1] != 3:
+        raise ValueError(f"joints must have shape (T, P, 3) with P = {allowed}, got {X.shape}")
+    if X.shape[1] not in (J, J + E):
+        raise ValueError(f"joints have {X.shape[1]} points per frame but the model's skeleton has {allowed}")
+    if X.shape[0] == 0:
+        raise ValueError("joints have no frames")
+    if np.isinf(X).any():
+        t, j = np.argwhere(np.isinf(X).any(-1))[0]
+        raise ValueError(f"joint {j} of frame {t} has an infinite coordinate (use NaN for a missing joint)")
+    nan = np.isnan(X)
+    part = nan.any(-1) & ~nan.all(-1)
+    if part.any():
+        t, j = np.argwhere(part)[0]
+        raise ValueError(f"joint {j} of frame {t} has some NaN coordinates but not all "
+                         "(a missing joint must be NaN in x, y and z)")
+    C = None
+    if confidence is not None:
+        try:
+            C = np.array(confidence, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"confidence must be a numeric array (T, P): {e}") from None
+        if C.ndim == 1 and X.shape[0] == 1:
+            C = C[None]
+        if C.shape != X.shape[:2]:
+            raise ValueError(f"confidence must have shape {X.shape[:2]} (frames, points), got {C.shape}")
+        if not np.isfinite(C).all():
+            t, j = np.argwhere(~np.isfinite(C))[0]
+            raise ValueError(f"confidence of joint {j} in frame {t} is not finite")
+        if (C < 0).any():
+            t, j = np.argwhere(C < 0)[0]
+            raise ValueError(f"confidence of joint {j} in frame {t} is negative ({C[t, j]})")
+    return X, C
+
+
+def _check_skeleton(model_sk: Skeleton, sk: Skeleton | None) -> Skeleton:
+    if sk is None:
+        return model_sk
+    if not isinstance(sk, Skeleton):
+        raise ValueError(f"skeleton must be a skeleton.Skeleton, got {type(sk).__name__}")
+    if sk.names != model_sk.names or not np.array_equal(sk.parents, model_sk.parents) or \
+            not np.array_equal(sk.end_site_parents, model_sk.end_site_parents):
+        raise ValueError(
+            f"the skeleton ({sk.num_joints} joints, {list(sk.names)[:4]}...) is not the one the model was "
+            f"trained on ({model_sk.num_joints} joints, {list(model_sk.names)[:4]}...)"
+        )
+    return sk
+
+
+class _Problem:
+    """Packing of one stage's variables and its batched objective."""
+
+    def __init__(self, fitter: _Fitter, decoder: Decoder, rows_data: torch.Tensor,
+                 R0: torch.Tensor, free_rot: str) -> None:
+        self.f, self.decoder, self.data_rows = fitter, decoder, rows_data
+        self.R0 = R0  # (M, 3, 3) reference rotation of each row
+        self.nrot = 1 if free_rot == "yaw" else 3
+        self.dims = dict(decoder.dims)
+        self.nlat = sum(self.dims.values())
+        self.n = self.nlat + self.nrot + 3
+
+    def pack(self, z: Mapping[str, torch.Tensor], t: torch.Tensor) -> torch.Tensor:
+        M = t.shape[0]
+        parts = [z[k].reshape(M, -1) for k in self.dims]
+        rot = torch.zeros(M, self.nrot, dtype=t.dtype)
+        return torch.cat(parts + [rot, t / self.f.t_scale], dim=1)
+
+    def unpack(self, x: torch.Tensor, rows: torch.Tensor):
+        z, start = {}, 0
+        for k, q in self.dims.items():
+            z[k] = x[:, start:start + q]
+            start += q
+        w = x[:, start:start + self.nrot] * self.f.r_scale
+        start += self.nrot
+        t = x[:, start:start + 3] * self.f.t_scale
+        dR = _rotvec(w * self.f.u if self.nrot == 1 else w)
+        R = dR @ self.R0[rows]
+        return z, R, t
+
+    def __call__(self, x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        z, R, t = self.unpack(x, rows)
+        dec = self.decoder.subset(rows)
+        Y = dec.features(z)
+        pts = self.f.body.points(Y)
+        cam = pts @ R.transpose(-1, -2) + t[:, None, :]
+        d = self.data_rows[rows]
+        res = (cam - self.f.y[d]) / self.f.sigma
+        s = (res * res).sum(-1)
+        data = (self.f.w[d] * _rho(s, self.f.opt.loss, self.f.opt.loss_scale)).sum(-1)
+        prior = dec.neg_log_prior(z) if self.nlat else torch.zeros_like(data)
+        return data + self.f.opt.prior_weight * prior
+
+
+class _Fitter:
+    def __init__(self, dog_model: Any, X: np.ndarray, W: np.ndarray, sk: Skeleton, opt: FitOptions) -> None:
+        self.dm, self.opt = dog_model, opt
+        self.dtype = torch.float64 if opt.dtype == "float64" else torch.float32
+        self.body = _Body(dog_model.layout, sk, X.shape[1], self.dtype)
+        self.y = torch.as_tensor(np.nan_to_num(X, nan=0.0), dtype=self.dtype)
+        self.w = torch.as_tensor(W, dtype=self.dtype)
+        sig = np.broadcast_to(np.asarray(opt.sigma, dtype=np.float64), (3,))
+        if not (np.all(np.isfinite(sig)) and np.all(sig > 0)):
+            raise ValueError(f"sigma must be positive, got {opt.sigma}")
+        self.sigma = torch.as_tensor(sig.copy(), dtype=self.dtype)
+        u = torch.as_tensor(np.asarray(opt.up, dtype=np.float64))
+        if u.shape != (3,) or not float(u.norm()) > 0:
+            raise ValueError(f"up must be a non-zero 3-vector, got {opt.up}")
+        self.u = (u / u.norm()).to(self.dtype)
+        self.U = _align_up(self.u.double()).to(self.dtype)
+        self.t_scale = float(sig.mean())
+        self.r_scale = 0.1
+        self.timings: dict[str, float] = {}
+
+    # -------------------------------------------------------------- pool
+    def pool_points(self, decoder: Decoder) -> torch.Tensor:
+        """Pool poses' points in the model frame rotated so that up is ``u``: (N, P, 3)."""
+        cache = self.dm.__dict__.setdefault("_fit_cache", {})
+        key = (id(decoder.__class__), getattr(decoder, "free", None), self.body.sites, self.dtype,
+               self.body.offsets.numpy().tobytes(), len(decoder.pool_features()))
+        if key not in cache:
+            F = decoder.pool_features().to(self.dtype)
+            with torch.no_grad():
+                cache[key] = torch.cat([self.body.points(F[i:i + self.opt.chunk])
+                                        for i in range(0, F.shape[0], self.opt.chunk)])
+        return cache[key] @ self.U.T
+
+    def select_starts(self, decoder: Decoder, frames: torch.Tensor, extra: torch.Tensor | None):
+        """Start candidates of ``frames``: pool index (B, S), rotation (B, S, 3, 3), translation (B, S, 3)."""
+        opt = self.opt
+        Q = self.pool_points(decoder)
+        N = Q.shape[0]
+        a, w = self.y[frames], self.w[frames]
+        K = min(opt.candidates, N)
+        with torch.no_grad():
+            if opt.rotation == "yaw":
+                E, _, _ = _yaw_align(a, w, Q, self.u)
+                idx = torch.topk(E, K, dim=1, largest=False).indices  # (B, K)
+            else:
+                idx = self._distance_prescreen(a, w, Q, K)
+            if extra is not None:
+                idx = torch.cat([idx, extra], dim=1)
+            Bn, Kc = idx.shape
+            q = Q[idx.reshape(-1)].reshape(Bn, Kc, -1, 3)
+            ar = a[:, None].expand(-1, Kc, -1, -1)
+            wr = w[:, None].expand(-1, Kc, -1)
+            # robust re-alignment: Kabsch (full) or yaw (level) with IRLS weights, twice
+            ww = wr.clone()
+            for _ in range(3):
+                if opt.rotation == "yaw":
+                    E2, th2, _ = _yaw_align_pairs(ar, ww, q, self.u)
+                    Rr = _yaw_rotation(th2, self.u, torch.eye(3, dtype=self.dtype))
+                    W = ww.sum(-1).clamp_min(1e-12)
+                    a0 = (ww[..., None] * ar).sum(2) / W[..., None]
+                    q0 = (ww[..., None] * q).sum(2) / W[..., None]
+                    t = a0 - (Rr @ q0[..., None])[..., 0]
+                else:
+                    Rr, t = _kabsch(ar.reshape(Bn * Kc, -1, 3), ww.reshape(Bn * Kc, -1), q.reshape(Bn * Kc, -1, 3))
+                    Rr, t = Rr.reshape(Bn, Kc, 3, 3), t.reshape(Bn, Kc, 3)
+                res = (q @ Rr.transpose(-1, -2) + t[..., None, :] - ar) / self.sigma
+                s = (res * res).sum(-1)
+                ww = wr * _rho_weight(s, opt.loss, opt.loss_scale)
+            score = (wr * _rho(s, opt.loss, opt.loss_scale)).sum(-1)  # (B, Kc)
+            S = min(opt.starts, Kc)
+            best = torch.topk(score, S, dim=1, largest=False).indices
+            pick = torch.gather(idx, 1, best)
+            Rb = torch.gather(Rr, 1, best[..., None, None].expand(-1, -1, 3, 3)) @ self.U
+            tb = torch.gather(t, 1, best[..., None].expand(-1, -1, 3))
+        return pick, Rb, tb
+
+    def _distance_prescreen(self, a, w, Q, K):
+        """Rotation-invariant pre-screen: weighted squared differences of pairwise joint distances."""
+        P = a.shape[1]
+        iu = torch.triu_indices(P, P, 1)
+        da = (a[:, iu[0]] - a[:, iu[1]]).norm(dim=-1)  # (B, pairs)
+        wa = w[:, iu[0]] * w[:, iu[1]]
+        dq = (Q[:, iu[0]] - Q[:, iu[1]]).norm(dim=-1)  # (N, pairs)
+        E = (wa * da * da).sum(-1, keepdim=True) - 2 * (wa * da) @ dq.T + wa @ (dq * dq).T
+        return torch.topk(E, min(K, Q.shape[0]), dim=1, largest=False).indices
+
+    # -------------------------------------------------------------- stages
+    def run_stage(self, decoder: Decoder, z0: Mapping[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
+                  data_rows: torch.Tensor, iters: int, desc: str, progress: bool):
+        decoder.set_reference(z0)
+        prob = _Problem(self, decoder, data_rows, R0, self.opt.rotation)
+        x0 = prob.pack(z0, t0)
+        rows = torch.arange(x0.shape[0])
+        x, f, stats = batched_lbfgs(prob, x0, max_iter=iters, history=self.opt.history, tol=self.opt.tol,
+                                    progress=progress, desc=desc)
+        with torch.no_grad():
+            z, R, t = prob.unpack(x, rows)
+        return {k: v.detach() for k, v in z.items()}, R.detach(), t.detach(), f, stats
+
+
+def fit_to_joints(
+    model: Any,
+    joints: Any,
+    confidence: Any = None,
+    *,
+    skeleton: Skeleton | None = None,
+    init: FitResult | None = None,
+    options: FitOptions | None = None,
+    progress: bool = False,
+    **overrides: Any,
+) -> FitResult:
+    """Fit a trained motion prior to 3D joints (see the module docstring).
+
+    Parameters
+    ----------
+    model
+        A :class:`estimators.dog.DogModel` (a trained H-GPLVM, flat GPLVM, PCA prior or pose library with
+        its feature layout), or a path to one.
+    joints
+        ``(T, P, 3)`` metres in camera space; ``P`` = the skeleton's joints, or joints then end sites.
+        NaN (all three coordinates) marks a missing joint.
+    confidence
+        ``(T, P)`` non-negative per-joint confidences (default 1); 0 removes a joint.
+    skeleton
+        The dog's skeleton (the model's topology); default the model's. With ``estimate_shape=True`` it is
+        the shape model's starting point.
+    init
+        A previous result: every frame also starts from its last frame (streaming warm start).
+    options
+        :class:`FitOptions`; keyword ``overrides`` replace single fields, e.g. ``free="root"``,
+        ``loss="squared"``, ``starts=8``, ``rotation="full"``, ``sigma=(0.02, 0.02, 0.04)``.
+
+        ``free``: ``"all"`` (every node's latent, the tree as prior; default), ``"root"`` (root latent
+        only), ``"none"`` (the best training pose, rigid transform only: nearest neighbour).
+
+    Returns
+    -------
+    FitResult
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes or joint count, infinite coordinates, partly-NaN joints, bad confidences, a skeleton
+        of another topology than the model's, or no frame with enough visible joints.
+    """
+    from dataclasses import replace
+
+    from .dog import DogModel
+
+    t_start = time.perf_counter()
+    if not isinstance(model, DogModel):
+        model = DogModel.load(model)
+    opt = options or FitOptions()
+    if overrides:
+        unknown = set(overrides) - set(FitOptions.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown fit options {sorted(unknown)}; see FitOptions")
+        opt = replace(opt, **overrides)
+    _check_options(opt)
+    sk = _check_skeleton(model.skeleton, skeleton)
+    X, C = _check_input(joints, confidence, sk)
+    T, P = X.shape[:2]
+    W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
+    visible = (W > 0).sum(-1)
+    flagged = visible < opt.min_visible
+    if flagged.all():
+        raise ValueError(
+            f"no frame has at least {opt.min_visible} visible joints with positive weight "
+            f"(most: {int(visible.max())}); nothing to fit"
+        )
+    shape_model = None
+    coeffs = None
+    if opt.estimate_shape:
+        from skeleton.shape import ShapeModel
+
+        shape_model = ShapeModel.default_dog(sk) if not hasattr(model, "shape_model") else model.shape_model
+        coeffs = _initial_shape(shape_model, X[~flagged], W[~flagged], sk)
+        sk = shape_model.apply(sk, coeffs)
+        W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
+    fitter = _Fitter(model, X, W, sk, opt)
+    frames = torch.as_tensor(np.flatnonzero(~flagged))
+    timings: dict[str, float] = {}
+
+    if model.kind == "poses" and opt.free != "none":
+        raise ValueError("a pose library has no latent space: fit it with free='none' (nearest neighbour)")
+    decoder = make_decoder(model.prior, "none" if opt.free == "none" else "root",
+                           prior_variance=opt.prior_variance, dtype=_DTYPES[opt.gp_dtype])
+
+    result_state = _fit_frames(fitter, model, decoder, frames, opt, init, progress, timings)
+    z, R, t, f, pick = result_state
+    if opt.estimate_shape and shape_model is not None:
+        for _ in range(opt.shape_rounds):
+            coeffs = _refine_shape(fitter, shape_model, model, decoder, frames, z, R, t, pick, coeffs, sk_base=_check_skeleton(model.skeleton, skeleton))
+            sk = shape_model.apply(_check_skeleton(model.skeleton, skeleton), coeffs)
+            fitter.body.set_skeleton(sk)
+            z, R, t, f, pick = _fit_frames(fitter, model, decoder, frames, opt, init, progress, timings)
+    if opt.smoothness > 0 and opt.sequence and frames.numel() > 1:
+        t1 = time.perf_counter()
+        z, R, t, f = _smooth(fitter, decoder, frames, z, R, t, pick, opt, progress)
+        timings["smooth"] = time.perf_counter() - t1
+    return _result(fitter, model, decoder, X, W, flagged, frames, z, R, t, f, pick, sk, coeffs,
+                   time.perf_counter() - t_start, timings)
+
+
+def _check_options(opt: FitOptions) -> None:
+    if opt.free not in ("all", "root", "none"):
+        raise ValueError(f"free must be 'all', 'root' or 'none', got {opt.free!r}")
+    if opt.rotation not in ("yaw", "full"):
+        raise ValueError(f"rotation must be 'yaw' or 'full', got {opt.rotation!r}")
+    if opt.loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {opt.loss!r}")
+    if not opt.loss_scale > 0:
+        raise ValueError(f"loss_scale must be positive, got {opt.loss_scale}")
+    if opt.starts < 1 or opt.candidates < 1:
+        raise ValueError(f"starts and candidates must be >= 1, got {opt.starts}, {opt.candidates}")
+    if opt.prior_weight < 0 or opt.smoothness < 0:
+        raise ValueError("prior_weight and smoothness must be >= 0")
+    for name in ("dtype", "gp_dtype"):
+        if getattr(opt, name) not in _DTYPES:
+            raise ValueError(f"{name} must be 'float64' or 'float32', got {getattr(opt, name)!r}")
+    if opt.min_visible < 1:
+        raise ValueError(f"min_visible must be >= 1, got {opt.min_visible}")
+
+
+def _fit_frames(fitter: _Fitter, model: Any, decoder: Decoder, frames: torch.Tensor, opt: FitOptions,
+                init: FitResult | None, progress: bool, timings: dict[str, float]):
+    """Starts, coarse stage from every start, best start, fine stage. Returns per fitted frame."""
+    B = frames.numel()
+    t0 = time.perf_counter()
+    extra = None
+    if init is not None:
+        extra = torch.as_tensor(np.full((B, 1), int(init.start_index[-1])), dtype=torch.int64)
+    pick, R, t = fitter.select_starts(decoder, frames, extra)
+    if opt.sequence and B > 1:
+        # also start from the neighbours' best starts
+        nb = torch.cat([pick[:1, :1], pick[:-1, :1]]), torch.cat([pick[1:, :1], pick[-1:, :1]])
+        nR = torch.cat([R[:1, :1], R[:-1, :1]]), torch.cat([R[1:, :1], R[-1:, :1]])
+        nt = torch.cat([t[:1, :1], t[:-1, :1]]), torch.cat([t[1:, :1], t[-1:, :1]])
+        pick = torch.cat([pick, *nb], 1)
+        R = torch.cat([R, *nR], 1)
+        t = torch.cat([t, *nt], 1)
+    S = pick.shape[1]
+    timings["starts"] = timings.get("starts", 0.0) + time.perf_counter() - t0
+    flat_pick = pick.reshape(-1)
+    data_rows = frames.repeat_interleave(S)
+    z0 = decoder.pool_latents(flat_pick)
+    z0 = {k: v.to(fitter.dtype) for k, v in z0.items()}
+    R0 = R.reshape(-1, 3, 3)
+    t0v = t.reshape(-1, 3)
+    t1 = time.perf_counter()
+    if isinstance(decoder, PoolDecoder):
+        decoder.set_rows(flat_pick)
+    it1 = min(opt.prune_iter, opt.coarse_iter) if S > 1 else opt.coarse_iter
+    z, Rf, tf, f, st = fitter.run_stage(decoder, z0, R0, t0v, data_rows, it1, "coarse", progress)
+    evals = st["evaluations"]
+    f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf)).reshape(B, S)
+    best = f.argmin(1)
+    sel = torch.arange(B) * S + best
+    z = {k: v[sel] for k, v in z.items()}
+    Rf, tf, fbest, pick1 = Rf[sel], tf[sel], f.gather(1, best[:, None])[:, 0], flat_pick[sel]
+    if isinstance(decoder, PoolDecoder):
+        decoder.set_rows(pick1)
+    if opt.coarse_iter > it1:
+        z2, Rf2, tf2, f2, st = fitter.run_stage(decoder, z, Rf, tf, frames, opt.coarse_iter - it1, "coarse",
+                                                progress)
+        evals += st["evaluations"]
+        ok = torch.isfinite(f2) & (f2 <= fbest)
+        z = {k: torch.where(ok[:, None], z2[k], z[k]) for k in z}
+        Rf = torch.where(ok[:, None, None], Rf2, Rf)
+        tf = torch.where(ok[:, None], tf2, tf)
+        fbest = torch.where(ok, f2, fbest)
+    timings["coarse"] = timings.get("coarse", 0.0) + time.perf_counter() - t1
+    timings["coarse_row_evals"] = timings.get("coarse_row_evals", 0.0) + evals / max(1, B)
+    if opt.free == "all" and model.kind == "hgplvm":
+        t2 = time.perf_counter()
+        fine = make_decoder(model.prior, "all", prior_variance=opt.prior_variance, dtype=_DTYPES[opt.gp_dtype])
+        zall = decoder.all_latents(z)  # type: ignore[attr-defined]
+        zf, Rf2, tf2, f2, st = fitter.run_stage(fine, zall, Rf, tf, frames, opt.fine_iter, "fine", progress)
+        timings["fine_row_evals"] = timings.get("fine_row_evals", 0.0) + st["evaluations"] / max(1, B)
+        ok = torch.isfinite(f2)
+        if bool(ok.all()):
+            z, Rf, tf, fbest = zf, Rf2, tf2, f2
+        else:  # keep the coarse result where the fine stage failed
+            z = {k: torch.where(ok[:, None], zf[k], zall[k]) for k in zf}
+            Rf = torch.where(ok[:, None, None], Rf2, Rf)
+            tf = torch.where(ok[:, None], tf2, tf)
+            fbest = torch.where(ok, f2, fbest)
+        fitter._fine = fine
+        timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t2
+    return z, Rf, tf, fbest, pick1
+
+
+def _final_decoder(fitter: _Fitter, decoder: Decoder) -> Decoder:
+    return getattr(fitter, "_fine", decoder)
+
+
+def _smooth(fitter: _Fitter, decoder: Decoder, frames, z, R, t, pick, opt: FitOptions, progress: bool):
+    """Joint refinement of the whole sequence with a velocity penalty on the joints."""
+    dec = _final_decoder(fitter, decoder)
+    dec.set_reference(z)
+    prob = _Problem(fitter, dec, frames, R, opt.rotation)
+    x = prob.pack(z, t).requires_grad_(True)
+    rows = torch.arange(x.shape[0])
+    lam = opt.smoothness
+    optim = torch.optim.LBFGS([x], lr=1.0, max_iter=opt.smooth_iter, max_eval=opt.smooth_iter * 2,
+                              history_size=20, line_search_fn="strong_wolfe",
+                              tolerance_grad=1e-9, tolerance_change=1e-12)
+    consecutive = (frames[1:] - frames[:-1]) == 1
+
+    def closure():
+        optim.zero_grad()
+        zz, RR, tt = prob.unpack(x, rows)
+        f = prob(x, rows)
+        pts = fitter.body.points(dec.features(zz)) @ RR.transpose(-1, -2) + tt[:, None]
+        v = ((pts[1:] - pts[:-1]) / fitter.sigma) ** 2
+        smooth = 0.5 * lam * (v.sum((-1, -2)) * consecutive).sum()
+        loss = f.sum() + smooth
+        loss.backward()
+        return loss
+
+    optim.step(closure)
+    with torch.no_grad():
+        zz, RR, tt = prob.unpack(x.detach(), rows)
+        f = prob(x.detach(), rows)
+    return {k: v.detach() for k, v in zz.items()}, RR, tt, f
+
+
+def _initial_shape(shape_model: Any, X: np.ndarray, W: np.ndarray, sk: Skeleton) -> np.ndarray:
+    """Shape coefficients from the median bone lengths of the input (bones with both ends visible)."""
+    P = X.shape[1]
+    parents = np.concatenate([[-1], sk.parents[1:], sk.end_site_parents])[:P]
+    L = np.full(P, np.nan)
+    for j in range(1, P):
+        p = parents[j]
+        vis = (W[:, j] > 0) & (W[:, p] > 0)
+        if vis.sum() >= 3:
+            L[j] = np.median(np.linalg.norm(X[vis, j] - X[vis, p], axis=-1))
+    ref = np.concatenate([sk.bone_lengths(), sk.end_site_lengths()])[:P]
+    mask = np.isfinite(L) & (ref > 0) & (L > 0)
+    if mask.sum() < shape_model.num_components:
+        return np.zeros(shape_model.num_components)
+    Lf = np.where(mask, L, ref)
+    c = shape_model.coefficients(Lf, mask=mask)
+    return np.clip(np.asarray(c, dtype=np.float64), -3.0, 3.0)
+
+
+def _refine_shape(fitter: _Fitter, shape_model: Any, model: Any, decoder: Decoder, frames, z, R, t, pick,
+                  coeffs: np.ndarray, sk_base: Skeleton) -> np.ndarray:
+    """Shape coefficients shared by all frames, poses and transforms held fixed (L-BFGS)."""
+    dec = _final_decoder(fitter, decoder)
+    with torch.no_grad():
+        Y = dec.features(z)
+        Rl, root = fitter.body.pose(Y)
+    c = torch.as_tensor(coeffs, dtype=fitter.dtype).clone().requires_grad_(True)
+    opt = fitter.opt
+    sites = fitter.body.sites
+    optim = torch.optim.LBFGS([c], lr=1.0, max_iter=30, max_eval=60, line_search_fn="strong_wolfe")
+    y, w = fitter.y[frames], fitter.w[frames]
+
+    def closure():
+        optim.zero_grad()
+        off = shape_model.offsets(c, sk_base, include_end_sites=sites)
+        J = sk_base.num_joints
+        pts = forward_kinematics(sk_base, Rl, root, offsets=off[:J], include_end_sites=sites,
+                                 end_site_offsets=off[J:] if sites else None)
+        cam = pts @ R.transpose(-1, -2) + t[:, None]
+        s = (((cam - y) / fitter.sigma) ** 2).sum(-1)
+        loss = (w * _rho(s, opt.loss, opt.loss_scale)).sum() - shape_model.log_prior(c)
+        loss.backward()
+        return loss
+
+    optim.step(closure)
+    return c.detach().cpu().numpy().astype(np.float64)
+
+
+def _result(fitter: _Fitter, model: Any, decoder: Decoder, X, W, flagged, frames, z, R, t, f, pick, sk,
+            coeffs, seconds: float, timings: dict[str, float]) -> FitResult:
+    T = X.shape[0]
+    dec = _final_decoder(fitter, decoder)
+    with torch.no_grad():
+        if isinstance(dec, PoolDecoder):
+            dec.set_rows(pick)
+        Y = dec.features(z)
+        Rl, root = fitter.body.pose(Y)
+        pts = fitter.body.points(Y)
+        cam = pts @ R.transpose(-1, -2) + t[:, None]
+        Rroot = R @ Rl[:, 0]
+        Rl = torch.cat([Rroot[:, None], Rl[:, 1:]], dim=1)
+        root_cam = (R @ root[..., None])[..., 0] + t
+        lat = dec.all_latents(z) if hasattr(dec, "all_latents") else z
+    # flagged frames: the nearest fitted frame's pose and transform
+    fitted = frames.numpy()
+    src = np.searchsorted(fitted, np.arange(T)).clip(0, len(fitted) - 1)
+    left = (src - 1).clip(0)
+    closer_left = np.abs(fitted[left] - np.arange(T)) < np.abs(fitted[src] - np.arange(T))
+    src = np.where(closer_left, left, src)
+    take = lambda a: a.detach().cpu().numpy().astype(np.float64)[src]  # noqa: E731
+    obj = take(f)
+    obj[flagged] = np.nan
+    out = FitResult(
+        joints=take(cam), local_rotations=take(Rl), root_translation=take(root_cam), rotation=take(R),
+        translation=take(t), features=take(Y), latents={k: take(v) for k, v in lat.items()}, objective=obj,
+        flagged=flagged.copy(), weights=W, start_index=pick.numpy()[src], skeleton=sk,
+        shape_coefficients=None if coeffs is None else np.asarray(coeffs, dtype=np.float64),
+        seconds=seconds, timings=timings,
+    )
+    if not np.isfinite(out.joints).all():
+        raise RuntimeError("internal error: the fit produced non-finite joints")
+    return out
+
+
+def _yaw_align_pairs(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Tensor):
+    """Closed-form yaw alignment of paired poses: a, q (..., P, 3), w (..., P) -> (E, theta, a0)."""
+    W = w.sum(-1).clamp_min(1e-12)
+    a0 = (w[..., None] * a).sum(-2) / W[..., None]
+    q0 = (w[..., None] * q).sum(-2) / W[..., None]
+    ac, qc = a - a0[..., None, :], q - q0[..., None, :]
+    qpar = (qc @ u)[..., None] * u
+    qperp = qc - qpar
+    qx = torch.linalg.cross(u.expand_as(qc), qc)
+    C = (w * (ac * qperp).sum(-1)).sum(-1)
+    S = (w * (ac * qx).sum(-1)).sum(-1)
+    theta = torch.atan2(S, C)
+    E = (w * ((ac * ac).sum(-1) + (qc * qc).sum(-1))).sum(-1) - 2 * ((w * (ac * qpar).sum(-1)).sum(-1)
+                                                                      + torch.sqrt(C * C + S * S))
+    return E.clamp_min(0.0), theta, a0
+
