@@ -166,17 +166,13 @@ class SparseLatentNode(LatentNode):
         V = torch.linalg.solve_triangular(Lm, Kmc, upper=False)  # (M, c)
         gap = (kd - V.pow(2).sum(0)).clamp_min(0.0)  # (c,) diag(K - Q)
         if self.method == "fitc":
-            lam = noise + gap
-            r = lam.rsqrt()
+            r = (noise + gap).rsqrt()
             W = V * r
             Tw = Tc * r[:, None]
-            loglam = lam.log().sum()
-        else:
-            r = noise.rsqrt()
-            W = V * r
-            Tw = Tc * r
-            loglam = Xc.shape[0] * noise.log()
-        return W @ W.T, W @ Tw, Tw.pow(2).sum(), loglam, gap.sum()
+            return W @ W.T, W @ Tw, Tw.pow(2).sum(), -2.0 * r.log().sum(), gap.sum()
+        # one noise for all rows: scale the (M, M) and (M, d) products instead of the (M, c), (c, d) factors
+        inv = 1.0 / noise
+        return (V @ V.T) * inv, (V @ Tc) * inv, Tc.pow(2).sum() * inv, Xc.shape[0] * noise.log(), gap.sum()
 
     def _stats(self, X: torch.Tensor, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...]]:
         U = self._inducing()
