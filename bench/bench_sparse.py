@@ -52,6 +52,7 @@ __all__ = [
     "dog_spec",
     "flat_spec",
     "even_rows",
+    "held_out_rows",
     "eval_grad_seconds",
     "exact_vs_sparse",
     "scaling",
@@ -114,6 +115,12 @@ def even_rows(total: int, n: int, offset: float = 0.0) -> np.ndarray:
         raise ValueError(f"asked for {n} rows of {total}")
     step = total / n
     return np.minimum(np.floor((np.arange(n) + offset) * step).astype(np.int64), total - 1)
+
+
+def held_out_rows(total: int, rows: np.ndarray, k: int) -> np.ndarray:
+    """``k`` rows spread evenly over the rows *not* in ``rows`` (frames between training frames)."""
+    rest = np.setdiff1d(np.arange(total), rows)
+    return rest[even_rows(rest.size, min(k, rest.size))]
 
 
 def dog_spec(part_columns: dict[str, tuple[int, int]], q: int = 3, inducing: int | None = None,
@@ -292,8 +299,7 @@ def throughput(data: DogData, sparse_sizes: Sequence[int], exact_sizes: Sequence
         for N in sizes:
             total = data.Y.shape[0]
             rows = even_rows(total, N)
-            qrows = even_rows(total, queries, offset=0.5)
-            qrows = qrows[~np.isin(qrows, rows)]
+            qrows = held_out_rows(total, rows, queries)
             model = _model(dog_spec(data.part_columns, q, M if kind == "sparse" else None), data, rows, device, dtype)
             model.fit(max_iter=train_steps)
             model.posteriors()  # cached factors are part of training, not of fitting
