@@ -61,3 +61,19 @@ def cmu_tree_spec(parts: dict[str, list[int]], latent_dim: int = 2, leaf_dim: in
         {"name": "root", "children": ["legs", "upper_body"], "latent_dim": latent_dim},
     ]
     return {"nodes": nodes}
+
+
+def pca_reconstruct(Ytrain: np.ndarray, Ynew: np.ndarray, q: int, mask: np.ndarray | None = None) -> np.ndarray:
+    """PCA baseline: project new rows onto the first q principal axes of ``Ytrain`` by least squares on the
+    observed columns (``mask`` (D,) True = observed), and reconstruct every column."""
+    mu = Ytrain.mean(0)
+    _, _, Vt = np.linalg.svd(Ytrain - mu, full_matrices=False)
+    W = Vt[:q].T
+    obs = np.ones(Ytrain.shape[1], bool) if mask is None else mask
+    coef = np.linalg.lstsq(W[obs], (Ynew - mu)[:, obs].T, rcond=None)[0].T
+    return coef @ W.T + mu
+
+
+def rms(a: np.ndarray, b: np.ndarray, cols: np.ndarray | None = None) -> float:
+    d = (np.asarray(a) - np.asarray(b)) if cols is None else (np.asarray(a) - np.asarray(b))[:, cols]
+    return float(np.sqrt((d**2).mean()))

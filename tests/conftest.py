@@ -9,7 +9,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import pytest
+# One intra-op thread: torch's OpenMP pool with 2 threads on a busy 2-core machine ran the CMU training
+# 30x slower than one thread (431 s against 14 s, measured 2026-12-13). Subprocesses (examples) inherit it.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 ROOT = Path(__file__).resolve().parents[1]
 
