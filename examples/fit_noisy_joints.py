@@ -80,7 +80,10 @@ def main() -> None:
 
     # 1. three frames
     occ_frames = np.flatnonzero(occ.any(1))
-    picks = [0, int(occ_frames[0]) if occ_frames.size else motion.num_frames // 2, motion.num_frames - 1]
+    clean = np.flatnonzero(~occ.any(1))
+    t_occ = int(occ_frames[0]) if occ_frames.size else motion.num_frames // 2
+    rest = [t for t in clean.tolist() if t != t_occ]
+    picks = sorted([rest[0], t_occ, rest[-1]] if len(rest) >= 2 else [0, t_occ, motion.num_frames - 1])
     fig = plt.figure(figsize=(13, 4.6))
     for k, t in enumerate(picks):
         ax = fig.add_subplot(1, 3, k + 1, projection="3d")
@@ -93,7 +96,7 @@ def main() -> None:
     save_figure(fig, args.out / "fit_noisy_joints_overlay.png", args.dpi)
 
     # 2. errors over the clip
-    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    fig, ax = plt.subplots(figsize=(7.5, 4.0))
     tt = np.arange(motion.num_frames) / motion.fps
     ax.plot(tt, 100 * np.nanmean(np.where(vis, err_in, np.nan), axis=1), color="tab:orange",
             label="noisy input (visible joints)")
@@ -108,7 +111,7 @@ def main() -> None:
     ax.set_ylabel("mean joint error (cm)")
     ax.set_title(f"{what}: error against the truth per frame", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.17), ncol=2, frameon=False)
     save_figure(fig, args.out / "fit_noisy_joints_error.png", args.dpi)
 
     # 3. animation

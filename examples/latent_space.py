@@ -9,8 +9,9 @@ trains one (same data and tree as ``train_dog.py``). Figures:
   points coloured by clip and each clip's frames joined in time order;
 * ``latent_space_parts.png`` -- the same for the ``legs`` node and the seven body-part leaves: every part
   has its own small latent space, and the parts' spaces are what the root ties together;
-* ``latent_space_walk.png`` -- five root latents on a straight line between frames of two clips
-  (letters A-E), and the poses they decode to. Where the line leaves the data (dark shading) the decoded
+* ``latent_space_walk.png`` -- five root latents on a straight line from the most typical training
+  frame (nearest the mean of the root latents) to the most unusual one (farthest from it), letters
+  A-E, and the poses they decode to. Where the line leaves the data (dark shading) the decoded
   pose is the GP's guess, drawn in grey; the title of each pose gives the relative variance there.
 
 Run::
@@ -71,8 +72,8 @@ def main() -> None:
     # 3. a walk through the root's latent space
     X = model.nodes["root"].X.detach()
     dims = hplot.relevant_dims(model, "root")
-    a = int(np.flatnonzero(data.sequence == 0)[len(np.flatnonzero(data.sequence == 0)) // 3])
-    b = int(np.flatnonzero(data.sequence == 2)[len(np.flatnonzero(data.sequence == 2)) // 2])
+    dist = ((X - X.mean(0)) ** 2).sum(1)
+    a, b = int(dist.argmin()), int(dist.argmax())  # the most typical and the most unusual frame
     ts = np.linspace(0.0, 1.0, 5)
     path = torch.stack([(1 - t) * X[a] + t * X[b] for t in ts])
     with torch.no_grad():
@@ -85,7 +86,8 @@ def main() -> None:
     gs = fig.add_gridspec(2, 5, height_ratios=[1.25, 1])
     ax = fig.add_subplot(gs[0, 1:4])
     hplot.plot_latent(model, "root", ax=ax, labels=data.clip, label_name=label_name, point_size=10,
-                      title="root latent space: a straight path from a frame of one clip to a frame of another")
+                      title=f"root latent space: from the most typical frame (A, frame {a}) "
+                            f"to the most unusual (E, frame {b})")
     pp = path.numpy()
     ax.plot(pp[:, dims[0]], pp[:, dims[1]], "r-", lw=1.5, zorder=4)
     for k, letter in enumerate("ABCDE"):

@@ -13,6 +13,9 @@ every internal node's predictive density of its children's latents), the rigid t
 at the fit and W are the fit's per-joint weights (0 for occluded joints). Every sample is decoded to a
 pose; the spread of each joint over the samples gives its 95 % credible ellipsoid. The occluded leg's
 leaf latent is held only by the tree, which is what its spread shows (the printed numbers say how much).
+The script also prints how many joints' true positions fall inside their ellipsoids: with the transform
+held fixed and a prior trained on a few hundred frames of other clips, expect the posterior to be
+overconfident (fewer than 95 % inside); it describes the model's belief, not a calibrated error bar.
 
 Figures: ``uncertainty_corner.png`` (corner plot of the root's, the occluded leg's and a visible leg's
 latent samples, the fit marked) and ``uncertainty_ellipsoids.png`` (the mean sampled pose with
@@ -124,7 +127,7 @@ def main() -> None:
     cols = [cuts[names.index(n)] + k for n, k in show]
     fig = corner.corner(chain[:, cols], labels=[f"{n}[{k}]" + (" (occl.)" if n in leg else "") for n, k in show],
                         truths=z_fit.numpy()[0, cols], truth_color="tab:red", quantiles=[0.16, 0.5, 0.84],
-                        show_titles=True, title_kwargs={"fontsize": 7}, label_kwargs={"fontsize": 8})
+                        show_titles=True, title_kwargs={"fontsize": 8}, label_kwargs={"fontsize": 9})
     fig.suptitle(f"posterior latents given one noisy frame with the {leg[0]} occluded ({len(chain)} samples;\n"
                  f"red: fit_to_joints' estimate). The occluded leg's latent is held only by the tree", fontsize=10,
                  y=1.03)

@@ -6,8 +6,8 @@ both above the same parts. Its trained model is stored in ``../shared/data/cmu/d
 (each leaf's training data, the tree and the 2-D latents of all 10 nodes). This example
 
 1. finds those 55 frames in ``cmu35WalkJog.mat`` by matching the leaves' stored data (every frame
-   matches one row exactly: walk = CMU 35_01 frames 52, 56, ..., 184 at 120 fps = rows 13-46; run = 21
-   consecutive rows of another trial of the same set, 30 fps);
+   matches one row: walk = CMU 35_01 frames 52, 56, ..., 184 at 120 fps = rows 13-46; run = rows
+   1965-1985, 21 consecutive frames of another trial of the same set, 30 fps);
 2. builds the same tree with :class:`hgplvm.TreeSpec` (two roots with ``rows``) and the same per-leaf
    data, and trains it;
 3. draws our latent spaces beside the toolbox's (``walk_run_compare.png``) and the tree with a pose
@@ -24,6 +24,10 @@ holds a copy of a shared channel for each leaf that uses it, and each column is 
 toolbox's ``scale``).
 
 What differs, so the layouts can only be compared up to such details:
+* the toolbox's stored copy of the run frames has every angle beyond +-90 degrees folded to
+  ``sign(v) 180 - v`` (93 values: knee, elbow and upper-arm angles of the run); a knee bent 113 degrees
+  is stored as 67. We train on CMU's angles; ``--toolbox-data`` trains on the folded copy instead (its
+  layouts are not closer to the toolbox's: the script prints the table either way);
 * the toolbox zeroed the root's horizontal translation; channels that are constant over the 55 frames
   (those two and, e.g., the clavicles here) are dropped rather than modelled as constant columns;
 * its kernels are RBF + bias + white noise with one inverse width; ours are ARD RBF + noise;
@@ -268,7 +272,7 @@ def main() -> None:
     with torch.no_grad():
         Xw = model.nodes["walk"].X
     fig = hplot.plot_tree(model, labels=gait, label_name="gait", palette=colours, sequences=seq, root="walk", root_latent=Xw[5],
-                          pose_fn=f, parents=sk_parents, pose_view=(10.0, 20.0),
+                          pose_fn=f, parents=sk_parents, pose_view=(10.0, 65.0),
                           suptitle="our walk/run H-GPLVM (CMU 35, 55 frames): the red star is the walk root's "
                                    "latent of walk frame 5 decoded down the tree")
     save_figure(fig, args.out / "walk_run_tree.png", args.dpi)

@@ -482,7 +482,7 @@ def plot_tree(
     left_free = min(inner) if inner else 0.0
     pose_inside = pose_fn is not None and right_free >= 1.5
     legend_inside = left_free >= 1.5
-    pose_extra = 1.6 if (pose_fn is not None and not pose_inside) else 0.0
+    pose_extra = 2.0 if (pose_fn is not None and not pose_inside) else 0.0
     legend_extra = 0.0 if legend_inside else 0.9
     W = side_pad * 2 + (n_cols + pose_extra + legend_extra) * cell_w
     H = top_pad + n_rows * cell_h + bottom_pad
