@@ -106,6 +106,8 @@ def main() -> None:
         pax.tick_params(labelsize=6)
         for axis in (pax.xaxis, pax.yaxis, pax.zaxis):
             axis.set_major_locator(MaxNLocator(3))
+    fig.text(0.5, 0.01, "poses decoded from the root latents A-E (heading frame); grey where the relative "
+             "variance exceeds 0.5: no training frame nearby, the pose is the GP's guess", ha="center", fontsize=9)
     save_figure(fig, args.out / "latent_space_walk.png", args.dpi)
     print("relative variance along the path A..E: " + ", ".join(f"{v:.2f}" for v in rel))
 

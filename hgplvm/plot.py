@@ -43,9 +43,9 @@ __all__ = ["relevant_dims", "latent_grid_variance", "plot_latent", "plot_tree", 
 SHADES = ("relative", "variance", "precision", None)
 
 _SHADE_LABEL = {
-    "relative": "posterior / prior variance of the node's GP (0 = pinned by data, 1 = unknown)",
-    "variance": "posterior variance of the node's GP (standardised target units$^2$)",
-    "precision": "posterior precision of the node's GP (1 / standardised target units$^2$)",
+    "relative": "posterior / prior variance of the node's GP\n(0 = pinned by data, 1 = unknown)",
+    "variance": "posterior variance of the node's GP\n(standardised target units$^2$)",
+    "precision": "posterior precision of the node's GP\n(1 / standardised target units$^2$)",
 }
 
 
@@ -340,7 +340,7 @@ def plot_latent(
                    zorder=3, label=highlight_label)
     if shade is not None and colorbar:
         cb = ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
-        cb.set_label(_SHADE_LABEL[shade], fontsize=7)
+        cb.set_label(_SHADE_LABEL[shade], fontsize=8)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title if title is not None else f"{name} (q = {q})")
