@@ -76,9 +76,10 @@ class DogData:
     description: str
 
 
-def load_dog_features(source: str = "mann", *, progress: bool = False) -> DogData:
-    """Dog features: ``"mann"`` (the 34 MANN training clips, 60 fps) or ``"gaits"`` (procedural gaits of
-    :mod:`skeleton.gaits` on the MANN skeleton, for machines without the shared data)."""
+def load_dog_features(source: str = "mann", *, gait_clips: int = 12, gait_seconds: float = 10.0) -> DogData:
+    """Dog features: ``"mann"`` (the 34 MANN training clips, 60 fps) or ``"gaits"`` (``gait_clips`` procedural
+    walks, trots and canters of ``gait_seconds`` each at 60 fps, :mod:`skeleton.gaits` on the MANN skeleton,
+    for machines without the shared data; about 1 s of CPU per 100 frames to generate)."""
     from skeleton import dogs, read_bvh
     from skeleton.features import FeatureLayout
 
@@ -93,9 +94,9 @@ def load_dog_features(source: str = "mann", *, progress: bool = False) -> DogDat
         from skeleton import gaits
 
         sk = dogs.mann_skeleton()
-        motions = [gaits.generate(sk, g, duration=60.0, seed=s, speed=None)
-                   for s, g in enumerate(("walk", "trot", "canter") * 4)]
-        desc = "procedural gaits (skeleton.gaits, MANN skeleton), 12 clips of 60 s at 60 fps"
+        kinds = ("walk", "trot", "canter")
+        motions = [gaits.generate(sk, kinds[i % 3], duration=gait_seconds, seed=i) for i in range(gait_clips)]
+        desc = f"procedural gaits (skeleton.gaits, MANN skeleton), {gait_clips} clips of {gait_seconds:g} s at 60 fps"
     else:
         raise ValueError(f"source must be 'mann' or 'gaits', got {source!r}")
     layout = FeatureLayout.for_skeleton(motions[0].skeleton, dogs.MANN_PARTS, representation="sixd",
