@@ -69,11 +69,9 @@ def _snapshot(model: HGPLVM) -> dict[str, torch.Tensor]:
 
 
 def _flat_grad(params: list[torch.nn.Parameter]) -> float:
-    sq = 0.0
-    for p in params:
-        if p.grad is not None:
-            sq += float(p.grad.pow(2).sum())
-    return math.sqrt(sq)
+    grads = [p.grad.pow(2).sum() for p in params if p.grad is not None]
+    # one device -> host transfer per step (not one per parameter)
+    return math.sqrt(float(torch.stack(grads).sum())) if grads else 0.0
 
 
 def iter_fit(
@@ -163,7 +161,7 @@ def iter_fit(
                     f = float(-model.log_joint() / N)
                 except NotPositiveDefiniteError:
                     f = math.nan
-            finite = math.isfinite(f) and all(bool(torch.isfinite(p).all()) for p in params)
+            finite = math.isfinite(f) and bool(torch.stack([torch.isfinite(p).all() for p in params]).all())
             if not finite:
                 model.load_state_dict(best_state)
                 warnings.warn(
