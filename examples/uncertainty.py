@@ -142,7 +142,9 @@ def main() -> None:
     print(f"RMS spread of the sampled joints: visible {100 * size[~occ].mean():.1f} cm, "
           f"occluded {100 * size[occ].mean():.1f} cm")
     d = sim.truth[0] - mean
-    m2 = np.einsum("ji,jik,jk->j", d, np.linalg.inv(cov), d)
+    # the root's position varies only in height while the transform is held fixed: its covariance is
+    # singular, so (0.1 mm)^2 is added to every joint's covariance before inverting
+    m2 = np.einsum("ji,jik,jk->j", d, np.linalg.inv(cov + 1e-8 * np.eye(3)), d)
     inside = m2 <= splot.ellipsoid_radius(0.95) ** 2
     print(f"the truth lies inside its joint's 95 % ellipsoid for {int(inside.sum())} of {len(inside)} joints "
           f"(visible {int(inside[~occ].sum())}/{int((~occ).sum())}, occluded {int(inside[occ].sum())}/{int(occ.sum())}); "
