@@ -1,0 +1,204 @@
+"""Command line of sampling-based uncertainty: ``hgplvm sample``.
+
+``add_sample_command(subparsers)`` adds the ``sample`` command to an argparse parser (the project's
+``hgplvm`` command); ``python -m estimators.sample_cli ...`` runs it alone.
+
+``hgplvm sample MODEL JOINTS --out SAMPLES.npz`` fits the frames of ``JOINTS`` (an ``.npz`` with ``joints``
+(T, P, 3) metres, NaN = missing, and optionally ``confidence`` (T, P), as ``hgplvm frontend predict``
+writes; or an ``.npy`` of joints), samples each frame's pose posterior with emcee
+(:func:`estimators.sampling.sample_pose_posterior`), writes the samples (:meth:`PosteriorSamples.save`)
+and prints a summary; ``--summary`` also writes it as JSON (per frame: acceptance, autocorrelation times,
+effective sample sizes, per-joint standard deviations and RMS spread in mm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["add_sample_command", "main", "read_joints", "summary_dict"]
+
+
+def read_joints(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray | None]:
+    """Joints ``(T, P, 3)`` and confidences ``(T, P)`` (or None) of an ``.npz`` / ``.npy`` file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"no joints file at {p}")
+    if p.suffix == ".npy":
+        X = np.load(p, allow_pickle=False)
+        C = None
+    else:
+        try:
+            f = np.load(p, allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{p}: not a readable .npz ({e})") from None
+        with f:
+            if "joints" not in f.files:
+                raise ValueError(f"{p}: no 'joints' array (has {f.files})")
+            X = f["joints"]
+            C = f["confidence"] if "confidence" in f.files else None
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim == 2:
+        X = X[None]
+    if X.ndim != 3 or X.shape[-1] != 3:
+        raise ValueError(f"{p}: joints must have shape (T, P, 3), got {X.shape}")
+    if C is not None:
+        C = np.asarray(C, dtype=np.float64).reshape(X.shape[:2]) if np.size(C) == X.shape[0] * X.shape[1] else None
+        if C is None:
+            raise ValueError(f"{p}: confidence must have shape {X.shape[:2]}")
+    return X, C
+
+
+def _frames(spec: str | None, T: int) -> np.ndarray:
+    """Frame indices of ``"3"``, ``"0:10"``, ``"0:100:10"`` or ``"1,4,9"`` (None: all)."""
+    if spec is None:
+        return np.arange(T)
+    try:
+        if ":" in spec:
+            parts = [int(v) if v else None for v in spec.split(":")]
+            idx = np.arange(T)[slice(*parts)]
+        else:
+            idx = np.array([int(v) for v in spec.split(",")])
+    except ValueError:
+        raise ValueError(f"--frames: cannot read {spec!r}; use 3, 0:10, 0:100:10 or 1,4,9") from None
+    if idx.size == 0 or (idx < 0).any() or (idx >= T).any():
+        raise ValueError(f"--frames {spec!r} selects no frame or a frame outside 0..{T - 1}")
+    return idx
+
+
+def summary_dict(res: Any, frames: Sequence[int], names: Sequence[str]) -> dict[str, Any]:
+    """JSON-able summary of :class:`estimators.sampling.PosteriorSamples` of a pose posterior."""
+    out: dict[str, Any] = {
+        "parameters": list(res.parameter_names), "walkers": res.num_walkers, "info": res.info, "frames": [],
+        "points": list(names),
+    }
+    std = res.joint_std * 1000
+    spread = res.joint_spread * 1000
+    for i, f in enumerate(frames):
+        out["frames"].append({
+            "frame": int(f),
+            "acceptance": float(res.mean_acceptance[i]),
+            "autocorr_time": {"min": float(res.autocorr_time[i].min()), "max": float(res.autocorr_time[i].max())},
+            "ess": {"min": float(res.effective_sample_size[i].min()),
+                    "median": float(np.median(res.effective_sample_size[i]))},
+            "autocorr_reliable": bool(res.autocorr_reliable[i]),
+            "joint_std_mm": np.round(std[i], 2).tolist(),
+            "joint_spread_mm": np.round(spread[i], 2).tolist(),
+        })
+    return out
+
+
+def _write_json(path: Path, data: Any) -> None:
+    from .sampling import _jsonable
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(_jsonable(data), f, indent=1)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _cmd_sample(args: argparse.Namespace) -> int:
+    import torch
+
+    from .dog import DogModel
+    from .sampling import ModelError, sample_pose_posterior
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model = DogModel.load(args.model)
+    X, C = read_joints(args.joints)
+    idx = _frames(args.frames, X.shape[0])
+    X = X[idx]
+    C = None if C is None else C[idx]
+    sigma = args.sigma[0] if len(args.sigma) == 1 else tuple(args.sigma)
+    if len(args.sigma) not in (1, 3):
+        raise ValueError(f"--sigma takes 1 or 3 values (m), got {len(args.sigma)}")
+    me: Any = args.model_error
+    if me not in ("none", "gp"):
+        me = ModelError.load(me)
+    res = sample_pose_posterior(
+        model, X, C, sigma=sigma, noise=args.noise, df=args.df, weights=args.weights, free=args.free,
+        rotation=args.rotation, tree_variance=args.tree_variance, model_error=me, shape=args.shape,
+        walkers=args.walkers, steps=args.steps, burn=args.burn, thin_by=args.thin_by, seed=args.seed,
+        backend=args.hdf5, progress=not args.no_progress,
+    )
+    res.info["frames_of_input"] = idx.tolist()
+    res.info["model_file"] = str(args.model)
+    res.info["joints_file"] = str(args.joints)
+    res.save(args.out)
+    sk = model.skeleton
+    names = list(sk.names) + (list(sk.end_site_names) if X.shape[1] > sk.num_joints else [])
+    print(res.summary(names))
+    print(f"wrote {args.out}" + (f" and {args.hdf5}" if args.hdf5 else ""))
+    if args.summary:
+        _write_json(Path(args.summary), summary_dict(res, idx, names))
+        print(f"wrote {args.summary}")
+    return 0
+
+
+def add_sample_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``sample`` (model + joints -> posterior samples + summary) to an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "sample", help="emcee posterior of fitted poses: per-joint uncertainty",
+        description="Fit frames of 3D joints with a trained motion prior and sample each frame's pose "
+                    "posterior with emcee (estimators.sampling.sample_pose_posterior).")
+    p.add_argument("model", help="trained model file (.safetensors written by DogModel.save / hgplvm train)")
+    p.add_argument("joints", help=".npz with joints (T, P, 3) m [and confidence (T, P)], or .npy of joints")
+    p.add_argument("--out", required=True, help="samples file to write (.npz)")
+    p.add_argument("--summary", default=None, help="also write the summary as JSON here")
+    p.add_argument("--frames", default=None, help="frames to sample: 3, 0:10, 0:100:10 or 1,4,9 (default all)")
+    p.add_argument("--sigma", type=float, nargs="+", default=[0.02, 0.02, 0.04],
+                   help="noise scale (m): one value or x y z (default 0.02 0.02 0.04)")
+    p.add_argument("--noise", choices=("gaussian", "student_t"), default="gaussian")
+    p.add_argument("--df", type=float, default=4.0, help="Student-t degrees of freedom")
+    p.add_argument("--weights", choices=("confidence", "fit"), default="confidence",
+                   help="likelihood weight per joint: the confidence, or W1*W2*confidence as the fit")
+    p.add_argument("--free", choices=("all", "root"), default="all", help="latents to sample")
+    p.add_argument("--rotation", choices=("yaw", "full", "fixed"), default="yaw",
+                   help="sampled rotation (fixed: rigid transform held at the fit)")
+    p.add_argument("--tree-variance", choices=("exact", "map"), default="exact")
+    p.add_argument("--model-error", default="none",
+                   help="none, gp, or a .npz written by ModelError.save (estimate_model_error)")
+    p.add_argument("--shape", action="store_true", help="also sample the shape coefficients")
+    p.add_argument("--walkers", type=int, default=None, help="default max(32, 2 n + 2)")
+    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--burn", type=int, default=None, help="stored steps discarded (default steps // 4)")
+    p.add_argument("--thin-by", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hdf5", default=None, help="emcee HDF5 backend file (needs h5py: the 'sampling' extra)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_sample, sample_func=_cmd_sample)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``sample``; ``argv`` without the leading ``sample`` (it is accepted too)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "sample":
+        argv = argv[1:]
+    parser = argparse.ArgumentParser(prog="hgplvm")
+    add_sample_command(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["sample", *argv])
+    try:
+        return args.func(args)
+    except (ValueError, ImportError) as err:
+        print(f"hgplvm sample: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

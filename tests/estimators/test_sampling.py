@@ -1,0 +1,299 @@
+"""Tests of estimators.sampling: a known posterior, occlusion, consistency with the fit, I/O, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from estimators.sampling import (
+    LatentPosterior,
+    ModelError,
+    PosePosterior,
+    PosteriorSamples,
+    credible_radius,
+    sample_latent_posterior,
+    sample_pose_posterior,
+)
+from hgplvm import HGPLVM, TreeSpec
+from tests.conftest import require_data
+
+
+# ------------------------------------------------------------------------------------------ known posterior
+def _linear_model(n: int = 80, d: int = 5, q: int = 2, noise: float = 0.3, seed: int = 0) -> HGPLVM:
+    """One-node GPLVM with a linear kernel and fixed noise (probabilistic PCA); untrained (PCA init)."""
+    rng = np.random.default_rng(seed)
+    Z = rng.standard_normal((n, q))
+    Wt = rng.standard_normal((q, d))
+    Y = Z @ Wt + 0.3 * rng.standard_normal((n, d))
+    spec = TreeSpec.from_dict({"nodes": [{"name": "x", "latent_dim": q, "columns": [[0, d]],
+                                          "kernel": "linear", "noise": noise}]})
+    return HGPLVM(spec, Y, scaling="none")
+
+
+def _reference_log_density(model: HGPLVM, y: np.ndarray, obs: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """log p(x | y*) up to a constant on grid points (G, q), written out independently (numpy).
+
+    The linear-kernel GP is Bayesian linear regression: with Lambda the kernel's ARD variances and s2 the
+    noise, A = (Lambda^-1 + X^T X / s2)^-1, the predictive mean is x A X^T T / s2 and the predictive
+    variance s2 + x A x^T, the same for every column. Prior N(0, I); only observed columns count.
+    """
+    node = model.nodes["x"]
+    X = node.X.detach().numpy()
+    T = model.Yn.numpy()
+    lam = node.kernel.variance.detach().numpy().reshape(-1)
+    s2 = float(node.noise)
+    A = np.linalg.inv(np.diag(1.0 / lam) + X.T @ X / s2)
+    Wm = A @ X.T @ T / s2  # (q, d)
+    yn = ((y - model.Y_mean.numpy()) / model.Y_scale.numpy())[obs]
+    mean = grid @ Wm[:, obs]
+    var = s2 + np.einsum("gi,ij,gj->g", grid, A, grid)
+    k = obs.sum()
+    return (-0.5 * (grid**2).sum(-1) - 0.5 * k * np.log(var)
+            - 0.5 * ((yn - mean) ** 2).sum(-1) / var)
+
+
+def _gaussian_posterior(model: HGPLVM, y: np.ndarray, obs: np.ndarray, at: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The closed-form Gaussian posterior with the predictive variance held at its value at ``at``:
+    precision I + W W^T / v, mean (precision)^-1 W y / v."""
+    node = model.nodes["x"]
+    X = node.X.detach().numpy()
+    lam = node.kernel.variance.detach().numpy().reshape(-1)
+    s2 = float(node.noise)
+    A = np.linalg.inv(np.diag(1.0 / lam) + X.T @ X / s2)
+    Wm = (A @ X.T @ model.Yn.numpy() / s2)[:, obs]
+    yn = ((y - model.Y_mean.numpy()) / model.Y_scale.numpy())[obs]
+    v = s2 + at @ A @ at
+    prec = np.eye(len(at)) + Wm @ Wm.T / v
+    C = np.linalg.inv(prec)
+    return C @ Wm @ yn / v, C
+
+
+def _quadrature_moments(logp: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    w = np.exp(logp - logp.max())
+    w /= w.sum()
+    m = w @ grid
+    d = grid - m
+    return m, (w[:, None] * d).T @ d
+
+
+def test_latent_posterior_matches_the_analytic_posterior() -> None:
+    """Two rows sampled together (lockstep): one fully observed, one with 2 of 5 columns observed. The
+    sample mean and covariance match the exact posterior (closed-form density, moments by quadrature on a
+    fine grid) within Monte Carlo error (ESS from emcee's autocorrelation time)."""
+    model = _linear_model()
+    rng = np.random.default_rng(1)
+    Ytrue = model.decode(torch.tensor([[0.8, -0.5], [-1.0, 0.4]])).mean.detach().numpy()
+    Y = Ytrue + 0.5 * rng.standard_normal(Ytrue.shape)
+    mask = np.ones_like(Y, dtype=bool)
+    mask[1, [0, 2, 3]] = False
+    Y[~mask] = np.nan
+    res = sample_latent_posterior(model, Y, mask, walkers=32, steps=1500, burn=300, seed=3)
+    assert res.kind == "latent" and res.chain.shape == (2, 1500, 32, 2)
+    assert np.all((res.mean_acceptance > 0.4) & (res.mean_acceptance < 0.9))
+    # the stored log-probabilities are each row's own (the batched evaluation kept the rows apart)
+    post = LatentPosterior(model, Y, mask)
+    for t in range(2):
+        th = res.chain[t, -1]
+        lp = post.log_prob_numpy(th, np.full(len(th), t))
+        np.testing.assert_allclose(lp, res.log_prob[t, -1], rtol=1e-10, atol=1e-10)
+    # exact moments
+    g = np.linspace(-5, 5, 401)
+    G = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    for t in range(2):
+        m_ref, C_ref = _quadrature_moments(_reference_log_density(model, Y[t], mask[t], G), G)
+        sd = np.sqrt(np.diag(C_ref))
+        assert sd.min() > 0.05, "the posterior must be a real distribution, not a point"
+        assert np.abs(m_ref).max() > 0.3 * sd.max() or np.abs(C_ref - np.eye(2)).max() > 0.2, \
+            "the data must move the posterior away from the prior"
+        ess = res.effective_sample_size[t].min()
+        assert ess > 500
+        # the closed-form Gaussian (predictive variance at the mean) is the same posterior to 1/4 of the MC error
+        m_g, C_g = _gaussian_posterior(model, Y[t], mask[t], m_ref)
+        assert np.all(np.abs(m_g - m_ref) < 0.25 * sd / math.sqrt(ess))
+        assert np.all(np.abs(np.sqrt(np.diag(C_g)) / sd - 1) < 0.25 / math.sqrt(2 * ess))
+        m, C = res.parameter_mean[t], res.parameter_cov[t]
+        assert np.all(np.abs(m - m_ref) < 4.5 * sd / math.sqrt(ess)), (t, m, m_ref, sd, ess)
+        rel = np.abs(np.sqrt(np.diag(C)) / sd - 1)
+        assert np.all(rel < 4.5 / math.sqrt(2 * ess) + 0.01), (t, rel, ess)
+        rho, rho_ref = C[0, 1] / np.sqrt(C[0, 0] * C[1, 1]), C_ref[0, 1] / (sd[0] * sd[1])
+        assert abs(rho - rho_ref) < 4.5 * (1 - rho_ref**2) / math.sqrt(ess) + 0.01, (t, rho, rho_ref)
+    # a partly observed row is less certain than the full one
+    assert np.linalg.det(res.parameter_cov[1]) > np.linalg.det(res.parameter_cov[0])
+    # features: observed columns near the data, the posterior predictive variance positive everywhere
+    assert res.feature_mean.shape == (2, 5) and np.all(res.feature_var > 0)
+
+
+def test_credible_radius_is_the_chi_square_quantile() -> None:
+    rng = np.random.default_rng(0)
+    r2 = (rng.standard_normal((200000, 3)) ** 2).sum(-1)
+    assert abs(np.mean(r2 <= credible_radius(0.9) ** 2) - 0.9) < 0.005
+    with pytest.raises(ValueError, match="credible level"):
+        credible_radius(1.0)
+
+
+# ------------------------------------------------------------------------------------------ dog model
+@pytest.fixture(scope="module")
+def dog():
+    """A small dog H-GPLVM trained briefly on part of one real training clip, and one test frame."""
+    from estimators.dog import read_motions, train_dog_model
+    from estimators.simulate import point_parts
+    from skeleton import dogs
+
+    torch.set_num_threads(1)
+    train = require_data("mann-dog", "train")
+    test = require_data("mann-dog", "test")
+    m = read_motions([train / "D1_007_KAN01_001.bvh"])[0].slice(0, 1200, 8)
+    model = train_dog_model([m], num_frames=None, max_iter=25, latent_dims=2, seed=0)
+    truth = read_motions([test / "D1_001_KAN01_001.bvh"])[0].positions(include_end_sites=True)[[300]]
+    sk = model.skeleton
+    parts = point_parts(dogs.MANN_PARTS, sk.names, sk.end_site_parents)
+    return model, truth, parts
+
+
+def _observe(truth: np.ndarray, parts: np.ndarray, leg: str | None, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    yaw = 0.7
+    R = np.array([[math.cos(yaw), 0, math.sin(yaw)], [0, 1, 0], [-math.sin(yaw), 0, math.cos(yaw)]])
+    X = truth @ R.T + np.array([0.3, 0.1, 2.5])
+    X = X + rng.standard_normal(X.shape) * np.array([0.02, 0.02, 0.04])
+    C = np.ones(X.shape[:2])
+    if leg is not None:
+        occ = parts == leg
+        X[:, occ] = np.nan
+        C[:, occ] = 0.0
+    return X, C
+
+
+def test_occluded_joints_have_larger_spread(dog) -> None:
+    """The same frame with and without the front-left leg, sampled together: the leg's joints spread
+    more when it is occluded than when it is seen (at its far end; the shoulder follows the spine); the
+    other legs' spread hardly changes."""
+    model, truth, parts = dog
+    leg = "front_left_leg"
+    Xo, Co = _observe(truth, parts, leg, seed=0)
+    Xv, Cv = _observe(truth, parts, None, seed=0)
+    X = np.concatenate([Xv, Xo])
+    C = np.concatenate([Cv, Co])
+    res = sample_pose_posterior(model, X, C, free="all", tree_variance="map", walkers=48, steps=300, burn=75,
+                                refine_iter=30, seed=0)
+    assert res.joint_mean.shape == (2, X.shape[1], 3) and res.joint_cov.shape == (2, X.shape[1], 3, 3)
+    occ = np.flatnonzero(parts == leg)  # LeftShoulder, LeftArm, LeftForeArm, LeftHand, LeftHandSite
+    ratio = res.joint_spread[1] / res.joint_spread[0]
+    msg = (res.joint_spread[:, occ] * 1000).round(1)
+    assert ratio[occ].mean() > 1.1, msg
+    assert ratio[occ[-3:]].mean() > 1.25, msg
+    other = np.isin(parts, ["back_left_leg", "back_right_leg", "front_right_leg"])
+    assert ratio[other].mean() < 1.2, ratio[other]
+    # the summaries are consistent: per-axis sd within the ellipsoid radii, regions hold their samples
+    _, radii, _ = res.credible_ellipsoids(0.9)
+    assert np.all(res.joint_std <= radii.max(-1, keepdims=True) / credible_radius(0.9) * (1 + 1e-9))
+    assert res.inside(res.joint_mean, 0.9).all()
+    axes = res.inside(res.joint_samples[:, 0], 0.9, region="axes")
+    assert axes.shape == (2, X.shape[1], 3) and axes.mean() > 0.5
+
+
+def test_pose_log_prob_matches_the_fit_objective(dog) -> None:
+    """With the fit's weights and the squared loss, -log p(theta) at the fit's parameters is the fit's own
+    objective plus the noise model's normalising constant: the sampler sees the fitter's problem."""
+    from estimators.fitting import fit_to_joints
+    from estimators.weights import fitting_weights
+
+    model, truth, parts = dog
+    X, C = _observe(truth, parts, "back_right_leg", seed=1)
+    sig = (0.02, 0.02, 0.04)
+    fit = fit_to_joints(model, X, C, free="root", loss="squared", sigma=sig)
+    W = fitting_weights(X, fit.skeleton, C)
+    post = PosePosterior(model, X, W, fit.latents, fit.rotation, fit.translation, sigma=sig, free="root")
+    th = post.start()
+    lp = post.log_prob_numpy(th, np.zeros(1, dtype=np.int64))
+    const = -(np.log(sig).sum() + 1.5 * math.log(2 * math.pi)) * W.sum()
+    np.testing.assert_allclose(-lp[0] + const, fit.objective[0], rtol=1e-9)
+
+
+def test_model_error_widens_and_saves(dog, tmp_path) -> None:
+    """An empirical model error (a covariance) widens the joints' posterior; samples save and load; with
+    h5py installed (the ``sampling`` extra) the HDF5 backend holds the same chain as the result."""
+    import importlib.util
+
+    model, truth, parts = dog
+    X, C = _observe(truth, parts, None, seed=2)
+    P = X.shape[1]
+    cov = np.kron(np.eye(P), np.diag([0.03, 0.03, 0.03]) ** 2)
+    kw = {"free": "root", "walkers": 32, "steps": 200, "burn": 50, "seed": 1, "refine_iter": 20}
+    h5 = tmp_path / "chain.h5" if importlib.util.find_spec("h5py") is not None else None
+    plain = sample_pose_posterior(model, X, C, backend=h5, **kw)
+    wide = sample_pose_posterior(model, X, C, model_error=ModelError(cov), **kw)
+    assert wide.joint_spread.mean() > 1.2 * plain.joint_spread.mean()
+    path = tmp_path / "s.npz"
+    wide.save(path)
+    back = PosteriorSamples.load(path)
+    np.testing.assert_array_equal(back.chain, wide.chain)
+    np.testing.assert_array_equal(back.joint_cov, wide.joint_cov)
+    assert back.parameter_names == wide.parameter_names and back.info["model_error"] == "empirical"
+    if h5 is not None:
+        import emcee
+
+        stored = emcee.backends.HDFBackend(str(h5), name="frame_0", read_only=True).get_chain()
+        np.testing.assert_array_equal(stored, plain.chain[0])
+        assert not (tmp_path / "chain.h5.partial").exists()
+
+
+def test_hdf5_backend_without_h5py_names_the_extra(dog, monkeypatch) -> None:
+    import importlib.util
+
+    model, truth, parts = dog
+    X, C = _observe(truth, parts, None, seed=3)
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "h5py" else real(name, *a))
+    with pytest.raises(ImportError, match=r"sampling.*extra|hgplvm\[sampling\]"):
+        sample_pose_posterior(model, X, C, free="root", steps=10, refine_iter=0, backend="x.h5")
+
+
+def test_bad_input(dog) -> None:
+    model, truth, parts = dog
+    X, C = _observe(truth, parts, "tail", seed=4)
+    with pytest.raises(ValueError, match="walkers"):
+        sample_pose_posterior(model, X, C, free="all", walkers=8, steps=10, refine_iter=0)
+    lat = {k: v.X.detach()[:1].numpy() for k, v in model.prior.nodes.items()}
+    with pytest.raises(ValueError, match="missing.*positive weight"):
+        PosePosterior(model, X, np.ones(X.shape[:2]), lat, np.eye(3)[None], np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="sigma"):
+        PosePosterior(model, X, C, lat, np.eye(3)[None], np.zeros((1, 3)), sigma=-1.0)
+    with pytest.raises(ValueError, match="noise"):
+        PosePosterior(model, X, C, lat, np.eye(3)[None], np.zeros((1, 3)), noise="cauchy")
+    with pytest.raises(ValueError, match="Gaussian"):
+        PosePosterior(model, X, C, lat, np.eye(3)[None], np.zeros((1, 3)), noise="student_t", model_error="gp")
+    with pytest.raises(ValueError, match="covariance"):
+        PosePosterior(model, X, C, lat, np.eye(3)[None], np.zeros((1, 3)), model_error=ModelError(np.eye(6)))
+    with pytest.raises(ValueError, match="joints must"):
+        sample_pose_posterior(model, X[0, :5], None, steps=10)
+    with pytest.raises(ValueError, match="mask must be boolean"):
+        LatentPosterior(model.prior, np.zeros((1, model.prior.num_columns)), np.zeros(model.prior.num_columns))
+
+
+def test_student_t_and_cli(dog, tmp_path, capsys) -> None:
+    """``hgplvm sample`` writes a samples file and a JSON summary (Student-t likelihood, root latent)."""
+    from estimators.sample_cli import main
+
+    model, truth, parts = dog
+    X, C = _observe(truth, parts, "head", seed=5)
+    mpath, jpath = tmp_path / "m.safetensors", tmp_path / "j.npz"
+    model.save(mpath)
+    np.savez(jpath, joints=np.concatenate([X, X]), confidence=np.concatenate([C, C]))
+    out, summ = tmp_path / "s.npz", tmp_path / "s.json"
+    rc = main(["sample", str(mpath), str(jpath), "--out", str(out), "--summary", str(summ), "--frames", "1",
+               "--free", "root", "--noise", "student_t", "--df", "5", "--steps", "60", "--walkers", "16",
+               "--no-progress"])
+    assert rc == 0
+    res = PosteriorSamples.load(out)
+    assert res.chain.shape == (1, 60, 16, len(res.parameter_names)) and res.info["noise"] == "student_t"
+    s = json.loads(summ.read_text())
+    assert s["frames"][0]["frame"] == 1 and len(s["frames"][0]["joint_std_mm"]) == X.shape[1]
+    assert "accept" in capsys.readouterr().out
+    rc = main(["sample", str(mpath), str(jpath), "--out", str(out), "--frames", "7"])
+    assert rc == 2 and "frames" in capsys.readouterr().err
