@@ -39,18 +39,33 @@ class _RBFMeanFn(torch.autograd.Function):
     ``A`` (n, d). Backward: ``G = (dM A^T) * K`` (B, n), then ``d xs = G Xs - xs * rowsum(G)``.
     """
 
+    #: rows per block: the (block, n) kernel matrix stays in cache between its uses
+    block = 128
+
     @staticmethod
     def forward(ctx, xs, XsT, half_sq, A):  # type: ignore[override]
-        bias = -(half_sq[None, :] + 0.5 * (xs * xs).sum(-1, keepdim=True))
-        K = torch.addmm(bias, xs, XsT).exp_()
-        ctx.save_for_backward(xs, XsT, A, K)
-        return K @ A
+        out = xs.new_empty(xs.shape[0], A.shape[1])
+        Ks = []
+        for i in range(0, xs.shape[0], _RBFMeanFn.block):
+            x = xs[i:i + _RBFMeanFn.block]
+            bias = -(half_sq[None, :] + 0.5 * (x * x).sum(-1, keepdim=True))
+            K = torch.addmm(bias, x, XsT).exp_()
+            torch.mm(K, A, out=out[i:i + _RBFMeanFn.block])
+            Ks.append(K)
+        ctx.save_for_backward(xs, XsT, A, *Ks)
+        return out
 
     @staticmethod
     def backward(ctx, dM):  # type: ignore[override]
-        xs, XsT, A, K = ctx.saved_tensors
-        G = (dM @ A.T).mul_(K)
-        dxs = G @ XsT.T - xs * G.sum(-1, keepdim=True)
+        xs, XsT, A, *Ks = ctx.saved_tensors
+        dxs = torch.empty_like(xs)
+        At = A.T
+        X = XsT.T
+        for k, K in enumerate(Ks):
+            i = k * _RBFMeanFn.block
+            sl = slice(i, i + K.shape[0])
+            G = torch.mm(dM[sl], At).mul_(K)
+            dxs[sl] = torch.mm(G, X) - xs[sl] * G.sum(-1, keepdim=True)
         return dxs, None, None, None
 
 
@@ -151,10 +166,14 @@ class TreeDecoder(Decoder):
     prior_variance
         ``"reference"`` (default): each internal node's predictive variance at the reference latents,
         held fixed; ``"noise"``: the node's noise variance only (the variance at a training latent).
+    variance_floor
+        Added to every internal node's predictive variance in the tree prior: a looser tree lets the
+        visible leaves deviate from their parent's prediction without dragging the parent (and with it
+        the prediction of occluded leaves) away from plausible configurations.
     """
 
     def __init__(self, model: HGPLVM, free: str = "all", *, dtype: torch.dtype = torch.float64,
-                 prior_variance: str = "reference") -> None:
+                 prior_variance: str = "reference", variance_floor: float = 0.0) -> None:
         if free not in ("root", "all"):
             raise ValueError(f"free must be 'root' or 'all', got {free!r}")
         if prior_variance not in ("reference", "noise"):
@@ -162,6 +181,7 @@ class TreeDecoder(Decoder):
         if len(model.spec.roots) != 1:
             raise ValueError(f"fitting needs a model with one root, this one has {list(model.spec.roots)}")
         self.model, self.free, self.prior_variance = model, free, prior_variance
+        self.variance_floor = float(variance_floor)
         self.root = model.spec.roots[0]
         spec = model.spec
         self.order = list(spec.top_down())
@@ -219,12 +239,13 @@ class TreeDecoder(Decoder):
 
     def _variance(self, name: str, x: torch.Tensor) -> torch.Tensor:
         if self.prior_variance == "noise" or self._var is None:
-            return torch.full(x.shape[:-1], self._noise[name] + 1e-6, dtype=x.dtype, device=x.device)
+            return torch.full(x.shape[:-1], self._noise[name] + 1e-6 + self.variance_floor, dtype=x.dtype,
+                              device=x.device)
         v = self._var[name]
         if v.shape != x.shape[:-1]:
             raise RuntimeError(f"reference variance of node {name!r} has shape {tuple(v.shape)}, latents "
                                f"{tuple(x.shape)}; call set_reference with these rows")
-        return v.to(x.dtype)
+        return v.to(x.dtype) + self.variance_floor
 
     def set_reference(self, z: Mapping[str, torch.Tensor]) -> None:
         if self.free == "root" or self.prior_variance == "noise":

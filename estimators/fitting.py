@@ -80,12 +80,16 @@ class FitOptions:
     w2_scale: float = 0.5
     starts: int = 4
     candidates: int = 16
-    prune_iter: int = 10
-    coarse_iter: int = 40
-    fine_iter: int = 60
+    prune_iter: int = 5
+    hypotheses: int = 4
+    combine: str = "parts"
+    temperature: float = 1.0
+    coarse_iter: int = 0
+    fine_iter: int = 15
     history: int = 8
     tol: float = 1e-6
     prior_variance: str = "reference"
+    variance_floor: float = 0.0
     min_visible: int = 6
     sequence: bool = False
     smoothness: float = 0.0
@@ -105,9 +109,14 @@ class FitResult:
     Attributes
     ----------
     joints : (T, P, 3)
-        Fitted joints (``P`` as the input: joints, or joints then end sites).
+        Fitted joints (``P`` as the input: joints, or joints then end sites). With ``hypotheses > 1`` the
+        pose is the weighted mean of the frame's fitted hypotheses (an approximate posterior mean: chordal
+        means of the local rotations, mean root position), a valid pose of the skeleton.
+    map_joints : (T, P, 3)
+        The joints of the best hypothesis alone (the one whose ``latents``, ``features``, ``rotation`` and
+        ``translation`` are reported); equal to ``joints`` when ``hypotheses == 1``.
     local_rotations : (T, J, 3, 3)
-        Local joint rotations; the root's is its rotation in camera space.
+        Local joint rotations of ``joints``; the root's is its rotation in camera space.
     root_translation : (T, 3)
         The root's position in camera space.
     rotation, translation : (T, 3, 3), (T, 3)
@@ -134,6 +143,7 @@ class FitResult:
     """
 
     joints: np.ndarray
+    map_joints: np.ndarray
     local_rotations: np.ndarray
     root_translation: np.ndarray
     rotation: np.ndarray
@@ -175,7 +185,7 @@ class FitResult:
 
         p = Path(path)
         arrays = {
-            "joints": self.joints, "local_rotations": self.local_rotations,
+            "joints": self.joints, "map_joints": self.map_joints, "local_rotations": self.local_rotations,
             "root_translation": self.root_translation, "rotation": self.rotation,
             "translation": self.translation, "features": self.features, "objective": self.objective,
             "flagged": self.flagged, "weights": self.weights, "start_index": self.start_index,
@@ -390,13 +400,13 @@ class _Body:
     def __init__(self, layout: Any, sk: Skeleton, num_points: int, dtype: torch.dtype) -> None:
         self.layout, self.sk, self.dtype = layout, sk, dtype
         self.sites = num_points > sk.num_joints
-        self.offsets = torch.as_tensor(sk.offsets, dtype=dtype)
-        self.site_offsets = torch.as_tensor(sk.end_site_offsets, dtype=dtype)
+        self.offsets = torch.tensor(np.array(sk.offsets), dtype=dtype)
+        self.site_offsets = torch.tensor(np.array(sk.end_site_offsets), dtype=dtype)
 
     def set_skeleton(self, sk: Skeleton) -> None:
         self.sk = sk
-        self.offsets = torch.as_tensor(sk.offsets, dtype=self.dtype)
-        self.site_offsets = torch.as_tensor(sk.end_site_offsets, dtype=self.dtype)
+        self.offsets = torch.tensor(np.array(sk.offsets), dtype=self.dtype)
+        self.site_offsets = torch.tensor(np.array(sk.end_site_offsets), dtype=self.dtype)
 
     def pose(self, Y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         R, root = self.layout.from_features(Y)
@@ -635,6 +645,25 @@ class _Fitter:
             tb = torch.gather(t, 1, best[..., None].expand(-1, -1, 3))
         return pick, Rb, tb
 
+    def unseen_joints(self, frames: torch.Tensor) -> torch.Tensor:
+        """(B, J) joints whose body part has no point of positive weight in the frame."""
+        cache = getattr(self, "_part_index", None)
+        if cache is None:
+            layout, sk = self.body.layout, self.body.sk
+            owner = {n: p for p, js in layout.parts.items() for n in js}
+            names = list(dict.fromkeys(owner.values()))
+            jp = torch.tensor([names.index(owner[n]) if n in owner else -1 for n in sk.names])
+            P = self.w.shape[1]
+            pp = torch.cat([jp, jp[torch.as_tensor(sk.end_site_parents, dtype=torch.int64)]])[:P]
+            onehot = torch.stack([(pp == k) for k in range(len(names))], 1).to(self.w.dtype)  # (P, parts)
+            cache = self._part_index = (jp, onehot)
+        jp, onehot = cache
+        seen = (self.w[frames] > 0).to(self.w.dtype) @ onehot > 0  # (B, parts)
+        out = torch.zeros(frames.numel(), jp.numel(), dtype=torch.bool)
+        known = jp >= 0
+        out[:, known] = ~seen[:, jp[known]]
+        return out
+
     def _distance_prescreen(self, a, w, Q, K):
         """Rotation-invariant pre-screen: weighted squared differences of pairwise joint distances."""
         P = a.shape[1]
@@ -744,18 +773,17 @@ def fit_to_joints(
 
     if model.kind == "poses" and opt.free != "none":
         raise ValueError("a pose library has no latent space: fit it with free='none' (nearest neighbour)")
-    decoder = make_decoder(model.prior, "none" if opt.free == "none" else "root",
-                           prior_variance=opt.prior_variance, dtype=_DTYPES[opt.gp_dtype])
-
-    result_state = _fit_frames(fitter, model, decoder, frames, opt, init, progress, timings)
-    z, R, t, f, pick = result_state
+    stages = _stages(model, opt)
+    decoder = stages[-1][1]
+    z, R, t, f, pick = _fit_frames(fitter, stages, frames, opt, init, progress, timings)
     if opt.estimate_shape and shape_model is not None:
         for _ in range(opt.shape_rounds):
             coeffs = _refine_shape(fitter, shape_model, model, decoder, frames, z, R, t, pick, coeffs, sk_base=_check_skeleton(model.skeleton, skeleton))
             sk = shape_model.apply(_check_skeleton(model.skeleton, skeleton), coeffs)
             fitter.body.set_skeleton(sk)
-            z, R, t, f, pick = _fit_frames(fitter, model, decoder, frames, opt, init, progress, timings)
+            z, R, t, f, pick = _fit_frames(fitter, stages, frames, opt, init, progress, timings)
     if opt.smoothness > 0 and opt.sequence and frames.numel() > 1:
+        fitter._combined = None  # the smoothed sequence is the best hypotheses' (see FitOptions)
         t1 = time.perf_counter()
         z, R, t, f = _smooth(fitter, decoder, frames, z, R, t, pick, opt, progress)
         timings["smooth"] = time.perf_counter() - t1
@@ -779,19 +807,48 @@ def _check_options(opt: FitOptions) -> None:
     for name in ("dtype", "gp_dtype"):
         if getattr(opt, name) not in _DTYPES:
             raise ValueError(f"{name} must be 'float64' or 'float32', got {getattr(opt, name)!r}")
+    if opt.combine not in ("mean", "softmin", "parts"):
+        raise ValueError(f"combine must be 'mean', 'softmin' or 'parts', got {opt.combine!r}")
+    if not opt.temperature > 0:
+        raise ValueError(f"temperature must be positive, got {opt.temperature}")
     if opt.min_visible < 1:
         raise ValueError(f"min_visible must be >= 1, got {opt.min_visible}")
 
 
-def _fit_frames(fitter: _Fitter, model: Any, decoder: Decoder, frames: torch.Tensor, opt: FitOptions,
+def _stages(model: Any, opt: FitOptions) -> list[tuple[str, Decoder, int]]:
+    """The optimisation stages: (name, decoder, iterations)."""
+    dt = _DTYPES[opt.gp_dtype]
+    if opt.free == "none":
+        return [("rigid", make_decoder(model.prior, "none"), opt.coarse_iter)]
+    stages: list[tuple[str, Decoder, int]] = []
+    fine = opt.free == "all" and model.kind == "hgplvm" and opt.fine_iter > 0
+    if opt.coarse_iter > 0 or not fine:
+        stages.append(("coarse", make_decoder(model.prior, "root", prior_variance=opt.prior_variance, dtype=dt),
+                       opt.coarse_iter))
+    if fine:
+        stages.append(("fine", make_decoder(model.prior, "all", prior_variance=opt.prior_variance, dtype=dt,
+                                            variance_floor=opt.variance_floor), opt.fine_iter))
+    return stages
+
+
+def _keep(ok: torch.Tensor, new: tuple, old: tuple) -> tuple:
+    """Rows where ``ok`` from ``new`` = (z, R, t, f), others from ``old``."""
+    z = {k: torch.where(ok[:, None], new[0][k], old[0][k]) for k in new[0]}
+    return (z, torch.where(ok[:, None, None], new[1], old[1]), torch.where(ok[:, None], new[2], old[2]),
+            torch.where(ok, new[3], old[3]))
+
+
+def _fit_frames(fitter: _Fitter, stages: list[tuple[str, Decoder, int]], frames: torch.Tensor, opt: FitOptions,
                 init: FitResult | None, progress: bool, timings: dict[str, float]):
-    """Starts, coarse stage from every start, best start, fine stage. Returns per fitted frame."""
+    """Starts, then the stages; the first stage runs ``prune_iter`` iterations from every start before the
+    best start per frame is kept. Returns (z, R, t, f, start index) per fitted frame."""
     B = frames.numel()
     t0 = time.perf_counter()
+    first = stages[0][1]
     extra = None
     if init is not None:
         extra = torch.as_tensor(np.full((B, 1), int(init.start_index[-1])), dtype=torch.int64)
-    pick, R, t = fitter.select_starts(decoder, frames, extra)
+    pick, R, t = fitter.select_starts(first, frames, extra)
     if opt.sequence and B > 1:
         # also start from the neighbours' best starts
         nb = torch.cat([pick[:1, :1], pick[:-1, :1]]), torch.cat([pick[1:, :1], pick[-1:, :1]])
@@ -803,56 +860,96 @@ def _fit_frames(fitter: _Fitter, model: Any, decoder: Decoder, frames: torch.Ten
     S = pick.shape[1]
     timings["starts"] = timings.get("starts", 0.0) + time.perf_counter() - t0
     flat_pick = pick.reshape(-1)
-    data_rows = frames.repeat_interleave(S)
-    z0 = decoder.pool_latents(flat_pick)
-    z0 = {k: v.to(fitter.dtype) for k, v in z0.items()}
-    R0 = R.reshape(-1, 3, 3)
-    t0v = t.reshape(-1, 3)
-    t1 = time.perf_counter()
-    if isinstance(decoder, PoolDecoder):
-        decoder.set_rows(flat_pick)
-    it1 = min(opt.prune_iter, opt.coarse_iter) if S > 1 else opt.coarse_iter
-    z, Rf, tf, f, st = fitter.run_stage(decoder, z0, R0, t0v, data_rows, it1, "coarse", progress)
-    evals = st["evaluations"]
-    f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf)).reshape(B, S)
-    best = f.argmin(1)
-    sel = torch.arange(B) * S + best
-    z = {k: v[sel] for k, v in z.items()}
-    Rf, tf, fbest, pick1 = Rf[sel], tf[sel], f.gather(1, best[:, None])[:, 0], flat_pick[sel]
-    if isinstance(decoder, PoolDecoder):
-        decoder.set_rows(pick1)
-    if opt.coarse_iter > it1:
-        z2, Rf2, tf2, f2, st = fitter.run_stage(decoder, z, Rf, tf, frames, opt.coarse_iter - it1, "coarse",
-                                                progress)
-        evals += st["evaluations"]
-        ok = torch.isfinite(f2) & (f2 <= fbest)
-        z = {k: torch.where(ok[:, None], z2[k], z[k]) for k in z}
-        Rf = torch.where(ok[:, None, None], Rf2, Rf)
-        tf = torch.where(ok[:, None], tf2, tf)
-        fbest = torch.where(ok, f2, fbest)
-    timings["coarse"] = timings.get("coarse", 0.0) + time.perf_counter() - t1
-    timings["coarse_row_evals"] = timings.get("coarse_row_evals", 0.0) + evals / max(1, B)
-    if opt.free == "all" and model.kind == "hgplvm":
-        t2 = time.perf_counter()
-        fine = make_decoder(model.prior, "all", prior_variance=opt.prior_variance, dtype=_DTYPES[opt.gp_dtype])
-        zall = decoder.all_latents(z)  # type: ignore[attr-defined]
-        zf, Rf2, tf2, f2, st = fitter.run_stage(fine, zall, Rf, tf, frames, opt.fine_iter, "fine", progress)
-        timings["fine_row_evals"] = timings.get("fine_row_evals", 0.0) + st["evaluations"] / max(1, B)
-        ok = torch.isfinite(f2)
-        if bool(ok.all()):
-            z, Rf, tf, fbest = zf, Rf2, tf2, f2
-        else:  # keep the coarse result where the fine stage failed
-            z = {k: torch.where(ok[:, None], zf[k], zall[k]) for k in zf}
-            Rf = torch.where(ok[:, None, None], Rf2, Rf)
-            tf = torch.where(ok[:, None], tf2, tf)
-            fbest = torch.where(ok, f2, fbest)
-        fitter._fine = fine
-        timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t2
-    return z, Rf, tf, fbest, pick1
+    z = {k: v.to(fitter.dtype) for k, v in first.pool_latents(flat_pick).items()}
+    H = 1 if opt.free == "none" else max(1, min(opt.hypotheses, S))  # nearest neighbour: the one best pose
+    rows = frames.repeat_interleave(H)
+    state: tuple | None = None
+    pick1 = flat_pick
+    prev: Decoder | None = None
+    for si, (name, dec, iters) in enumerate(stages):
+        t1 = time.perf_counter()
+        evals = 0
+        if si == 0:
+            if isinstance(dec, PoolDecoder):
+                dec.set_rows(flat_pick)
+            it1 = min(opt.prune_iter, iters) if S > H else iters
+            zs, Rs, ts, fs, st = fitter.run_stage(dec, z, R.reshape(-1, 3, 3), t.reshape(-1, 3),
+                                                  frames.repeat_interleave(S), it1, name, progress)
+            evals += st["evaluations"]
+            fs = torch.where(torch.isfinite(fs), fs, torch.full_like(fs, math.inf)).reshape(B, S)
+            keep = torch.topk(fs, H, dim=1, largest=False).indices  # (B, H)
+            sel = (torch.arange(B)[:, None] * S + keep).reshape(-1)
+            state = ({k: v[sel] for k, v in zs.items()}, Rs[sel], ts[sel], fs.reshape(-1)[sel])
+            pick1 = flat_pick[sel]
+            if isinstance(dec, PoolDecoder):
+                dec.set_rows(pick1)
+            iters -= it1
+            if iters > 0:
+                zs, Rs, ts, fs, st = fitter.run_stage(dec, state[0], state[1], state[2], rows, iters, name, progress)
+                evals += st["evaluations"]
+                state = _keep(torch.isfinite(fs) & (fs <= state[3]), (zs, Rs, ts, fs), state)
+        else:
+            assert state is not None and prev is not None
+            zin = prev.all_latents(state[0]) if hasattr(prev, "all_latents") else state[0]
+            zs, Rs, ts, fs, st = fitter.run_stage(dec, zin, state[1], state[2], rows, iters, name, progress)
+            evals += st["evaluations"]
+            # the objectives of two stages differ (priors): keep the new stage wherever it is finite
+            state = _keep(torch.isfinite(fs), (zs, Rs, ts, fs), (zin, state[1], state[2], state[3]))
+        prev = dec
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t1
+        timings[f"{name}_row_evals"] = timings.get(f"{name}_row_evals", 0.0) + evals / max(1, B)
+    assert state is not None
+    fitter._final = stages[-1][1]
+    zs, Rs, ts, fs = state
+    fs = torch.where(torch.isfinite(fs), fs, torch.full_like(fs, math.inf)).reshape(B, H)
+    best = fs.argmin(1)
+    sel = torch.arange(B) * H + best
+    fitter._combined = _combine(fitter, fitter._final, state, pick1, B, H, opt, frames) if H > 1 else None
+    return {k: v[sel] for k, v in zs.items()}, Rs[sel], ts[sel], fs.gather(1, best[:, None])[:, 0], pick1[sel]
 
 
-def _final_decoder(fitter: _Fitter, decoder: Decoder) -> Decoder:
-    return getattr(fitter, "_fine", decoder)
+def _combine(fitter: _Fitter, dec: Decoder, state: tuple, pick: torch.Tensor, B: int, H: int, opt: FitOptions,
+             frames: torch.Tensor):
+    """The posterior-mean pose of each frame's ``H`` fitted hypotheses: weighted chordal means of every local
+    rotation (the root's in camera space) and the mean root position. Returns (local rotations (B, J, 3, 3)
+    with the root in camera space, root position (B, 3)).
+
+    Weights per hypothesis: ``"mean"`` uniform; ``"softmin"`` ``exp(-(f - f_min) / temperature)``;
+    ``"parts"`` softmin for the joints of parts with a visible point and uniform for the joints of parts
+    the frame does not see at all (their posterior is broad: the mean of the hypotheses is the better
+    estimate, while the visible parts are pinned by the data)."""
+    z, R, t, f = state
+    with torch.no_grad():
+        if isinstance(dec, PoolDecoder):
+            dec.set_rows(pick)
+        Rl, root = fitter.body.pose(dec.features(z))
+        Rl = torch.cat([(R @ Rl[:, 0])[:, None], Rl[:, 1:]], dim=1)
+        rc = (R @ root[..., None])[..., 0] + t
+        f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf)).reshape(B, H)
+        J = Rl.shape[1]
+        uniform = torch.isfinite(f).to(f.dtype)
+        uniform = uniform / uniform.sum(1, keepdim=True)
+        soft = torch.exp(-(f - f.min(1, keepdim=True).values) / opt.temperature)
+        soft = soft / soft.sum(1, keepdim=True)
+        if opt.combine == "mean":
+            wj = uniform[:, :, None].expand(B, H, J)
+        elif opt.combine == "softmin":
+            wj = soft[:, :, None].expand(B, H, J)
+        else:
+            unseen = fitter.unseen_joints(frames)  # (B, J)
+            wj = torch.where(unseen[:, None, :], uniform[:, :, None], soft[:, :, None])
+        w = wj[:, :, 0]
+        M = (wj[..., None, None] * Rl.reshape(B, H, J, 3, 3)).sum(1)
+        U, _, Vh = torch.linalg.svd(M)
+        d = torch.sign(torch.linalg.det(U @ Vh))
+        Vh = torch.cat([Vh[..., :2, :], Vh[..., 2:, :] * d[..., None, None]], dim=-2)
+        Rm = U @ Vh
+        pm = (w[..., None] * rc.reshape(B, H, 3)).sum(1)
+    return Rm, pm
+
+
+def _final_decoder(fitter: _Fitter, decoder: Decoder | None = None) -> Decoder:
+    return fitter._final  # type: ignore[attr-defined]
 
 
 def _smooth(fitter: _Fitter, decoder: Decoder, frames, z, R, t, pick, opt: FitOptions, progress: bool):
@@ -945,9 +1042,16 @@ def _result(fitter: _Fitter, model: Any, decoder: Decoder, X, W, flagged, frames
         Rl, root = fitter.body.pose(Y)
         pts = fitter.body.points(Y)
         cam = pts @ R.transpose(-1, -2) + t[:, None]
+        map_cam = cam
         Rroot = R @ Rl[:, 0]
         Rl = torch.cat([Rroot[:, None], Rl[:, 1:]], dim=1)
         root_cam = (R @ root[..., None])[..., 0] + t
+        combined = getattr(fitter, "_combined", None)
+        if combined is not None:
+            Rl, root_cam = combined
+            sk_t = fitter.body
+            cam = forward_kinematics(sk_t.sk, Rl, root_cam, offsets=sk_t.offsets, include_end_sites=sk_t.sites,
+                                     end_site_offsets=sk_t.site_offsets if sk_t.sites else None)
         lat = dec.all_latents(z) if hasattr(dec, "all_latents") else z
     # flagged frames: the nearest fitted frame's pose and transform
     fitted = frames.numpy()
@@ -959,7 +1063,7 @@ def _result(fitter: _Fitter, model: Any, decoder: Decoder, X, W, flagged, frames
     obj = take(f)
     obj[flagged] = np.nan
     out = FitResult(
-        joints=take(cam), local_rotations=take(Rl), root_translation=take(root_cam), rotation=take(R),
+        joints=take(cam), map_joints=take(map_cam), local_rotations=take(Rl), root_translation=take(root_cam), rotation=take(R),
         translation=take(t), features=take(Y), latents={k: take(v) for k, v in lat.items()}, objective=obj,
         flagged=flagged.copy(), weights=W, start_index=pick.numpy()[src], skeleton=sk,
         shape_coefficients=None if coeffs is None else np.asarray(coeffs, dtype=np.float64),

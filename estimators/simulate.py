@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["NoiseModel", "SimulatedJoints", "SETTINGS", "simulate_network", "LEGS", "point_parts"]
+__all__ = ["NoiseModel", "SimulatedJoints", "SETTINGS", "simulate_network", "LEGS", "point_parts", "with_overrides"]
 
 LEGS = ("back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg")
 
