@@ -357,12 +357,18 @@ class ModelError:
     ----------
     covariance : (3P, 3P)
         Second moment ``E[r r^T]`` (m^2) of the residual ``r`` = true points - best fit of the prior, in the
-        model's frame (the fit's rotation removed), points flattened ``(x0, y0, z0, x1, ...)``.
+        model's frame (the fit's rotation removed), points flattened ``(x0, y0, z0, x1, ...)``, all points
+        seen.
+    occluded : (P, 3, 3) or None
+        Second moment of the residual of each point when its body part is hidden from the fit (NaN for
+        points never hidden); the pose posterior uses it, with no correlation to other points, for the
+        points a frame does not see (the tree's own conditional spread is narrower than its real error).
     info : dict
         How it was measured (frames, clips, fit options, RMS per point in mm).
     """
 
     covariance: np.ndarray
+    occluded: np.ndarray | None = None
     info: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -384,7 +390,8 @@ class ModelError:
         fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp.npz", dir=p.parent)
         os.close(fd)
         try:
-            np.savez(tmp, covariance=self.covariance, info=np.array(json.dumps(_jsonable(self.info))))
+            extra = {} if self.occluded is None else {"occluded": self.occluded}
+            np.savez(tmp, covariance=self.covariance, info=np.array(json.dumps(_jsonable(self.info))), **extra)
             os.replace(tmp, p)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -395,18 +402,22 @@ class ModelError:
         import json
 
         with np.load(path, allow_pickle=False) as f:
-            return cls(np.asarray(f["covariance"], dtype=np.float64), json.loads(str(f["info"])))
+            occ = np.asarray(f["occluded"], dtype=np.float64) if "occluded" in f.files else None
+            return cls(np.asarray(f["covariance"], dtype=np.float64), occ, json.loads(str(f["info"])))
 
 
 def estimate_model_error(model: Any, motions: Sequence[Any], *, include_end_sites: bool = True,
-                         free: str = "all", sigma: Any = (0.02, 0.02, 0.04), progress: bool = False,
-                         **fit_options: Any) -> ModelError:
+                         free: str = "all", sigma: Any = (0.02, 0.02, 0.04),
+                         occlusion_groups: Sequence[Sequence[str]] | None = None, parts: Mapping[str, Any] | None = None,
+                         progress: bool = False, **fit_options: Any) -> ModelError:
     """Measure the prior's error in the points on motions it was **not** trained on.
 
     Every frame's true points (forward kinematics, world frame) are fitted without noise by
     :func:`estimators.fitting.fit_to_joints` (``loss="squared"``, ``free``, ``sigma``); the residuals
-    ``truth - fit``, rotated into the model frame by the fit's rotation, give the second moment.
-    Use held-out frames of the *training* clips (never the test clips).
+    ``truth - fit``, rotated into the model frame by the fit's rotation, give the second moment
+    :attr:`ModelError.covariance`. With ``occlusion_groups`` (default: each of the four legs), every frame
+    is fitted a second time with one group hidden (the groups in turn) and the hidden points' residuals give
+    :attr:`ModelError.occluded`. Use held-out frames of the *training* clips (never the test clips).
 
     Parameters
     ----------
@@ -416,30 +427,55 @@ def estimate_model_error(model: Any, motions: Sequence[Any], *, include_end_site
         :class:`skeleton.Motion` s (frames the model was not trained on).
     include_end_sites
         Points = joints then end sites (as the observations will be), or joints only.
+    occlusion_groups, parts
+        Groups of part names hidden in turn (``()``: no second pass), and the part partition of the
+        skeleton's joints (default the model's layout parts; end sites follow their joint).
     """
     from .fitting import fit_to_joints
+    from .simulate import LEGS, point_parts
 
     if not motions:
         raise ValueError("no motions to measure the model error on")
     truth = np.concatenate([np.asarray(m.positions(include_end_sites=include_end_sites), dtype=np.float64)
                             for m in motions])
-    if truth.shape[0] < 2:
-        raise ValueError(f"need at least 2 frames to measure the model error, got {truth.shape[0]}")
+    N, P = truth.shape[:2]
+    if N < 3 * P:
+        raise ValueError(f"{N} frames cannot give a full-rank {3 * P} x {3 * P} covariance: use at least "
+                         f"{3 * P} frames")
     opts = {"free": free, "loss": "squared", "sigma": tuple(np.broadcast_to(np.asarray(sigma, float), (3,))),
             **fit_options}
     fit = fit_to_joints(model, truth, progress=progress, **opts)
     r = np.einsum("tji,tpj->tpi", fit.rotation, truth - fit.joints)  # R^T (truth - fit), model frame
-    N, P = r.shape[:2]
-    if N < 3 * P:
-        raise ValueError(f"{N} frames cannot give a full-rank {3 * P} x {3 * P} covariance: use at least "
-                         f"{3 * P} frames")
     flat = r.reshape(N, 3 * P)
     cov = flat.T @ flat / N
-    info = {"frames": int(N), "clips": sorted({str(getattr(m, "name", "")) for m in motions}),
-            "fit_options": {k: v for k, v in opts.items() if isinstance(v, (str, int, float, bool, tuple))},
-            "point_rms_mm": (np.sqrt(np.diagonal(cov).reshape(P, 3).sum(-1)) * 1000).tolist(),
-            "mean_error_mm": float(np.linalg.norm(r, axis=-1).mean() * 1000)}
-    return ModelError(cov, info)
+    info: dict[str, Any] = {
+        "frames": int(N), "clips": sorted({str(getattr(m, "name", "")) for m in motions}),
+        "fit_options": {k: v for k, v in opts.items() if isinstance(v, (str, int, float, bool, tuple))},
+        "point_rms_mm": (np.sqrt(np.diagonal(cov).reshape(P, 3).sum(-1)) * 1000).tolist(),
+        "mean_error_mm": float(np.linalg.norm(r, axis=-1).mean() * 1000)}
+    groups = [tuple(g) for g in (occlusion_groups if occlusion_groups is not None else [(leg,) for leg in LEGS])]
+    occ_cov = None
+    if groups:
+        sk = model.skeleton
+        pp = point_parts(dict(parts) if parts is not None else dict(model.layout.parts), sk.names,
+                         sk.end_site_parents if P > sk.num_joints else [])
+        hide = np.zeros((N, P), dtype=bool)
+        for t in range(N):
+            hide[t] = np.isin(pp, groups[t % len(groups)])
+        Xh = np.where(hide[..., None], np.nan, truth)
+        fit2 = fit_to_joints(model, Xh, np.where(hide, 0.0, 1.0), progress=progress, **opts)
+        r2 = np.einsum("tji,tpj->tpi", fit2.rotation, truth - fit2.joints)
+        occ_cov = np.full((P, 3, 3), np.nan)
+        for j in range(P):
+            sel = hide[:, j]
+            if sel.sum() >= 3:
+                occ_cov[j] = r2[sel, j].T @ r2[sel, j] / sel.sum()
+        e = np.linalg.norm(r2, axis=-1)[hide]
+        info["occluded"] = {"groups": [list(g) for g in groups], "points": int(hide.sum()),
+                            "mean_error_mm": float(e.mean() * 1000),
+                            "point_rms_mm": [None if not np.isfinite(c).all() else float(np.sqrt(np.trace(c)) * 1000)
+                                             for c in occ_cov]}
+    return ModelError(cov, occ_cov, info)
 
 
 # ================================================================================================ posteriors
@@ -518,7 +554,10 @@ class PosePosterior(_Posterior):
             raise ValueError(f"noise must be one of {NOISE_MODELS}, got {noise!r}")
         if noise == "student_t" and not df > 0:
             raise ValueError(f"df must be positive, got {df}")
+        self._model_occ: torch.Tensor | None = None
         if isinstance(model_error, ModelError):
+            if model_error.occluded is not None:
+                self._model_occ = torch.as_tensor(model_error.occluded, dtype=_DT)
             model_error = model_error.covariance
         if not isinstance(model_error, str):
             cov_m = np.asarray(model_error, dtype=np.float64)
@@ -559,6 +598,9 @@ class PosePosterior(_Posterior):
         if self._model_cov is not None and tuple(self._model_cov.shape) != (3 * P, 3 * P):
             raise ValueError(f"the model-error covariance must be ({3 * P}, {3 * P}) for {P} points, "
                              f"got {tuple(self._model_cov.shape)}")
+        if self._model_occ is not None and tuple(self._model_occ.shape) != (P, 3, 3):
+            raise ValueError(f"the model error's occluded blocks must be ({P}, 3, 3), got "
+                             f"{tuple(self._model_occ.shape)}")
         self.sites = P > J
         self.y = torch.as_tensor(np.nan_to_num(X, nan=0.0), dtype=_DT)
         self.w = torch.as_tensor(W, dtype=_DT)
@@ -677,7 +719,15 @@ class PosePosterior(_Posterior):
         P = self.num_points
         if self._model_cov is not None:  # empirical, model frame -> camera with the rotation at theta
             C = self._model_cov.reshape(P, 3, P, 3)
-            S = torch.einsum("tia,pasb,tjb->tpisj", R.detach(), C, R.detach()).reshape(T, 3 * P, 3 * P)
+            C = C.expand(T, P, 3, P, 3).clone()
+            if self._model_occ is not None:  # unseen points: their hidden-part residual, uncorrelated
+                unseen = self.w <= 0
+                for f, j in torch.nonzero(unseen).tolist():
+                    if torch.isfinite(self._model_occ[j]).all():
+                        C[f, j, :, :, :] = 0.0
+                        C[f, :, :, j, :] = 0.0
+                        C[f, j, :, j, :] = self._model_occ[j]
+            S = torch.einsum("tia,tpasb,tjb->tpisj", R.detach(), C, R.detach()).reshape(T, 3 * P, 3 * P)
         else:
             with torch.no_grad():
                 lat = self.decoder.all_latents(z)
@@ -1349,12 +1399,15 @@ def _run(post: _Posterior, x0: np.ndarray, walkers: int, steps: int, burn: int |
         _hdf5_available()
         partial.parent.mkdir(parents=True, exist_ok=True)
         partial.unlink(missing_ok=True)
+    c1 = time.process_time()
     samplers = run_ensemble(post, p0, steps, thin_by=thin_by, seed=seed, moves=moves, backend=partial,
                             progress=progress)
     t2 = time.perf_counter()
+    c2 = time.process_time()
     info = {**info, "walkers": walkers, "steps": steps, "thin_by": thin_by, "burn": b,
             "refine_init_seconds": t1 - t0, "sampling_seconds": t2 - t1,
             "seconds_per_1000_steps": (t2 - t1) / (steps * thin_by) * 1000.0,
+            "sampling_cpu_seconds": c2 - c1, "cpu_seconds_per_1000_steps": (c2 - c1) / (steps * thin_by) * 1000.0,
             "frames": post.num_frames, "torch_threads": torch.get_num_threads(),
             "backend": None if backend is None else str(backend)}
     res = _collect(samplers, b, kind, post.names, mode, info)
