@@ -320,8 +320,17 @@ def throughput(data: DogData, sparse_sizes: Sequence[int], exact_sizes: Sequence
 
 
 def gpy_comparison(data: DogData, sizes: Sequence[int], *, M: int = 100, q: int = 3, iters: int = 30,
-                   log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+                   threads: int = 1, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """This library's sparse GPLVM vs GPy's SparseGPLVM and BayesianGPLVM (CPU, float64, same start)."""
+    import GPy  # noqa: F401  (loads scipy's own OpenBLAS, which a thread limit set before does not reach)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(threads):
+        return _gpy_comparison(data, sizes, M=M, q=q, iters=iters, log=log)
+
+
+def _gpy_comparison(data: DogData, sizes: Sequence[int], *, M: int, q: int, iters: int,
+                    log: Callable[[str], None]) -> list[dict[str, Any]]:
     import GPy
 
     D = data.Y.shape[1]
@@ -431,7 +440,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 throughput(data, _ints(args.throughput_sparse), _ints(args.throughput_exact), M=args.M,
                            train_steps=args.throughput_steps, device=args.device, dtype=dtype)
             elif s == "gpy":
-                gpy_comparison(data, _ints(args.gpy_sizes), M=args.M, iters=args.iters)
+                gpy_comparison(data, _ints(args.gpy_sizes), M=args.M, iters=args.iters, threads=args.threads)
             else:
                 raise SystemExit(f"unknown section {s!r}")
             print(f"  (section {s}: {time.perf_counter() - t:.0f} s; peak RSS so far {peak_rss_gib():.2f} GiB)",
