@@ -9,6 +9,10 @@ writes; or an ``.npy`` of joints), samples each frame's pose posterior with emce
 (:func:`estimators.sampling.sample_pose_posterior`), writes the samples (:meth:`PosteriorSamples.save`)
 and prints a summary; ``--summary`` also writes it as JSON (per frame: acceptance, autocorrelation times,
 effective sample sizes, per-joint standard deviations and RMS spread in mm).
+
+Calibrated uncertainty needs the prior's own error: ``--model-error-from HELD_OUT.bvh ...`` measures it on
+frames the model was not trained on (:func:`estimators.sampling.estimate_model_error`; ``--save-model-error``
+keeps it), ``--model-error FILE.npz`` reuses it; ``--model-error none`` (default) takes the prior as exact.
 """
 
 from __future__ import annotations
@@ -127,7 +131,18 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     if len(args.sigma) not in (1, 3):
         raise ValueError(f"--sigma takes 1 or 3 values (m), got {len(args.sigma)}")
     me: Any = args.model_error
-    if me not in ("none", "gp"):
+    if args.model_error_from:
+        from .dog import read_motions
+        from .sampling import estimate_model_error
+
+        held = [m.subsample(args.model_error_every) for m in read_motions(args.model_error_from)]
+        me = estimate_model_error(model, held, sigma=sigma, progress=not args.no_progress)
+        print(f"model error from {me.info['frames']} frames of {len(held)} clip(s): mean error "
+              f"{me.info['mean_error_mm']:.1f} mm (seen), {me.info['occluded']['mean_error_mm']:.1f} mm (leg hidden)")
+        if args.save_model_error:
+            me.save(args.save_model_error)
+            print(f"wrote {args.save_model_error}")
+    elif me not in ("none", "gp"):
         me = ModelError.load(me)
     res = sample_pose_posterior(
         model, X, C, sigma=sigma, noise=args.noise, df=args.df, weights=args.weights, free=args.free,
@@ -172,6 +187,11 @@ def add_sample_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
     p.add_argument("--tree-variance", choices=("exact", "map"), default="exact")
     p.add_argument("--model-error", default="none",
                    help="none, gp, or a .npz written by ModelError.save (estimate_model_error)")
+    p.add_argument("--model-error-from", nargs="+", default=None, metavar="BVH",
+                   help="measure the model error on these BVH files/folders (frames the model was NOT trained "
+                        "on; never test data) and use it")
+    p.add_argument("--model-error-every", type=int, default=10, help="use every n-th frame of --model-error-from")
+    p.add_argument("--save-model-error", default=None, help="write the measured model error (.npz) here")
     p.add_argument("--shape", action="store_true", help="also sample the shape coefficients")
     p.add_argument("--walkers", type=int, default=None, help="default max(32, 2 n + 2)")
     p.add_argument("--steps", type=int, default=2000)

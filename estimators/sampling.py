@@ -1069,68 +1069,96 @@ def run_ensemble(posterior: _Posterior, p0: np.ndarray, steps: int, *, thin_by: 
     return samplers
 
 
-def _refine_and_laplace(posterior: _Posterior, x0: np.ndarray, iters: int, max_std: np.ndarray,
-                        laplace: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-    """Mode (T, n) by batched L-BFGS on the negative log posterior, and the Laplace covariance (T, n, n)."""
-    from .fitting import batched_lbfgs
-
-    T, n = x0.shape
-    frames_all = torch.arange(T)
-
-    def fun(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-        return -posterior.log_prob(x, frames_all[rows])
-
-    x = torch.as_tensor(x0, dtype=_DT)
-    if iters > 0:
-        x, _, _ = batched_lbfgs(fun, x, max_iter=iters, history=10, tol=1e-9)
-        x = x.detach()
-        with torch.no_grad():
-            f_new = fun(x, frames_all)
-            f_old = fun(torch.as_tensor(x0, dtype=_DT), frames_all)
-        x = torch.where((torch.isfinite(f_new) & (f_new <= f_old))[:, None], x, torch.as_tensor(x0, dtype=_DT))
-    if not laplace:
-        return x.numpy(), None
+def _hessian(fun, x: torch.Tensor, h: float = 1e-4) -> torch.Tensor:
+    """``(T, n, n)`` Hessians of the independent rows of ``fun`` at ``x`` (T, n): central differences of
+    the autograd gradient (2 n batched gradient evaluations), symmetrised."""
+    T, n = x.shape
 
     def grad(xv: torch.Tensor) -> torch.Tensor:
         with torch.enable_grad():
             xv = xv.detach().requires_grad_(True)
-            f = fun(xv, frames_all)
-            (g,) = torch.autograd.grad(f.sum(), xv)
+            (g,) = torch.autograd.grad(fun(xv).sum(), xv)
         return g
 
-    h = 1e-4
     H = torch.zeros(T, n, n, dtype=_DT)
     for i in range(n):
         e = torch.zeros(n, dtype=_DT)
         e[i] = h
         H[:, :, i] = (grad(x + e) - grad(x - e)) / (2 * h)
-    H = 0.5 * (H + H.transpose(-1, -2))
-    Hn = H.numpy()
+    return 0.5 * (H + H.transpose(-1, -2))
+
+
+def _laplace_covariance(H: torch.Tensor, max_std: np.ndarray) -> np.ndarray:
+    """``(T, n, n)`` covariance from Hessians of the negative log posterior: eigenvalues made positive
+    (``|lambda|``, at least ``1 / max(max_std)^2``: a flat or concave direction gets a bounded width), then
+    each marginal capped at ``max_std``."""
+    Hn = H.detach().cpu().numpy()
+    T, n, _ = Hn.shape
+    floor = 1.0 / float(np.max(max_std)) ** 2
     cov = np.empty_like(Hn)
     for t in range(T):
-        w, V = np.linalg.eigh(Hn[t]) if np.isfinite(Hn[t]).all() else (np.ones(n), np.eye(n))
-        w = np.where(np.isfinite(w) & (w > 0), w, 0.0)
-        var = 1.0 / np.maximum(w, 1e-12)
-        C = (V * var) @ V.T
-        # cap each marginal at max_std (flat or nearly flat directions)
+        if np.isfinite(Hn[t]).all():
+            w, V = np.linalg.eigh(Hn[t])
+        else:
+            w, V = np.ones(n), np.eye(n)
+        w = np.maximum(np.abs(np.nan_to_num(w, nan=floor)), floor)
+        C = (V / w) @ V.T
         sd = np.sqrt(np.clip(np.diag(C), 1e-300, None))
         scale = np.minimum(1.0, max_std / sd)
         cov[t] = C * scale[:, None] * scale[None, :]
-    return x.numpy(), cov
+    return cov
+
+
+def _refine_and_laplace(posterior: _Posterior, x0: np.ndarray, iters: int, max_std: np.ndarray,
+                        laplace: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Mode (T, n) and Laplace covariance (T, n, n) of the posterior, from ``x0``.
+
+    The mode is found by :func:`estimators.fitting.batched_lbfgs` in coordinates whitened by the Laplace
+    covariance at ``x0`` (so that latents, radians and metres are on one footing); the covariance is the
+    Laplace approximation at the mode.
+    """
+    from .fitting import batched_lbfgs
+
+    T, n = x0.shape
+    frames_all = torch.arange(T)
+
+    def fun(x: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        return -posterior.log_prob(x, frames_all if rows is None else frames_all[rows])
+
+    x = torch.as_tensor(x0, dtype=_DT)
+    if iters > 0:
+        L = torch.as_tensor(np.linalg.cholesky(_laplace_covariance(_hessian(fun, x), max_std)
+                                               + 1e-15 * np.eye(n)), dtype=_DT)  # (T, n, n)
+
+        def fun_u(u: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+            return fun(x[rows] + (L[rows] @ u[..., None])[..., 0], rows)
+
+        u, _, _ = batched_lbfgs(fun_u, torch.zeros(T, n, dtype=_DT), max_iter=iters, history=10, tol=1e-10)
+        with torch.no_grad():
+            x_new = x + (L @ u.detach()[..., None])[..., 0]
+            f_new, f_old = fun(x_new), fun(x)
+        x = torch.where((torch.isfinite(f_new) & (f_new <= f_old))[:, None], x_new, x)
+    if not laplace:
+        return x.numpy(), None
+    return x.numpy(), _laplace_covariance(_hessian(fun, x), max_std)
 
 
 def _initial_walkers(posterior: _Posterior, mode: np.ndarray, cov: np.ndarray, walkers: int, scale: float,
                      rng: np.random.Generator) -> np.ndarray:
+    """Walkers ``(T, W, n)`` drawn from ``N(mode, scale^2 cov)``; a draw far below the mode's density (by
+    more than ``max(25, 2 n)`` nats, where a Gaussian posterior has next to no mass) moves halfway to the
+    mode until it is not (an ensemble cannot pull a stranded walker back)."""
     T, n = mode.shape
     p0 = np.empty((T, walkers, n))
     for t in range(T):
-        L = np.linalg.cholesky(cov[t] + 1e-12 * np.eye(n))
+        L = np.linalg.cholesky(cov[t] + 1e-15 * np.eye(n))
         p0[t] = mode[t] + scale * rng.standard_normal((walkers, n)) @ L.T
-    # walkers at zero posterior density move halfway to the mode until finite
     frames = np.repeat(np.arange(T), walkers)
-    for _ in range(30):
+    lp_mode = posterior.log_prob_numpy(mode, np.arange(T))
+    gap = max(25.0, 2.0 * n)
+    for _ in range(40):
         lp = posterior.log_prob_numpy(p0.reshape(-1, n), frames).reshape(T, walkers)
-        bad = ~np.isfinite(lp)
+        bad = ~np.isfinite(lp) | (lp < lp_mode[:, None] - gap)
         if not bad.any():
             break
         p0[bad] = 0.5 * (p0[bad] + np.broadcast_to(mode[:, None], p0.shape)[bad])
@@ -1337,6 +1365,8 @@ def sample_pose_posterior(
         if W.shape != (T, P):
             raise ValueError(f"weights must have shape {(T, P)}, got {W.shape}")
         W = np.where(missing, 0.0, W)
+    if not shape and skeleton is None:
+        sk = fit.skeleton  # the fit's skeleton (the shape model's, when the fit estimated it)
     shape_model = None
     if shape:
         if fit.shape_coefficients is None:
