@@ -7,7 +7,8 @@
 - ``hgplvm evaluate --model MODEL --clips DIR --json OUT``: the evaluation protocol (docs/EVALUATION.md);
 - ``hgplvm demo``: train on the procedural gaits (or ``--data DIR``), fit simulated noisy joints of held-out
   motion, print the metric table, write a latent-space plot, a fitted-vs-true pose figure and a BVH;
-- ``hgplvm frontend ...``: the keypoint frontend (when :mod:`estimators.frontend` is installed).
+- ``hgplvm frontend ...``: the keypoint frontend (when :mod:`estimators.frontend` is installed);
+- ``hgplvm sample ...``: emcee posterior samples of fitted poses (:mod:`estimators.sample_cli`).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "PLUGINS"]
 
 
 def _threads(n: int | None) -> None:
@@ -238,7 +239,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- parser
-def build_parser(include_frontend: bool = True) -> argparse.ArgumentParser:
+#: Commands of other modules, added when those modules exist: name -> (module, function(subparsers)).
+PLUGINS = {
+    "frontend": ("estimators.frontend.cli", "add_frontend_commands"),
+    "sample": ("estimators.sample_cli", "add_sample_command"),
+}
+
+
+def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The ``hgplvm`` parser; ``include`` names the plugin commands to add (default all that exist)."""
     parser = argparse.ArgumentParser(prog="hgplvm", description="Hierarchical GP-LVM motion priors for dogs: "
                                      "train, fit to 3D joints, evaluate, demo.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -317,12 +326,13 @@ def build_parser(include_frontend: bool = True) -> argparse.ArgumentParser:
     common(d)
     d.set_defaults(func=_cmd_demo)
 
-    if include_frontend:
-        try:
-            import importlib
+    import importlib
 
-            front = importlib.import_module("estimators.frontend.cli")
-            add = getattr(front, "add_frontend_commands", None)
+    for name, (module, func) in PLUGINS.items():
+        if include is not None and name not in include:
+            continue
+        try:
+            add = getattr(importlib.import_module(module), func, None)
         except ImportError:
             add = None
         if add is not None:
@@ -332,8 +342,9 @@ def build_parser(include_frontend: bool = True) -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    # the frontend (and its imports) load only when asked for, or for the top-level help
-    parser = build_parser(include_frontend=not argv or argv[0] in ("frontend", "-h", "--help"))
+    # plugin commands (and their imports) load only when asked for, or for the top-level help
+    top = not argv or argv[0] in ("-h", "--help")
+    parser = build_parser(None if top else [a for a in argv[:1] if a in PLUGINS])
     args = parser.parse_args(argv)
     try:
         if getattr(args, "func", None) is not None:

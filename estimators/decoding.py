@@ -133,8 +133,9 @@ class Decoder:
         """``(N, D)`` features decoded at the training latents (what a start decodes to)."""
         raise NotImplementedError
 
-    def set_reference(self, z: Mapping[str, torch.Tensor]) -> None:
-        """Fix anything held constant during a stage at the latents ``z`` (default: nothing)."""
+    def set_reference(self, z: Mapping[str, torch.Tensor], pool_index: torch.Tensor | None = None) -> None:
+        """Fix anything held constant during a stage at the latents ``z`` (default: nothing); ``pool_index``
+        says that ``z`` are the training latents of those training frames."""
 
     def take_reference(self, idx: torch.Tensor) -> None:
         """Keep the reference of rows ``idx`` only (after selecting starts)."""
@@ -142,6 +143,10 @@ class Decoder:
     def subset(self, idx: torch.Tensor) -> Decoder:
         """A view whose per-row state (references) holds rows ``idx`` (for batched line searches)."""
         return self
+
+    def latent_scales(self) -> dict[str, torch.Tensor]:
+        """Natural scale of each latent dimension (the optimiser works in these units); default 1."""
+        return {}
 
     @property
     def num_latent(self) -> int:
@@ -247,11 +252,29 @@ class TreeDecoder(Decoder):
                                f"{tuple(x.shape)}; call set_reference with these rows")
         return v.to(x.dtype) + self.variance_floor
 
-    def set_reference(self, z: Mapping[str, torch.Tensor]) -> None:
+    def set_reference(self, z: Mapping[str, torch.Tensor], pool_index: torch.Tensor | None = None) -> None:
         if self.free == "root" or self.prior_variance == "noise":
             self._var = None
             return
+        if pool_index is not None:
+            train = self.training_variances()
+            self._var = {n: train[n][pool_index].to(z[n].dtype) for n in self.internal}
+            return
         self._var = {n: self.means[n].variance(z[n]) for n in self.internal}
+
+    def training_variances(self) -> dict[str, torch.Tensor]:
+        """Every internal node's predictive variance (with noise) at its own training latents (n,), computed
+        once per model (``O(n^3)``) and kept on the model."""
+        cache = self.model.__dict__.setdefault("_estimators_train_var", {})
+        key = tuple(int(p._version) for p in self.model.parameters())
+        if cache.get("key") != key:
+            cache.clear()
+            cache["key"] = key
+        for n in self.internal:
+            if n not in cache:
+                X = self._train[n]
+                cache[n] = torch.cat([self.means[n].variance(X[i:i + 512]) for i in range(0, X.shape[0], 512)])
+        return {n: cache[n] for n in self.internal}
 
     def take_reference(self, idx: torch.Tensor) -> None:
         if self._var is not None:
@@ -267,6 +290,10 @@ class TreeDecoder(Decoder):
 
     def pool_latents(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         return {n: self._train[n][idx].clone() for n in self.dims}
+
+    def latent_scales(self) -> dict[str, torch.Tensor]:
+        """Each node's lengthscales, capped at 1 (a unit-variance latent)."""
+        return {n: self.model.nodes[n].lengthscale.detach().clamp(max=1.0) for n in self.dims}
 
     def pool_features(self) -> torch.Tensor:
         if self._pool is None:

@@ -82,12 +82,13 @@ class FitOptions:
     candidates: int = 16
     prune_iter: int = 5
     hypotheses: int = 4
-    combine: str = "parts"
+    combine: str = "mean"
     temperature: float = 1.0
     coarse_iter: int = 0
-    fine_iter: int = 15
+    fine_iter: int = 10
     history: int = 8
     tol: float = 1e-6
+    scale_latents: bool = True
     prior_variance: str = "reference"
     variance_floor: float = 0.0
     min_visible: int = 6
@@ -97,7 +98,7 @@ class FitOptions:
     estimate_shape: bool = False
     shape_rounds: int = 2
     dtype: str = "float64"
-    gp_dtype: str = "float64"
+    gp_dtype: str = "float32"
     chunk: int = 4096
 
 
@@ -205,6 +206,20 @@ class FitResult:
             raise
 
 
+# ---------------------------------------------------------------------------------------------- small sums
+def _sum3(x: torch.Tensor) -> torch.Tensor:
+    """``x.sum(-1)`` for a last dimension of 3, as a matrix-vector product (torch's reduction over a last
+    dimension of 3 is an order of magnitude slower on CPU; measured in bench/bench_fitting.py's notes)."""
+    return x @ x.new_ones(3)
+
+
+def _cross_axis(u: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """``u x q`` for one axis ``u`` (3,) and vectors ``q`` (..., 3), elementwise (cheaper than linalg.cross)."""
+    u0, u1, u2 = (float(v) for v in u)
+    x, y, z = q[..., 0], q[..., 1], q[..., 2]
+    return torch.stack([u1 * z - u2 * y, u2 * x - u0 * z, u0 * y - u1 * x], dim=-1)
+
+
 # ---------------------------------------------------------------------------------------------- rotations
 def _hat(w: torch.Tensor) -> torch.Tensor:
     z = torch.zeros_like(w[..., 0])
@@ -214,7 +229,7 @@ def _hat(w: torch.Tensor) -> torch.Tensor:
 
 def _rotvec(w: torch.Tensor) -> torch.Tensor:
     """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)``; smooth at 0."""
-    t2 = (w * w).sum(-1)
+    t2 = _sum3(w * w)
     small = t2 < 1e-8
     t2s = torch.where(small, torch.ones_like(t2), t2)
     t = t2s.sqrt()
@@ -423,29 +438,43 @@ class _Body:
 
 
 # ---------------------------------------------------------------------------------------------- starts
-def _yaw_align(a: torch.Tensor, w: torch.Tensor, Q: torch.Tensor, u: torch.Tensor):
+def _yaw_pool(Q: torch.Tensor, u: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Pool-side matrices of :func:`_yaw_align` (computed once per pool): Q (N, P, 3), up axis u (3,)."""
+    N, P, _ = Q.shape
+    Qpar = (Q @ u)[..., None] * u
+    Qx = _cross_axis(u, Q)
+    return {
+        "perpT": (Q - Qpar).reshape(N, -1).T.contiguous(),  # (3P, N)
+        "crossT": Qx.reshape(N, -1).T.contiguous(),
+        "parT": Qpar.reshape(N, -1).T.contiguous(),
+        "sq": _sum3(Q * Q).T.contiguous(),  # (P, N)
+        "coords": Q.permute(2, 1, 0).contiguous(),  # (3, P, N)
+    }
+
+
+def _yaw_align(a: torch.Tensor, w: torch.Tensor, Q: torch.Tensor, u: torch.Tensor,
+               pool: dict[str, torch.Tensor] | None = None, angles: bool = True):
     """Closed-form weighted alignment about the up axis ``u`` of every pool pose to every frame.
 
-    a (B, P, 3) frames (0 where missing), w (B, P), Q (N, P, 3) pool poses (up = u).
-    Returns the weighted squared residual (B, N), the angles (B, N), and the centroids a0 (B, 3).
+    a (B, P, 3) frames (0 where missing), w (B, P), Q (N, P, 3) pool poses (up = u); ``pool`` from
+    :func:`_yaw_pool`. Returns the weighted squared residual (B, N), the angles (B, N), and the centroids
+    a0 (B, 3).
     """
+    pool = _yaw_pool(Q, u) if pool is None else pool
+    B = a.shape[0]
     W = w.sum(-1).clamp_min(1e-12)  # (B,)
-    a0 = (w[..., None] * a).sum(1) / W[:, None]
+    a0 = (w.unsqueeze(-2) @ a).squeeze(-2) / W[:, None]
     ac = (a - a0[:, None]) * (w[..., None] > 0)
-    wa = w[..., None] * ac  # (B, P, 3)
-    Qpar = (Q @ u)[..., None] * u  # (N, P, 3)
-    Qperp = Q - Qpar
-    Qx = torch.linalg.cross(u.expand_as(Q), Q)  # u x Q
-    flat = lambda t: t.reshape(t.shape[0], -1)  # noqa: E731
-    C = flat(wa) @ flat(Qperp).T
-    Sv = flat(wa) @ flat(Qx).T
-    Pv = flat(wa) @ flat(Qpar).T
-    theta = torch.atan2(Sv, C)
+    wa = (w[..., None] * ac).reshape(B, -1)  # (B, 3P)
+    C = wa @ pool["perpT"]
+    Sv = wa @ pool["crossT"]
+    Pv = wa @ pool["parT"]
+    theta = torch.atan2(Sv, C) if angles else None
     value = Pv + torch.sqrt(C * C + Sv * Sv)
-    q0 = torch.einsum("bp,npk->bnk", w, Q) / W[:, None, None]  # (B, N, 3)
-    wq2 = w @ (Q * Q).sum(-1).T  # (B, N)
-    Ea = (w * (ac * ac).sum(-1)).sum(-1)  # (B,)
-    E = Ea[:, None] + wq2 - W[:, None] * (q0 * q0).sum(-1) - 2 * value
+    wq = [w @ pool["coords"][k] for k in range(3)]  # W * q0, 3 x (B, N)
+    wq2 = w @ pool["sq"]  # (B, N)
+    Ea = (w * _sum3(ac * ac)).sum(-1)  # (B,)
+    E = Ea[:, None] + wq2 - (wq[0] * wq[0] + wq[1] * wq[1] + wq[2] * wq[2]) / W[:, None] - 2 * value
     return E.clamp_min(0.0), theta, a0
 
 
@@ -536,17 +565,21 @@ class _Problem:
         self.dims = dict(decoder.dims)
         self.nlat = sum(self.dims.values())
         self.n = self.nlat + self.nrot + 3
+        # optimiser units: a latent dimension in units of its lengthscale (equal curvature), the rotation in
+        # r_scale radians, the translation in units of sigma
+        scales = decoder.latent_scales() if fitter.opt.scale_latents else {}
+        self.zs = {k: scales.get(k, torch.ones(q, dtype=fitter.dtype)).to(fitter.dtype) for k, q in self.dims.items()}
 
     def pack(self, z: Mapping[str, torch.Tensor], t: torch.Tensor) -> torch.Tensor:
         M = t.shape[0]
-        parts = [z[k].reshape(M, -1) for k in self.dims]
+        parts = [z[k].reshape(M, -1) / self.zs[k] for k in self.dims]
         rot = torch.zeros(M, self.nrot, dtype=t.dtype)
         return torch.cat(parts + [rot, t / self.f.t_scale], dim=1)
 
     def unpack(self, x: torch.Tensor, rows: torch.Tensor):
         z, start = {}, 0
         for k, q in self.dims.items():
-            z[k] = x[:, start:start + q]
+            z[k] = x[:, start:start + q] * self.zs[k]
             start += q
         w = x[:, start:start + self.nrot] * self.f.r_scale
         start += self.nrot
@@ -563,7 +596,7 @@ class _Problem:
         cam = pts @ R.transpose(-1, -2) + t[:, None, :]
         d = self.data_rows[rows]
         res = (cam - self.f.y[d]) / self.f.sigma
-        s = (res * res).sum(-1)
+        s = _sum3(res * res)
         data = (self.f.w[d] * _rho(s, self.f.opt.loss, self.f.opt.loss_scale)).sum(-1)
         prior = dec.neg_log_prior(z) if self.nlat else torch.zeros_like(data)
         return data + self.f.opt.prior_weight * prior
@@ -593,8 +626,9 @@ class _Fitter:
     def pool_points(self, decoder: Decoder) -> torch.Tensor:
         """Pool poses' points in the model frame rotated so that up is ``u``: (N, P, 3)."""
         cache = self.dm.__dict__.setdefault("_fit_cache", {})
-        key = (id(decoder.__class__), getattr(decoder, "free", None), self.body.sites, self.dtype,
-               self.body.offsets.numpy().tobytes(), len(decoder.pool_features()))
+        key = (type(decoder).__name__, getattr(decoder, "free", None), self.body.sites, self.dtype,
+               self.body.offsets.numpy().tobytes(), id(self.dm.prior),
+               tuple(int(p._version) for p in getattr(self.dm.prior, "parameters", lambda: [])()))
         if key not in cache:
             F = decoder.pool_features().to(self.dtype)
             with torch.no_grad():
@@ -611,7 +645,10 @@ class _Fitter:
         K = min(opt.candidates, N)
         with torch.no_grad():
             if opt.rotation == "yaw":
-                E, _, _ = _yaw_align(a, w, Q, self.u)
+                key = ("yaw_pool", id(Q))
+                if getattr(self, "_yaw_key", None) != key:
+                    self._yaw_key, self._yaw_cache = key, _yaw_pool(Q, self.u)
+                E, _, _ = _yaw_align(a, w, Q, self.u, self._yaw_cache, angles=False)
                 idx = torch.topk(E, K, dim=1, largest=False).indices  # (B, K)
             else:
                 idx = self._distance_prescreen(a, w, Q, K)
@@ -628,14 +665,14 @@ class _Fitter:
                     E2, th2, _ = _yaw_align_pairs(ar, ww, q, self.u)
                     Rr = _yaw_rotation(th2, self.u, torch.eye(3, dtype=self.dtype))
                     W = ww.sum(-1).clamp_min(1e-12)
-                    a0 = (ww[..., None] * ar).sum(2) / W[..., None]
-                    q0 = (ww[..., None] * q).sum(2) / W[..., None]
+                    a0 = (ww.unsqueeze(-2) @ ar).squeeze(-2) / W[..., None]
+                    q0 = (ww.unsqueeze(-2) @ q).squeeze(-2) / W[..., None]
                     t = a0 - (Rr @ q0[..., None])[..., 0]
                 else:
                     Rr, t = _kabsch(ar.reshape(Bn * Kc, -1, 3), ww.reshape(Bn * Kc, -1), q.reshape(Bn * Kc, -1, 3))
                     Rr, t = Rr.reshape(Bn, Kc, 3, 3), t.reshape(Bn, Kc, 3)
                 res = (q @ Rr.transpose(-1, -2) + t[..., None, :] - ar) / self.sigma
-                s = (res * res).sum(-1)
+                s = _sum3(res * res)
                 ww = wr * _rho_weight(s, opt.loss, opt.loss_scale)
             score = (wr * _rho(s, opt.loss, opt.loss_scale)).sum(-1)  # (B, Kc)
             S = min(opt.starts, Kc)
@@ -676,8 +713,9 @@ class _Fitter:
 
     # -------------------------------------------------------------- stages
     def run_stage(self, decoder: Decoder, z0: Mapping[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
-                  data_rows: torch.Tensor, iters: int, desc: str, progress: bool):
-        decoder.set_reference(z0)
+                  data_rows: torch.Tensor, iters: int, desc: str, progress: bool,
+                  pool_index: torch.Tensor | None = None):
+        decoder.set_reference(z0, pool_index)
         prob = _Problem(self, decoder, data_rows, R0, self.opt.rotation)
         x0 = prob.pack(z0, t0)
         rows = torch.arange(x0.shape[0])
@@ -874,7 +912,7 @@ def _fit_frames(fitter: _Fitter, stages: list[tuple[str, Decoder, int]], frames:
                 dec.set_rows(flat_pick)
             it1 = min(opt.prune_iter, iters) if S > H else iters
             zs, Rs, ts, fs, st = fitter.run_stage(dec, z, R.reshape(-1, 3, 3), t.reshape(-1, 3),
-                                                  frames.repeat_interleave(S), it1, name, progress)
+                                                  frames.repeat_interleave(S), it1, name, progress, flat_pick)
             evals += st["evaluations"]
             fs = torch.where(torch.isfinite(fs), fs, torch.full_like(fs, math.inf)).reshape(B, S)
             keep = torch.topk(fs, H, dim=1, largest=False).indices  # (B, H)
@@ -1022,7 +1060,7 @@ def _refine_shape(fitter: _Fitter, shape_model: Any, model: Any, decoder: Decode
         pts = forward_kinematics(sk_base, Rl, root, offsets=off[:J], include_end_sites=sites,
                                  end_site_offsets=off[J:] if sites else None)
         cam = pts @ R.transpose(-1, -2) + t[:, None]
-        s = (((cam - y) / fitter.sigma) ** 2).sum(-1)
+        s = _sum3(((cam - y) / fitter.sigma) ** 2)
         loss = (w * _rho(s, opt.loss, opt.loss_scale)).sum() - shape_model.log_prior(c)
         loss.backward()
         return loss
@@ -1077,16 +1115,16 @@ def _result(fitter: _Fitter, model: Any, decoder: Decoder, X, W, flagged, frames
 def _yaw_align_pairs(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Tensor):
     """Closed-form yaw alignment of paired poses: a, q (..., P, 3), w (..., P) -> (E, theta, a0)."""
     W = w.sum(-1).clamp_min(1e-12)
-    a0 = (w[..., None] * a).sum(-2) / W[..., None]
-    q0 = (w[..., None] * q).sum(-2) / W[..., None]
+    a0 = (w.unsqueeze(-2) @ a).squeeze(-2) / W[..., None]
+    q0 = (w.unsqueeze(-2) @ q).squeeze(-2) / W[..., None]
     ac, qc = a - a0[..., None, :], q - q0[..., None, :]
     qpar = (qc @ u)[..., None] * u
     qperp = qc - qpar
-    qx = torch.linalg.cross(u.expand_as(qc), qc)
-    C = (w * (ac * qperp).sum(-1)).sum(-1)
-    S = (w * (ac * qx).sum(-1)).sum(-1)
+    qx = _cross_axis(u, qc)
+    C = (w * _sum3(ac * qperp)).sum(-1)
+    S = (w * _sum3(ac * qx)).sum(-1)
     theta = torch.atan2(S, C)
-    E = (w * ((ac * ac).sum(-1) + (qc * qc).sum(-1))).sum(-1) - 2 * ((w * (ac * qpar).sum(-1)).sum(-1)
+    E = (w * (_sum3(ac * ac) + _sum3(qc * qc))).sum(-1) - 2 * ((w * _sum3(ac * qpar)).sum(-1)
                                                                       + torch.sqrt(C * C + S * S))
     return E.clamp_min(0.0), theta, a0
 

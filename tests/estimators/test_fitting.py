@@ -155,13 +155,15 @@ def test_recovers_training_poses_under_an_unknown_rigid_transform(tiny_model):
         if free == "none":  # the very training pose, rigidly aligned
             assert err.max() < 1e-6
         else:  # MAP with the prior: within a few mm of the exact pose (the noise scale is 30 mm)
-            assert err.mean() < 4e-3 and err.max() < 1.5e-2, (err.mean(), err.max())
+            e_map = np.linalg.norm(fit.map_joints - truth, axis=-1)
+            assert e_map.mean() < 4e-3 and e_map.max() < 1.5e-2, (e_map.mean(), e_map.max())
+            assert err.mean() < 6e-3, err.mean()  # the mean of the hypotheses
         assert not fit.flagged.any() and np.isfinite(fit.objective).all()
     # any rotation, not only about the vertical
     R = _rotvec(torch.tensor([0.4, -1.0, 0.7], dtype=torch.float64)).numpy()
     tilted = _training_joints(tiny_model, idx) @ R.T + np.array([0.1, 0.2, 3.0])
     fit = fit_to_joints(tiny_model, tilted, free="all", rotation="full")
-    err = np.linalg.norm(fit.joints - tilted, axis=-1)
+    err = np.linalg.norm(fit.map_joints - tilted, axis=-1)
     assert err.mean() < 4e-3 and err.max() < 1.5e-2
     assert np.allclose(fit.rotation[0], R, atol=3e-2)
 
@@ -189,7 +191,7 @@ def test_fit_beats_raw_input_on_visible_joints_and_keeps_bone_lengths(tiny_model
         R, root = tiny_model.layout.from_features(Y)
         pts = forward_kinematics(sk, R, root, include_end_sites=True).numpy()
     mapped = np.einsum("tij,tpj->tpi", fit.rotation, pts) + fit.translation[:, None]
-    assert np.allclose(mapped, fit.map_joints, atol=1e-6)
+    assert np.allclose(mapped, fit.map_joints, atol=1e-4)  # the fit decodes in float32
 
 
 def test_robust_loss_resists_outliers(tiny_model):

@@ -1,0 +1,114 @@
+"""Fitting throughput of the dog H-GPLVM on the protocol's test frames (frames per second, this CPU).
+
+For a trained model (``--model``, e.g. the 9-node dog tree on ~2000 training frames) it simulates the
+default network output (docs/EVALUATION.md, seed 0) on every 20th frame of the test clips, fits all frames
+at once with each configuration ``--repeats`` times and prints the best and median frames/s, the time of
+each stage (start selection, optimisation), the optimiser's row evaluations per frame and the accuracy of
+that fit (MPJPE all / visible / occluded, mm), beside the model's own training time.
+
+Configurations: ``default`` (FitOptions defaults: 4 starts, 4 hypotheses, 15 all-latent iterations),
+``float32`` (the GP products in float32), ``single`` (1 hypothesis), ``fast`` (float32, 2 starts and
+hypotheses, 10 iterations); ``--configs`` picks, ``--option k=v`` adds options to all.
+
+Timings are wall-clock on a machine shared with other jobs: the load average before and after each run is
+printed; run it when the machine is quiet for comparable figures. One torch thread by default (``--threads``).
+
+Run: ``python bench/bench_fitting.py --model MODEL [--clips ../shared/data/mann-dog/test] [--repeats 3]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from estimators.dog import DogModel, read_motions  # noqa: E402
+from estimators.fitting import fit_to_joints  # noqa: E402
+from estimators.metrics import score_frames  # noqa: E402
+from estimators.simulate import point_parts, simulate_network  # noqa: E402
+
+CONFIGS = {
+    "default": {},
+    "float32": {"gp_dtype": "float32"},
+    "single": {"hypotheses": 1},
+    "fast": {"gp_dtype": "float32", "starts": 2, "hypotheses": 2, "fine_iter": 10},
+    "root": {"free": "root", "coarse_iter": 30, "hypotheses": 1},
+}
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--clips", default=str(ROOT.parent / "shared" / "data" / "mann-dog" / "test"))
+    ap.add_argument("--every", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--configs", default="default,float32,single,fast")
+    ap.add_argument("--option", action="append", default=[], help="k=v fit option for every config")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    extra = {}
+    for kv in args.option:
+        k, _, v = kv.partition("=")
+        extra[k] = eval(v, {}, {})  # numbers, strings, tuples given by the user of the bench
+    model = DogModel.load(args.model)
+    sk = model.skeleton
+    print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs, python {platform.python_version()}, torch "
+          f"{torch.__version__}, {torch.get_num_threads()} torch thread(s)")
+    nodes = len(model.prior.nodes) if hasattr(model.prior, "nodes") else 0
+    print(f"model: {args.model}: {model.kind}, {nodes} nodes, N = {model.prior.num_frames} training frames, "
+          f"trained {model.info.get('iterations', '?')} L-BFGS iterations in "
+          f"{model.info.get('train_seconds', float('nan')):.0f} s ({model.info.get('torch_threads', '?')} thread)")
+    clips = [m.subsample(args.every) for m in read_motions(args.clips)]
+    pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)
+    sims = [simulate_network(m.positions(include_end_sites=True), pp, "default",
+                             seed=np.random.default_rng(np.random.SeedSequence([0, i])))
+            for i, m in enumerate(clips)]
+    X = np.concatenate([s.joints for s in sims])
+    C = np.concatenate([s.confidence for s in sims])
+    G = np.concatenate([s.truth for s in sims])
+    O = np.concatenate([s.occluded for s in sims])
+    print(f"test frames: {X.shape[0]} of {len(clips)} clips (every {args.every}th), {X.shape[1]} points, "
+          f"{int(O.any(1).sum())} with a leg missing; seed 0, default noise")
+    fit_to_joints(model, X[:4], C[:4], **extra)  # warm-up: pool poses, caches
+    print(f"{'config':<9}{'best fps':>10}{'median':>9}{'starts s':>10}{'fit s':>8}{'evals/frame':>13}"
+          f"{'all':>7}{'vis':>7}{'occ':>7}   load avg before/after")
+    for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
+        opts = {**CONFIGS[name], **extra}
+        fps, res = [], None
+        load0 = os.getloadavg()[0]
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            res = fit_to_joints(model, X, C, **opts)
+            fps.append(X.shape[0] / (time.perf_counter() - t0))
+        load1 = os.getloadavg()[0]
+        assert res is not None
+        sc = score_frames(res.joints, G, visible=~O, occluded=O, parts=pp, skeleton=sk)
+        fit_s = sum(v for k, v in res.timings.items() if not k.endswith("_row_evals") and k != "starts")
+        evals = sum(v for k, v in res.timings.items() if k.endswith("_row_evals"))
+        print(f"{name:<9}{max(fps):>10.1f}{float(np.median(fps)):>9.1f}{res.timings.get('starts', 0):>10.2f}"
+              f"{fit_s:>8.2f}{evals:>13.1f}{sc['mpjpe']:>7.1f}{sc['mpjpe_visible']:>7.1f}"
+              f"{sc['mpjpe_occluded']:>7.1f}   {load0:.1f} / {load1:.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
