@@ -259,7 +259,8 @@ def test_pose_log_prob_matches_the_fit_objective(dog) -> None:
     th = post.start()
     lp = post.log_prob_numpy(th, np.zeros(1, dtype=np.int64))
     const = -(np.log(sig).sum() + 1.5 * math.log(2 * math.pi)) * W.sum()
-    np.testing.assert_allclose(-lp[0] + const, fit.objective[0], rtol=1e-9)
+    # the fitter computes its GP products in float32 (estimators/decoding.py), the sampler in float64
+    np.testing.assert_allclose(-lp[0] + const, fit.objective[0], rtol=1e-4)
 
 
 def test_hdf5_backend_without_h5py_names_the_extra(dog, monkeypatch) -> None:
