@@ -65,6 +65,8 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
+    import GPy  # noqa: F401  (load GPy's and scipy's BLAS before limiting threads, so the limit reaches them)
+    import scipy.linalg  # noqa: F401
     from threadpoolctl import threadpool_limits
 
     torch.set_num_threads(args.threads)
