@@ -187,7 +187,7 @@ class SparseLatentNode(LatentNode):
         for s in range(0, n, self.chunk_size):
             args = (X[s:s + self.chunk_size], T[s:s + self.chunk_size], U, Lm, noise)
             if use_ckpt:
-                part = checkpoint(self._chunk_stats, *args, use_reentrant=False, preserve_rng_state=False)
+                part = checkpoint(self._chunk_stats, *args, use_reentrant=False)
             else:
                 part = self._chunk_stats(*args)
             total = list(part) if total is None else [a + b for a, b in zip(total, part, strict=True)]
