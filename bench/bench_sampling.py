@@ -94,6 +94,8 @@ def main() -> int:
     ap.add_argument("--tree-variance", default="map", choices=("map", "exact"))
     ap.add_argument("--held-out", type=int, default=300, help="held-out training frames for the model error")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--occlusion-rate", type=float, default=None,
+                    help="share of frames with one leg occluded (default: the protocol's 0.30)")
     ap.add_argument("--throughput-steps", type=int, default=300)
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--json", default=None, help="write every figure as JSON here")
@@ -127,6 +129,8 @@ def main() -> int:
     clips = read_motions(DATA / "test")
     sub = test_frames(clips, 20)
     noise = with_overrides(SETTINGS["default"], outlier_rate=0.0)
+    if args.occlusion_rate is not None:
+        noise = with_overrides(noise, occlusion_rate=args.occlusion_rate)
     sims, names = [], []
     for i, m in enumerate(sub):
         pos = m.positions(include_end_sites=True)
