@@ -27,19 +27,9 @@ sampled latents (:meth:`hgplvm.HGPLVM.latent_log_prior`; ``O(n^2)`` per walker f
 frames); ``"map"`` holds it at its value at the MAP latents (:class:`estimators.decoding.TreeDecoder`'s
 ``set_reference``, the fitting code's approximation; ``O(n)``).
 
-Model error. Taken literally, the posterior treats the prior as exact: a pose off the model's manifold is
-impossible, and the credible regions are as narrow as the noise allows (``model_error="none"``, the
-default). ``model_error="gp"`` adds the leaf GPs' own predictive variance of the features, linearised at
-the mode; a :class:`ModelError` from :func:`estimate_model_error` adds the prior's error measured on
-held-out frames (seen, and for a hidden part, each leg hidden in turn). Either way the visible points'
-likelihood becomes ``N(x_o; mu_o(theta), S_oo + N_o)`` and the true points given ``theta`` a conditional
-Gaussian (:meth:`PosePosterior.linearise`); ``bench/bench_sampling.py`` measures what each does to the
-calibration.
-
-Start: :func:`estimators.fitting.fit_to_joints` (``loss="squared"``, the given ``sigma``), refined on this
-log posterior with :func:`estimators.fitting.batched_lbfgs` in coordinates whitened by the Laplace
-covariance; walkers are drawn from the Laplace approximation at the mode (Hessian by central differences
-of the autograd gradient; non-positive curvature bounded), scaled by ``init_scale``.
+Start: :func:`estimators.fitting.fit_to_joints` (``loss="squared"``, the given ``sigma``), refined on the
+exact log posterior with :func:`estimators.fitting.batched_lbfgs`; walkers are drawn from the Laplace
+approximation at that mode (Hessian by central differences of the gradient), shrunk by ``init_scale``.
 
 Latent posterior (:func:`sample_latent_posterior`)
 --------------------------------------------------
@@ -54,7 +44,7 @@ Sampling
 One :class:`emcee.EnsembleSampler` per frame with ``vectorize=True``. The samplers of all frames advance
 in lockstep: every log-probability request of every frame's sampler is gathered and evaluated in **one**
 batched float64 torch call without gradients (``T x walkers / 2`` rows per call). Results: the chains,
-emcee's acceptance fractions and integrated autocorrelation times (``emcee.autocorr.integrated_time``, what ``get_autocorr_time`` computes; flagged when
+emcee's acceptance fractions and integrated autocorrelation times (``get_autocorr_time``; flagged when
 the chain is shorter than 50 of them), effective sample sizes ``walkers * (steps - burn) / tau``, and
 from a thinned set of samples the posterior of every joint: mean, 3x3 covariance, per-axis standard
 deviation, credible ellipsoids (Mahalanobis radius from chi-square with 3 degrees of freedom) and
@@ -580,7 +570,7 @@ class PosePosterior(_Posterior):
         if model_error != "none" and noise != "gaussian":
             raise ValueError(f"model_error={model_error!r} needs the Gaussian likelihood (noise='gaussian')")
         self.model_error = model_error
-        self._lin: dict[str, torch.Tensor] | None = None  # model-error linearisation (see linearise)
+        self._lin: dict[str, torch.Tensor] | None = None  # the linearisation of model_error="gp"
         self.model, self.prior, self.layout = model, prior, model.layout
         self.free, self.rotation_mode, self.tree_variance = free, rotation_mode, tree_variance
         self.noise, self.df = noise, float(df)
