@@ -6,9 +6,10 @@ at once with each configuration ``--repeats`` times and prints the best and medi
 each stage (start selection, optimisation), the optimiser's row evaluations per frame and the accuracy of
 that fit (MPJPE all / visible / occluded, mm), beside the model's own training time.
 
-Configurations: ``default`` (FitOptions defaults: 4 starts, 4 hypotheses, 15 all-latent iterations),
-``float32`` (the GP products in float32), ``single`` (1 hypothesis), ``fast`` (float32, 2 starts and
-hypotheses, 10 iterations); ``--configs`` picks, ``--option k=v`` adds options to all.
+Configurations: ``default`` (FitOptions defaults: 4 starts, 4 hypotheses, 10 all-latent iterations, GP
+products in float32), ``float64`` (the GP products in float64), ``single`` (1 hypothesis), ``fast``
+(2 starts and hypotheses), ``root`` (root latent only); ``--configs`` picks, ``--option k=v`` adds
+options to all.
 
 Timings are wall-clock on a machine shared with other jobs: the load average before and after each run is
 printed; run it when the machine is quiet for comparable figures. One torch thread by default (``--threads``).
@@ -38,9 +39,9 @@ from estimators.simulate import point_parts, simulate_network  # noqa: E402
 
 CONFIGS = {
     "default": {},
-    "float32": {"gp_dtype": "float32"},
+    "float64": {"gp_dtype": "float64"},
     "single": {"hypotheses": 1},
-    "fast": {"gp_dtype": "float32", "starts": 2, "hypotheses": 2, "fine_iter": 10},
+    "fast": {"starts": 2, "hypotheses": 2},
     "root": {"free": "root", "coarse_iter": 30, "hypotheses": 1},
 }
 
@@ -61,7 +62,7 @@ def main() -> None:
     ap.add_argument("--clips", default=str(ROOT.parent / "shared" / "data" / "mann-dog" / "test"))
     ap.add_argument("--every", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--configs", default="default,float32,single,fast")
+    ap.add_argument("--configs", default="default,float64,single,fast")
     ap.add_argument("--option", action="append", default=[], help="k=v fit option for every config")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()

@@ -35,38 +35,39 @@ __all__ = ["Decoder", "GPMean", "TreeDecoder", "LinearDecoder", "PoolDecoder", "
 class _RBFMeanFn(torch.autograd.Function):
     """``exp(xs Xs^T - |Xs|^2/2 - |xs|^2/2) @ A`` with a fused backward (gradient for ``xs`` only).
 
-    Forward: one ``addmm`` and an in-place ``exp`` for the kernel matrix ``K`` (B, n), one product with
-    ``A`` (n, d). Backward: ``G = (dM A^T) * K`` (B, n), then ``d xs = G Xs - xs * rowsum(G)``.
+    The exponent is one product of augmented matrices, ``[xs, -|xs|^2/2, 1] @ [Xs^T; 1; -|Xs|^2/2]``, so
+    the kernel block ``K`` (rows, n) costs one ``mm`` and an in-place ``exp``; then ``K @ A`` (n, d).
+    Backward: ``G = (dM A^T) * K``, ``d[xs, s, 1] = G [Xs, 1, -|Xs|^2/2]`` and ``d xs = d_xs - xs * d_s``.
+    Rows go in blocks so that a block of ``K`` stays in cache between its uses.
     """
 
-    #: rows per block: the (block, n) kernel matrix stays in cache between its uses
+    #: rows per block
     block = 128
 
     @staticmethod
-    def forward(ctx, xs, XsT, half_sq, A):  # type: ignore[override]
+    def forward(ctx, xs, XaT, A):  # type: ignore[override]
+        xa = torch.cat([xs, -0.5 * (xs * xs).sum(-1, keepdim=True), torch.ones_like(xs[:, :1])], dim=1)
         out = xs.new_empty(xs.shape[0], A.shape[1])
         Ks = []
         for i in range(0, xs.shape[0], _RBFMeanFn.block):
-            x = xs[i:i + _RBFMeanFn.block]
-            bias = -(half_sq[None, :] + 0.5 * (x * x).sum(-1, keepdim=True))
-            K = torch.addmm(bias, x, XsT).exp_()
+            K = torch.mm(xa[i:i + _RBFMeanFn.block], XaT).exp_()
             torch.mm(K, A, out=out[i:i + _RBFMeanFn.block])
             Ks.append(K)
-        ctx.save_for_backward(xs, XsT, A, *Ks)
+        ctx.save_for_backward(xs, XaT, A, *Ks)
         return out
 
     @staticmethod
     def backward(ctx, dM):  # type: ignore[override]
-        xs, XsT, A, *Ks = ctx.saved_tensors
-        dxs = torch.empty_like(xs)
-        At = A.T
-        X = XsT.T
+        xs, XaT, A, *Ks = ctx.saved_tensors
+        q = xs.shape[1]
+        dxa = xs.new_empty(xs.shape[0], q + 2)
+        At, Xa = A.T, XaT.T
         for k, K in enumerate(Ks):
-            i = k * _RBFMeanFn.block
-            sl = slice(i, i + K.shape[0])
+            sl = slice(k * _RBFMeanFn.block, k * _RBFMeanFn.block + K.shape[0])
             G = torch.mm(dM[sl], At).mul_(K)
-            dxs[sl] = torch.mm(G, X) - xs[sl] * G.sum(-1, keepdim=True)
-        return dxs, None, None, None
+            torch.mm(G, Xa, out=dxa[sl])
+        dxs = dxa[:, :q] - xs * dxa[:, q:q + 1]
+        return dxs, None, None
 
 
 class GPMean:
@@ -90,8 +91,9 @@ class GPMean:
                 ls = node.lengthscale.detach().reshape(-1)
                 self.inv_ls = (1.0 / ls).to(dtype)
                 Xs = (post.X / ls).to(dtype)
-                self.XsT = Xs.T.contiguous()  # (q, n)
-                self.half_sq = (0.5 * (Xs**2).sum(-1)).to(dtype)  # (n,)
+                half_sq = 0.5 * (Xs**2).sum(-1)
+                # augmented (q + 2, n): [Xs^T; 1; -|Xs|^2 / 2]
+                self.XaT = torch.cat([Xs.T, torch.ones_like(half_sq)[None], -half_sq[None]]).contiguous()
                 self.A = (post.alpha * node.outputscale.detach()).to(dtype)  # (n, d)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -101,7 +103,7 @@ class GPMean:
             return m.to(x.dtype)
         batch = x.shape[:-1]
         xs = x.reshape(-1, x.shape[-1]).to(self.dtype) * self.inv_ls
-        m = _RBFMeanFn.apply(xs, self.XsT, self.half_sq, self.A)
+        m = _RBFMeanFn.apply(xs, self.XaT, self.A)
         return m.reshape(*batch, -1).to(x.dtype)
 
     def variance(self, x: torch.Tensor) -> torch.Tensor:

@@ -13,7 +13,9 @@ Protocol
   All frames of all clips of one seed are fitted in one batched call per method.
 - Metrics per clip (:func:`estimators.metrics.score_frames`), then for each seed the mean over clips, then
   the mean over seeds. Spread: the standard deviation over seeds (of the clip means) and over clips (of
-  the seed means). ``fps``: frames fitted per second of wall-clock time (all frames of a seed at once).
+  the seed means). ``fps``: frames fitted per second of wall-clock time (all frames of a seed at once),
+  after an untimed warm-up fit per model (its first fit decodes the training poses of the start pool and
+  the tree prior's variances at the training latents once per model).
 """
 
 from __future__ import annotations
@@ -167,6 +169,12 @@ def evaluate(
     truths = [m.positions(include_end_sites=True) for m in frames]
     pp = point_parts(ref.layout.parts, sk.names, sk.end_site_parents)
     lengths = [t.shape[0] for t in truths]
+    # warm-up, not timed: a model's first fit decodes its training poses (the start pool) and the tree
+    # prior's variances at the training latents once; later fits reuse them
+    warm = np.concatenate(truths)[:2]
+    for meth in methods:
+        if meth.model is not None:
+            fit_to_joints(meth.model, warm, **{**meth.options, "fine_iter": 1})
     # per method, per seed, per clip metrics
     per: dict[str, list[list[dict[str, Any]]]] = {m.name: [] for m in methods}
     fps: dict[str, list[float]] = {m.name: [] for m in methods}
