@@ -177,10 +177,16 @@ class TreeDecoder(Decoder):
         Added to every internal node's predictive variance in the tree prior: a looser tree lets the
         visible leaves deviate from their parent's prediction without dragging the parent (and with it
         the prediction of occluded leaves) away from plausible configurations.
+    residual
+        With ``free="all"`` and ``residual > 0``: the feature row is ``mean(x_leaf) + e`` with a free
+        residual ``e`` (latent group ``"residual"``, ``D`` values) and the prior
+        ``e_d ~ N(0, residual^2 * noise_leaf(d))`` (standardised units): the leaf GP's own likelihood
+        ``y ~ N(mean, noise)`` instead of its mean alone, so a pose can leave the mean manifold by what the
+        model calls noise (0: the mean, as in the classic decoding).
     """
 
     def __init__(self, model: HGPLVM, free: str = "all", *, dtype: torch.dtype = torch.float64,
-                 prior_variance: str = "reference", variance_floor: float = 0.0) -> None:
+                 prior_variance: str = "reference", variance_floor: float = 0.0, residual: float = 0.0) -> None:
         if free not in ("root", "all"):
             raise ValueError(f"free must be 'root' or 'all', got {free!r}")
         if prior_variance not in ("reference", "noise"):
@@ -197,6 +203,13 @@ class TreeDecoder(Decoder):
         names = [self.root] if free == "root" else self.order
         self.dims = {n: model.nodes[n].latent_dim for n in names}
         self.num_columns = model.num_columns
+        self.residual = float(residual) if free == "all" else 0.0
+        if self.residual > 0:
+            self.dims["residual"] = self.num_columns
+            rv = torch.empty(self.num_columns, dtype=torch.float64)
+            for leaf in spec.leaves:
+                rv[model.leaf_columns(leaf)] = float(model.nodes[leaf].noise.detach())
+            self._res_var = rv * self.residual**2
         cols = torch.cat([model.leaf_columns(leaf) for leaf in spec.leaves])
         self._perm = torch.argsort(cols)
         self._scale = model.Y_scale.detach()
@@ -228,6 +241,8 @@ class TreeDecoder(Decoder):
         lat = self.all_latents(z)
         outs = [self.means[leaf](lat[leaf]) for leaf in self.model.spec.leaves]
         Yn = torch.cat(outs, dim=-1)[..., self._perm]
+        if self.residual > 0:
+            Yn = Yn + z["residual"]
         return Yn * self._scale.to(Yn.dtype) + self._mean.to(Yn.dtype)
 
     def neg_log_prior(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
@@ -238,6 +253,9 @@ class TreeDecoder(Decoder):
             total = 0.5 * (xr * xr).sum(-1)
         if self.free == "root":
             return total
+        if self.residual > 0:
+            r = z["residual"]
+            total = total + 0.5 * (r * r / self._res_var.to(r.dtype)).sum(-1)
         for n in self.internal:
             ch = self._children(n, z[n])
             r2 = sum(((z[c] - m) ** 2).sum(-1) for c, m in ch.items())
@@ -291,16 +309,25 @@ class TreeDecoder(Decoder):
         return view
 
     def pool_latents(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        return {n: self._train[n][idx].clone() for n in self.dims}
+        out = {n: self._train[n][idx].clone() for n in self.dims if n != "residual"}
+        if self.residual > 0:
+            out["residual"] = torch.zeros(idx.shape[0], self.num_columns, dtype=self._res_var.dtype)
+        return out
 
     def latent_scales(self) -> dict[str, torch.Tensor]:
-        """Each node's lengthscales, capped at 1 (a unit-variance latent)."""
-        return {n: self.model.nodes[n].lengthscale.detach().clamp(max=1.0) for n in self.dims}
+        """Each node's lengthscales, capped at 1 (a unit-variance latent); the residual's prior std."""
+        out = {n: self.model.nodes[n].lengthscale.detach().clamp(max=1.0) for n in self.dims if n != "residual"}
+        if self.residual > 0:
+            out["residual"] = self._res_var.sqrt()
+        return out
 
     def pool_features(self) -> torch.Tensor:
         if self._pool is None:
             with torch.no_grad():
-                z = {n: self._train[n] for n in self.dims}
+                z = {n: self._train[n] for n in self.dims if n != "residual"}
+                if self.residual > 0:
+                    z["residual"] = torch.zeros(self._train[self.root].shape[0], self.num_columns,
+                                                dtype=self._res_var.dtype)
                 self._pool = torch.cat([self.features({k: v[i:i + 2048] for k, v in z.items()})
                                         for i in range(0, self._train[self.root].shape[0], 2048)])
         return self._pool

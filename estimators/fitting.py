@@ -22,11 +22,15 @@ Stages, batched over all frames at once (a frame's problem is independent of the
 
 1. **starts**: every training pose (decoded at its training latents) is aligned to every frame in closed
    form (weighted yaw + translation; ``rotation="full"``: a rotation-invariant pre-screen on pairwise
-   distances, then weighted Kabsch), the best candidates are re-aligned with robust weights and the
-   ``starts`` best kept;
-2. **coarse**: from every start, the coarse latent (root, or the PCA coefficients) and the rigid transform
-   are optimised; the best start per frame is kept;
-3. **fine** (``free="all"``): every node's latent and the transform, the tree as the prior.
+   distances, then weighted Kabsch), the best candidates are re-aligned with robust (IRLS) weights and
+   the ``starts`` best kept, each with the training latents of every node;
+2. **optimisation** from every start: every node's latent and the rigid transform with the tree as the
+   prior (``free="all"``; optionally after ``coarse_iter`` root-only iterations), or the root latent
+   (``free="root"``; flat GPLVM and PCA: their latent), or the transform alone (``free="none"``);
+3. **combination**: the ``hypotheses`` best optimised starts of a frame are combined into one pose, by
+   default their mean (chordal means of the local rotations): an approximation of the posterior mean
+   over the posterior's modes. It matters most for joints the frame does not see: on held-out training
+   clips, 4 hypotheses cut the error of occluded legs by about 7 mm against the single best one.
 
 The optimiser is a per-frame L-BFGS run on the whole batch (:func:`batched_lbfgs`): one batched objective
 and gradient evaluation per iteration, an Armijo backtracking line search per frame, frames that have
@@ -67,7 +71,36 @@ _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 # ---------------------------------------------------------------------------------------------- options
 @dataclass(frozen=True)
 class FitOptions:
-    """Options of :func:`fit_to_joints` (see there). Frozen; ``dataclasses.replace`` to change."""
+    """Options of :func:`fit_to_joints`. Frozen; pass single fields as keywords to ``fit_to_joints``.
+
+    Defaults were chosen on held-out *training* clips (4 of the 34 MANN training clips, never the test
+    clips); see "estimators: fitting and evaluation" in bench/RESULTS.md.
+
+    Model and objective
+        ``free``: ``"all"`` every node's latent with the tree as prior / ``"root"`` the root latent only
+        (flat GPLVM and PCA: their one latent) / ``"none"`` the best training pose (nearest neighbour).
+        ``rotation``: ``"yaw"`` about ``up`` (camera-space up axis; a level camera) or ``"full"``.
+        ``sigma``: input noise (m; scalar or per camera axis). ``loss``: ``"squared"``, ``"huber"`` or
+        ``"geman_mcclure"`` with threshold ``loss_scale`` (in sigmas). ``prior_weight`` multiplies
+        ``-log p(z)``. ``w2_rule`` / ``w2_scale``: see :mod:`estimators.weights`.
+        ``prior_variance`` / ``variance_floor``: the tree prior's variances (:class:`~estimators.decoding.TreeDecoder`).
+    Starts and hypotheses
+        ``candidates`` training poses per frame survive the closed-form pre-alignment; the robustly
+        re-aligned best ``starts`` are optimised; after ``prune_iter`` iterations the best ``hypotheses``
+        continue. With ``hypotheses > 1`` the result is their combination (``combine``: ``"mean"``
+        uniform; ``"softmin"`` weights ``exp(-(f - f_min) / temperature)``; ``"parts"`` softmin for
+        visible parts, uniform for unseen ones).
+    Optimiser
+        ``coarse_iter``: root-only iterations before the all-latent stage (0: start the all-latent stage
+        from the training latents of every node); ``fine_iter``: iterations of the main stage;
+        ``history``, ``tol``: L-BFGS memory and stopping; ``scale_latents``: optimise latents in units
+        of their lengthscales. ``dtype``: poses and FK; ``gp_dtype``: the GP products (float32 measured as
+        accurate as float64, and faster).
+    Frames and sequences
+        ``min_visible``: fewer visible points of positive weight flag the frame. ``sequence``: frames are
+        consecutive (neighbour starts); ``smoothness``, ``smooth_iter``: the temporal term and its L-BFGS
+        iterations. ``estimate_shape``, ``shape_rounds``: fit the bone lengths with the shape model.
+    """
 
     free: str = "all"
     rotation: str = "yaw"
@@ -75,7 +108,7 @@ class FitOptions:
     sigma: float | tuple[float, float, float] = 0.03
     loss: str = "huber"
     loss_scale: float = 2.0
-    prior_weight: float = 1.0
+    prior_weight: float = 0.25
     w2_rule: str | Callable[[np.ndarray], np.ndarray] = "literal"
     w2_scale: float = 0.5
     starts: int = 4
@@ -91,6 +124,7 @@ class FitOptions:
     scale_latents: bool = True
     prior_variance: str = "reference"
     variance_floor: float = 0.0
+    residual: float = 4.0
     min_visible: int = 6
     sequence: bool = False
     smoothness: float = 0.0
@@ -854,18 +888,25 @@ def _check_options(opt: FitOptions) -> None:
 
 
 def _stages(model: Any, opt: FitOptions) -> list[tuple[str, Decoder, int]]:
-    """The optimisation stages: (name, decoder, iterations)."""
+    """The optimisation stages: (name, decoder, iterations).
+
+    ``free="all"`` with a tree: an optional root-only stage of ``coarse_iter`` iterations, then the
+    all-latent stage of ``fine_iter``. Otherwise (root latent, flat GPLVM, PCA coefficients, or the rigid
+    transform alone) one stage of ``coarse_iter + fine_iter`` iterations.
+    """
     dt = _DTYPES[opt.gp_dtype]
     if opt.free == "none":
-        return [("rigid", make_decoder(model.prior, "none"), opt.coarse_iter)]
-    stages: list[tuple[str, Decoder, int]] = []
+        return [("rigid", make_decoder(model.prior, "none"), opt.coarse_iter + opt.fine_iter)]
     fine = opt.free == "all" and model.kind == "hgplvm" and opt.fine_iter > 0
-    if opt.coarse_iter > 0 or not fine:
-        stages.append(("coarse", make_decoder(model.prior, "root", prior_variance=opt.prior_variance, dtype=dt),
-                       opt.coarse_iter))
-    if fine:
-        stages.append(("fine", make_decoder(model.prior, "all", prior_variance=opt.prior_variance, dtype=dt,
-                                            variance_floor=opt.variance_floor), opt.fine_iter))
+    root = make_decoder(model.prior, "root", prior_variance=opt.prior_variance, dtype=dt)
+    if not fine:
+        return [("coarse", root, opt.coarse_iter + opt.fine_iter)]
+    stages: list[tuple[str, Decoder, int]] = []
+    if opt.coarse_iter > 0:
+        stages.append(("coarse", root, opt.coarse_iter))
+    stages.append(("fine", make_decoder(model.prior, "all", prior_variance=opt.prior_variance, dtype=dt,
+                                        variance_floor=opt.variance_floor, residual=opt.residual),
+                   opt.fine_iter))
     return stages
 
 

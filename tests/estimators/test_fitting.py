@@ -52,8 +52,10 @@ def test_gradients_of_decode_and_fk_match_finite_differences(tiny_model):
         opt = FitOptions(loss=loss, loss_scale=1.5)
         W = fitting_weights(X, tiny_model.skeleton)
         fitter = _Fitter(tiny_model, X, W, tiny_model.skeleton, opt)
-        dec = TreeDecoder(tiny_model.prior, "all")
+        dec = TreeDecoder(tiny_model.prior, "all", residual=2.0)
         z = {k: v[torch.as_tensor(idx)] + 0.05 for k, v in tiny_model.prior.latents.items()}
+        z["residual"] = 0.01 * torch.randn(2, tiny_model.layout.num_columns, dtype=torch.float64,
+                                           generator=torch.Generator().manual_seed(3))
         dec.set_reference(z)
         R0 = torch.as_tensor(_yaw(0.6)).expand(2, 3, 3).clone()
         prob = _Problem(fitter, dec, torch.arange(2), R0, "yaw")
@@ -184,8 +186,9 @@ def test_fit_beats_raw_input_on_visible_joints_and_keeps_bone_lengths(tiny_model
     L = np.concatenate([sk.bone_lengths(), sk.end_site_lengths()])[:P]
     LN = np.linalg.norm(fit.joints[:, 1:] - fit.joints[:, parents[1:]], axis=-1)
     assert np.allclose(LN, L[1:], atol=1e-9)
-    # the best hypothesis decodes from the reported latents
-    dec = TreeDecoder(tiny_model.prior, "all")
+    # the best hypothesis decodes from the reported latents (every node's, and the feature residual)
+    assert set(fit.latents) == set(tiny_model.prior.nodes) | {"residual"}
+    dec = TreeDecoder(tiny_model.prior, "all", residual=FitOptions().residual)
     with torch.no_grad():
         Y = dec.features({k: torch.as_tensor(v) for k, v in fit.latents.items()})
         R, root = tiny_model.layout.from_features(Y)
