@@ -80,7 +80,10 @@ class FitOptions:
         ``free``: ``"all"`` every node's latent with the tree as prior / ``"root"`` the root latent only
         (flat GPLVM and PCA: their one latent) / ``"none"`` the best training pose (nearest neighbour).
         ``rotation``: ``"yaw"`` about ``up`` (camera-space up axis; a level camera) or ``"full"``.
-        ``sigma``: input noise (m; scalar or per camera axis). ``loss``: ``"squared"``, ``"huber"`` or
+        ``sigma``: the data term's noise scale (m; scalar or per camera axis). The default 0.015 m is
+        below the simulated network's noise (20-40 mm): weighing the data four times more than a
+        30 mm scale against the prior measured better on held-out training clips (equivalently: prior
+        weight 0.25 at 30 mm); ``loss_scale`` 4 puts the robust threshold at 60 mm. ``loss``: ``"squared"``, ``"huber"`` or
         ``"geman_mcclure"`` with threshold ``loss_scale`` (in sigmas). ``prior_weight`` multiplies
         ``-log p(z)``. ``w2_rule`` / ``w2_scale``: see :mod:`estimators.weights`.
         ``prior_variance`` / ``variance_floor``: the tree prior's variances (:class:`~estimators.decoding.TreeDecoder`).
@@ -105,10 +108,10 @@ class FitOptions:
     free: str = "all"
     rotation: str = "yaw"
     up: tuple[float, float, float] = (0.0, 1.0, 0.0)
-    sigma: float | tuple[float, float, float] = 0.03
+    sigma: float | tuple[float, float, float] = 0.015
     loss: str = "huber"
-    loss_scale: float = 2.0
-    prior_weight: float = 0.25
+    loss_scale: float = 4.0
+    prior_weight: float = 1.0
     w2_rule: str | Callable[[np.ndarray], np.ndarray] = "literal"
     w2_scale: float = 0.5
     starts: int = 4
