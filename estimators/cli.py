@@ -127,6 +127,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     for k in ("free", "rotation", "loss"):
         if getattr(args, k) is not None:
             opts[k] = getattr(args, k)
+    if args.up is not None:
+        try:
+            opts["up"] = tuple(float(v) for v in args.up.split(","))
+        except ValueError:
+            raise ValueError(f"--up must be three numbers x,y,z, got {args.up!r}") from None
     if args.sequence:
         opts["sequence"] = True
     if args.smoothness:
@@ -280,7 +285,10 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     f.add_argument("--bvh", default=None, help="also write the fitted motion as BVH")
     f.add_argument("--fps", type=float, default=30.0, help="frame rate written to the BVH")
     f.add_argument("--free", choices=("all", "root", "none"), default=None)
-    f.add_argument("--rotation", choices=("yaw", "full"), default=None)
+    f.add_argument("--rotation", choices=("yaw", "full"), default=None,
+                   help="'yaw' (default): about --up, for a level camera; 'full': any camera orientation")
+    f.add_argument("--up", default=None, help="camera-space up axis as x,y,z (default 0,1,0; a camera with "
+                   "image y pointing down and level: 0,-1,0)")
     f.add_argument("--loss", choices=("squared", "huber", "geman_mcclure"), default=None)
     f.add_argument("--sequence", action="store_true", help="frames are consecutive (neighbour starts)")
     f.add_argument("--smoothness", type=float, default=0.0, help="temporal smoothness weight (implies --sequence)")
