@@ -83,8 +83,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         tree = _json_arg(tree, "--tree")
     dims = _latent_dims(args.latent_dims)
     options = _json_arg(args.options, "--options")
-    if args.lengthscale_floor is not None:
-        options["lengthscale_floor"] = args.lengthscale_floor
+    if args.lengthscale_floor:
+        options.setdefault("lengthscale_floor", args.lengthscale_floor)
     t0 = time.perf_counter()
     dm = train_dog_model(motions, tree=tree, latent_dims=dims, num_frames=args.frames, every=args.every,
                          max_iter=args.iters, model_options=options, seed=args.seed,
@@ -212,7 +212,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print(source)
     print(f"training the 9-node dog H-GPLVM on {args.frames} frames ({args.iters} L-BFGS iterations) ...")
     model = train_dog_model(train, num_frames=args.frames, max_iter=args.iters, latent_dims=args.latent_dims,
-                            seed=args.seed, progress=True)
+                            seed=args.seed, model_options={"lengthscale_floor": 0.3}, progress=True)
     model.save(out / "dog_model.safetensors")
     print(f"trained in {model.info['train_seconds']:.1f} s; saved {out / 'dog_model.safetensors'}")
     methods = default_methods(model, [m.strip() for m in args.methods.split(",")], baseline_iter=args.iters,
@@ -271,7 +271,9 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     t.add_argument("--every", type=int, default=None, help="instead of --frames: every k-th frame of each clip")
     t.add_argument("--gaits", type=int, default=12, help="procedural clips when no data is given")
     t.add_argument("--gait-seconds", type=float, default=2.0)
-    t.add_argument("--lengthscale-floor", type=float, default=None)
+    t.add_argument("--lengthscale-floor", type=float, default=0.3,
+                   help="lower bound of every lengthscale (default 0.3, chosen on held-out training clips; "
+                   "0 for none)")
     t.add_argument("--options", default=None, help="HGPLVM options as JSON")
     t.add_argument("--checkpoint-every", type=int, default=0, help="save to --out every k iterations")
     t.add_argument("--seed", type=int, default=0)
