@@ -64,8 +64,7 @@ def save(model: HGPLVM, path: str | os.PathLike[str]) -> None:
 
 def load(path: str | os.PathLike[str], *, device: torch.device | str | None = None) -> HGPLVM:
     """Read a model written by :func:`save`; raises :class:`ModelFileError` on any inconsistency."""
-    from safetensors import SafetensorError
-    from safetensors import safe_open
+    from safetensors import SafetensorError, safe_open
 
     from .model import HGPLVM
     from .spec import TreeSpec

@@ -25,7 +25,7 @@ import torch
 from gpytorch.constraints import GreaterThan, Interval, Positive
 from gpytorch.kernels import LinearKernel, MaternKernel, RBFKernel, ScaleKernel
 
-from .linalg import cholesky, gaussian_log_density
+from .linalg import cholesky, gaussian_log_density, rbf_gaussian_log_density
 
 __all__ = ["LatentNode", "NodePosterior", "make_kernel", "make_prior"]
 
@@ -214,8 +214,18 @@ class LatentNode(gpytorch.Module):
         return K + self.noise * torch.eye(K.shape[0], dtype=K.dtype, device=K.device)
 
     def log_density(self, T: torch.Tensor) -> torch.Tensor:
-        """``sum_j log N(T[:, j] | 0, K + noise I)`` (total, a scalar) for targets ``T`` (n, d)."""
-        return gaussian_log_density(self.covariance(), T, where=f"node {self.name!r}")
+        """``sum_j log N(T[:, j] | 0, K + noise I)`` (total, a scalar) for targets ``T`` (n, d).
+
+        The default kernel (``"rbf"``) takes the fused path :func:`~hgplvm.linalg.rbf_gaussian_log_density`
+        (same value, about half the time); other kernels go through gpytorch and
+        :func:`~hgplvm.linalg.gaussian_log_density`.
+        """
+        where = f"node {self.name!r}"
+        k = self.kernel
+        if self.kernel_name == "rbf" and isinstance(k, ScaleKernel) and type(k.base_kernel) is RBFKernel:
+            return rbf_gaussian_log_density(self.X, k.base_kernel.lengthscale, k.outputscale, self.noise, T,
+                                            where=where)
+        return gaussian_log_density(self.covariance(), T, where=where)
 
     def log_hyperprior(self) -> torch.Tensor:
         """Sum of log densities of the kernel's hyperpriors (0 when none)."""

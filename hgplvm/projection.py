@@ -58,6 +58,8 @@ def _prepare(model: HGPLVM, Y_new: Any, mask: Any) -> tuple[torch.Tensor, torch.
         Y = Y[None]
     if Y.ndim != 2 or Y.shape[1] != model.num_columns:
         raise ValueError(f"Y_new must be (B, {model.num_columns}), got shape {tuple(Y.shape)}")
+    if Y.shape[0] == 0:
+        raise ValueError(f"Y_new has no rows (shape {tuple(Y.shape)}); pass at least one row to project")
     if mask is None:
         m = torch.ones_like(Y, dtype=torch.bool)
     else:

@@ -123,11 +123,29 @@ def iter_fit(
 
     evals = 0
     failed = False
+    # The last evaluated point, its loss and (in p.grad) its gradient. torch's L-BFGS run one step at a time
+    # evaluates the closure first at the point where the previous line search ended, and the loop below
+    # needs the objective there too; both are that last evaluation, so it is reused when the parameters
+    # are bitwise the same (they are: L-BFGS moves to x + t d by the same operation it evaluated).
+    last: dict[str, object] = {"x": None, "loss": None}
+
+    def current() -> torch.Tensor:
+        return torch.cat([p.detach().reshape(-1) for p in params])
+
+    def cached() -> torch.Tensor | None:
+        x = last["x"]
+        if x is not None and torch.equal(x, current()):  # type: ignore[arg-type]
+            return last["loss"]  # type: ignore[return-value]
+        return None
 
     def closure() -> torch.Tensor:
         nonlocal evals, failed
+        hit = cached()
+        if hit is not None:
+            return hit
         opt.zero_grad(set_to_none=False)
         evals += 1
+        last["x"] = None
         try:
             loss = -model.log_joint() / N
         except NotPositiveDefiniteError:
@@ -138,6 +156,7 @@ def iter_fit(
             # an infinite loss makes the line search back off; the gradient is left at zero
             return torch.tensor(math.inf, dtype=model.dtype, device=model.device)
         loss.backward()
+        last["x"], last["loss"] = current(), loss.detach()
         return loss.detach()
 
     with torch.no_grad():
@@ -156,11 +175,15 @@ def iter_fit(
         for step in range(1, max_iter + 1):
             failed = False
             opt.step(closure)
-            with torch.no_grad():
-                try:
-                    f = float(-model.log_joint() / N)
-                except NotPositiveDefiniteError:
-                    f = math.nan
+            hit = cached()
+            if hit is not None:
+                f = float(hit)
+            else:
+                with torch.no_grad():
+                    try:
+                        f = float(-model.log_joint() / N)
+                    except NotPositiveDefiniteError:
+                        f = math.nan
             finite = math.isfinite(f) and bool(torch.stack([torch.isfinite(p).all() for p in params]).all())
             if not finite:
                 model.load_state_dict(best_state)

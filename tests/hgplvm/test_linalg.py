@@ -90,3 +90,75 @@ def test_non_finite_or_hopeless_matrix_is_an_error():
         cholesky(K)
     with pytest.raises(NotPositiveDefiniteError, match="not positive definite"):
         cholesky(-torch.eye(4, dtype=torch.float64), max_tries=3)
+
+
+def _fused_args(n=35, q=3, d=4, seed=3, dtype=torch.float64):
+    rng = np.random.default_rng(seed)
+    X = torch.tensor(rng.standard_normal((n, q)) + 5.0, dtype=dtype)  # offset: the centring must be exact
+    T = torch.tensor(rng.standard_normal((n, d)), dtype=dtype)
+    ls = torch.tensor(rng.uniform(0.5, 2.0, q), dtype=dtype)
+    return [X, ls, torch.tensor(1.4, dtype=dtype), torch.tensor(0.07, dtype=dtype), T]
+
+
+def _generic(X, ls, s, noise, T):
+    from gpytorch.kernels import RBFKernel, ScaleKernel
+
+    k = ScaleKernel(RBFKernel(ard_num_dims=X.shape[1])).to(X.dtype)
+    u = X / ls  # the same kernel with the lengthscale folded into the inputs, so gradients reach ls
+    k.base_kernel.lengthscale = 1.0
+    k.outputscale = 1.0
+    K = s * k(u, u).to_dense() + noise * torch.eye(X.shape[0], dtype=X.dtype)
+    return gaussian_log_density(K, T)
+
+
+@pytest.mark.parametrize("lapack", [True, False])
+def test_fused_rbf_density_equals_gpytorch_kernel_path(lapack, monkeypatch):
+    import hgplvm.linalg as hl
+
+    if not lapack:  # the torch code path (the one a CUDA device takes)
+        monkeypatch.setattr(hl, "_use_lapack", lambda K: False)
+        monkeypatch.setattr(hl, "_inverse_for_gradient", lambda L, consume: (
+            torch.cholesky_inverse(L).contiguous(), "full"))
+    a = [t.clone().requires_grad_() for t in _fused_args()]
+    b = [t.clone().requires_grad_() for t in _fused_args()]
+    va = hl.rbf_gaussian_log_density(*a)
+    vb = _generic(*b)
+    va.backward()
+    vb.backward()
+    assert abs(float(va) - float(vb)) <= 1e-12 * abs(float(vb))
+    for name, x, y in zip(("X", "lengthscale", "outputscale", "noise", "T"), a, b, strict=True):
+        assert torch.allclose(x.grad, y.grad, rtol=1e-9, atol=1e-11), name
+
+
+def test_fused_rbf_density_gradcheck_and_second_backward():
+    from hgplvm.linalg import rbf_gaussian_log_density
+
+    args = [t.clone().requires_grad_() for t in _fused_args(n=12, q=2, d=3)]
+    assert torch.autograd.gradcheck(rbf_gaussian_log_density, args)
+    # the first backward reuses the saved factor's memory; a retained graph's second backward must agree
+    v = rbf_gaussian_log_density(*args)
+    v.backward(retain_graph=True)
+    first = [t.grad.clone() for t in args]
+    for t in args:
+        t.grad = None
+    v.backward()
+    for g, t in zip(first, args, strict=True):
+        assert torch.allclose(g, t.grad, rtol=1e-12, atol=1e-14)
+
+
+def test_fused_rbf_density_float32_and_jitter():
+    from hgplvm.linalg import rbf_gaussian_log_density
+
+    X, ls, s, noise, T = _fused_args(dtype=torch.float32)
+    v64 = rbf_gaussian_log_density(*[t.double() for t in (X, ls, s, noise, T)])
+    v32 = rbf_gaussian_log_density(X, ls, s, noise, T)
+    assert v32.dtype == torch.float32 and abs(float(v32) - float(v64)) <= 1e-4 * abs(float(v64))
+    # repeated latents and no noise: singular, so jitter is added and reported, and the gradient stays finite
+    Xr = torch.cat([X[:5], X[:5]]).double().requires_grad_()
+    with pytest.warns(JitterWarning):
+        v = rbf_gaussian_log_density(Xr, ls.double(), s.double(), torch.tensor(0.0, dtype=torch.float64),
+                                     T[:10].double())
+    v.backward()
+    assert torch.isfinite(Xr.grad).all()
+    with pytest.raises(NotPositiveDefiniteError, match="latents contains NaN"):
+        rbf_gaussian_log_density(X.double() * float("nan"), ls.double(), s.double(), noise.double(), T.double())

@@ -244,3 +244,5 @@ def test_projection_bad_input():
         model.project(Y)
     with pytest.raises(ValueError, match="no observed column"):
         model.project(Y, np.zeros(7, dtype=bool))
+    with pytest.raises(ValueError, match="no rows"):
+        model.project(np.zeros((0, 7)))
