@@ -124,7 +124,7 @@ def evaluate_frontends(
     *,
     seed: int = 0,
     batch_size: int = 16,
-    fit: FitCallable | None = None,
+    fit: FitCallable | Mapping[str, FitCallable] | None = None,
     progress: bool = False,
 ) -> dict[str, FrontendEvaluation]:
     """Render once, then predict, (fit) and score with every frontend of ``frontends``.
@@ -139,11 +139,19 @@ def evaluate_frontends(
         Pool frames to render (default: all of them, in order).
     seed : int
         Batch i is rendered with the seed ``(seed, i)``.
-    fit : callable, optional
-        ``fit(joints (N, J, 3), confidence (N, J)) -> (N, J, 3)``, applied to every frontend's output.
+    fit : callable or mapping of name -> callable, optional
+        ``fit(joints (N, J, 3), confidence (N, J)) -> (N, J, 3)``, applied to every frontend's output
+        (a mapping: to the frontends it names, each with its own callable; the others are not fitted).
     """
     if not frontends:
         raise ValueError("evaluate_frontends: no frontends given")
+    if isinstance(fit, Mapping):
+        unknown = set(fit) - set(frontends)
+        if unknown:
+            raise ValueError(f"evaluate_frontends: fit names unknown frontends {sorted(unknown)}")
+        fits = dict(fit)
+    else:
+        fits = {name: fit for name in frontends} if fit is not None else {}
     if pose_index is None:
         pose_index = np.arange(data.pool.num_frames)
     pose_index = np.asarray(pose_index, dtype=np.int64)
@@ -163,10 +171,10 @@ def evaluate_frontends(
     for name in frontends:
         j, c = np.concatenate(joints[name]), np.concatenate(conf[name])
         scores = score_joints(j, t)
-        if fit is None:
+        if fits.get(name) is None:
             results[name] = FrontendEvaluation(j, c, t, scores)
             continue
-        fitted = np.asarray(fit(j, c), dtype=np.float64)
+        fitted = np.asarray(fits[name](j, c), dtype=np.float64)
         if fitted.shape != t.shape:
             raise ValueError(f"evaluate_frontends: fit returned shape {fitted.shape}, expected {t.shape}")
         results[name] = FrontendEvaluation(j, c, t, scores, fitted, score_joints(fitted, t))
