@@ -9,10 +9,14 @@ sites) inside their 90 % credible region is reported, per part and for visible a
 ``ellipsoid`` = the sample covariance's 90 % ellipsoid (Mahalanobis radius^2 <= chi2_3(0.9)) around the
 sample mean; ``axes`` = the share of coordinates inside their central 90 % per-axis intervals.
 
-Configurations: ``none`` (the decoded pose is the pose: the prior taken as exact), ``gp`` (the leaf GPs'
-own predictive feature variance, linearised), ``empirical`` (the prior's error covariance measured by
-fitting clean held-out frames of the *training* clips, :func:`estimators.sampling.estimate_model_error`).
-The test clips reach nothing but the final scoring.
+Configurations: ``lco`` (the default and the headline: the prior's error measured **leave-clips-out**,
+:func:`estimators.sampling.leave_clips_out_model_error`: ``--folds`` fold models, fold ``k`` trained like
+the model under test on the training clips ``i % K != k`` (frames scaled to keep the spacing), each fitted
+to the clips it left out), ``none`` (the decoded pose is the pose: the prior taken as exact), ``gp`` (the
+leaf GPs' own predictive feature variance, linearised) and ``within`` (the error measured on held-out
+frames *inside* the model's own training clips, half-way between its training frames: the earlier,
+over-confident estimate). Only the training clips enter any model error; the test clips reach nothing but
+the final scoring.
 
 Throughput: seconds per 1000 ensemble steps for one frame (32 walkers, ``free="root"``: 7 parameters;
 and ``free="all"`` with 64 walkers), and per frame when ``--frames-per-clip`` frames of all clips are
@@ -20,7 +24,10 @@ sampled in lockstep.
 
 Run::
 
-    python bench/bench_sampling.py --model /tmp/sampling/dog_n1000.safetensors
+    python bench/bench_sampling.py --model /tmp/sampling/dog1000.safetensors --fold-dir /tmp/sampling/folds
+
+(models missing there are trained first: 1000 frames, 150 L-BFGS iterations, lengthscale floor 0.3, as
+``hgplvm train --frames 1000 --iters 150``).
 """
 
 from __future__ import annotations
@@ -83,16 +90,24 @@ def calibration_table(res, sim, parts: np.ndarray, level: float = 0.9) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="/tmp/sampling/dog_n1000.safetensors",
-                    help="trained DogModel (trained here on 1000 training frames when missing)")
-    ap.add_argument("--train-frames", type=int, default=1000, help="frames the model was trained on")
+    ap.add_argument("--model", default="/tmp/sampling/dog1000.safetensors",
+                    help="trained DogModel (trained here on --train-frames training frames when missing)")
+    ap.add_argument("--train-frames", type=int, default=1000, help="frames of the model when trained here")
+    ap.add_argument("--train-iters", type=int, default=150, help="L-BFGS iterations of models trained here")
     ap.add_argument("--frames-per-clip", type=int, default=5)
     ap.add_argument("--steps", type=int, default=800)
     ap.add_argument("--burn", type=int, default=200)
     ap.add_argument("--walkers", type=int, default=64)
-    ap.add_argument("--configs", nargs="+", default=["none", "gp", "empirical"])
+    ap.add_argument("--configs", nargs="+", default=["none", "lco"], choices=("none", "gp", "within", "lco"))
     ap.add_argument("--tree-variance", default="map", choices=("map", "exact"))
-    ap.add_argument("--held-out", type=int, default=300, help="held-out training frames for the model error")
+    ap.add_argument("--folds", type=int, default=5, help="leave-clips-out folds over the training clips")
+    ap.add_argument("--use-folds", type=int, nargs="+", default=None, help="folds to use (default all)")
+    ap.add_argument("--fold-dir", default="/tmp/sampling/folds",
+                    help="fold models fold<k>of<K>.safetensors (trained here when missing)")
+    ap.add_argument("--fold-every", type=int, default=10, help="every n-th frame of the left-out clips")
+    ap.add_argument("--model-error-file", default=None,
+                    help="the lco model error (.npz): read when it exists, else measured and written there")
+    ap.add_argument("--held-out", type=int, default=300, help="'within': held-out frames inside training clips")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--occlusion-rate", type=float, default=None,
                     help="share of frames with one leg occluded (default: the protocol's 0.30)")
@@ -104,7 +119,13 @@ def main() -> int:
 
     from estimators.dog import DogModel, read_motions, train_dog_model
     from estimators.evaluate import test_frames
-    from estimators.sampling import estimate_model_error, sample_pose_posterior
+    from estimators.sampling import (
+        ModelError,
+        estimate_model_error,
+        leave_clips_out_folds,
+        leave_clips_out_model_error,
+        sample_pose_posterior,
+    )
     from estimators.simulate import SETTINGS, point_parts, simulate_network, with_overrides
     from skeleton import dogs
 
@@ -112,13 +133,17 @@ def main() -> int:
                             f"{platform.python_version()}, torch {torch.__version__}",
                  "args": vars(args)}
     t_all = time.perf_counter()
-    train_clips = read_motions(DATA / "train")
+    train_files = sorted((DATA / "train").glob("*.bvh"))
+    train_clips = read_motions(train_files)
     mp = Path(args.model)
+    recipe = {"max_iter": args.train_iters, "model_options": {"lengthscale_floor": 0.3}, "seed": 0}
     if mp.is_file():
         model = DogModel.load(mp)
     else:
-        print(f"training the dog model on {args.train_frames} frames (300 L-BFGS steps) ...", flush=True)
-        model = train_dog_model(train_clips, num_frames=args.train_frames, max_iter=300, seed=0)
+        print(f"training the dog model on {args.train_frames} frames ({args.train_iters} L-BFGS steps) ...",
+              flush=True)
+        model = train_dog_model(train_clips, num_frames=args.train_frames, **recipe)
+        mp.parent.mkdir(parents=True, exist_ok=True)
         model.save(mp)
     n_train = int(model.prior.num_frames)
     print(f"model: {mp} ({n_train} training frames, info {model.info.get('iterations')} iterations)")
@@ -164,20 +189,63 @@ def main() -> int:
           f"{fit_err[~sim.occluded].mean():.1f} mm, occluded {fit_err[sim.occluded].mean():.1f} mm", flush=True)
 
     results = {}
+    def lco_error():
+        mf = Path(args.model_error_file) if args.model_error_file else None
+        if mf is not None and mf.is_file():
+            me = ModelError.load(mf)
+            print(f"lco model error read from {mf}", flush=True)
+            return me
+        K = args.folds
+        total = sum(m.num_frames for m in train_clips)
+        fold_models = []
+        for k in args.use_folds if args.use_folds is not None else range(K):
+            fp = Path(args.fold_dir) / f"fold{k}of{K}.safetensors"
+            if not fp.is_file():
+                kept = [m for i, m in enumerate(train_clips) if i % K != k]
+                n = round(n_train * sum(m.num_frames for m in kept) / total)
+                print(f"training fold model {k}/{K} on {n} frames of {len(kept)} clips ...", flush=True)
+                t1 = time.perf_counter()
+                fm = train_dog_model(kept, num_frames=n, **recipe)
+                fp.parent.mkdir(parents=True, exist_ok=True)
+                fm.save(fp)
+                print(f"  {time.perf_counter() - t1:.0f} s", flush=True)
+            fold_models.append(fp)
+        t1 = time.perf_counter()
+        folds = leave_clips_out_folds(fold_models, train_clips, every=args.fold_every)
+        me = leave_clips_out_model_error(folds, sigma=sigma)
+        secs = time.perf_counter() - t1
+        me.info["seconds"] = secs
+        if mf is not None:
+            me.save(mf)
+        print(f"lco model error: {len(folds)} fold model(s) ({[str(f) for f in fold_models]}), each fitted to the "
+              f"training clips it left out, every {args.fold_every}th frame: {me.info['frames']} frames of "
+              f"{len(me.info['clips'])} clips, {secs:.0f} s", flush=True)
+        return me
+
+    results: dict = {}
+    errors: dict = {}  # the measured model errors, for the throughput runs
     for cfg in args.configs:
         me = cfg
-        if cfg == "empirical":
-            held, pick, half = held_out_training_frames(train_clips, n_train, args.held_out)
+        if cfg in ("within", "lco"):
             t0 = time.perf_counter()
-            me = estimate_model_error(model, held, sigma=sigma)
-            print(f"model error from {me.info['frames']} held-out training frames (half-way between the model's "
-                  f"training frames, none of them trained on): mean error {me.info['mean_error_mm']:.1f} mm, "
+            if cfg == "within":
+                held, pick, half = held_out_training_frames(train_clips, n_train, args.held_out)
+                me = estimate_model_error(model, held, sigma=sigma, allow_training_clips=True)
+                print(f"within-clip model error from {me.info['frames']} held-out frames of the training clips "
+                      f"(half-way between the model's training frames, none of them trained on)", flush=True)
+            else:
+                me = lco_error()
+            print(f"  [{cfg}] seen points: mean error {me.info['mean_error_mm']:.1f} mm; one leg hidden in turn: "
+                  f"hidden points {me.info['occluded']['mean_error_mm']:.1f} mm, the points still seen RMS "
+                  f"{', '.join(f'{v:.1f}' for v in me.info['hidden_seen_rms_mm'])} mm (the same points with all "
+                  f"seen: {', '.join(f'{v:.1f}' for v in me.info['clean_seen_rms_mm'])} mm); "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
-            print(f"  the same frames with one leg hidden in turn: hidden points' mean error "
-                  f"{me.info['occluded']['mean_error_mm']:.1f} mm", flush=True)
-            out["model_error"] = {"frames": me.info["frames"], "mean_error_mm": me.info["mean_error_mm"],
-                                  "point_rms_mm": me.info["point_rms_mm"], "occluded": me.info["occluded"],
-                                  "seconds": time.perf_counter() - t0}
+            errors[cfg] = me
+            out.setdefault("model_error", {})[cfg] = {
+                "frames": me.info["frames"], "clips": me.info["clips"], "mean_error_mm": me.info["mean_error_mm"],
+                "point_rms_mm": me.info["point_rms_mm"], "occluded": me.info["occluded"],
+                "hidden_seen_rms_mm": me.info["hidden_seen_rms_mm"],
+                "clean_seen_rms_mm": me.info["clean_seen_rms_mm"], "seconds": time.perf_counter() - t0}
         t0 = time.perf_counter()
         res = sample_pose_posterior(model, X, C, fit=fit, sigma=sigma, free="all", tree_variance=args.tree_variance,
                                     model_error=me, walkers=args.walkers, steps=args.steps, burn=args.burn,
@@ -207,13 +275,17 @@ def main() -> int:
     if not args.skip_throughput:
         one = X[:1], C[:1]
         tp = {}
-        for free, walkers in (("root", 32), ("all", 64)):
+        runs = [("root", 32, "none"), ("all", 64, "none")]
+        if errors:
+            runs += [("root", 32, k) for k in errors] + [("all", 64, k) for k in errors]
+        for free, walkers, mek in runs:
             f1 = fit_to_joints(model, *one, free=free, loss="squared", sigma=sigma)
             r = sample_pose_posterior(model, *one, fit=f1, sigma=sigma, free=free, tree_variance="map",
+                                      model_error=errors.get(mek, "none"),
                                       walkers=walkers, steps=args.throughput_steps, burn=0, seed=1)
-            tp[f"{free}_{walkers}"] = {"wall": r.info["seconds_per_1000_steps"],
-                                       "cpu": r.info["cpu_seconds_per_1000_steps"]}
-            print(f"throughput, one frame, free={free!r}, {walkers} walkers, {r.num_parameters} parameters: "
+            tp[f"{free}_{walkers}_{mek}"] = {"wall": r.info["seconds_per_1000_steps"],
+                                             "cpu": r.info["cpu_seconds_per_1000_steps"]}
+            print(f"throughput [{mek}], one frame, free={free!r}, {walkers} walkers, {r.num_parameters} parameters: "
                   f"{r.info['seconds_per_1000_steps']:.1f} s wall ({r.info['cpu_seconds_per_1000_steps']:.1f} s CPU) "
                   f"per 1000 ensemble steps ({args.throughput_steps} steps timed)", flush=True)
         if args.configs:

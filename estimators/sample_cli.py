@@ -10,9 +10,17 @@ writes; or an ``.npy`` of joints), samples each frame's pose posterior with emce
 and prints a summary; ``--summary`` also writes it as JSON (per frame: acceptance, autocorrelation times,
 effective sample sizes, per-joint standard deviations and RMS spread in mm).
 
-Calibrated uncertainty needs the prior's own error: ``--model-error-from HELD_OUT.bvh ...`` measures it on
-frames the model was not trained on (:func:`estimators.sampling.estimate_model_error`; ``--save-model-error``
-keeps it), ``--model-error FILE.npz`` reuses it; ``--model-error none`` (default) takes the prior as exact.
+Calibrated uncertainty needs the prior's own error on clips it never saw. The default way to measure it
+is **leave-clips-out** (:func:`estimators.sampling.leave_clips_out_model_error`): train fold models the
+same way as MODEL but each without some training clips (``hgplvm train CLIPS... --frames N``, e.g. five
+folds of every 5th clip, ``N`` scaled to keep the frame spacing), then
+``--model-error-folds FOLD0.safetensors ... --model-error-clips TRAIN_DIR``: every fold model is fitted to
+the training clips it left out (every ``--model-error-every``-th frame) and the errors are pooled.
+``--model-error-from CLIPS`` measures the error of MODEL itself on clips it was never trained on (its own
+training clips are refused: frames between its training frames are far easier than a new clip).
+``--save-model-error`` keeps the measurement, ``--model-error FILE.npz`` reuses it (``bench/
+bench_sampling.py --save-model-error`` writes one); ``--model-error none`` (the default when nothing is
+given, with a warning) takes the prior as exact and is over-confident.
 """
 
 from __future__ import annotations
@@ -131,19 +139,35 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     if len(args.sigma) not in (1, 3):
         raise ValueError(f"--sigma takes 1 or 3 values (m), got {len(args.sigma)}")
     me: Any = args.model_error
-    if args.model_error_from:
+    if args.model_error_folds or args.model_error_from:
         from .dog import read_motions
-        from .sampling import estimate_model_error
+        from .sampling import (
+            estimate_model_error,
+            leave_clips_out_folds,
+            leave_clips_out_model_error,
+        )
 
-        held = [m.subsample(args.model_error_every) for m in read_motions(args.model_error_from)]
-        me = estimate_model_error(model, held, sigma=sigma, progress=not args.no_progress)
-        print(f"model error from {me.info['frames']} frames of {len(held)} clip(s): mean error "
+        if args.model_error_folds:
+            if not args.model_error_clips:
+                raise ValueError("--model-error-folds needs --model-error-clips (the training clips)")
+            folds = leave_clips_out_folds(args.model_error_folds, read_motions(args.model_error_clips),
+                                          every=args.model_error_every)
+            me = leave_clips_out_model_error(folds, sigma=sigma, progress=not args.no_progress)
+            what = f"leave-clips-out over {len(folds)} fold model(s), {len(me.info['clips'])} left-out clips"
+        else:
+            held = [m.subsample(args.model_error_every) for m in read_motions(args.model_error_from)]
+            me = estimate_model_error(model, held, sigma=sigma, progress=not args.no_progress)
+            what = f"{len(held)} clip(s) the model never saw"
+        print(f"model error from {me.info['frames']} frames ({what}): mean error "
               f"{me.info['mean_error_mm']:.1f} mm (seen), {me.info['occluded']['mean_error_mm']:.1f} mm (leg hidden)")
         if args.save_model_error:
             me.save(args.save_model_error)
             print(f"wrote {args.save_model_error}")
     elif me not in ("none", "gp"):
         me = ModelError.load(me)
+    elif me == "none":
+        print("hgplvm sample: warning: no model error (--model-error none): the prior is taken as exact and the "
+              "credible regions are too small; see --model-error-folds", file=sys.stderr)
     res = sample_pose_posterior(
         model, X, C, sigma=sigma, noise=args.noise, df=args.df, weights=args.weights, free=args.free,
         rotation=args.rotation, tree_variance=args.tree_variance, model_error=me, shape=args.shape,
@@ -186,11 +210,17 @@ def add_sample_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
                    help="sampled rotation (fixed: rigid transform held at the fit)")
     p.add_argument("--tree-variance", choices=("exact", "map"), default="exact")
     p.add_argument("--model-error", default="none",
-                   help="none, gp, or a .npz written by ModelError.save (estimate_model_error)")
+                   help="none, gp, or a .npz written by ModelError.save (e.g. by --save-model-error)")
+    p.add_argument("--model-error-folds", nargs="+", default=None, metavar="MODEL",
+                   help="leave-clips-out model error (the default way): fold models trained like MODEL without "
+                        "some training clips; each is fitted to the --model-error-clips it left out")
+    p.add_argument("--model-error-clips", nargs="+", default=None, metavar="BVH",
+                   help="the training clips (files/folders) for --model-error-folds (never test data)")
     p.add_argument("--model-error-from", nargs="+", default=None, metavar="BVH",
-                   help="measure the model error on these BVH files/folders (frames the model was NOT trained "
-                        "on; never test data) and use it")
-    p.add_argument("--model-error-every", type=int, default=10, help="use every n-th frame of --model-error-from")
+                   help="measure MODEL's own error on these clips (clips it was NOT trained on; never test "
+                        "data) and use it")
+    p.add_argument("--model-error-every", type=int, default=10,
+                   help="use every n-th frame of the model-error clips")
     p.add_argument("--save-model-error", default=None, help="write the measured model error (.npz) here")
     p.add_argument("--shape", action="store_true", help="also sample the shape coefficients")
     p.add_argument("--walkers", type=int, default=None, help="default max(32, 2 n + 2)")

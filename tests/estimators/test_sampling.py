@@ -218,6 +218,14 @@ def test_empirical_model_error(dog, seen_and_hidden, tmp_path) -> None:
     me = estimate_model_error(model, [held])
     P = X.shape[1]
     assert me.covariance.shape == (3 * P, 3 * P) and me.occluded.shape == (P, 3, 3)
+    assert me.hidden.shape == (4, 3 * P, 3 * P) and me.hidden_points.shape == (4, P)
+    legs4 = np.isin(parts, ["back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg"])
+    np.testing.assert_array_equal(me.hidden_points.sum(0), legs4)  # each leg point in exactly one group
+    # a group's hidden block is its points' occluded second moment (the same fits)
+    for g in range(4):
+        for j in np.flatnonzero(me.hidden_points[g]):
+            np.testing.assert_allclose(me.hidden[g, 3 * j:3 * j + 3, 3 * j:3 * j + 3], me.occluded[j])
+    assert len(me.info["hidden_seen_rms_mm"]) == len(me.info["clean_seen_rms_mm"]) == 4
     assert np.all(np.linalg.eigvalsh(me.covariance) > -1e-12)
     legs = np.isin(parts, ["back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg"])
     assert np.isfinite(me.occluded[legs]).all() and np.isnan(me.occluded[~legs]).all()
@@ -234,7 +242,10 @@ def test_empirical_model_error(dog, seen_and_hidden, tmp_path) -> None:
     np.testing.assert_array_equal(back.joint_cov, wide.joint_cov)
     assert back.parameter_names == wide.parameter_names and back.info["model_error"] == "empirical"
     me.save(tmp_path / "me.npz")
-    np.testing.assert_array_equal(ModelError.load(tmp_path / "me.npz").occluded, me.occluded)
+    back_me = ModelError.load(tmp_path / "me.npz")
+    np.testing.assert_array_equal(back_me.occluded, me.occluded)
+    np.testing.assert_array_equal(back_me.hidden, me.hidden)
+    np.testing.assert_array_equal(back_me.hidden_points, me.hidden_points)
     if h5 is not None:
         import emcee
 
@@ -242,6 +253,84 @@ def test_empirical_model_error(dog, seen_and_hidden, tmp_path) -> None:
             stored = emcee.backends.HDFBackend(str(h5), name=f"frame_{t}", read_only=True).get_chain()
             np.testing.assert_array_equal(stored, wide.chain[t])
         assert not (tmp_path / "chain.h5.partial").exists()
+
+
+def test_model_error_is_measured_on_unseen_clips_only(dog) -> None:
+    """The model's own training clips are refused (frames between its training frames are too easy);
+    leave-clips-out pairs a fold model with exactly the clips it was not trained on."""
+    from estimators.dog import read_motions
+    from estimators.sampling import (
+        estimate_model_error,
+        leave_clips_out_folds,
+        leave_clips_out_model_error,
+    )
+
+    model, truth, parts = dog
+    train = require_data("mann-dog", "train")
+    own, other = read_motions([train / "D1_007_KAN01_001.bvh", train / "D1_006_KAN01_001.bvh"])
+    with pytest.raises(ValueError, match="trained on.*D1_007"):
+        estimate_model_error(model, [own.slice(1, 1200, 8)])
+    folds = leave_clips_out_folds([model], [own, other], every=25)
+    assert len(folds) == 1 and [m.name for m in folds[0][1]] == ["D1_006_KAN01_001"]
+    assert folds[0][1][0].num_frames == len(range(0, other.num_frames, 25))
+    with pytest.raises(ValueError, match="leaves none out"):
+        leave_clips_out_folds([model], [own])
+    with pytest.raises(ValueError, match="never scores"):
+        leave_clips_out_model_error(folds, allow_training_clips=True)
+
+
+def test_model_error_pool_weights_by_frames() -> None:
+    """Pooled second moments are the frame- (point-) weighted means of the folds' second moments."""
+    rng = np.random.default_rng(0)
+    P, G = 4, 2
+    hp = np.array([[1, 1, 0, 0], [0, 0, 1, 1]], dtype=bool)
+
+    def fold(n: int) -> ModelError:
+        A = rng.standard_normal((3 * P, 3 * P))
+        occ = np.stack([np.eye(3) * rng.uniform(1, 2) for _ in range(P)])
+        hid = np.stack([A @ A.T * rng.uniform(1, 2) for _ in range(G)])
+        info = {"frames": n, "clips": [f"c{n}"], "mean_error_mm": float(n),
+                "occluded": {"groups": [["a"], ["b"]], "points": 2 * n, "counts": [n // 2] * P,
+                             "mean_error_mm": 2.0 * n},
+                "hidden_frames": [n // 2, n - n // 2]}
+        return ModelError(A @ A.T, occ, info, hid, hp)
+
+    a, b = fold(10), fold(30)
+    pooled = ModelError.pool([a, b])
+    np.testing.assert_allclose(pooled.covariance, (10 * a.covariance + 30 * b.covariance) / 40)
+    np.testing.assert_allclose(pooled.occluded, (5 * a.occluded + 15 * b.occluded) / 20)
+    np.testing.assert_allclose(pooled.hidden[1], (5 * a.hidden[1] + 15 * b.hidden[1]) / 20)
+    assert pooled.info["frames"] == 40 and pooled.info["clips"] == ["c10", "c30"]
+    assert pooled.info["mean_error_mm"] == pytest.approx(25.0)
+    np.testing.assert_array_equal(pooled.hidden_points, hp)
+    with pytest.raises(ValueError, match="no model errors"):
+        ModelError.pool([])
+    with pytest.raises(ValueError, match="hidden_points"):
+        ModelError(a.covariance, hidden=a.hidden, hidden_points=hp[:, :2])
+
+
+def test_hidden_group_covariance_is_used_for_its_occlusion_pattern(dog) -> None:
+    """A frame whose unseen points are exactly one occlusion group gets that group's joint residual
+    covariance (rotated into the camera); a frame that sees everything the all-seen covariance."""
+    model, truth, parts = dog
+    Xv, Cv = _observe(truth, parts, None, seed=6)
+    Xo, Co = _observe(truth, parts, "back_left_leg", seed=6)
+    X, C = np.concatenate([Xv, Xo]), np.concatenate([Cv, Co])
+    P = X.shape[1]
+    legs = ["back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg"]
+    hp = np.stack([parts == leg for leg in legs])
+    base = np.kron(np.eye(P), 1e-4 * np.eye(3))
+    hid = np.stack([np.kron(np.eye(P), (2e-4 + 1e-4 * g) * np.eye(3)) for g in range(4)])
+    me = ModelError(base, np.full((P, 3, 3), np.nan), {"frames": 100}, hid, hp)
+    lat = {k: np.repeat(v.X.detach()[:1].numpy(), 2, 0) for k, v in model.prior.nodes.items()}
+    yaw = 0.3
+    R = np.array([[math.cos(yaw), 0, math.sin(yaw)], [0, 1, 0], [-math.sin(yaw), 0, math.cos(yaw)]])
+    post = PosePosterior(model, X, C, lat, np.stack([R, R]), np.zeros((2, 3)), model_error=me)
+    post.linearise(post.start())
+    S = post._lin["S"].numpy()
+    Rb = np.kron(np.eye(P), R)
+    np.testing.assert_allclose(S[0], Rb @ base @ Rb.T, atol=1e-15)
+    np.testing.assert_allclose(S[1], Rb @ hid[0] @ Rb.T, atol=1e-15)
 
 
 def test_pose_log_prob_matches_the_fit_objective(dog) -> None:
