@@ -107,6 +107,8 @@ def main() -> int:
     ap.add_argument("--fold-every", type=int, default=10, help="every n-th frame of the left-out clips")
     ap.add_argument("--model-error-file", default=None,
                     help="the lco model error (.npz): read when it exists, else measured and written there")
+    ap.add_argument("--model-error-only", action="store_true",
+                    help="only measure (and cache) the lco model error of the folds, then stop")
     ap.add_argument("--held-out", type=int, default=300, help="'within': held-out frames inside training clips")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--occlusion-rate", type=float, default=None,
@@ -150,6 +152,60 @@ def main() -> int:
     sk = model.skeleton
     parts = point_parts(dogs.MANN_PARTS, sk.names, sk.end_site_parents)
 
+    noise = with_overrides(SETTINGS["default"], outlier_rate=0.0)
+    sigma = (noise.sigma_xy, noise.sigma_xy, noise.sigma_z)
+
+    def lco_error():
+        mf = Path(args.model_error_file) if args.model_error_file else None
+        if mf is not None and mf.is_file():
+            me = ModelError.load(mf)
+            print(f"lco model error read from {mf}", flush=True)
+            return me
+        K = args.folds
+        total = sum(m.num_frames for m in train_clips)
+        fold_models = []
+        for k in args.use_folds if args.use_folds is not None else range(K):
+            fp = Path(args.fold_dir) / f"fold{k}of{K}.safetensors"
+            if not fp.is_file():
+                kept = [m for i, m in enumerate(train_clips) if i % K != k]
+                n = round(n_train * sum(m.num_frames for m in kept) / total)
+                print(f"training fold model {k}/{K} on {n} frames of {len(kept)} clips ...", flush=True)
+                t1 = time.perf_counter()
+                fm = train_dog_model(kept, num_frames=n, **recipe)
+                fp.parent.mkdir(parents=True, exist_ok=True)
+                fm.save(fp)
+                print(f"  {time.perf_counter() - t1:.0f} s", flush=True)
+            fold_models.append(fp)
+        t1 = time.perf_counter()
+        per_fold = []
+        for fp in fold_models:  # each fold's measurement is cached beside its model
+            cache = fp.with_name(fp.name.replace(".safetensors", f".error_every{args.fold_every}.npz"))
+            if cache.is_file():
+                per_fold.append(ModelError.load(cache))
+                continue
+            t2 = time.perf_counter()
+            e = leave_clips_out_model_error(leave_clips_out_folds([fp], train_clips, every=args.fold_every),
+                                            sigma=sigma)
+            e.save(cache)
+            per_fold.append(e)
+            print(f"  fold {fp.name}: {e.info['frames']} frames of the clips {e.info['clips']}: seen "
+                  f"{e.info['mean_error_mm']:.1f} mm, hidden leg {e.info['occluded']['mean_error_mm']:.1f} mm "
+                  f"({time.perf_counter() - t2:.0f} s)", flush=True)
+        me = ModelError.pool(per_fold)
+        me.info["method"] = f"leave-clips-out, {len(per_fold)} fold(s)"
+        secs = time.perf_counter() - t1
+        me.info["seconds"] = secs
+        if mf is not None:
+            me.save(mf)
+        print(f"lco model error: {len(per_fold)} fold model(s) ({[str(f) for f in fold_models]}), each fitted to the "
+              f"training clips it left out, every {args.fold_every}th frame: {me.info['frames']} frames of "
+              f"{len(me.info['clips'])} clips, {secs:.0f} s", flush=True)
+        return me
+
+    if args.model_error_only:
+        lco_error()
+        return 0
+
     # --- test frames and simulated network output (seeded per clip)
     clips = read_motions(DATA / "test")
     sub = test_frames(clips, 20)
@@ -180,7 +236,6 @@ def main() -> int:
     # --- MAP fit once (shared by every configuration)
     from estimators.fitting import fit_to_joints
 
-    sigma = (noise.sigma_xy, noise.sigma_xy, noise.sigma_z)
     t0 = time.perf_counter()
     fit = fit_to_joints(model, X, C, free="all", loss="squared", sigma=sigma)
     out["fit_seconds"] = time.perf_counter() - t0
@@ -189,39 +244,6 @@ def main() -> int:
           f"{fit_err[~sim.occluded].mean():.1f} mm, occluded {fit_err[sim.occluded].mean():.1f} mm", flush=True)
 
     results = {}
-    def lco_error():
-        mf = Path(args.model_error_file) if args.model_error_file else None
-        if mf is not None and mf.is_file():
-            me = ModelError.load(mf)
-            print(f"lco model error read from {mf}", flush=True)
-            return me
-        K = args.folds
-        total = sum(m.num_frames for m in train_clips)
-        fold_models = []
-        for k in args.use_folds if args.use_folds is not None else range(K):
-            fp = Path(args.fold_dir) / f"fold{k}of{K}.safetensors"
-            if not fp.is_file():
-                kept = [m for i, m in enumerate(train_clips) if i % K != k]
-                n = round(n_train * sum(m.num_frames for m in kept) / total)
-                print(f"training fold model {k}/{K} on {n} frames of {len(kept)} clips ...", flush=True)
-                t1 = time.perf_counter()
-                fm = train_dog_model(kept, num_frames=n, **recipe)
-                fp.parent.mkdir(parents=True, exist_ok=True)
-                fm.save(fp)
-                print(f"  {time.perf_counter() - t1:.0f} s", flush=True)
-            fold_models.append(fp)
-        t1 = time.perf_counter()
-        folds = leave_clips_out_folds(fold_models, train_clips, every=args.fold_every)
-        me = leave_clips_out_model_error(folds, sigma=sigma)
-        secs = time.perf_counter() - t1
-        me.info["seconds"] = secs
-        if mf is not None:
-            me.save(mf)
-        print(f"lco model error: {len(folds)} fold model(s) ({[str(f) for f in fold_models]}), each fitted to the "
-              f"training clips it left out, every {args.fold_every}th frame: {me.info['frames']} frames of "
-              f"{len(me.info['clips'])} clips, {secs:.0f} s", flush=True)
-        return me
-
     results: dict = {}
     errors: dict = {}  # the measured model errors, for the throughput runs
     for cfg in args.configs:

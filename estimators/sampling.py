@@ -31,6 +31,18 @@ Start: :func:`estimators.fitting.fit_to_joints` (``loss="squared"``, the given `
 exact log posterior with :func:`estimators.fitting.batched_lbfgs`; walkers are drawn from the Laplace
 approximation at that mode (Hessian by central differences of the gradient), shrunk by ``init_scale``.
 
+Model error
+-----------
+The decoded pose is not the true pose: taken as exact (``model_error="none"``) the posterior is
+over-confident, most of all for occluded joints, which only the tree holds. ``model_error=`` a
+:class:`ModelError` adds the prior's measured error in the points: its second moment on seen points is
+added to the noise of the visible joints, and the true joints given the parameters are the conditional
+Gaussian around the decoded pose (:meth:`PosePosterior.linearise`); a frame with one occlusion group
+unseen uses the joint residual covariance of fits with that group hidden. Measure it **leave-clips-out**
+(:func:`leave_clips_out_model_error`, the default of the bench and ``hgplvm sample``): fold models
+trained like the model under test, each without some training clips, are fitted to the clips they left
+out, so the error is the one on unseen clips; frames inside the training clips are much easier.
+
 Latent posterior (:func:`sample_latent_posterior`)
 --------------------------------------------------
 For new feature rows ``y*`` (with an optional mask of observed columns)::

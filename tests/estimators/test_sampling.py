@@ -413,3 +413,12 @@ def test_student_t_and_cli(dog, tmp_path, capsys) -> None:
     rc = main(["sample", str(mpath), str(jpath), "--out", str(out), "--frames", "0", "--free", "root",
                "--model-error", str(mefile), "--steps", "40", "--walkers", "16", "--no-progress"])
     assert rc == 0 and PosteriorSamples.load(out).info["model_error"] == "empirical"
+    # the model error is measured on clips the model never saw: its own training clip is refused
+    own = str(require_data("mann-dog", "train") / "D1_007_KAN01_001.bvh")
+    rc = main(["sample", str(mpath), str(jpath), "--out", str(out), "--model-error-from", own, "--no-progress"])
+    assert rc == 2 and "trained on" in capsys.readouterr().err
+    rc = main(["sample", str(mpath), str(jpath), "--out", str(out), "--model-error-folds", str(mpath)])
+    assert rc == 2 and "--model-error-clips" in capsys.readouterr().err
+    rc = main(["sample", str(mpath), str(jpath), "--out", str(out), "--model-error-folds", str(mpath),
+               "--model-error-clips", own])
+    assert rc == 2 and "leaves none out" in capsys.readouterr().err
