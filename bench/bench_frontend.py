@@ -241,22 +241,32 @@ def e2e_figure(path: str, test: SyntheticRGBD, idx: np.ndarray, ev, frame: int, 
     sets = {"truth": (ev.truth[frame], "w"), "hourglass": (ev.joints[frame], "tab:red")}
     if ev.fitted is not None:
         sets["hourglass + H-GPLVM fit"] = (ev.fitted[frame], "tab:cyan")
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.6))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.6))
+    rows, cols = np.nonzero(frames.mask[k])
+    pad = 0.35 * max(np.ptp(rows), np.ptp(cols)) + 10
     axes[0].imshow(frames.rgbd[k, ..., :3])
-    d = np.where(frames.mask[k], frames.rgbd[k, ..., 3], np.nan)
-    im = axes[1].imshow(d, cmap="viridis")
-    fig.colorbar(im, ax=axes[1], fraction=0.04, label="depth (m)")
+    for label, (pts, colour) in sets.items():
+        uv = cam.project(pts)
+        for j, p in enumerate(parents):
+            if p >= 0:
+                axes[0].plot(uv[[p, j], 0], uv[[p, j], 1], "-", color=colour, lw=1.5, alpha=0.9)
+        axes[0].plot(uv[:, 0], uv[:, 1], "o", color=colour, ms=3, label=label)
+        # top view: camera x (right) against depth z (away from the camera)
+        for j, p in enumerate(parents):
+            if p >= 0:
+                axes[1].plot(pts[[p, j], 0], pts[[p, j], 2], "-", color="k" if colour == "w" else colour, lw=1.5)
+        axes[1].plot(pts[:, 0], pts[:, 2], "o", color="k" if colour == "w" else colour, ms=3,
+                     label=label if colour != "w" else "truth (black)")
+    axes[0].set_xlim(cols.min() - pad, cols.max() + pad)
+    axes[0].set_ylim(rows.max() + pad, rows.min() - pad)
+    axes[0].set_title("image (colour), joints projected", fontsize=9)
+    axes[0].set_axis_off()
+    axes[1].set_aspect("equal")
+    axes[1].set_xlabel("camera x (m)")
+    axes[1].set_ylabel("depth z (m)")
+    axes[1].set_title("top view (camera x against depth)", fontsize=9)
+    axes[1].legend(loc="best", fontsize=8)
     errs = {}
-    for ax in axes:
-        for label, (pts, colour) in sets.items():
-            uv = cam.project(pts)
-            for j, p in enumerate(parents):
-                if p >= 0:
-                    ax.plot(uv[[p, j], 0], uv[[p, j], 1], "-", color=colour, lw=1.5, alpha=0.9)
-            ax.plot(uv[:, 0], uv[:, 1], "o", color=colour, ms=3, label=label if ax is axes[0] else None)
-        ax.set_xlim(0, cam.width)
-        ax.set_ylim(cam.height, 0)
-        ax.set_axis_off()
     for label, (pts, _) in sets.items():
         if label != "truth":
             errs[label] = score_joints(pts[None], ev.truth[frame][None]).mpjpe_mm
@@ -342,6 +352,10 @@ def bench_tune(args: argparse.Namespace) -> dict:
         "uniform, sigma 60 mm": {"power": 0.0, "sigma": 0.06},
         "uniform, free root": {"power": 0.0, "free": "root"},
         "uniform, prior weight 4": {"power": 0.0, "prior_weight": 4.0},
+        "uniform, sigma = hourglass rms, no sequence starts": {"power": 0.0, "sigma": r, "sequence": False},
+        "uniform, sigma (rms x, rms y, 0.5 m)": {"power": 0.0, "sigma": (r[0], r[1], 0.5)},
+        "uniform, sigma (rms x, rms y, 2 m)": {"power": 0.0, "sigma": (r[0], r[1], 2.0)},
+        "uniform, sigma = hourglass rms, 8 starts": {"power": 0.0, "sigma": r, "starts": 8, "candidates": 32},
     }
     if args.tune_configs:
         keep = [int(i) for i in args.tune_configs.split(",")]
