@@ -38,18 +38,44 @@ class NotPositiveDefiniteError(ValueError):
     """A covariance matrix stayed non positive definite after the largest allowed jitter."""
 
 
+#: Smallest n for which the CPU paths go through scipy's LAPACK (below it torch's own routines are as fast and
+#: skip the thread-limit context).
+LAPACK_MIN_SIZE = 400
+_controller = None
+
+
+def _lapack():
+    """scipy's LAPACK wrappers and a context that holds scipy's BLAS to torch's thread count.
+
+    Without it OpenBLAS runs on every core whatever ``torch.set_num_threads`` says, and on a busy machine its
+    spinning threads made one n = 300 factorisation 700x slower (0.62 s against 0.9 ms on one thread).
+    """
+    global _controller
+    from scipy.linalg import lapack
+
+    if _controller is None:
+        from threadpoolctl import ThreadpoolController
+
+        _controller = ThreadpoolController()
+    return lapack, _controller.limit(limits=torch.get_num_threads(), user_api="blas")
+
+
+def _lapack_ok(A: torch.Tensor) -> bool:
+    return (
+        A.ndim == 2
+        and A.shape[0] >= LAPACK_MIN_SIZE
+        and A.device.type == "cpu"
+        and A.dtype in (torch.float64, torch.float32)
+    )
+
+
 def _use_lapack(K: torch.Tensor) -> bool:
-    """Whether :func:`cholesky` factors ``K`` through scipy's LAPACK: one CPU matrix, no autograd through it.
+    """Whether :func:`cholesky` factors ``K`` through scipy's LAPACK: one large CPU matrix, no autograd.
 
     On the x86 CPUs measured here scipy's OpenBLAS ``potrf`` on the row-major matrix read as the column-major
     upper factor takes 0.14 s at n = 2000 (one thread) against 0.21 s for torch's (bench/RESULTS.md).
     """
-    return (
-        K.ndim == 2
-        and K.device.type == "cpu"
-        and K.dtype in (torch.float64, torch.float32)
-        and not (torch.is_grad_enabled() and K.requires_grad)
-    )
+    return _lapack_ok(K) and not (torch.is_grad_enabled() and K.requires_grad)
 
 
 def _torch_cholesky(K: torch.Tensor) -> tuple[torch.Tensor, bool]:
@@ -58,12 +84,12 @@ def _torch_cholesky(K: torch.Tensor) -> tuple[torch.Tensor, bool]:
 
 
 def _lapack_cholesky(K: torch.Tensor) -> tuple[torch.Tensor, bool]:
-    from scipy.linalg import lapack
-
+    lapack, threads = _lapack()
     potrf = lapack.dpotrf if K.dtype == torch.float64 else lapack.spotrf
     # the row-major lower triangle of K is the column-major upper triangle of K^T = K: factor that as
     # U^T U (U upper, column-major), whose transpose L = U^T comes back row-major without a copy
-    c, info = potrf(K.detach().contiguous().numpy().T, lower=0, clean=1)
+    with threads:
+        c, info = potrf(K.detach().contiguous().numpy().T, lower=0, clean=1)
     return torch.from_numpy(c.T), info == 0
 
 
@@ -147,11 +173,11 @@ def gaussian_log_density(K: torch.Tensor, T: torch.Tensor, *, where: str = "node
 def _cholesky_solve(T: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
     """``(L L^T)^-1 T``: scipy's ``potrs`` on the CPU (reads the row-major ``L`` as its column-major transpose,
     no copy; torch's ``cholesky_solve`` copies ``L`` first), torch elsewhere."""
-    if L.device.type == "cpu" and L.dtype in (torch.float64, torch.float32) and L.is_contiguous():
-        from scipy.linalg import lapack
-
+    if _lapack_ok(L) and L.is_contiguous():
+        lapack, threads = _lapack()
         potrs = lapack.dpotrs if L.dtype == torch.float64 else lapack.spotrs
-        x, info = potrs(L.detach().numpy().T, T.detach().numpy(), lower=0)
+        with threads:
+            x, info = potrs(L.detach().numpy().T, T.detach().numpy(), lower=0)
         if info == 0:
             return torch.from_numpy(x).to(T.dtype)
     return torch.cholesky_solve(T, L)
@@ -166,20 +192,22 @@ def _inverse_for_gradient(L: torch.Tensor, *, consume: bool) -> tuple[torch.Tens
     inverse overwrites ``L``'s storage (saving a copy of L; the caller must not use ``L`` again). Elsewhere
     ``cholesky_inverse`` (the full symmetric matrix, ``"full"``).
     """
-    if L.device.type == "cpu" and L.dtype in (torch.float64, torch.float32) and L.is_contiguous():
-        from scipy.linalg import lapack
-
+    if _lapack_ok(L) and L.is_contiguous():
+        lapack, threads = _lapack()
         potri = lapack.dpotri if L.dtype == torch.float64 else lapack.spotri
         Ln = L.detach().numpy()
         if consume:
             # row-major lower L = column-major upper U: potri writes the column-major upper triangle of the
             # inverse in place, i.e. its row-major lower triangle (above it L's zeros stay)
-            inv, info = potri(Ln.T, lower=0, overwrite_c=1)
-            if info == 0:
-                # a new tensor over the same memory: its in-place updates leave L's version counter alone
-                return torch.from_numpy(inv.T), "lower"
+            with threads:
+                inv, info = potri(Ln.T, lower=0, overwrite_c=1)
+            if info != 0:  # cannot happen for a factor potrf accepted (a zero pivot); L is spoilt now
+                raise NotPositiveDefiniteError(f"potri failed on a Cholesky factor (info {info})")
+            # a new tensor over the same memory: its in-place updates leave L's version counter alone
+            return torch.from_numpy(inv.T), "lower"
         else:
-            inv, info = potri(Ln, lower=1)
+            with threads:
+                inv, info = potri(Ln, lower=1)
             if info == 0:
                 # inv is column-major holding the lower triangle: its transpose is a row-major upper triangle
                 return torch.from_numpy(inv.T), "upper"

@@ -84,7 +84,7 @@ def iter_fit(
     patience: int = 5,
     gtol: float = 1e-6,
     max_time: float | None = None,
-    history_size: int = 50,
+    history_size: int = 20,
     train_latents: bool = True,
     progress: bool = False,
 ) -> Iterator[FitState]:
@@ -102,6 +102,11 @@ def iter_fit(
         ``patience`` consecutive steps, or when the gradient norm falls below ``gtol``.
     max_time : float, optional
         Wall-clock budget in seconds.
+    history_size : int
+        L-BFGS memory. 20 by measurement, which was mixed: after 50 iterations from the same start on CMU 35
+        (one node) 20 reached the highest objective at N = 2000, 50 at N = 500 and 1000 (differences < 0.7 %),
+        and after 100 iterations on the dog tree (600 frames), the product's main model, 20 beat 50
+        (bench/RESULTS.md, "history size").
     train_latents : bool
         False holds every latent fixed and fits only hyperparameters.
     progress : bool

@@ -115,10 +115,9 @@ def _generic(X, ls, s, noise, T):
 def test_fused_rbf_density_equals_gpytorch_kernel_path(lapack, monkeypatch):
     import hgplvm.linalg as hl
 
-    if not lapack:  # the torch code path (the one a CUDA device takes)
-        monkeypatch.setattr(hl, "_use_lapack", lambda K: False)
-        monkeypatch.setattr(hl, "_inverse_for_gradient", lambda L, consume: (
-            torch.cholesky_inverse(L).contiguous(), "full"))
+    # small matrices go through torch's routines (the path a CUDA device takes), large CPU ones through
+    # scipy's LAPACK: move the threshold so that both run at this size
+    monkeypatch.setattr(hl, "LAPACK_MIN_SIZE", 1 if lapack else 10**9)
     a = [t.clone().requires_grad_() for t in _fused_args()]
     b = [t.clone().requires_grad_() for t in _fused_args()]
     va = hl.rbf_gaussian_log_density(*a)
@@ -130,8 +129,11 @@ def test_fused_rbf_density_equals_gpytorch_kernel_path(lapack, monkeypatch):
         assert torch.allclose(x.grad, y.grad, rtol=1e-9, atol=1e-11), name
 
 
-def test_fused_rbf_density_gradcheck_and_second_backward():
+def test_fused_rbf_density_gradcheck_and_second_backward(monkeypatch):
+    import hgplvm.linalg as hl
     from hgplvm.linalg import rbf_gaussian_log_density
+
+    monkeypatch.setattr(hl, "LAPACK_MIN_SIZE", 1)  # the LAPACK path, which reuses the factor's memory
 
     args = [t.clone().requires_grad_() for t in _fused_args(n=12, q=2, d=3)]
     assert torch.autograd.gradcheck(rbf_gaussian_log_density, args)
@@ -146,8 +148,12 @@ def test_fused_rbf_density_gradcheck_and_second_backward():
         assert torch.allclose(g, t.grad, rtol=1e-12, atol=1e-14)
 
 
-def test_fused_rbf_density_float32_and_jitter():
+@pytest.mark.parametrize("lapack", [True, False])
+def test_fused_rbf_density_float32_and_jitter(lapack, monkeypatch):
+    import hgplvm.linalg as hl
     from hgplvm.linalg import rbf_gaussian_log_density
+
+    monkeypatch.setattr(hl, "LAPACK_MIN_SIZE", 1 if lapack else 10**9)
 
     X, ls, s, noise, T = _fused_args(dtype=torch.float32)
     v64 = rbf_gaussian_log_density(*[t.double() for t in (X, ls, s, noise, T)])
