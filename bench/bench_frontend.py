@@ -13,6 +13,16 @@
     rendered labels (21 joints + 6 end sites). ``--fit module:function`` plugs in a fitting callable
     ``fit(joints (N, J, 3), confidence (N, J)) -> (N, J, 3)`` (camera space, metres; frames clip by
     clip, in time) whose output is scored the same way.
+
+``python bench/bench_frontend.py --part e2e --checkpoint runs/frontend/cpu.safetensors --model MODEL``
+    The same with the H-GPLVM fit (:class:`estimators.frontend.fit.PriorFit`) of the hourglass's and
+    the noisy oracle's joints, clip by clip; ``--fit-sigma``, ``--fit-loss(-scale)``,
+    ``--confidence-power``, ``--relative``, ``--min-confidence`` set the hourglass's fit (defaults: the
+    choice of ``--part tune``); ``--figure PNG`` draws one test image with the joints projected.
+
+``python bench/bench_frontend.py --part tune --checkpoint ... --model MODEL``
+    The hourglass on renders of *training* clips and the fit with a list of option sets: where the
+    e2e fit options are chosen (never on the test renders).
 """
 
 from __future__ import annotations
@@ -202,8 +212,11 @@ def bench_e2e(args: argparse.Namespace) -> dict:
                 hidden = ~np.isfinite(ev.joints).all(-1)
                 if hidden.any():
                     e = np.linalg.norm(ev.fitted - ev.truth, axis=-1)[hidden & np.isfinite(ev.fitted).all(-1)]
+                    ev_vis = np.linalg.norm(ev.fitted - ev.truth, axis=-1)[~hidden]
                     out[name]["fitted"]["hidden_joints_mm"] = float(1000 * e.mean())
-                    print(f"    the {int(hidden.sum())} hidden (occluded-limb) joints, filled by the fit: {1000 * e.mean():.1f} mm")
+                    out[name]["fitted"]["visible_joints_mm"] = float(1000 * ev_vis.mean())
+                    print(f"    fitted error on the {int((~hidden).sum())} visible joints {1000 * ev_vis.mean():.1f} mm (the raw "
+                          f"MPJPE's joints); on the {int(hidden.sum())} hidden (occluded-limb) joints, filled by the fit: {1000 * e.mean():.1f} mm")
         if name == "hourglass":
             conf = ev.confidence
             err = np.linalg.norm(ev.joints - ev.truth, axis=-1)
@@ -388,12 +401,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--fit", default=None, help="module:function fitting callable")
     ap.add_argument("--model", default=None, help="trained DogModel (H-GPLVM) to fit to the hourglass and the oracle")
-    ap.add_argument("--fit-sigma", type=float, nargs="+", default=[0.015], help="hourglass fit: sigma (m), 1 or 3 values")
+    # hourglass fit defaults: chosen with --part tune on training-clip renders for runs/frontend/cpu.safetensors
+    # (sigma = that network's per-axis RMS error there; uniform weights), see bench/RESULTS.md
+    ap.add_argument("--fit-sigma", type=float, nargs="+", default=[0.089, 0.074, 0.175],
+                    help="hourglass fit: sigma (m), 1 or 3 values (x, y, z)")
     ap.add_argument("--fit-loss", default="huber")
     ap.add_argument("--fit-loss-scale", type=float, default=4.0)
     ap.add_argument("--min-confidence", type=float, default=0.0)
     ap.add_argument("--relative", action="store_true", help="hourglass fit: per-frame relative confidences")
-    ap.add_argument("--confidence-power", type=float, default=1.0, help="hourglass fit: weights = confidence ** power")
+    ap.add_argument("--confidence-power", type=float, default=0.0,
+                    help="hourglass fit: weights = confidence ** power (0: uniform; 1: the confidences)")
     ap.add_argument("--tune-clips", type=int, default=4, help="--part tune: training clips")
     ap.add_argument("--tune-per-clip", type=int, default=24, help="--part tune: frames per clip")
     ap.add_argument("--tune-configs", default=None, help="--part tune: comma-separated config numbers to run")

@@ -10,7 +10,9 @@ From an RGBD image and a dog mask to camera-space 3D joints with confidences:
 - :mod:`.render`, :mod:`.synthetic`: ellipsoid dogs ray cast in torch, random views, training data;
 - :mod:`.train`: the training loop with safetensors checkpoints;
 - :mod:`.protocol`: the ``Frontend`` protocol and its adapters (network, constant, file, noisy oracle);
-- :mod:`.evaluate`: rendered test images -> frontend -> (fitting) -> MPJPE.
+- :mod:`.evaluate`: rendered test images -> frontend -> (fitting) -> MPJPE;
+- :mod:`.fit`: :class:`PriorFit`, the H-GPLVM fit (:func:`estimators.fitting.fit_to_joints`) as the
+  fitting stage, the frontend's confidences as weights, clip by clip.
 """
 
 from __future__ import annotations
@@ -23,9 +25,11 @@ from .evaluate import (
     FrontendEvaluation,
     FrontendScores,
     evaluate_frontend,
+    evaluate_frontends,
     score_joints,
     synthetic_truth,
 )
+from .fit import PriorFit, model_point_names, segments_of
 from .hourglass import HourglassConfig, StackedHourglass, decode_outputs, hourglass_loss
 from .protocol import (
     ConstantFrontend,
@@ -73,6 +77,10 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "evaluate_frontend",
+    "evaluate_frontends",
+    "PriorFit",
+    "model_point_names",
+    "segments_of",
     "FrontendEvaluation",
     "FrontendScores",
     "score_joints",
