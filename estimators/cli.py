@@ -191,7 +191,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .plots import latent_space_figure, pose_figure, save_figure
     from .simulate import point_parts, simulate_network
 
-    _threads(args.threads)
+    # one thread unless asked: small exact GPs gain nothing from more, and on a busy machine torch's spinning
+    # threads made the demo 30x slower
+    _threads(args.threads or 1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

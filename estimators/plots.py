@@ -111,8 +111,8 @@ def pose_figure(skeleton: Any, truth: np.ndarray, fitted: np.ndarray, observed: 
         if observed is not None:
             o = observed[f]
             ax.scatter(o[:, 0], o[:, 2], o[:, 1], s=8, c="tab:red", label="input")
-        c = np.nanmean(truth[f], axis=0)
-        r = 0.6
+        c = 0.5 * (np.nanmax(truth[f], axis=0) + np.nanmin(truth[f], axis=0))
+        r = max(0.15, 0.6 * float(np.nanmax(np.ptp(truth[f], axis=0))))  # the dog fills the box, equal axes
         ax.set_xlim(c[0] - r, c[0] + r)
         ax.set_ylim(c[2] - r, c[2] + r)
         ax.set_zlim(c[1] - r, c[1] + r)
