@@ -103,9 +103,9 @@ def iter_fit(
     max_time : float, optional
         Wall-clock budget in seconds.
     history_size : int
-        L-BFGS memory. 20 by measurement, which was mixed: after 50 iterations from the same start on CMU 35
-        (one node) 20 reached the highest objective at N = 2000, 50 at N = 500 and 1000 (differences < 0.7 %),
-        and after 100 iterations on the dog tree (600 frames), the product's main model, 20 beat 50
+        L-BFGS memory. 20 by measurement, which was mixed (differences under 1 %): after 50 iterations from
+        the same start on CMU 35 (one node) 20 reached the highest objective at N = 2000, 50 at N = 500 and
+        1000, and after 100 iterations on the dog tree (600 frames) 10; 20 was never the worst of the three
         (bench/RESULTS.md, "history size").
     train_latents : bool
         False holds every latent fixed and fits only hyperparameters.
