@@ -105,8 +105,8 @@ def iter_fit(
     history_size : int
         L-BFGS memory. 20 by measurement, which was mixed (differences under 1 %): after 50 iterations from
         the same start on CMU 35 (one node) 20 reached the highest objective at N = 2000, 50 at N = 500 and
-        1000, and after 100 iterations on the dog tree (600 frames) 10; 20 was never the worst of the three
-        (bench/RESULTS.md, "history size").
+        1000, and after 100 iterations on the dog tree (600 frames) 10; 20 beat GPy everywhere and was the
+        middle on the dog tree (bench/RESULTS.md, "history size").
     train_latents : bool
         False holds every latent fixed and fits only hyperparameters.
     progress : bool
