@@ -269,15 +269,23 @@ def _aggregate(per_seed: list[list[dict[str, Any]]], fps: list[float]) -> dict[s
         spread["fps"] = {"std_seeds": float(np.nanstd(f)), "per_seed": [float(v) for v in f]}
     parts = list(per_seed[0][0]["parts"])
     out["parts"] = {}
+    spread["parts"] = {}
     for p in parts:
         A = table(lambda c, p=p: c["parts"].get(p))
-        out["parts"][p] = None if np.isnan(A).all() else float(np.nanmean(np.nanmean(A, axis=1)))
+        if np.isnan(A).all():
+            out["parts"][p] = None
+            continue
+        seed_means = np.nanmean(A, axis=1)
+        out["parts"][p] = float(np.nanmean(seed_means))
+        spread["parts"][p] = {"std_seeds": float(np.nanstd(seed_means)),
+                              "std_clips": float(np.nanstd(np.nanmean(A, axis=0)))}
     out["spread"] = spread
     return out
 
 
-def format_table(results: Mapping[str, Any]) -> str:
-    """A printable table of the main metrics (mean +- std over seeds)."""
+def format_table(results: Mapping[str, Any], *, parts: bool = True) -> str:
+    """A printable table of the main metrics (mean +- std over seeds); with ``parts`` also MPJPE by body part
+    and the spread over clips."""
     cols = [("mpjpe", "all"), ("mpjpe_visible", "visible"), ("mpjpe_occluded", "occluded"), ("pa_mpjpe", "PA"),
             ("pck50", "PCK50"), ("pck100", "PCK100"), ("bone_error", "bone"), ("fps", "fps")]
     head = f"{'method':<13}" + "".join(f"{c[1]:>15}" for c in cols)
@@ -301,6 +309,27 @@ def format_table(results: Mapping[str, Any]) -> str:
     lines.append(f"({p['frames']} frames of {len(p['clips'])} clips, every {p['every']}th, {p['points_per_frame']} "
                  f"points, seeds {p['seeds']}, noise {p['noise']}; mm, PCK in %, mean +- std over seeds; "
                  "simulated network output on motion capture)")
+    if not parts:
+        return "\n".join(lines)
+    names = [n for n in next(iter(results["methods"].values()), {}).get("parts", {})]
+    short = {n: n.replace("front_", "f").replace("back_", "b").replace("_leg", "").replace("left", "L")
+             .replace("right", "R") for n in names}
+    lines.append("")
+    head = f"{'MPJPE by part':<13}" + "".join(f"{short[n]:>8}" for n in names) + f"{'| std over clips: all':>23}"
+    head += f"{'visible':>9}{'occluded':>10}"
+    lines += [head, "-" * len(head)]
+    for name, m in results["methods"].items():
+        row = f"{name:<13}"
+        for n in names:
+            v = m.get("parts", {}).get(n)
+            row += f"{'-':>8}" if v is None else f"{v:>8.1f}"
+        row += f"{'|':>3}"
+        for k, w in (("mpjpe", 20), ("mpjpe_visible", 9), ("mpjpe_occluded", 10)):
+            sd = m.get("spread", {}).get(k, {}).get("std_clips")
+            row += f"{'-':>{w}}" if sd is None or m.get(k) is None else f"{sd:>{w}.1f}"
+        lines.append(row)
+    lines.append("(per part: all points of the part, visible or not, mean over clips and seeds; fL = front_left_leg, "
+                 "bR = back_right_leg, ...; std over clips: of the seed-averaged clip means)")
     return "\n".join(lines)
 
 
