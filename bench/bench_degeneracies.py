@@ -4,7 +4,7 @@ CMU subject 35 walk/jog training trials (cmu35WalkJog.mat ``Y``); three training
 validation set (the file's ``Ytest`` is not touched). For each setting we train the body-part tree
 (bench/cmu.py) and report: the final objective, the smallest lengthscale of any node, the scale of the
 non-root latents, and the validation RMS (degrees) of projecting held-out frames with all columns observed
-and with the left leg masked.
+and with each body part masked in turn (the masked part's columns; ``--parts all``, the default, or one part).
 
 Settings:
   raw          no remedy (non-root latents free, no lengthscale prior)
@@ -12,6 +12,7 @@ Settings:
   std+floor    std + lengthscale floor 0.25 (the reference's fix)
   std+gamma    std + Gamma(2, 2) lengthscale prior (mode 0.5, mean 1)
   std+gamma4   std + Gamma(4, 4) lengthscale prior (mode 0.75, mean 1: tighter)
+  gamma+floor  std + Gamma(2, 2) prior + floor 0.25
 
 Run: python bench/bench_degeneracies.py [--step 8] [--iters 150]
 """
@@ -28,7 +29,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.cmu import load_cmu35, cmu_tree_spec  # noqa: E402
+from bench.cmu import LEAF_ORDER, cmu_tree_spec, load_cmu35  # noqa: E402
 from hgplvm import HGPLVM  # noqa: E402
 
 SETTINGS = {
@@ -37,6 +38,8 @@ SETTINGS = {
     "std+floor": {"lengthscale_prior": None, "lengthscale_floor": 0.25},
     "std+gamma": {"lengthscale_prior": {"type": "gamma", "concentration": 2.0, "rate": 2.0}},
     "std+gamma4": {"lengthscale_prior": {"type": "gamma", "concentration": 4.0, "rate": 4.0}},
+    "gamma+floor": {"lengthscale_prior": {"type": "gamma", "concentration": 2.0, "rate": 2.0},
+                    "lengthscale_floor": 0.25},
 }
 
 
@@ -46,6 +49,7 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=150)
     ap.add_argument("--settings", default=",".join(SETTINGS))
     ap.add_argument("--json", default=None)
+    ap.add_argument("--parts", default="all", help="'all' (each part masked in turn) or one part name")
     args = ap.parse_args()
     torch.set_num_threads(1)
     import scipy.io
@@ -57,9 +61,11 @@ def main() -> None:
     val_trials = [3, 12, 25]
     is_val = np.isin(lbls, val_trials)
     Ytr, Yval = Y[~is_val][:: args.step], Y[is_val][:: args.step]
-    mask = np.ones(Y.shape[1], bool)
-    mask[parts["left_leg"]] = False
+    masked = list(LEAF_ORDER) if args.parts == "all" else [args.parts]
     print(f"train {Ytr.shape}, validation {Yval.shape} (trials {val_trials}); {args.iters} L-BFGS iterations")
+    print("validation RMS (deg): full, each part masked (its columns), and the mean over the masked parts")
+    print(f"{'setting':<12} {'objective':>10} {'min ls':>7} {'full':>6} " + " ".join(f"{p[:9]:>9}" for p in masked)
+          + f" {'mean':>6}")
     rows = []
     for name in args.settings.split(","):
         model = HGPLVM(cmu_tree_spec(parts), Ytr, **SETTINGS[name])
@@ -69,15 +75,21 @@ def main() -> None:
         minls = min(float(n.lengthscale.min()) for n in model.nodes.values())
         scale = min(float(n.X.detach().std()) for k, n in model.nodes.items() if k != "root")
         full = model.project(Yval, None)
-        part = model.project(Yval, mask)
         rms_full = float(np.sqrt(((full.mean.numpy() - Yval) ** 2).mean()))
-        rms_leg = float(np.sqrt(((part.mean.numpy() - Yval)[:, ~mask] ** 2).mean()))
+        per_part = {}
+        for part_name in masked:
+            mask = np.ones(Y.shape[1], bool)
+            mask[parts[part_name]] = False
+            proj = model.project(Yval, mask)
+            per_part[part_name] = float(np.sqrt(((proj.mean.numpy() - Yval)[:, ~mask] ** 2).mean()))
+        mean_masked = float(np.mean(list(per_part.values())))
         row = dict(setting=name, objective=states[-1].objective, steps=len(states), seconds=t,
                    min_lengthscale=minls, min_child_latent_std=scale, val_rms_full=rms_full,
-                   val_rms_left_leg_masked=rms_leg)
+                   val_rms_masked=per_part, val_rms_masked_mean=mean_masked)
         rows.append(row)
-        print(f"{name:<12} obj {row['objective']:>10.1f}  min ls {minls:7.3f}  child std {scale:8.2e}  "
-              f"val RMS full {rms_full:6.2f} deg  left leg masked {rms_leg:6.2f} deg  ({t:.0f} s)", flush=True)
+        print(f"{name:<12} {row['objective']:>10.1f} {minls:7.3f} {rms_full:6.2f} "
+              + " ".join(f"{per_part[p]:>9.2f}" for p in masked) + f" {mean_masked:6.2f}  ({t:.0f} s, child std "
+              f"{scale:.2e})", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 
