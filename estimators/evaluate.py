@@ -26,6 +26,7 @@ import os
 import platform
 import tempfile
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -245,6 +246,12 @@ def _model_info(m: DogModel) -> dict[str, Any]:
 
 def _aggregate(per_seed: list[list[dict[str, Any]]], fps: list[float]) -> dict[str, Any]:
     """Mean over clips per seed, then mean and spread over seeds (and the spread over clips)."""
+    with warnings.catch_warnings():  # a clip or seed without a figure (no occluded point) is NaN, skipped
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _aggregate_nan(per_seed, fps)
+
+
+def _aggregate_nan(per_seed: list[list[dict[str, Any]]], fps: list[float]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     spread: dict[str, Any] = {}
 
