@@ -41,6 +41,23 @@ def ours(Y: np.ndarray, X0: np.ndarray) -> HGPLVM:
     return m
 
 
+def pca_start(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The data ``Y`` of size ``n`` and its PCA start ``X0`` (unit variance per dimension)."""
+    Y = load(n)
+    U, S, _ = np.linalg.svd(Y, full_matrices=False)
+    X0 = U[:, :2] * S[:2]
+    return Y, X0 / X0.std(0)
+
+
+def matched(Y: np.ndarray, X0: np.ndarray, b) -> HGPLVM:
+    """:func:`ours` started from the GPy model ``b``'s hyperparameters."""
+    a = ours(Y, X0)
+    a.nodes["root"].kernel.outputscale = float(b.kern.variance.values[0])
+    a.nodes["root"].kernel.base_kernel.lengthscale = torch.tensor(np.array(b.kern.lengthscale))
+    a.nodes["root"].noise = float(b.likelihood.variance.values[0])
+    return a
+
+
 def theirs(Y: np.ndarray, X0: np.ndarray):
     import GPy
 
@@ -78,25 +95,18 @@ def main() -> None:
           f"{'ratio':>6} | {'final ours':>12} {'final GPy':>12}")
     with threadpool_limits(args.threads):
         for n in (int(s) for s in args.sizes.split(",")):
-            Y = load(n)
-            U, S, _ = np.linalg.svd(Y, full_matrices=False)
-            X0 = U[:, :2] * S[:2]
-            X0 = X0 / X0.std(0)
-            a = ours(Y, X0)
+            Y, X0 = pca_start(n)
             b = theirs(Y, X0)
-            # start both from the same hyperparameters
-            a.nodes["root"].kernel.outputscale = float(b.kern.variance.values[0])
-            a.nodes["root"].kernel.base_kernel.lengthscale = torch.tensor(np.array(b.kern.lengthscale))
-            a.nodes["root"].noise = float(b.likelihood.variance.values[0])
+            a = matched(Y, X0, b)  # start both from the same hyperparameters
             assert abs(float(a.log_joint().detach()) - float(b.log_likelihood())) < 1e-5 * abs(float(b.log_likelihood()))
 
-            def ev_a():
+            def ev_a(a=a):
                 a.zero_grad()
                 a.log_joint().backward()
 
             x = b.optimizer_array.copy()
 
-            def ev_b():
+            def ev_b(b=b, x=x):
                 b._objective_grads(x)
 
             ta = time_eval(ev_a, args.reps)

@@ -16,11 +16,10 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.bench_gpy import load, ours, theirs  # noqa: E402
+from bench.bench_gpy import matched, pca_start, theirs  # noqa: E402
 from bench.cmu import shared_data_dir  # noqa: E402
 
 
@@ -42,17 +41,11 @@ def main() -> None:
         print(f"CMU 35 one node, {args.iters} L-BFGS iterations: final log likelihood (higher is better)")
         print(f"{'N':>6} " + " ".join(f"{'h=' + str(h):>14}" for h in hs) + f" {'GPy':>14}")
         for n in (int(s) for s in args.sizes.split(",")):
-            Y = load(n)
-            U, S, _ = np.linalg.svd(Y, full_matrices=False)
-            X0 = U[:, :2] * S[:2]
-            X0 = X0 / X0.std(0)
+            Y, X0 = pca_start(n)
             b = theirs(Y, X0)
             row = []
             for h in hs:
-                a = ours(Y, X0)
-                a.nodes["root"].kernel.outputscale = float(b.kern.variance.values[0])
-                a.nodes["root"].kernel.base_kernel.lengthscale = torch.tensor(np.array(b.kern.lengthscale))
-                a.nodes["root"].noise = float(b.likelihood.variance.values[0])
+                a = matched(Y, X0, b)
                 a.fit(max_iter=args.iters, tol=0.0, history_size=h)
                 row.append(float(a.log_joint().detach()))
             b.optimize("lbfgsb", max_iters=args.iters)
