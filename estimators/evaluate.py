@@ -313,7 +313,7 @@ def format_table(results: Mapping[str, Any], *, parts: bool = True) -> str:
                 row += f"{v:>9.1f}+-{sd:<4.1f}"
         lines.append(row)
     p = results["protocol"]
-    lines.append(f"({p['frames']} frames of {len(p['clips'])} clips, every {p['every']}th, {p['points_per_frame']} "
+    lines.append(f"({p['frames']} frames of {len(p['clips'])} clips, every {p['every']}-th frame, {p['points_per_frame']} "
                  f"points, seeds {p['seeds']}, noise {p['noise']}; mm, PCK in %, mean +- std over seeds; "
                  "simulated network output on motion capture)")
     if not parts:
