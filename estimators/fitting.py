@@ -55,8 +55,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
+from hgplvm.optim import batched_lbfgs
 from skeleton import Motion, Skeleton, forward_kinematics
 
 from .decoding import Decoder, PoolDecoder, make_decoder
@@ -311,140 +311,6 @@ def _rho_weight(s: torch.Tensor, loss: str, c: float) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------------------- optimiser
-def batched_lbfgs(
-    fun: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-    x0: torch.Tensor,
-    *,
-    max_iter: int = 50,
-    history: int = 8,
-    tol: float = 1e-6,
-    max_ls: int = 12,
-    c1: float = 1e-4,
-    progress: bool = False,
-    desc: str = "fit",
-) -> tuple[torch.Tensor, torch.Tensor, dict[str, int]]:
-    """Minimise ``B`` independent problems at once with a per-row L-BFGS.
-
-    Parameters
-    ----------
-    fun
-        ``fun(x (b, n), rows (b,) int64) -> f (b,)``: the objectives of rows ``rows`` at ``x``;
-        differentiable in ``x``. Rows are independent (the gradient of ``f.sum()`` is per row).
-    x0
-        ``(B, n)`` starting points.
-    max_iter, history
-        Iterations and L-BFGS memory.
-    tol
-        A row stops when its objective changes by less than ``tol * (1 + |f|)`` in an iteration or its
-        gradient's max-norm falls below ``tol``.
-    max_ls
-        Backtracking halvings of the Armijo line search (a row whose search fails stops).
-
-    Returns
-    -------
-    x : (B, n), f : (B,), stats : {"iterations", "evaluations" (rows evaluated, summed)}
-    """
-    B, n = x0.shape
-    dev, dt = x0.device, x0.dtype
-    evals = 0
-
-    def evaluate(x: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        nonlocal evals
-        evals += int(rows.shape[0])
-        with torch.enable_grad():
-            xv = x.detach().requires_grad_(True)
-            f = fun(xv, rows)
-            (g,) = torch.autograd.grad(f.sum(), xv)
-        f = f.detach()
-        bad = ~torch.isfinite(f) | ~torch.isfinite(g).all(-1)
-        if bad.any():
-            f = torch.where(bad, torch.full_like(f, math.inf), f)
-            g = torch.where(bad[:, None], torch.zeros_like(g), g)
-        return f, g
-
-    x = x0.detach().clone()
-    all_rows = torch.arange(B, device=dev)
-    if n == 0 or max_iter <= 0:
-        f, _ = evaluate(x, all_rows) if n else (fun(x, all_rows).detach(), None)
-        return x, f, {"iterations": 0, "evaluations": evals}
-    f, g = evaluate(x, all_rows)
-    S = torch.zeros(history, B, n, dtype=dt, device=dev)
-    Y = torch.zeros(history, B, n, dtype=dt, device=dev)
-    rho = torch.zeros(history, B, dtype=dt, device=dev)
-    valid = torch.zeros(history, B, dtype=torch.bool, device=dev)
-    gamma = torch.ones(B, dtype=dt, device=dev)
-    active = torch.isfinite(f)
-    head = 0
-    it = 0
-    bar = tqdm(total=max_iter, desc=desc, disable=not progress, leave=False)
-    for it in range(1, max_iter + 1):  # noqa: B007
-        rows = active.nonzero().squeeze(1)
-        if rows.numel() == 0:
-            break
-        gr = g[rows]
-        # two-loop recursion, newest pair first
-        q = gr.clone()
-        alphas = []
-        order = [(head - 1 - k) % history for k in range(history)]
-        for h in order:
-            vm = valid[h, rows].to(dt)
-            a = rho[h, rows] * (S[h, rows] * q).sum(-1) * vm
-            q = q - a[:, None] * Y[h, rows]
-            alphas.append(a)
-        r = q * gamma[rows, None]
-        for h, a in zip(reversed(order), reversed(alphas), strict=True):
-            vm = valid[h, rows].to(dt)
-            b = rho[h, rows] * (Y[h, rows] * r).sum(-1) * vm
-            r = r + (a - b)[:, None] * S[h, rows]
-        d = -r
-        gd = (gr * d).sum(-1)
-        reset = ~(gd < 0)
-        if reset.any():  # not a descent direction: steepest descent, memory cleared
-            d = torch.where(reset[:, None], -gr, d)
-            gd = torch.where(reset, -(gr * gr).sum(-1), gd)
-            valid[:, rows[reset]] = False
-        fresh = ~valid[:, rows].any(0)
-        step = torch.where(fresh, 1.0 / gr.abs().sum(-1).clamp_min(1.0), torch.ones_like(gd))
-        # Armijo backtracking, only the rows still searching are evaluated
-        x_r, f_r = x[rows], f[rows]
-        new_x, new_f, new_g = x_r.clone(), f_r.clone(), gr.clone()
-        ok = torch.zeros(rows.shape[0], dtype=torch.bool, device=dev)
-        todo = torch.arange(rows.shape[0], device=dev)
-        for _ in range(max_ls):
-            xt = x_r[todo] + step[todo, None] * d[todo]
-            ft, gt = evaluate(xt, rows[todo])
-            acc = ft <= f_r[todo] + c1 * step[todo] * gd[todo]
-            if acc.any():
-                sel = todo[acc]
-                new_x[sel], new_f[sel], new_g[sel] = xt[acc], ft[acc], gt[acc]
-                ok[sel] = True
-            todo = todo[~acc]
-            if todo.numel() == 0:
-                break
-            # quadratic interpolation of the step, kept within [0.1, 0.5] of the last one
-            st = step[todo]
-            denom = 2 * (ft[~acc] - f_r[todo] - st * gd[todo])
-            quad = torch.where(torch.isfinite(denom) & (denom > 0), -gd[todo] * st * st / denom, 0.5 * st)
-            step[todo] = torch.clamp(quad, 0.1 * st, 0.5 * st)
-        s = new_x - x_r
-        yv = new_g - gr
-        sy = (s * yv).sum(-1)
-        good = ok & (sy > 1e-12 * (s * s).sum(-1).sqrt() * (yv * yv).sum(-1).sqrt())
-        S[head, rows] = torch.where(good[:, None], s, S[head, rows])
-        Y[head, rows] = torch.where(good[:, None], yv, Y[head, rows])
-        rho[head, rows] = torch.where(good, 1.0 / sy.clamp_min(1e-300), rho[head, rows])
-        valid[head, rows] = good | (valid[head, rows] & ~ok)
-        gamma[rows] = torch.where(good, sy / (yv * yv).sum(-1).clamp_min(1e-300), gamma[rows])
-        head = (head + 1) % history
-        change = (f_r - new_f).abs()
-        x[rows], f[rows], g[rows] = new_x, new_f, new_g
-        done = ~ok | (change < tol * (1 + new_f.abs())) | (new_g.abs().amax(-1) < tol)
-        active[rows[done]] = False
-        bar.update(1)
-    bar.close()
-    return x, f, {"iterations": it, "evaluations": evals}
-
-
 # ---------------------------------------------------------------------------------------------- body
 class _Body:
     """Features -> points in the model frame (``P`` = joints or joints + end sites)."""

@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from .optim import batched_lbfgs
+
 if TYPE_CHECKING:
     from .model import HGPLVM
 
@@ -181,22 +183,21 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
         init[name] = X[sel.reshape(-1)].clone()
     free_names = [root] if free == "root" else names
 
+    dims = [init[k].shape[1] for k in free_names]
+
     def optimise(init: dict[str, torch.Tensor], Yr: torch.Tensor, mr: torch.Tensor, iters: int) -> dict[str, torch.Tensor]:
-        params = {k: init[k].clone().requires_grad_(True) for k in free_names}
-        opt = torch.optim.LBFGS(list(params.values()), lr=1.0, max_iter=iters, max_eval=iters * 2,
-                                history_size=20, line_search_fn="strong_wolfe",
-                                tolerance_grad=1e-9, tolerance_change=1e-12)
+        # every row is its own problem: a per-row L-BFGS, one batched evaluation per line-search trial
+        def fun(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+            parts = dict(zip(free_names, torch.split(x, dims, dim=1), strict=True))
+            lat = {k: parts[k] if k in parts else init[k][rows] for k in names}
+            return -_objective(model, root, lat, Yr[rows], mr[rows], free)
 
-        def closure() -> torch.Tensor:
-            opt.zero_grad()
-            lat = {k: params.get(k, init[k]) for k in names}
-            loss = -_objective(model, root, lat, Yr, mr, free).sum()
-            loss.backward()
-            return loss
-
-        if iters > 0:
-            opt.step(closure)
-        return {k: params.get(k, init[k]).detach() for k in names}
+        if iters <= 0:
+            return {k: v.detach() for k, v in init.items()}
+        x0 = torch.cat([init[k] for k in free_names], dim=1)
+        x, _, _ = batched_lbfgs(fun, x0, max_iter=iters, history=10, tol=1e-10)
+        parts = dict(zip(free_names, torch.split(x, dims, dim=1), strict=True))
+        return {k: parts[k].detach() if k in parts else init[k].detach() for k in names}
 
     def score(lat: dict[str, torch.Tensor], Yr: torch.Tensor, mr: torch.Tensor) -> torch.Tensor:
         lp = _objective(model, root, lat, Yr, mr, free)
