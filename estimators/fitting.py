@@ -59,6 +59,7 @@ import torch
 from hgplvm.optim import batched_lbfgs
 from skeleton import Motion, Skeleton, forward_kinematics
 
+from ._files import savez_atomic
 from .decoding import Decoder, PoolDecoder, make_decoder
 from .weights import fitting_weights
 
@@ -217,11 +218,6 @@ class FitResult:
 
     def save_npz(self, path: Any) -> None:
         """Write every array to an ``.npz`` (atomically)."""
-        import os
-        import tempfile
-        from pathlib import Path
-
-        p = Path(path)
         arrays = {
             "joints": self.joints, "map_joints": self.map_joints, "local_rotations": self.local_rotations,
             "root_translation": self.root_translation, "rotation": self.rotation,
@@ -233,14 +229,7 @@ class FitResult:
             arrays[f"latent_{k}"] = v
         if self.shape_coefficients is not None:
             arrays["shape_coefficients"] = self.shape_coefficients
-        fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp.npz", dir=p.parent if str(p.parent) else ".")
-        os.close(fd)
-        try:
-            np.savez(tmp, **arrays)
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        savez_atomic(path, **arrays)
 
 
 # ---------------------------------------------------------------------------------------------- small sums

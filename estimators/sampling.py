@@ -70,7 +70,6 @@ import importlib.util
 import logging
 import math
 import os
-import tempfile
 import threading
 import time
 import warnings
@@ -87,6 +86,8 @@ from tqdm.auto import tqdm
 
 from skeleton import forward_kinematics
 from skeleton.rotations import axis_angle_to_matrix
+
+from ._files import savez_atomic
 
 __all__ = [
     "PosteriorSamples",
@@ -308,7 +309,6 @@ class PosteriorSamples:
         """Write every array and the info (JSON) to an ``.npz``, atomically (temp file, then rename)."""
         import json
 
-        p = Path(path)
         arrays: dict[str, Any] = {
             "kind": np.array(self.kind), "parameter_names": np.array(self.parameter_names),
             "chain": self.chain, "log_prob": self.log_prob, "burn": np.array(self.burn),
@@ -323,15 +323,7 @@ class PosteriorSamples:
                 arrays[k] = v
         if self.joint_mean is not None:
             arrays["joint_std"] = self.joint_std
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp.npz", dir=p.parent)
-        os.close(fd)
-        try:
-            np.savez(tmp, **arrays)
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        savez_atomic(path, **arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> PosteriorSamples:
@@ -424,21 +416,12 @@ class ModelError:
         """``.npz`` with the covariances and the info (JSON), written atomically."""
         import json
 
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp.npz", dir=p.parent)
-        os.close(fd)
-        try:
-            extra: dict[str, np.ndarray] = {}
-            if self.occluded is not None:
-                extra["occluded"] = self.occluded
-            if self.hidden is not None:
-                extra["hidden"], extra["hidden_points"] = self.hidden, np.asarray(self.hidden_points)
-            np.savez(tmp, covariance=self.covariance, info=np.array(json.dumps(_jsonable(self.info))), **extra)
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        extra: dict[str, np.ndarray] = {}
+        if self.occluded is not None:
+            extra["occluded"] = self.occluded
+        if self.hidden is not None:
+            extra["hidden"], extra["hidden_points"] = self.hidden, np.asarray(self.hidden_points)
+        savez_atomic(path, covariance=self.covariance, info=np.array(json.dumps(_jsonable(self.info))), **extra)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ModelError:

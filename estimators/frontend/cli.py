@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._files import savez_atomic
+
 __all__ = ["add_frontend_commands", "main"]
 
 
@@ -110,8 +112,6 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    import os
-    import tempfile
 
     from .synthetic import SyntheticRGBD, mann_poses
 
@@ -119,26 +119,17 @@ def _cmd_render(args: argparse.Namespace) -> int:
     data = SyntheticRGBD(pool, _camera(args))
     frames = data.render(pose_index=np.arange(pool.num_frames), seed=args.seed, progress=not args.no_progress)
     c = data.camera
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".npz.tmp")
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(
-                fh,
-                rgbd=frames.rgbd,
-                mask=frames.mask,
-                joints=frames.joints,
-                joint_names=np.array(data.label_names, dtype=str),
-                camera=np.array([c.fx, c.fy, c.cx, c.cy, c.width, c.height], dtype=np.float64),
-                clip=np.array(pool.clip, dtype=str),
-                frame=pool.frame,
-            )
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    out = savez_atomic(
+        args.out,
+        compressed=True,
+        rgbd=frames.rgbd,
+        mask=frames.mask,
+        joints=frames.joints,
+        joint_names=np.array(data.label_names, dtype=str),
+        camera=np.array([c.fx, c.fy, c.cx, c.cy, c.width, c.height], dtype=np.float64),
+        clip=np.array(pool.clip, dtype=str),
+        frame=pool.frame,
+    )
     print(json.dumps({"frames": int(pool.num_frames), "output": str(out)}))
     return 0
 

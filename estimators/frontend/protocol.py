@@ -17,8 +17,6 @@ Joints a frontend cannot give are NaN with confidence 0.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +25,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from .._files import savez_atomic
 from .camera import PinholeCamera
 from .crop import crop_transform
 from .depth import DepthNormalisation
@@ -290,17 +289,7 @@ class PrecomputedFrontend:
 
 def save_joints(path: str | Path, joints: np.ndarray, confidence: np.ndarray, joint_names: Sequence[str] = (), **extra: np.ndarray) -> None:
     """Write joints ``(N, J, 3)``, confidence ``(N, J)`` and names to an ``.npz`` atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, joints=joints, confidence=confidence, joint_names=np.array(joint_names, dtype=str), **extra)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    savez_atomic(path, joints=joints, confidence=confidence, joint_names=np.array(joint_names, dtype=str), **extra)
 
 
 _LEGS = ("front_left_leg", "front_right_leg", "back_left_leg", "back_right_leg")

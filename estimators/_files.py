@@ -1,0 +1,31 @@
+"""Atomic file writes shared by the estimators' savers (nothing half-written is ever left at the target)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["savez_atomic"]
+
+
+def savez_atomic(path: str | os.PathLike[str], *, compressed: bool = False, **arrays: Any) -> Path:
+    """Write ``arrays`` to the ``.npz`` file ``path`` through a temporary file in the same folder and a rename.
+
+    The folder is created if missing; on any error the temporary file is removed and the target is untouched.
+    Returns the path written.
+    """
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp.npz", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            (np.savez_compressed if compressed else np.savez)(fh, **arrays)
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return p
