@@ -18,6 +18,13 @@ import torch  # noqa: E402
 
 torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
+
+@pytest.fixture(autouse=True)
+def _pinned_torch_threads():
+    """Every test starts at the pinned thread count, whatever an earlier test (a CLI's ``--threads``) set."""
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+    yield
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

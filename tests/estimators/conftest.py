@@ -1,5 +1,5 @@
-"""Fixtures of the estimators tests: a tiny dog model trained on procedural gaits (seconds), one torch
-thread (on a shared 2-core machine two threads spin against other processes)."""
+"""Fixtures of the estimators tests: a tiny dog model trained on procedural gaits (seconds). The thread
+pinning of every test is tests/conftest.py's."""
 
 from __future__ import annotations
 
@@ -8,14 +8,6 @@ import pytest
 import torch
 
 from estimators.dog import DogModel, procedural_motions, train_dog_model
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")

@@ -19,15 +19,6 @@ from .helpers import toy_data, toy_tree
 METHODS = ("vfe", "dtc", "fitc")
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One torch thread: on a shared 2-core machine two threads spin against other jobs (restored after)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def sparse_tree(m: int, q: int = 2) -> TreeSpec:
     d = toy_tree(q).to_dict()
     for node in d["nodes"]:
