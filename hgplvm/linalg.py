@@ -183,38 +183,30 @@ def _cholesky_solve(T: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
     return torch.cholesky_solve(T, L)
 
 
-def _inverse_for_gradient(L: torch.Tensor, *, consume: bool) -> tuple[torch.Tensor, str]:
+def _inverse_in_place(L: torch.Tensor) -> tuple[torch.Tensor, bool]:
     """``(L L^T)^-1`` as a row-major (n, n) tensor, for the backward of :class:`RBFGaussianLogDensity`.
 
-    On the CPU, LAPACK's ``potri`` through scipy, which forms only one triangle (the other is zero; the second
-    value says which: ``"lower"`` or ``"upper"``): torch's ``cholesky_inverse`` calls the same routine and then
-    mirrors the triangle and copies the result, about a third of its time at n = 2000. With ``consume`` the
-    inverse overwrites ``L``'s storage (saving a copy of L; the caller must not use ``L`` again). Elsewhere
-    ``cholesky_inverse`` (the full symmetric matrix, ``"full"``).
+    On the CPU (n >= :data:`LAPACK_MIN_SIZE`), LAPACK's ``potri`` through scipy, written over ``L``'s own
+    storage (the caller must not use ``L`` again) and only as the lower triangle, zeros above (second value
+    True): torch's ``cholesky_inverse`` calls the same routine, then mirrors the triangle and copies the
+    result, about a third of its time at n = 2000. Elsewhere ``cholesky_inverse`` (the full symmetric
+    matrix, second value False).
     """
     if _lapack_ok(L) and L.is_contiguous():
         lapack, threads = _lapack()
         potri = lapack.dpotri if L.dtype == torch.float64 else lapack.spotri
-        Ln = L.detach().numpy()
-        if consume:
-            # row-major lower L = column-major upper U: potri writes the column-major upper triangle of the
-            # inverse in place, i.e. its row-major lower triangle (above it L's zeros stay)
-            with threads:
-                inv, info = potri(Ln.T, lower=0, overwrite_c=1)
-            if info != 0:  # cannot happen for a factor potrf accepted (a zero pivot); L is spoilt now
-                raise NotPositiveDefiniteError(f"potri failed on a Cholesky factor (info {info})")
-            # a new tensor over the same memory: its in-place updates leave L's version counter alone
-            return torch.from_numpy(inv.T), "lower"
-        else:
-            with threads:
-                inv, info = potri(Ln, lower=1)
-            if info == 0:
-                # inv is column-major holding the lower triangle: its transpose is a row-major upper triangle
-                return torch.from_numpy(inv.T), "upper"
+        # row-major lower L = column-major upper U: potri writes the column-major upper triangle of the
+        # inverse in place, i.e. its row-major lower triangle (above it L's zeros stay)
+        with threads:
+            inv, info = potri(L.detach().numpy().T, lower=0, overwrite_c=1)
+        if info != 0:  # cannot happen for a factor potrf accepted (a zero pivot); L is spoilt now
+            raise NotPositiveDefiniteError(f"potri failed on a Cholesky factor (info {info})")
+        # a new tensor over the same memory: its in-place updates leave L's version counter alone
+        return torch.from_numpy(inv.T), True
     G = torch.cholesky_inverse(L)
     # symmetric and returned column-major: its transpose is the same matrix, row-major, which the elementwise
     # product with K and the product with u need (10x slower when strided)
-    return (G.mT if not G.is_contiguous() and G.mT.is_contiguous() else G.contiguous()), "full"
+    return (G.mT if not G.is_contiguous() and G.mT.is_contiguous() else G.contiguous()), False
 
 
 class RBFGaussianLogDensity(torch.autograd.Function):
@@ -265,20 +257,17 @@ class RBFGaussianLogDensity(torch.autograd.Function):
             if getattr(ctx, "consumed", False):
                 L, _ = cholesky(K + ctx.jitter * torch.eye(K.shape[0], dtype=K.dtype, device=K.device),
                                 where="backward", check_finite=False)
-            G, part = _inverse_for_gradient(L, consume=True)
-            ctx.consumed = True
-            G.addmm_(alpha, alpha.T, beta=-0.5 * d, alpha=0.5)  # G = dL/dK (one triangle of it unless "full")
-            tri = part != "full"
-            if part == "upper":
-                G.triu_()
-            elif part == "lower":
+            G, tri = _inverse_in_place(L)
+            ctx.consumed = tri  # the torch path leaves L intact
+            G.addmm_(alpha, alpha.T, beta=-0.5 * d, alpha=0.5)  # G = dL/dK (its lower triangle if tri)
+            if tri:
                 G.tril_()
             gdiag = G.diagonal().clone()
             if need_n:
                 gn = grad * gdiag.sum()
             W = G.mul_(K)  # G * (K_f + noise I) ...
             W.diagonal().sub_(gdiag * noise)  # ... = G * K_f
-            if tri:  # W holds the upper triangle of the symmetric matrix: add its mirror image
+            if tri:  # W holds one triangle of the symmetric matrix: add its mirror image
                 wdiag = W.diagonal()
                 w = W.sum(1) + W.sum(0) - wdiag
                 Wu = W @ u + (u.T @ W).T - wdiag.unsqueeze(1) * u
