@@ -47,8 +47,9 @@ _controller = None
 def _lapack():
     """scipy's LAPACK wrappers and a context that holds scipy's BLAS to torch's thread count.
 
-    Without it OpenBLAS runs on every core whatever ``torch.set_num_threads`` says, and on a busy machine its
-    spinning threads made one n = 300 factorisation 700x slower (0.62 s against 0.9 ms on one thread).
+    Without it OpenBLAS runs on every core whatever ``torch.set_num_threads`` says; on the busy 2-core VM its
+    spinning threads were seen to make one n = 300 factorisation take 0.62 s instead of 0.7 ms (on a quiet
+    machine the two are equal: ``bench/bench_linalg.py``).
     """
     global _controller
     from scipy.linalg import lapack
@@ -73,7 +74,7 @@ def _use_lapack(K: torch.Tensor) -> bool:
     """Whether :func:`cholesky` factors ``K`` through scipy's LAPACK: one large CPU matrix, no autograd.
 
     On the x86 CPUs measured here scipy's OpenBLAS ``potrf`` on the row-major matrix read as the column-major
-    upper factor takes 0.14 s at n = 2000 (one thread) against 0.21 s for torch's (bench/RESULTS.md).
+    upper factor takes 0.14 s at n = 2000 (one thread) against 0.21 s for torch's (``bench/bench_linalg.py``).
     """
     return _lapack_ok(K) and not (torch.is_grad_enabled() and K.requires_grad)
 
@@ -188,9 +189,9 @@ def _inverse_in_place(L: torch.Tensor) -> tuple[torch.Tensor, bool]:
 
     On the CPU (n >= :data:`LAPACK_MIN_SIZE`), LAPACK's ``potri`` through scipy, written over ``L``'s own
     storage (the caller must not use ``L`` again) and only as the lower triangle, zeros above (second value
-    True): torch's ``cholesky_inverse`` calls the same routine, then mirrors the triangle and copies the
-    result, about a third of its time at n = 2000. Elsewhere ``cholesky_inverse`` (the full symmetric
-    matrix, second value False).
+    True): as fast as torch's ``cholesky_inverse`` alone (``bench/bench_linalg.py``) but without a second
+    (n, n) buffer or the mirroring. Elsewhere ``cholesky_inverse`` (the full symmetric matrix, second value
+    False).
     """
     if _lapack_ok(L) and L.is_contiguous():
         lapack, threads = _lapack()
