@@ -29,6 +29,8 @@ import torch
 
 from hgplvm import HGPLVM
 
+from ._cache import cache_of
+
 __all__ = ["Decoder", "GPMean", "TreeDecoder", "LinearDecoder", "PoolDecoder", "make_decoder"]
 
 
@@ -141,6 +143,10 @@ class Decoder:
 
     def take_reference(self, idx: torch.Tensor) -> None:
         """Keep the reference of rows ``idx`` only (after selecting starts)."""
+
+    def all_latents(self, z: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Every latent group the prior has, given the optimised ones ``z`` (default: ``z`` itself)."""
+        return dict(z)
 
     def subset(self, idx: torch.Tensor) -> Decoder:
         """A view whose per-row state (references) holds rows ``idx`` (for batched line searches)."""
@@ -284,8 +290,8 @@ class TreeDecoder(Decoder):
 
     def training_variances(self) -> dict[str, torch.Tensor]:
         """Every internal node's predictive variance (with noise) at its own training latents (n,), computed
-        once per model (``O(n^3)``) and kept on the model."""
-        cache = self.model.__dict__.setdefault("_estimators_train_var", {})
+        once per model (``O(n^3)``) and kept beside it (:func:`estimators._cache.cache_of`)."""
+        cache = cache_of(self.model, "training_variances")
         key = tuple(int(p._version) for p in self.model.parameters())
         if cache.get("key") != key:
             cache.clear()

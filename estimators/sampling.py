@@ -28,7 +28,7 @@ frames); ``"map"`` holds it at its value at the MAP latents (:class:`estimators.
 ``set_reference``, the fitting code's approximation; ``O(n)``).
 
 Start: :func:`estimators.fitting.fit_to_joints` (``loss="squared"``, the given ``sigma``), refined on the
-exact log posterior with :func:`estimators.fitting.batched_lbfgs`; walkers are drawn from the Laplace
+exact log posterior with :func:`hgplvm.optim.batched_lbfgs`; walkers are drawn from the Laplace
 approximation at that mode (Hessian by central differences of the gradient), shrunk by ``init_scale``.
 
 Model error
@@ -1309,11 +1309,11 @@ def _refine_and_laplace(posterior: _Posterior, x0: np.ndarray, iters: int, max_s
                         laplace: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Mode (T, n) and Laplace covariance (T, n, n) of the posterior, from ``x0``.
 
-    The mode is found by :func:`estimators.fitting.batched_lbfgs` in coordinates whitened by the Laplace
+    The mode is found by :func:`hgplvm.optim.batched_lbfgs` in coordinates whitened by the Laplace
     covariance at ``x0`` (so that latents, radians and metres are on one footing); the covariance is the
     Laplace approximation at the mode.
     """
-    from .fitting import batched_lbfgs
+    from hgplvm.optim import batched_lbfgs
 
     T, n = x0.shape
     frames_all = torch.arange(T)

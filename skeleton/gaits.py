@@ -52,6 +52,7 @@ import numpy as np
 import torch
 
 from .kinematics import forward_kinematics
+from .rotations import axis_angle_to_matrix, rotation_between
 from .skeleton import Motion, Skeleton
 
 __all__ = [
@@ -179,29 +180,13 @@ GAITS: dict[str, GaitParameters] = {
 # ---------------------------------------------------------------------------------------------- helpers
 def _axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotations ``(..., 3, 3)`` about unit axes ``(..., 3)`` (broadcast) by ``angle`` ``(...)``."""
-    axis = np.asarray(axis, dtype=np.float64)
-    angle = np.asarray(angle, dtype=np.float64)
-    shape = np.broadcast_shapes(axis.shape[:-1], angle.shape)
-    a = np.broadcast_to(axis, shape + (3,))
-    t = np.broadcast_to(angle, shape)[..., None, None]
-    K = np.zeros(shape + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = a[..., 2], -a[..., 1], a[..., 0]
-    return np.eye(3) + np.sin(t) * K + (1 - np.cos(t)) * (K @ K)
+    v = np.asarray(axis, dtype=np.float64) * np.asarray(angle, dtype=np.float64)[..., None]
+    return axis_angle_to_matrix(torch.from_numpy(np.ascontiguousarray(v))).numpy()
 
 
 def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation ``(3, 3)`` taking direction ``a`` to direction ``b``."""
-    a = a / np.linalg.norm(a)
-    b = b / np.linalg.norm(b)
-    v = np.cross(a, b)
-    s, c = np.linalg.norm(v), float(a @ b)
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        perp = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
-        return _axis_angle(perp / np.linalg.norm(perp), np.pi)
-    return _axis_angle(v / s, math.atan2(s, c))
+    return rotation_between(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)).numpy()
 
 
 def _fk(skeleton: Skeleton, rotations: np.ndarray, root: np.ndarray, sites: bool = True):

@@ -19,6 +19,7 @@ Euler angles at gimbal lock put the whole twist on the first angle.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,7 @@ __all__ = [
     "quaternion_to_axis_angle",
     "sixd_to_matrix",
     "matrix_to_sixd",
+    "rotation_between",
 ]
 
 TAIT_BRYAN_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
@@ -258,7 +260,7 @@ def axis_angle_to_matrix(axis_angle: Any) -> torch.Tensor:
     """``(..., 3, 3)`` rotation matrices of axis-angle vectors ``(..., 3)`` (Rodrigues; finite gradient at 0)."""
     v = as_tensor(axis_angle)
     _check_last(v, (3,), "axis_angle")
-    t2 = (v * v).sum(-1)[..., None, None]
+    t2 = ((v * v) @ v.new_ones(3))[..., None, None]  # |v|^2 (a product: faster than sum(-1) over 3 on CPU)
     small = t2 < 1e-8
     t = torch.sqrt(torch.where(small, torch.ones_like(t2), t2))
     a = torch.where(small, 1 - t2 / 6.0, torch.sin(t) / t)  # sin t / t
@@ -297,3 +299,32 @@ def sixd_to_matrix(sixd: Any, eps: float = 1e-12) -> torch.Tensor:
     b2 = u / torch.linalg.vector_norm(u, dim=-1, keepdim=True).clamp(min=eps)
     b3 = torch.linalg.cross(b1, b2, dim=-1)
     return torch.stack([b1, b2, b3], dim=-1)
+
+
+def rotation_between(a: Any, b: Any, eps: float = 1e-12) -> torch.Tensor:
+    """``(..., 3, 3)``: the smallest rotation taking the direction of ``a`` to that of ``b`` (``(..., 3)``).
+
+    The rotation is about ``a x b`` by the angle between them. Opposite directions (no unique axis) give
+    the half turn about an axis perpendicular to ``a``; equal directions give the identity. Lengths do not
+    matter (``a`` and ``b`` must be non-zero).
+    """
+    a = as_tensor(a)
+    b = as_tensor(b, dtype=a.dtype)
+    _check_last(a, (3,), "a")
+    _check_last(b, (3,), "b")
+    a, b = torch.broadcast_tensors(a, b)
+    a = a / torch.linalg.vector_norm(a, dim=-1, keepdim=True)
+    b = b / torch.linalg.vector_norm(b, dim=-1, keepdim=True)
+    v = torch.linalg.cross(a, b, dim=-1)
+    s = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    c = (a * b).sum(-1, keepdim=True)
+    # opposite directions: a half turn about a perpendicular axis (a x e, e the axis least along a)
+    e = torch.where(a[..., :1].abs() < 0.9, torch.tensor([1.0, 0.0, 0.0], dtype=a.dtype),
+                    torch.tensor([0.0, 1.0, 0.0], dtype=a.dtype))
+    perp = torch.linalg.cross(a, e, dim=-1)
+    perp = perp / torch.linalg.vector_norm(perp, dim=-1, keepdim=True)
+    degenerate = s < eps
+    axis = torch.where(degenerate, perp, v / torch.where(degenerate, torch.ones_like(s), s))
+    angle = torch.where(degenerate, torch.where(c > 0, torch.zeros_like(c), torch.full_like(c, math.pi)),
+                        torch.atan2(s, c))
+    return axis_angle_to_matrix(axis * angle)

@@ -9,21 +9,15 @@ import numpy as np
 import pytest
 import torch
 
+from estimators.alignment import kabsch, yaw_align
 from estimators.decoding import GPMean, TreeDecoder
 from estimators.dog import DogModel
-from estimators.fitting import (
-    FitOptions,
-    _Fitter,
-    _kabsch,
-    _Problem,
-    _rotvec,
-    _yaw_align,
-    batched_lbfgs,
-    fit_to_joints,
-)
+from estimators.fit_problem import Fitter, StageProblem
+from estimators.fitting import FitOptions, fit_to_joints
 from estimators.simulate import NoiseModel, point_parts, simulate_network
 from estimators.weights import fitting_weights
 from skeleton import dogs, forward_kinematics, read_bvh
+from skeleton.rotations import axis_angle_to_matrix, rotation_between
 
 
 def _yaw(a: float) -> np.ndarray:
@@ -51,14 +45,14 @@ def test_gradients_of_decode_and_fk_match_finite_differences(tiny_model):
     for loss in ("squared", "huber", "geman_mcclure"):
         opt = FitOptions(loss=loss, loss_scale=1.5)
         W = fitting_weights(X, tiny_model.skeleton)
-        fitter = _Fitter(tiny_model, X, W, tiny_model.skeleton, opt)
+        fitter = Fitter(tiny_model, X, W, tiny_model.skeleton, opt)
         dec = TreeDecoder(tiny_model.prior, "all", residual=2.0)
         z = {k: v[torch.as_tensor(idx)] + 0.05 for k, v in tiny_model.prior.latents.items()}
         z["residual"] = 0.01 * torch.randn(2, tiny_model.layout.num_columns, dtype=torch.float64,
                                            generator=torch.Generator().manual_seed(3))
         dec.set_reference(z)
         R0 = torch.as_tensor(_yaw(0.6)).expand(2, 3, 3).clone()
-        prob = _Problem(fitter, dec, torch.arange(2), R0, "yaw")
+        prob = StageProblem(fitter, dec, torch.arange(2), R0)
         x = prob.pack(z, torch.tensor([[0.3, 0.1, 1.5], [0.32, 0.1, 1.45]], dtype=torch.float64))
         x = (x + 0.01 * torch.randn(x.shape, generator=torch.Generator().manual_seed(1), dtype=x.dtype))
         x.requires_grad_(True)
@@ -67,7 +61,8 @@ def test_gradients_of_decode_and_fk_match_finite_differences(tiny_model):
     # full rotation and the root-only decoder as well
     dec = TreeDecoder(tiny_model.prior, "root")
     z = {"root": tiny_model.prior.latents["root"][torch.as_tensor(idx)] + 0.1}
-    prob = _Problem(fitter, dec, torch.arange(2), R0, "full")
+    fitter = Fitter(tiny_model, X, W, tiny_model.skeleton, FitOptions(rotation="full"))
+    prob = StageProblem(fitter, dec, torch.arange(2), R0)
     x = prob.pack(z, torch.zeros(2, 3, dtype=torch.float64)).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda v: prob(v, torch.arange(2)), (x,), eps=1e-6, atol=1e-5, rtol=1e-4)
 
@@ -88,26 +83,33 @@ def test_gp_mean_matches_the_node_and_its_gradient(tiny_model):
 
 
 def test_rotvec_kabsch_and_yaw_alignment():
+    # the minimal rotation between two directions (skeleton.rotations) takes the one to the other
+    for a, b in (([0.0, 1.0, 0.0], [0.3, -0.2, 0.9]), ([0.0, 1.0, 0.0], [0.0, -1.0, 0.0]), ([1.0, 2.0, 3.0], [2.0, 4.0, 6.0])):
+        Rab = rotation_between(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64))
+        ua, ub = np.array(a) / np.linalg.norm(a), np.array(b) / np.linalg.norm(b)
+        assert np.allclose(Rab.numpy() @ ua, ub, atol=1e-12)
+        assert np.allclose(Rab.numpy() @ Rab.numpy().T, np.eye(3), atol=1e-12) and np.linalg.det(Rab.numpy()) > 0
+
     g = torch.Generator().manual_seed(2)
     w = torch.randn(5, 3, generator=g, dtype=torch.float64)
-    R = _rotvec(w)
+    R = axis_angle_to_matrix(w)
     assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(5, 3, 3), atol=1e-12)
-    assert torch.allclose(_rotvec(torch.zeros(1, 3, dtype=torch.float64)), torch.eye(3, dtype=torch.float64))
+    assert torch.allclose(axis_angle_to_matrix(torch.zeros(1, 3, dtype=torch.float64)), torch.eye(3, dtype=torch.float64))
     q = torch.randn(5, 9, 3, generator=g, dtype=torch.float64)
     t = torch.randn(5, 3, generator=g, dtype=torch.float64)
     a = q @ R.transpose(-1, -2) + t[:, None]
-    Rk, tk = _kabsch(a, torch.ones(5, 9, dtype=torch.float64), q)
+    Rk, tk = kabsch(a, torch.ones(5, 9, dtype=torch.float64), q)
     assert torch.allclose(Rk, R, atol=1e-9) and torch.allclose(tk, t, atol=1e-9)
     # closed-form yaw: against a brute-force search over the angle
     u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
     Q = torch.randn(6, 9, 3, generator=g, dtype=torch.float64)
     A = torch.randn(2, 9, 3, generator=g, dtype=torch.float64)
     wts = torch.rand(2, 9, generator=g, dtype=torch.float64)
-    E, theta, _ = _yaw_align(A, wts, Q, u)
+    E, theta, _ = yaw_align(A, wts, Q, u)
     angles = torch.linspace(-math.pi, math.pi, 20001, dtype=torch.float64)
     for b in range(2):
         for n in range(6):
-            Ra = _rotvec(angles[:, None] * u)
+            Ra = axis_angle_to_matrix(angles[:, None] * u)
             P = Q[n] @ Ra.transpose(-1, -2)  # (K, 9, 3)
             W = wts[b].sum()
             a0 = (wts[b, :, None] * A[b]).sum(0) / W
@@ -116,31 +118,6 @@ def test_rotvec_kabsch_and_yaw_alignment():
             k = int(e.argmin())
             assert abs(float(E[b, n]) - float(e[k])) < 1e-5 * (1 + float(e[k]))
             assert abs(math.remainder(float(theta[b, n]) - float(angles[k]), 2 * math.pi)) < 1e-3
-
-
-# ---------------------------------------------------------------------------------------------- optimiser
-def test_batched_lbfgs_solves_independent_problems():
-    g = torch.Generator().manual_seed(0)
-    B, n = 16, 5
-    M = torch.randn(B, n, n, generator=g, dtype=torch.float64)
-    A = M @ M.transpose(-1, -2) + 0.1 * torch.eye(n, dtype=torch.float64)
-    c = torch.randn(B, n, generator=g, dtype=torch.float64)
-
-    def quad(x, rows):
-        d = x - c[rows]
-        return 0.5 * torch.einsum("bi,bij,bj->b", d, A[rows], d)
-
-    x, f, stats = batched_lbfgs(quad, torch.zeros(B, n, dtype=torch.float64), max_iter=200, tol=1e-12)
-    assert torch.allclose(x, c, atol=1e-5)
-    # Rosenbrock rows with different scales: every row reaches the minimum (1, 1)
-    s = torch.linspace(1.0, 100.0, 8, dtype=torch.float64)
-
-    def rosen(x, rows):
-        return (1 - x[:, 0]) ** 2 + s[rows] * (x[:, 1] - x[:, 0] ** 2) ** 2
-
-    x, f, stats = batched_lbfgs(rosen, torch.full((8, 2), -1.0, dtype=torch.float64), max_iter=300, tol=1e-14)
-    assert torch.allclose(x, torch.ones(8, 2, dtype=torch.float64), atol=1e-4)
-    assert stats["iterations"] <= 300 and stats["evaluations"] > 0
 
 
 # ---------------------------------------------------------------------------------------------- recovery
@@ -162,7 +139,7 @@ def test_recovers_training_poses_under_an_unknown_rigid_transform(tiny_model):
             assert err.mean() < 6e-3, err.mean()  # the mean of the hypotheses
         assert not fit.flagged.any() and np.isfinite(fit.objective).all()
     # any rotation, not only about the vertical
-    R = _rotvec(torch.tensor([0.4, -1.0, 0.7], dtype=torch.float64)).numpy()
+    R = axis_angle_to_matrix(torch.tensor([0.4, -1.0, 0.7], dtype=torch.float64)).numpy()
     tilted = _training_joints(tiny_model, idx) @ R.T + np.array([0.1, 0.2, 3.0])
     fit = fit_to_joints(tiny_model, tilted, free="all", rotation="full")
     err = np.linalg.norm(fit.map_joints - tilted, axis=-1)

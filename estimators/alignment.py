@@ -1,0 +1,147 @@
+"""Closed-form rigid alignment of posed points, batched: the start search of :mod:`estimators.fitting`.
+
+Conventions: points ``(..., P, 3)``, per-point weights ``(..., P)`` (0 removes a point), rotations act on
+column vectors (``x' = R x``), ``u`` a unit up axis ``(3,)``. Rotation maths (Rodrigues' formula, the
+minimal rotation between two directions) comes from :mod:`skeleton.rotations`; only what is specific to
+alignment lives here.
+
+- :func:`yaw_align`: every pool pose against every frame, rotating about ``u`` only (a level camera): the
+  weighted squared residual after the best yaw and translation, in closed form (``atan2`` of two sums);
+  :func:`yaw_pool` precomputes the pool side once.
+- :func:`yaw_align_pairs`: the same for paired poses (a frame and its own candidates).
+- :func:`kabsch`: the weighted best rotation and translation (any rotation; SVD with the reflection fixed).
+- :func:`distance_prescreen`: a rotation-invariant pre-screen on pairwise point distances.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from skeleton.rotations import axis_angle_to_matrix, rotation_between
+
+__all__ = [
+    "sum3",
+    "cross_axis",
+    "up_rotation",
+    "yaw_rotation",
+    "yaw_pool",
+    "yaw_align",
+    "yaw_align_pairs",
+    "kabsch",
+    "weighted_centroid",
+    "distance_prescreen",
+]
+
+
+def sum3(x: torch.Tensor) -> torch.Tensor:
+    """``x.sum(-1)`` for a last dimension of 3, as a matrix-vector product (torch's reduction over a last
+    dimension of 3 is an order of magnitude slower on CPU; measured in bench/bench_fitting.py's notes)."""
+    return x @ x.new_ones(3)
+
+
+def cross_axis(u: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """``u x q`` for one axis ``u`` (3,) and vectors ``q`` (..., 3), elementwise (cheaper than linalg.cross)."""
+    u0, u1, u2 = (float(v) for v in u)
+    x, y, z = q[..., 0], q[..., 1], q[..., 2]
+    return torch.stack([u1 * z - u2 * y, u2 * x - u0 * z, u0 * y - u1 * x], dim=-1)
+
+
+def up_rotation(up: torch.Tensor) -> torch.Tensor:
+    """``(3, 3)``: the smallest rotation taking the model's up (+y) to ``up`` (3,)."""
+    y = torch.tensor([0.0, 1.0, 0.0], dtype=up.dtype)
+    return rotation_between(y, up)
+
+
+def yaw_rotation(theta: torch.Tensor, u: torch.Tensor, U: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, 3)``: ``Rot(u, theta) @ U`` for angles ``theta`` (...) about the unit axis ``u`` (3,)."""
+    return axis_angle_to_matrix(theta[..., None] * u) @ U
+
+
+def weighted_centroid(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``(..., 3)``: the ``w``-weighted mean of points ``x`` (..., P, 3) (weights (..., P), floored sum)."""
+    W = w.sum(-1).clamp_min(1e-12)
+    return (w.unsqueeze(-2) @ x).squeeze(-2) / W[..., None]
+
+
+def yaw_pool(Q: torch.Tensor, u: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Pool-side matrices of :func:`yaw_align` (computed once per pool): Q (N, P, 3), up axis u (3,)."""
+    N = Q.shape[0]
+    Qpar = (Q @ u)[..., None] * u
+    Qx = cross_axis(u, Q)
+    return {
+        "perpT": (Q - Qpar).reshape(N, -1).T.contiguous(),  # (3P, N)
+        "crossT": Qx.reshape(N, -1).T.contiguous(),
+        "parT": Qpar.reshape(N, -1).T.contiguous(),
+        "sq": sum3(Q * Q).T.contiguous(),  # (P, N)
+        "coords": Q.permute(2, 1, 0).contiguous(),  # (3, P, N)
+    }
+
+
+def yaw_align(a: torch.Tensor, w: torch.Tensor, Q: torch.Tensor, u: torch.Tensor,
+              pool: dict[str, torch.Tensor] | None = None, angles: bool = True,
+              ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """Closed-form weighted alignment about the up axis ``u`` of every pool pose to every frame.
+
+    a (B, P, 3) frames (0 where missing), w (B, P), Q (N, P, 3) pool poses (up = u); ``pool`` from
+    :func:`yaw_pool`. Returns the weighted squared residual (B, N), the angles (B, N) (None unless
+    ``angles``), and the centroids a0 (B, 3).
+    """
+    pool = yaw_pool(Q, u) if pool is None else pool
+    B = a.shape[0]
+    W = w.sum(-1).clamp_min(1e-12)  # (B,)
+    a0 = (w.unsqueeze(-2) @ a).squeeze(-2) / W[:, None]
+    ac = (a - a0[:, None]) * (w[..., None] > 0)
+    wa = (w[..., None] * ac).reshape(B, -1)  # (B, 3P)
+    C = wa @ pool["perpT"]
+    Sv = wa @ pool["crossT"]
+    Pv = wa @ pool["parT"]
+    theta = torch.atan2(Sv, C) if angles else None
+    value = Pv + torch.sqrt(C * C + Sv * Sv)
+    wq = [w @ pool["coords"][k] for k in range(3)]  # W * q0, 3 x (B, N)
+    wq2 = w @ pool["sq"]  # (B, N)
+    Ea = (w * sum3(ac * ac)).sum(-1)  # (B,)
+    E = Ea[:, None] + wq2 - (wq[0] * wq[0] + wq[1] * wq[1] + wq[2] * wq[2]) / W[:, None] - 2 * value
+    return E.clamp_min(0.0), theta, a0
+
+
+def yaw_align_pairs(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Closed-form yaw alignment of paired poses: a, q (..., P, 3), w (..., P) -> (E, theta, a0)."""
+    a0 = weighted_centroid(a, w)
+    q0 = weighted_centroid(q, w)
+    ac, qc = a - a0[..., None, :], q - q0[..., None, :]
+    qpar = (qc @ u)[..., None] * u
+    qperp = qc - qpar
+    qx = cross_axis(u, qc)
+    C = (w * sum3(ac * qperp)).sum(-1)
+    S = (w * sum3(ac * qx)).sum(-1)
+    theta = torch.atan2(S, C)
+    E = (w * (sum3(ac * ac) + sum3(qc * qc))).sum(-1) - 2 * ((w * sum3(ac * qpar)).sum(-1)
+                                                            + torch.sqrt(C * C + S * S))
+    return E.clamp_min(0.0), theta, a0
+
+
+def kabsch(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted Kabsch: rotation (M, 3, 3) and translation (M, 3) with R q + t ~ a; a, q (M, P, 3), w (M, P)."""
+    W = w.sum(-1).clamp_min(1e-12)
+    a0 = (w[..., None] * a).sum(1) / W[:, None]
+    q0 = (w[..., None] * q).sum(1) / W[:, None]
+    H = torch.einsum("mp,mpi,mpj->mij", w, q - q0[:, None], a - a0[:, None])
+    U, _, Vh = torch.linalg.svd(H)
+    d = torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
+    R = Vh.transpose(-1, -2) @ D @ U.transpose(-1, -2)
+    t = a0 - (R @ q0[..., None])[..., 0]
+    return R, t
+
+
+def distance_prescreen(a: torch.Tensor, w: torch.Tensor, Q: torch.Tensor, K: int) -> torch.Tensor:
+    """Rotation-invariant pre-screen: the ``K`` pool poses (indices (B, K)) of ``Q`` (N, P, 3) whose pairwise
+    point distances are nearest (weighted squared differences) to those of the frames ``a`` (B, P, 3)."""
+    P = a.shape[1]
+    iu = torch.triu_indices(P, P, 1)
+    da = (a[:, iu[0]] - a[:, iu[1]]).norm(dim=-1)  # (B, pairs)
+    wa = w[:, iu[0]] * w[:, iu[1]]
+    dq = (Q[:, iu[0]] - Q[:, iu[1]]).norm(dim=-1)  # (N, pairs)
+    E = (wa * da * da).sum(-1, keepdim=True) - 2 * (wa * da) @ dq.T + wa @ (dq * dq).T
+    return torch.topk(E, min(K, Q.shape[0]), dim=1, largest=False).indices
