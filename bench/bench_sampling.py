@@ -122,7 +122,7 @@ def main() -> int:
     from estimators.dog import DogModel, read_motions, train_dog_model
     from estimators.evaluate import test_frames
     from estimators.sampling import (
-        ModelError,
+        ModelErrorCovariance,
         estimate_model_error,
         leave_clips_out_folds,
         leave_clips_out_model_error,
@@ -158,7 +158,7 @@ def main() -> int:
     def lco_error():
         mf = Path(args.model_error_file) if args.model_error_file else None
         if mf is not None and mf.is_file():
-            me = ModelError.load(mf)
+            me = ModelErrorCovariance.load(mf)
             print(f"lco model error read from {mf}", flush=True)
             return me
         K = args.folds
@@ -181,7 +181,7 @@ def main() -> int:
         for fp in fold_models:  # each fold's measurement is cached beside its model
             cache = fp.with_name(fp.name.replace(".safetensors", f".error_every{args.fold_every}.npz"))
             if cache.is_file():
-                per_fold.append(ModelError.load(cache))
+                per_fold.append(ModelErrorCovariance.load(cache))
                 continue
             t2 = time.perf_counter()
             e = leave_clips_out_model_error(leave_clips_out_folds([fp], train_clips, every=args.fold_every),
@@ -191,7 +191,7 @@ def main() -> int:
             print(f"  fold {fp.name}: {e.info['frames']} frames of the clips {e.info['clips']}: seen "
                   f"{e.info['mean_error_mm']:.1f} mm, hidden leg {e.info['occluded']['mean_error_mm']:.1f} mm "
                   f"({time.perf_counter() - t2:.0f} s)", flush=True)
-        me = ModelError.pool(per_fold)
+        me = ModelErrorCovariance.pool(per_fold)
         me.info["method"] = f"leave-clips-out, {len(per_fold)} fold(s)"
         secs = time.perf_counter() - t1
         me.info["seconds"] = secs

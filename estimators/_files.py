@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["savez_atomic"]
+__all__ = ["savez_atomic", "jsonable"]
 
 
 def savez_atomic(path: str | os.PathLike[str], *, compressed: bool = False, **arrays: Any) -> Path:
@@ -29,3 +30,19 @@ def savez_atomic(path: str | os.PathLike[str], *, compressed: bool = False, **ar
         Path(tmp).unlink(missing_ok=True)
         raise
     return p
+
+
+def jsonable(x: Any) -> Any:
+    """``x`` with numpy arrays and scalars turned into lists and Python numbers, mapping keys into strings
+    (for ``json.dumps``)."""
+    if isinstance(x, Mapping):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+

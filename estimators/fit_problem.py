@@ -241,7 +241,7 @@ class Fitter:
         names = list(dict.fromkeys(owner.values()))
         jp = torch.tensor([names.index(owner[n]) if n in owner else -1 for n in sk.names])
         P = self.w.shape[1]
-        pp = torch.cat([jp, jp[torch.as_tensor(sk.end_site_parents, dtype=torch.int64)]])[:P]
+        pp = torch.cat([jp, jp[torch.as_tensor(np.array(sk.end_site_parents), dtype=torch.int64)]])[:P]
         onehot = torch.stack([(pp == k) for k in range(len(names))], 1).to(self.w.dtype)  # (P, parts)
         return jp, onehot
 

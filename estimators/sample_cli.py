@@ -109,13 +109,13 @@ def summary_dict(res: Any, frames: Sequence[int], names: Sequence[str]) -> dict[
 
 
 def _write_json(path: Path, data: Any) -> None:
-    from .sampling import _jsonable
+    from ._files import jsonable
 
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(_jsonable(data), f, indent=1)
+            json.dump(jsonable(data), f, indent=1)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -126,7 +126,7 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     import torch
 
     from .dog import DogModel
-    from .sampling import ModelError, sample_pose_posterior
+    from .sampling import ModelErrorCovariance, sample_pose_posterior
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -164,7 +164,7 @@ def _cmd_sample(args: argparse.Namespace) -> int:
             me.save(args.save_model_error)
             print(f"wrote {args.save_model_error}")
     elif me not in ("none", "gp"):
-        me = ModelError.load(me)
+        me = ModelErrorCovariance.load(me)
     elif me == "none":
         print("hgplvm sample: warning: no model error (--model-error none): the prior is taken as exact and the "
               "credible regions are too small; see --model-error-folds", file=sys.stderr)
@@ -210,7 +210,7 @@ def add_sample_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
                    help="sampled rotation (fixed: rigid transform held at the fit)")
     p.add_argument("--tree-variance", choices=("exact", "map"), default="exact")
     p.add_argument("--model-error", default="none",
-                   help="none, gp, or a .npz written by ModelError.save (e.g. by --save-model-error)")
+                   help="none, gp, or a .npz written by ModelErrorCovariance.save (e.g. by --save-model-error)")
     p.add_argument("--model-error-folds", nargs="+", default=None, metavar="MODEL",
                    help="leave-clips-out model error (the default way): fold models trained like MODEL without "
                         "some training clips; each is fitted to the --model-error-clips it left out")

@@ -11,7 +11,7 @@ import torch
 
 from estimators.sampling import (
     LatentPosterior,
-    ModelError,
+    ModelErrorCovariance,
     PosePosterior,
     PosteriorSamples,
     credible_radius,
@@ -242,7 +242,7 @@ def test_empirical_model_error(dog, seen_and_hidden, tmp_path) -> None:
     np.testing.assert_array_equal(back.joint_cov, wide.joint_cov)
     assert back.parameter_names == wide.parameter_names and back.info["model_error"] == "empirical"
     me.save(tmp_path / "me.npz")
-    back_me = ModelError.load(tmp_path / "me.npz")
+    back_me = ModelErrorCovariance.load(tmp_path / "me.npz")
     np.testing.assert_array_equal(back_me.occluded, me.occluded)
     np.testing.assert_array_equal(back_me.hidden, me.hidden)
     np.testing.assert_array_equal(back_me.hidden_points, me.hidden_points)
@@ -285,7 +285,7 @@ def test_model_error_pool_weights_by_frames() -> None:
     P, G = 4, 2
     hp = np.array([[1, 1, 0, 0], [0, 0, 1, 1]], dtype=bool)
 
-    def fold(n: int) -> ModelError:
+    def fold(n: int) -> ModelErrorCovariance:
         A = rng.standard_normal((3 * P, 3 * P))
         occ = np.stack([np.eye(3) * rng.uniform(1, 2) for _ in range(P)])
         hid = np.stack([A @ A.T * rng.uniform(1, 2) for _ in range(G)])
@@ -293,10 +293,10 @@ def test_model_error_pool_weights_by_frames() -> None:
                 "occluded": {"groups": [["a"], ["b"]], "points": 2 * n, "counts": [n // 2] * P,
                              "mean_error_mm": 2.0 * n},
                 "hidden_frames": [n // 2, n - n // 2]}
-        return ModelError(A @ A.T, occ, info, hid, hp)
+        return ModelErrorCovariance(A @ A.T, occ, info, hid, hp)
 
     a, b = fold(10), fold(30)
-    pooled = ModelError.pool([a, b])
+    pooled = ModelErrorCovariance.pool([a, b])
     np.testing.assert_allclose(pooled.covariance, (10 * a.covariance + 30 * b.covariance) / 40)
     np.testing.assert_allclose(pooled.occluded, (5 * a.occluded + 15 * b.occluded) / 20)
     np.testing.assert_allclose(pooled.hidden[1], (5 * a.hidden[1] + 15 * b.hidden[1]) / 20)
@@ -304,9 +304,9 @@ def test_model_error_pool_weights_by_frames() -> None:
     assert pooled.info["mean_error_mm"] == pytest.approx(25.0)
     np.testing.assert_array_equal(pooled.hidden_points, hp)
     with pytest.raises(ValueError, match="no model errors"):
-        ModelError.pool([])
+        ModelErrorCovariance.pool([])
     with pytest.raises(ValueError, match="hidden_points"):
-        ModelError(a.covariance, hidden=a.hidden, hidden_points=hp[:, :2])
+        ModelErrorCovariance(a.covariance, hidden=a.hidden, hidden_points=hp[:, :2])
 
 
 def test_hidden_group_covariance_is_used_for_its_occlusion_pattern(dog) -> None:
@@ -321,7 +321,7 @@ def test_hidden_group_covariance_is_used_for_its_occlusion_pattern(dog) -> None:
     hp = np.stack([parts == leg for leg in legs])
     base = np.kron(np.eye(P), 1e-4 * np.eye(3))
     hid = np.stack([np.kron(np.eye(P), (2e-4 + 1e-4 * g) * np.eye(3)) for g in range(4)])
-    me = ModelError(base, np.full((P, 3, 3), np.nan), {"frames": 100}, hid, hp)
+    me = ModelErrorCovariance(base, np.full((P, 3, 3), np.nan), {"frames": 100}, hid, hp)
     lat = {k: np.repeat(v.X.detach()[:1].numpy(), 2, 0) for k, v in model.prior.nodes.items()}
     yaw = 0.3
     R = np.array([[math.cos(yaw), 0, math.sin(yaw)], [0, 1, 0], [-math.sin(yaw), 0, math.cos(yaw)]])
@@ -378,7 +378,7 @@ def test_bad_input(dog) -> None:
     with pytest.raises(ValueError, match="Gaussian"):
         PosePosterior(model, X, C, lat, np.eye(3)[None], np.zeros((1, 3)), noise="student_t", model_error="gp")
     with pytest.raises(ValueError, match="covariance"):
-        PosePosterior(model, X, C, lat, np.eye(3)[None], np.zeros((1, 3)), model_error=ModelError(np.eye(6)))
+        PosePosterior(model, X, C, lat, np.eye(3)[None], np.zeros((1, 3)), model_error=ModelErrorCovariance(np.eye(6)))
     with pytest.raises(ValueError, match="joints must"):
         sample_pose_posterior(model, X[0, :5], None, steps=10)
     with pytest.raises(ValueError, match="mask must be boolean"):
@@ -409,7 +409,7 @@ def test_student_t_and_cli(dog, tmp_path, capsys) -> None:
     # a saved model error is read back and used
     P = X.shape[1]
     mefile = tmp_path / "me.npz"
-    ModelError(np.kron(np.eye(P), 1e-4 * np.eye(3)), np.full((P, 3, 3), np.nan), {"frames": 0}).save(mefile)
+    ModelErrorCovariance(np.kron(np.eye(P), 1e-4 * np.eye(3)), np.full((P, 3, 3), np.nan), {"frames": 0}).save(mefile)
     rc = main(["sample", str(mpath), str(jpath), "--out", str(out), "--frames", "0", "--free", "root",
                "--model-error", str(mefile), "--steps", "40", "--walkers", "16", "--no-progress"])
     assert rc == 0 and PosteriorSamples.load(out).info["model_error"] == "empirical"
