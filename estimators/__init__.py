@@ -15,10 +15,33 @@ simulated keypoint network and the evaluation protocol (:mod:`estimators.simulat
 
 from __future__ import annotations
 
-from .dog import DogModel, ModelBundleError, dog_tree_spec, procedural_motions, train_dog_model
-from .fitting import FitOptions, FitResult, fit_to_joints
-from .simulate import NoiseModel, simulate_network
-from .weights import bone_weights, fitting_weights, joint_weights
+from typing import TYPE_CHECKING
+
+from ._lazy import lazy_exports
+
+#: public name -> submodule; imported on first use (keeps ``hgplvm --help`` free of torch)
+_EXPORTS = {
+    "DogModel": ".dog",
+    "ModelBundleError": ".dog",
+    "dog_tree_spec": ".dog",
+    "procedural_motions": ".dog",
+    "train_dog_model": ".dog",
+    "FitOptions": ".fitting",
+    "FitResult": ".fitting",
+    "fit_to_joints": ".fitting",
+    "NoiseModel": ".simulate",
+    "simulate_network": ".simulate",
+    "bone_weights": ".weights",
+    "fitting_weights": ".weights",
+    "joint_weights": ".weights",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+
+if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs
+    from .dog import DogModel, ModelBundleError, dog_tree_spec, procedural_motions, train_dog_model
+    from .fitting import FitOptions, FitResult, fit_to_joints
+    from .simulate import NoiseModel, simulate_network
+    from .weights import bone_weights, fitting_weights, joint_weights
 
 __all__ = [
     "DogModel",

@@ -1,67 +1,253 @@
 """The ``hgplvm`` command line, thin over the library.
 
 - ``hgplvm train [BVH files or folders] --out MODEL``: train a motion prior (the dog tree, a flat GPLVM or a
-  JSON spec) on BVH clips, or on the built-in procedural gaits when no data is given;
+  JSON spec) on BVH clips, or on the built-in procedural gaits when no data is given; it prints an estimate
+  of the training time before it starts, and Ctrl-C saves the best state so far;
 - ``hgplvm fit --model MODEL --joints FILE --out FIT.npz [--bvh FIT.bvh]``: fit a model to 3D joints
-  (``.npz`` with ``joints`` (T, P, 3) and optional ``confidence`` (T, P), or a ``.npy`` array);
-- ``hgplvm evaluate --model MODEL --clips DIR --json OUT``: the evaluation protocol (docs/EVALUATION.md);
+  (``.npz``, ``.npy``, ``.csv`` or ``.json``; layouts in :mod:`estimators.joints_file`);
+- ``hgplvm evaluate --model MODEL --clips DIR --json OUT``: the evaluation protocol (docs/evaluation.md);
 - ``hgplvm demo``: train on the procedural gaits (or ``--data DIR``), fit simulated noisy joints of held-out
   motion, print the metric table, write a latent-space plot, a fitted-vs-true pose figure and a BVH;
 - ``hgplvm frontend ...``: the keypoint frontend (when :mod:`estimators.frontend` is installed);
 - ``hgplvm sample ...``: emcee posterior samples of fitted poses (:mod:`estimators.sample_cli`).
+
+Arguments are checked before any work (numbers, JSON, output paths); nothing heavy (torch) is imported
+for ``--help``. Errors: a library error (``ValueError`` and its subclasses, ``OSError``, unreadable files)
+prints one line on stderr and exits 2; any other exception prints one line and exits 1; Ctrl-C exits 130;
+``--debug`` (or ``HGPLVM_DEBUG=1``) shows the traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "build_parser", "PLUGINS"]
+__all__ = ["main", "build_parser", "PLUGINS", "CLIError"]
+
+
+class CLIError(ValueError):
+    """Bad command-line input (a value, a JSON argument, an output path)."""
+
+
+# ---------------------------------------------------------------------------------------------- arguments
+# argparse "type" functions: they run while the command line is parsed, before any work.
+def _int_at_least(lo: int, hi: int | None = None) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            rng = f">= {lo}" if hi is None else f"from {lo} to {hi}"
+            raise argparse.ArgumentTypeError(f"must be an integer {rng}, got {v}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _float_at_least(lo: float, *, open_: bool = False) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v) or v < lo or (open_ and v == lo):
+            raise argparse.ArgumentTypeError(f"must be a finite number {'>' if open_ else '>='} {lo:g}, got {text!r}")
+        return v
+
+    parse.__name__ = "number"
+    return parse
+
+
+def _max_threads() -> int:
+    return max(1, os.cpu_count() or 1)
+
+
+def _threads_arg(text: str) -> int:
+    return _int_at_least(1, _max_threads())(text)
+
+
+def _latent_dims(text: str) -> int | dict[str, int]:
+    """``3`` (every node) or ``name=q,...``; each q an integer from 1 to 64."""
+    text = text.strip()
+    if "=" not in text:
+        try:
+            q = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer or name=q,...; got {text!r}") from None
+        if not 1 <= q <= 64:
+            raise argparse.ArgumentTypeError(f"latent dimension must be from 1 to 64, got {q}")
+        return q
+    out: dict[str, int] = {}
+    for item in text.split(","):
+        name, _, q = item.partition("=")
+        try:
+            v = int(q)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"bad entry {item!r} (use name=q, q an integer)") from None
+        if not name.strip() or not 1 <= v <= 64:
+            raise argparse.ArgumentTypeError(f"bad entry {item!r} (a node name and q from 1 to 64)")
+        out[name.strip()] = v
+    return out
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        out = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected integers separated by commas, got {text!r}") from None
+    if not out:
+        raise argparse.ArgumentTypeError("needs at least one integer")
+    return out
+
+
+def _name_list(text: str) -> list[str]:
+    out = [s.strip() for s in text.split(",") if s.strip()]
+    if not out:
+        raise argparse.ArgumentTypeError("needs at least one name")
+    return out
+
+
+def _up_axis(text: str) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(s) for s in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3 or not all(math.isfinite(x) for x in v) or not any(v):
+        raise argparse.ArgumentTypeError(f"must be three finite numbers x,y,z, not all 0; got {text!r}")
+    return v  # type: ignore[return-value]
+
+
+def _json_object(text: str) -> dict[str, Any]:
+    """A JSON object given as text or as the path of a JSON file."""
+    try:
+        is_file = len(text) < 4096 and Path(text).is_file()
+    except OSError:  # a name too long for the file system: JSON text
+        is_file = False
+    try:
+        raw = Path(text).read_text() if is_file else text
+    except (OSError, UnicodeDecodeError) as e:
+        raise argparse.ArgumentTypeError(f"cannot read {text}: {e}") from None
+    if len(raw) > 1_000_000:
+        raise argparse.ArgumentTypeError("JSON argument over 1 MB")
+    try:
+        d = json.loads(raw)
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise argparse.ArgumentTypeError(f"not valid JSON (nor a JSON file): {e}") from None
+    if not isinstance(d, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object {{...}}, got {type(d).__name__}")
+    return d
+
+
+def _tree_arg(text: str) -> str | dict[str, Any]:
+    return text if text in ("dog", "flat") else _json_object(text)
+
+
+def _noise_arg(text: str) -> str | dict[str, Any]:
+    return text if text.isidentifier() else _json_object(text)
+
+
+def _dataclass_kwargs(cls: Any, d: Mapping[str, Any], what: str, *, positive: Sequence[str] = ()) -> dict[str, Any]:
+    """Check ``d`` against the fields of dataclass ``cls``: known keys, values of the defaults' types,
+    numbers finite and >= 0 (> 0 for ``positive``; an integer field that must count something >= 1)."""
+    import dataclasses
+
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise CLIError(f"{what}: unknown key(s) {unknown}; known: {sorted(fields)}")
+
+    def number(v: Any) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    for k, v in d.items():
+        f = fields[k]
+        default = f.default if f.default is not dataclasses.MISSING else None
+        if isinstance(default, bool):
+            ok = isinstance(v, bool)
+        elif isinstance(default, int):
+            ok = isinstance(v, int) and not isinstance(v, bool) and v >= (1 if k in positive else 0)
+        elif isinstance(default, float):
+            ok = number(v) and math.isfinite(v) and (v > 0 if k in positive else v >= 0)
+            if not ok and isinstance(v, list):  # a per-axis value (sigma, up)
+                ok = len(v) == 3 and all(number(x) and math.isfinite(x) for x in v)
+        elif isinstance(default, tuple):
+            ok = isinstance(v, list) and len(v) == len(default) and all(number(x) and math.isfinite(x) for x in v)
+        elif isinstance(default, str):
+            ok = isinstance(v, str)
+        else:
+            ok = v is None or number(v) or isinstance(v, (str, bool, list))
+        if not ok:
+            kind = {bool: "boolean", int: "integer", float: "number", tuple: "list of numbers", str: "string"}.get(
+                type(default), "value")
+            bound = " >= 1" if k in positive and isinstance(default, int) else " > 0" if k in positive else ""
+            raise CLIError(f"{what}: {k!r} must be {'an' if kind[0] == 'i' else 'a'} {kind}{bound} (default {default!r}), got {v!r}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+#: FitOptions fields that count something or scale something and must be positive
+_FIT_POSITIVE = ("sigma", "loss_scale", "starts", "candidates", "hypotheses", "temperature", "history", "tol",
+                 "chunk", "w2_scale")
+
+
+def _fit_options(d: Mapping[str, Any], what: str) -> dict[str, Any]:
+    from .fitting import FitOptions
+
+    return _dataclass_kwargs(FitOptions, d, what, positive=_FIT_POSITIVE)
+
+
+# ---------------------------------------------------------------------------------------------- paths
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve() or (a.exists() and b.exists() and a.samefile(b))
+    except OSError:
+        return False
+
+
+def _check_output(path: str | None, what: str, *, inputs: Sequence[str | Path] = (), folder: bool = False) -> None:
+    """Refuse an output path that would fail or destroy something, before any work: empty, a folder where
+    a file is wanted (or a file where a folder is), one of the inputs, or a place that cannot be written."""
+    if path is None:
+        return
+    if not str(path).strip():
+        raise CLIError(f"{what}: empty path")
+    p = Path(path)
+    if folder:
+        if p.exists() and not p.is_dir():
+            raise CLIError(f"{what} {p}: exists and is not a folder")
+    elif p.is_dir():
+        raise CLIError(f"{what} {p}: is a folder; give a file name")
+    for i in inputs:
+        q = Path(i)
+        if _same(p, q):
+            raise CLIError(f"{what} {p}: is also an input ({q}); refusing to overwrite it")
+        if not folder and q.is_dir() and p.suffix.lower() in (".bvh", ".amc", ".asf") \
+                and p.resolve().is_relative_to(q.resolve()):
+            raise CLIError(f"{what} {p}: is inside the input folder {q}; refusing to overwrite a motion file")
+    d = p if folder and p.is_dir() else p.parent
+    while not d.exists():
+        d = d.parent
+    if not d.is_dir():
+        raise CLIError(f"{what} {p}: {d} is a file, not a folder")
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise CLIError(f"{what} {p}: cannot write in {d}")
+    if p.exists() and not folder and not os.access(p, os.W_OK):
+        raise CLIError(f"{what} {p}: the file exists and is not writable")
 
 
 def _threads(n: int | None) -> None:
     import torch
 
     if n is not None:
-        if n < 1:
-            raise ValueError(f"--threads must be >= 1, got {n}")
         torch.set_num_threads(n)
-
-
-def _latent_dims(text: str) -> int | dict[str, int]:
-    text = text.strip()
-    if "=" not in text:
-        try:
-            return int(text)
-        except ValueError:
-            raise ValueError(f"--latent-dims must be an integer or name=q,...; got {text!r}") from None
-    out: dict[str, int] = {}
-    for item in text.split(","):
-        name, _, q = item.partition("=")
-        try:
-            out[name.strip()] = int(q)
-        except ValueError:
-            raise ValueError(f"--latent-dims: bad entry {item!r} (use name=q)") from None
-    return out
-
-
-def _json_arg(text: str | None, what: str) -> dict[str, Any]:
-    if not text:
-        return {}
-    p = Path(text)
-    raw = p.read_text() if p.is_file() else text
-    try:
-        d = json.loads(raw)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{what} is not valid JSON (or a JSON file): {e}") from None
-    if not isinstance(d, dict):
-        raise ValueError(f"{what} must be a JSON object")
-    return d
 
 
 def _training_motions(args: argparse.Namespace) -> list[Any]:
@@ -73,25 +259,70 @@ def _training_motions(args: argparse.Namespace) -> list[Any]:
 
 
 # ---------------------------------------------------------------------------------------------- train
+#: Objective evaluations per L-BFGS iteration (strong Wolfe line search), for the time estimate of
+#: ``hgplvm train``; measured on the dog tree (bench/RESULTS.md, "CLI: training-time estimate").
+EVALS_PER_ITERATION = 1.35
+
+
+def _format_seconds(s: float) -> str:
+    return f"{s:.0f} s" if s < 90 else f"{s / 60:.0f} min" if s < 5400 else f"{s / 3600:.1f} h"
+
+
+def _time_estimate(iters: int) -> Callable[[Any], None]:
+    """An ``on_start`` hook: time one objective + gradient of the built model and print the estimate."""
+
+    def hook(model: Any) -> None:
+        times = []
+        for _ in range(2):  # the first call pays one-off costs; the second is the steady state
+            t = time.perf_counter()
+            (-model.log_joint() / model.num_frames).backward()
+            times.append(time.perf_counter() - t)
+        for p in model.parameters():
+            p.grad = None
+        est = times[-1] * iters * EVALS_PER_ITERATION
+        print(f"one objective and gradient take {times[-1]:.2f} s on {model.num_frames} frames: {iters} "
+              f"L-BFGS iterations take about {_format_seconds(est)} (less if it converges; Ctrl-C stops "
+              "early and saves the best state so far)", flush=True)
+
+    return hook
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
+    _check_output(args.out, "--out", inputs=args.data)
     from .dog import train_dog_model
 
-    _threads(args.threads)
-    motions = _training_motions(args)
     tree: Any = args.tree
-    if tree not in ("dog", "flat"):
-        tree = _json_arg(tree, "--tree")
-    dims = _latent_dims(args.latent_dims)
-    options = _json_arg(args.options, "--options")
+    if isinstance(tree, dict):
+        from hgplvm import TreeSpec
+
+        try:
+            TreeSpec.from_dict(tree)
+        except ValueError as e:
+            raise CLIError(f"--tree: {e}") from None
+        except (TypeError, KeyError, IndexError, AttributeError, RecursionError) as e:
+            raise CLIError(f"--tree: not a valid tree spec ({type(e).__name__}: {e})") from None
+    options = dict(args.options or {})
+    from hgplvm.model import DEFAULT_OPTIONS
+
+    unknown = sorted(set(options) - set(DEFAULT_OPTIONS))
+    if unknown:
+        raise CLIError(f"--options: unknown model option(s) {unknown}; known: {sorted(DEFAULT_OPTIONS)}")
     if args.lengthscale_floor:
         options.setdefault("lengthscale_floor", args.lengthscale_floor)
+    _threads(args.threads)
+    motions = _training_motions(args)
     t0 = time.perf_counter()
-    dm = train_dog_model(motions, tree=tree, latent_dims=dims, num_frames=args.frames, every=args.every,
-                         max_iter=args.iters, model_options=options, seed=args.seed,
+    dm = train_dog_model(motions, tree=tree, latent_dims=args.latent_dims, num_frames=args.frames,
+                         every=args.every, max_iter=args.iters, model_options=options, seed=args.seed,
                          checkpoint=args.out if args.checkpoint_every else None,
-                         checkpoint_every=args.checkpoint_every or 25, progress=args.progress)
+                         checkpoint_every=args.checkpoint_every or 25, progress=args.progress,
+                         on_start=_time_estimate(args.iters), keep_on_interrupt=True)
     dm.info["source"] = [str(p) for p in args.data] if args.data else f"procedural gaits ({args.gaits} clips)"
     dm.save(args.out)
+    if dm.info["status"] == "interrupted":
+        print(f"hgplvm train: interrupted after {dm.info['iterations']} iterations; saved the best state so far "
+              f"to {args.out}", file=sys.stderr)
+        return 130
     print(dm.prior.summary() if hasattr(dm.prior, "summary") else dm.kind)
     print(f"trained on {dm.info['num_frames']} frames in {time.perf_counter() - t0:.1f} s "
           f"({dm.info['iterations']} iterations, {dm.info['status']}); saved {args.out}")
@@ -99,39 +330,25 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- fit
-def _read_joints(path: str) -> tuple[Any, Any]:
-    import numpy as np
-
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"no joints file at {p}")
-    if p.suffix == ".npy":
-        return np.load(p, allow_pickle=False), None
-    if p.suffix == ".npz":
-        with np.load(p, allow_pickle=False) as f:
-            if "joints" not in f:
-                raise ValueError(f"{p}: an .npz of joints needs the array 'joints' (T, P, 3); it has {list(f.keys())}")
-            conf = f["confidence"] if "confidence" in f else None
-            return f["joints"], conf
-    raise ValueError(f"{p}: joints must be an .npz (joints[, confidence]) or a .npy file")
+def _model_points(model: Any) -> tuple[list[tuple[str, ...]], int]:
+    """The model's points with their accepted names (end sites: ``<parent>Site`` or ``<parent>_end``)."""
+    sk = model.skeleton
+    points = [(n,) for n in sk.names]
+    points += [(e, sk.names[p] + "_end") for e, p in zip(sk.end_site_names, sk.end_site_parents.tolist(), strict=True)]
+    return points, len(sk.names)
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
+    _check_output(args.out, "--out", inputs=[args.model, args.joints])
+    _check_output(args.bvh, "--bvh", inputs=[args.model, args.joints, args.out])
     from .dog import DogModel
     from .fitting import fit_to_joints
+    from .joints_file import read_joints
 
-    _threads(args.threads)
-    model = DogModel.load(args.model)
-    joints, conf = _read_joints(args.joints)
-    opts = _json_arg(args.options, "--options")
-    for k in ("free", "rotation", "loss"):
+    opts = _fit_options(args.options or {}, "--options")
+    for k in ("free", "rotation", "loss", "up"):
         if getattr(args, k) is not None:
             opts[k] = getattr(args, k)
-    if args.up is not None:
-        try:
-            opts["up"] = tuple(float(v) for v in args.up.split(","))
-        except ValueError:
-            raise ValueError(f"--up must be three numbers x,y,z, got {args.up!r}") from None
     if args.sequence:
         opts["sequence"] = True
     if args.smoothness:
@@ -139,40 +356,58 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         opts["sequence"] = True
     if args.estimate_shape:
         opts["estimate_shape"] = True
-    res = fit_to_joints(model, joints, conf, progress=args.progress, **opts)
+    _threads(args.threads)
+    model = DogModel.load(args.model)
+    points, num_joints = _model_points(model)
+    jf = read_joints(args.joints, points, num_joints)
+    res = fit_to_joints(model, jf.joints, jf.confidence, progress=args.progress, **opts)
     res.save_npz(args.out)
     print(f"fitted {res.num_frames} frames in {res.seconds:.2f} s ({res.fps:.1f} frames/s); "
           f"{int(res.flagged.sum())} flagged; wrote {args.out}")
     if args.bvh:
-        res.write_bvh(args.bvh, fps=args.fps)
-        print(f"wrote {args.bvh} (camera space, {args.fps} fps)")
+        fps = args.fps or jf.fps or 30.0
+        where = "--fps" if args.fps else "the joints file" if jf.fps else "default: the joints file gives none"
+        res.write_bvh(args.bvh, fps=fps)
+        print(f"wrote {args.bvh} (camera space, {fps:g} fps, {where})")
     return 0
 
 
 # ---------------------------------------------------------------------------------------------- evaluate
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    _check_output(args.json, "--json", inputs=[args.model, args.clips])
+    import inspect
+
     from .baselines import pose_library
     from .dog import DogModel, read_motions
     from .evaluate import default_methods, evaluate, format_table, write_json
     from .simulate import SETTINGS, NoiseModel
 
+    known = inspect.signature(default_methods).parameters["names"].default
+    bad = [m for m in args.methods if m not in known]
+    if bad:
+        raise CLIError(f"--methods: unknown method(s) {bad}; known: {', '.join(known)}")
+    noise: Any = args.noise
+    if isinstance(noise, str):
+        if noise not in SETTINGS:
+            raise CLIError(f"--noise: unknown setting {noise!r}; known: {', '.join(SETTINGS)} (or NoiseModel "
+                           "fields as JSON)")
+    else:
+        noise = NoiseModel(**_dataclass_kwargs(NoiseModel, noise, "--noise"))
+    fit_options = _fit_options(args.fit_options or {}, "--fit-options")
+    if not Path(args.clips).is_dir():
+        raise CLIError(f"--clips {args.clips}: not a folder")
     _threads(args.threads)
     model = DogModel.load(args.model)
-    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    noise: Any = args.noise
-    if noise not in SETTINGS:
-        noise = NoiseModel(**_json_arg(noise, "--noise"))
     nn_lib = None
     if args.nn_data:
         nn_lib = pose_library(model, read_motions(args.nn_data, progress=args.progress), every=args.nn_every)
     meths = default_methods(
-        model, methods, flat=DogModel.load(args.flat_model) if args.flat_model else None,
+        model, args.methods, flat=DogModel.load(args.flat_model) if args.flat_model else None,
         flat_total=DogModel.load(args.flat_total_model) if args.flat_total_model else None,
-        pca_dim=args.pca_dim, nn_library=nn_lib, fit_options=_json_arg(args.fit_options, "--fit-options"),
+        pca_dim=args.pca_dim, nn_library=nn_lib, fit_options=fit_options,
         baseline_iter=args.baseline_iter, baseline_dir=args.baseline_dir, progress=args.progress,
     )
-    res = evaluate(meths, args.clips, every=args.every, seeds=seeds, noise=noise, progress=args.progress)
+    res = evaluate(meths, args.clips, every=args.every, seeds=args.seeds, noise=noise, progress=args.progress)
     res["command"] = "hgplvm " + " ".join(sys.argv[1:]) if args.record_command else None
     print(format_table(res))
     if args.json:
@@ -193,6 +428,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     # one thread unless asked: small exact GPs gain nothing from more, and on a busy machine torch's spinning
     # threads made the demo 30x slower
+    _check_output(args.out, "--out", inputs=[args.data] if args.data else [], folder=True)
     _threads(args.threads or 1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -217,9 +453,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                             seed=args.seed, model_options={"lengthscale_floor": 0.3}, progress=True)
     model.save(out / "dog_model.safetensors")
     print(f"trained in {model.info['train_seconds']:.1f} s; saved {out / 'dog_model.safetensors'}")
-    methods = default_methods(model, [m.strip() for m in args.methods.split(",")], baseline_iter=args.iters,
-                              progress=True)
-    res = evaluate(methods, test, every=every, seeds=[int(s) for s in args.seeds.split(",")], progress=True)
+    methods = default_methods(model, args.methods, baseline_iter=args.iters, progress=True)
+    res = evaluate(methods, test, every=every, seeds=args.seeds, progress=True)
     res["source"] = source
     table = format_table(res)
     print(table)
@@ -247,94 +482,157 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- parser
 #: Commands of other modules, added when those modules exist: name -> (module, function(subparsers)).
+#: Their modules must import nothing heavy at import time (``hgplvm --help`` loads them all).
 PLUGINS = {
     "frontend": ("estimators.frontend.cli", "add_frontend_commands"),
     "sample": ("estimators.sample_cli", "add_sample_command"),
 }
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """Help with every option's default shown (unless it is None/False or the help already says it)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        h = action.help or ""
+        if (action.default is None or action.default is False or action.default == argparse.SUPPRESS
+                or "default" in h.lower() or action.nargs == 0
+                or (not action.option_strings and action.nargs not in ("?", "*"))):
+            return h
+        if isinstance(action.default, (list, tuple)):
+            return h + " (default: " + " ".join(str(v) for v in action.default).replace("%", "%%") + ")"
+        return h + " (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """The project's parser class: the help formatter above, for every (sub)command, plugins' included."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("hgplvm")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def _add(sub: Any, name: str, text: str, epilog: str | None = None) -> argparse.ArgumentParser:
+    return sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".", epilog=epilog)
+
+
 def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParser:
     """The ``hgplvm`` parser; ``include`` names the plugin commands to add (default all that exist)."""
-    parser = argparse.ArgumentParser(prog="hgplvm", description="Hierarchical GP-LVM motion priors for dogs: "
-                                     "train, fit to 3D joints, evaluate, demo.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="hgplvm", description="Hierarchical GP-LVM motion priors for dogs: train, fit to "
+                     "3D joints, evaluate, demo.", epilog="Run 'hgplvm COMMAND --help' for a command's options.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
     def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 is fastest on a busy machine)")
+        p.add_argument("--threads", type=_threads_arg, default=None,
+                       help=f"torch CPU threads, 1 to {_max_threads()} (1 is fastest on a busy machine; "
+                            "default: torch's choice)")
         p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="show the traceback of an error")
 
-    t = sub.add_parser("train", help="train a motion prior on BVH clips or the procedural gaits")
+    t = _add(sub, "train", "train a motion prior on BVH clips or the procedural gaits",
+             epilog="Training time grows with the cube of --frames: the defaults (2000 frames, 300 iterations) "
+                    "take about half an hour on one core; an estimate is printed before training starts. "
+                    "Ctrl-C saves the best state so far to --out.")
     t.add_argument("data", nargs="*", help="BVH files or folders (none: the built-in procedural gaits)")
     t.add_argument("--out", required=True, help="model file to write (.safetensors)")
-    t.add_argument("--tree", default="dog", help="'dog' (9 nodes), 'flat' (one node) or a JSON spec (file or text)")
-    t.add_argument("--latent-dims", default="3", help="q of every node, or name=q,... (default 3)")
-    t.add_argument("--iters", type=int, default=300, help="L-BFGS iterations (default 300)")
-    t.add_argument("--frames", type=int, default=2000, help="training frames spread evenly over the clips")
-    t.add_argument("--every", type=int, default=None, help="instead of --frames: every k-th frame of each clip")
-    t.add_argument("--gaits", type=int, default=12, help="procedural clips when no data is given")
-    t.add_argument("--gait-seconds", type=float, default=2.0)
-    t.add_argument("--lengthscale-floor", type=float, default=0.3,
-                   help="lower bound of every lengthscale (default 0.3, chosen on held-out training clips; "
-                   "0 for none)")
-    t.add_argument("--options", default=None, help="HGPLVM options as JSON")
-    t.add_argument("--checkpoint-every", type=int, default=0, help="save to --out every k iterations")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--tree", type=_tree_arg, default="dog",
+                   help="'dog' (9 nodes), 'flat' (one node) or a JSON tree spec (file or text)")
+    t.add_argument("--latent-dims", type=_latent_dims, default=3, help="q of every node, or name=q,...")
+    t.add_argument("--iters", type=_int_at_least(0), default=300, help="L-BFGS iterations")
+    t.add_argument("--frames", type=_int_at_least(1), default=2000, help="training frames spread evenly over the clips")
+    t.add_argument("--every", type=_int_at_least(1), default=None,
+                   help="instead of --frames: every k-th frame of each clip")
+    t.add_argument("--gaits", type=_int_at_least(1, 1000), default=12, help="procedural clips when no data is given")
+    t.add_argument("--gait-seconds", type=_float_at_least(0.1), default=2.0, help="length of each procedural clip (s)")
+    t.add_argument("--lengthscale-floor", type=_float_at_least(0.0), default=0.3,
+                   help="lower bound of every lengthscale (chosen on held-out training clips; 0 for none)")
+    t.add_argument("--options", type=_json_object, default=None,
+                   help="HGPLVM options as a JSON object (text or file), e.g. '{\"noise_floor\": 1e-5}'")
+    t.add_argument("--checkpoint-every", type=_int_at_least(0), default=0,
+                   help="save to --out every k iterations (0: only at the end)")
+    t.add_argument("--seed", type=int, default=0, help="random seed (initialisation, procedural gaits)")
     common(t)
     t.set_defaults(func=_cmd_train)
 
-    f = sub.add_parser("fit", help="fit a model to 3D joints (.npz joints[, confidence] or .npy)")
-    f.add_argument("--model", required=True)
-    f.add_argument("--joints", required=True)
+    f = _add(sub, "fit", "fit a model to 3D joints (.npz, .npy, .csv or .json)",
+             epilog="Joints files: .npz with joints (T, P, 3) m [confidence (T, P), joint_names, fps]; .npy of "
+                    "joints; .csv with a header <point>_x,<point>_y,<point>_z[,<point>_confidence][,time]; "
+                    ".json {\"joints\": T x P x 3 (null = missing), \"confidence\", \"names\", \"fps\"}. "
+                    "Named points are matched to the model's (see estimators.joints_file).")
+    f.add_argument("--model", required=True, help="trained model file (.safetensors from hgplvm train)")
+    f.add_argument("--joints", required=True, help="3D joints in metres, camera space (layouts below)")
     f.add_argument("--out", required=True, help="fitted result (.npz)")
     f.add_argument("--bvh", default=None, help="also write the fitted motion as BVH")
-    f.add_argument("--fps", type=float, default=30.0, help="frame rate written to the BVH")
-    f.add_argument("--free", choices=("all", "root", "none"), default=None)
+    f.add_argument("--fps", type=_float_at_least(0.0, open_=True), default=None,
+                   help="frame rate written to the BVH (default: the joints file's, else 30)")
+    f.add_argument("--free", choices=("all", "root", "none"), default=None,
+                   help="latents fitted: every node's, the root's, or none (nearest training pose; default all)")
     f.add_argument("--rotation", choices=("yaw", "full"), default=None,
                    help="'yaw' (default): about --up, for a level camera; 'full': any camera orientation")
-    f.add_argument("--up", default=None, help="camera-space up axis as x,y,z (default 0,1,0; a camera with "
-                   "image y pointing down and level: 0,-1,0)")
-    f.add_argument("--loss", choices=("squared", "huber", "geman_mcclure"), default=None)
+    f.add_argument("--up", type=_up_axis, default=None, help="camera-space up axis as x,y,z (default 0,1,0; a "
+                   "level camera with image y pointing down: 0,-1,0)")
+    f.add_argument("--loss", choices=("squared", "huber", "geman_mcclure"), default=None,
+                   help="data term (default huber)")
     f.add_argument("--sequence", action="store_true", help="frames are consecutive (neighbour starts)")
-    f.add_argument("--smoothness", type=float, default=0.0, help="temporal smoothness weight (implies --sequence)")
+    f.add_argument("--smoothness", type=_float_at_least(0.0), default=0.0,
+                   help="temporal smoothness weight (implies --sequence)")
     f.add_argument("--estimate-shape", action="store_true", help="estimate the skeleton with the shape model")
-    f.add_argument("--options", default=None, help="FitOptions fields as JSON")
+    f.add_argument("--options", type=_json_object, default=None, help="FitOptions fields as a JSON object")
     common(f)
     f.set_defaults(func=_cmd_fit)
 
-    e = sub.add_parser("evaluate", help="the evaluation protocol (simulated network output on test clips)")
-    e.add_argument("--model", required=True)
+    e = _add(sub, "evaluate", "the evaluation protocol (simulated network output on test clips)",
+             epilog="The protocol is described in docs/evaluation.md.")
+    e.add_argument("--model", required=True, help="trained model file (.safetensors)")
     e.add_argument("--clips", required=True, help="folder of test BVH clips")
-    e.add_argument("--every", type=int, default=20)
-    e.add_argument("--seeds", default="0,1,2")
-    e.add_argument("--methods", default="raw,hgplvm,hgplvm_root,flat,flat_total,pca,nn")
-    e.add_argument("--noise", default="default", help="setting name (default, clean, heavy_tails, two_limbs, "
-                   "tail_and_head) or NoiseModel fields as JSON")
+    e.add_argument("--every", type=_int_at_least(1), default=20, help="test on every k-th frame of each clip")
+    e.add_argument("--seeds", type=_int_list, default=[0, 1, 2], help="noise seeds, comma-separated")
+    e.add_argument("--methods", type=_name_list, default=["raw", "hgplvm", "hgplvm_root", "flat", "flat_total",
+                                                          "pca", "nn"], help="methods, comma-separated")
+    e.add_argument("--noise", type=_noise_arg, default="default", help="setting name (default, clean, heavy_tails, "
+                   "two_limbs, tail_and_head) or NoiseModel fields as JSON; the protocol's setting is 'default'")
     e.add_argument("--json", default=None, help="write the results here")
     e.add_argument("--flat-model", default=None, help="trained flat GPLVM with the root's latent dimension")
     e.add_argument("--flat-total-model", default=None, help="trained flat GPLVM with the tree's total dimension")
     e.add_argument("--baseline-dir", default=None, help="cache for flat models trained here")
-    e.add_argument("--baseline-iter", type=int, default=300)
-    e.add_argument("--pca-dim", type=int, default=None, help="PCA components (default: the tree's total q)")
+    e.add_argument("--baseline-iter", type=_int_at_least(0), default=300,
+                   help="L-BFGS iterations of flat models trained here")
+    e.add_argument("--pca-dim", type=_int_at_least(1), default=None, help="PCA components (default: the tree's total q)")
     e.add_argument("--nn-data", default=None, help="BVH folder for the nearest-neighbour poses (default: the "
                    "model's training frames)")
-    e.add_argument("--nn-every", type=int, default=5)
-    e.add_argument("--fit-options", default=None, help="FitOptions fields as JSON, for every fitted method")
-    e.add_argument("--no-record-command", dest="record_command", action="store_false")
+    e.add_argument("--nn-every", type=_int_at_least(1), default=5, help="every k-th frame of --nn-data")
+    e.add_argument("--fit-options", type=_json_object, default=None,
+                   help="FitOptions fields as a JSON object, for every fitted method")
+    e.add_argument("--no-record-command", dest="record_command", action="store_false",
+                   help="leave the command line out of the JSON")
     common(e)
     e.set_defaults(func=_cmd_evaluate)
 
-    d = sub.add_parser("demo", help="train, fit simulated noisy joints of held-out motion, print and plot")
+    d = _add(sub, "demo", "train, fit simulated noisy joints of held-out motion, print and plot")
     d.add_argument("--data", default=None, help="folder of BVH clips (default: the built-in procedural gaits)")
     d.add_argument("--out", default="hgplvm-demo", help="output folder")
-    d.add_argument("--frames", type=int, default=300)
-    d.add_argument("--iters", type=int, default=80)
-    d.add_argument("--latent-dims", type=int, default=3)
-    d.add_argument("--gaits", type=int, default=12)
-    d.add_argument("--gait-seconds", type=float, default=2.0)
-    d.add_argument("--every", type=int, default=None, help="test on every k-th frame (default 3 for gaits, 20 for BVH)")
-    d.add_argument("--seeds", default="0,1,2")
-    d.add_argument("--methods", default="raw,hgplvm,hgplvm_root,pca,nn")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--frames", type=_int_at_least(2), default=300, help="training frames")
+    d.add_argument("--iters", type=_int_at_least(0), default=80, help="L-BFGS iterations")
+    d.add_argument("--latent-dims", type=_int_at_least(1, 64), default=3, help="q of every node")
+    d.add_argument("--gaits", type=_int_at_least(1, 1000), default=12, help="procedural training clips")
+    d.add_argument("--gait-seconds", type=_float_at_least(0.1), default=2.0, help="length of each procedural clip (s)")
+    d.add_argument("--every", type=_int_at_least(1), default=None,
+                   help="test on every k-th frame (default 3 for gaits, 20 for BVH)")
+    d.add_argument("--seeds", type=_int_list, default=[0, 1, 2], help="noise seeds, comma-separated")
+    d.add_argument("--methods", type=_name_list, default=["raw", "hgplvm", "hgplvm_root", "pca", "nn"],
+                   help="methods, comma-separated")
+    d.add_argument("--seed", type=int, default=0, help="random seed")
     common(d)
     d.set_defaults(func=_cmd_demo)
 
@@ -352,23 +650,70 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     return parser
 
 
+#: Output paths of plugin commands, checked (like the built-in commands') before any work:
+#: (command, sub-command or None) -> ((output attribute, (input attributes...)), ...).
+_PLUGIN_OUTPUTS: dict[tuple[str, str | None], tuple[tuple[str, tuple[str, ...]], ...]] = {
+    ("sample", None): (("out", ("model", "joints")), ("summary", ("model", "joints", "out")),
+                       ("save_model_error", ("model", "joints", "out")), ("hdf5", ("model", "joints", "out"))),
+    ("frontend", "train"): (("out", ("data",)),),
+    ("frontend", "predict"): (("output", ("checkpoint", "input")),),
+    ("frontend", "render"): (("out", ("data",)),),
+}
+
+
+def _check_plugin_outputs(args: argparse.Namespace) -> None:
+    key = (args.command, getattr(args, "frontend_command", None))
+    for out, inputs in _PLUGIN_OUTPUTS.get(key, ()):
+        paths: list[str] = []
+        for name in inputs:
+            v = getattr(args, name, None)
+            paths += [] if v is None else [v] if isinstance(v, str) else list(v)
+        _check_output(getattr(args, out, None), "--" + out.replace("_", "-"), inputs=paths)
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Exceptions that mean bad input (a message for the user, exit 2), not a bug."""
+    import zipfile
+
+    return (ValueError, OSError, EOFError, zipfile.BadZipFile, MemoryError, OverflowError, ImportError)
+
+
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= 2000 else text[:2000] + " ..."
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``hgplvm`` command line; returns the exit status (0 ok, 1 unexpected error, 2 bad input,
+    130 interrupted)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    # plugin commands (and their imports) load only when asked for, or for the top-level help
-    top = not argv or argv[0] in ("-h", "--help")
-    parser = build_parser(None if top else [a for a in argv[:1] if a in PLUGINS])
+    parser = build_parser()
     args = parser.parse_args(argv)
+    debug = bool(getattr(args, "debug", False)) or os.environ.get("HGPLVM_DEBUG", "") not in ("", "0")
+    name = f"hgplvm {args.command}"
     try:
-        if getattr(args, "func", None) is not None:
-            return int(args.func(args))
-        fn = getattr(args, "frontend_func", None)
-        if fn is not None:
-            return int(fn(args))
-        parser.print_help()
+        fn = getattr(args, "func", None) or getattr(args, "frontend_func", None)
+        if fn is None:
+            parser.print_help()
+            return 2
+        _check_plugin_outputs(args)
+        return int(fn(args))
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 130
+    except _user_errors() as err:
+        if debug:
+            import traceback
+
+            traceback.print_exc()
+        print(f"{name}: error: {_one_line(err)}", file=sys.stderr)
         return 2
-    except (ValueError, FileNotFoundError) as err:
-        print(f"hgplvm {args.command}: error: {err}", file=sys.stderr)
-        return 2
+    except Exception as err:
+        if debug:
+            raise
+        print(f"{name}: error: unexpected {type(err).__name__}: {_one_line(err)} (a bug or an unchecked input; "
+              "--debug shows the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -365,6 +365,8 @@ def train_dog_model(
     checkpoint: str | os.PathLike[str] | None = None,
     checkpoint_every: int = 25,
     progress: bool = False,
+    on_start: Callable[[HGPLVM], None] | None = None,
+    keep_on_interrupt: bool = False,
 ) -> DogModel:
     """Train a motion prior on motions: features -> H-GPLVM (dog tree, flat, or a given spec) -> L-BFGS.
 
@@ -389,6 +391,11 @@ def train_dog_model(
         Options of :class:`hgplvm.HGPLVM`.
     checkpoint, checkpoint_every
         Save the model so far to ``checkpoint`` every ``checkpoint_every`` iterations (long trainings).
+    on_start
+        Called with the built, untrained model just before training (e.g. to time one objective).
+    keep_on_interrupt
+        On ``KeyboardInterrupt`` return the model at its best state so far (``info["status"]`` is
+        ``"interrupted"``) instead of raising.
     """
     if not motions:
         raise ValueError("no training motions")
@@ -434,10 +441,21 @@ def train_dog_model(
             "torch_threads": torch.get_num_threads(),
         })
 
-    for state in model.iter_fit(max_iter=max_iter, progress=progress):
-        last = state
-        if checkpoint is not None and state.step % max(1, checkpoint_every) == 0:
-            fill(last, time.perf_counter() - t0)
-            DogModel(model, layout, dict(info)).save(checkpoint)
+    if on_start is not None:
+        on_start(model)
+    states = model.iter_fit(max_iter=max_iter, progress=progress)
+    try:
+        for state in states:
+            last = state
+            if checkpoint is not None and state.step % max(1, checkpoint_every) == 0:
+                fill(last, time.perf_counter() - t0)
+                DogModel(model, layout, dict(info)).save(checkpoint)
+    except KeyboardInterrupt:
+        states.close()  # restores the best state seen, wherever the interrupt landed
+        if not keep_on_interrupt:
+            raise
+        fill(last, time.perf_counter() - t0)
+        info["status"] = "interrupted"
+        return DogModel(model, layout, info)
     fill(last, time.perf_counter() - t0)
     return DogModel(model, layout, info)

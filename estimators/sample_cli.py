@@ -40,33 +40,12 @@ __all__ = ["add_sample_command", "main", "read_joints", "summary_dict"]
 
 
 def read_joints(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray | None]:
-    """Joints ``(T, P, 3)`` and confidences ``(T, P)`` (or None) of an ``.npz`` / ``.npy`` file."""
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"no joints file at {p}")
-    if p.suffix == ".npy":
-        X = np.load(p, allow_pickle=False)
-        C = None
-    else:
-        try:
-            f = np.load(p, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise ValueError(f"{p}: not a readable .npz ({e})") from None
-        with f:
-            if "joints" not in f.files:
-                raise ValueError(f"{p}: no 'joints' array (has {f.files})")
-            X = f["joints"]
-            C = f["confidence"] if "confidence" in f.files else None
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim == 2:
-        X = X[None]
-    if X.ndim != 3 or X.shape[-1] != 3:
-        raise ValueError(f"{p}: joints must have shape (T, P, 3), got {X.shape}")
-    if C is not None:
-        C = np.asarray(C, dtype=np.float64).reshape(X.shape[:2]) if np.size(C) == X.shape[0] * X.shape[1] else None
-        if C is None:
-            raise ValueError(f"{p}: confidence must have shape {X.shape[:2]}")
-    return X, C
+    """Joints ``(T, P, 3)`` and confidences ``(T, P)`` (or None) of a joints file (``.npz``, ``.npy``,
+    ``.csv`` or ``.json``; layouts in :mod:`estimators.joints_file`)."""
+    from .joints_file import read_joints as read_joints_file
+
+    jf = read_joints_file(path)
+    return jf.joints, jf.confidence
 
 
 def _frames(spec: str | None, T: int) -> np.ndarray:
@@ -201,14 +180,15 @@ def add_sample_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
     p.add_argument("--frames", default=None, help="frames to sample: 3, 0:10, 0:100:10 or 1,4,9 (default all)")
     p.add_argument("--sigma", type=float, nargs="+", default=[0.02, 0.02, 0.04],
                    help="noise scale (m): one value or x y z (default 0.02 0.02 0.04)")
-    p.add_argument("--noise", choices=("gaussian", "student_t"), default="gaussian")
+    p.add_argument("--noise", choices=("gaussian", "student_t"), default="gaussian", help="noise distribution")
     p.add_argument("--df", type=float, default=4.0, help="Student-t degrees of freedom")
     p.add_argument("--weights", choices=("confidence", "fit"), default="confidence",
                    help="likelihood weight per joint: the confidence, or W1*W2*confidence as the fit")
     p.add_argument("--free", choices=("all", "root"), default="all", help="latents to sample")
     p.add_argument("--rotation", choices=("yaw", "full", "fixed"), default="yaw",
                    help="sampled rotation (fixed: rigid transform held at the fit)")
-    p.add_argument("--tree-variance", choices=("exact", "map"), default="exact")
+    p.add_argument("--tree-variance", choices=("exact", "map"), default="exact",
+                   help="internal nodes' predictive variances at the samples (exact) or held at the MAP (map)")
     p.add_argument("--model-error", default="none",
                    help="none, gp, or a .npz written by ModelErrorCovariance.save (e.g. by --save-model-error)")
     p.add_argument("--model-error-folds", nargs="+", default=None, metavar="MODEL",
@@ -224,10 +204,10 @@ def add_sample_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
     p.add_argument("--save-model-error", default=None, help="write the measured model error (.npz) here")
     p.add_argument("--shape", action="store_true", help="also sample the shape coefficients")
     p.add_argument("--walkers", type=int, default=None, help="default max(32, 2 n + 2)")
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=2000, help="emcee steps per walker")
     p.add_argument("--burn", type=int, default=None, help="stored steps discarded (default steps // 4)")
-    p.add_argument("--thin-by", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--thin-by", type=int, default=1, help="keep every n-th step")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--hdf5", default=None, help="emcee HDF5 backend file (needs h5py: the 'sampling' extra)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
