@@ -1,7 +1,7 @@
 """Fitting throughput of the dog H-GPLVM on the protocol's test frames (frames per second, this CPU).
 
 For a trained model (``--model``, e.g. the 9-node dog tree on ~2000 training frames) it simulates the
-default network output (docs/EVALUATION.md, seed 0) on every 20th frame of the test clips, fits all frames
+default network output (docs/evaluation.md, seed 0) on every 20th frame of the test clips, fits all frames
 at once with each configuration ``--repeats`` times and prints the best and median frames/s, the time of
 each stage (start selection, optimisation), the optimiser's row evaluations per frame and the accuracy of
 that fit (MPJPE all / visible / occluded, mm), beside the model's own training time.

@@ -1,7 +1,7 @@
 """Calibration and throughput of the emcee pose posterior (estimators.sampling).
 
 Calibration: frames of the shared MANN **test** clips (every 20th frame of each clip as in
-docs/EVALUATION.md, then an even subsample of ``--frames-per-clip`` per clip), simulated network output
+docs/evaluation.md, then an even subsample of ``--frames-per-clip`` per clip), simulated network output
 with the protocol's noise (rigid transform per clip, 20 mm on camera x/y, 40 mm on z, one leg occluded in
 30 % of frames) but **no outliers** (the likelihood is Gaussian). The likelihood's noise scale is the
 simulated one (0.02, 0.02, 0.04) m. For every configuration the fraction of true points (21 joints + 6 end
@@ -24,7 +24,7 @@ sampled in lockstep.
 
 Run::
 
-    python bench/bench_sampling.py --model /tmp/sampling/dog1000.safetensors --fold-dir /tmp/sampling/folds
+    python bench/bench_sampling.py --model runs/sampling/dog1000.safetensors --fold-dir runs/sampling/folds
 
 (models missing there are trained first: 1000 frames, 150 L-BFGS iterations, lengthscale floor 0.3, as
 ``hgplvm train --frames 1000 --iters 150``).
@@ -90,7 +90,7 @@ def calibration_table(res, sim, parts: np.ndarray, level: float = 0.9) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="/tmp/sampling/dog1000.safetensors",
+    ap.add_argument("--model", default="runs/sampling/dog1000.safetensors",
                     help="trained DogModel (trained here on --train-frames training frames when missing)")
     ap.add_argument("--train-frames", type=int, default=1000, help="frames of the model when trained here")
     ap.add_argument("--train-iters", type=int, default=150, help="L-BFGS iterations of models trained here")
@@ -102,7 +102,7 @@ def main() -> int:
     ap.add_argument("--tree-variance", default="map", choices=("map", "exact"))
     ap.add_argument("--folds", type=int, default=5, help="leave-clips-out folds over the training clips")
     ap.add_argument("--use-folds", type=int, nargs="+", default=None, help="folds to use (default all)")
-    ap.add_argument("--fold-dir", default="/tmp/sampling/folds",
+    ap.add_argument("--fold-dir", default="runs/sampling/folds",
                     help="fold models fold<k>of<K>.safetensors (trained here when missing)")
     ap.add_argument("--fold-every", type=int, default=10, help="every n-th frame of the left-out clips")
     ap.add_argument("--model-error-file", default=None,

@@ -427,7 +427,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .simulate import point_parts, simulate_network
 
     # one thread unless asked: small exact GPs gain nothing from more, and on a busy machine torch's spinning
-    # threads made the demo 30x slower
+    # threads made the demo many times slower
     _check_output(args.out, "--out", inputs=[args.data] if args.data else [], folder=True)
     _threads(args.threads or 1)
     out = Path(args.out)

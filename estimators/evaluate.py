@@ -1,4 +1,4 @@
-"""The evaluation harness of docs/EVALUATION.md: simulated network output on held-out clips, every method
+"""The evaluation harness of docs/evaluation.md: simulated network output on held-out clips, every method
 through the same fitting code, metrics in millimetres, mean and spread over clips and seeds.
 
 Protocol

@@ -29,8 +29,8 @@ Stages, batched over all frames at once (a frame's problem is independent of the
    (``free="root"``; flat GPLVM and PCA: their latent), or the transform alone (``free="none"``);
 3. **combination**: the ``hypotheses`` best optimised starts of a frame are combined into one pose, by
    default their mean (chordal means of the local rotations): an approximation of the posterior mean
-   over the posterior's modes. It matters most for joints the frame does not see: on held-out training
-   clips, 4 hypotheses cut the error of occluded legs by about 7 mm against the single best one.
+   over the posterior's modes. It matters most for joints the frame does not see (occluded legs; the
+   single-hypothesis figures are in bench/RESULTS.md, "estimators: fitting on the evaluation protocol").
 
 The optimiser is a per-frame L-BFGS run on the whole batch (:func:`hgplvm.optim.batched_lbfgs`): one batched objective
 and gradient evaluation per iteration, an Armijo backtracking line search per frame, frames that have

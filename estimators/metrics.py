@@ -1,4 +1,4 @@
-"""Pose metrics in millimetres (docs/EVALUATION.md).
+"""Pose metrics in millimetres (docs/evaluation.md).
 
 All functions take predictions and ground truth ``(T, P, 3)`` in metres and return millimetres (or
 fractions for PCK). Masks ``(T, P)`` select the points that count; NaN predictions are not allowed where

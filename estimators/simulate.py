@@ -1,4 +1,4 @@
-"""Simulated keypoint-network output (docs/EVALUATION.md), seeded.
+"""Simulated keypoint-network output (docs/evaluation.md), seeded.
 
 From the ground-truth joints of a clip, in this order:
 

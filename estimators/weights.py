@@ -1,4 +1,4 @@
-"""Per-joint fitting weights ``W = W1 * W2 * confidence`` (RGBD-Dog, see docs/RGBD_DOG.md).
+"""Per-joint fitting weights ``W = W1 * W2 * confidence`` (RGBD-Dog, see docs/skeletons.md).
 
 - ``W1`` ``(P,)``: by joint, the dog definitions (:func:`skeleton.dogs.mann_w1`,
   :func:`skeleton.dogs.rgbd_dog_w1`; end sites weigh 1), ones for other skeletons.

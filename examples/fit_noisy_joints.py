@@ -2,7 +2,7 @@
 
 The story: a MANN test clip the model never saw (``mann-dog/test``; a procedural trot when the shared
 data is missing) is turned into what a keypoint network might output (``estimators.simulate``, the
-"default" setting of docs/EVALUATION.md: an unknown rotation about the vertical and shift of the whole
+"default" setting of docs/evaluation.md: an unknown rotation about the vertical and shift of the whole
 clip, Gaussian noise of 2 cm on camera x/y and 4 cm on depth, 5 % outliers of 10-30 cm, and in 30 % of
 the frames one leg missing). ``estimators.fit_to_joints`` then finds, frame by frame, the latents of the
 H-GPLVM and the rigid transform whose decoded pose best explains the visible joints, with the tree as

@@ -47,9 +47,9 @@ _controller = None
 def _lapack():
     """scipy's LAPACK wrappers and a context that holds scipy's BLAS to torch's thread count.
 
-    Without it OpenBLAS runs on every core whatever ``torch.set_num_threads`` says; on the busy 2-core VM its
-    spinning threads were seen to make one n = 300 factorisation take 0.62 s instead of 0.7 ms (on a quiet
-    machine the two are equal: ``bench/bench_linalg.py``).
+    Without it OpenBLAS runs on every core whatever ``torch.set_num_threads`` says, and on a busy machine its
+    spinning threads can make a small factorisation hundreds of times slower (bench/RESULTS.md, "hgplvm:
+    objective + gradient"; ``bench/bench_linalg.py``).
     """
     global _controller
     from scipy.linalg import lapack
@@ -73,8 +73,9 @@ def _lapack_ok(A: torch.Tensor) -> bool:
 def _use_lapack(K: torch.Tensor) -> bool:
     """Whether :func:`cholesky` factors ``K`` through scipy's LAPACK: one large CPU matrix, no autograd.
 
-    On the x86 CPUs measured here scipy's OpenBLAS ``potrf`` on the row-major matrix read as the column-major
-    upper factor takes 0.14 s at n = 2000 (one thread) against 0.21 s for torch's (``bench/bench_linalg.py``).
+    scipy's OpenBLAS ``potrf`` on the row-major matrix read as the column-major upper factor was faster than
+    torch's Cholesky on the x86 CPUs measured (bench/RESULTS.md, "hgplvm: objective + gradient";
+    ``bench/bench_linalg.py``).
     """
     return _lapack_ok(K) and not (torch.is_grad_enabled() and K.requires_grad)
 

@@ -13,7 +13,7 @@ MANN (Zhang et al., SIGGRAPH 2018)
     limbs pointing along +x; Y is up and the dog faces +x.
 
 RGBD-Dog (Kearney et al., CVPR 2020)
-    The 43-joint definition re-stated in ``docs/RGBD_DOG.md``: names, parents, parts and ``W1`` in index
+    The 43-joint definition re-stated in ``docs/skeletons.md``: names, parents, parts and ``W1`` in index
     order (the paper's vector). Besides the root, ``lShoulder``, ``rShoulder``, ``lEarInner`` and
     ``rEarInner`` carry position channels. The rest offsets are this project's own numbers for a plausible
     medium dog (about 0.55 m at the withers, 0.3 m from the pelvis to the withers, 0.35 m of tail), standing

@@ -41,15 +41,15 @@ figures in "skeleton: feature representation" of ``bench/RESULTS.md``; test clip
 - all four invert exactly (features -> inverse -> FK within 3e-15 m);
 - a PCA of the features (columns centred, each part scaled by its RMS as the H-GPLVM's leaves see them;
   5, 10, 20 components, or 3 per part; interleaved held-out frames and 5-fold held-out clips)
-  reconstructs held-out frames with a mean joint error of 66.6 mm for quaternions, 68.0 mm for 6-D,
-  69.4 mm for axis-angle and 94.4 mm for Euler angles, averaged over those 8 configurations:
-  quaternions are 2.1 % ahead of 6-D on average and in 5 of the 8, 6-D ahead in 3 (5 components; 3 per
-  part on held-out clips);
-- on the 7 % of frames where some joint is more than 2.5 rad from its mean rotation (the tail and the
-  right upper arm), 6-D is the best by 8 % (70.8 mm against 76.6 for quaternions, 81.4 for axis-angle);
-- axis-angle and quaternions relative to the mean jump at 180 degrees from the mean (195 joint-frame
+  reconstructs held-out frames about as well for quaternions and 6-D (quaternions a little ahead on
+  average), somewhat worse for axis-angle and much worse for Euler angles;
+- on the few frames where some joint is far (more than 2.5 rad) from its mean rotation (the tail and the
+  right upper arm), 6-D is the best;
+- axis-angle and quaternions relative to the mean jump at 180 degrees from the mean (joint-frame
   pairs of the training clips whose columns jump by more than 1 while the joint turns less than 0.2 rad),
-  Euler angles at their +-180 degree wrap and gimbal lock (3039); 6-D never (0).
+  Euler angles at their +-180 degree wrap and gimbal lock; 6-D never.
+
+The figures behind each point are in that section of ``bench/RESULTS.md``.
 
 No form wins everywhere; 6-D is the default for having no cut at a 2 % average cost on a linear model:
 a GP leaf is a smooth map of its latent and cannot follow a jump, and the frames near the cut are where

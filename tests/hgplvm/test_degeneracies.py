@@ -1,4 +1,4 @@
-"""The scale degeneracy of joint MAP (REFERENCE_RESULTS.md pitfall 3) and how the model pins it.
+"""The scale degeneracy of joint MAP (docs/reference_results.md pitfall 3) and how the model pins it.
 
 Scaling a child's latents by c, its lengthscales by c and its parent's signal and noise variances by c^2
 leaves the child's density unchanged and raises the parent's by -n d log c: unbounded as c -> 0. With

@@ -34,7 +34,7 @@ def test_rgbd_dog_definition():
     assert tuple(parts) == dogs.LEAF_NAMES == (
         "tail", "back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg", "spine", "head")
     assert _covers_once(parts, sk.names)
-    # table of docs/RGBD_DOG.md, by index range
+    # table of docs/skeletons.md, by index range
     want = {"spine": range(0, 3), "front_left_leg": range(3, 9), "front_right_leg": range(9, 15),
             "head": range(15, 25), "back_left_leg": range(25, 30), "back_right_leg": range(30, 35),
             "tail": range(35, 43)}
