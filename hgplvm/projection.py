@@ -1,7 +1,7 @@
 """Projection of new frames into a trained model's latent spaces.
 
 For new rows ``y*`` (full, or partial with a mask of observed columns) every node's latent is found
-*jointly* by maximising, per row,
+*jointly* by maximising, per row::
 
     sum_leaves log N(y*_obs | mean_leaf(x_leaf), var_leaf(x_leaf))                (observed columns only)
   + sum_internal log N(x_children | mean_node(x_node), var_node(x_node))         (the tree as a prior)

@@ -1,7 +1,7 @@
 """Acclaim ASF (skeleton) / AMC (motion) reading, as used by the CMU motion-capture database.
 
 Conventions chosen (documented because the format leaves room)
--------------------------------------------------------------
+--------------------------------------------------------------
 - **Lengths.** The ASF ``:units length`` value ``u`` is taken as the CMU convention "the file's lengths are
   inches times ``u``" (CMU files have ``u = 0.45``): metres = value / ``u`` * 0.0254. A femur of 7.41 file
   units is then 0.418 m and subject 35's hips stand about 1 m high. ``length_scale=`` overrides it

@@ -18,6 +18,10 @@ __all__ = ["PinholeCamera", "KINECT_V2_DEPTH"]
 class PinholeCamera:
     """Pinhole intrinsics of an image of ``width`` x ``height`` pixels.
 
+    The defaults are the typical intrinsics of a Kinect v2 depth camera (512 x 424 pixels,
+    about 70.6 x 60 degrees field of view); real devices differ by a few pixels, so pass the
+    calibrated values of a device when they are known.
+
     Parameters
     ----------
     fx, fy : float
@@ -26,10 +30,6 @@ class PinholeCamera:
         Principal point in pixels (pixel-index convention, see the module docstring).
     width, height : int
         Image size in pixels.
-
-    The defaults are the typical intrinsics of a Kinect v2 depth camera (512 x 424 pixels,
-    about 70.6 x 60 degrees field of view); real devices differ by a few pixels, so pass the
-    calibrated values of a device when they are known.
     """
 
     fx: float = 365.456

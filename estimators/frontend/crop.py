@@ -54,11 +54,11 @@ class CropTransform:
 
     Attributes
     ----------
-    box : int array (*B, 4)
+    box : int array ``(*B, 4)``
         Inclusive mask box ``(row0, row1, col0, col1)`` in the full image.
-    side : int array (*B,)
+    side : int array ``(*B,)``
         Side of the square made from the box, ``max(rows, cols)``.
-    pad : int array (*B, 2)
+    pad : int array ``(*B, 2)``
         Rows added on top and columns added on the left to make the square.
     image_size : (int, int)
         ``(height, width)`` of the full image.
@@ -84,12 +84,12 @@ class CropTransform:
 
     @property
     def scale(self) -> np.ndarray:
-        """Pixels of the output per pixel of the full image, shape (*B,)."""
+        """Pixels of the output per pixel of the full image, shape ``(*B,)``."""
         return (self.size / np.asarray(self.side, dtype=np.float64)) * (self.size / self.padded)
 
     @property
     def offset(self) -> np.ndarray:
-        """Offset ``(u, v)`` of the affine map in output pixels, shape (*B, 2)."""
+        """Offset ``(u, v)`` of the affine map in output pixels, shape ``(*B, 2)``."""
         box = np.asarray(self.box, dtype=np.float64)
         pad = np.asarray(self.pad, dtype=np.float64)
         side = np.asarray(self.side, dtype=np.float64)
@@ -202,9 +202,9 @@ class CroppedRGBD:
 
     Attributes
     ----------
-    image : float32 array (*B, size, size, C)
+    image : float32 array ``(*B, size, size, C)``
         The masked, cropped and rescaled image (channels as given, background 0).
-    mask : bool array (*B, size, size)
+    mask : bool array ``(*B, size, size)``
         The mask after the same steps.
     transform : CropTransform
         The point transform (full image -> crop) of every image.
