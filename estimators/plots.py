@@ -99,29 +99,42 @@ def pose_figure(skeleton: Any, truth: np.ndarray, fitted: np.ndarray, observed: 
     T, P, _ = truth.shape
     parents = np.concatenate([[-1], skeleton.parents[1:], skeleton.end_site_parents])[:P]
     frames = list(frames) if frames is not None else sorted(set(np.linspace(0, T - 1, min(4, T)).astype(int)))
-    fig = plt.figure(figsize=(4 * len(frames), 4))
+    fig = plt.figure(figsize=(4.2 * len(frames), 4.4))
+    from matplotlib.ticker import MaxNLocator
+
     for i, f in enumerate(frames):
         ax = fig.add_subplot(1, len(frames), i + 1, projection="3d")
-        for pts, colour, lab in ((truth[f], "black", "truth"), (fitted[f], "tab:blue", "fit")):
+        for pts, colour, lab, lw in ((truth[f], "black", "truth", 2.2), (fitted[f], "tab:blue", "H-GPLVM fit", 1.6)):
             for j in range(1, P):
                 p = parents[j]
                 # camera/world Y up: plot (x, z, y)
                 ax.plot([pts[p, 0], pts[j, 0]], [pts[p, 2], pts[j, 2]], [pts[p, 1], pts[j, 1]], color=colour,
-                        lw=1.5, label=lab if j == 1 else None)
+                        lw=lw, label=lab if j == 1 else None, solid_capstyle="round")
         if observed is not None:
             o = observed[f]
-            ax.scatter(o[:, 0], o[:, 2], o[:, 1], s=8, c="tab:red", label="input")
-        c = 0.5 * (np.nanmax(truth[f], axis=0) + np.nanmin(truth[f], axis=0))
-        r = max(0.15, 0.6 * float(np.nanmax(np.ptp(truth[f], axis=0))))  # the dog fills the box, equal axes
+            ax.scatter(o[:, 0], o[:, 2], o[:, 1], s=14, c="tab:red", alpha=0.8, depthshade=False,
+                       label="noisy input")
+        t = truth[f]
+        c = 0.5 * (np.nanmax(t, axis=0) + np.nanmin(t, axis=0))
+        r = max(0.15, 0.55 * float(np.nanmax(np.ptp(t, axis=0))))  # the dog fills the box, equal axes
         ax.set_xlim(c[0] - r, c[0] + r)
         ax.set_ylim(c[2] - r, c[2] + r)
         ax.set_zlim(c[1] - r, c[1] + r)
-        ax.set_title(f"frame {f}")
-        ax.set_xlabel("x")
-        ax.set_ylabel("z")
-        ax.set_zlabel("y")
+        ax.set_box_aspect((1, 1, 1))
+        # look at the dog from its side: perpendicular to the long horizontal axis of its points
+        xz = t[:, [0, 2]] - np.nanmean(t[:, [0, 2]], axis=0)
+        long_axis = np.linalg.svd(xz[~np.isnan(xz).any(1)], full_matrices=False)[2][0]
+        ax.view_init(elev=12, azim=float(np.degrees(np.arctan2(long_axis[1], long_axis[0]))) + 90)
+        for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+            axis.set_major_locator(MaxNLocator(4))
+        ax.tick_params(labelsize=8)
+        ax.set_title(f"frame {f}", fontsize=10)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("z (m)")
+        ax.zaxis.set_rotate_label(False)
+        ax.set_zlabel("y, up (m)", rotation=90)
         if i == 0:
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=8, loc="upper left")
     if title:
         fig.suptitle(title)
     fig.tight_layout()

@@ -103,7 +103,7 @@ def main() -> None:
         splot.set_equal_3d(pax, splot.to_plot_coords(allp))
         pax.view_init(elev=12, azim=30)
         pax.set_title(f"{letter}: relative variance {rel[k]:.2f}", fontsize=9)
-        pax.tick_params(labelsize=6)
+        pax.tick_params(labelsize=8)
         for axis in (pax.xaxis, pax.yaxis, pax.zaxis):
             axis.set_major_locator(MaxNLocator(3))
     fig.text(0.5, 0.01, "poses decoded from the root latents A-E (heading frame); grey where the relative "

@@ -398,16 +398,47 @@ def _draw_pose(ax: Any, joints: np.ndarray, parents: np.ndarray, up: str, view: 
             ax.plot(*[np.array([P[p, k], P[j, k]]) for k in range(3)], color="0.25", lw=2)
     ax.scatter(P[:, 0], P[:, 1], P[:, 2], s=8, color="k", depthshade=False)
     centre = (P.max(0) + P.min(0)) / 2
-    half = max(float((P.max(0) - P.min(0)).max()) / 2, 1e-3) * 1.05
+    # equal metres on every axis, the box shaped like the pose (a long dog fills a wide panel)
+    half = np.maximum((P.max(0) - P.min(0)) / 2, 0.15 * float((P.max(0) - P.min(0)).max()) / 2 + 1e-3) * 1.05
     for k, setter in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
-        setter(centre[k] - half, centre[k] + half)
-    ax.set_box_aspect((1, 1, 1))
+        setter(centre[k] - half[k], centre[k] + half[k])
+    ax.set_box_aspect(tuple(half / half.max()))
+    from matplotlib.ticker import MaxNLocator
+
+    for axis, n in zip((ax.xaxis, ax.yaxis, ax.zaxis), 2 + np.round(2 * half / half.max()).astype(int), strict=True):
+        axis.set_major_locator(MaxNLocator(int(n)))
     names = {"y": ("z (m)", "x (m)", "y, up (m)"), "z": ("x (m)", "y (m)", "z, up (m)")}[up]
-    ax.set_xlabel(names[0], fontsize=7, labelpad=-8)
-    ax.set_ylabel(names[1], fontsize=7, labelpad=-8)
-    ax.set_zlabel(names[2], fontsize=7, labelpad=-8)
-    ax.tick_params(labelsize=5, pad=-3)
+    ax.set_xlabel(names[0], fontsize=8, labelpad=0)
+    ax.set_ylabel(names[1], fontsize=8, labelpad=0)
+    ax.zaxis.set_rotate_label(False)  # upright, not turned with the axis (it read upside down)
+    ax.set_zlabel(names[2], fontsize=8, labelpad=2, rotation=90)
+    ax.tick_params(labelsize=7, pad=0)
     ax.view_init(elev=view[0], azim=view[1])
+
+
+def _pose_room(fig: Any, axes: Mapping[str, Any], model: HGPLVM, x_lo: float, x_hi: float, top: float,
+               max_h: float) -> tuple[float, float, float]:
+    """``(x0, width, height)`` in inches of the largest pose panel right of ``x_lo`` and below ``top`` that
+    no tree edge crosses (the edges would otherwise be hidden behind it)."""
+    W, H = fig.get_size_inches()
+    segs = []
+    for name in model.spec.names:
+        for c in model.spec[name].children:
+            pa, ca = axes[name].get_position(), axes[c].get_position()
+            segs.append(np.array([[(pa.x0 + pa.width / 2) * W, (1 - pa.y0) * H + 0.34],
+                                  [(ca.x0 + ca.width / 2) * W, (1 - ca.y1) * H - 0.24]]))
+    t = np.linspace(0, 1, 200)[:, None]
+    pts = np.concatenate([s[0] + t * (s[1] - s[0]) for s in segs]) if segs else np.zeros((0, 2))
+    best = (x_lo, x_hi - x_lo, min(max_h, x_hi - x_lo) * 0.5)
+    for x0 in np.linspace(x_lo, x_hi - 1.0, 12):
+        for h in np.linspace(max_h, 1.0, 16):
+            inside = (pts[:, 0] >= x0 - 0.1) & (pts[:, 1] <= top + h + 0.1)
+            if not inside.any():
+                w = x_hi - x0
+                if min(w, h) > min(best[1], best[2]):
+                    best = (float(x0), float(w), float(h))
+                break
+    return best
 
 
 def plot_tree(
@@ -511,10 +542,10 @@ def plot_tree(
         plot_latent(model, name, ax=ax, labels=lab, palette=palette, sequences=sequences, shade=shade, resolution=resolution,
                     colorbar=False, legend=False, point_size=6,
                     highlight=marks.get(name), title=(titles or {}).get(name, f"{name} (q={q})"))
-        ax.title.set_fontsize(8)
-        ax.xaxis.label.set_fontsize(6)
-        ax.yaxis.label.set_fontsize(6)
-        ax.tick_params(labelsize=5)
+        ax.title.set_fontsize(9)
+        ax.xaxis.label.set_fontsize(7)
+        ax.yaxis.label.set_fontsize(7)
+        ax.tick_params(labelsize=7)
         axes[name] = ax
     # edges parent -> child in figure coordinates
     for name in model.spec.names:
@@ -553,11 +584,11 @@ def plot_tree(
             norm = mpl.colors.Normalize(0, 1)
             cb = fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap="Greys"), cax=cax, orientation=orient)
             cb.set_label("shading: posterior / prior variance\nof each node's GP (0 = pinned by data, 1 = unknown)",
-                         fontsize=6)
+                         fontsize=7)
         else:
             cb = fig.colorbar(mpl.cm.ScalarMappable(cmap="Greys"), cax=cax, orientation=orient)
             cb.set_label(f"shading: {shade} (own scale per panel)", fontsize=6)
-        cb.ax.tick_params(labelsize=5)
+        cb.ax.tick_params(labelsize=7)
     if pose_fn is not None:
         par = np.asarray(parents, dtype=np.int64).reshape(-1)
         cols = dec.mean[0].detach().cpu().numpy()
@@ -565,9 +596,8 @@ def plot_tree(
         if joints.ndim != 2 or joints.shape[1] != 3 or joints.shape[0] != par.shape[0]:
             raise ValueError(f"pose_fn must return ({par.shape[0]}, 3) joints to match parents, got {joints.shape}")
         if pose_inside:
-            x0 = side_pad + (max(inner) + 0.8) * cell_w
-            pw_in = min(side_pad + n_cols * cell_w - x0, 1.6 * upper_h)
-            ph_in = max(upper_h - 0.3, 0.6 * cell_h)
+            x0, pw_in, ph_in = _pose_room(fig, axes, model, side_pad + (max(inner) + 0.8) * cell_w,
+                                          side_pad + n_cols * cell_w, top_pad, max(upper_h - 0.3, 0.6 * cell_h))
         else:
             x0 = side_pad + n_cols * cell_w
             pw_in, ph_in = pose_extra * cell_w, min(H - top_pad - bottom_pad, pose_extra * cell_w)

@@ -134,7 +134,9 @@ def set_equal_3d(ax: Any, plot_points: np.ndarray, margin: float = 0.05, up: str
     lx, ly, lz = _AXIS_LABELS[up]
     ax.set_xlabel(lx)
     ax.set_ylabel(ly)
-    ax.set_zlabel(lz)
+    # matplotlib turns a 3D axis label with the axis, which left "y, up" upside down: keep it upright
+    ax.zaxis.set_rotate_label(False)
+    ax.set_zlabel(lz, rotation=90)
 
 
 # ---------------------------------------------------------------------------------------------- poses
