@@ -417,6 +417,55 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- demo
+#: The demo's held-out procedural clips: each gait's legs with another gait's style (the carriage of the
+#: head, tail and spine: tail raise, wag and frequency, head bob, spine bend and flexion; the paw lift,
+#: the body's bob and pitch), at a speed and turn of its own: ``(legs' gait, style's gait, speed factor,
+#: turn rate rad/s)``. No training clip has these combinations, so no training pose matches a held-out
+#: frame as a whole: a pose library must compromise, a prior with a latent space per body part can combine.
+DEMO_HELD_OUT = (("walk", "canter", 1.1, 0.3), ("trot", "canter", 1.05, -0.3), ("canter", "walk", 0.95, 0.2))
+_CARRIAGE = ("tail_raise", "tail_wag", "tail_frequency", "head_bob", "spine_bend", "spine_flex", "step_height",
+             "bob", "pitch")
+
+
+def demo_held_out_motions(duration: float = 2.0, fps: float = 30.0, seed: int = 1000) -> list[Any]:
+    """The demo's held-out procedural clips (:data:`DEMO_HELD_OUT`): ``(legs' gait, carriage's gait,
+    speed factor, turn rate rad/s)`` per clip, MANN skeleton."""
+    from skeleton import dogs, gaits
+
+    sk = dogs.mann_skeleton()
+    out = []
+    for k, (legs, carriage, factor, turn) in enumerate(DEMO_HELD_OUT):
+        style = {f: getattr(gaits.GAITS[carriage], f) for f in _CARRIAGE}
+        out.append(gaits.generate(sk, legs, duration=duration, fps=fps, speed=gaits.GAITS[legs].speed * factor,
+                                  turn_rate=turn, heading=0.5 + 2.0 * k, seed=seed + k,
+                                  name=f"{legs}_in_{carriage}_style", **style))
+    return out
+
+
+def _demo_summary(methods: Mapping[str, Any]) -> str:
+    """One line per fitted method and one on what the figures show (H-GPLVM against nearest neighbour)."""
+    lines = []
+    for name, m in methods.items():
+        if name == "raw":
+            lines.append(f"  raw input: {m['mpjpe_visible']:.1f} mm off on the joints it shows (none for hidden ones)")
+        else:
+            lines.append(f"  {name}: {m['mpjpe']:.1f} mm on all joints, {m['mpjpe_occluded']:.1f} mm on hidden legs "
+                         f"({m.get('description', '')})")
+    h, n = methods.get("hgplvm"), methods.get("nn")
+    if h is not None and n is not None:
+        d_all, d_occ = n["mpjpe"] - h["mpjpe"], n["mpjpe_occluded"] - h["mpjpe_occluded"]
+        if d_all > 0:
+            lines.append(f"what it shows: the H-GPLVM fit is {d_all:.1f} mm nearer the truth than the best-matching "
+                         f"training pose on all joints ({d_occ:+.1f} mm on hidden legs): no training frame has these "
+                         "frames' combination of gait and style, and the tree's per-part latent spaces combine "
+                         "what a library of whole poses cannot.")
+        else:
+            lines.append(f"what it shows: the best-matching training pose is {-d_all:.1f} mm nearer the truth than the "
+                         "H-GPLVM fit: these test frames are close copies of training frames, which favours a pose "
+                         "library; the prior pays where test poses are new.")
+    return "\n".join(lines)
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -444,9 +493,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     else:
         print("generating procedural gaits (walk, trot, canter) ...")
         train = procedural_motions(args.gaits, duration=args.gait_seconds, seed=args.seed, progress=True)
-        test = procedural_motions(3, duration=args.gait_seconds, seed=args.seed + 1000, progress=True)
+        test = demo_held_out_motions(duration=args.gait_seconds, seed=args.seed + 1000)
         every = args.every or 3
-        source = f"procedural gaits: {len(train)} clips for training, {len(test)} held-out clips (other seeds)"
+        source = (f"procedural gaits: {len(train)} clips for training; held out: {len(test)} clips of gaits in "
+                  "another gait's style (head, tail, spine, paw lift, body bob; " + ", ".join(m.name for m in test)
+                  + ")")
     print(source)
     print(f"training the 9-node dog H-GPLVM on {args.frames} frames ({args.iters} L-BFGS iterations) ...")
     model = train_dog_model(train, num_frames=args.frames, max_iter=args.iters, latent_dims=args.latent_dims,
@@ -458,6 +509,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     res["source"] = source
     table = format_table(res)
     print(table)
+    summary = _demo_summary(res["methods"])
+    if summary:
+        print(summary)
+        table += "\n" + summary
     write_json(res, out / "results.json")
     (out / "results.txt").write_text(table + "\n")
     # figures of one held-out clip, seed 0

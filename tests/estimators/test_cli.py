@@ -262,3 +262,28 @@ def test_train_prints_an_estimate_and_ctrl_c_saves_the_best_state(gait_clips, tm
     assert f"saved the best state so far to {out}" in captured.err and "Traceback" not in captured.err
     dm = DogModel.load(out)
     assert dm.info["status"] == "interrupted" and dm.info["iterations"] == 2
+
+
+def test_demo_held_out_clips_are_new_combinations_not_copies():
+    """The demo's held-out frames are farther from every training frame (heading-free features) than
+    frames of the same gaits under other seeds: no training pose matches them as a whole."""
+    from estimators.cli import demo_held_out_motions
+    from estimators.dog import parts_for_skeleton, procedural_motions
+    from skeleton.features import FeatureLayout
+
+    train = procedural_motions(6, duration=1.0, seed=0)
+    sk = train[0].skeleton
+    layout = FeatureLayout.for_skeleton(sk, parts_for_skeleton(sk), ignore_joint_translations=True)
+
+    def feats(motions):
+        return np.concatenate([layout.to_features(m.subsample(3))[0] for m in motions])
+
+    Y = feats(train)
+
+    def nearest(motions):
+        Z = feats(motions)
+        return float(np.sqrt(((Z[:, None] - Y[None]) ** 2).sum(-1).min(1)).mean())
+
+    copies = nearest(procedural_motions(3, duration=1.0, seed=1000))
+    held_out = nearest(demo_held_out_motions(duration=1.0))
+    assert held_out > 1.3 * copies, (held_out, copies)
