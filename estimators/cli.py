@@ -455,8 +455,9 @@ def _demo_summary(methods: Mapping[str, Any]) -> str:
     if h is not None and n is not None:
         d_all, d_occ = n["mpjpe"] - h["mpjpe"], n["mpjpe_occluded"] - h["mpjpe_occluded"]
         if d_all > 0:
+            occ = f"and {d_occ:.1f} mm on hidden legs" if d_occ >= 0 else f"but {-d_occ:.1f} mm farther on hidden legs"
             lines.append(f"what it shows: the H-GPLVM fit is {d_all:.1f} mm nearer the truth than the best-matching "
-                         f"training pose on all joints ({d_occ:+.1f} mm on hidden legs): no training frame has these "
+                         f"training pose on all joints {occ}: no training frame has these "
                          "frames' combination of gait and style, and the tree's per-part latent spaces combine "
                          "what a library of whole poses cannot.")
         else:
@@ -525,6 +526,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     np.savez(out / "fitted_vs_true.npz", fitted=fit.joints, truth=sim.truth, observed=sim.joints)
     root = model.prior.spec.roots[0]
     labels = model.prior.sequences.numpy() if hasattr(model.prior, "sequences") else None
+    if labels is not None and not args.data and int(labels.max()) + 1 == len(train):
+        labels = np.array([train[i].name.split("_")[0] for i in labels])  # the gait of each training frame
     save_figure(latent_space_figure(model.prior, fitted=fit.latents[root], labels=labels,
                                     title="dog H-GPLVM root latent space (x: fitted held-out frames)"),
                 out / "latent_space.png")

@@ -67,11 +67,19 @@ def latent_space_figure(model: Any, node: str | None = None, *, fitted: np.ndarr
         im = ax.imshow(np.log(var.cpu().numpy().reshape(g0.shape)), origin="lower", cmap="Greys",
                        extent=(lo[0], hi[0], lo[1], hi[1]), aspect="auto", alpha=0.6)
         fig.colorbar(im, ax=ax, label="log predictive variance")
-    c = None if labels is None else np.unique(np.asarray(labels), return_inverse=True)[1]
-    ax.scatter(X[:, dims[0]], X[:, dims[1]], c=c, s=6, cmap="tab20", label="training frames")
+    cats = None if labels is None else np.unique(np.asarray(labels))
+    if cats is not None and len(cats) <= 10:  # a legend entry per category (e.g. gait)
+        lab = np.asarray(labels)
+        for k, cat in enumerate(cats):
+            sel = lab == cat
+            ax.scatter(X[sel, dims[0]], X[sel, dims[1]], s=8, color=plt.get_cmap("tab10")(k),
+                       label=f"training: {cat}")
+    else:
+        c = None if labels is None else np.unique(np.asarray(labels), return_inverse=True)[1]
+        ax.scatter(X[:, dims[0]], X[:, dims[1]], c=c, s=6, cmap="tab20", label="training frames")
     if fitted is not None and len(fitted):
         F = np.asarray(fitted)
-        ax.scatter(F[:, dims[0]], F[:, dims[1]], marker="x", s=20, c="crimson", label="fitted frames")
+        ax.scatter(F[:, dims[0]], F[:, dims[1]], marker="x", s=28, c="black", label="fitted held-out frames")
     ax.set_xlabel(f"latent dim {dims[0]} (lengthscale {ls[dims[0]]:.2g})")
     ax.set_ylabel(f"latent dim {dims[1]} (lengthscale {ls[dims[1]]:.2g})" if q >= 2 else "")
     ax.set_title(title or f"node {node!r}: latent space")
