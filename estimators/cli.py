@@ -260,7 +260,7 @@ def _training_motions(args: argparse.Namespace) -> list[Any]:
 
 # ---------------------------------------------------------------------------------------------- train
 #: Objective evaluations per L-BFGS iteration (strong Wolfe line search), for the time estimate of
-#: ``hgplvm train``; measured on the dog tree (bench/RESULTS.md, "CLI: training-time estimate").
+#: ``hgplvm train``; measured on the dog tree (bench/RESULTS.md, "CLI and demo").
 EVALS_PER_ITERATION = 1.35
 
 
