@@ -362,7 +362,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     jf = read_joints(args.joints, points, num_joints)
     res = fit_to_joints(model, jf.joints, jf.confidence, progress=args.progress, **opts)
     res.save_npz(args.out)
-    print(f"fitted {res.num_frames} frames in {res.seconds:.2f} s ({res.fps:.1f} frames/s); "
+    print(f"fitted {res.num_frames} frames in {res.seconds:.2f} s ({res.frames_per_second:.1f} frames/s); "
           f"{int(res.flagged.sum())} flagged; wrote {args.out}")
     if args.bvh:
         fps = args.fps or jf.fps or 30.0
