@@ -53,7 +53,7 @@ def _int_at_least(lo: int, hi: int | None = None) -> Callable[[str], int]:
     return parse
 
 
-def _float_at_least(lo: float, *, open_: bool = False) -> Callable[[str], float]:
+def _float_at_least(lo: float, *, open_: bool = False, hi: float = 1e6) -> Callable[[str], float]:
     def parse(text: str) -> float:
         try:
             v = float(text)
@@ -61,6 +61,8 @@ def _float_at_least(lo: float, *, open_: bool = False) -> Callable[[str], float]
             raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
         if not math.isfinite(v) or v < lo or (open_ and v == lo):
             raise argparse.ArgumentTypeError(f"must be a finite number {'>' if open_ else '>='} {lo:g}, got {text!r}")
+        if v > hi:
+            raise argparse.ArgumentTypeError(f"must be at most {hi:g}, got {text!r}")
         return v
 
     parse.__name__ = "number"
@@ -612,8 +614,9 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     t.add_argument("--every", type=_int_at_least(1), default=None,
                    help="instead of --frames: every k-th frame of each clip")
     t.add_argument("--gaits", type=_int_at_least(1, 1000), default=12, help="procedural clips when no data is given")
-    t.add_argument("--gait-seconds", type=_float_at_least(0.1), default=2.0, help="length of each procedural clip (s)")
-    t.add_argument("--lengthscale-floor", type=_float_at_least(0.0), default=0.3,
+    t.add_argument("--gait-seconds", type=_float_at_least(0.1, hi=600.0), default=2.0,
+                   help="length of each procedural clip (s)")
+    t.add_argument("--lengthscale-floor", type=_float_at_least(0.0, hi=100.0), default=0.3,
                    help="lower bound of every lengthscale (chosen on held-out training clips; 0 for none)")
     t.add_argument("--options", type=_json_object, default=None,
                    help="HGPLVM options as a JSON object (text or file), e.g. '{\"noise_floor\": 1e-5}'")
@@ -684,7 +687,8 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     d.add_argument("--iters", type=_int_at_least(0), default=80, help="L-BFGS iterations")
     d.add_argument("--latent-dims", type=_int_at_least(1, 64), default=3, help="q of every node")
     d.add_argument("--gaits", type=_int_at_least(1, 1000), default=12, help="procedural training clips")
-    d.add_argument("--gait-seconds", type=_float_at_least(0.1), default=2.0, help="length of each procedural clip (s)")
+    d.add_argument("--gait-seconds", type=_float_at_least(0.1, hi=600.0), default=2.0,
+                   help="length of each procedural clip (s)")
     d.add_argument("--every", type=_int_at_least(1), default=None,
                    help="test on every k-th frame (default 3 for gaits, 20 for BVH)")
     d.add_argument("--seeds", type=_int_list, default=[0, 1, 2], help="noise seeds, comma-separated")

@@ -66,6 +66,8 @@ def test_version_and_all_commands_on_a_bad_command(capsys):
     (["train", "--out", "m.safetensors", "--options", "[1, 2]"], "--options: must be a JSON object"),
     (["train", "--out", "m.safetensors", "--options", "[" * 100000], "--options: not valid JSON"),
     (["fit", "--model", "m", "--joints", "j", "--out", "o", "--smoothness", "1e400"], "--smoothness: must be"),
+    (["fit", "--model", "m", "--joints", "j", "--out", "o", "--smoothness", "1e300"], "--smoothness: must be at most"),
+    (["train", "--out", "m.safetensors", "--lengthscale-floor", "1e300"], "--lengthscale-floor: must be at most"),
     (["fit", "--model", "m", "--joints", "j", "--out", "o", "--up", "0,0,0"], "--up: must be three"),
     (["fit", "--model", "m", "--joints", "j", "--out", "o", "--fps", "-3"], "--fps: must be a finite number > 0"),
     (["evaluate", "--model", "m", "--clips", "c", "--noise", "{x"], "--noise: not valid JSON"),
