@@ -181,8 +181,10 @@ def _dataclass_kwargs(cls: Any, d: Mapping[str, Any], what: str, *, positive: Se
             ok = number(v) and math.isfinite(v) and (v > 0 if k in positive else v >= 0)
             if not ok and isinstance(v, list):  # a per-axis value (sigma, up)
                 ok = len(v) == 3 and all(number(x) and math.isfinite(x) for x in v)
-        elif isinstance(default, tuple):
+        elif isinstance(default, tuple) and all(number(x) for x in default):
             ok = isinstance(v, list) and len(v) == len(default) and all(number(x) and math.isfinite(x) for x in v)
+        elif isinstance(default, tuple):  # e.g. groups of names: the class checks the contents
+            ok = isinstance(v, list)
         elif isinstance(default, str):
             ok = isinstance(v, str)
         else:
@@ -192,7 +194,10 @@ def _dataclass_kwargs(cls: Any, d: Mapping[str, Any], what: str, *, positive: Se
                 type(default), "value")
             bound = " >= 1" if k in positive and isinstance(default, int) else " > 0" if k in positive else ""
             raise CLIError(f"{what}: {k!r} must be {'an' if kind[0] == 'i' else 'a'} {kind}{bound} (default {default!r}), got {v!r}")
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    def frozen(v: Any) -> Any:
+        return tuple(frozen(x) for x in v) if isinstance(v, list) else v
+
+    return {k: frozen(v) for k, v in d.items()}
 
 
 #: FitOptions fields that count something or scale something and must be positive

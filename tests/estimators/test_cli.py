@@ -289,3 +289,17 @@ def test_demo_held_out_clips_are_new_combinations_not_copies():
     copies = nearest(procedural_motions(3, duration=1.0, seed=1000))
     held_out = nearest(demo_held_out_motions(duration=1.0))
     assert held_out > 1.3 * copies, (held_out, copies)
+
+
+def test_json_options_are_checked_against_the_dataclass_fields():
+    from estimators.cli import CLIError, _dataclass_kwargs, _fit_options
+    from estimators.simulate import NoiseModel
+
+    d = _dataclass_kwargs(NoiseModel, {"occlusion_groups": [["tail", "head"]], "occluded_count": 1}, "--noise")
+    assert NoiseModel(**d).occlusion_groups == (("tail", "head"),)
+    assert _fit_options({"sigma": [0.02, 0.02, 0.04], "up": [0, -1, 0], "fine_iter": 5}, "--options")["sigma"] == (
+        0.02, 0.02, 0.04)
+    for bad in ({"sigma": -1}, {"sigma": [1, 2]}, {"hypotheses": 0}, {"scale_latents": 1}, {"loss": 3},
+                {"tol": float("nan")}):
+        with pytest.raises(CLIError):
+            _fit_options(bad, "--options")
