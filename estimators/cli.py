@@ -4,7 +4,10 @@
   JSON spec) on BVH clips, or on the built-in procedural gaits when no data is given;
 - ``hgplvm fit --model MODEL --joints FILE --out FIT.npz [--bvh FIT.bvh]``: fit a model to 3D joints
   (``.npz`` with ``joints`` (T, P, 3) and optional ``confidence`` (T, P), or a ``.npy`` array);
-- ``hgplvm evaluate --model MODEL --clips DIR --json OUT``: the evaluation protocol (docs/EVALUATION.md);
+  ``hgplvm fit --model MODEL INPUT... --out-dir DIR [--scheduler serial|local|ADDRESS] [--workers N]``:
+  many clips, one task per clip, on Dask (:mod:`estimators.batch`);
+- ``hgplvm evaluate --model MODEL --clips DIR --json OUT [--scheduler ...]``: the evaluation protocol
+  (docs/EVALUATION.md; with ``--scheduler`` one task per clip and seed);
 - ``hgplvm demo``: train on the procedural gaits (or ``--data DIR``), fit simulated noisy joints of held-out
   motion, print the metric table, write a latent-space plot, a fitted-vs-true pose figure and a BVH;
 - ``hgplvm frontend ...``: the keypoint frontend (when :mod:`estimators.frontend` is installed);
@@ -121,8 +124,6 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from .fitting import fit_to_joints
 
     _threads(args.threads)
-    model = DogModel.load(args.model)
-    joints, conf = _read_joints(args.joints)
     opts = _json_arg(args.options, "--options")
     for k in ("free", "rotation", "loss"):
         if getattr(args, k) is not None:
@@ -139,6 +140,14 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         opts["sequence"] = True
     if args.estimate_shape:
         opts["estimate_shape"] = True
+    if args.inputs or args.out_dir or args.scheduler:  # many clips (estimators.batch)
+        from .batch import fit_command
+
+        return fit_command(args, opts)
+    if not (args.joints and args.out):
+        raise ValueError("fit needs --joints FILE --out FIT.npz (one clip) or INPUT... --out-dir DIR (many)")
+    model = DogModel.load(args.model)
+    joints, conf = _read_joints(args.joints)
     res = fit_to_joints(model, joints, conf, progress=args.progress, **opts)
     res.save_npz(args.out)
     print(f"fitted {res.num_frames} frames in {res.seconds:.2f} s ({res.fps:.1f} frames/s); "
@@ -172,7 +181,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         pca_dim=args.pca_dim, nn_library=nn_lib, fit_options=_json_arg(args.fit_options, "--fit-options"),
         baseline_iter=args.baseline_iter, baseline_dir=args.baseline_dir, progress=args.progress,
     )
-    res = evaluate(meths, args.clips, every=args.every, seeds=seeds, noise=noise, progress=args.progress)
+    if args.scheduler:  # one task per clip and seed (estimators.batch)
+        from .batch import evaluate_many
+
+        res = evaluate_many(meths, args.clips, scheduler=args.scheduler, workers=args.workers, every=args.every,
+                            seeds=seeds, noise=noise, retries=args.retries, threads=args.threads or 1,
+                            progress=args.progress)
+    else:
+        res = evaluate(meths, args.clips, every=args.every, seeds=seeds, noise=noise, progress=args.progress)
     res["command"] = "hgplvm " + " ".join(sys.argv[1:]) if args.record_command else None
     print(format_table(res))
     if args.json:
@@ -284,8 +300,8 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
 
     f = sub.add_parser("fit", help="fit a model to 3D joints (.npz joints[, confidence] or .npy)")
     f.add_argument("--model", required=True)
-    f.add_argument("--joints", required=True)
-    f.add_argument("--out", required=True, help="fitted result (.npz)")
+    f.add_argument("--joints", default=None, help="joints of one clip (.npz or .npy)")
+    f.add_argument("--out", default=None, help="fitted result (.npz)")
     f.add_argument("--bvh", default=None, help="also write the fitted motion as BVH")
     f.add_argument("--fps", type=float, default=30.0, help="frame rate written to the BVH")
     f.add_argument("--free", choices=("all", "root", "none"), default=None)
@@ -322,6 +338,9 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     e.add_argument("--no-record-command", dest="record_command", action="store_false")
     common(e)
     e.set_defaults(func=_cmd_evaluate)
+    from . import batch  # INPUT... --out-dir, --scheduler, --workers (imports no dask)
+
+    batch.add_arguments(f, e)
 
     d = sub.add_parser("demo", help="train, fit simulated noisy joints of held-out motion, print and plot")
     d.add_argument("--data", default=None, help="folder of BVH clips (default: the built-in procedural gaits)")

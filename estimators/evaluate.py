@@ -10,7 +10,9 @@ Protocol
   dog tree, every node's latent free: the default fit), ``hgplvm_root`` (root latent only), ``flat`` /
   ``flat_total`` (one-node GPLVM with the root's / the tree's total latent dimension, trained on the same
   frames), ``pca`` (PCA prior), ``nn`` (nearest training pose after rigid alignment).
-  All frames of all clips of one seed are fitted in one batched call per method.
+  All frames of all clips of one seed are fitted in one batched call per method. The same protocol, one unit
+  of work per (clip, seed) (:func:`evaluate_clip`, then :func:`assemble`), is what
+  :func:`estimators.batch.evaluate_many` maps over a Dask cluster; there each method fits one clip at a time.
 - Metrics per clip (:func:`estimators.metrics.score_frames`), then for each seed the mean over clips, then
   the mean over seeds. Spread: the standard deviation over seeds (of the clip means) and over clips (of
   the seed means). ``fps``: frames fitted per second of wall-clock time (all frames of a seed at once),
@@ -43,7 +45,8 @@ from .fitting import fit_to_joints
 from .metrics import score_frames
 from .simulate import SETTINGS, NoiseModel, point_parts, simulate_network
 
-__all__ = ["Method", "evaluate", "default_methods", "format_table", "write_json", "METRICS", "test_frames"]
+__all__ = ["Method", "evaluate", "evaluate_clip", "assemble", "prepare", "warm_up", "default_methods", "format_table",
+           "write_json", "METRICS", "test_frames"]
 
 #: Scalar metrics reported per method (mm; PCK as fractions; fps in frames/s).
 METRICS = ("mpjpe", "mpjpe_visible", "mpjpe_occluded", "pa_mpjpe", "pck50", "pck100", "bone_error", "fps")
@@ -149,33 +152,10 @@ def evaluate(
     noise
         A :class:`NoiseModel` or a name in :data:`estimators.simulate.SETTINGS`.
     """
-    if isinstance(clips, (str, os.PathLike)):
-        clips = read_motions(clips, progress=progress)
-    if not clips:
-        raise ValueError("no test clips")
-    if isinstance(noise, str):
-        if noise not in SETTINGS:
-            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(SETTINGS)}")
-        noise_name, noise = noise, SETTINGS[noise]
-    else:
-        noise_name = "custom"
-    ref = next((m.model for m in methods if m.model is not None), None)
-    if ref is None:
-        raise ValueError("at least one method needs a model (for the skeleton and its parts)")
-    sk = ref.skeleton
-    for c in clips:
-        if not c.skeleton.same_topology(sk):
-            raise ValueError(f"clip {c.name!r} is not of the model's skeleton")
-    frames = test_frames(clips, every)
+    clips, noise_name, noise, frames, pp = prepare(methods, clips, every, noise, progress=progress)
     truths = [m.positions(include_end_sites=True) for m in frames]
-    pp = point_parts(ref.layout.parts, sk.names, sk.end_site_parents)
     lengths = [t.shape[0] for t in truths]
-    # warm-up, not timed: a model's first fit decodes its training poses (the start pool) and the tree
-    # prior's variances at the training latents once; later fits reuse them
-    warm = np.concatenate(truths)[:2]
-    for meth in methods:
-        if meth.model is not None:
-            fit_to_joints(meth.model, warm, **{**meth.options, "fine_iter": 1})
+    warm_up(methods, np.concatenate(truths)[:2])
     # per method, per seed, per clip metrics
     per: dict[str, list[list[dict[str, Any]]]] = {m.name: [] for m in methods}
     fps: dict[str, list[float]] = {m.name: [] for m in methods}
@@ -211,6 +191,104 @@ def evaluate(
             fps[meth.name].append(X.shape[0] / secs if secs == secs else math.nan)
             bar.update(1)
     bar.close()
+    return _assemble(methods, clips, every, seeds, noise_name, noise, lengths, int(truths[0].shape[1]), per, fps,
+                     flagged, occluded_frames)
+
+
+def prepare(methods: Sequence[Method], clips: Sequence[Motion] | str | os.PathLike[str], every: int,
+            noise: NoiseModel | str, *, progress: bool = False
+            ) -> tuple[list[Motion], str, NoiseModel, list[Motion], np.ndarray]:
+    """Check the protocol's inputs; returns ``(clips, noise_name, noise, test_frames, parts)`` (``parts``: the
+    ``(P,)`` part of every point, :func:`estimators.simulate.point_parts`)."""
+    if isinstance(clips, (str, os.PathLike)):
+        clips = read_motions(clips, progress=progress)
+    if not clips:
+        raise ValueError("no test clips")
+    if isinstance(noise, str):
+        if noise not in SETTINGS:
+            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(SETTINGS)}")
+        noise_name, noise = noise, SETTINGS[noise]
+    else:
+        noise_name = "custom"
+    ref = next((m.model for m in methods if m.model is not None), None)
+    if ref is None:
+        raise ValueError("at least one method needs a model (for the skeleton and its parts)")
+    sk = ref.skeleton
+    for c in clips:
+        if not c.skeleton.same_topology(sk):
+            raise ValueError(f"clip {c.name!r} is not of the model's skeleton")
+    pp = point_parts(ref.layout.parts, sk.names, sk.end_site_parents)
+    return list(clips), noise_name, noise, test_frames(clips, every), pp
+
+
+def warm_up(methods: Sequence[Method], joints: np.ndarray) -> None:
+    """An untimed fit of a few frames ``joints`` (n, P, 3) per model: a model's first fit decodes its training
+    poses (the start pool) and the tree prior's variances at the training latents once; later fits reuse them."""
+    for meth in methods:
+        if meth.model is not None:
+            fit_to_joints(meth.model, joints, **{**meth.options, "fine_iter": 1})
+
+
+def evaluate_clip(methods: Sequence[Method], frames: Motion, clip: int, seed: int, noise: NoiseModel,
+                  parts: np.ndarray) -> dict[str, Any]:
+    """The protocol's unit of work: one test clip (its test frames ``frames``, index ``clip``) and one seed.
+
+    The simulation draws from the same stream as :func:`evaluate` (seeded by (seed, clip)); each method fits
+    this clip's frames alone. Returns ``{"seed", "clip", "frames", "occluded_frames", "methods": {name:
+    {"scores": score_frames(...), "seconds", "flagged"}}}``; :func:`assemble` turns a full set into
+    :func:`evaluate`'s results. Maps over clips and seeds (:func:`estimators.batch.evaluate_many`).
+    """
+    truth = frames.positions(include_end_sites=True)
+    sim = simulate_network(truth, parts, noise, seed=_seed(seed, clip))
+    out: dict[str, Any] = {"seed": int(seed), "clip": int(clip), "frames": int(truth.shape[0]),
+                           "points": int(truth.shape[1]), "occluded_frames": int(sim.occluded.any(1).sum()), "methods": {}}
+    for meth in methods:
+        if meth.model is None:
+            pred, valid, secs, flagged = sim.joints, ~sim.occluded, math.nan, 0
+        else:
+            t0 = time.perf_counter()
+            res = fit_to_joints(meth.model, sim.joints, sim.confidence, **meth.options)
+            secs = time.perf_counter() - t0
+            pred, valid, flagged = res.joints, None, int(res.flagged.sum())
+        scores = score_frames(pred, sim.truth, visible=~sim.occluded, occluded=sim.occluded, parts=parts,
+                              skeleton=frames.skeleton, pred_valid=valid)
+        out["methods"][meth.name] = {"scores": scores, "seconds": secs, "flagged": flagged}
+    return out
+
+
+def assemble(methods: Sequence[Method], clips: Sequence[Motion], units: Sequence[Mapping[str, Any]], *,
+             every: int, seeds: Sequence[int], noise_name: str, noise: NoiseModel) -> dict[str, Any]:
+    """:func:`evaluate`'s results from one :func:`evaluate_clip` unit per (clip, seed), in any order.
+
+    ``fps`` of a seed: its frames over the summed fitting seconds of its clips.
+    """
+    by = {(int(u["seed"]), int(u["clip"])): u for u in units}
+    missing = [(s, i) for s in seeds for i in range(len(clips)) if (int(s), i) not in by]
+    if missing:
+        raise ValueError(f"no result for (seed, clip) {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    lengths = [int(by[(int(seeds[0]), i)]["frames"]) for i in range(len(clips))]
+    per: dict[str, list[list[dict[str, Any]]]] = {m.name: [] for m in methods}
+    fps: dict[str, list[float]] = {m.name: [] for m in methods}
+    flagged: dict[str, int] = {m.name: 0 for m in methods}
+    occluded_frames: list[int] = []
+    for s in seeds:
+        row = [by[(int(s), i)] for i in range(len(clips))]
+        occluded_frames.append(sum(int(u["occluded_frames"]) for u in row))
+        for meth in methods:
+            r = [u["methods"][meth.name] for u in row]
+            per[meth.name].append([x["scores"] for x in r])
+            secs = sum(float(x["seconds"]) for x in r)
+            fps[meth.name].append(sum(lengths) / secs if secs == secs else math.nan)
+            flagged[meth.name] += sum(int(x["flagged"]) for x in r)
+    points = int(by[(int(seeds[0]), 0)]["points"])
+    return _assemble(methods, clips, every, seeds, noise_name, noise, lengths, points, per, fps, flagged,
+                     occluded_frames)
+
+
+def _assemble(methods: Sequence[Method], clips: Sequence[Motion], every: int, seeds: Sequence[int],
+              noise_name: str, noise: NoiseModel, lengths: Sequence[int], points: int,
+              per: Mapping[str, list[list[dict[str, Any]]]], fps: Mapping[str, list[float]],
+              flagged: Mapping[str, int], occluded_frames: Sequence[int]) -> dict[str, Any]:
     out_methods: dict[str, Any] = {}
     for meth in methods:
         out_methods[meth.name] = _aggregate(per[meth.name], fps[meth.name])
@@ -223,9 +301,9 @@ def evaluate(
     return {
         "protocol": {
             "clips": [c.name for c in clips], "every": every, "frames": int(sum(lengths)),
-            "points_per_frame": int(truths[0].shape[1]), "seeds": [int(s) for s in seeds],
+            "points_per_frame": int(points), "seeds": [int(s) for s in seeds],
             "noise": noise_name, "noise_parameters": noise.to_dict(),
-            "occluded_frames_per_seed": occluded_frames,
+            "occluded_frames_per_seed": list(occluded_frames),
         },
         "methods": out_methods,
         "machine": {"platform": platform.platform(), "processor": platform.machine(), "cpus": os.cpu_count(),
