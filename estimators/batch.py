@@ -63,10 +63,13 @@ import numpy as np
 from tqdm.auto import tqdm
 
 __all__ = ["fit_many", "evaluate_many", "read_joints_file", "open_client", "model_plugin", "add_arguments",
-           "fit_command", "SUMMARY"]
+           "fit_command", "SUMMARY", "WORKER_CONFIG"]
 
 #: File name of the summary :func:`fit_many` writes into its output folder.
 SUMMARY = "summary.json"
+#: Dask settings of the workers of ``scheduler="local"`` (for ``dask worker`` elsewhere:
+#: ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``).
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 
 _INSTALL = 'pip install "hgplvm[dask]"'
 # what each worker process has loaded: SHA-256 of the payload -> the model (fit) or the methods (evaluate)
@@ -100,9 +103,15 @@ def open_client(scheduler: str = "local", workers: int | None = None, *, threads
         n = int(workers) if workers is not None else (os.cpu_count() or 1)
         if n < 1:
             raise ValueError(f"workers must be >= 1, got {n}")
+        import dask
+
         env = {k: str(threads) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
-        with dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                             env=env) as cluster, dd.Client(cluster) as client:
+        # the worker's statistical profiler wakes every 10 ms for the GIL; on a busy machine that stalled
+        # the fitting thread (bench/RESULTS.md, "many clips on Dask"); the nannies keep this setting
+        with dask.config.set(WORKER_CONFIG):
+            cluster = dd.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                      env=env)
+        with cluster, dd.Client(cluster) as client:
             yield client, f"LocalCluster of {n} worker processes"
         return
     if workers is not None:
@@ -231,11 +240,12 @@ def _fit_task(key: str, joints: np.ndarray, confidence: np.ndarray | None, optio
     from .fitting import fit_to_joints
 
     model = _loaded(key)
+    cpu = time.thread_time()
     try:
         res = fit_to_joints(model, joints, confidence, **options)
     except ValueError as e:
         return {"error": f"{type(e).__name__}: {e}", "worker": _worker_id()}
-    return {"result": res, "worker": _worker_id()}
+    return {"result": res, "worker": _worker_id(), "cpu_seconds": time.thread_time() - cpu}
 
 
 def _evaluate_task(key: str, frames: Any, clip: int, seed: int, noise: Any, parts: np.ndarray) -> dict[str, Any]:
@@ -415,7 +425,10 @@ def fit_many(
         if resume and _marker_matches(c, model_sha, opts):
             summary["skipped"].append({"input": str(c.path), "output": str(c.out)})
         else:
+            c.marker.unlink(missing_ok=True)  # an output without its marker is not done
             todo.append(c)
+    # the largest inputs (the longest clips) first: less time with workers idle at the end
+    todo.sort(key=lambda c: -(c.path.stat().st_size if c.path.is_file() else 0))
 
     def record(clip: _Clip, res: Mapping[str, Any]) -> None:
         if "error" in res:
@@ -425,7 +438,8 @@ def fit_many(
             fit = res["result"]
             fit.save_npz(clip.out)
             rec = {"input": str(clip.path), "output": str(clip.out), "frames": fit.num_frames,
-                   "flagged": int(fit.flagged.sum()), "seconds": float(fit.seconds), "worker": res["worker"]}
+                   "flagged": int(fit.flagged.sum()), "seconds": float(fit.seconds),
+                   "cpu_seconds": float(res["cpu_seconds"]), "worker": res["worker"]}
             _write_json({**rec, "input_sha256": clip.sha256, "model_sha256": model_sha, "options": opts,
                          "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, clip.marker)
             summary["done"].append(rec)
