@@ -323,9 +323,12 @@ class _Clip:
     sha256: str | None
 
 
-def _jsonable(options: Mapping[str, Any]) -> dict[str, Any]:
+def _options_record(options: Mapping[str, Any]) -> dict[str, Any]:
+    """The options as the done-marker stores them (JSON types: tuples become lists)."""
+    from ._files import jsonable
+
     try:
-        return json.loads(json.dumps(dict(options)))
+        return json.loads(json.dumps(jsonable(dict(options))))
     except TypeError as e:
         raise ValueError(f"fit options must be JSON-able (numbers, strings, lists): {e}") from None
 
@@ -406,7 +409,7 @@ def fit_many(
     blob = mp.read_bytes()
     model_sha = _sha256(blob)
     model = _load_payload("model", blob)  # a bad model file fails here, before any cluster starts
-    opts = _jsonable(options or {})
+    opts = _options_record(options or {})
     unknown = set(opts) - set(FitOptions.__dataclass_fields__)
     if unknown:
         raise ValueError(f"unknown fit options {sorted(unknown)}; see estimators.fitting.FitOptions")
