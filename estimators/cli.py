@@ -5,7 +5,10 @@
   of the training time before it starts, and Ctrl-C saves the best state so far;
 - ``hgplvm fit --model MODEL --joints FILE --out FIT.npz [--bvh FIT.bvh]``: fit a model to 3D joints
   (``.npz``, ``.npy``, ``.csv`` or ``.json``; layouts in :mod:`estimators.joints_file`);
-- ``hgplvm evaluate --model MODEL --clips DIR --json OUT``: the evaluation protocol (docs/evaluation.md);
+  ``hgplvm fit --model MODEL INPUT... --out-dir DIR [--scheduler serial|local|ADDRESS] [--workers N]``:
+  many clips, one task per clip, on Dask (:mod:`estimators.batch`);
+- ``hgplvm evaluate --model MODEL --clips DIR --json OUT [--scheduler ...]``: the evaluation protocol
+  (docs/evaluation.md; with ``--scheduler`` one task per clip and seed);
 - ``hgplvm demo``: train on the procedural gaits (or ``--data DIR``), fit simulated noisy joints of held-out
   motion, print the metric table, write a latent-space plot, a fitted-vs-true pose figure and a BVH;
 - ``hgplvm frontend ...``: the keypoint frontend (when :mod:`estimators.frontend` is installed);
@@ -346,8 +349,8 @@ def _model_points(model: Any) -> tuple[list[tuple[str, ...]], int]:
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    _check_output(args.out, "--out", inputs=[args.model, args.joints])
-    _check_output(args.bvh, "--bvh", inputs=[args.model, args.joints, args.out])
+    _check_output(args.out, "--out", inputs=[p for p in (args.model, args.joints) if p])
+    _check_output(args.bvh, "--bvh", inputs=[p for p in (args.model, args.joints, args.out) if p])
     from .dog import DogModel
     from .fitting import fit_to_joints
     from .joints_file import read_joints
@@ -364,6 +367,12 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     if args.estimate_shape:
         opts["estimate_shape"] = True
     _threads(args.threads)
+    if args.inputs or args.out_dir or args.scheduler:  # many clips (estimators.batch)
+        from .batch import fit_command
+
+        return fit_command(args, opts)
+    if not (args.joints and args.out):
+        raise CLIError("fit needs --joints FILE --out FIT.npz (one clip) or INPUT... --out-dir DIR (many)")
     model = DogModel.load(args.model)
     points, num_joints = _model_points(model)
     jf = read_joints(args.joints, points, num_joints)
@@ -414,7 +423,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         pca_dim=args.pca_dim, nn_library=nn_lib, fit_options=fit_options,
         baseline_iter=args.baseline_iter, baseline_dir=args.baseline_dir, progress=args.progress,
     )
-    res = evaluate(meths, args.clips, every=args.every, seeds=args.seeds, noise=noise, progress=args.progress)
+    if args.scheduler:  # one task per clip and seed (estimators.batch)
+        from .batch import evaluate_many
+
+        res = evaluate_many(meths, args.clips, scheduler=args.scheduler, workers=args.workers, every=args.every,
+                            seeds=args.seeds, noise=noise, retries=args.retries, threads=args.threads or 1,
+                            progress=args.progress)
+    else:
+        res = evaluate(meths, args.clips, every=args.every, seeds=args.seeds, noise=noise,
+                       progress=args.progress)
     res["command"] = "hgplvm " + " ".join(sys.argv[1:]) if args.record_command else None
     print(format_table(res))
     if args.json:
@@ -631,14 +648,15 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     common(t)
     t.set_defaults(func=_cmd_train)
 
-    f = _add(sub, "fit", "fit a model to 3D joints (.npz, .npy, .csv or .json)",
+    f = _add(sub, "fit", "fit a model to 3D joints (.npz, .npy, .csv or .json), one clip or many",
              epilog="Joints files: .npz with joints (T, P, 3) m [confidence (T, P), joint_names, fps]; .npy of "
                     "joints; .csv with a header <point>_x,<point>_y,<point>_z[,<point>_confidence][,time]; "
                     ".json {\"joints\": T x P x 3 (null = missing), \"confidence\", \"names\", \"fps\"}. "
-                    "Named points are matched to the model's (see estimators.joints_file).")
+                    "Named points are matched to the model's (see estimators.joints_file). Many clips: "
+                    "INPUT... --out-dir DIR (estimators.batch).")
     f.add_argument("--model", required=True, help="trained model file (.safetensors from hgplvm train)")
-    f.add_argument("--joints", required=True, help="3D joints in metres, camera space (layouts below)")
-    f.add_argument("--out", required=True, help="fitted result (.npz)")
+    f.add_argument("--joints", default=None, help="3D joints of one clip in metres, camera space (layouts below)")
+    f.add_argument("--out", default=None, help="fitted result of one clip (.npz)")
     f.add_argument("--bvh", default=None, help="also write the fitted motion as BVH")
     f.add_argument("--fps", type=_float_at_least(0.0, open_=True), default=None,
                    help="frame rate written to the BVH (default: the joints file's, else 30)")
@@ -684,6 +702,9 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
                    help="leave the command line out of the JSON")
     common(e)
     e.set_defaults(func=_cmd_evaluate)
+    from . import batch  # INPUT... --out-dir, --scheduler, --workers (imports no dask)
+
+    batch.add_arguments(f, e)
 
     d = _add(sub, "demo", "train, fit simulated noisy joints of held-out motion, print and plot")
     d.add_argument("--data", default=None, help="folder of BVH clips (default: the built-in procedural gaits)")
