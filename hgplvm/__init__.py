@@ -16,7 +16,7 @@ from .linalg import JitterWarning, NotPositiveDefiniteError
 from .model import HGPLVM, Decoded
 from .node import LatentNode
 from .projection import Projection
-from .spec import NodeSpec, TreeSpec
+from .spec import NodeSpec, SpecError, TreeSpec
 from .training import FitState, TrainingWarning
 
 __version__ = "0.1.0"
@@ -25,6 +25,7 @@ __all__ = [
     "HGPLVM",
     "TreeSpec",
     "NodeSpec",
+    "SpecError",
     "LatentNode",
     "Decoded",
     "Projection",

@@ -23,11 +23,12 @@ Columns are given as ``[start, stop)`` ranges, or single integers, or a mix: ``[
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping, Sequence
+import math
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["NodeSpec", "TreeSpec", "KERNELS", "ROOT_PRIORS"]
+__all__ = ["NodeSpec", "TreeSpec", "SpecError", "KERNELS", "ROOT_PRIORS", "MAX_NODES", "MAX_INDICES"]
 
 #: Kernels a node may name. "rbf" is ``ScaleKernel(RBFKernel(ard_num_dims=q))``; "rbf+linear" adds an ARD
 #: linear kernel (useful for near-linear parts); "linear" is a scaled ARD linear kernel (probabilistic PCA).
@@ -38,28 +39,56 @@ KERNELS = ("rbf", "rbf+linear", "linear", "matern52")
 ROOT_PRIORS = ("normal", "gp_time", "none")
 
 
-def _ranges_to_indices(columns: Any, where: str) -> tuple[int, ...]:
+class SpecError(ValueError):
+    """A tree specification that cannot be used: bad JSON, bad types, a cycle, columns or rows that do not fit."""
+
+
+#: Bounds on a spec read from untrusted text (a model file's header, a --tree argument): node count,
+#: name length, latent dimension and the number of column or row indices a spec may list in all. A range
+#: such as ``[0, 10**12]`` is refused before any index set is built.
+MAX_NODES = 10_000
+MAX_NAME_LENGTH = 200
+MAX_LATENT_DIM = 1_000
+MAX_INDICES = 1 << 22
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _ranges_to_indices(columns: Any, where: str, limit: int | None = None, what: str = "column") -> tuple[int, ...]:
+    """Indices from ``[start, stop)`` ranges and single integers; every index must be below ``limit``
+    (the data width or height when known, else :data:`MAX_INDICES`), checked before a range is expanded."""
+    bound = MAX_INDICES if limit is None else min(int(limit), MAX_INDICES)
     out: list[int] = []
-    if isinstance(columns, int):
+    if _is_int(columns):
         columns = [columns]
-    if not isinstance(columns, Sequence) or isinstance(columns, str):
-        raise ValueError(f"{where}: 'columns' must be a list of [start, stop) ranges or integers, got {columns!r}")
+    if not isinstance(columns, (list, tuple)):
+        raise SpecError(f"{where}: {what}s must be a list of [start, stop) ranges or integers, got {columns!r:.80}")
+    total = 0
     for item in columns:
         if isinstance(item, bool):
-            raise ValueError(f"{where}: column index {item!r} is not an integer")
-        if isinstance(item, int):
-            out.append(item)
-        elif isinstance(item, Sequence) and len(item) == 2 and all(isinstance(v, int) for v in item):
+            raise SpecError(f"{where}: {what} index {item!r} is not an integer")
+        if _is_int(item):
+            start, stop = item, item + 1
+        elif isinstance(item, (list, tuple)) and len(item) == 2 and all(_is_int(v) for v in item):
             start, stop = item
             if stop <= start:
-                raise ValueError(f"{where}: empty or reversed column range [{start}, {stop})")
-            out.extend(range(start, stop))
+                raise SpecError(f"{where}: empty or reversed {what} range [{start}, {stop})")
         else:
-            raise ValueError(f"{where}: cannot read column entry {item!r}; use an int or [start, stop)")
-    if any(c < 0 for c in out):
-        raise ValueError(f"{where}: negative column index in {columns!r}")
+            raise SpecError(f"{where}: cannot read {what} entry {item!r:.80}; use an int or [start, stop)")
+        if start < 0:
+            raise SpecError(f"{where}: negative {what} index {start}")
+        if stop > bound:
+            if limit is not None and stop <= MAX_INDICES:
+                raise SpecError(f"{where}: {what} {stop - 1} is out of range (the data have {limit} {what}s)")
+            raise SpecError(f"{where}: {what} index {stop - 1} exceeds the limit of {bound} {what}s")
+        total += stop - start
+        if total > bound:
+            raise SpecError(f"{where}: more than {bound} {what}s listed (a {what} listed twice?)")
+        out.extend(range(start, stop))
     if len(set(out)) != len(out):
-        raise ValueError(f"{where}: a column is listed twice in {columns!r}")
+        raise SpecError(f"{where}: a {what} is listed twice in {columns!r:.80}")
     return tuple(out)
 
 
@@ -106,6 +135,42 @@ class NodeSpec:
     rows: tuple[int, ...] | None = None
     inducing: int | None = None
 
+    def __post_init__(self) -> None:
+        # the same checks whether a node comes from JSON (:meth:`TreeSpec.from_dict`) or is built in code
+        where = f"node {self.name!r:.80}"
+        if not isinstance(self.name, str) or not self.name.isidentifier() or len(self.name) > MAX_NAME_LENGTH:
+            raise SpecError(f"{where}: a name must be an identifier (letters, digits, underscores) of at most "
+                            f"{MAX_NAME_LENGTH} characters")
+        if not _is_int(self.latent_dim) or not 1 <= self.latent_dim <= MAX_LATENT_DIM:
+            raise SpecError(f"{where}: 'latent_dim' must be an integer in [1, {MAX_LATENT_DIM}], got {self.latent_dim!r:.40}")
+        if not isinstance(self.columns, tuple) or not all(_is_int(c) and c >= 0 for c in self.columns):
+            raise SpecError(f"{where}: 'columns' must be a tuple of non-negative integers")
+        if not isinstance(self.children, tuple) or not all(isinstance(c, str) for c in self.children):
+            raise SpecError(f"{where}: 'children' must be a tuple of node names")
+        if self.columns and self.children:
+            raise SpecError(f"{where}: a node has either 'columns' (leaf) or 'children' (internal), not both")
+        if not self.columns and not self.children:
+            raise SpecError(f"{where}: a leaf must own at least one column (or list children)")
+        if len(set(self.children)) != len(self.children):
+            raise SpecError(f"{where}: a child is listed twice in {list(self.children)}")
+        if len(set(self.columns)) != len(self.columns):
+            raise SpecError(f"{where}: a column is listed twice")
+        if self.kernel not in KERNELS:
+            raise SpecError(f"{where}: unknown kernel {self.kernel!r:.40}; choose one of {KERNELS}")
+        if self.noise is not None and (isinstance(self.noise, bool) or not isinstance(self.noise, (int, float))
+                                       or not math.isfinite(self.noise) or not self.noise > 0):
+            raise SpecError(f"{where}: fixed 'noise' must be a positive finite number, got {self.noise!r:.40}")
+        if self.rows is not None:
+            if not isinstance(self.rows, tuple) or not all(_is_int(r) and r >= 0 for r in self.rows):
+                raise SpecError(f"{where}: 'rows' must be a tuple of non-negative frame indices")
+            if not self.rows:
+                raise SpecError(f"{where}: 'rows' is empty: a root must cover at least one frame (omit 'rows' "
+                                "for all frames)")
+            if len(set(self.rows)) != len(self.rows):
+                raise SpecError(f"{where}: a frame is listed twice in 'rows'")
+        if self.inducing is not None and (not _is_int(self.inducing) or self.inducing < 1):
+            raise SpecError(f"{where}: 'inducing' must be a positive integer, got {self.inducing!r:.40}")
+
     @property
     def is_leaf(self) -> bool:
         return not self.children
@@ -130,45 +195,53 @@ class NodeSpec:
 _NODE_KEYS = {"name", "latent_dim", "columns", "children", "kernel", "noise", "rows", "inducing"}
 
 
-def _node_from_dict(d: Mapping[str, Any], index: int) -> NodeSpec:
+def _node_from_dict(d: Mapping[str, Any], index: int, num_columns: int | None = None,
+                    num_rows: int | None = None) -> NodeSpec:
     where = f"node {index}"
     if not isinstance(d, Mapping):
-        raise ValueError(f"{where}: expected a mapping, got {type(d).__name__}")
+        raise SpecError(f"{where}: expected a mapping, got {type(d).__name__}")
     name = d.get("name")
     if not isinstance(name, str) or not name:
-        raise ValueError(f"{where}: 'name' must be a non-empty string, got {name!r}")
-    where = f"node {name!r}"
-    if not name.isidentifier():
-        raise ValueError(f"{where}: names must be identifiers (letters, digits, underscores)")
+        raise SpecError(f"{where}: 'name' must be a non-empty string, got {name!r:.80}")
+    where = f"node {name!r:.80}"
+    if not name.isidentifier() or len(name) > MAX_NAME_LENGTH:
+        raise SpecError(f"{where}: names must be identifiers (letters, digits, underscores) of at most "
+                        f"{MAX_NAME_LENGTH} characters")
     unknown = set(d) - _NODE_KEYS
     if unknown:
-        raise ValueError(f"{where}: unknown keys {sorted(unknown)}; allowed: {sorted(_NODE_KEYS)}")
+        raise SpecError(f"{where}: unknown keys {sorted(map(str, unknown))[:5]}; allowed: {sorted(_NODE_KEYS)}")
     q = d.get("latent_dim")
-    if isinstance(q, bool) or not isinstance(q, int) or q < 1:
-        raise ValueError(f"{where}: 'latent_dim' must be an integer >= 1, got {q!r}")
-    columns = _ranges_to_indices(d["columns"], where) if d.get("columns") is not None else ()
-    children = d.get("children") or ()
-    if isinstance(children, str) or not all(isinstance(c, str) for c in children):
-        raise ValueError(f"{where}: 'children' must be a list of node names, got {children!r}")
+    if not _is_int(q) or not 1 <= q <= MAX_LATENT_DIM:
+        raise SpecError(f"{where}: 'latent_dim' must be an integer in [1, {MAX_LATENT_DIM}], got {q!r:.40}")
+    columns = _ranges_to_indices(d["columns"], where, num_columns) if d.get("columns") is not None else ()
+    children = d.get("children")
+    if children is None:
+        children = ()
+    if not isinstance(children, (list, tuple)) or not all(isinstance(c, str) for c in children):
+        raise SpecError(f"{where}: 'children' must be a list of node names, got {children!r:.80}")
     children = tuple(children)
     if columns and children:
-        raise ValueError(f"{where}: a node has either 'columns' (leaf) or 'children' (internal), not both")
+        raise SpecError(f"{where}: a node has either 'columns' (leaf) or 'children' (internal), not both")
     if not columns and not children:
-        raise ValueError(f"{where}: a leaf must own at least one column (or list children)")
+        raise SpecError(f"{where}: a leaf must own at least one column (or list children)")
     if len(set(children)) != len(children):
-        raise ValueError(f"{where}: a child is listed twice in {list(children)}")
+        raise SpecError(f"{where}: a child is listed twice in {list(children)}")
     kernel = d.get("kernel", "rbf")
-    if kernel not in KERNELS:
-        raise ValueError(f"{where}: unknown kernel {kernel!r}; choose one of {KERNELS}")
+    if not isinstance(kernel, str) or kernel not in KERNELS:
+        raise SpecError(f"{where}: unknown kernel {kernel!r:.40}; choose one of {KERNELS}")
     noise = d.get("noise")
     if noise is not None:
-        if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not noise > 0:
-            raise ValueError(f"{where}: fixed 'noise' must be a positive number, got {noise!r}")
+        if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not math.isfinite(noise) or not noise > 0:
+            raise SpecError(f"{where}: fixed 'noise' must be a positive finite number, got {noise!r:.40}")
         noise = float(noise)
-    rows = _ranges_to_indices(d["rows"], where + " rows") if d.get("rows") is not None else None
+    rows = None
+    if d.get("rows") is not None:
+        rows = _ranges_to_indices(d["rows"], where + " rows", num_rows, what="row")
+        if not rows:
+            raise SpecError(f"{where}: 'rows' is empty: a root must cover at least one frame (omit 'rows' for all)")
     inducing = d.get("inducing")
-    if inducing is not None and (isinstance(inducing, bool) or not isinstance(inducing, int) or inducing < 1):
-        raise ValueError(f"{where}: 'inducing' must be a positive integer, got {inducing!r}")
+    if inducing is not None and (not _is_int(inducing) or inducing < 1):
+        raise SpecError(f"{where}: 'inducing' must be a positive integer, got {inducing!r:.40}")
     return NodeSpec(name, q, columns, children, kernel, noise, rows, inducing)
 
 
@@ -177,7 +250,7 @@ class TreeSpec:
     """A validated tree (or forest) of latent nodes.
 
     Build with :meth:`from_dict` / :meth:`from_json`; :meth:`to_dict` gives the same plain data back.
-    Validation (all :class:`ValueError`, naming the node): unknown child, a node that is its own ancestor
+    Validation (all :class:`SpecError`, a ``ValueError``, naming the node): unknown child, a node that is its own ancestor
     (cycle), a non-root node with several parents unless those parents are roots partitioning the frames,
     overlapping leaf columns, columns that do not cover ``0 .. D-1`` exactly (checked against the data by
     :meth:`validate_columns`), latent dimensions below 1.
@@ -188,60 +261,71 @@ class TreeSpec:
     _by_name: dict[str, NodeSpec] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.nodes, tuple) or not all(isinstance(n, NodeSpec) for n in self.nodes):
+            raise SpecError("tree spec: 'nodes' must be a tuple of NodeSpec")
         if not self.nodes:
-            raise ValueError("tree spec has no nodes")
+            raise SpecError("tree spec has no nodes")
+        if len(self.nodes) > MAX_NODES:
+            raise SpecError(f"tree spec has {len(self.nodes)} nodes; at most {MAX_NODES} are allowed")
         by_name: dict[str, NodeSpec] = {}
         for n in self.nodes:
             if n.name in by_name:
-                raise ValueError(f"node {n.name!r} is defined twice")
+                raise SpecError(f"node {n.name!r} is defined twice")
             by_name[n.name] = n
         object.__setattr__(self, "_by_name", by_name)
-        if self.root_prior not in ROOT_PRIORS:
-            raise ValueError(f"unknown root_prior {self.root_prior!r}; choose one of {ROOT_PRIORS}")
+        if not isinstance(self.root_prior, str) or self.root_prior not in ROOT_PRIORS:
+            raise SpecError(f"unknown root_prior {self.root_prior!r}; choose one of {ROOT_PRIORS}")
         parents: dict[str, list[str]] = {n.name: [] for n in self.nodes}
         for n in self.nodes:
             for c in n.children:
                 if c not in by_name:
-                    raise ValueError(f"node {n.name!r}: unknown child {c!r}")
+                    raise SpecError(f"node {n.name!r}: unknown child {c!r}")
                 if c == n.name:
-                    raise ValueError(f"node {n.name!r} lists itself as a child (cycle)")
+                    raise SpecError(f"node {n.name!r} lists itself as a child (cycle)")
                 parents[c].append(n.name)
-        # cycles: depth-first search with colours
+        # cycles: iterative depth-first search with colours (a chain of thousands of nodes must not overflow
+        # the interpreter's stack)
         state: dict[str, int] = {}
-
-        def visit(name: str, path: list[str]) -> None:
-            s = state.get(name, 0)
-            if s == 1:
-                cyc = path[path.index(name):] + [name]
-                raise ValueError(f"cycle in tree spec: {' -> '.join(cyc)}")
-            if s == 2:
-                return
-            state[name] = 1
-            for c in by_name[name].children:
-                visit(c, path + [name])
-            state[name] = 2
-
-        for n in self.nodes:
-            visit(n.name, [])
+        for start in self.nodes:
+            if state.get(start.name):
+                continue
+            path: list[str] = [start.name]
+            stack: list[Iterator[str]] = [iter(start.children)]
+            state[start.name] = 1
+            while stack:
+                nxt = next(stack[-1], None)
+                if nxt is None:
+                    stack.pop()
+                    state[path.pop()] = 2
+                    continue
+                s = state.get(nxt, 0)
+                if s == 1:
+                    cyc = path[path.index(nxt):] + [nxt]
+                    shown = " -> ".join(cyc) if len(cyc) <= 12 else " -> ".join(cyc[:6] + ["..."] + cyc[-5:])
+                    raise SpecError(f"cycle in tree spec: {shown}")
+                if s == 0:
+                    state[nxt] = 1
+                    path.append(nxt)
+                    stack.append(iter(by_name[nxt].children))
         roots = [n.name for n in self.nodes if not parents[n.name]]
         if not roots:
-            raise ValueError("tree spec has no root (every node has a parent)")
+            raise SpecError("tree spec has no root (every node has a parent)")
         for n in self.nodes:
             ps = parents[n.name]
             if n.rows is not None and ps:
-                raise ValueError(f"node {n.name!r}: only roots may restrict 'rows'")
+                raise SpecError(f"node {n.name!r}: only roots may restrict 'rows'")
             if len(ps) > 1:
                 bad = [p for p in ps if parents[p] or by_name[p].rows is None]
                 if bad:
-                    raise ValueError(
+                    raise SpecError(
                         f"node {n.name!r} has several parents {ps}; that is allowed only for roots that "
                         f"each cover a subset of the frames ('rows'); {bad} do not"
                     )
         with_rows = [r for r in roots if by_name[r].rows is not None]
         if with_rows and len(with_rows) != len(roots):
-            raise ValueError(f"either every root restricts 'rows' or none does; {with_rows} do, {roots} are roots")
+            raise SpecError(f"either every root restricts 'rows' or none does; {with_rows} do, {roots} are roots")
         if len(roots) > 1 and not with_rows:
-            raise ValueError(
+            raise SpecError(
                 f"several roots {roots} without 'rows': roots of one model must partition the frames"
             )
         if with_rows:
@@ -249,7 +333,7 @@ class TreeSpec:
             for r in with_rows:
                 for i in by_name[r].rows or ():
                     if i in seen:
-                        raise ValueError(f"frame {i} is covered by roots {seen[i]!r} and {r!r}")
+                        raise SpecError(f"frame {i} is covered by roots {seen[i]!r} and {r!r}")
                     seen[i] = r
             # every descendant of a root must descend from all roots sharing it is not required; but each
             # non-root node must sit below roots whose rows together cover all frames (checked with N later).
@@ -257,37 +341,50 @@ class TreeSpec:
         for n in self.nodes:
             for c in n.columns:
                 if c in owner:
-                    raise ValueError(f"column {c} is owned by both {owner[c]!r} and {n.name!r}")
+                    raise SpecError(f"column {c} is owned by both {owner[c]!r} and {n.name!r}")
                 owner[c] = n.name
         if self.num_columns != len(owner):
             missing = sorted(set(range(self.num_columns)) - set(owner))
-            raise ValueError(f"columns {missing[:10]} are owned by no leaf (columns must cover 0..D-1)")
+            raise SpecError(f"columns {missing[:10]} are owned by no leaf (columns must cover 0..D-1)")
         object.__setattr__(self, "_parents", {k: tuple(v) for k, v in parents.items()})
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> TreeSpec:
-        """Build from ``{"nodes": [...], "root_prior": "normal"}``; nodes may also be a name -> node mapping."""
+    def from_dict(cls, d: Mapping[str, Any], *, num_columns: int | None = None,
+                  num_rows: int | None = None) -> TreeSpec:
+        """Build from ``{"nodes": [...], "root_prior": "normal"}``; nodes may also be a name -> node mapping.
+
+        ``num_columns`` / ``num_rows``, when known (the data's width and height), bound the column and
+        row indices before any index set is built; without them :data:`MAX_INDICES` bounds them.
+        Raises :class:`SpecError` naming the node for anything wrong.
+        """
         if not isinstance(d, Mapping):
-            raise ValueError(f"tree spec must be a mapping, got {type(d).__name__}")
+            raise SpecError(f"tree spec must be a mapping, got {type(d).__name__}")
         unknown = set(d) - {"nodes", "root_prior"}
         if unknown:
-            raise ValueError(f"tree spec: unknown keys {sorted(unknown)}; allowed: ['nodes', 'root_prior']")
+            raise SpecError(f"tree spec: unknown keys {sorted(map(str, unknown))[:5]}; allowed: ['nodes', 'root_prior']")
         raw = d.get("nodes")
         if isinstance(raw, Mapping):
+            if not all(isinstance(v, Mapping) for v in raw.values()):
+                raise SpecError("tree spec: in the mapping form of 'nodes' every value must be a node mapping")
             raw = [{"name": k, **v} for k, v in raw.items()]
-        if not isinstance(raw, Iterable) or isinstance(raw, (str, bytes)):
-            raise ValueError("tree spec: 'nodes' must be a list of node mappings")
-        nodes = tuple(_node_from_dict(n, i) for i, n in enumerate(raw))
+        if not isinstance(raw, (list, tuple)):
+            raise SpecError("tree spec: 'nodes' must be a list of node mappings")
+        if len(raw) > MAX_NODES:
+            raise SpecError(f"tree spec has {len(raw)} nodes; at most {MAX_NODES} are allowed")
+        nodes = tuple(_node_from_dict(n, i, num_columns, num_rows) for i, n in enumerate(raw))
         return cls(nodes, d.get("root_prior", "normal"))
 
     @classmethod
-    def from_json(cls, text: str) -> TreeSpec:
+    def from_json(cls, text: str, **kwargs: Any) -> TreeSpec:
+        """:meth:`from_dict` of JSON text (the same keywords)."""
         try:
             d = json.loads(text)
         except json.JSONDecodeError as e:
-            raise ValueError(f"tree spec is not valid JSON: {e}") from None
-        return cls.from_dict(d)
+            raise SpecError(f"tree spec is not valid JSON: {e}") from None
+        except RecursionError:
+            raise SpecError("tree spec JSON is nested too deeply") from None
+        return cls.from_dict(d, **kwargs)
 
     @classmethod
     def flat(cls, num_columns: int, latent_dim: int, *, name: str = "root", kernel: str = "rbf",
@@ -332,20 +429,23 @@ class TreeSpec:
         return max(cols) + 1 if cols else 0
 
     def bottom_up(self) -> tuple[str, ...]:
-        """Node names with every child before its parent."""
+        """Node names with every child before its parent (iterative: any depth)."""
         order: list[str] = []
         done: set[str] = set()
-
-        def visit(name: str) -> None:
-            if name in done:
-                return
-            for c in self[name].children:
-                visit(c)
-            done.add(name)
-            order.append(name)
-
         for r in self.roots:
-            visit(r)
+            if r in done:
+                continue
+            stack: list[tuple[str, Iterator[str]]] = [(r, iter(self[r].children))]
+            while stack:
+                name, kids = stack[-1]
+                nxt = next(kids, None)
+                if nxt is None:
+                    stack.pop()
+                    if name not in done:
+                        done.add(name)
+                        order.append(name)
+                elif nxt not in done:
+                    stack.append((nxt, iter(self[nxt].children)))
         return tuple(order)
 
     def top_down(self) -> tuple[str, ...]:
@@ -354,7 +454,7 @@ class TreeSpec:
     def validate_columns(self, num_columns: int) -> None:
         """Check that the leaves' columns cover ``0 .. num_columns-1`` exactly once."""
         if self.num_columns != num_columns:
-            raise ValueError(
+            raise SpecError(
                 f"tree spec's leaves own columns 0..{self.num_columns - 1} but Y has {num_columns} columns"
             )
 
@@ -367,6 +467,6 @@ class TreeSpec:
         if covered != list(range(num_rows)):
             extra = [i for i in covered if i >= num_rows]
             if extra:
-                raise ValueError(f"root rows include frame {extra[0]} but Y has only {num_rows} rows")
+                raise SpecError(f"root rows include frame {extra[0]} but Y has only {num_rows} rows")
             missing = sorted(set(range(num_rows)) - set(covered))
-            raise ValueError(f"frames {missing[:10]} are covered by no root (roots' rows must partition them)")
+            raise SpecError(f"frames {missing[:10]} are covered by no root (roots' rows must partition them)")
