@@ -14,6 +14,7 @@ Data are centred per column and, by default, each leaf is divided by the RMS of 
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -25,7 +26,7 @@ import torch
 from .node import LatentNode, NodePosterior
 from .spec import TreeSpec
 
-__all__ = ["HGPLVM", "Decoded", "DEFAULT_OPTIONS"]
+__all__ = ["HGPLVM", "Decoded", "DEFAULT_OPTIONS", "check_options"]
 
 #: Model options and their defaults. They are saved with the model. See ``bench/RESULTS.md`` ("hgplvm:
 #: degeneracies") for the measurement behind the lengthscale defaults.
@@ -39,6 +40,74 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "standardise_latents": True,  # pin non-root latents to zero mean, unit variance (see hgplvm.node)
     "sparse_method": "vfe",  # nodes with "inducing" in the spec: "vfe" | "dtc" | "fitc" (see hgplvm.sparse)
 }
+
+
+def _finite_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_prior(v: Any) -> str | None:
+    if v is None:
+        return None
+    if not isinstance(v, Mapping):
+        return "must be null or a mapping such as {'type': 'gamma', 'concentration': 2, 'rate': 2}"
+    fields = {"gamma": {"concentration": True, "rate": True}, "lognormal": {"loc": False, "scale": True}}
+    kind = v.get("type")
+    if kind not in fields:
+        return f"has type {kind!r:.40}; use 'gamma' or 'lognormal'"
+    want = fields[kind]
+    if set(v) != {"type", *want}:
+        return f"of type {kind!r} needs exactly the keys {sorted(want)} (and 'type'), got {sorted(map(str, v))[:6]}"
+    for k, positive in want.items():
+        x = v[k]
+        if not _finite_number(x) or (positive and not x > 0):
+            return f"{k!r} must be a {'positive ' if positive else ''}finite number, got {x!r:.40}"
+    return None
+
+
+def _check_sparse_method(v: Any) -> str | None:
+    from .sparse import SPARSE_METHODS
+
+    return None if isinstance(v, str) and v in SPARSE_METHODS else f"must be one of {SPARSE_METHODS}"
+
+
+#: One check per option: returns None when the value is good, else what is wrong. Options without a check
+#: here (added by other modules to :data:`DEFAULT_OPTIONS`) are passed through unchecked.
+_OPTION_CHECKS: dict[str, Any] = {
+    "scaling": lambda v: None if v in ("leaf", "column", "none") else "must be 'leaf', 'column' or 'none'",
+    "noise_floor": lambda v: None if _finite_number(v) and 0 < v < 1e10 else "must be a positive finite number",
+    "lengthscale_floor": lambda v: None if v is None or (_finite_number(v) and 0 <= v < 1e10)
+    else "must be null or a finite number >= 0",
+    "lengthscale_prior": _check_prior,
+    "time_lengthscale": lambda v: None if v is None or (_finite_number(v) and v > 0)
+    else "must be null or a positive finite number",
+    "time_noise": lambda v: None if _finite_number(v) and 0 < v <= 1 else "must be a number in (0, 1]",
+    "standardise_latents": lambda v: None if isinstance(v, bool) else "must be true or false",
+    "sparse_method": _check_sparse_method,
+}
+
+
+def check_options(options: Mapping[str, Any]) -> dict[str, Any]:
+    """:data:`DEFAULT_OPTIONS` updated with ``options``, every value checked.
+
+    Raises
+    ------
+    ValueError
+        Naming the option: an unknown name, a wrong type, a non-finite or out-of-range number.
+    """
+    if not isinstance(options, Mapping):
+        raise ValueError(f"model options must be a mapping, got {type(options).__name__}")
+    unknown = set(options) - set(DEFAULT_OPTIONS)
+    if unknown:
+        raise ValueError(f"unknown model options {sorted(map(str, unknown))[:5]}; known: {sorted(DEFAULT_OPTIONS)}")
+    out = {**DEFAULT_OPTIONS, **options}
+    for k, v in options.items():
+        check = _OPTION_CHECKS.get(k)
+        problem = check(v) if check is not None else None
+        if problem:
+            raise ValueError(f"model option {k!r} {problem}, got {v!r:.60}" if "got" not in problem
+                             else f"model option {k!r} {problem}")
+    return out
 
 
 @dataclass(frozen=True)
@@ -62,14 +131,60 @@ class Decoded:
 
 
 def _as_tensor(Y: Any, dtype: torch.dtype, device: Any, what: str) -> torch.Tensor:
+    """``Y`` as a real floating tensor; complex, boolean and non-numeric input is refused (not cast)."""
     if isinstance(Y, torch.Tensor):
-        t = Y.detach().to(dtype=dtype, device=device)
-    else:
+        if Y.is_complex() or Y.dtype == torch.bool:
+            raise ValueError(f"{what} must be real numbers, got a {Y.dtype} tensor")
+        return Y.detach().to(dtype=dtype, device=device)
+    arr = np.asarray(Y) if not isinstance(Y, np.ndarray) else Y
+    if arr.dtype == object and arr.size:
         try:
-            t = torch.as_tensor(np.asarray(Y, dtype=np.float64), dtype=dtype, device=device)
+            arr = np.asarray(arr.tolist(), dtype=np.float64)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{what} must be a numeric array: {e}") from None
-    return t
+    if arr.dtype.kind not in "iuf" and not (arr.dtype == object and not arr.size):
+        raise ValueError(f"{what} must be real numbers, got an array of dtype {arr.dtype}")
+    return torch.as_tensor(arr.astype(np.float64, copy=False), dtype=dtype, device=device)
+
+
+#: Columns whose values vary (max |y - mean|) by no more than this fraction of their magnitude never move:
+#: they are modelled as constant (their standardised targets are exactly zero). Columns that do vary must
+#: vary by at least :data:`MIN_SPREAD` and at most :data:`MAX_SPREAD` (squares of Y's units must be finite).
+CONSTANT_TOL = 1e-12
+MIN_SPREAD = 1e-150
+MAX_SPREAD = 1e150
+
+
+def _robust_rms(Yc: torch.Tensor) -> torch.Tensor:
+    """RMS over all entries without under- or overflow in the squares."""
+    m = Yc.abs().amax()
+    if not m > 0:
+        return m
+    if 1e-100 < m < 1e100:  # the plain formula (bitwise what models trained before this check used)
+        return Yc.pow(2).mean().sqrt()
+    return m * (Yc / m).pow(2).mean().sqrt()
+
+
+def _sequence_ids(sequences: Any) -> np.ndarray:
+    """Integer sequence ids (N,) from integers or integral floats; NaN, fractions, strings refused."""
+    if isinstance(sequences, torch.Tensor):
+        sequences = sequences.detach().cpu().numpy()
+    a = np.asarray(sequences).reshape(-1)
+    if a.dtype.kind in "iu":
+        return a.astype(np.int64)
+    if a.dtype.kind == "f" or (a.dtype == object and a.size):
+        try:
+            f = a.astype(np.float64)
+        except (TypeError, ValueError):
+            raise ValueError("sequences must be integer ids") from None
+        bad = ~np.isfinite(f) | (f != np.round(f)) | (np.abs(f) > 2**62)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"sequences must be integer ids; entry {i} is {a[i]!r}")
+        return f.astype(np.int64)
+    if a.size == 0:
+        return a.astype(np.int64)
+    raise ValueError(f"sequences must be integer ids, got an array of dtype {a.dtype}")
 
 
 class HGPLVM(gpytorch.Module):
@@ -109,12 +224,7 @@ class HGPLVM(gpytorch.Module):
         super().__init__()
         if not isinstance(spec, TreeSpec):
             spec = TreeSpec.from_dict(spec)
-        unknown = set(options) - set(DEFAULT_OPTIONS)
-        if unknown:
-            raise ValueError(f"unknown model options {sorted(unknown)}; known: {sorted(DEFAULT_OPTIONS)}")
-        self.options = {**DEFAULT_OPTIONS, **options}
-        if self.options["scaling"] not in ("leaf", "column", "none"):
-            raise ValueError(f"scaling must be 'leaf', 'column' or 'none', got {self.options['scaling']!r}")
+        self.options = check_options(options)
         self.spec = spec
         Yt = _as_tensor(Y, dtype, device, "Y")
         if Yt.ndim != 2:
@@ -131,14 +241,37 @@ class HGPLVM(gpytorch.Module):
             raise ValueError(f"too few frames: N = {N}, need at least max(3, largest latent_dim + 1) = {max(3, qmax + 1)}")
         self.register_buffer("Y_mean", Yt.mean(0))
         Yc = Yt - self.Y_mean
+        spread = Yc.abs().amax(0)
+        constant = spread <= CONSTANT_TOL * Yt.abs().amax(0)
+        Yc[:, constant] = 0.0
+        odd = ~constant & ((spread < MIN_SPREAD) | (spread > MAX_SPREAD))
+        if odd.any():
+            c = int(odd.nonzero()[0])
+            raise ValueError(
+                f"column {c} of Y varies by {float(spread[c]):.3g} (max |y - mean|): outside "
+                f"[{MIN_SPREAD:g}, {MAX_SPREAD:g}]; rescale the data"
+            )
+        self.constant_columns = tuple(int(c) for c in constant.nonzero().reshape(-1).tolist())
         scale = torch.ones(D, dtype=dtype, device=device)
         if self.options["scaling"] == "column":
-            scale = Yc.std(0).clamp_min(1e-12)
+            std = Yc.std(0)
+            for c in (~constant).nonzero().reshape(-1).tolist():
+                scale[c] = std[c] if 0 < std[c] < math.inf else (
+                    _robust_rms(Yc[:, c] - Yc[:, c].mean()) * math.sqrt(N / max(N - 1, 1)))
         elif self.options["scaling"] == "leaf":
             for leaf in spec.leaves:
                 cols = list(spec[leaf].columns)
-                rms = Yc[:, cols].pow(2).mean().sqrt().clamp_min(1e-12)
-                scale[cols] = rms
+                rms = _robust_rms(Yc[:, cols])
+                if rms > 0:
+                    scale[cols] = rms
+        frozen = [leaf for leaf in spec.leaves if bool(constant[list(spec[leaf].columns)].all())]
+        if len(frozen) == len(spec.leaves):
+            raise ValueError("Y does not vary: every column is constant (nothing to model)")
+        if frozen:
+            from .training import TrainingWarning
+
+            warnings.warn(f"leaves {frozen} never move (their columns are constant): modelled as constant",
+                          TrainingWarning, stacklevel=2)
         self.register_buffer("Y_scale", scale)
         self.register_buffer("Yn", Yc / scale)
         self._times = None
@@ -146,12 +279,16 @@ class HGPLVM(gpytorch.Module):
             tt = _as_tensor(times, dtype, device, "times").reshape(-1)
             if tt.shape[0] != N or not torch.isfinite(tt).all():
                 raise ValueError(f"times must be {N} finite values, got shape {tuple(tt.shape)}")
+            span = tt.max() - tt.min()
+            if not torch.isfinite(span):
+                raise ValueError(f"times span {float(tt.min()):.3g} .. {float(tt.max()):.3g}: the differences "
+                                 "overflow; use time stamps in seconds or frames")
             self.register_buffer("times", tt)
             self._times = True
-        seq = np.zeros(N, dtype=np.int64) if sequences is None else np.asarray(sequences).reshape(-1)
+        seq = np.zeros(N, dtype=np.int64) if sequences is None else _sequence_ids(sequences)
         if seq.shape[0] != N:
             raise ValueError(f"sequences must have {N} entries, got {seq.shape[0]}")
-        self.register_buffer("sequences", torch.as_tensor(seq.astype(np.int64), device=device))
+        self.register_buffer("sequences", torch.as_tensor(seq, device=device))
         if spec.root_prior == "gp_time" and times is None:
             raise ValueError("root_prior 'gp_time' needs frame time stamps: pass times=...")
 
@@ -242,15 +379,17 @@ class HGPLVM(gpytorch.Module):
             U, S, _ = torch.linalg.svd(Tc, full_matrices=False)
             k = min(q, S.shape[0])
             X = U[:, :k] * S[:k]
-            if k < q or (S[:k] < 1e-9 * S[0]).any():
+            if k < q or not S[0] > 0 or (S[:k] < 1e-9 * S[0]).any():  # S[0] = 0: targets that never move
                 extra = torch.randn(X.shape[0], q, generator=gen, dtype=X.dtype).to(X.device) * 1e-2
                 extra[:, :k] += X / X.std(0).clamp_min(1e-9)
                 X = extra
             X = (X - X.mean(0)) / X.std(0, unbiased=False).clamp_min(1e-9)
             node.set_latents(X)
             init[name] = node.X
+            # targets that never move (a constant leaf) have variance 0; an outputscale of 0 would be a raw
+            # value of -inf (a model that cannot be saved), so the kernel starts at unit variance instead
             var = float(Tc.pow(2).mean())
-            self._init_kernel(node, var)
+            self._init_kernel(node, var if var > 1e-12 else 1.0)
 
     @staticmethod
     def _init_kernel(node: LatentNode, var: float) -> None:
@@ -281,8 +420,8 @@ class HGPLVM(gpytorch.Module):
             dt = torch.diff(torch.sort(self.times).values)
             dt = dt[dt > 0]
             ls = 5.0 * float(dt.median()) if dt.numel() else 1.0
-        d2 = (t[:, None] - t[None, :]) ** 2
-        K = torch.exp(-0.5 * d2 / ls**2) * (s[:, None] == s[None, :]).to(t.dtype)
+        d = (t[:, None] - t[None, :]) / ls  # scaled before squaring: stamps far apart must not overflow
+        K = torch.exp(-0.5 * d * d) * (s[:, None] == s[None, :]).to(t.dtype)
         noise = self.options["time_noise"]
         return (1 - noise) * K + noise * torch.eye(t.shape[0], dtype=t.dtype, device=t.device)
 
@@ -318,23 +457,50 @@ class HGPLVM(gpytorch.Module):
         return self._cache[1]
 
     # ------------------------------------------------------------------ decoding
-    def _check_latent(self, name: str, x: Any) -> torch.Tensor:
+    def _check_latent(self, name: str, x: Any, *, keep_shape: bool = False) -> torch.Tensor:
         q = self.nodes[name].latent_dim
         t = _as_tensor(x, self.dtype, self.device, f"latent of node {name!r}") if not isinstance(x, torch.Tensor) else x
+        if t.is_complex() or t.dtype == torch.bool:
+            raise ValueError(f"latent of node {name!r} must be real numbers, got a {t.dtype} tensor")
         if t.dtype != self.dtype:
             t = t.to(self.dtype)
-        if t.ndim == 1:
+        if t.ndim == 1 and not keep_shape:
             t = t[None]
-        if t.shape[-1] != q:
+        if t.ndim == 0 or t.shape[-1] != q:
             raise ValueError(f"latent of node {name!r} must have last dimension {q}, got shape {tuple(t.shape)}")
-        if not torch.isfinite(t).all():
+        if t.numel() == 0:
+            raise ValueError(f"latent of node {name!r} is an empty batch (shape {tuple(t.shape)}); pass at least one")
+        if not torch.isfinite(t.detach()).all():
             raise ValueError(f"latent of node {name!r} contains NaN or inf")
         return t
+
+    def _check_latents(self, latents: Mapping[str, Any], names: Any, what: str) -> dict[str, torch.Tensor]:
+        """Every node in ``names`` checked by :meth:`_check_latent`, with one batch shape among them."""
+        if not isinstance(latents, Mapping):
+            raise ValueError(f"{what} needs a mapping node name -> latent, got {type(latents).__name__}")
+        out: dict[str, torch.Tensor] = {}
+        batch = None
+        for name in names:
+            if name not in latents:
+                raise ValueError(f"{what} needs a latent for node {name!r}")
+            t = self._check_latent(name, latents[name], keep_shape=True)
+            if batch is None:
+                batch = t.shape[:-1]
+            elif t.shape[:-1] != batch:
+                raise ValueError(f"{what}: latent of node {name!r} has batch shape {tuple(t.shape[:-1])}, "
+                                 f"others {tuple(batch)}")
+            out[name] = t
+        return out
 
     def children_means(
         self, name: str, x: torch.Tensor, *, with_var: bool = False
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
         """Posterior means of the children's latents given node ``name``'s latent ``x`` (..., q)."""
+        if name not in self.nodes:
+            raise ValueError(f"no node named {name!r}; nodes: {list(self.nodes)}")
+        if self.spec[name].is_leaf:
+            raise ValueError(f"node {name!r} is a leaf: it has no children")
+        x = self._check_latent(name, x, keep_shape=True)
         post = self.posteriors()[name]
         mean, var = self.nodes[name].predict(post, x, with_var=with_var)
         out: dict[str, torch.Tensor] = {}
@@ -353,10 +519,9 @@ class HGPLVM(gpytorch.Module):
         means: list[torch.Tensor] = []
         vars_: list[torch.Tensor] = []
         cols: list[torch.Tensor] = []
+        latents = self._check_latents(latents, self.spec.leaves, "decode_latents")
         posts = self.posteriors()
         for leaf in self.spec.leaves:
-            if leaf not in latents:
-                raise ValueError(f"decode_latents needs a latent for leaf {leaf!r}")
             x = latents[leaf]
             m, v = self.nodes[leaf].predict(posts[leaf], x, with_var=with_var, include_noise=True)
             means.append(m)
@@ -411,6 +576,7 @@ class HGPLVM(gpytorch.Module):
         under ``root``; differentiable in the latents. Used when projecting or fitting with all latents free.
         """
         root = self._pick_root(root)
+        latents = self._check_latents(latents, self._below(root), "latent_log_prior")
         posts = self.posteriors()
         xr = latents[root]
         if self.spec.root_prior == "none":
