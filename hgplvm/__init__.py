@@ -11,7 +11,7 @@ down the tree, projection of new (partial) data, and saving to safetensors.
 
 from __future__ import annotations
 
-from .io import ModelFileError
+from .io import ModelFileError, ModelFileWarning
 from .linalg import JitterWarning, NotPositiveDefiniteError
 from .model import HGPLVM, Decoded
 from .node import LatentNode
@@ -31,6 +31,7 @@ __all__ = [
     "Projection",
     "FitState",
     "ModelFileError",
+    "ModelFileWarning",
     "JitterWarning",
     "NotPositiveDefiniteError",
     "TrainingWarning",

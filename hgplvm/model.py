@@ -68,7 +68,7 @@ def _check_prior(v: Any) -> str | None:
 def _check_sparse_method(v: Any) -> str | None:
     from .sparse import SPARSE_METHODS
 
-    return None if isinstance(v, str) and v in SPARSE_METHODS else f"must be one of {SPARSE_METHODS}"
+    return None if isinstance(v, str) and v in SPARSE_METHODS else f"names an unknown sparse method; choose one of {SPARSE_METHODS}"
 
 
 #: One check per option: returns None when the value is good, else what is wrong. Options without a check
@@ -635,10 +635,11 @@ class HGPLVM(gpytorch.Module):
         save(self, path)
 
     @classmethod
-    def load(cls, path: Any, *, device: torch.device | str | None = None) -> HGPLVM:
+    def load(cls, path: Any, *, device: torch.device | str | None = None, require_checksum: bool = False) -> HGPLVM:
+        """Read a file written by :meth:`save`; see :func:`hgplvm.io.load` for what is checked."""
         from .io import load
 
-        return load(path, device=device)
+        return load(path, device=device, require_checksum=require_checksum)
 
     def extra_config(self) -> dict[str, Any]:
         return {"has_times": self._times is not None}

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import math
 import struct
 
 import numpy as np
@@ -8,8 +9,15 @@ import pytest
 import torch
 
 from hgplvm import HGPLVM, ModelFileError, TreeSpec
+from hgplvm.io import digest
 
 from .helpers import toy_data, toy_tree
+
+
+def load_tensors(path):
+    from safetensors.torch import load_file
+
+    return load_file(str(path))
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +67,14 @@ def test_truncated_and_corrupt_files_are_refused(tmp_path, trained):
     new_header += b" " * ((8 - len(new_header) % 8) % 8)
     lying = tmp_path / "lying.safetensors"
     lying.write_bytes(struct.pack("<Q", len(new_header)) + new_header + data[8 + header_len:])
+    with pytest.raises(ModelFileError, match="checksum mismatch"):
+        HGPLVM.load(lying)
+    # the same lie with a matching checksum (a crafted file): the shapes give it away
+    cfg["checksum"] = digest(cfg, load_tensors(lying))
+    header["__metadata__"]["hgplvm"] = json.dumps(cfg)
+    new_header = json.dumps(header).encode()
+    new_header += b" " * ((8 - len(new_header) % 8) % 8)
+    lying.write_bytes(struct.pack("<Q", len(new_header)) + new_header + data[8 + header_len:])
     with pytest.raises(ModelFileError, match="shape"):
         HGPLVM.load(lying)
     cfg["version"] = 99
@@ -93,3 +109,148 @@ def test_flat_model_round_trip(tmp_path):
     model = HGPLVM(TreeSpec.flat(7, 2), toy_data(20))
     model.save(tmp_path / "flat.safetensors")
     assert HGPLVM.load(tmp_path / "flat.safetensors").spec == model.spec
+
+
+# ---------------------------------------------------------------------------------------------- hostile files
+def split(path):
+    """(safetensors header dict, tensor data bytes) of a file."""
+    data = path.read_bytes()
+    n = struct.unpack("<Q", data[:8])[0]
+    return json.loads(data[8:8 + n]), data[8 + n:]
+
+
+def rewrite(path, out, *, config=None, header=None, resign=True, raw_config=None):
+    """Write ``out``: ``path`` with its hgplvm config changed by ``config(cfg)`` (and the safetensors header
+    by ``header(h)``); ``resign`` recomputes the checksum, as a crafted file would."""
+    h, body = split(path)
+    cfg = json.loads(h["__metadata__"]["hgplvm"])
+    if config is not None:
+        config(cfg)
+    if header is not None:
+        header(h)
+    if resign and "checksum" in cfg:
+        tmp = out.with_suffix(".unsigned")
+        _write(tmp, h, body, json.dumps(cfg))
+        cfg["checksum"] = digest(cfg, load_tensors(tmp))
+        tmp.unlink()
+    _write(out, h, body, raw_config if raw_config is not None else json.dumps(cfg))
+    return out
+
+
+def _write(out, h, body, cfg_text):
+    h = dict(h)
+    h["__metadata__"] = {**h["__metadata__"], "hgplvm": cfg_text}
+    text = json.dumps(h).encode()
+    text += b" " * ((8 - len(text) % 8) % 8)
+    out.write_bytes(struct.pack("<Q", len(text)) + text + body)
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory, trained):
+    path = tmp_path_factory.mktemp("io") / "m.safetensors"
+    trained.save(path)
+    return path
+
+
+def test_a_flipped_bit_anywhere_in_the_data_is_refused(tmp_path, saved, trained):
+    h, body = split(saved)
+    head_len = len(saved.read_bytes()) - len(body)
+    rng = np.random.default_rng(0)
+    for k in range(20):
+        data = bytearray(saved.read_bytes())
+        pos = head_len + int(rng.integers(len(body)))
+        data[pos] ^= 1 << int(rng.integers(8))
+        bad = tmp_path / f"flip{k}.safetensors"
+        bad.write_bytes(bytes(data))
+        with pytest.raises(ModelFileError, match="checksum mismatch"):
+            HGPLVM.load(bad)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda c: c["options"].update(init="pca"), "unknown model options"),
+        (lambda c: c["options"].update(noise_floor="abc"), "noise_floor"),
+        (lambda c: c["options"].update(noise_floor=-1e-3), "noise_floor"),
+        (lambda c: c["options"].update(lengthscale_floor=-0.5), "lengthscale_floor"),
+        (lambda c: c["options"]["lengthscale_prior"].pop("rate"), "lengthscale_prior"),
+        (lambda c: c["options"]["lengthscale_prior"].update(rate=float("inf")), "rate"),
+        (lambda c: c["options"].update(time_noise=float("nan")), "time_noise"),
+        (lambda c: c.update(num_frames=float("inf")), "num_frames"),
+        (lambda c: c.update(num_frames=True), "num_frames"),
+        (lambda c: c.update(num_columns=-7), "num_columns"),
+        (lambda c: c.update(dtype="int8"), "dtype"),
+        (lambda c: c.update(has_times="yes"), "has_times"),
+        (lambda c: c.update(spec=[1, 2]), "spec"),
+        (lambda c: c.update(options=[]), "options"),
+        (lambda c: c.update(extra=1), "unknown config keys"),
+        (lambda c: c.pop("spec"), "lacks"),
+        (lambda c: c["spec"]["nodes"][0].update(columns=[[0, 10**12]]), "out of range|exceeds"),
+        (lambda c: c["spec"]["nodes"][0].update(latent_dim=0), "latent_dim"),
+        (lambda c: c["spec"]["nodes"][2].update(children=5), "children"),
+        (lambda c: c.update(checksum="md5:0"), "checksum"),
+    ],
+)
+def test_crafted_configs_are_refused_naming_the_field(tmp_path, saved, change, message):
+    bad = rewrite(saved, tmp_path / "bad.safetensors", config=change, resign=message != "checksum")
+    with pytest.raises(ModelFileError, match=message):
+        HGPLVM.load(bad)
+
+
+def test_crafted_tensors_and_headers_are_refused(tmp_path, saved):
+    # a relabelled dtype (F64 -> I64: same bytes) with a matching checksum
+    def relabel(h):
+        h["Yn"]["dtype"] = "I64"
+
+    with pytest.raises(ModelFileError, match="checksum mismatch"):
+        HGPLVM.load(rewrite(saved, tmp_path / "a.safetensors", header=relabel, resign=False))
+    with pytest.raises(ModelFileError, match="'Yn' has dtype"):
+        HGPLVM.load(rewrite(saved, tmp_path / "b.safetensors", header=relabel))
+    # deep JSON, a huge integer, a config that is not an object
+    for k, raw in enumerate(["[" * 100_000 + "]" * 100_000, '{"format": "hgplvm", "version": 1' + "0" * 5000 + "}",
+                             '"hgplvm"', "{"]):
+        with pytest.raises(ModelFileError):
+            HGPLVM.load(rewrite(saved, tmp_path / f"c{k}.safetensors", raw_config=raw))
+
+
+def test_constraint_bounds_and_prior_rates_must_match_the_options(tmp_path, trained):
+    from safetensors.torch import save_file
+
+    path = tmp_path / "m.safetensors"
+    trained.save(path)
+    h, _ = split(path)
+    cfg = json.loads(h["__metadata__"]["hgplvm"])
+    for key, value in [("nodes.root.kernel.base_kernel.lengthscale_prior.rate", float("nan")),
+                       ("nodes.root.kernel.base_kernel.raw_lengthscale_constraint.lower_bound", 0.5),
+                       ("nodes.root.raw_noise_constraint.lower_bound", float("-inf"))]:
+        tensors = load_tensors(path)
+        tensors[key] = torch.full_like(tensors[key], value)
+        cfg["checksum"] = digest(cfg, tensors)
+        bad = tmp_path / "bad.safetensors"
+        save_file(tensors, str(bad), metadata={"hgplvm": json.dumps(cfg)})
+        with pytest.raises(ModelFileError, match=key.replace(".", r"\.")):
+            HGPLVM.load(bad)
+
+
+def test_files_without_a_checksum_load_with_a_warning(tmp_path, saved, trained):
+    from hgplvm import ModelFileWarning
+
+    old = rewrite(saved, tmp_path / "old.safetensors", config=lambda c: c.pop("checksum"), resign=False)
+    with pytest.warns(ModelFileWarning, match="no checksum"):
+        loaded = HGPLVM.load(old)
+    assert torch.equal(loaded.nodes["root"].Z, trained.nodes["root"].Z)
+    with pytest.raises(ModelFileError, match="no checksum"):
+        HGPLVM.load(old, require_checksum=True)
+    # the schema checks still apply to such a file
+    with pytest.raises(ModelFileError, match="noise_floor"):
+        HGPLVM.load(rewrite(saved, tmp_path / "old2.safetensors",
+                            config=lambda c: (c.pop("checksum"), c["options"].update(noise_floor=0))))
+
+
+def test_save_refuses_a_model_that_could_not_be_loaded(tmp_path):
+    model = HGPLVM(toy_tree(), toy_data(20))
+    with torch.no_grad():
+        model.nodes["upper"].kernel.raw_outputscale.fill_(-math.inf)
+    with pytest.raises(ValueError, match="raw_outputscale"):
+        model.save(tmp_path / "m.safetensors")
+    assert not list(tmp_path.iterdir())
