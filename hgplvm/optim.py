@@ -10,6 +10,7 @@ per frame after 100 iterations (4 starts), this reaches 14.3 from one start in t
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable
 
 import torch
@@ -51,6 +52,15 @@ def batched_lbfgs(
     -------
     x : (B, n), f : (B,), stats : {"iterations", "evaluations" (rows evaluated, summed)}
     """
+    if not isinstance(x0, torch.Tensor) or x0.ndim != 2 or not x0.is_floating_point():
+        raise ValueError(f"x0 must be a (B, n) floating tensor, got {getattr(x0, 'shape', type(x0).__name__)}")
+    for name, v, low in (("max_iter", max_iter, 0), ("history", history, 1), ("max_ls", max_ls, 1)):
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+    if not (math.isfinite(tol) and tol >= 0) or not (math.isfinite(c1) and 0 < c1 < 1):
+        raise ValueError(f"need a finite tol >= 0 and 0 < c1 < 1, got tol={tol!r}, c1={c1!r}")
+    if not torch.isfinite(x0).all():
+        raise ValueError("x0 contains NaN or inf")
     B, n = x0.shape
     dev, dt = x0.device, x0.dtype
     evals = 0

@@ -15,6 +15,7 @@ missing body part. ``free="root"`` instead optimises the root latent alone and d
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -53,9 +54,15 @@ class Projection:
     root: list[str]
 
 
+#: Observed values further than this many training scales from the training mean are refused: their
+#: squared residuals would overflow and the objective would be -inf.
+MAX_STANDARDISED = 1e150
+
+
 def _prepare(model: HGPLVM, Y_new: Any, mask: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    Y = torch.as_tensor(np.asarray(Y_new, dtype=np.float64) if not isinstance(Y_new, torch.Tensor) else Y_new)
-    Y = Y.to(dtype=model.dtype, device=model.device)
+    from .model import _as_tensor
+
+    Y = _as_tensor(Y_new, model.dtype, model.device, "Y_new")
     if Y.ndim == 1:
         Y = Y[None]
     if Y.ndim != 2 or Y.shape[1] != model.num_columns:
@@ -65,10 +72,13 @@ def _prepare(model: HGPLVM, Y_new: Any, mask: Any) -> tuple[torch.Tensor, torch.
     if mask is None:
         m = torch.ones_like(Y, dtype=torch.bool)
     else:
-        m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask, device=model.device)
+        try:
+            m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask, device=model.device)
+        except (TypeError, ValueError, RuntimeError) as e:
+            raise ValueError(f"mask must be a boolean array: {e}") from None
         if m.dtype != torch.bool:
             raise ValueError(f"mask must be boolean (True = observed), got dtype {m.dtype}")
-        if m.ndim == 1:
+        if m.ndim == 1 and m.shape[0] == Y.shape[1]:
             m = m[None].expand_as(Y)
         if m.shape != Y.shape:
             raise ValueError(f"mask must be (D,) or {tuple(Y.shape)}, got {tuple(m.shape)}")
@@ -80,6 +90,11 @@ def _prepare(model: HGPLVM, Y_new: Any, mask: Any) -> tuple[torch.Tensor, torch.
         r = int((~m.any(1)).nonzero()[0])
         raise ValueError(f"row {r} of Y_new has no observed column")
     Yn = torch.where(m, (Y - model.Y_mean) / model.Y_scale, torch.zeros_like(Y))
+    far = m & ~(Yn.abs() <= MAX_STANDARDISED)
+    if far.any():
+        r, c = (int(v) for v in far.nonzero()[0])
+        raise ValueError(f"Y_new[{r}, {c}] = {float(Y[r, c]):.3g} is more than {MAX_STANDARDISED:g} training scales "
+                         "from the training data (wrong units?): its density underflows")
     return Yn, m
 
 
@@ -144,8 +159,9 @@ def project(
     """
     if free not in ("all", "root"):
         raise ValueError(f"free must be 'all' or 'root', got {free!r}")
-    if starts < 1:
-        raise ValueError(f"starts must be >= 1, got {starts}")
+    for name, v, low in (("starts", starts, 1), ("max_iter", max_iter, 0)):
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
     Yn, m = _prepare(model, Y_new, mask)
     roots = [model._pick_root(root)] if root is not None or len(model.spec.roots) == 1 else list(model.spec.roots)
     best: Projection | None = None

@@ -12,6 +12,7 @@ report the *total* log joint (``objective``) and the per-frame value.
 from __future__ import annotations
 
 import math
+import numbers
 import time
 import warnings
 from collections.abc import Iterator
@@ -64,6 +65,15 @@ class FitState:
     status: str = "running"
 
 
+def _check_int(name: str, v: object, low: int) -> None:
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+
+
+def _positive(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+
+
 def _snapshot(model: HGPLVM) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
@@ -112,10 +122,19 @@ def iter_fit(
     progress : bool
         Show a tqdm progress bar.
     """
-    if max_iter < 0:
-        raise ValueError(f"max_iter must be >= 0, got {max_iter}")
+    _check_int("max_iter", max_iter, 0)
+    _check_int("history_size", history_size, 1)
+    _check_int("patience", patience, 1)
     if optimizer not in ("lbfgs", "adam"):
         raise ValueError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
+    if lr is not None and not _positive(lr):
+        raise ValueError(f"lr must be a positive finite number (or None for the default), got {lr!r}")
+    for name, v in (("tol", tol), ("gtol", gtol)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+    if max_time is not None and (isinstance(max_time, bool) or not isinstance(max_time, (int, float))
+                                 or math.isnan(max_time) or max_time < 0):
+        raise ValueError(f"max_time must be a number of seconds >= 0 (or None), got {max_time!r}")
     params = [p for n, p in model.named_parameters() if train_latents or not n.endswith(".Z")]
     N = model.num_frames
     if optimizer == "lbfgs":
