@@ -28,7 +28,7 @@ Errors raise :class:`skeleton.errors.AcclaimError` naming the file and line.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
 
@@ -69,6 +69,9 @@ class AcclaimSkeleton:
         Per name (``"root"`` and bones), its children in ``:hierarchy`` order.
     length_unit, degrees
         ``:units length`` and whether angles are degrees.
+    path, lines
+        The file read, and the 1-based lines where items were given (``"units"``, ``"bone:<name>"``,
+        ``"dof:<name>"``, ``"hierarchy:<name>"``, ``"end"``), so that errors found later name the line.
     """
 
     bones: tuple[str, ...]
@@ -84,6 +87,13 @@ class AcclaimSkeleton:
     children: dict[str, tuple[str, ...]]
     length_unit: float
     degrees: bool
+    path: str | None = field(default=None, compare=False)
+    lines: dict[str, int] = field(default_factory=dict, compare=False, repr=False)
+
+    def error(self, message: str, item: str | None = None) -> AcclaimError:
+        """An :class:`AcclaimError` naming this ASF file and the line of ``item`` (see :attr:`lines`)."""
+        return AcclaimError(message, self.path, self.lines.get(item, self.lines.get("end")) if item else
+                            self.lines.get("end"))
 
     @property
     def channel_labels(self) -> tuple[str, ...]:
@@ -106,6 +116,10 @@ def _floats(toks: list[str], n: int, what: str, err, line: int) -> list[float]:
     return vals
 
 
+def _bad_byte_line(path: Path, exc: UnicodeDecodeError) -> int:
+    return path.read_bytes()[: exc.start].count(b"\n") + 1
+
+
 def _order(tok: str, err, line: int) -> str:
     o = tok.upper()
     if len(o) != 3 or sorted(o) != ["X", "Y", "Z"]:
@@ -123,7 +137,7 @@ def read_asf(path: str | PathLike[str]) -> AcclaimSkeleton:
     try:
         lines = p.read_text(encoding="utf-8", errors="strict").split("\n")
     except UnicodeDecodeError as exc:
-        raise err(f"not UTF-8 text ({exc.reason})") from None
+        raise err(f"not UTF-8 text ({exc.reason})", _bad_byte_line(p, exc)) from None
     section = None
     length_unit, degrees = 1.0, True
     root_order: tuple[str, ...] = ("tx", "ty", "tz", "rx", "ry", "rz")
@@ -133,6 +147,7 @@ def read_asf(path: str | PathLike[str]) -> AcclaimSkeleton:
     children: dict[str, tuple[str, ...]] = {}
     in_hier = False
     seen_sections: set[str] = set()
+    where: dict[str, int] = {"end": max(1, len(lines) - (lines[-1] == "" if lines else 0))}
     for ln, raw in enumerate(lines, start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
@@ -148,8 +163,9 @@ def read_asf(path: str | PathLike[str]) -> AcclaimSkeleton:
         if section == "units":
             if key == "length":
                 length_unit = _floats(toks[1:], 1, "units length", err, ln)[0]
-                if length_unit <= 0:
-                    raise err(f"units length must be positive, got {length_unit}", ln)
+                if not length_unit > 0 or not np.isfinite(INCH / length_unit):
+                    raise err(f"units length must be a positive number (not tiny), got {toks[1]!r}", ln)
+                where["units"] = ln
             elif key == "angle":
                 if len(toks) != 2 or toks[1].lower() not in ("deg", "rad"):
                     raise err(f"units angle must be 'deg' or 'rad', got {line!r}", ln)
@@ -189,12 +205,15 @@ def read_asf(path: str | PathLike[str]) -> AcclaimSkeleton:
                 if toks[1] == "root" or any(b["name"] == toks[1] for b in bones):
                     raise err(f"duplicate bone name {toks[1]!r}", ln)
                 cur["name"] = toks[1]
+                where[f"bone:{toks[1]}"] = ln
             elif key == "direction":
                 d = np.array(_floats(toks[1:], 3, "direction", err, ln))
                 n = np.linalg.norm(d)
                 cur["direction"] = d / n if n > 0 else d
             elif key == "length":
                 cur["length"] = _floats(toks[1:], 1, "length", err, ln)[0]
+                if cur["length"] < 0:
+                    raise err(f"bone length must be >= 0, got {toks[1]!r}", ln)
             elif key == "axis":
                 cur["axis"] = _floats(toks[1:4], 3, "axis", err, ln)
                 if len(toks) != 5:
@@ -205,6 +224,7 @@ def read_asf(path: str | PathLike[str]) -> AcclaimSkeleton:
                 if any(t not in _DOFS for t in d) or len(set(d)) != len(d):
                     raise err(f"dof must list distinct rx ry rz tx ty tz l, got {' '.join(toks[1:])!r}", ln)
                 cur["dof"] = d
+                cur["dof_line"] = ln
             # id, limits (and their continuation lines), bodymass, cofmass: not needed
         elif section == "hierarchy":
             if key == "begin":
@@ -215,16 +235,20 @@ def read_asf(path: str | PathLike[str]) -> AcclaimSkeleton:
                 if toks[0] in children:
                     raise err(f"{toks[0]!r} listed twice in :hierarchy", ln)
                 children[toks[0]] = tuple(toks[1:])
+                where[f"hierarchy:{toks[0]}"] = ln
     if cur is not None:
         raise err(f"bone {cur.get('name')!r} not closed (truncated?)", len(lines))
     if "hierarchy" not in seen_sections or "bonedata" not in seen_sections:
-        raise err("missing :bonedata or :hierarchy section")
+        raise err("missing :bonedata or :hierarchy section", where["end"])
     names = [b["name"] for b in bones]
     known = set(names) | {"root"}
     for par, kids in children.items():
         for nm in (par, *kids):
             if nm not in known:
-                raise err(f":hierarchy names an unknown bone {nm!r}")
+                raise err(f":hierarchy names an unknown bone {nm!r}", where[f"hierarchy:{par}"])
+    for b in bones:
+        if "dof_line" in b:
+            where[f"dof:{b['name']}"] = b["dof_line"]
     return AcclaimSkeleton(
         bones=tuple(names),
         direction=np.array([b["direction"] for b in bones]).reshape(-1, 3),
@@ -239,11 +263,14 @@ def read_asf(path: str | PathLike[str]) -> AcclaimSkeleton:
         children=children,
         length_unit=length_unit,
         degrees=degrees,
+        path=str(p),
+        lines=where,
     )
 
 
-def _read_amc(path: Path, asf: AcclaimSkeleton) -> tuple[np.ndarray, bool]:
-    """Raw AMC channels ``(T, C)`` in ASF bone order, and whether the AMC declared degrees."""
+def _read_amc(path: Path, asf: AcclaimSkeleton) -> tuple[np.ndarray, bool, list[int]]:
+    """Raw AMC channels ``(T, C)`` in ASF bone order, whether the AMC declared degrees, and the line of
+    every frame's number."""
 
     def err(msg: str, line: int | None = None) -> AcclaimError:
         return AcclaimError(msg, str(path), line)
@@ -251,7 +278,7 @@ def _read_amc(path: Path, asf: AcclaimSkeleton) -> tuple[np.ndarray, bool]:
     try:
         lines = path.read_text(encoding="utf-8", errors="strict").split("\n")
     except UnicodeDecodeError as exc:
-        raise err(f"not UTF-8 text ({exc.reason})") from None
+        raise err(f"not UTF-8 text ({exc.reason})", _bad_byte_line(path, exc)) from None
     width = {"root": len(asf.root_order)}
     start = {"root": 0}
     col = len(asf.root_order)
@@ -260,6 +287,7 @@ def _read_amc(path: Path, asf: AcclaimSkeleton) -> tuple[np.ndarray, bool]:
         col += len(d)
     C = col
     frames: list[np.ndarray] = []
+    frame_lines: list[int] = []
     filled: np.ndarray | None = None
     degrees = asf.degrees
     frame_line = 0
@@ -281,13 +309,14 @@ def _read_amc(path: Path, asf: AcclaimSkeleton) -> tuple[np.ndarray, bool]:
                 degrees = True
             continue
         toks = line.split()
-        if len(toks) == 1 and toks[0].isdigit():
+        if len(toks) == 1 and toks[0].isascii() and toks[0].isdigit():
             close(ln)
             k = int(toks[0])
             if expected_frame is not None and k != expected_frame:
                 raise err(f"frame {k} follows frame {expected_frame - 1}: frames must be consecutive", ln)
             expected_frame = k + 1
             frames.append(np.zeros(C))
+            frame_lines.append(ln)
             filled = np.zeros(C, dtype=bool)
             frame_line = ln
             continue
@@ -304,8 +333,8 @@ def _read_amc(path: Path, asf: AcclaimSkeleton) -> tuple[np.ndarray, bool]:
         filled[s : s + width[bone]] = True
     close(len(lines))
     if not frames:
-        raise err("no frames")
-    return np.stack(frames), degrees
+        raise err("no frames", max(1, len(lines)))
+    return np.stack(frames), degrees, frame_lines
 
 
 def read_amc_channels(
@@ -322,7 +351,7 @@ def read_amc_channels(
         ``C`` labels ``"bone.dof"`` (``"root.TX"``, ``"lfemur.rx"``, ...).
     """
     asf = read_asf(asf_path)
-    values, _ = _read_amc(Path(amc_path), asf)
+    values, _, _ = _read_amc(Path(amc_path), asf)
     return values, asf.channel_labels
 
 
@@ -362,10 +391,13 @@ def read_asf_amc(
     """
     asf = read_asf(asf_path)
     amc = Path(amc_path)
-    values, degrees = _read_amc(amc, asf)
+    values, degrees, frame_lines = _read_amc(amc, asf)
     scale = INCH / asf.length_unit if length_scale is None else float(length_scale)
     if not (np.isfinite(scale) and scale > 0):
-        raise ValueError(f"length_scale must be positive, got {length_scale}")
+        raise ValueError(f"length_scale must be a positive finite number of metres per unit, got {length_scale}")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float, np.floating, np.integer)) or not (
+            np.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive finite number, got {fps!r}")
     conv = np.pi / 180.0 if degrees else 1.0
     ang_conv = np.pi / 180.0 if asf.degrees else 1.0
     # joints: root then bones, depth first along :hierarchy
@@ -376,18 +408,18 @@ def read_asf_amc(
     while stack:
         nm = stack.pop()
         if nm in seen:
-            raise AcclaimError(f":hierarchy has a cycle through {nm!r}", str(asf_path))
+            raise asf.error(f":hierarchy has a cycle through {nm!r}", f"hierarchy:{nm}")
         seen.add(nm)
         order.append(nm)
         kids = asf.children.get(nm, ())
         for k in kids:
             if k in parent_of:
-                raise AcclaimError(f"bone {k!r} has two parents in :hierarchy", str(asf_path))
+                raise asf.error(f"bone {k!r} has two parents in :hierarchy", f"hierarchy:{nm}")
             parent_of[k] = nm
         stack.extend(reversed(kids))
     missing = [b for b in asf.bones if b not in seen]
     if missing:
-        raise AcclaimError(f"bones not reachable from the root in :hierarchy: {missing}", str(asf_path))
+        raise asf.error(f"bones not reachable from the root in :hierarchy: {missing[:5]}", f"bone:{missing[0]}")
     bi = {b: i for i, b in enumerate(asf.bones)}
     jidx = {nm: i for i, nm in enumerate(order)}
     J, T = len(order), values.shape[0]
@@ -405,7 +437,12 @@ def read_asf_amc(
     channels = [("Xposition", "Yposition", "Zposition") + rot_ch]
     for nm in order[1:]:
         channels.append(rot_ch if any(d.startswith("r") for d in asf.dof[bi[nm]]) else ())
-    skeleton = Skeleton(tuple(order), parents, offsets, tuple(channels), esp, eso)
+    if not np.isfinite(offsets).all() or not np.isfinite(eso).all():
+        raise asf.error("a bone vector overflows once converted to metres", "units")
+    try:
+        skeleton = Skeleton(tuple(order), parents, offsets, tuple(channels), esp, eso)
+    except ValueError as exc:
+        raise asf.error(f"invalid skeleton: {exc}") from None
 
     rotations = np.empty((T, J, 3, 3))
     # root
@@ -414,6 +451,10 @@ def read_asf_amc(
     for k, c in enumerate(asf.root_order):
         if c.startswith("t"):
             root_trans[:, "xyz".index(c[1])] += values[:, k] * scale
+    bad = ~np.isfinite(root_trans).all(axis=1)
+    if bad.any():
+        f = int(np.flatnonzero(bad)[0])
+        raise AcclaimError("the root position overflows once converted to metres", str(amc), frame_lines[f])
     C0 = _rot(asf.root_orientation * ang_conv, asf.root_axis)
     if rot_cols:
         M = _rot(values[:, [k for k, _ in rot_cols]] * conv, "".join(c[1] for _, c in rot_cols).upper())
@@ -425,7 +466,7 @@ def read_asf_amc(
         j = jidx[b]
         rcols = [(start + k, c) for k, c in enumerate(d) if c.startswith("r")]
         if any(not c.startswith("r") for c in d):
-            raise AcclaimError(f"bone {b!r}: translation/length dofs are not supported", str(asf_path))
+            raise asf.error(f"bone {b!r}: translation/length dofs are not supported", f"dof:{b}")
         start += len(d)
         if not rcols:
             rotations[:, j] = np.eye(3)
@@ -433,4 +474,7 @@ def read_asf_amc(
         Cb = _rot(asf.axis[bi[b]] * ang_conv, asf.axis_order[bi[b]])
         M = _rot(values[:, [k for k, _ in rcols]] * conv, "".join(c[1] for _, c in rcols).upper())
         rotations[:, j] = Cb @ M @ Cb.T
-    return Motion(skeleton, rotations, root_trans, None, fps, amc.stem)
+    try:
+        return Motion(skeleton, rotations, root_trans, None, fps, amc.stem)
+    except ValueError as exc:
+        raise AcclaimError(f"invalid motion: {exc}", str(amc), frame_lines[0]) from None

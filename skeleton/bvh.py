@@ -22,6 +22,7 @@ line; nothing is partly returned.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import tempfile
@@ -529,13 +530,36 @@ def _channel_matrix(motion: Motion, scale: float) -> np.ndarray:
         if c.endswith("rotation"):
             out[:, col] = raw[:, col] if raw_rot_ok else angles[:, j, sk.euler_order(j).index(c[0])]
         else:
-            out[:, col] = raw[:, col] if raw_pos_ok else trans[:, j, "XYZ".index(c[0])] / scale
+            with np.errstate(over="ignore"):  # an overflow is refused by the caller, naming the frame
+                out[:, col] = raw[:, col] if raw_pos_ok else trans[:, j, "XYZ".index(c[0])] / scale
     return out
 
 
+def _check_writable(motion: Motion, scale: float) -> None:
+    """Refuse, before writing, anything :func:`parse_bvh` would refuse in the text (names, numbers)."""
+    sk = motion.skeleton
+    for j, name in enumerate(sk.names):
+        if not isinstance(name, str) or not name or any(c.isspace() for c in name) or name in _KEYWORDS:
+            raise ValueError(f"joint {j} is named {name!r}: a BVH joint name must be one word (no spaces) and "
+                             f"not a keyword {sorted(_KEYWORDS)}")
+    fps = float(motion.fps)
+    dt = float(_frame_time_text(fps)) if math.isfinite(fps) and fps > 0 else math.nan
+    if not (math.isfinite(dt) and dt > 0 and math.isfinite(1.0 / dt)):
+        raise ValueError(f"frame rate {motion.fps!r} gives a frame time that a BVH file cannot hold")
+    for what, arr, names in (("OFFSET of joint", sk.offsets, sk.names),
+                             ("End Site OFFSET under joint", sk.end_site_offsets,
+                              [sk.names[p] for p in sk.end_site_parents.tolist()])):
+        with np.errstate(over="ignore"):
+            bad = ~np.isfinite(np.asarray(arr) / scale).all(axis=-1)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"{what} {names[k]!r} is not finite in the file's unit: it cannot be written")
+
+
 def format_bvh(motion: Motion, unit: str | float = "cm") -> str:
-    """The text of a BVH file for ``motion`` (see :func:`write_bvh`)."""
+    """The text of a BVH file for ``motion`` (see :func:`write_bvh`); iterative, so any depth works."""
     scale = unit_scale(unit)
+    _check_writable(motion, scale)
     sk = motion.skeleton
     kids: list[list[int]] = [[] for _ in range(sk.num_joints)]
     for j in range(1, sk.num_joints):
@@ -548,32 +572,35 @@ def format_bvh(motion: Motion, unit: str | float = "cm") -> str:
     def vec(v: np.ndarray) -> str:
         return " ".join(_fmt(x) for x in (v / scale).tolist())
 
-    def joint(j: int, depth: int) -> None:
+    # depth first with an explicit stack: ("open", joint, depth) writes the joint's head and schedules its
+    # children, then ("close", joint, depth) writes its end sites and closing brace
+    order: list[int] = []  # file order of the joints (depth first)
+    stack: list[tuple[str, int, int]] = [("open", 0, 0)]
+    while stack:
+        kind, j, depth = stack.pop()
         ind = "  " * depth
-        out.append(f"{ind}{'ROOT' if j == 0 else 'JOINT'} {sk.names[j]}")
-        out.append(ind + "{")
-        out.append(f"{ind}  OFFSET {vec(sk.offsets[j])}")
-        out.append(f"{ind}  CHANNELS {len(sk.channels[j])}" + "".join(" " + c for c in sk.channels[j]))
-        for k in kids[j]:
-            joint(k, depth + 1)
-        for e in sites[j]:
-            out.append(f"{ind}  End Site")
-            out.append(ind + "  {")
-            out.append(f"{ind}    OFFSET {vec(sk.end_site_offsets[e])}")
-            out.append(ind + "  }")
-        out.append(ind + "}")
-
-    joint(0, 0)
+        if kind == "open":
+            order.append(j)
+            out.append(f"{ind}{'ROOT' if j == 0 else 'JOINT'} {sk.names[j]}")
+            out.append(ind + "{")
+            out.append(f"{ind}  OFFSET {vec(sk.offsets[j])}")
+            out.append(f"{ind}  CHANNELS {len(sk.channels[j])}" + "".join(" " + c for c in sk.channels[j]))
+            stack.append(("close", j, depth))
+            stack.extend(("open", k, depth + 1) for k in reversed(kids[j]))
+        else:
+            for e in sites[j]:
+                out.append(f"{ind}  End Site")
+                out.append(ind + "  {")
+                out.append(f"{ind}    OFFSET {vec(sk.end_site_offsets[e])}")
+                out.append(ind + "  }")
+            out.append(ind + "}")
     values = _channel_matrix(motion, scale)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        f, c = (int(v) for v in np.argwhere(bad)[0])
+        raise ValueError(f"frame {f}, channel {c}: value {values[f, c]} is not finite in the file's unit: "
+                         "it cannot be written")
     # file order is depth first; the skeleton's order may differ (parents before children only)
-    order: list[int] = []
-
-    def visit(j: int) -> None:
-        order.append(j)
-        for k in kids[j]:
-            visit(k)
-
-    visit(0)
     starts = np.cumsum([0] + [len(c) for c in sk.channels])
     perm = np.concatenate([np.arange(starts[j], starts[j + 1]) for j in order]).astype(np.int64)
     values = values[:, perm]

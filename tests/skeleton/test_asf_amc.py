@@ -98,3 +98,64 @@ def test_bad_acclaim_files_name_the_line(cmu, tmp_path):
     with pytest.raises(AcclaimError, match="duplicate bone name 'lfemur'") as e:
         read_asf(tmp_path / "dup.asf")
     assert e.value.line == j + 1
+
+
+def _first_frames(path, n: int) -> str:
+    lines = path.read_text().replace("\r\n", "\n").split("\n")
+    starts = [i for i, ln in enumerate(lines) if ln.strip().isdigit()]
+    return "\n".join(lines[: starts[n]]) + "\n"
+
+
+@pytest.mark.parametrize(
+    "target, old, new, match",
+    [
+        ("asf", "length 0.45", "length 1e-320", "units length"),
+        ("asf", "length 7.41015", "length -3", "bone length must be >= 0"),
+        ("asf", ":hierarchy", ":hierarchyx", "missing :bonedata or :hierarchy"),
+        ("asf", "    root lhipjoint", "    root lhipjointx", "unknown bone 'lhipjointx'"),
+        ("asf", "    lhipjoint lfemur", "    lhipjoint lfemur rfemur", "two parents"),
+        ("asf", "dof rx ry rz", "dof rx ry rz tx", "bone 'lfemur': expected 4 numbers"),
+        ("amc", "\n2\n", "\n-2\n", "unknown bone '-2'"),
+        ("amc", "\n2\n", "\n\u0663\n", "unknown bone"),  # a non-ASCII digit is not a frame number
+        ("amc", "\n2\n", "\n7\n", "frame 7 follows frame 1"),
+    ],
+)
+def test_every_acclaim_error_names_the_file_and_line(cmu, tmp_path, target, old, new, match):
+    asf_text = cmu[0].read_text().replace("\r\n", "\n")
+    amc_text = _first_frames(cmu[1], 6)
+    if target == "asf":
+        assert old in asf_text
+        asf_text = asf_text.replace(old, new, 1)
+    else:
+        assert old in amc_text
+        amc_text = amc_text.replace(old, new, 1)
+    (tmp_path / "s.asf").write_text(asf_text)
+    (tmp_path / "m.amc").write_text(amc_text)
+    with pytest.raises(AcclaimError, match=match) as e:
+        read_asf_amc(tmp_path / "s.asf", tmp_path / "m.amc")
+    assert e.value.line is not None and e.value.path is not None, str(e.value)
+    text = asf_text if e.value.path.endswith(".asf") else amc_text
+    assert 1 <= e.value.line <= text.count("\n") + 1
+
+
+def test_translation_dofs_and_huge_roots_name_their_line(cmu, tmp_path):
+    asf_text = cmu[0].read_text().replace("\r\n", "\n")
+    lines = asf_text.split("\n")
+    k = [i for i, ln in enumerate(lines) if ln.strip().startswith("dof rx ry rz")][0]
+    lines[k] = lines[k].replace("dof rx ry rz", "dof rx ry tx")
+    (tmp_path / "t.asf").write_text("\n".join(lines))
+    amc = _first_frames(cmu[1], 3)
+    (tmp_path / "m.amc").write_text(amc)
+    with pytest.raises(AcclaimError, match="translation/length dofs") as e:
+        read_asf_amc(tmp_path / "t.asf", tmp_path / "m.amc")
+    assert e.value.line == k + 1
+    (tmp_path / "s.asf").write_text(asf_text)
+    amc_lines = amc.split("\n")
+    r = [i for i, ln in enumerate(amc_lines) if ln.startswith("root")][1]
+    toks = amc_lines[r].split()
+    toks[1] = "1e307"
+    amc_lines[r] = " ".join(toks)
+    (tmp_path / "h.amc").write_text("\n".join(amc_lines))
+    with pytest.raises(AcclaimError, match="overflows") as e:
+        read_asf_amc(tmp_path / "s.asf", tmp_path / "h.amc", length_scale=1e10)
+    assert e.value.line == [i for i, ln in enumerate(amc_lines[:r]) if ln.strip().isdigit()][-1] + 1

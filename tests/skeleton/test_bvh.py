@@ -314,3 +314,34 @@ def test_fuzz_mutated_real_file_fails_only_with_bvh_error(small_text, ops):
     assert m.rotations.shape == (m.num_frames, m.skeleton.num_joints, 3, 3)
     assert np.isfinite(m.rotations).all() and np.isfinite(m.root_translation).all()
     assert format_bvh(m)  # and it can be written back
+
+
+# ------------------------------------------------------------------------------------------ writer limits
+def _chain(J: int, fps: float = 30.0, offset: float = 0.01) -> Motion:
+    sk = Skeleton(tuple(f"j{i}" for i in range(J)), np.arange(-1, J - 1), np.tile([0.0, offset, 0.0], (J, 1)),
+                  (("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation"),)
+                  + (("Zrotation",),) * (J - 1), np.array([J - 1]), np.zeros((1, 3)))
+    return Motion(sk, np.broadcast_to(np.eye(3), (2, J, 3, 3)).copy(), np.zeros((2, 3)), None, fps)
+
+
+def test_writer_handles_any_depth_the_reader_takes(tmp_path):
+    m = _chain(1100)
+    write_bvh(tmp_path / "deep.bvh", m)
+    back = read_bvh(tmp_path / "deep.bvh")
+    assert back.skeleton.names == m.skeleton.names
+    np.testing.assert_allclose(back.skeleton.offsets, m.skeleton.offsets, atol=1e-15)
+
+
+def test_writer_never_writes_what_the_reader_refuses(tmp_path):
+    m = _chain(3)
+    with pytest.raises(ValueError, match="OFFSET of joint 'j0' is not finite"):
+        write_bvh(tmp_path / "a.bvh", _chain(3, offset=1e307), unit="in")  # 1e307 m is inf inches
+    with pytest.raises(ValueError, match="frame time"):  # 1 / fps overflows: 'Frame Time: inf'
+        write_bvh(tmp_path / "b.bvh", dataclasses.replace(m, fps=1e-320))
+    with pytest.raises(ValueError, match="not finite"):
+        write_bvh(tmp_path / "c.bvh", dataclasses.replace(m, root_translation=np.full((2, 3), 1e307)), unit="mm")
+    sk = m.skeleton
+    spaced = dataclasses.replace(m, skeleton=dataclasses.replace(sk, names=("j0", "OFFSET", "j2")))
+    with pytest.raises(ValueError, match="one word"):
+        write_bvh(tmp_path / "d.bvh", spaced)
+    assert not list(tmp_path.iterdir())
