@@ -21,6 +21,7 @@ import json
 import os
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +30,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from hgplvm import HGPLVM, TreeSpec
+from hgplvm import HGPLVM, ModelFileWarning, TreeSpec
+from hgplvm.io import digest
 from skeleton import Motion, Skeleton, dogs, read_bvh
 from skeleton.features import DOG_LEAF_ORDER, FeatureLayout
 
@@ -253,6 +255,34 @@ def layout_from_dict(d: Mapping[str, Any]) -> FeatureLayout:
                          np.asarray(d["modelled"], dtype=bool), bool(d.get("ignore_joint_translations", False)))
 
 
+def _read_bundle_header(path: Path, text: str, tensors: Mapping[str, torch.Tensor]) -> tuple[dict[str, Any], FeatureLayout]:
+    """The bundle config of a model file, checked (JSON, keys, checksum, layout), and its layout."""
+    try:
+        cfg = json.loads(text)
+    except RecursionError:
+        raise ModelBundleError(f"{path}: corrupt skeleton/layout header (nested too deeply)") from None
+    except ValueError as e:
+        raise ModelBundleError(f"{path}: corrupt skeleton/layout header ({e})") from None
+    if not isinstance(cfg, dict) or cfg.get("version") != _BUNDLE_VERSION or not isinstance(cfg.get("info", {}), dict):
+        raise ModelBundleError(f"{path}: corrupt skeleton/layout header (not a version {_BUNDLE_VERSION} bundle)")
+    unknown = sorted(set(cfg) - {"version", "layout", "info", "kind", "checksum"})
+    if unknown or cfg.get("kind") not in ("hgplvm", "flat", "pca", "poses"):
+        raise ModelBundleError(f"{path}: corrupt skeleton/layout header (keys {unknown[:5]}, kind "
+                               f"{cfg.get('kind')!r:.40})")
+    checksum = cfg.get("checksum")
+    if checksum is None:
+        warnings.warn(f"{path}: the model bundle has no checksum (saved by an older version); load and save it "
+                      "again to add one", ModelFileWarning, stacklevel=3)
+    elif checksum != digest(cfg, tensors):
+        raise ModelBundleError(f"{path}: checksum mismatch: the file is corrupt (its data or layout changed after "
+                               "it was saved)")
+    try:
+        layout = layout_from_dict(cfg["layout"])
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RecursionError) as e:
+        raise ModelBundleError(f"{path}: corrupt skeleton/layout header ({type(e).__name__}: {str(e)[:200]})") from None
+    return cfg, layout
+
+
 @dataclass(eq=False)
 class DogModel:
     """A trained motion prior with the feature layout of its skeleton.
@@ -308,10 +338,12 @@ class DogModel:
             with safe_open(tmp, framework="pt", device="cpu") as f:
                 meta = dict(f.metadata() or {})
                 tensors = {k: f.get_tensor(k) for k in f.keys()}
-            meta[_BUNDLE_KEY] = json.dumps({
+            bundle = json.loads(json.dumps({
                 "version": _BUNDLE_VERSION, "layout": layout_to_dict(self.layout), "info": self.info,
                 "kind": self.kind,
-            })
+            }))
+            bundle["checksum"] = digest(bundle, tensors)  # the layout and every tensor (PCA priors too)
+            meta[_BUNDLE_KEY] = json.dumps(bundle)
             save_file(tensors, tmp, metadata=meta)
             os.replace(tmp, path)
         except BaseException:
@@ -320,7 +352,12 @@ class DogModel:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> DogModel:
-        """Read a file written by :meth:`save` (:class:`ModelBundleError` if it has no layout)."""
+        """Read a file written by :meth:`save`.
+
+        Raises :class:`ModelBundleError` for a file without a layout, a layout header that is not what
+        :meth:`save` writes, or a checksum mismatch (bundles saved before the checksum existed load with a
+        :class:`hgplvm.ModelFileWarning`); the prior's own file checks raise :class:`hgplvm.ModelFileError`.
+        """
         from safetensors import safe_open
 
         path = Path(path)
@@ -329,24 +366,24 @@ class DogModel:
         try:
             with safe_open(str(path), framework="pt", device="cpu") as f:
                 meta = dict(f.metadata() or {})
+                tensors = {k: f.get_tensor(k) for k in f.keys()}
         except Exception as e:  # noqa: BLE001 - any reader failure is a bad file
-            raise ModelBundleError(f"{path}: not a readable safetensors model file ({e})") from None
+            raise ModelBundleError(f"{path}: not a readable safetensors model file ({str(e)[:200]})") from None
         if _BUNDLE_KEY not in meta:
             raise ModelBundleError(
                 f"{path}: the model file has no skeleton/feature layout (it was not written by "
                 "estimators.DogModel.save, e.g. `hgplvm train`)"
             )
+        cfg, layout = _read_bundle_header(path, meta[_BUNDLE_KEY], tensors)
         try:
-            cfg = json.loads(meta[_BUNDLE_KEY])
-            layout = layout_from_dict(cfg["layout"])
-        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
-            raise ModelBundleError(f"{path}: corrupt skeleton/layout header ({e})") from None
-        if cfg.get("kind") == "pca":
-            from .baselines import PCAPrior
+            if cfg["kind"] == "pca":
+                from .baselines import PCAPrior
 
-            prior: Any = PCAPrior.load(path)
-        else:
-            prior = HGPLVM.load(path)
+                prior: Any = PCAPrior.load(path)
+            else:
+                prior = HGPLVM.load(path)
+        except (KeyError, TypeError, RuntimeError, IndexError) as e:  # ValueErrors pass: ModelFileError et al.
+            raise ModelBundleError(f"{path}: the prior in the file cannot be read ({str(e)[:200]})") from None
         return cls(prior, layout, dict(cfg.get("info", {})))
 
 

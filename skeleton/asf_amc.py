@@ -450,7 +450,8 @@ def read_asf_amc(
     rot_cols = [(k, c) for k, c in enumerate(asf.root_order) if c.startswith("r")]
     for k, c in enumerate(asf.root_order):
         if c.startswith("t"):
-            root_trans[:, "xyz".index(c[1])] += values[:, k] * scale
+            with np.errstate(over="ignore"):  # an overflow is refused just below, naming the frame
+                root_trans[:, "xyz".index(c[1])] += values[:, k] * scale
     bad = ~np.isfinite(root_trans).all(axis=1)
     if bad.any():
         f = int(np.flatnonzero(bad)[0])
