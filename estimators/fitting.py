@@ -255,6 +255,13 @@ class FitResult:
 # ---------------------------------------------------------------------------------------------- checks
 def _check_input(joints: Any, confidence: Any, sk: Skeleton) -> tuple[np.ndarray, np.ndarray | None]:
     """The joints (T, P, 3) and confidences (T, P) or None as float64 arrays; ValueError naming what is wrong."""
+    for what, arr in (("joints", joints), ("confidence", confidence)):  # no silent cast of bool/complex
+        if isinstance(arr, torch.Tensor):
+            bad = arr.is_complex() or arr.dtype == torch.bool
+        else:
+            bad = arr is not None and np.asarray(arr).dtype.kind in "bcSUV"
+        if bad:
+            raise ValueError(f"{what} must be real numbers, got dtype {getattr(arr, 'dtype', np.asarray(arr).dtype)}")
     try:
         X = np.array(joints, dtype=np.float64)
     except (TypeError, ValueError) as e:
@@ -330,6 +337,27 @@ def _check_options(opt: FitOptions) -> None:
         raise ValueError(f"temperature must be positive, got {opt.temperature}")
     if opt.min_visible < 1:
         raise ValueError(f"min_visible must be >= 1, got {opt.min_visible}")
+    _check_option_numbers(opt)
+
+
+def _check_option_numbers(opt: FitOptions) -> None:
+    """Counts are integers in range, and every number is finite (NaN passes ``x < 0`` checks)."""
+    for name, low in (("starts", 1), ("candidates", 1), ("hypotheses", 1), ("history", 1), ("chunk", 1),
+                      ("min_visible", 1), ("prune_iter", 0), ("coarse_iter", 0), ("fine_iter", 0),
+                      ("smooth_iter", 0), ("shape_rounds", 0)):
+        v = getattr(opt, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+            raise ValueError(f"fit option {name} must be an integer >= {low}, got {v!r}")
+    sig = np.asarray(opt.sigma, dtype=np.float64) if not isinstance(opt.sigma, str) else np.array(np.nan)
+    if sig.shape not in ((), (3,)) or not (np.isfinite(sig).all() and (sig > 0).all()):
+        raise ValueError(f"fit option sigma must be a positive finite number (or three), got {opt.sigma!r}")
+    for name, low, strict in (("loss_scale", 0, True), ("prior_weight", 0, False), ("smoothness", 0, False),
+                              ("temperature", 0, True), ("variance_floor", 0, False), ("tol", 0, False),
+                              ("residual", 0, True), ("w2_scale", 0, False)):
+        v = getattr(opt, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not np.isfinite(v) or (
+                v <= low if strict else v < low):
+            raise ValueError(f"fit option {name} must be a finite number {'>' if strict else '>='} {low}, got {v!r}")
 
 
 def _resolve_options(options: FitOptions | None, overrides: dict[str, Any]) -> FitOptions:

@@ -53,7 +53,7 @@ def _check_prior(v: Any) -> str | None:
         return "must be null or a mapping such as {'type': 'gamma', 'concentration': 2, 'rate': 2}"
     fields = {"gamma": {"concentration": True, "rate": True}, "lognormal": {"loc": False, "scale": True}}
     kind = v.get("type")
-    if kind not in fields:
+    if not isinstance(kind, str) or kind not in fields:
         return f"has type {kind!r:.40}; use 'gamma' or 'lognormal'"
     want = fields[kind]
     if set(v) != {"type", *want}:

@@ -89,3 +89,27 @@ def test_old_bundles_without_a_checksum_load_with_a_warning(bundle, tmp_path):
     with pytest.warns(ModelFileWarning, match="bundle has no checksum"):
         back = DogModel.load(old)
     assert back.kind == "hgplvm"
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"hypotheses": 0}, "hypotheses"), ({"fine_iter": -1}, "fine_iter"), ({"smoothness": float("nan")}, "smoothness"),
+     ({"variance_floor": -1.0}, "variance_floor"), ({"sigma": float("nan")}, "sigma"), ({"history": 0}, "history"),
+     ({"prior_weight": float("inf")}, "prior_weight")],
+)
+def test_bad_fit_options_are_refused(tiny_model, kwargs, match):
+    from estimators.fitting import fit_to_joints
+
+    X = np.zeros((1, tiny_model.skeleton.num_joints, 3))
+    with pytest.raises(ValueError, match=match):
+        fit_to_joints(tiny_model, X, **kwargs)
+
+
+def test_complex_or_boolean_joints_are_refused(tiny_model):
+    from estimators.fitting import fit_to_joints
+
+    X = np.zeros((1, tiny_model.skeleton.num_joints, 3))
+    with pytest.raises(ValueError, match="real numbers"):
+        fit_to_joints(tiny_model, X.astype(complex))
+    with pytest.raises(ValueError, match="real numbers"):
+        fit_to_joints(tiny_model, X > 0)
