@@ -147,8 +147,9 @@ def _as_tensor(Y: Any, dtype: torch.dtype, device: Any, what: str) -> torch.Tens
     return torch.as_tensor(arr.astype(np.float64, copy=False), dtype=dtype, device=device)
 
 
-#: Columns whose values vary (max |y - mean|) by no more than this fraction of their magnitude never move:
-#: they are modelled as constant (their standardised targets are exactly zero). Columns that do vary must
+#: Columns whose values vary (max |y - mean|) by no more than this fraction of their magnitude (or of the
+#: largest magnitude in Y) never move: they are modelled as constant (their standardised targets are
+#: exactly zero). Columns that do vary must
 #: vary by at least :data:`MIN_SPREAD` and at most :data:`MAX_SPREAD` (squares of Y's units must be finite).
 CONSTANT_TOL = 1e-12
 MIN_SPREAD = 1e-150
@@ -242,7 +243,10 @@ class HGPLVM(gpytorch.Module):
         self.register_buffer("Y_mean", Yt.mean(0))
         Yc = Yt - self.Y_mean
         spread = Yc.abs().amax(0)
-        constant = spread <= CONSTANT_TOL * Yt.abs().amax(0)
+        # rounding noise scales with the data's magnitude, not only the column's (a column that is 0 up to
+        # rounding has |y| ~ 1e-17 too), so the tolerance is relative to the larger of the two
+        magnitude = Yt.abs().amax(0)
+        constant = spread <= CONSTANT_TOL * torch.maximum(magnitude, magnitude.max())
         Yc[:, constant] = 0.0
         odd = ~constant & ((spread < MIN_SPREAD) | (spread > MAX_SPREAD))
         if odd.any():

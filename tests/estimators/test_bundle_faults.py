@@ -6,6 +6,7 @@ import json
 import struct
 
 import numpy as np
+import torch
 import pytest
 
 from estimators.dog import DogModel, ModelBundleError
@@ -113,3 +114,26 @@ def test_complex_or_boolean_joints_are_refused(tiny_model):
         fit_to_joints(tiny_model, X.astype(complex))
     with pytest.raises(ValueError, match="real numbers"):
         fit_to_joints(tiny_model, X > 0)
+
+
+def test_a_dog_whose_tail_never_moves_trains_saves_and_loads(gait_clips, tmp_path):
+    import dataclasses
+
+    from estimators.dog import train_dog_model
+    from hgplvm import TrainingWarning
+
+    sk = gait_clips[0].skeleton
+    tail = [j for j, n in enumerate(sk.names) if "tail" in n.lower()]
+    assert tail, sk.names
+    frozen = []
+    held = gait_clips[0].rotations[0, tail]  # one tail pose, held in every frame of every clip
+    for m in gait_clips[:4]:
+        rot = m.rotations.copy()
+        rot[:, tail] = held
+        frozen.append(dataclasses.replace(m, rotations=rot))
+    with pytest.warns(TrainingWarning, match="never move"):
+        model = train_dog_model(frozen, num_frames=40, max_iter=3, latent_dims=2, seed=0)
+    model.save(tmp_path / "frozen.safetensors")
+    back = DogModel.load(tmp_path / "frozen.safetensors")
+    for k, v in model.prior.state_dict().items():
+        assert torch.equal(back.prior.state_dict()[k], v), k
