@@ -267,10 +267,38 @@ def _model_setup(workdir: Path) -> _ModelBase:
     model.fit(max_iter=3)
     path = workdir / "original.safetensors"
     model.save(path)
+    return _ModelBase(path, *_split_file(path), {k: v.clone() for k, v in model.state_dict().items()}, model.spec,
+                      dict(model.options))
+
+
+def _split_file(path: Path) -> tuple[dict[str, Any], bytes]:
+    """A safetensors file's JSON header and the tensor bytes after it."""
     data = path.read_bytes()
     n = struct.unpack("<Q", data[:8])[0]
-    return _ModelBase(path, json.loads(data[8:8 + n]), data[8 + n:],
-                      {k: v.clone() for k, v in model.state_dict().items()}, model.spec, dict(model.options))
+    return json.loads(data[8:8 + n]), data[8 + n:]
+
+
+def _mutated_config(text: str, rng: np.random.Generator, resign: bool, original: Path) -> str:
+    """A JSON config mutated structurally (70 %) or as text; ``resign`` recomputes a checksum it holds over
+    the original file's tensors, as a crafted file would."""
+    from safetensors.torch import load_file
+
+    from hgplvm.io import digest
+
+    cfg: Any
+    if rng.random() < 0.7:
+        cfg = mutate_json(json.loads(text), rng)
+        new_text = json.dumps(cfg, allow_nan=True)
+    else:
+        new_text = mutate_text(text.encode(), rng).decode("utf-8", "replace")
+        try:
+            cfg = json.loads(new_text)
+        except (ValueError, RecursionError):
+            cfg = None
+    if resign and isinstance(cfg, dict) and isinstance(cfg.get("checksum"), str):
+        cfg["checksum"] = digest(cfg, load_file(str(original)))
+        new_text = json.dumps(cfg, allow_nan=True)
+    return new_text
 
 
 def _write_safetensors(path: Path, header: dict[str, Any], body: bytes) -> None:
@@ -311,28 +339,11 @@ def _check_usable(model: Any) -> str:
 
 
 def _header_case(base: _ModelBase, rng: np.random.Generator, workdir: Path, *, resign: bool) -> str:
-    from safetensors.torch import load_file
-
     from hgplvm import HGPLVM
-    from hgplvm.io import digest
 
-    text = base.header["__metadata__"]["hgplvm"]
-    cfg = json.loads(text)
-    if rng.random() < 0.7:
-        cfg = mutate_json(cfg, rng)
-        new_text = json.dumps(cfg, allow_nan=True)
-    else:
-        new_text = mutate_text(text.encode(), rng).decode("utf-8", "replace")
-        try:
-            cfg = json.loads(new_text)
-        except (ValueError, RecursionError):
-            cfg = None
     header = json.loads(json.dumps(base.header))
+    header["__metadata__"]["hgplvm"] = _mutated_config(header["__metadata__"]["hgplvm"], rng, resign, base.path)
     out = workdir / "fuzz.safetensors"
-    if resign and isinstance(cfg, dict) and isinstance(cfg.get("checksum"), str):
-        cfg["checksum"] = digest(cfg, load_file(str(base.path)))
-        new_text = json.dumps(cfg, allow_nan=True)
-    header["__metadata__"]["hgplvm"] = new_text
     _write_safetensors(out, header, base.body)
     model = HGPLVM.load(out)
     if resign:
@@ -424,6 +435,59 @@ def _spec_errors() -> tuple[type[BaseException], ...]:
     return (SpecError,)
 
 
+# ---------------------------------------------------------------------------------------------- dog bundles
+@dataclass(frozen=True)
+class _BundleBase:
+    path: Path
+    header: dict[str, Any]
+    body: bytes
+    layout: dict[str, Any]
+    state: dict[str, Any]
+
+
+def _bundle_setup(workdir: Path) -> _BundleBase:
+    from estimators.dog import layout_to_dict, procedural_motions, train_dog_model
+
+    model = train_dog_model(procedural_motions(2, duration=1.0, fps=20.0, seed=1), num_frames=24, max_iter=2,
+                            latent_dims=1, seed=0)
+    path = workdir / "dog.safetensors"
+    model.save(path)
+    return _BundleBase(path, *_split_file(path), layout_to_dict(model.layout),
+                       {k: v.clone() for k, v in model.prior.state_dict().items()})
+
+
+def _bundle_case(base: _BundleBase, rng: np.random.Generator, workdir: Path) -> str:
+    import torch
+
+    from estimators.dog import DogModel, layout_to_dict
+
+    resign = rng.random() < 0.5
+    header = json.loads(json.dumps(base.header))
+    header["__metadata__"]["estimators"] = _mutated_config(header["__metadata__"]["estimators"], rng, resign,
+                                                           base.path)
+    out = workdir / "fuzz.safetensors"
+    _write_safetensors(out, header, base.body)
+    model = DogModel.load(out)
+    state = model.prior.state_dict()
+    if any(not torch.equal(state[k], v) for k, v in base.state.items()):
+        raise SilentChange("a bundle whose layout header was mutated loaded a different prior")
+    same = json.dumps(layout_to_dict(model.layout), sort_keys=True) == json.dumps(base.layout, sort_keys=True)
+    if not resign and not same:
+        raise SilentChange("a corrupted bundle loaded with a different layout")
+    Y = model.training_features()[:2]
+    rot, root = model.layout.from_features(Y)
+    if not (torch.isfinite(rot).all() and torch.isfinite(root).all()):
+        raise SilentChange("a crafted layout loads but decodes to NaN/inf")
+    return "accepted" if same else "accepted (crafted)"
+
+
+def _bundle_errors() -> tuple[type[BaseException], ...]:
+    from estimators.dog import ModelBundleError
+    from hgplvm import ModelFileError
+
+    return (ModelBundleError, ModelFileError)
+
+
 def _family(name: str, errors: Callable[[], tuple[type[BaseException], ...]], setup: Callable[[Path], Any],
             case: Callable[[Any, np.random.Generator, Path], str], description: str) -> Family:
     return Family(name, errors(), setup, case, description)
@@ -448,6 +512,9 @@ def families() -> dict[str, Family]:
         "model_bytes": _family("model_bytes", _model_errors, _model_setup, _bytes_case,
                                "a saved model's bytes: bit flips, overwritten runs, truncation, the "
                                "safetensors header's entries: accepted only if unchanged"),
+        "dog_bundle": _family("dog_bundle", _bundle_errors, _bundle_setup, _bundle_case,
+                              "a tiny dog model's skeleton/layout header mutated, its checksum kept or "
+                              "recomputed: unchanged, or a layout that decodes to finite poses"),
         "treespec": _family("treespec", _spec_errors, _spec_setup, _spec_case,
                             "tree-spec JSON mutated; accepted specs round-trip and build a model (or a "
                             "ValueError) on 12 random frames"),
@@ -455,4 +522,4 @@ def families() -> dict[str, Family]:
 
 
 #: Family names, in the order the bench prints them.
-FAMILIES = ("bvh", "asf_amc", "model_header", "model_header_crafted", "model_bytes", "treespec")
+FAMILIES = ("bvh", "asf_amc", "model_header", "model_header_crafted", "model_bytes", "dog_bundle", "treespec")

@@ -6,8 +6,8 @@ import json
 import struct
 
 import numpy as np
-import torch
 import pytest
+import torch
 
 from estimators.dog import DogModel, ModelBundleError
 from hgplvm import ModelFileError, ModelFileWarning
@@ -51,7 +51,7 @@ def test_flipped_bits_are_refused(bundle, tmp_path):
     header, body = _split(bundle)
     head = len(bundle.read_bytes()) - len(body)
     rng = np.random.default_rng(1)
-    for k in range(10):
+    for _ in range(10):
         data = bytearray(bundle.read_bytes())
         data[head + int(rng.integers(len(body)))] ^= 1 << int(rng.integers(8))
         (tmp_path / "f.safetensors").write_bytes(bytes(data))
