@@ -232,6 +232,7 @@ def test_constraint_bounds_and_prior_rates_must_match_the_options(tmp_path, trai
             HGPLVM.load(bad)
 
 
+@pytest.mark.filterwarnings("ignore::hgplvm.ModelFileWarning")
 def test_files_without_a_checksum_load_with_a_warning(tmp_path, saved, trained):
     from hgplvm import ModelFileWarning
 
