@@ -349,7 +349,7 @@ def _check_option_numbers(opt: FitOptions) -> None:
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
             raise ValueError(f"fit option {name} must be an integer >= {low}, got {v!r}")
     sig = np.asarray(opt.sigma, dtype=np.float64) if not isinstance(opt.sigma, str) else np.array(np.nan)
-    if sig.shape not in ((), (3,)) or not (np.isfinite(sig).all() and (sig > 0).all()):
+    if sig.shape not in ((), (1,), (3,)) or not (np.isfinite(sig).all() and (sig > 0).all()):
         raise ValueError(f"fit option sigma must be a positive finite number (or three), got {opt.sigma!r}")
     for name, low, strict in (("loss_scale", 0, True), ("prior_weight", 0, False), ("smoothness", 0, False),
                               ("temperature", 0, True), ("variance_floor", 0, False), ("tol", 0, False),
