@@ -261,7 +261,7 @@ def _check_input(joints: Any, confidence: Any, sk: Skeleton) -> tuple[np.ndarray
         else:
             bad = arr is not None and np.asarray(arr).dtype.kind in "bcSUV"
         if bad:
-            raise ValueError(f"{what} must be real numbers, got dtype {getattr(arr, 'dtype', np.asarray(arr).dtype)}")
+            raise ValueError(f"{what} must be a numeric array of real numbers, got dtype {getattr(arr, 'dtype', np.asarray(arr).dtype)}")
     try:
         X = np.array(joints, dtype=np.float64)
     except (TypeError, ValueError) as e:
