@@ -166,6 +166,14 @@ def _robust_rms(Yc: torch.Tensor) -> torch.Tensor:
     return m * (Yc / m).pow(2).mean().sqrt()
 
 
+def _should_check(check: bool | None, latents: Any) -> bool:
+    if check is not None:
+        return bool(check)
+    if not isinstance(latents, Mapping):
+        return True
+    return not any(isinstance(v, torch.Tensor) and v.requires_grad for v in latents.values())
+
+
 def _sequence_ids(sequences: Any) -> np.ndarray:
     """Integer sequence ids (N,) from integers or integral floats; NaN, fractions, strings refused."""
     if isinstance(sequences, torch.Tensor):
@@ -515,15 +523,20 @@ class HGPLVM(gpytorch.Module):
             start += q
         return out, var
 
-    def decode_latents(self, latents: Mapping[str, torch.Tensor], *, with_var: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def decode_latents(self, latents: Mapping[str, torch.Tensor], *, with_var: bool = True,
+                       check: bool | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Leaf outputs in Y's units from each leaf's latent: mean (..., D) and variance (..., D).
 
-        Differentiable with respect to the latents. ``latents`` must hold every leaf.
+        Differentiable with respect to the latents. ``latents`` must hold every leaf, finite, with one batch
+        shape (a ``ValueError`` otherwise). ``check=False`` skips those checks; ``None`` (the default) skips
+        them when a latent requires grad: an optimiser's trial point, which may leave the finite numbers and
+        whose non-finite result the optimiser handles (:func:`hgplvm.optim.batched_lbfgs` backs off).
         """
         means: list[torch.Tensor] = []
         vars_: list[torch.Tensor] = []
         cols: list[torch.Tensor] = []
-        latents = self._check_latents(latents, self.spec.leaves, "decode_latents")
+        if _should_check(check, latents):
+            latents = self._check_latents(latents, self.spec.leaves, "decode_latents")
         posts = self.posteriors()
         for leaf in self.spec.leaves:
             x = latents[leaf]
@@ -573,14 +586,18 @@ class HGPLVM(gpytorch.Module):
                 keep.update(self.spec[n].children)
         return [n for n in order if n in keep]
 
-    def latent_log_prior(self, latents: Mapping[str, torch.Tensor], *, root: str | None = None) -> torch.Tensor:
+    def latent_log_prior(self, latents: Mapping[str, torch.Tensor], *, root: str | None = None,
+                         check: bool | None = None) -> torch.Tensor:
         """The tree as a prior over one frame's latents: (...,) log density.
 
         ``log p(x_root) + sum_internal log N(x_children | mean(x_node), var(x_node) + noise)`` for every node
         under ``root``; differentiable in the latents. Used when projecting or fitting with all latents free.
+        Every latent under ``root`` must be given and finite (``check=False`` skips that, as in
+        :meth:`decode_latents`).
         """
         root = self._pick_root(root)
-        latents = self._check_latents(latents, self._below(root), "latent_log_prior")
+        if _should_check(check, latents):
+            latents = self._check_latents(latents, self._below(root), "latent_log_prior")
         posts = self.posteriors()
         xr = latents[root]
         if self.spec.root_prior == "none":

@@ -120,7 +120,7 @@ def _objective(model: HGPLVM, root: str, lat: dict[str, torch.Tensor], Yn: torch
         if model.spec.root_prior != "none":
             total = total - 0.5 * (xr**2).sum(-1)
     else:
-        total = model.latent_log_prior(lat, root=root)
+        total = model.latent_log_prior(lat, root=root, check=False)  # trial points: batched_lbfgs handles inf
     for leaf in model.spec.leaves:
         if leaf not in lat:
             continue

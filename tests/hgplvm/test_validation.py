@@ -201,3 +201,13 @@ def test_warnings_module_is_quiet_for_good_data():
     with warnings.catch_warnings():
         warnings.simplefilter("error", TrainingWarning)
         HGPLVM(toy_tree(), toy_data(30))
+
+
+def test_an_optimisers_trial_point_is_not_refused(model):
+    """Latents that require grad (inside an optimiser) skip the finiteness check: the optimiser backs off."""
+    nan = torch.full((1, 2), math.nan, dtype=torch.float64, requires_grad=True)
+    ok = torch.zeros(1, 2, dtype=torch.float64)
+    lp = model.latent_log_prior({"root": ok, "upper": nan, "lower": ok})
+    assert torch.isnan(lp).all()
+    with pytest.raises(ValueError, match="NaN"):
+        model.latent_log_prior({"root": ok, "upper": nan, "lower": ok}, check=True)
