@@ -568,6 +568,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 PLUGINS = {
     "frontend": ("estimators.frontend.cli", "add_frontend_commands"),
     "sample": ("estimators.sample_cli", "add_sample_command"),
+    "explore": ("estimators.explore.cli", "add_parser"),
 }
 
 

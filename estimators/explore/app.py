@@ -1,0 +1,285 @@
+"""The Dash app: layout (one panel per node, laid out as the tree) and the callbacks over an :class:`Explorer`.
+
+Every event of the page is one HTTP request to one callback; the callback that reacts to clicks, drags,
+the frame slider and the source selector (:func:`build_app`'s ``on_event``) returns :class:`dash.Patch`
+objects for the latent panels (only the moved markers, the trajectories or an ancestor's likelihood map
+travel back), the whole (small) pose figure, the state and a readout that shows the server-side time of
+the callback.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .core import Explorer, Source
+from .figures import (
+    T_BEST,
+    T_MAP,
+    T_TRAJ,
+    _r,
+    columns_figure,
+    fit_figure,
+    latent_figure,
+    marker_patch,
+    pose_figure,
+    trajectory,
+)
+
+__all__ = ["build_app", "ASSETS"]
+
+#: the app's own stylesheet, served by Dash from this folder (no external files)
+ASSETS = Path(__file__).resolve().parent / "assets"
+
+
+def _state_to_json(state: dict[str, np.ndarray], source: int | None, frame: int) -> dict[str, Any]:
+    return {"latents": {k: np.asarray(v, dtype=np.float64).tolist() for k, v in state.items()},
+            "source": source, "frame": int(frame)}
+
+
+def _state_from_json(ex: Explorer, data: dict[str, Any] | None) -> dict[str, np.ndarray]:
+    if not data or "latents" not in data:
+        return ex.initial_state()
+    return {k: np.asarray(v, dtype=np.float64) for k, v in data["latents"].items()}
+
+
+def _shown_dims(ex: Explorer, node: str, d0: Any, d1: Any) -> tuple[int, int]:
+    """The selectors' pair, or the default one while they are unset or equal."""
+    if d0 is None or d1 is None or (d0 == d1 and ex.q[node] > 1):
+        return ex.default_dims[node]
+    return ex.check_dims(node, (d0, d1))
+
+
+def _tree_rows(ex: Explorer) -> list[list[str]]:
+    depth = max(ex.depth.values())
+    return [[n for n in ex.order if ex.depth[n] == d] for d in range(depth + 1)]
+
+
+def _source_features(ex: Explorer, src: Source | None, frame: int) -> np.ndarray | None:
+    if src is None or src.features is None:
+        return None
+    return src.features[int(np.clip(frame, 0, src.num_frames - 1))]
+
+
+def view_figures(ex: Explorer, state: dict[str, np.ndarray], src: Source | None, frame: int,
+                 on_clip: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(pose or columns figure, fit figure)`` of a state; the data frame of ``src`` when ``on_clip``."""
+    mean, var = ex.decode(state)
+    data = _source_features(ex, src, frame) if on_clip else None
+    if ex.layout is None:
+        main = columns_figure(mean, var, data)
+    else:
+        pose = ex.pose(mean, var)
+        main = pose_figure(ex, pose, None if data is None else ex.joints(data))
+    fit = fit_figure(ex, src if on_clip else None, frame)
+    return main, fit
+
+
+def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: int = 250) -> Any:
+    """The Dash app of an explorer (every asset served by the app itself: Dash's ``serve_locally``)."""
+    import dash
+    from dash import ALL, MATCH, Input, Output, Patch, State, ctx, dcc, html, no_update
+    from dash.exceptions import PreventUpdate
+
+    ex.precompute()
+    app = dash.Dash(__name__, title=title, assets_folder=str(ASSETS), serve_locally=True, update_title=None,
+                    compress=False)
+    state0 = ex.initial_state()
+    src0 = 0 if ex.sources else None
+    source0 = ex.sources[src0] if src0 is not None else None
+    has_fit = any(s.kind == "fit" for s in ex.sources)
+    graph_config = {"edits": {"shapePosition": True}, "displaylogo": False, "scrollZoom": False,
+                    "displayModeBar": False}
+
+    def panel(n: str) -> Any:
+        q = ex.q[n]
+        d0, d1 = ex.default_dims[n]
+        opts = [{"label": f"x{i + 1}", "value": i} for i in range(q)]
+        dims = html.Div(className="dims", children=[
+            html.Span(f"{n} (q={q})", className="node-name"),
+            dcc.Dropdown(id={"type": "dimx", "node": n}, options=opts, value=d0, clearable=False,
+                         disabled=q <= 2, className="dim"),
+            dcc.Dropdown(id={"type": "dimy", "node": n}, options=opts, value=d1, clearable=False,
+                         disabled=q <= 2, className="dim"),
+        ])
+        fig = latent_figure(ex, n, (d0, d1), state0, source0)
+        return html.Div(className="panel", id=f"panel-{n}", children=[
+            dims, dcc.Graph(id={"type": "latent", "node": n}, figure=fig, config=graph_config)])
+
+    rows = [html.Div(className="tree-row", children=[panel(n) for n in row]) for row in _tree_rows(ex)]
+    main0, fit0 = view_figures(ex, state0, source0, 0, True)
+    options = [{"label": s.name, "value": i} for i, s in enumerate(ex.sources)]
+    nframes0 = source0.num_frames if source0 is not None else 1
+    side = html.Div(className="side", children=[
+        html.Div(className="controls", children=[
+            dcc.Dropdown(id="source", options=options, value=src0, clearable=False, className="source"),
+            html.Div(className="frame-row", children=[
+                html.Button("play", id="play", n_clicks=0, className="button"),
+                html.Div(className="slider", children=[
+                    dcc.Slider(id="frame", min=0, max=max(nframes0 - 1, 1), step=1, value=0, marks=None,
+                               updatemode="drag", tooltip={"placement": "bottom", "always_visible": False})]),
+            ]),
+            dcc.Interval(id="timer", interval=play_interval_ms, disabled=True),
+            html.Div(className="frame-row", children=[
+                html.Button("export pose (BVH)" if ex.layout is not None else "export columns (CSV)",
+                            id="export", n_clicks=0, className="button"),
+                html.Span(id="readout", className="readout", children="click or drag in any panel"),
+            ]),
+            dcc.Download(id="download"),
+        ]),
+        dcc.Graph(id="pose", figure=main0, config={"displaylogo": False}),
+        html.Div(id="fit-box", style={} if has_fit else {"display": "none"},
+                 children=[dcc.Graph(id="fit", figure=fit0, config={"displaylogo": False})]),
+        html.Div(className="help", children=[
+            "Panels: one per node of the tree (root on top). Shading: the node's GP posterior variance over its "
+            "prior variance (white: pinned by training frames). Dots: training frames by clip. Red: the "
+            "node's latent (click to move it, or drag the circle); the nodes below follow their GP means. "
+            "Orange diamond and contours: where a node above best explains the latents below it."]),
+        dcc.Store(id="state", data=_state_to_json(state0, src0, 0)),
+    ])
+    app.layout = html.Div(className="explore", children=[html.Div(className="tree", children=rows), side])
+
+    @app.callback(
+        Output({"type": "latent", "node": ALL}, "figure", allow_duplicate=True),
+        Output("pose", "figure"),
+        Output("fit", "figure"),
+        Output("state", "data"),
+        Output("readout", "children"),
+        Input({"type": "latent", "node": ALL}, "clickData"),
+        Input({"type": "latent", "node": ALL}, "relayoutData"),
+        Input("frame", "value"),
+        Input("source", "value"),
+        State("state", "data"),
+        State({"type": "dimx", "node": ALL}, "value"),
+        State({"type": "dimy", "node": ALL}, "value"),
+        prevent_initial_call=True,
+    )
+    def on_event(clicks, relayouts, frame, source, data, dimx, dimy):  # noqa: ANN001
+        t0 = time.perf_counter()
+        trig = ctx.triggered_id
+        prop = ctx.triggered[0]["prop_id"] if ctx.triggered else ""
+        out_nodes = [o["id"]["node"] for o in ctx.outputs_list[0]]
+        dx = {s["id"]["node"]: s["value"] for s in ctx.states_list[1]}
+        dy = {s["id"]["node"]: s["value"] for s in ctx.states_list[2]}
+        dims = {n: _shown_dims(ex, n, dx.get(n), dy.get(n)) for n in ex.order}
+        state = _state_from_json(ex, data)
+        src_i = data.get("source") if data else None
+        patches = {n: Patch() for n in out_nodes}
+        kind = ""
+        if isinstance(trig, dict) and trig.get("type") == "latent":
+            node = trig["node"]
+            g = ex.grid(node, dims[node])
+            if prop.endswith(".clickData"):
+                cd = clicks[out_nodes.index(node)]
+                if not cd or not cd.get("points"):
+                    raise PreventUpdate
+                pt = cd["points"][0]
+                xy = (float(pt["x"]), float(pt.get("y", 0.0)))
+                kind = f"click {node}"
+            else:
+                rd = relayouts[out_nodes.index(node)] or {}
+                keys = [f"shapes[0].{k}" for k in ("x0", "x1", "y0", "y1")]
+                if not all(k in rd for k in keys):
+                    raise PreventUpdate
+                x0, x1, y0, y1 = (float(rd[k]) for k in keys)
+                xy = (0.5 * (x0 + x1), 0.5 * (y0 + y1))
+                kind = f"drag {node}"
+            values = {g.dims[0]: xy[0]}
+            if g.ys.size > 2:
+                values[g.dims[1]] = xy[1]
+            new = ex.move(state, node, values)
+            expl = ex.explain(new, node, dims)
+            for n in [node] + ex.below(node):
+                marker_patch(patches[n], ex, n, ex.grid(n, dims[n]), new[n])
+            for n in ex.order:
+                if n in expl:
+                    e = expl[n]
+                    gn = ex.grid(n, dims[n])
+                    patches[n]["data"][T_BEST]["x"] = [float(e.latent[gn.dims[0]])]
+                    patches[n]["data"][T_BEST]["y"] = [float(e.latent[gn.dims[1]]) if gn.ys.size > 2 else 0.0]
+                    if e.grid_map is not None:
+                        patches[n]["data"][T_MAP]["z"] = _r(e.grid_map, 2)
+                        patches[n]["data"][T_MAP]["visible"] = True
+                else:
+                    patches[n]["data"][T_BEST]["x"] = []
+                    patches[n]["data"][T_BEST]["y"] = []
+                    patches[n]["data"][T_MAP]["visible"] = False
+            state = new
+            on_clip = False
+            fr = int(data.get("frame", 0)) if data else 0
+        else:
+            if source is None or not ex.sources:
+                raise PreventUpdate
+            src_i = int(source)
+            src = ex.sources[src_i]
+            fr = int(np.clip(int(frame or 0), 0, src.num_frames - 1))
+            state = ex.frame_state(src_i, fr)
+            for n in ex.order:
+                g = ex.grid(n, dims[n])
+                marker_patch(patches[n], ex, n, g, state[n])
+                patches[n]["data"][T_BEST]["x"] = []
+                patches[n]["data"][T_BEST]["y"] = []
+                patches[n]["data"][T_MAP]["visible"] = False
+                if trig == "source":
+                    tx, ty = trajectory(ex, n, g, src)
+                    patches[n]["data"][T_TRAJ]["x"] = tx
+                    patches[n]["data"][T_TRAJ]["y"] = ty
+            on_clip = True
+            kind = "frame" if trig == "frame" else "source"
+        src = ex.sources[src_i] if src_i is not None and ex.sources else None
+        main, fit = view_figures(ex, state, src, fr, on_clip)
+        ms = 1000.0 * (time.perf_counter() - t0)
+        ex.timings.add(kind.split(" ")[0], ms)
+        where = f"{src.name}, frame {fr}" if on_clip and src is not None else kind
+        readout = f"{where} | server {ms:.1f} ms"
+        return ([patches[n] for n in out_nodes], main, fit if has_fit else no_update,
+                _state_to_json(state, src_i, fr), readout)
+
+    @app.callback(
+        Output({"type": "latent", "node": MATCH}, "figure", allow_duplicate=True),
+        Input({"type": "dimx", "node": MATCH}, "value"),
+        Input({"type": "dimy", "node": MATCH}, "value"),
+        State("state", "data"),
+        prevent_initial_call=True,
+    )
+    def on_dims(d0, d1, data):  # noqa: ANN001
+        node = ctx.triggered_id["node"]
+        if d0 is None or d1 is None or (d0 == d1 and ex.q[node] > 1):
+            raise PreventUpdate
+        state = _state_from_json(ex, data)
+        src_i = data.get("source") if data else None
+        src = ex.sources[src_i] if src_i is not None and ex.sources else None
+        return latent_figure(ex, node, ex.check_dims(node, (d0, d1)), state, src)
+
+    @app.callback(Output("frame", "max"), Output("frame", "value"), Input("source", "value"),
+                  prevent_initial_call=True)
+    def on_source(source):  # noqa: ANN001
+        if source is None:
+            raise PreventUpdate
+        return max(ex.sources[int(source)].num_frames - 1, 1), 0
+
+    @app.callback(Output("timer", "disabled"), Output("play", "children"), Input("play", "n_clicks"),
+                  State("timer", "disabled"), prevent_initial_call=True)
+    def on_play(_, disabled):  # noqa: ANN001
+        return (not disabled), ("pause" if disabled else "play")
+
+    @app.callback(Output("frame", "value", allow_duplicate=True), Input("timer", "n_intervals"),
+                  State("frame", "value"), State("frame", "max"), prevent_initial_call=True)
+    def on_tick(_, frame, fmax):  # noqa: ANN001
+        f = int(frame or 0) + 1
+        return 0 if f > int(fmax or 0) else f
+
+    @app.callback(Output("download", "data"), Input("export", "n_clicks"), State("state", "data"),
+                  prevent_initial_call=True)
+    def on_export(_, data):  # noqa: ANN001
+        state = _state_from_json(ex, data)
+        if ex.layout is not None:
+            return dcc.send_string(ex.bvh_text(state), "hgplvm_pose.bvh")
+        mean, var = ex.decode(state)
+        lines = ["column,mean,variance"] + [f"{i},{m:.9g},{v:.9g}" for i, (m, v) in enumerate(zip(mean, var, strict=True))]
+        return dcc.send_string("\n".join(lines) + "\n", "hgplvm_columns.csv")
+
+    return app

@@ -1,0 +1,210 @@
+"""Plotly figures of the explorer as plain dicts (no validation cost), and the patches that update them.
+
+Trace order of a latent panel (the callbacks patch them by index):
+
+0. heatmap: the shading (posterior over prior variance of the node's GP; white = pinned by data), upsampled
+   to ``click_resolution`` cells per axis so that a click lands within a small cell;
+1. the training latents, coloured by clip;
+2. the likelihood map of an ancestor (contour lines; empty until a node below it moves);
+3. the trajectory of the walked source (line);
+4. where the node best explains the latents below it (diamond; ancestors only);
+5. the node's current latent (a red cross; also drawn as the draggable circle ``layout.shapes[0]``).
+
+Pose view (3-D, rotatable; ``uirevision`` keeps the camera across updates): 0 the decoded bones, 1 the
+joints sized and coloured by their spread (mm), 2 the data pose of the walked frame (grey).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .core import Explorer, Grid, Pose, Source
+
+__all__ = ["CLIP_COLOURS", "latent_figure", "pose_figure", "columns_figure", "fit_figure", "upsample",
+           "marker_patch", "pose_data", "bones_xyz"]
+
+#: qualitative colours for clips (cycled)
+CLIP_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f",
+                "#aec7e8", "#98df8a", "#c5b0d5", "#c49c94", "#f7b6d2", "#9edae5", "#dbdb8d", "#393b79")
+
+T_HEAT, T_TRAIN, T_MAP, T_TRAJ, T_BEST, T_CUR = range(6)
+
+
+def _r(a: Any, nd: int = 4) -> list[Any]:
+    """Rounded list (smaller JSON)."""
+    return np.round(np.asarray(a, dtype=np.float64), nd).tolist()
+
+
+def upsample(xs: np.ndarray, ys: np.ndarray, z: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bilinear resampling of a grid ``z[iy, ix]`` onto ``n`` points per axis (for the click cells)."""
+    nx = np.linspace(xs[0], xs[-1], n)
+    ny = np.linspace(ys[0], ys[-1], n) if ys.size > 2 else ys
+    zx = np.stack([np.interp(nx, xs, row) for row in z])  # (len(ys), n)
+    zz = np.stack([np.interp(ny, ys, col) for col in zx.T], axis=1)
+    return nx, ny, zz
+
+
+def _circle(x: float, y: float, g: Grid) -> dict[str, Any]:
+    rx = 0.03 * (g.xs[-1] - g.xs[0])
+    ry = 0.03 * (g.ys[-1] - g.ys[0])
+    return {"type": "circle", "xref": "x", "yref": "y", "x0": x - rx, "x1": x + rx, "y0": y - ry, "y1": y + ry,
+            "line": {"color": "#d62728", "width": 2}, "fillcolor": "rgba(214,39,40,0.25)", "editable": True}
+
+
+def _xy(ex: Explorer, node: str, g: Grid, x: np.ndarray) -> tuple[float, float]:
+    x = np.asarray(x, dtype=np.float64)
+    return float(x[..., g.dims[0]]), (float(x[..., g.dims[1]]) if g.ys.size > 2 else 0.0)
+
+
+def latent_figure(ex: Explorer, node: str, dims: tuple[int, int], state: dict[str, np.ndarray],
+                  source: Source | None = None, *, click_resolution: int = 100, height: int = 250) -> dict[str, Any]:
+    """The panel of one node (see the module docstring for the traces)."""
+    g = ex.grid(node, dims)
+    hx, hy, hz = upsample(g.xs, g.ys, g.shade, click_resolution)
+    X = ex.train[node]
+    flat = g.ys.size <= 2
+    ty = np.zeros(X.shape[0]) if flat else X[:, g.dims[1]]
+    rows = ex.frame_rows[node]
+    clip = ex.sequences[rows]
+    colours = [CLIP_COLOURS[int(c) % len(CLIP_COLOURS)] for c in clip]
+    cx, cy = _xy(ex, node, g, state[node])
+    traj = trajectory(ex, node, g, source)
+    data = [
+        {"type": "heatmap", "x": _r(hx), "y": _r(hy), "z": _r(hz, 3), "colorscale": [[0.0, "#ffffff"], [1.0, "#6b6b6b"]],
+         "zmin": 0.0, "zmax": 1.0, "showscale": False, "hoverinfo": "none", "name": "shading"},
+        {"type": "scatter", "mode": "markers", "x": _r(X[:, g.dims[0]]), "y": _r(ty),
+         "marker": {"size": 4, "color": colours, "line": {"width": 0}}, "name": "training frames",
+         "customdata": np.stack([rows, clip], 1).tolist(),
+         "hovertemplate": "training frame %{customdata[0]} (clip %{customdata[1]})<extra></extra>"},
+        {"type": "contour", "x": _r(g.xs), "y": _r(g.ys), "z": None, "showscale": False, "visible": False,
+         "contours": {"coloring": "lines"}, "line": {"width": 1}, "colorscale": [[0, "#ffe0b2"], [1, "#e65100"]],
+         "ncontours": 12, "hoverinfo": "skip", "name": "log density of the latents below"},
+        {"type": "scatter", "mode": "lines", "x": traj[0], "y": traj[1], "line": {"color": "#ff7f0e", "width": 1.5},
+         "hoverinfo": "skip", "name": "walked clip"},
+        {"type": "scatter", "mode": "markers", "x": [], "y": [], "hoverinfo": "skip", "name": "best explains",
+         "marker": {"symbol": "diamond-open", "size": 14, "color": "#e65100", "line": {"width": 3}}},
+        {"type": "scatter", "mode": "markers", "x": [cx], "y": [cy], "hoverinfo": "skip", "name": "current",
+         "marker": {"symbol": "x-thin", "size": 12, "color": "#d62728", "line": {"width": 3, "color": "#d62728"}}},
+    ]
+    ls = ex.model.nodes[node].lengthscale.detach().cpu().numpy()
+    layout = {
+        "height": height, "margin": {"l": 40, "r": 8, "t": 8, "b": 32}, "showlegend": False,
+        "xaxis": {"title": {"text": f"x{g.dims[0] + 1} (l={ls[g.dims[0]]:.2g})", "standoff": 2}, "range": [hx[0], hx[-1]],
+                  "showgrid": False, "zeroline": False},
+        "yaxis": {"title": {"text": "" if flat else f"x{g.dims[1] + 1} (l={ls[g.dims[1]]:.2g})", "standoff": 2},
+                  "range": [hy[0], hy[-1]], "showgrid": False, "zeroline": False},
+        "shapes": [_circle(cx, cy, g)], "hovermode": "closest", "uirevision": f"{node}-{g.dims}",
+        "plot_bgcolor": "white", "clickmode": "event",
+    }
+    return {"data": data, "layout": layout}
+
+
+def trajectory(ex: Explorer, node: str, g: Grid, source: Source | None) -> tuple[list[Any], list[Any]]:
+    """The walked source's path on a panel (empty without one, or when the source lacks the node)."""
+    if source is None:
+        return [], []
+    if node in source.latents:
+        P = source.latents[node]
+    else:  # follow the tree down from what the source has
+        P = np.stack([ex.frame_state(ex.sources.index(source), t)[node] for t in range(source.num_frames)])
+    y = np.zeros(P.shape[0]) if g.ys.size <= 2 else P[:, g.dims[1]]
+    return _r(P[:, g.dims[0]]), _r(y)
+
+
+def marker_patch(patch: Any, ex: Explorer, node: str, g: Grid, x: np.ndarray) -> None:
+    """Move the current-latent cross and circle of a panel (a :class:`dash.Patch` of its figure)."""
+    cx, cy = _xy(ex, node, g, x)
+    patch["data"][T_CUR]["x"] = [cx]
+    patch["data"][T_CUR]["y"] = [cy]
+    patch["layout"]["shapes"][0] = _circle(cx, cy, g)
+
+
+def bones_xyz(P: np.ndarray, bones: np.ndarray) -> tuple[list[Any], list[Any], list[Any]]:
+    """Line coordinates of bones with ``None`` breaks."""
+    out: list[list[Any]] = [[], [], []]
+    for a, b in bones.tolist():
+        for k in range(3):
+            out[k] += [round(float(P[a, k]), 4), round(float(P[b, k]), 4), None]
+    return out[0], out[1], out[2]
+
+
+def pose_data(ex: Explorer, pose: Pose, data_joints: np.ndarray | None) -> list[dict[str, Any]]:
+    """The three traces of the pose view."""
+    bx, by, bz = bones_xyz(pose.joints, pose.bones)
+    mm = pose.spread * 1000.0
+    sk = ex.layout.skeleton
+    names = list(sk.names) + [f"{sk.names[p]} end" for p in sk.end_site_parents.tolist()]
+    dx: list[Any] = []
+    dy: list[Any] = []
+    dz: list[Any] = []
+    if data_joints is not None:
+        dx, dy, dz = bones_xyz(data_joints, pose.bones)
+    return [
+        {"type": "scatter3d", "mode": "lines", "x": bx, "y": by, "z": bz, "name": "decoded pose",
+         "line": {"color": "#1f77b4", "width": 6}, "hoverinfo": "skip"},
+        {"type": "scatter3d", "mode": "markers", "x": _r(pose.joints[:, 0]), "y": _r(pose.joints[:, 1]),
+         "z": _r(pose.joints[:, 2]), "name": "joints (size, colour: spread)", "text": names,
+         "customdata": _r(mm, 1), "hovertemplate": "%{text}: spread %{customdata} mm<extra></extra>",
+         "marker": {"size": _r(3 + np.clip(mm, 0, 200) / 6.0, 2), "color": _r(mm, 1), "colorscale": "Viridis",
+                    "cmin": 0, "cmax": max(20.0, float(np.ceil(mm.max() / 10) * 10)),
+                    "colorbar": {"title": {"text": "spread (mm)"}, "thickness": 12, "len": 0.6}}},
+        {"type": "scatter3d", "mode": "lines", "x": dx, "y": dy, "z": dz, "name": "data frame",
+         "line": {"color": "#9e9e9e", "width": 4}, "hoverinfo": "skip"},
+    ]
+
+
+def _scene(title: str, up: dict[str, float]) -> dict[str, Any]:
+    axis = {"showbackground": False, "showgrid": True, "zeroline": False, "title": {"text": ""}}
+    return {"aspectmode": "data", "camera": {"up": up, "eye": {"x": 1.2, "y": 0.6, "z": 1.6}},
+            "xaxis": dict(axis), "yaxis": dict(axis), "zaxis": dict(axis)}
+
+
+def pose_figure(ex: Explorer, pose: Pose, data_joints: np.ndarray | None = None, height: int = 480) -> dict[str, Any]:
+    """The rotatable 3-D pose view (Y up, metres, heading frame)."""
+    return {"data": pose_data(ex, pose, data_joints),
+            "layout": {"height": height, "margin": {"l": 0, "r": 0, "t": 28, "b": 0}, "uirevision": "pose",
+                       "title": {"text": "decoded pose (blue; marker size and colour: per-joint spread); "
+                                 "grey: data frame", "font": {"size": 12}},
+                       "legend": {"orientation": "h", "y": 0.0}, "showlegend": False,
+                       "scene": _scene("pose", {"x": 0, "y": 1, "z": 0})}}
+
+
+def columns_figure(mean: np.ndarray, var: np.ndarray, data: np.ndarray | None = None,
+                   height: int = 380) -> dict[str, Any]:
+    """A model without a skeleton: the decoded columns (bars, +-2 standard deviations) and the data row."""
+    idx = list(range(mean.shape[0]))
+    return {"data": [
+        {"type": "bar", "x": idx, "y": _r(mean), "name": "decoded mean", "marker": {"color": "#1f77b4"},
+         "error_y": {"type": "data", "array": _r(2 * np.sqrt(np.maximum(var, 0))), "visible": True,
+                     "color": "#555"}},
+        {"type": "scatter", "mode": "markers", "x": idx if data is not None else [],
+         "y": _r(data) if data is not None else [], "name": "data frame", "marker": {"color": "#9e9e9e", "size": 7}},
+    ], "layout": {"height": height, "margin": {"l": 40, "r": 8, "t": 28, "b": 30}, "uirevision": "columns",
+                  "title": {"text": "decoded columns (bars: mean +- 2 sd; grey: data frame)", "font": {"size": 12}},
+                  "xaxis": {"title": {"text": "column"}}, "showlegend": False}}
+
+
+def fit_figure(ex: Explorer, source: Source | None, frame: int, height: int = 380) -> dict[str, Any]:
+    """A fit's frame in camera space: the fitted joints (blue bones) and the observed joints (red)."""
+    data: list[dict[str, Any]] = [
+        {"type": "scatter3d", "mode": "lines", "x": [], "y": [], "z": [], "name": "fitted",
+         "line": {"color": "#1f77b4", "width": 5}, "hoverinfo": "skip"},
+        {"type": "scatter3d", "mode": "markers", "x": [], "y": [], "z": [], "name": "observed",
+         "marker": {"size": 4, "color": "#d62728"}},
+    ]
+    if source is not None and source.fit_joints is not None and ex.layout is not None:
+        t = int(np.clip(frame, 0, source.num_frames - 1))
+        P = source.fit_joints[t]
+        bones = ex.bones[np.all(ex.bones < P.shape[0], axis=1)]
+        data[0]["x"], data[0]["y"], data[0]["z"] = bones_xyz(P, bones)
+        if source.observed is not None:
+            O = source.observed[t]
+            ok = np.isfinite(O).all(-1)
+            data[1]["x"], data[1]["y"], data[1]["z"] = _r(O[ok, 0]), _r(O[ok, 1]), _r(O[ok, 2])
+    return {"data": data, "layout": {"height": height, "margin": {"l": 0, "r": 0, "t": 28, "b": 0},
+                                     "uirevision": "fit", "showlegend": True, "legend": {"x": 0, "y": 1},
+                                     "title": {"text": "fit, camera space: fitted (blue) and observed (red) joints",
+                                               "font": {"size": 12}},
+                                     "scene": _scene("fit", {"x": 0, "y": -1, "z": 0})}}
