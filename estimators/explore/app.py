@@ -3,8 +3,10 @@
 Every event of the page is one HTTP request to one callback; the callback that reacts to clicks, drags,
 the frame slider and the source selector (:func:`build_app`'s ``on_event``) returns :class:`dash.Patch`
 objects for the latent panels (only the moved markers, the trajectories or an ancestor's likelihood map
-travel back), the whole (small) pose figure, the state and a readout that shows the server-side time of
-the callback.
+travel back), the whole (small) pose figure from the decoded means, the state and a readout that shows the
+server-side time of the callback. The new state then triggers ``on_spread``, which computes the leaves'
+predictive variances (``O(n^2)`` each, the expensive part) and patches the joints' spread (or the error
+bars of a model without a skeleton) into the pose view: the pose moves first, its spread follows.
 """
 
 from __future__ import annotations
@@ -22,10 +24,12 @@ from .figures import (
     T_TRAJ,
     _r,
     columns_figure,
+    error_patch,
     fit_figure,
     latent_figure,
     marker_patch,
     pose_figure,
+    spread_patch,
     trajectory,
 )
 
@@ -64,16 +68,20 @@ def _source_features(ex: Explorer, src: Source | None, frame: int) -> np.ndarray
     return src.features[int(np.clip(frame, 0, src.num_frames - 1))]
 
 
-def view_figures(ex: Explorer, state: dict[str, np.ndarray], src: Source | None, frame: int,
-                 on_clip: bool) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``(pose or columns figure, fit figure)`` of a state; the data frame of ``src`` when ``on_clip``."""
-    mean, var = ex.decode(state)
+def view_figures(ex: Explorer, state: dict[str, np.ndarray], src: Source | None, frame: int, on_clip: bool,
+                 spread: Any = None, *, with_var: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(pose or columns figure, fit figure)`` of a state; the data frame of ``src`` when ``on_clip``.
+
+    Without ``with_var`` only the means are decoded (the fast path of a click): the joints keep the last
+    known ``spread`` until the spread callback patches in the new one."""
+    mean, var = ex.decode(state, with_var=with_var)
     data = _source_features(ex, src, frame) if on_clip else None
     if ex.layout is None:
         main = columns_figure(mean, var, data)
     else:
         pose = ex.pose(mean, var)
-        main = pose_figure(ex, pose, None if data is None else ex.joints(data))
+        main = pose_figure(ex, pose, None if data is None else ex.joints(data),
+                           None if with_var or spread is None else np.asarray(spread, dtype=np.float64))
     fit = fit_figure(ex, src if on_clip else None, frame)
     return main, fit
 
@@ -110,7 +118,7 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
             dims, dcc.Graph(id={"type": "latent", "node": n}, figure=fig, config=graph_config)])
 
     rows = [html.Div(className="tree-row", children=[panel(n) for n in row]) for row in _tree_rows(ex)]
-    main0, fit0 = view_figures(ex, state0, source0, 0, True)
+    main0, fit0 = view_figures(ex, state0, source0, 0, True, with_var=True)
     options = [{"label": s.name, "value": i} for i, s in enumerate(ex.sources)]
     nframes0 = source0.num_frames if source0 is not None else 1
     side = html.Div(className="side", children=[
@@ -127,6 +135,7 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
                 html.Button("export pose (BVH)" if ex.layout is not None else "export columns (CSV)",
                             id="export", n_clicks=0, className="button"),
                 html.Span(id="readout", className="readout", children="click or drag in any panel"),
+                html.Span(id="spread-readout", className="readout", children=""),
             ]),
             dcc.Download(id="download"),
         ]),
@@ -139,6 +148,7 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
             "node's latent (click to move it, or drag the circle); the nodes below follow their GP means. "
             "Orange diamond and contours: where a node above best explains the latents below it."]),
         dcc.Store(id="state", data=_state_to_json(state0, src0, 0)),
+        dcc.Store(id="spread", data=None),
     ])
     app.layout = html.Div(className="explore", children=[html.Div(className="tree", children=rows), side])
 
@@ -155,9 +165,10 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
         State("state", "data"),
         State({"type": "dimx", "node": ALL}, "value"),
         State({"type": "dimy", "node": ALL}, "value"),
+        State("spread", "data"),
         prevent_initial_call=True,
     )
-    def on_event(clicks, relayouts, frame, source, data, dimx, dimy):  # noqa: ANN001
+    def on_event(clicks, relayouts, frame, source, data, dimx, dimy, spread):  # noqa: ANN001
         t0 = time.perf_counter()
         trig = ctx.triggered_id
         prop = ctx.triggered[0]["prop_id"] if ctx.triggered else ""
@@ -230,13 +241,32 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
             on_clip = True
             kind = "frame" if trig == "frame" else "source"
         src = ex.sources[src_i] if src_i is not None and ex.sources else None
-        main, fit = view_figures(ex, state, src, fr, on_clip)
+        main, fit = view_figures(ex, state, src, fr, on_clip, spread)
         ms = 1000.0 * (time.perf_counter() - t0)
         ex.timings.add(kind.split(" ")[0], ms)
         where = f"{src.name}, frame {fr}" if on_clip and src is not None else kind
         readout = f"{where} | server {ms:.1f} ms"
         return ([patches[n] for n in out_nodes], main, fit if has_fit else no_update,
                 _state_to_json(state, src_i, fr), readout)
+
+    @app.callback(Output("pose", "figure", allow_duplicate=True), Output("spread", "data"),
+                  Output("spread-readout", "children"), Input("state", "data"), prevent_initial_call=True)
+    def on_spread(data):  # noqa: ANN001
+        """The second half of an update: the leaves' O(n^2) variances, as joint spreads or error bars."""
+        t0 = time.perf_counter()
+        state = _state_from_json(ex, data)
+        mean, var = ex.decode(state, with_var=True)
+        patch = Patch()
+        if ex.layout is None:
+            error_patch(patch, var)
+            out = None
+        else:
+            sp = ex.pose(mean, var).spread
+            spread_patch(patch, sp)
+            out = np.round(sp, 6).tolist()
+        ms = 1000.0 * (time.perf_counter() - t0)
+        ex.timings.add("spread", ms)
+        return patch, out, f"| spread {ms:.1f} ms"
 
     @app.callback(
         Output({"type": "latent", "node": MATCH}, "figure", allow_duplicate=True),

@@ -12,7 +12,8 @@ The three operations of a click
   latents (the clicked child's new one, its siblings' current ones): the maximum over the ancestor's
   training latents and its shading grid of ``log N(t | mean(x), var(x) + noise)`` (plus the ``N(0, I)``
   prior at a root whose prior is normal), refined by a few Gauss-Newton steps on the mean with the
-  variance held at the candidate's; then the same for the grandparent with that latent in place of the
+  variance held at the candidate's (kept when it improves that objective; no ``O(n^2)`` variance is
+  computed per click); then the same for the grandparent with that latent in place of the
   parent's, up to the root. The map of the same log density over the ancestor's plane is returned too.
   Ancestors are shown, not moved.
 * **Pose** (:meth:`Explorer.decode`, :meth:`Explorer.pose`): every leaf's latent gives its columns'
@@ -103,7 +104,8 @@ class Grid:
 
 @dataclass(frozen=True)
 class Explanation:
-    """Where an ancestor best explains its children's latents: the latent (q,) and log density map (G, G)
+    """Where an ancestor best explains its children's latents: the latent (q,), the log density there (at
+    the variance of the best candidate, see :meth:`Explorer.best_latent`) and the log density map (G, G)
     over its grid (``None`` for a grid without means)."""
 
     latent: np.ndarray
@@ -491,10 +493,10 @@ class Explorer:
         x = best_x.clone()
         for _ in range(self.refine_steps):
             x = self._gauss_newton(name, x, t, best_v)
-        with self.lock, torch.no_grad():
-            m, v = ev.predict(x[None], with_var=True, include_noise=True)
-            ll_x = float(self._log_density(name, m[0], v[0], t, x))
-        if ll_x < best_ll or not math.isfinite(ll_x):
+        with self.lock, torch.no_grad():  # compare at the held variance: no O(n^2) variance per click
+            m, _ = ev.predict(x[None], with_var=False)
+            ll_x = float(self._log_density(name, m[0], best_v, t, x))
+        if not ll_x >= best_ll:
             x, ll_x = best_x, best_ll
         return Explanation(_np(x), ll_x, gmap)
 
@@ -532,20 +534,21 @@ class Explorer:
         return out
 
     # ------------------------------------------------------------------ decoding and poses
-    def decode(self, state: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def decode(self, state: Mapping[str, np.ndarray], *, with_var: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Leaf columns' posterior mean and variance ``(D,)`` (the model's units) from the leaves' latents,
-        as :meth:`hgplvm.HGPLVM.decode_latents` computes them (the leaf noise included)."""
+        as :meth:`hgplvm.HGPLVM.decode_latents` computes them (the leaf noise included). The mean costs
+        ``O(n (q + d))`` per leaf, the variance ``O(n^2)``: ``with_var=False`` skips it (variance None)."""
         means, vars_ = [], []
         with self.lock, torch.no_grad():
             for leaf in self.leaves:
                 x = torch.as_tensor(np.asarray(state[leaf], dtype=np.float64), dtype=self.model.dtype)[None]
-                m, v = self.evals[leaf].predict(x, with_var=True, include_noise=True)
-                assert v is not None
+                m, v = self.evals[leaf].predict(x, with_var=with_var, include_noise=True)
                 means.append(m[0])
-                vars_.append(v[0].expand(m.shape[-1]))
+                if v is not None:
+                    vars_.append(v[0].expand(m.shape[-1]))
             mean = torch.cat(means)[self._col_order] * self._Y_scale + self._Y_mean
-            var = torch.cat(vars_)[self._col_order] * self._Y_scale**2
-        return _np(mean), _np(var)
+            var = torch.cat(vars_)[self._col_order] * self._Y_scale**2 if with_var else None
+        return _np(mean), (None if var is None else _np(var))
 
     def joints(self, features: np.ndarray) -> np.ndarray:
         """Joints then end sites ``(..., P, 3)`` metres (heading frame) of feature rows ``(..., D)``."""
@@ -558,10 +561,10 @@ class Explorer:
             P = forward_kinematics(self.layout.skeleton, R, t, include_end_sites=True)
         return _np(P)
 
-    def pose(self, mean: np.ndarray, var: np.ndarray) -> Pose:
+    def pose(self, mean: np.ndarray, var: np.ndarray | None = None) -> Pose:
         """Joints of the mean columns and each joint's spread under the columns' variance (see the module
-        docstring)."""
-        if self._eps is None:
+        docstring); ``var`` None (or no fixed draws): the spread is zeros."""
+        if self._eps is None or var is None:
             J = self.joints(mean)
             return Pose(J, np.zeros(J.shape[0]), self.bones)
         m = torch.as_tensor(mean, dtype=torch.float64)
@@ -586,13 +589,14 @@ class Explorer:
         """The decoded pose of ``state`` as the text of a one-frame BVH file (centimetres, as MANN's)."""
         from skeleton.bvh import format_bvh
 
-        mean, _ = self.decode(state)
+        mean, _ = self.decode(state, with_var=False)
         return format_bvh(self.motion(mean), unit="cm")
 
 
 # ---------------------------------------------------------------------------------------------- sources from files
 def fit_source(explorer: Explorer, path: str | Path, joints: str | Path | None = None) -> Source:
-    """A fit written by ``hgplvm fit --out FIT.npz`` as a source: its ``latent_<node>`` arrays, its
+    """A fit written by ``hgplvm fit --out FIT.npz`` as a source: its ``latent_<node>`` arrays (the decoded
+    pose is the tree's at those latents, without the fit's feature residual ``latent_residual``), its
     camera-space ``joints``, and (``joints``: the file given to ``hgplvm fit --joints``) the observed ones."""
     path = Path(path)
     if not path.is_file():
@@ -601,6 +605,7 @@ def fit_source(explorer: Explorer, path: str | Path, joints: str | Path | None =
         keys = list(f.keys())
         lat = {k.removeprefix("latent_"): np.asarray(f[k], dtype=np.float64) for k in keys if k.startswith("latent_")}
         fitted = np.asarray(f["joints"], dtype=np.float64) if "joints" in f else None
+    lat.pop("residual", None)  # the fit's feature residual (FitOptions.residual), not a node's latent
     unknown = sorted(set(lat) - set(explorer.q))
     if unknown:
         raise ValueError(f"{path}: latents of nodes {unknown} that the model does not have (nodes: {explorer.order}); "

@@ -23,7 +23,7 @@ import numpy as np
 from .core import Explorer, Grid, Pose, Source
 
 __all__ = ["CLIP_COLOURS", "latent_figure", "pose_figure", "columns_figure", "fit_figure", "upsample",
-           "marker_patch", "pose_data", "bones_xyz"]
+           "marker_patch", "pose_data", "bones_xyz", "spread_patch", "error_patch", "trajectory"]
 
 #: qualitative colours for clips (cycled)
 CLIP_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f",
@@ -130,10 +130,19 @@ def bones_xyz(P: np.ndarray, bones: np.ndarray) -> tuple[list[Any], list[Any], l
     return out[0], out[1], out[2]
 
 
-def pose_data(ex: Explorer, pose: Pose, data_joints: np.ndarray | None) -> list[dict[str, Any]]:
-    """The three traces of the pose view."""
+def _spread_marker(mm: np.ndarray) -> dict[str, Any]:
+    return {"size": _r(3 + np.clip(mm, 0, 200) / 6.0, 2), "color": _r(mm, 1), "colorscale": "Viridis",
+            "cmin": 0, "cmax": max(20.0, float(np.ceil(mm.max() / 10) * 10)) if mm.size else 20.0,
+            "colorbar": {"title": {"text": "spread (mm)"}, "thickness": 12, "len": 0.6}}
+
+
+def pose_data(ex: Explorer, pose: Pose, data_joints: np.ndarray | None,
+              spread: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """The three traces of the pose view; ``spread`` (P,) metres overrides ``pose.spread`` (the last known
+    spread while a new one is computed)."""
     bx, by, bz = bones_xyz(pose.joints, pose.bones)
-    mm = pose.spread * 1000.0
+    sp = pose.spread if spread is None or len(spread) != pose.joints.shape[0] else np.asarray(spread)
+    mm = sp * 1000.0
     sk = ex.layout.skeleton
     names = list(sk.names) + [f"{sk.names[p]} end" for p in sk.end_site_parents.tolist()]
     dx: list[Any] = []
@@ -147,12 +156,22 @@ def pose_data(ex: Explorer, pose: Pose, data_joints: np.ndarray | None) -> list[
         {"type": "scatter3d", "mode": "markers", "x": _r(pose.joints[:, 0]), "y": _r(pose.joints[:, 1]),
          "z": _r(pose.joints[:, 2]), "name": "joints (size, colour: spread)", "text": names,
          "customdata": _r(mm, 1), "hovertemplate": "%{text}: spread %{customdata} mm<extra></extra>",
-         "marker": {"size": _r(3 + np.clip(mm, 0, 200) / 6.0, 2), "color": _r(mm, 1), "colorscale": "Viridis",
-                    "cmin": 0, "cmax": max(20.0, float(np.ceil(mm.max() / 10) * 10)),
-                    "colorbar": {"title": {"text": "spread (mm)"}, "thickness": 12, "len": 0.6}}},
+         "marker": _spread_marker(mm)},
         {"type": "scatter3d", "mode": "lines", "x": dx, "y": dy, "z": dz, "name": "data frame",
          "line": {"color": "#9e9e9e", "width": 4}, "hoverinfo": "skip"},
     ]
+
+
+def spread_patch(patch: Any, spread: np.ndarray) -> None:
+    """Set the joints' sizes and colours of the pose view (a :class:`dash.Patch`) from a spread (P,) m."""
+    mm = np.asarray(spread) * 1000.0
+    patch["data"][1]["marker"] = _spread_marker(mm)
+    patch["data"][1]["customdata"] = _r(mm, 1)
+
+
+def error_patch(patch: Any, var: np.ndarray) -> None:
+    """Set the error bars (2 standard deviations) of the columns view (a :class:`dash.Patch`)."""
+    patch["data"][0]["error_y"]["array"] = _r(2 * np.sqrt(np.maximum(var, 0)))
 
 
 def _scene(title: str, up: dict[str, float]) -> dict[str, Any]:
@@ -161,9 +180,10 @@ def _scene(title: str, up: dict[str, float]) -> dict[str, Any]:
             "xaxis": dict(axis), "yaxis": dict(axis), "zaxis": dict(axis)}
 
 
-def pose_figure(ex: Explorer, pose: Pose, data_joints: np.ndarray | None = None, height: int = 480) -> dict[str, Any]:
+def pose_figure(ex: Explorer, pose: Pose, data_joints: np.ndarray | None = None,
+                spread: np.ndarray | None = None, height: int = 480) -> dict[str, Any]:
     """The rotatable 3-D pose view (Y up, metres, heading frame)."""
-    return {"data": pose_data(ex, pose, data_joints),
+    return {"data": pose_data(ex, pose, data_joints, spread),
             "layout": {"height": height, "margin": {"l": 0, "r": 0, "t": 28, "b": 0}, "uirevision": "pose",
                        "title": {"text": "decoded pose (blue; marker size and colour: per-joint spread); "
                                  "grey: data frame", "font": {"size": 12}},
@@ -171,10 +191,11 @@ def pose_figure(ex: Explorer, pose: Pose, data_joints: np.ndarray | None = None,
                        "scene": _scene("pose", {"x": 0, "y": 1, "z": 0})}}
 
 
-def columns_figure(mean: np.ndarray, var: np.ndarray, data: np.ndarray | None = None,
+def columns_figure(mean: np.ndarray, var: np.ndarray | None, data: np.ndarray | None = None,
                    height: int = 380) -> dict[str, Any]:
     """A model without a skeleton: the decoded columns (bars, +-2 standard deviations) and the data row."""
     idx = list(range(mean.shape[0]))
+    var = np.zeros_like(mean) if var is None else var
     return {"data": [
         {"type": "bar", "x": idx, "y": _r(mean), "name": "decoded mean", "marker": {"color": "#1f77b4"},
          "error_y": {"type": "data", "array": _r(2 * np.sqrt(np.maximum(var, 0))), "visible": True,
