@@ -115,7 +115,8 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
         ])
         fig = latent_figure(ex, n, (d0, d1), state0, source0)
         return html.Div(className="panel", id=f"panel-{n}", children=[
-            dims, dcc.Graph(id={"type": "latent", "node": n}, figure=fig, config=graph_config)])
+            dims, dcc.Graph(id={"type": "latent", "node": n}, figure=fig, config=graph_config,
+                            className="latent-graph")])
 
     rows = [html.Div(className="tree-row", children=[panel(n) for n in row]) for row in _tree_rows(ex)]
     main0, fit0 = view_figures(ex, state0, source0, 0, True, with_var=True)
@@ -149,6 +150,7 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
             "Orange diamond and contours: where a node above best explains the latents below it."]),
         dcc.Store(id="state", data=_state_to_json(state0, src0, 0)),
         dcc.Store(id="spread", data=None),
+        dcc.Store(id="click", data=None),
     ])
     app.layout = html.Div(className="explore", children=[html.Div(className="tree", children=rows), side])
 
@@ -158,7 +160,7 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
         Output("fit", "figure"),
         Output("state", "data"),
         Output("readout", "children"),
-        Input({"type": "latent", "node": ALL}, "clickData"),
+        Input("click", "data"),
         Input({"type": "latent", "node": ALL}, "relayoutData"),
         Input("frame", "value"),
         Input("source", "value"),
@@ -168,10 +170,9 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
         State("spread", "data"),
         prevent_initial_call=True,
     )
-    def on_event(clicks, relayouts, frame, source, data, dimx, dimy, spread):  # noqa: ANN001
+    def on_event(click, relayouts, frame, source, data, dimx, dimy, spread):  # noqa: ANN001
         t0 = time.perf_counter()
         trig = ctx.triggered_id
-        prop = ctx.triggered[0]["prop_id"] if ctx.triggered else ""
         out_nodes = [o["id"]["node"] for o in ctx.outputs_list[0]]
         dx = {s["id"]["node"]: s["value"] for s in ctx.states_list[1]}
         dy = {s["id"]["node"]: s["value"] for s in ctx.states_list[2]}
@@ -180,17 +181,15 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
         src_i = data.get("source") if data else None
         patches = {n: Patch() for n in out_nodes}
         kind = ""
-        if isinstance(trig, dict) and trig.get("type") == "latent":
-            node = trig["node"]
-            g = ex.grid(node, dims[node])
-            if prop.endswith(".clickData"):
-                cd = clicks[out_nodes.index(node)]
-                if not cd or not cd.get("points"):
+        if trig == "click" or (isinstance(trig, dict) and trig.get("type") == "latent"):
+            if trig == "click":
+                if not click or click.get("node") not in ex.q:
                     raise PreventUpdate
-                pt = cd["points"][0]
-                xy = (float(pt["x"]), float(pt.get("y", 0.0)))
+                node = click["node"]
+                xy = (float(click["x"]), float(click["y"]))
                 kind = f"click {node}"
             else:
+                node = trig["node"]
                 rd = relayouts[out_nodes.index(node)] or {}
                 keys = [f"shapes[0].{k}" for k in ("x0", "x1", "y0", "y1")]
                 if not all(k in rd for k in keys):
@@ -198,6 +197,9 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
                 x0, x1, y0, y1 = (float(rd[k]) for k in keys)
                 xy = (0.5 * (x0 + x1), 0.5 * (y0 + y1))
                 kind = f"drag {node}"
+            if not all(np.isfinite(xy)):
+                raise PreventUpdate
+            g = ex.grid(node, dims[node])
             values = {g.dims[0]: xy[0]}
             if g.ys.size > 2:
                 values[g.dims[1]] = xy[1]

@@ -1,14 +1,20 @@
 """Plotly figures of the explorer as plain dicts (no validation cost), and the patches that update them.
 
-Trace order of a latent panel (the callbacks patch them by index):
+A latent panel is a background image and four light traces (the callbacks patch them by index). The image
+(:func:`panel_image`, rendered once per node and pair of dimensions) holds the shading (the posterior over
+prior variance of the node's GP: white where the training frames pin it, grey where it knows nothing)
+and the training latents coloured by clip: as SVG points, 2000 training frames made every redraw of a panel
+take 15 times longer in Chromium (measured while choosing this; bench/bench_explore.py has the figures of
+the app as it is). Traces:
 
-0. heatmap: the shading (posterior over prior variance of the node's GP; white = pinned by data), upsampled
-   to ``click_resolution`` cells per axis so that a click lands within a small cell;
-1. the training latents, coloured by clip;
-2. the likelihood map of an ancestor (contour lines; empty until a node below it moves);
-3. the trajectory of the walked source (line);
-4. where the node best explains the latents below it (diamond; ancestors only);
-5. the node's current latent (a red cross; also drawn as the draggable circle ``layout.shapes[0]``).
+0. the log density map of an ancestor (contour lines; hidden until a node below it moves);
+1. the trajectory of the walked source (line);
+2. where the node best explains the latents below it (diamond; ancestors only);
+3. the node's current latent (a red cross; also the draggable circle ``layout.shapes[0]``).
+
+A click anywhere in the plot area is read by the app's script (``assets/explore.js``): it turns the mouse
+position into data coordinates with the panel's axes and hands them to Dash, so a click needs no trace
+under the cursor.
 
 Pose view (3-D, rotatable; ``uirevision`` keeps the camera across updates): 0 the decoded bones, 1 the
 joints sized and coloured by their spread (mm), 2 the data pose of the walked frame (grey).
@@ -22,14 +28,14 @@ import numpy as np
 
 from .core import Explorer, Grid, Pose, Source
 
-__all__ = ["CLIP_COLOURS", "latent_figure", "pose_figure", "columns_figure", "fit_figure", "upsample",
+__all__ = ["CLIP_COLOURS", "latent_figure", "panel_image", "pose_figure", "columns_figure", "fit_figure", "upsample",
            "marker_patch", "pose_data", "bones_xyz", "spread_patch", "error_patch", "trajectory"]
 
 #: qualitative colours for clips (cycled)
 CLIP_COLOURS = ("#1f77b4", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f",
                 "#aec7e8", "#98df8a", "#c5b0d5", "#c49c94", "#f7b6d2", "#9edae5", "#dbdb8d", "#393b79")
 
-T_HEAT, T_TRAIN, T_MAP, T_TRAJ, T_BEST, T_CUR = range(6)
+T_MAP, T_TRAJ, T_BEST, T_CUR = range(4)
 
 
 def _r(a: Any, nd: int = 4) -> list[Any]:
@@ -37,13 +43,50 @@ def _r(a: Any, nd: int = 4) -> list[Any]:
     return np.round(np.asarray(a, dtype=np.float64), nd).tolist()
 
 
-def upsample(xs: np.ndarray, ys: np.ndarray, z: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Bilinear resampling of a grid ``z[iy, ix]`` onto ``n`` points per axis (for the click cells)."""
-    nx = np.linspace(xs[0], xs[-1], n)
-    ny = np.linspace(ys[0], ys[-1], n) if ys.size > 2 else ys
-    zx = np.stack([np.interp(nx, xs, row) for row in z])  # (len(ys), n)
-    zz = np.stack([np.interp(ny, ys, col) for col in zx.T], axis=1)
-    return nx, ny, zz
+def upsample(xs: np.ndarray, ys: np.ndarray, z: np.ndarray, nx: int, ny: int | None = None) -> np.ndarray:
+    """Bilinear resampling of a grid ``z[iy, ix]`` onto ``ny`` x ``nx`` points spanning the same range."""
+    ny = nx if ny is None else ny
+    gx = np.linspace(xs[0], xs[-1], nx)
+    gy = np.linspace(ys[0], ys[-1], ny)
+    zx = np.stack([np.interp(gx, xs, row) for row in z])  # (len(ys), nx)
+    return np.stack([np.interp(gy, ys, col) for col in zx.T], axis=1)  # (ny, nx)
+
+
+def _rgb(hex_colour: str) -> np.ndarray:
+    h = hex_colour.lstrip("#")
+    return np.array([int(h[i:i + 2], 16) for i in (0, 2, 4)], dtype=np.float64) / 255.0
+
+
+def panel_image(ex: Explorer, node: str, g: Grid, width: int = 480, height: int = 400, radius: float = 2.6) -> str:
+    """The background of a panel as a PNG data URI: shading (white 0 .. grey 1) and the training latents
+    (discs coloured by clip), spanning exactly ``g.xs`` x ``g.ys``."""
+    import base64
+    import io
+
+    from matplotlib.image import imsave
+
+    z = upsample(g.xs, g.ys, g.shade, width, height)[::-1]  # row 0 at the top (largest y)
+    grey = 1.0 - 0.58 * np.clip(z, 0.0, 1.0)
+    img = np.repeat(grey[:, :, None], 3, axis=2)
+    X = ex.train[node]
+    x = X[:, g.dims[0]]
+    y = np.zeros(X.shape[0]) if g.ys.size <= 2 else X[:, g.dims[1]]
+    px = (x - g.xs[0]) / (g.xs[-1] - g.xs[0]) * (width - 1)
+    py = (g.ys[-1] - y) / (g.ys[-1] - g.ys[0]) * (height - 1)
+    clip = ex.sequences[ex.frame_rows[node]]
+    cols = np.stack([_rgb(c) for c in CLIP_COLOURS])[clip % len(CLIP_COLOURS)]
+    r = int(np.ceil(radius))
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            if dx * dx + dy * dy > radius * radius:
+                continue
+            ix = np.round(px).astype(np.int64) + dx
+            iy = np.round(py).astype(np.int64) + dy
+            ok = (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height)
+            img[iy[ok], ix[ok]] = cols[ok]
+    buf = io.BytesIO()
+    imsave(buf, img, format="png")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
 def _circle(x: float, y: float, g: Grid) -> dict[str, Any]:
@@ -59,25 +102,13 @@ def _xy(ex: Explorer, node: str, g: Grid, x: np.ndarray) -> tuple[float, float]:
 
 
 def latent_figure(ex: Explorer, node: str, dims: tuple[int, int], state: dict[str, np.ndarray],
-                  source: Source | None = None, *, click_resolution: int = 100, height: int = 250) -> dict[str, Any]:
+                  source: Source | None = None, *, height: int = 250) -> dict[str, Any]:
     """The panel of one node (see the module docstring for the traces)."""
     g = ex.grid(node, dims)
-    hx, hy, hz = upsample(g.xs, g.ys, g.shade, click_resolution)
-    X = ex.train[node]
     flat = g.ys.size <= 2
-    ty = np.zeros(X.shape[0]) if flat else X[:, g.dims[1]]
-    rows = ex.frame_rows[node]
-    clip = ex.sequences[rows]
-    colours = [CLIP_COLOURS[int(c) % len(CLIP_COLOURS)] for c in clip]
     cx, cy = _xy(ex, node, g, state[node])
     traj = trajectory(ex, node, g, source)
     data = [
-        {"type": "heatmap", "x": _r(hx), "y": _r(hy), "z": _r(hz, 3), "colorscale": [[0.0, "#ffffff"], [1.0, "#6b6b6b"]],
-         "zmin": 0.0, "zmax": 1.0, "showscale": False, "hoverinfo": "none", "name": "shading"},
-        {"type": "scatter", "mode": "markers", "x": _r(X[:, g.dims[0]]), "y": _r(ty),
-         "marker": {"size": 4, "color": colours, "line": {"width": 0}}, "name": "training frames",
-         "customdata": np.stack([rows, clip], 1).tolist(),
-         "hovertemplate": "training frame %{customdata[0]} (clip %{customdata[1]})<extra></extra>"},
         {"type": "contour", "x": _r(g.xs), "y": _r(g.ys), "z": None, "showscale": False, "visible": False,
          "contours": {"coloring": "lines"}, "line": {"width": 1}, "colorscale": [[0, "#ffe0b2"], [1, "#e65100"]],
          "ncontours": 12, "hoverinfo": "skip", "name": "log density of the latents below"},
@@ -89,14 +120,17 @@ def latent_figure(ex: Explorer, node: str, dims: tuple[int, int], state: dict[st
          "marker": {"symbol": "x-thin", "size": 12, "color": "#d62728", "line": {"width": 3, "color": "#d62728"}}},
     ]
     ls = ex.model.nodes[node].lengthscale.detach().cpu().numpy()
+    x0, x1, y0, y1 = float(g.xs[0]), float(g.xs[-1]), float(g.ys[0]), float(g.ys[-1])
     layout = {
         "height": height, "margin": {"l": 40, "r": 8, "t": 8, "b": 32}, "showlegend": False,
-        "xaxis": {"title": {"text": f"x{g.dims[0] + 1} (l={ls[g.dims[0]]:.2g})", "standoff": 2}, "range": [hx[0], hx[-1]],
+        "xaxis": {"title": {"text": f"x{g.dims[0] + 1} (l={ls[g.dims[0]]:.2g})", "standoff": 2}, "range": [x0, x1],
                   "showgrid": False, "zeroline": False},
         "yaxis": {"title": {"text": "" if flat else f"x{g.dims[1] + 1} (l={ls[g.dims[1]]:.2g})", "standoff": 2},
-                  "range": [hy[0], hy[-1]], "showgrid": False, "zeroline": False},
-        "shapes": [_circle(cx, cy, g)], "hovermode": "closest", "uirevision": f"{node}-{g.dims}",
-        "plot_bgcolor": "white", "clickmode": "event",
+                  "range": [y0, y1], "showgrid": False, "zeroline": False, "showticklabels": not flat},
+        "images": [{"source": panel_image(ex, node, g), "xref": "x", "yref": "y", "x": x0, "y": y1,
+                    "sizex": x1 - x0, "sizey": y1 - y0, "sizing": "stretch", "layer": "below"}],
+        "shapes": [_circle(cx, cy, g)], "hovermode": False, "uirevision": f"{node}-{g.dims}",
+        "plot_bgcolor": "white", "dragmode": "zoom",
     }
     return {"data": data, "layout": layout}
 

@@ -102,29 +102,28 @@ def test_page_click_slider_console(browser, served, explorer):
     area = drv.find_element(By.CSS_SELECTOR, f"[id='{ROOT}'] .nsewdrag")
     w, h = area.size["width"], area.size["height"]
     changed = f"return JSON.stringify({_gd('pose')}.data[1].x) !== {json.dumps(before)}"
-    for attempt in range(3):  # plotly needs its hover pass before a click; a loaded machine may be slow
-        ActionChains(drv).move_to_element_with_offset(area, int(0.3 * w), int(-0.3 * h)).pause(1.0).click().perform()
-        try:
-            _wait(drv, changed, timeout=15.0)
-            break
-        except AssertionError:
-            if attempt == 2:
-                raise
+    ActionChains(drv).move_to_element_with_offset(area, int(0.3 * w), int(-0.3 * h)).click().perform()
+    _wait(drv, changed)
+    # the root's marker went where the click was (the panel's own axes turn pixels into latents)
+    x_click = drv.execute_script(f"return {_gd(ROOT)}._fullLayout.xaxis.p2d(arguments[0])", w / 2 + int(0.3 * w))
+    x_marker = drv.execute_script(f"return {_gd(ROOT)}.data[3].x[0]")
+    span = explorer.grid("root").xs[-1] - explorer.grid("root").xs[0]
+    assert x_marker == pytest.approx(x_click, abs=0.02 * span)
     readout = drv.find_element(By.ID, "readout").text
     assert "click root" in readout and "server" in readout, readout
 
     # the frame slider moves the marker (the root's current latent: the red cross and circle)
-    marker_js = f"return JSON.stringify([{_gd(ROOT)}.data[5].x, {_gd(ROOT)}.layout.shapes[0].x0])"
+    marker_js = f"return JSON.stringify([{_gd(ROOT)}.data[3].x, {_gd(ROOT)}.layout.shapes[0].x0])"
     m0 = drv.execute_script(marker_js)
     handle = drv.find_element(By.CSS_SELECTOR, "#frame [role='slider']")
     handle.send_keys(Keys.ARROW_RIGHT)
     handle.send_keys(Keys.ARROW_RIGHT)
-    _wait(drv, f"return JSON.stringify([{_gd(ROOT)}.data[5].x, {_gd(ROOT)}.layout.shapes[0].x0]) !== "
+    _wait(drv, f"return JSON.stringify([{_gd(ROOT)}.data[3].x, {_gd(ROOT)}.layout.shapes[0].x0]) !== "
                f"{json.dumps(m0)}")
     _wait(drv, "return document.getElementById('readout').textContent.includes('frame 2')")
     # the marker sits at the training latent of that frame of clip 0
     src = explorer.sources[0]
-    x = drv.execute_script(f"return {_gd(ROOT)}.data[5].x[0]")
+    x = drv.execute_script(f"return {_gd(ROOT)}.data[3].x[0]")
     d0 = explorer.default_dims["root"][0]
     assert x == pytest.approx(float(src.latents["root"][2, d0]), abs=1e-3)
 
