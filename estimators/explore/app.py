@@ -140,7 +140,7 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
             ]),
             dcc.Download(id="download"),
         ]),
-        dcc.Graph(id="pose", figure=main0, config={"displaylogo": False}),
+        dcc.Graph(id="pose", figure=main0, config={"displaylogo": False, "displayModeBar": False}),
         html.Div(id="fit-box", style={} if has_fit else {"display": "none"},
                  children=[dcc.Graph(id="fit", figure=fit0, config={"displaylogo": False})]),
         html.Div(className="help", children=[

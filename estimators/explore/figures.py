@@ -57,7 +57,7 @@ def _rgb(hex_colour: str) -> np.ndarray:
     return np.array([int(h[i:i + 2], 16) for i in (0, 2, 4)], dtype=np.float64) / 255.0
 
 
-def panel_image(ex: Explorer, node: str, g: Grid, width: int = 480, height: int = 400, radius: float = 2.6) -> str:
+def panel_image(ex: Explorer, node: str, g: Grid, width: int = 330, height: int = 300, radius: float = 2.3) -> str:
     """The background of a panel as a PNG data URI: shading (white 0 .. grey 1) and the training latents
     (discs coloured by clip), spanning exactly ``g.xs`` x ``g.ys``."""
     import base64
@@ -208,9 +208,9 @@ def error_patch(patch: Any, var: np.ndarray) -> None:
     patch["data"][0]["error_y"]["array"] = _r(2 * np.sqrt(np.maximum(var, 0)))
 
 
-def _scene(title: str, up: dict[str, float]) -> dict[str, Any]:
+def _scene(title: str, up: dict[str, float], eye: dict[str, float] | None = None) -> dict[str, Any]:
     axis = {"showbackground": False, "showgrid": True, "zeroline": False, "title": {"text": ""}}
-    return {"aspectmode": "data", "camera": {"up": up, "eye": {"x": 1.2, "y": 0.6, "z": 1.6}},
+    return {"aspectmode": "data", "camera": {"up": up, "eye": eye or {"x": 1.2, "y": 0.6, "z": 1.6}},
             "xaxis": dict(axis), "yaxis": dict(axis), "zaxis": dict(axis)}
 
 
@@ -222,7 +222,7 @@ def pose_figure(ex: Explorer, pose: Pose, data_joints: np.ndarray | None = None,
                        "title": {"text": "decoded pose (blue; marker size and colour: per-joint spread); "
                                  "grey: data frame", "font": {"size": 12}},
                        "legend": {"orientation": "h", "y": 0.0}, "showlegend": False,
-                       "scene": _scene("pose", {"x": 0, "y": 1, "z": 0})}}
+                       "scene": _scene("pose", {"x": 0, "y": 1, "z": 0}, {"x": 0.5, "y": 0.45, "z": 1.5})}}
 
 
 def columns_figure(mean: np.ndarray, var: np.ndarray | None, data: np.ndarray | None = None,
