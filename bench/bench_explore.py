@@ -15,7 +15,7 @@ Three measurements on one model (the 2000-frame, 9-node dog model of bench/RESUL
 
     M=runs/dog2000.safetensors   # hgplvm train DATA/train --out $M --frames 2000 --iters 105 \\
                                  #   --lengthscale-floor 0.3 --seed 0 --threads 1
-    python bench/bench_explore.py --model $M [--screenshot docs/figures/explore.png]
+    python bench/bench_explore.py --model $M [--screenshot docs/figures/explore.png [--fit FIT.npz --joints J]]
 
 One torch thread. Timings are medians (and 90th percentiles) in milliseconds.
 """
@@ -115,7 +115,7 @@ def browser(ex: Explorer, clicks: int, seed: int, screenshot: str | None) -> dic
     app = build_app(ex)
     opts = webdriver.ChromeOptions()
     opts.binary_location = "/usr/bin/chromium"
-    for f in FLAGS + ("--window-size=1600,1080",):
+    for f in FLAGS + ("--window-size=1600,1400",):
         opts.add_argument(f)
     profile = tempfile.mkdtemp(prefix="hgplvm-bench-chromium-")
     opts.add_argument(f"--user-data-dir={profile}")
@@ -162,6 +162,12 @@ def browser(ex: Explorer, clicks: int, seed: int, screenshot: str | None) -> dic
                     res["frame->marker"].append(f1 - f0)
                 time.sleep(0.3)
             if screenshot:
+                fits = [i for i, src in enumerate(ex.sources) if src.kind == "fit"]
+                if fits:  # walk the fit: its frame in the fit panel, its trajectory in the panels
+                    drv.execute_script("window.dash_clientside.set_props('source', {value: arguments[0]})", fits[0])
+                    time.sleep(6.0)
+                    handle.send_keys(Keys.ARROW_RIGHT)
+                    time.sleep(6.0)
                 leaf = json.dumps({"node": "head" if "head" in ex.q else ex.leaves[0], "type": "latent"},
                                   separators=(",", ":"))
                 la = drv.find_element(By.CSS_SELECTOR, f"[id='{leaf}'] .nsewdrag")
@@ -187,6 +193,8 @@ def main() -> int:
     ap.add_argument("--browser-clicks", type=int, default=20)
     ap.add_argument("--no-browser", action="store_true")
     ap.add_argument("--screenshot", default=None, help="save a screenshot here after a click in the head panel")
+    ap.add_argument("--fit", default=None, help="a fit (.npz of `hgplvm fit`) to add as a source (screenshot)")
+    ap.add_argument("--joints", default=None, help="with --fit: the joints it was fitted to")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -197,6 +205,10 @@ def main() -> int:
     t = time.perf_counter()
     ex = Explorer(model, layout, info=info)
     t_init = time.perf_counter() - t
+    if args.fit:
+        from estimators.explore import fit_source
+
+        fit_source(ex, args.fit, args.joints)
     t = time.perf_counter()
     ex.precompute()
     t_grid = time.perf_counter() - t

@@ -248,7 +248,8 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
         ex.timings.add(kind.split(" ")[0], ms)
         where = f"{src.name}, frame {fr}" if on_clip and src is not None else kind
         readout = f"{where} | server {ms:.1f} ms"
-        return ([patches[n] for n in out_nodes], main, fit if has_fit else no_update,
+        # a click leaves the fit panel on the walked fit frame (it shows the fit, not the moved latent)
+        return ([patches[n] for n in out_nodes], main, fit if has_fit and on_clip else no_update,
                 _state_to_json(state, src_i, fr), readout)
 
     @app.callback(Output("pose", "figure", allow_duplicate=True), Output("spread", "data"),

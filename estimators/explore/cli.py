@@ -28,7 +28,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--joints", default=None, help="with --fit: the joints file that was fitted (shown beside the fit)")
     p.add_argument("--clips", default=None, help="folder of BVH clips to project into the model and walk")
     p.add_argument("--clips-every", type=int, default=4, help="with --clips: every k-th frame (default 4)")
-    p.add_argument("--clips-max-frames", type=int, default=200, help="with --clips: frames per clip at most")
+    p.add_argument("--clips-max-frames", type=int, default=50,
+                   help="with --clips: frames per clip at most (default 50; projecting takes a while)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=8050, help="port (default 8050; 0 picks a free one)")
     p.add_argument("--grid", type=int, default=40, help="grid points per axis of the shading (default 40)")
@@ -39,7 +40,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def make_explorer(model: str, *, fit: str | None = None, joints: str | None = None, clips: str | None = None,
-                  clips_every: int = 4, clips_max_frames: int = 200, grid: int = 40, progress: bool = False) -> Any:
+                  clips_every: int = 4, clips_max_frames: int = 50, grid: int = 40, progress: bool = False) -> Any:
     """The :class:`~estimators.explore.core.Explorer` of a model file with its fit and clips added."""
     from .core import Explorer, clip_sources, fit_source, load_model
 

@@ -40,7 +40,6 @@ from typing import Any
 
 import numpy as np
 import torch
-
 from gpytorch.kernels import RBFKernel, ScaleKernel
 
 from hgplvm import HGPLVM
@@ -408,7 +407,7 @@ class Explorer:
 
     def frame_state(self, source: int, frame: int) -> State:
         """Every node's latent at ``frame`` of source ``source``: the stored ones, the rest from their
-        parents' means (roots not stored: the source's first root latent ... or zeros)."""
+        parents' means (a root the source lacks: zeros, its prior mean)."""
         src = self.sources[source]
         frame = int(np.clip(frame, 0, src.num_frames - 1))
         state: State = {}
@@ -418,7 +417,7 @@ class Explorer:
                     state[n] = np.array(src.latents[n][frame], dtype=np.float64)
                 elif n in self.parent and self.parent[n] in state:
                     p = self.parent[n]
-                    state.update(self._children_of(p, state[p]))
+                    state[n] = self._children_of(p, state[p])[n]
                 else:
                     state[n] = np.zeros(self.q[n])
         return state
@@ -627,7 +626,7 @@ def fit_source(explorer: Explorer, path: str | Path, joints: str | Path | None =
     return src
 
 
-def clip_sources(explorer: Explorer, folder: str | Path, *, every: int = 4, max_frames: int = 200,
+def clip_sources(explorer: Explorer, folder: str | Path, *, every: int = 4, max_frames: int = 50,
                  progress: bool = False) -> list[Source]:
     """BVH clips of a folder projected into the model (every ``every``-th frame, at most ``max_frames``
     per clip; :meth:`hgplvm.HGPLVM.project` with all latents free) as sources, with their data pose."""

@@ -222,7 +222,7 @@ def pose_figure(ex: Explorer, pose: Pose, data_joints: np.ndarray | None = None,
                        "title": {"text": "decoded pose (blue; marker size and colour: per-joint spread); "
                                  "grey: data frame", "font": {"size": 12}},
                        "legend": {"orientation": "h", "y": 0.0}, "showlegend": False,
-                       "scene": _scene("pose", {"x": 0, "y": 1, "z": 0}, {"x": 0.5, "y": 0.45, "z": 1.5})}}
+                       "scene": _scene("pose", {"x": 0, "y": 1, "z": 0}, {"x": 0.7, "y": 0.6, "z": 2.1})}}
 
 
 def columns_figure(mean: np.ndarray, var: np.ndarray | None, data: np.ndarray | None = None,

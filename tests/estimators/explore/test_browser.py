@@ -2,7 +2,8 @@
 no browser download): the page loads from the app alone, a click in the root's panel changes the pose, the
 frame slider moves the marker, and the browser console stays free of errors.
 
-Skips (fails in CI) without the browser; .ci/run installs it."""
+A drag of the root's circle moves its latent as well. Skips (fails in CI) without the browser; .ci/run
+installs it."""
 
 from __future__ import annotations
 
@@ -111,6 +112,13 @@ def test_page_click_slider_console(browser, served, explorer):
     assert x_marker == pytest.approx(x_click, abs=0.02 * span)
     readout = drv.find_element(By.ID, "readout").text
     assert "click root" in readout and "server" in readout, readout
+
+    # dragging the red circle moves the latent too (plotly's editable shape -> relayoutData)
+    circle = drv.find_element(By.CSS_SELECTOR, f"[id='{ROOT}'] .shapelayer path")
+    x_before = drv.execute_script(f"return {_gd(ROOT)}.data[3].x[0]")
+    ActionChains(drv).click_and_hold(circle).move_by_offset(-int(0.25 * w), 0).pause(0.2).release().perform()
+    _wait(drv, "return document.getElementById('readout').textContent.includes('drag root')")
+    _wait(drv, f"return {_gd(ROOT)}.data[3].x[0] < {x_before} - 0.05 * {span}")
 
     # the frame slider moves the marker (the root's current latent: the red cross and circle)
     marker_js = f"return JSON.stringify([{_gd(ROOT)}.data[3].x, {_gd(ROOT)}.layout.shapes[0].x0])"

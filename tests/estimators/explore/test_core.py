@@ -32,7 +32,8 @@ def test_node_eval_matches_predict(explorer, explore_model):
         np.testing.assert_allclose(m.numpy(), m0.numpy(), rtol=1e-9, atol=1e-11)
         np.testing.assert_allclose(v.numpy(), v0.numpy(), rtol=1e-9, atol=1e-12)
         J = ev.jacobian(x[0])
-        J0 = torch.autograd.functional.jacobian(lambda z: node.predict(post, z[None], with_var=False)[0][0], x[0])
+        J0 = torch.autograd.functional.jacobian(
+            lambda z, node=node, post=post: node.predict(post, z[None], with_var=False)[0][0], x[0])
         np.testing.assert_allclose(J.numpy(), J0.numpy(), rtol=1e-7, atol=1e-9)
 
 
@@ -193,3 +194,21 @@ def test_cli_errors(tmp_path, capsys):
     assert args.host == "127.0.0.1" and args.port == 0
     assert main(["explore", str(tmp_path / "missing.safetensors")]) == 2
     assert "no model file" in capsys.readouterr().err
+
+
+def test_source_with_some_nodes_follows_the_tree(explorer, explore_model):
+    """A source that stores the root and one leaf: the leaf keeps its values, the rest decode from the root."""
+    from estimators.explore import Source
+
+    ex = Explorer(explore_model.prior, explore_model.layout, grid_size=8)
+    root = np.array([[0.3, -0.2, 0.5], [1.0, 0.0, -1.0]])
+    head = np.array([[2.0, 2.0], [-2.0, -2.0]])
+    ex.add_source(Source("partial", "fit", {"root": root, "head": head}))
+    st = ex.frame_state(len(ex.sources) - 1, 1)
+    with torch.no_grad():
+        dec = explore_model.prior.decode(torch.as_tensor(root[1:]))
+    for n in ex.order:
+        want = head[1] if n == "head" else dec.latents[n][0].numpy()
+        np.testing.assert_allclose(st[n], want, rtol=1e-9, atol=1e-11, err_msg=n)
+    with pytest.raises(ValueError, match=r"must be \(T, 2\)"):
+        ex.add_source(Source("bad", "fit", {"head": np.zeros((2, 3))}))
