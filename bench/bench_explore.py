@@ -128,8 +128,8 @@ def browser(ex: Explorer, clicks: int, seed: int, screenshot: str | None) -> dic
             t = time.perf_counter()
             drv.get(srv.url)
             js_ready = ("const p = document.getElementById('pose'); const r = document.getElementById(arguments[0]);"
-                        "return !!(p && r && p.querySelector('.js-plotly-plot') && p.querySelector('.js-plotly-plot')._fullLayout"
-                        " && r.querySelector('.js-plotly-plot')._fullLayout)")
+                        "return !!(p?.querySelector('.js-plotly-plot')?._fullLayout"
+                        " && r?.querySelector('.js-plotly-plot')?._fullLayout)")
             while not drv.execute_script(js_ready, root_id):
                 time.sleep(0.05)
             res["load"].append(1e3 * (time.perf_counter() - t))

@@ -142,7 +142,7 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
         ]),
         dcc.Graph(id="pose", figure=main0, config={"displaylogo": False, "displayModeBar": False}),
         html.Div(id="fit-box", style={} if has_fit else {"display": "none"},
-                 children=[dcc.Graph(id="fit", figure=fit0, config={"displaylogo": False})]),
+                 children=[dcc.Graph(id="fit", figure=fit0, config={"displaylogo": False, "displayModeBar": False})]),
         html.Div(className="help", children=[
             "Panels: one per node of the tree (root on top). Shading: the node's GP posterior variance over its "
             "prior variance (white: pinned by training frames). Dots: training frames by clip. Red: the "

@@ -66,6 +66,8 @@ class Source:
         grey "data" pose (or columns) beside the decoded one.
     fit_joints, observed : (T, P, 3) or None
         A fit's camera-space joints, and the observed joints it was fitted to (``--fit`` / ``--joints``).
+    rotation : (T, 3, 3) or None
+        A fit's model-to-camera rotations (the fit view turns the model's up axis up).
     frames : (T,) int
         Frame numbers shown on the slider (training frame index, clip frame, fit frame).
     """
@@ -77,6 +79,7 @@ class Source:
     fit_joints: np.ndarray | None = None
     observed: np.ndarray | None = None
     frames: np.ndarray | None = None
+    rotation: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -604,6 +607,7 @@ def fit_source(explorer: Explorer, path: str | Path, joints: str | Path | None =
         keys = list(f.keys())
         lat = {k.removeprefix("latent_"): np.asarray(f[k], dtype=np.float64) for k in keys if k.startswith("latent_")}
         fitted = np.asarray(f["joints"], dtype=np.float64) if "joints" in f else None
+        rotation = np.asarray(f["rotation"], dtype=np.float64) if "rotation" in f else None
     lat.pop("residual", None)  # the fit's feature residual (FitOptions.residual), not a node's latent
     unknown = sorted(set(lat) - set(explorer.q))
     if unknown:
@@ -621,7 +625,7 @@ def fit_source(explorer: Explorer, path: str | Path, joints: str | Path | None =
         if observed.ndim != 3 or observed.shape[0] != T or observed.shape[2] != 3:
             raise ValueError(f"{joints}: observed joints must be ({T}, P, 3) like the fit's frames, got {observed.shape}")
     src = Source(f"fit {path.name}", "fit", lat, None, fitted, observed,
-                 frames=np.arange(next(iter(lat.values())).shape[0]))
+                 frames=np.arange(next(iter(lat.values())).shape[0]), rotation=rotation)
     explorer.add_source(src)
     return src
 

@@ -258,8 +258,13 @@ def fit_figure(ex: Explorer, source: Source | None, frame: int, height: int = 38
             O = source.observed[t]
             ok = np.isfinite(O).all(-1)
             data[1]["x"], data[1]["y"], data[1]["z"] = _r(O[ok, 0]), _r(O[ok, 1]), _r(O[ok, 2])
+    up = {"x": 0.0, "y": -1.0, "z": 0.0}  # a camera's y points down
+    if source is not None and source.rotation is not None and source.rotation.shape[0]:
+        u = source.rotation[0][:, 1]  # the model's up axis (y) in camera space
+        up = {"x": float(u[0]), "y": float(u[1]), "z": float(u[2])}
     return {"data": data, "layout": {"height": height, "margin": {"l": 0, "r": 0, "t": 28, "b": 0},
-                                     "uirevision": "fit", "showlegend": True, "legend": {"x": 0, "y": 1},
+                                     "uirevision": f"fit-{source.name if source is not None else ''}",
+                                     "showlegend": True, "legend": {"x": 0, "y": 1},
                                      "title": {"text": "fit, camera space: fitted (blue) and observed (red) joints",
                                                "font": {"size": 12}},
-                                     "scene": _scene("fit", {"x": 0, "y": -1, "z": 0})}}
+                                     "scene": _scene("fit", up)}}

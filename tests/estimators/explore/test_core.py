@@ -179,6 +179,14 @@ def test_fit_source(tmp_path, explorer, explore_model):
     st = ex.frame_state(len(ex.sources) - 1, 1)
     for n in ex.order:
         np.testing.assert_allclose(st[n], res.latents[n][1])
+    from estimators.explore.figures import fit_figure
+
+    fig = fit_figure(ex, src, 1)
+    P = np.stack([[v for v in fig["data"][0][k] if v is not None] for k in "xyz"], 1)
+    drawn = np.isclose(P[:, None], res.joints[1][None], atol=1e-4).all(-1).any(0)
+    assert drawn.all()  # every fitted joint of frame 1 is a bone end in the fit view
+    up = fig["layout"]["scene"]["camera"]["up"]
+    np.testing.assert_allclose([up[k] for k in "xyz"], res.rotation[0][:, 1], atol=1e-12)
     np.save(tmp_path / "bad.npy", truth[:2])
     with pytest.raises(ValueError, match="observed joints"):
         fit_source(ex, path, tmp_path / "bad.npy")
