@@ -617,10 +617,9 @@ def fit_source(explorer: Explorer, path: str | Path, joints: str | Path | None =
         raise ValueError(f"{path}: no latent_<node> arrays (keys {keys}); write it with `hgplvm fit --out`")
     observed = None
     if joints is not None:
-        from ..cli import _read_joints
+        from ..joints_file import read_joints
 
-        observed, _ = _read_joints(str(joints))
-        observed = np.asarray(observed, dtype=np.float64)
+        observed = np.asarray(read_joints(joints).joints, dtype=np.float64)
         T = next(iter(lat.values())).shape[0]
         if observed.ndim != 3 or observed.shape[0] != T or observed.shape[2] != 3:
             raise ValueError(f"{joints}: observed joints must be ({T}, P, 3) like the fit's frames, got {observed.shape}")
