@@ -259,7 +259,10 @@ class HGPLVM(gpytorch.Module):
         for kk in kernels:
             if hasattr(kk, "base_kernel"):
                 kk.outputscale = var
-                kk.base_kernel.lengthscale = torch.ones_like(kk.base_kernel.lengthscale)
+                # start at 1 (unit-variance latents), or above a floor of 1 or more: a value on the floor
+                # has an infinite raw parameter and the first step is non-finite
+                floor = float(getattr(kk.base_kernel.raw_lengthscale_constraint, "lower_bound", 0.0))
+                kk.base_kernel.lengthscale = torch.full_like(kk.base_kernel.lengthscale, max(1.0, 1.5 * floor))
             elif isinstance(kk, gpytorch.kernels.LinearKernel):
                 kk.variance = torch.full_like(kk.variance, var * 0.1)
         if node.fixed_noise is None:

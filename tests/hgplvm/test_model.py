@@ -246,3 +246,17 @@ def test_projection_bad_input():
         model.project(Y, np.zeros(7, dtype=bool))
     with pytest.raises(ValueError, match="no rows"):
         model.project(np.zeros((0, 7)))
+
+
+@pytest.mark.parametrize("floor", [1.0, 2.0])
+def test_training_with_a_lengthscale_floor_of_one_or_more_takes_finite_steps(floor):
+    # the initial lengthscale (1) on or below the floor made the raw parameter infinite: 0 iterations
+    model = HGPLVM(toy_tree(), toy_data(40), lengthscale_floor=floor)
+    for node in model.nodes.values():
+        assert torch.isfinite(node.kernel.base_kernel.raw_lengthscale).all()
+        assert (node.lengthscale > floor).all()
+    with torch.no_grad():
+        f0 = float(model.log_joint())
+    assert math.isfinite(f0)
+    states = model.fit(max_iter=5)
+    assert len(states) == 5 and math.isfinite(states[-1].objective) and states[-1].objective > f0
