@@ -6,7 +6,8 @@ are predicted from the other columns by
 - each trained model given with ``--model NAME=PATH`` (an H-GPLVM tree or a flat GPLVM):
   :meth:`hgplvm.HGPLVM.project` with the leg's columns masked (``NAME``), and as diagnostics
   ``NAME:full`` (nothing masked: what the model can represent of the leg) and ``NAME:leg`` (only the
-  leg's own columns observed: the leaf's reconstruction of its own data);
+  leg's own columns observed: the leaf's reconstruction of its own data); with ``--mode`` also
+  ``NAME:mode``, projected with ``missing="mode"`` (joint MAP over latents and the hidden columns);
 - ``pca``: the Gaussian conditional of probabilistic PCA (``--pca-dim`` components) of the regressors'
   training frames;
 - ``knn``: k nearest neighbours (``--k``, weights 1 / distance) on the standardised visible columns;
@@ -117,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--starts", type=int, default=4, help="HGPLVM.project starts")
     p.add_argument("--max-iter", type=int, default=100, help="HGPLVM.project L-BFGS iterations")
     p.add_argument("--diagnostics", action="store_true", help="also NAME:full and NAME:leg")
+    p.add_argument("--mode", action="store_true", help="also NAME:mode, projected with missing='mode'")
     p.add_argument("--json", default=None, help="write the per-leg figures here")
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
@@ -153,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         pts = leg_points(layout, leg)
         err = np.linalg.norm(fk_points(layout, Y)[:, pts] - true_pts[:, pts], axis=-1).mean() * 1000
         results.setdefault(name, {})[leg] = float(err)
+        print(f"    {leg:<16} {name:<22} {err:6.1f} mm", flush=True)
 
     for leg in LEGS:
         s, e = layout.part_columns[leg]
@@ -170,16 +173,18 @@ def main(argv: list[str] | None = None) -> int:
             for name in ("knn", "ridge"):
                 score(f"{name}@model_frames", leg, small[name])
         for mname, dm in models.items():
-            variants = {mname: ~hidden}
+            variants = {mname: (~hidden, "marginal")}
+            if a.mode:
+                variants[mname + ":mode"] = (~hidden, "mode")
             if a.diagnostics:
-                variants[mname + ":full"] = np.ones_like(hidden)
-                variants[mname + ":leg"] = hidden
-            for vname, mask in variants.items():
+                variants[mname + ":full"] = (np.ones_like(hidden), "marginal")
+                variants[mname + ":leg"] = (hidden, "marginal")
+            for vname, (mask, missing) in variants.items():
                 t0 = time.perf_counter()
-                proj = dm.prior.project(Yt, torch.as_tensor(mask), starts=a.starts, max_iter=a.max_iter)
+                proj = dm.prior.project(Yt, torch.as_tensor(mask), starts=a.starts, max_iter=a.max_iter,
+                                        missing=missing)
                 score(vname, leg, proj.mean[:, s:e].detach().numpy())
                 seconds[vname] = seconds.get(vname, 0.0) + time.perf_counter() - t0
-        print(f"  {leg} done", flush=True)
 
     short = {"back_left_leg": "bL", "front_left_leg": "fL", "back_right_leg": "bR", "front_right_leg": "fR"}
     print(f"\n{'method':<22}{'mean':>7}" + "".join(f"{short[leg]:>7}" for leg in LEGS) + f"{'s':>8}")

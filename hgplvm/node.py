@@ -264,18 +264,25 @@ class LatentNode(gpytorch.Module):
         return mean.reshape(*batch, -1), var
 
     def predictive_log_density(
-        self, post: NodePosterior, x: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None
+        self, post: NodePosterior, x: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None,
+        *, missing: str = "marginal",
     ) -> torch.Tensor:
         """``log N(t | mean(x), var(x) + noise)`` summed over target columns; (...,) for x (..., q), t (..., d).
 
-        ``mask`` (..., d) of booleans selects observed columns (others contribute nothing).
+        ``mask`` (..., d) of booleans selects observed columns. ``missing``: ``"marginal"`` (default) the
+        other columns contribute nothing (they are integrated out); ``"mode"`` each unobserved column
+        contributes its density at its own predictive mean, ``-(log var + log 2 pi) / 2``: the maximum over
+        the missing values, so that maximising over ``x`` is joint MAP over latents and missing columns.
         """
+        if missing not in ("marginal", "mode"):
+            raise ValueError(f"missing must be 'marginal' or 'mode', got {missing!r}")
         mean, var = self.predict(post, x, include_noise=True)
         assert var is not None
         r2 = (t - mean) ** 2
         if mask is not None:
             r2 = torch.where(mask, r2, torch.zeros_like(r2))
-            count = mask.to(r2.dtype).sum(-1)
+            count = mask.to(r2.dtype).sum(-1) if missing == "marginal" else torch.full(
+                r2.shape[:-1], float(r2.shape[-1]), dtype=r2.dtype, device=r2.device)
         else:
             count = torch.full(r2.shape[:-1], float(r2.shape[-1]), dtype=r2.dtype, device=r2.device)
         return -0.5 * (r2.sum(-1) / var + count * (torch.log(var) + math.log(2 * math.pi)))

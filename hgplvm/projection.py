@@ -95,7 +95,7 @@ def nearest_training_frames(
 
 
 def _objective(model: HGPLVM, root: str, lat: dict[str, torch.Tensor], Yn: torch.Tensor,
-               m: torch.Tensor, free: str) -> torch.Tensor:
+               m: torch.Tensor, free: str, missing: str = "marginal") -> torch.Tensor:
     posts = model.posteriors()
     if free == "root":
         # children follow their parents' posterior means; only the root prior and the leaves remain
@@ -110,7 +110,8 @@ def _objective(model: HGPLVM, root: str, lat: dict[str, torch.Tensor], Yn: torch
         if leaf not in lat:
             continue
         cols = model.leaf_columns(leaf)
-        total = total + model.nodes[leaf].predictive_log_density(posts[leaf], lat[leaf], Yn[:, cols], m[:, cols])
+        total = total + model.nodes[leaf].predictive_log_density(posts[leaf], lat[leaf], Yn[:, cols], m[:, cols],
+                                                                 missing=missing)
     return total
 
 
@@ -123,6 +124,7 @@ def project(
     starts: int = 4,
     max_iter: int = 100,
     free: str = "all",
+    missing: str = "marginal",
     progress: bool = False,
 ) -> Projection:
     """Find latents for new rows of Y.
@@ -141,7 +143,14 @@ def project(
         L-BFGS iterations (each with a strong-Wolfe line search), for all rows and starts at once.
     free : {"all", "root"}
         Optimise every node's latent jointly (default), or only the root's with the children decoded.
+    missing : {"marginal", "mode"}
+        Unobserved columns are integrated out (default: they add nothing, so a hidden leaf's latent may
+        sit where its GP is unsure and decode towards the mean pose), or maximised over as well
+        (``"mode"``: each adds its log predictive variance, which keeps a hidden leaf where its GP has
+        training data; see :meth:`hgplvm.LatentNode.predictive_log_density`).
     """
+    if missing not in ("marginal", "mode"):
+        raise ValueError(f"missing must be 'marginal' or 'mode', got {missing!r}")
     if free not in ("all", "root"):
         raise ValueError(f"free must be 'all' or 'root', got {free!r}")
     if starts < 1:
@@ -150,7 +159,7 @@ def project(
     roots = [model._pick_root(root)] if root is not None or len(model.spec.roots) == 1 else list(model.spec.roots)
     best: Projection | None = None
     for r in tqdm(roots, desc="project", disable=not progress or len(roots) == 1, leave=False):
-        res = _project_under(model, r, Yn, m, starts, max_iter, free)
+        res = _project_under(model, r, Yn, m, starts, max_iter, free, missing)
         if best is None:
             best = res
             continue
@@ -169,7 +178,7 @@ def project(
 
 
 def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, starts: int,
-                   max_iter: int, free: str) -> Projection:
+                   max_iter: int, free: str, missing: str = "marginal") -> Projection:
     B = Yn.shape[0]
     rows = model._rows.get(root)
     idx = nearest_training_frames(model, Yn, m, starts, rows)  # (B, S) local to the root's rows
@@ -190,7 +199,7 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
         def fun(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
             parts = dict(zip(free_names, torch.split(x, dims, dim=1), strict=True))
             lat = {k: parts[k] if k in parts else init[k][rows] for k in names}
-            return -_objective(model, root, lat, Yr[rows], mr[rows], free)
+            return -_objective(model, root, lat, Yr[rows], mr[rows], free, missing)
 
         if iters <= 0:
             return {k: v.detach() for k, v in init.items()}
@@ -200,7 +209,7 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
         return {k: parts[k].detach() if k in parts else init[k].detach() for k in names}
 
     def score(lat: dict[str, torch.Tensor], Yr: torch.Tensor, mr: torch.Tensor) -> torch.Tensor:
-        lp = _objective(model, root, lat, Yr, mr, free)
+        lp = _objective(model, root, lat, Yr, mr, free, missing)
         return torch.where(torch.isfinite(lp), lp, torch.full_like(lp, -torch.inf))
 
     # phase 1: every start for a few iterations; phase 2: the best start per row to the end

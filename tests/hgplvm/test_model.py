@@ -260,3 +260,24 @@ def test_training_with_a_lengthscale_floor_of_one_or_more_takes_finite_steps(flo
     assert math.isfinite(f0)
     states = model.fit(max_iter=5)
     assert len(states) == 5 and math.isfinite(states[-1].objective) and states[-1].objective > f0
+
+
+def test_projection_missing_mode_keeps_a_hidden_leaf_where_its_gp_is_sure():
+    Y = toy_data(80)
+    model = HGPLVM(toy_tree(), Y[::2])
+    model.fit(max_iter=60)
+    Ynew = Y[1::2][:15]
+    mask = np.ones(7, dtype=bool)
+    mask[3:] = False
+    marg = model.project(Ynew, mask)
+    mode = model.project(Ynew, mask, missing="mode")
+    # "mode" counts the hidden columns' log predictive variance: it can only lower that variance
+    # relative to the marginal solution (up to the optimiser), and still fills the part in
+    assert float(mode.var[:, 3:].mean()) <= float(marg.var[:, 3:].mean()) * 1.01
+    err = float((mode.mean[:, 3:] - torch.tensor(Ynew[:, 3:])).pow(2).mean().sqrt())
+    assert err < 0.2, err
+    # with every column observed the two coincide
+    full_a, full_b = model.project(Ynew), model.project(Ynew, missing="mode")
+    assert torch.allclose(full_a.mean, full_b.mean)
+    with pytest.raises(ValueError, match="missing must be"):
+        model.project(Ynew, mask, missing="impute")
