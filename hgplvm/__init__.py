@@ -11,12 +11,12 @@ down the tree, projection of new (partial) data, and saving to safetensors.
 
 from __future__ import annotations
 
-from .io import ModelFileError
+from .io import ModelFileError, ModelFileWarning
 from .linalg import JitterWarning, NotPositiveDefiniteError
 from .model import HGPLVM, Decoded
 from .node import LatentNode
 from .projection import Projection
-from .spec import NodeSpec, TreeSpec
+from .spec import NodeSpec, SpecError, TreeSpec
 from .training import FitState, TrainingWarning
 
 __version__ = "0.1.0"
@@ -25,11 +25,13 @@ __all__ = [
     "HGPLVM",
     "TreeSpec",
     "NodeSpec",
+    "SpecError",
     "LatentNode",
     "Decoded",
     "Projection",
     "FitState",
     "ModelFileError",
+    "ModelFileWarning",
     "JitterWarning",
     "NotPositiveDefiniteError",
     "TrainingWarning",
