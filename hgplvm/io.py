@@ -139,8 +139,14 @@ def save(model: HGPLVM, path: str | os.PathLike[str]) -> None:
     if bad is not None:
         raise ValueError(f"not saving {path}: tensor {bad!r} of the model contains NaN or inf")
     cfg = json.loads(json.dumps(_config(model)))  # what load will see (tuples -> lists)
+    from .encoder import HEADER_KEY, encoder_tensors
+
+    enc_tensors, enc_configs = encoder_tensors(model)  # amortised-inference encoders (hgplvm.encoder)
+    tensors.update(enc_tensors)
     cfg["checksum"] = digest(cfg, tensors)
     meta = {FORMAT: json.dumps(cfg)}
+    if enc_configs:
+        meta[HEADER_KEY] = json.dumps(enc_configs)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -266,6 +272,7 @@ def load(path: str | os.PathLike[str], *, device: torch.device | str | None = No
         raise ModelFileError(f"{path}: checksum mismatch: the file is corrupt (its data or config changed after "
                              "it was saved)")
     spec, options, N, D, dtype, has_times = _check_config(path, cfg)
+    enc_tensors = {k: tensors.pop(k) for k in list(tensors) if k.startswith("encoder.")}
 
     def check_tensor(k: str, dt: torch.dtype, shape: tuple[int, ...]) -> torch.Tensor:
         if k not in tensors:
@@ -313,5 +320,18 @@ def load(path: str | os.PathLike[str], *, device: torch.device | str | None = No
         model.load_state_dict({k: t.to(device=model.device) for k, t in tensors.items()})
     except (RuntimeError, ValueError) as e:
         raise ModelFileError(f"{path}: tensors do not fit the model ({str(e)[:300]})") from None
+    _load_encoders(model, path, meta, enc_tensors)
     return model
+
+
+def _load_encoders(model: HGPLVM, path: Path, meta: Mapping[str, str], tensors: dict[str, torch.Tensor]) -> None:
+    """Attach the file's encoders (:mod:`hgplvm.encoder`); a file without any loads as before."""
+    from .encoder import HEADER_KEY, restore_encoders
+
+    if HEADER_KEY not in meta and not tensors:
+        return
+    try:
+        restore_encoders(model, json.loads(meta.get(HEADER_KEY, "{}")), tensors)
+    except (json.JSONDecodeError, ValueError) as e:
+        raise ModelFileError(f"{path}: {str(e)[:300]}") from None
 

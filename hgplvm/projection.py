@@ -140,6 +140,8 @@ def project(
     max_iter: int = 100,
     free: str = "all",
     missing: str = "marginal",
+    init: str = "nearest",
+    refine: int | None = None,
     progress: bool = False,
 ) -> Projection:
     """Find latents for new rows of Y.
@@ -163,9 +165,28 @@ def project(
         sit where its GP is unsure and decode towards the mean pose), or maximised over as well
         (``"mode"``: each adds its log predictive variance, which keeps a hidden leaf where its GP has
         training data; see :meth:`hgplvm.LatentNode.predictive_log_density`).
+    init : {"nearest", "encoder"}
+        Start from the latents of the nearest training frames (multi-start, default) or from the model's
+        encoder (:mod:`hgplvm.encoder`, one start; the model must have a ``"targets"`` encoder).
+    refine : int, optional
+        With ``init="encoder"``: L-BFGS iterations from the encoder's latents (default ``max_iter``); 0
+        returns the encoder's latents themselves, decoded.
     """
     if missing not in ("marginal", "mode"):
         raise ValueError(f"missing must be 'marginal' or 'mode', got {missing!r}")
+    if init not in ("nearest", "encoder"):
+        raise ValueError(f"init must be 'nearest' or 'encoder', got {init!r}")
+    if refine is not None and (init != "encoder" or refine < 0):
+        raise ValueError(f"refine (got {refine}) needs init='encoder' and must be >= 0")
+    encoder = None
+    if init == "encoder":
+        from .encoder import TARGETS, get_encoder
+
+        encoder = get_encoder(model, TARGETS)
+        if encoder is None:
+            raise ValueError("init='encoder' needs a model with an encoder: train one with "
+                             "hgplvm.encoder.train_target_encoder(model)")
+        max_iter = max_iter if refine is None else refine
     if free not in ("all", "root"):
         raise ValueError(f"free must be 'all' or 'root', got {free!r}")
     for name, v, low in (("starts", starts, 1), ("max_iter", max_iter, 0)):
@@ -175,7 +196,7 @@ def project(
     roots = [model._pick_root(root)] if root is not None or len(model.spec.roots) == 1 else list(model.spec.roots)
     best: Projection | None = None
     for r in tqdm(roots, desc="project", disable=not progress or len(roots) == 1, leave=False):
-        res = _project_under(model, r, Yn, m, starts, max_iter, free, missing)
+        res = _project_under(model, r, Yn, m, starts, max_iter, free, missing, encoder)
         if best is None:
             best = res
             continue
@@ -194,18 +215,24 @@ def project(
 
 
 def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, starts: int,
-                   max_iter: int, free: str, missing: str = "marginal") -> Projection:
+                   max_iter: int, free: str, missing: str = "marginal", encoder: Any = None) -> Projection:
     B = Yn.shape[0]
-    rows = model._rows.get(root)
-    idx = nearest_training_frames(model, Yn, m, starts, rows)  # (B, S) local to the root's rows
-    S = idx.shape[1]
-    global_idx = idx if rows is None else rows[idx]
     names = model._below(root)
     init: dict[str, torch.Tensor] = {}
-    for name in names:
-        X = model.nodes[name].X.detach()
-        sel = idx if name == root else global_idx
-        init[name] = X[sel.reshape(-1)].clone()
+    if encoder is not None:
+        S = 1
+        with torch.no_grad():
+            out = encoder(Yn, m)
+        init = {name: out[name].to(model.dtype) for name in names}
+    else:
+        rows = model._rows.get(root)
+        idx = nearest_training_frames(model, Yn, m, starts, rows)  # (B, S) local to the root's rows
+        S = idx.shape[1]
+        global_idx = idx if rows is None else rows[idx]
+        for name in names:
+            X = model.nodes[name].X.detach()
+            sel = idx if name == root else global_idx
+            init[name] = X[sel.reshape(-1)].clone()
     free_names = [root] if free == "root" else names
 
     dims = [init[k].shape[1] for k in free_names]

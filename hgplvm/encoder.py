@@ -1,0 +1,321 @@
+"""Amortised inference: a small torch MLP from (masked) observations to the latents of every node.
+
+Projection (:mod:`hgplvm.projection`) finds a new frame's latents by optimisation from the latents of the
+nearest training frames. An encoder learns that map once, after the GP is trained: from a row of
+observations (values plus a mask of which are observed) straight to every node's latent, so that a new
+frame costs one forward pass. It serves as the start of the optimisation (``init="encoder"``) or, with no
+refinement, as the answer.
+
+:class:`LatentEncoder` is the network (inputs standardised, the values of unobserved inputs replaced by
+0 and the mask appended as 0/1 indicators; outputs standardised per latent dimension).
+:func:`train_encoder` fits one by mini-batch Adam on samples from a callable; :func:`train_target_encoder`
+is the model's own encoder: its inputs are the model's standardised data columns, and it is trained on the
+training frames with random masks of whole leaves (the tree's parts), to the training latents.
+
+Encoders are kept on the model by name (:func:`attach_encoder`, :func:`get_encoder`; ``"targets"`` is the
+model's own) outside its ``state_dict``, so training and the posterior caches never see them. They are
+saved in the model file: tensors under ``encoder.<name>.``, their config as JSON under the header key
+:data:`HEADER_KEY` (:mod:`hgplvm.io`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+if TYPE_CHECKING:
+    from .model import HGPLVM
+
+__all__ = [
+    "LatentEncoder", "train_encoder", "train_target_encoder", "attach_encoder", "get_encoder",
+    "encoder_names", "HEADER_KEY", "TARGETS",
+]
+
+#: Header key of the encoders' configs in a model file.
+HEADER_KEY = "hgplvm.encoders"
+#: Name of a model's own encoder (inputs: its standardised data columns).
+TARGETS = "targets"
+_VERSION = 1
+_ATTR = "_hgplvm_encoders"
+
+
+class LatentEncoder(torch.nn.Module):
+    """MLP ``(values (B, F), mask (B, F)) -> {node: latent (B, q)}``.
+
+    Parameters
+    ----------
+    num_inputs : int
+        F, the input values per row.
+    outputs : sequence of (name, q)
+        The latent groups it predicts, in order.
+    hidden : sequence of int
+        Widths of the hidden layers (SiLU between layers).
+    kind : str
+        What the inputs are (``"targets"``: the model's standardised columns; others are the caller's,
+        e.g. canonicalised 3D joints), checked by users of the encoder.
+    extra : dict
+        JSON-able data its user needs beside the weights (saved in the file's header; keep it small).
+    """
+
+    def __init__(self, num_inputs: int, outputs: Sequence[tuple[str, int]], hidden: Sequence[int] = (256, 256),
+                 *, kind: str = TARGETS, extra: Mapping[str, Any] | None = None) -> None:
+        super().__init__()
+        if num_inputs < 1 or not outputs:
+            raise ValueError(f"an encoder needs inputs and outputs, got {num_inputs} inputs, outputs {list(outputs)}")
+        self.num_inputs = int(num_inputs)
+        self.outputs = [(str(n), int(q)) for n, q in outputs]
+        self.hidden = [int(h) for h in hidden]
+        self.kind = str(kind)
+        self.extra = dict(extra or {})
+        nout = sum(q for _, q in self.outputs)
+        layers: list[torch.nn.Module] = []
+        width = 2 * self.num_inputs
+        for h in self.hidden:
+            layers += [torch.nn.Linear(width, h), torch.nn.SiLU()]
+            width = h
+        layers.append(torch.nn.Linear(width, nout))
+        self.net = torch.nn.Sequential(*layers)
+        self.register_buffer("in_mean", torch.zeros(self.num_inputs))
+        self.register_buffer("in_scale", torch.ones(self.num_inputs))
+        self.register_buffer("out_mean", torch.zeros(nout))
+        self.register_buffer("out_scale", torch.ones(nout))
+
+    @property
+    def num_outputs(self) -> int:
+        return sum(q for _, q in self.outputs)
+
+    def config(self) -> dict[str, Any]:
+        """JSON-able description (everything but the tensors)."""
+        return {"version": _VERSION, "num_inputs": self.num_inputs, "outputs": [list(o) for o in self.outputs],
+                "hidden": self.hidden, "kind": self.kind, "extra": self.extra}
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> LatentEncoder:
+        if cfg.get("version") != _VERSION:
+            raise ValueError(f"encoder config version {cfg.get('version')!r}; this library reads {_VERSION}")
+        return cls(int(cfg["num_inputs"]), [(str(n), int(q)) for n, q in cfg["outputs"]],
+                   [int(h) for h in cfg["hidden"]], kind=str(cfg["kind"]), extra=dict(cfg.get("extra", {})))
+
+    def _check(self, x: torch.Tensor, mask: torch.Tensor) -> None:
+        if x.ndim != 2 or x.shape[1] != self.num_inputs:
+            raise ValueError(f"encoder input must be (B, {self.num_inputs}), got shape {tuple(x.shape)}")
+        if mask.shape != x.shape or mask.dtype != torch.bool:
+            raise ValueError(f"encoder mask must be boolean of shape {tuple(x.shape)}, got {mask.dtype} "
+                             f"{tuple(mask.shape)}")
+
+    def forward_flat(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """All latents concatenated ``(B, sum q)``; unobserved values are ignored (may be NaN)."""
+        self._check(x, mask)
+        p = self.in_mean
+        xs = torch.where(mask, (x.to(p.dtype) - p) / self.in_scale, torch.zeros((), dtype=p.dtype))
+        out = self.net(torch.cat([xs, mask.to(p.dtype)], dim=1))
+        return out * self.out_scale + self.out_mean
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:  # type: ignore[override]
+        """Latents ``{name: (B, q)}`` of rows ``x`` (B, F) with ``mask`` (B, F) bool (True = observed)."""
+        flat = self.forward_flat(x, mask)
+        return dict(zip([n for n, _ in self.outputs], torch.split(flat, [q for _, q in self.outputs], dim=1),
+                        strict=True))
+
+    @torch.no_grad()
+    def set_normalisation(self, x: torch.Tensor, mask: torch.Tensor, z: torch.Tensor) -> None:
+        """Input and output standardisation from samples (observed inputs only)."""
+        m = mask.to(x.dtype)
+        cnt = m.sum(0).clamp_min(1.0)
+        mu = (torch.nan_to_num(x) * m).sum(0) / cnt
+        var = ((torch.nan_to_num(x) - mu) ** 2 * m).sum(0) / cnt
+        self.in_mean.copy_(mu.to(self.in_mean.dtype))
+        self.in_scale.copy_(var.sqrt().clamp_min(1e-6).to(self.in_scale.dtype))
+        self.out_mean.copy_(z.mean(0).to(self.out_mean.dtype))
+        self.out_scale.copy_(z.std(0).clamp_min(1e-6).to(self.out_scale.dtype))
+
+
+#: sampler(generator, batch size) -> (values (B, F), mask (B, F) bool, target latents (B, sum q))
+Sampler = Callable[[np.random.Generator, int], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def train_encoder(
+    encoder: LatentEncoder,
+    sample: Sampler,
+    *,
+    steps: int = 3000,
+    batch: int = 256,
+    lr: float = 3e-3,
+    weight_decay: float = 0.0,
+    loss_weights: torch.Tensor | None = None,
+    seed: int = 0,
+    progress: bool = False,
+    validate: Callable[[LatentEncoder], float] | None = None,
+    validate_every: int = 0,
+) -> dict[str, Any]:
+    """Fit ``encoder`` by Adam on fresh samples each step (cosine-decayed learning rate).
+
+    The loss is the weighted squared error of the latents, ``mean(sum_k w_k (z_k - zhat_k)^2)``, with
+    ``loss_weights`` (sum q,) (default 1; e.g. inverse squared lengthscales, so that an error counts by how
+    much it moves the decoded output). The normalisation comes from a first batch of 4096 samples.
+    Returns a record: ``seconds``, ``steps``, the final training loss and, with ``validate``, its history.
+    """
+    if steps < 1 or batch < 1:
+        raise ValueError(f"steps and batch must be >= 1, got {steps}, {batch}")
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    t0 = time.perf_counter()
+    x, m, z = sample(rng, max(batch, 4096))
+    encoder.set_normalisation(x, m, z)
+    w = (torch.ones(encoder.num_outputs) if loss_weights is None else loss_weights.reshape(-1)).float()
+    if w.shape[0] != encoder.num_outputs:
+        raise ValueError(f"loss_weights must have {encoder.num_outputs} entries, got {w.shape[0]}")
+    opt = torch.optim.AdamW(encoder.parameters(), lr=lr, weight_decay=weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
+    history: list[tuple[int, float]] = []
+    ema = None
+    encoder.train()
+    for step in tqdm(range(steps), desc="encoder", disable=not progress, leave=False):
+        x, m, z = sample(rng, batch)
+        pred = encoder.forward_flat(x, m)
+        err = pred - z.to(pred.dtype)
+        loss = (err * err * w).sum(1).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        lv = float(loss.detach())
+        ema = lv if ema is None else 0.98 * ema + 0.02 * lv
+        if validate is not None and validate_every and (step + 1) % validate_every == 0:
+            encoder.eval()
+            history.append((step + 1, float(validate(encoder))))
+            encoder.train()
+    encoder.eval()
+    if not all(torch.isfinite(p).all() for p in encoder.parameters()):
+        raise RuntimeError("encoder training diverged (non-finite weights); lower lr")
+    return {"seconds": time.perf_counter() - t0, "steps": steps, "batch": batch, "lr": lr, "loss": ema,
+            "validation": history}
+
+
+# ---------------------------------------------------------------------------------------------- on the model
+def attach_encoder(model: HGPLVM, encoder: LatentEncoder, name: str = TARGETS) -> None:
+    """Keep ``encoder`` on ``model`` under ``name`` (saved with it; not part of its ``state_dict``)."""
+    known = {n: model.nodes[n].latent_dim for n in model.nodes} if hasattr(model, "nodes") else {}
+    for n, q in encoder.outputs:
+        if n in known and known[n] != q:
+            raise ValueError(f"encoder {name!r} predicts {q} dimensions for node {n!r}, the model has {known[n]}")
+    if name == TARGETS:
+        missing = sorted(set(known) - {n for n, _ in encoder.outputs})
+        if missing or encoder.num_inputs != model.num_columns or encoder.kind != TARGETS:
+            raise ValueError(f"the {TARGETS!r} encoder must read the model's {model.num_columns} columns and "
+                             f"predict every node (missing {missing})")
+    if not name or "." in name:
+        raise ValueError(f"encoder name must be non-empty without dots, got {name!r}")
+    model.__dict__.setdefault(_ATTR, {})[name] = encoder.to(device=model.device)
+
+
+def get_encoder(model: HGPLVM, name: str = TARGETS) -> LatentEncoder | None:
+    """The encoder named ``name`` on ``model``, or None."""
+    return model.__dict__.get(_ATTR, {}).get(name)
+
+
+def encoder_names(model: HGPLVM) -> list[str]:
+    return sorted(model.__dict__.get(_ATTR, {}))
+
+
+def encoder_tensors(model: HGPLVM) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """What :mod:`hgplvm.io` writes: tensors ``encoder.<name>.<key>`` and configs ``{name: config}``."""
+    tensors: dict[str, torch.Tensor] = {}
+    configs: dict[str, Any] = {}
+    for name, enc in model.__dict__.get(_ATTR, {}).items():
+        configs[name] = enc.config()
+        for k, v in enc.state_dict().items():
+            tensors[f"encoder.{name}.{k}"] = v.detach().contiguous().cpu()
+    return tensors, configs
+
+
+def restore_encoders(model: HGPLVM, configs: Mapping[str, Any], tensors: Mapping[str, torch.Tensor]) -> None:
+    """Inverse of :func:`encoder_tensors`; ValueError naming the encoder on any mismatch."""
+    if not isinstance(configs, Mapping):
+        raise ValueError("encoder header is not a JSON object")
+    names = {k.split(".")[1] for k in tensors}
+    if names - set(configs):
+        raise ValueError(f"encoder tensors without a config: {sorted(names - set(configs))}")
+    for name, cfg in configs.items():
+        try:
+            enc = LatentEncoder.from_config(cfg)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"encoder {name!r}: invalid config ({e})") from None
+        prefix = f"encoder.{name}."
+        state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        expected = enc.state_dict()
+        if set(state) != set(expected):
+            raise ValueError(f"encoder {name!r}: tensors {sorted(set(expected) ^ set(state))[:4]} missing or unexpected")
+        for k, v in expected.items():
+            if tuple(state[k].shape) != tuple(v.shape):
+                raise ValueError(f"encoder {name!r}: tensor {k!r} has shape {tuple(state[k].shape)}, expected {tuple(v.shape)}")
+            if not torch.isfinite(state[k]).all():
+                raise ValueError(f"encoder {name!r}: tensor {k!r} contains NaN or inf")
+        enc.load_state_dict(state)
+        enc.eval()
+        attach_encoder(model, enc, name)
+
+
+def leaf_masks(model: HGPLVM, rng: np.random.Generator, batch: int, drop: float) -> torch.Tensor:
+    """Column masks (batch, D): each leaf's columns dropped together with probability ``drop`` (at least one
+    leaf kept per row)."""
+    leaves = list(model.spec.leaves)
+    keep = rng.random((batch, len(leaves))) >= drop
+    none = ~keep.any(1)
+    keep[none, rng.integers(0, len(leaves), int(none.sum()))] = True
+    m = torch.zeros(batch, model.num_columns, dtype=torch.bool)
+    for i, leaf in enumerate(leaves):
+        m[:, model.leaf_columns(leaf).cpu()] = torch.as_tensor(keep[:, i])[:, None]
+    return m
+
+
+def latent_loss_weights(model: HGPLVM, names: Sequence[str]) -> torch.Tensor:
+    """Inverse squared lengthscales (capped at 1, as the fitting's optimiser units) of nodes ``names``."""
+    return torch.cat([model.nodes[n].lengthscale.detach().clamp(max=1.0).pow(-2).float().cpu() for n in names])
+
+
+def train_target_encoder(
+    model: HGPLVM,
+    *,
+    hidden: Sequence[int] = (128, 128),
+    drop: float = 0.3,
+    noise: float = 0.0,
+    steps: int = 2000,
+    batch: int = 256,
+    lr: float = 3e-3,
+    seed: int = 0,
+    attach: bool = True,
+    progress: bool = False,
+) -> tuple[LatentEncoder, dict[str, Any]]:
+    """The model's own encoder: standardised columns (masked) -> every node's latent.
+
+    Trained on the model's training frames: each sample is a training row with every leaf's columns
+    dropped with probability ``drop`` (at least one leaf kept) and Gaussian noise of std ``noise``
+    (standardised units) on the rest; the target is the row's training latents. Attached to the model as
+    ``"targets"`` (``attach=True``), where ``project(init="encoder")`` finds it.
+    """
+    if not 0 <= drop < 1:
+        raise ValueError(f"drop must be in [0, 1), got {drop}")
+    names = list(model.nodes)
+    Yn = model.Yn.detach().float().cpu()
+    Z = torch.cat([model.nodes[n].X.detach().float().cpu() for n in names], dim=1)
+    enc = LatentEncoder(model.num_columns, [(n, model.nodes[n].latent_dim) for n in names], hidden)
+
+    def sample(rng: np.random.Generator, b: int):
+        idx = torch.as_tensor(rng.integers(0, Yn.shape[0], b))
+        x = Yn[idx]
+        if noise > 0:
+            x = x + noise * torch.as_tensor(rng.standard_normal(x.shape), dtype=x.dtype)
+        return x, leaf_masks(model, rng, b, drop), Z[idx]
+
+    rec = train_encoder(enc, sample, steps=steps, batch=batch, lr=lr, seed=seed, progress=progress,
+                        loss_weights=latent_loss_weights(model, names))
+    if attach:
+        attach_encoder(model, enc, TARGETS)
+    return enc, rec
