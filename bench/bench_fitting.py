@@ -8,8 +8,11 @@ that fit (MPJPE all / visible / occluded, mm), beside the model's own training t
 
 Configurations: ``default`` (FitOptions defaults: 4 starts, 4 hypotheses, 10 all-latent iterations, GP
 products in float32), ``float64`` (the GP products in float64), ``single`` (1 hypothesis), ``fast``
-(2 starts and hypotheses), ``root`` (root latent only); ``--configs`` picks, ``--option k=v`` adds
-options to all.
+(2 starts and hypotheses), ``root`` (root latent only), ``nn`` (nearest neighbour: the best training pose
+after the robust rigid alignment); with a model file that has a dog encoder (``hgplvm train-encoder``):
+``encoder`` (the encoder alone: its latents decoded and aligned in closed form), ``encK`` (then K
+all-latent L-BFGS iterations, one start, one hypothesis); ``--configs`` picks, ``--option k=v`` adds
+options to all. The model file's size and, with an encoder, the encoder's training time are printed.
 
 Timings are wall-clock on a machine shared with other jobs: the load average before and after each run is
 printed; run it when the machine is quiet for comparable figures. One torch thread by default (``--threads``).
@@ -39,6 +42,12 @@ from estimators.simulate import point_parts, simulate_network  # noqa: E402
 
 CONFIGS = {
     "default": {},
+    "nn": {"free": "none"},
+    "encoder": {"init": "encoder", "refine": 0},
+    "enc2": {"init": "encoder", "refine": 2},
+    "enc5": {"init": "encoder", "refine": 5},
+    "enc10": {"init": "encoder", "refine": 10},
+    "enc20": {"init": "encoder", "refine": 20},
     "float64": {"gp_dtype": "float64"},
     "single": {"hypotheses": 1},
     "fast": {"starts": 2, "hypotheses": 2},
@@ -79,6 +88,18 @@ def main() -> None:
     print(f"model: {args.model}: {model.kind}, {nodes} nodes, N = {model.prior.num_frames} training frames, "
           f"trained {model.info.get('iterations', '?')} L-BFGS iterations in "
           f"{model.info.get('train_seconds', float('nan')):.0f} s ({model.info.get('torch_threads', '?')} thread)")
+    enc_info = model.info.get("encoder")
+    size = Path(args.model).stat().st_size
+    if enc_info is not None:
+        from hgplvm.encoder import encoder_tensors
+
+        enc_bytes = sum(v.numel() * v.element_size() for v in encoder_tensors(model.prior)[0].values())
+        print(f"model file: {size / 1e6:.2f} MB with the dog encoder, {(size - enc_bytes) / 1e6:.2f} MB without "
+              f"(its tensors: {enc_bytes / 1e6:.2f} MB); encoder trained in {enc_info.get('seconds', float('nan')):.0f} s "
+              f"({enc_info.get('samples')} samples, hidden {enc_info.get('hidden')}, "
+              f"{enc_info.get('torch_threads', '?')} thread)")
+    else:
+        print(f"model file: {size / 1e6:.2f} MB (no encoder)")
     clips = [m.subsample(args.every) for m in read_motions(args.clips)]
     pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)
     sims = [simulate_network(m.positions(include_end_sites=True), pp, "default",
@@ -91,7 +112,9 @@ def main() -> None:
     print(f"test frames: {X.shape[0]} of {len(clips)} clips (every {args.every}th), {X.shape[1]} points, "
           f"{int(O.any(1).sum())} with a leg missing; seed 0, default noise")
     fit_to_joints(model, X[:4], C[:4], **extra)  # warm-up: pool poses, caches
-    print(f"{'config':<9}{'best fps':>10}{'median':>9}{'starts s':>10}{'fit s':>8}{'evals/frame':>13}"
+    if enc_info is not None:
+        fit_to_joints(model, X[:4], C[:4], init="encoder", refine=2, **extra)
+    print(f"{'config':<9}{'best fps':>10}{'median':>9}{'start s':>10}{'fit s':>8}{'evals/frame':>13}"
           f"{'all':>7}{'vis':>7}{'occ':>7}   load avg before/after")
     for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
         opts = {**CONFIGS[name], **extra}
@@ -104,9 +127,10 @@ def main() -> None:
         load1 = os.getloadavg()[0]
         assert res is not None
         sc = score_frames(res.joints, G, visible=~O, occluded=O, parts=pp, skeleton=sk)
-        fit_s = sum(v for k, v in res.timings.items() if not k.endswith("_row_evals") and k != "starts")
+        fit_s = sum(v for k, v in res.timings.items() if not k.endswith("_row_evals") and k not in ("starts", "encoder"))
+        start_s = res.timings.get("starts", 0.0) + res.timings.get("encoder", 0.0)
         evals = sum(v for k, v in res.timings.items() if k.endswith("_row_evals"))
-        print(f"{name:<9}{max(fps):>10.1f}{float(np.median(fps)):>9.1f}{res.timings.get('starts', 0):>10.2f}"
+        print(f"{name:<9}{max(fps):>10.1f}{float(np.median(fps)):>9.1f}{start_s:>10.2f}"
               f"{fit_s:>8.2f}{evals:>13.1f}{sc['mpjpe']:>7.1f}{sc['mpjpe_visible']:>7.1f}"
               f"{sc['mpjpe_occluded']:>7.1f}   {load0:.1f} / {load1:.1f}", flush=True)
 

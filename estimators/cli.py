@@ -328,6 +328,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          checkpoint_every=args.checkpoint_every or 25, progress=args.progress,
                          on_start=_time_estimate(args.iters), keep_on_interrupt=True)
     dm.info["source"] = [str(p) for p in args.data] if args.data else f"procedural gaits ({args.gaits} clips)"
+    if args.encoder:  # the dog encoder (estimators.dog_encoder), from the same training clips
+        from .dog_encoder import train_encoder_into
+
+        train_encoder_into(dm, motions, progress=args.progress)
     dm.save(args.out)
     if dm.info["status"] == "interrupted":
         print(f"hgplvm train: interrupted after {dm.info['iterations']} iterations; saved the best state so far "
@@ -376,7 +380,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     model = DogModel.load(args.model)
     points, num_joints = _model_points(model)
     jf = read_joints(args.joints, points, num_joints)
-    res = fit_to_joints(model, jf.joints, jf.confidence, progress=args.progress, **opts)
+    from .dog_encoder import dog_encoder
+
+    init = args.init if args.init != "auto" else ("encoder" if dog_encoder(model) is not None else "starts")
+    extra = {"refine": args.refine} if init == "encoder" and args.refine is not None else {}
+    res = fit_to_joints(model, jf.joints, jf.confidence, progress=args.progress, init=init, **extra, **opts)
     res.save_npz(args.out)
     print(f"fitted {res.num_frames} frames in {res.seconds:.2f} s ({res.frames_per_second:.1f} frames/s); "
           f"{int(res.flagged.sum())} flagged; wrote {args.out}")
@@ -569,6 +577,7 @@ PLUGINS = {
     "frontend": ("estimators.frontend.cli", "add_frontend_commands"),
     "sample": ("estimators.sample_cli", "add_sample_command"),
     "explore": ("estimators.explore.cli", "add_parser"),
+    "train-encoder": ("estimators.dog_encoder", "add_encoder_command"),
 }
 
 
@@ -646,6 +655,8 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     t.add_argument("--checkpoint-every", type=_int_at_least(0), default=0,
                    help="save to --out every k iterations (0: only at the end)")
     t.add_argument("--seed", type=int, default=0, help="random seed (initialisation, procedural gaits)")
+    t.add_argument("--encoder", action="store_true",
+                   help="also train the dog encoder (fast fitting; see `hgplvm train-encoder`)")
     common(t)
     t.set_defaults(func=_cmd_train)
 
@@ -674,6 +685,10 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
                    help="temporal smoothness weight (implies --sequence)")
     f.add_argument("--estimate-shape", action="store_true", help="estimate the skeleton with the shape model")
     f.add_argument("--options", type=_json_object, default=None, help="FitOptions fields as a JSON object")
+    f.add_argument("--init", choices=("auto", "encoder", "starts"), default="auto",
+                   help="start from the model's dog encoder or the multi-start (auto: the encoder when the file has one)")
+    f.add_argument("--refine", type=_int_at_least(0), default=None,
+                   help="L-BFGS iterations after the encoder (0: the encoder alone)")
     common(f)
     f.set_defaults(func=_cmd_fit)
 

@@ -282,6 +282,10 @@ class TreeDecoder(Decoder):
         if self.free == "root" or self.prior_variance == "noise":
             self._var = None
             return
+        if isinstance(pool_index, Mapping):  # a training frame per node (see nearest_training)
+            train = self.training_variances()
+            self._var = {n: train[n][pool_index[n]].to(z[n].dtype) for n in self.internal}
+            return
         if pool_index is not None:
             train = self.training_variances()
             self._var = {n: train[n][pool_index].to(z[n].dtype) for n in self.internal}
@@ -301,6 +305,19 @@ class TreeDecoder(Decoder):
                 X = self._train[n]
                 cache[n] = torch.cat([self.means[n].variance(X[i:i + 512]) for i in range(0, X.shape[0], 512)])
         return {n: cache[n] for n in self.internal}
+
+    def nearest_training(self, z: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Per internal node, the training frame (B,) whose latent is nearest to ``z[node]`` in units of
+        the node's lengthscales: a reference for latents that are not a training frame's (an encoder's),
+        at ``O(n q)`` a point instead of the predictive variance's ``O(n^2)``."""
+        out = {}
+        for n in self.internal:
+            ls = self.model.nodes[n].lengthscale.detach().to(z[n].dtype)
+            X = self._train[n].to(z[n].dtype) / ls
+            x = z[n].detach() / ls
+            d = (X * X).sum(-1)[None] - 2 * x @ X.T
+            out[n] = d.argmin(1)
+        return out
 
     def take_reference(self, idx: torch.Tensor) -> None:
         if self._var is not None:

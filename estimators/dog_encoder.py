@@ -1,0 +1,355 @@
+"""The dog encoder: noisy, partly missing 3D joints -> every node latent of a dog H-GPLVM, in one pass.
+
+Amortised inference for :func:`estimators.fitting.fit_to_joints` (``init="encoder"``). A frame is first
+*canonicalised*: the model's mean pose (the template, the mean of its training poses) is aligned to the
+frame's visible points in closed form (weighted yaw about the camera's up axis and translation, the
+alignment the multi-start path uses, re-weighted three times by the robust loss), and the frame is mapped
+into the template's frame. An MLP (:class:`hgplvm.encoder.LatentEncoder`) reads the canonical points and
+their visibility and predicts all node latents. The fit decodes them, aligns the decoded pose to the frame
+the same way, and optionally refines latents and rigid transform by ``refine`` L-BFGS iterations of the
+all-latent objective (one start, one hypothesis).
+
+Training (:func:`train_dog_encoder`) uses the model's own training frames, whose latents are known: each
+frame's pose is passed through the public protocol's simulated network (:func:`estimators.simulate.
+simulate_network`: random yaw and translation, 20/20/40 mm noise, 5 % outliers, one leg missing in 30 %
+of frames) many times, canonicalised like a test frame, and the MLP regresses the frame's latents (squared
+error in units of each node's lengthscales). No test clip is involved.
+
+The network is stored in the model file as the encoder ``"dog_joints"`` (:mod:`hgplvm.encoder`), with the
+template and the number of points in its JSON config.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from hgplvm.encoder import LatentEncoder, attach_encoder, get_encoder, latent_loss_weights, train_encoder
+
+from .simulate import NoiseModel, point_parts, simulate_network
+from .weights import fitting_weights
+
+__all__ = ["DogEncoder", "ENCODER_NAME", "DEFAULT_REFINE", "train_dog_encoder", "dog_encoder", "robust_yaw_align"]
+
+#: Name of the dog encoder in a model file.
+ENCODER_NAME = "dog_joints"
+_KIND = "dog_joints_canonical"
+#: Refinement iterations of ``fit_to_joints(init="encoder")`` by default (chosen on a validation split of
+#: training clips; bench/RESULTS.md "estimators: the dog encoder").
+DEFAULT_REFINE = 5
+
+
+def robust_yaw_align(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Tensor, sigma: torch.Tensor,
+                     loss: str, c: float, rounds: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotation about ``u`` and translation with ``q R^T + t ~ a``, IRLS-weighted by the robust loss.
+
+    a, q (B, P, 3) (q with up = u), w (B, P) >= 0. Returns R (B, 3, 3), t (B, 3).
+    """
+    from .fitting import _rho_weight, _sum3, _yaw_align_pairs, _yaw_rotation
+
+    ww = w
+    eye = torch.eye(3, dtype=a.dtype)
+    for r in range(rounds):
+        _, th, _ = _yaw_align_pairs(a, ww, q, u)
+        R = _yaw_rotation(th, u, eye)
+        W = ww.sum(-1).clamp_min(1e-12)
+        a0 = (ww.unsqueeze(-2) @ a).squeeze(-2) / W[..., None]
+        q0 = (ww.unsqueeze(-2) @ q).squeeze(-2) / W[..., None]
+        t = a0 - (R @ q0[..., None])[..., 0]
+        if r + 1 < rounds:
+            res = (q @ R.transpose(-1, -2) + t[..., None, :] - a) / sigma
+            ww = w * _rho_weight(_sum3(res * res), loss, c)
+    return R, t
+
+
+class DogEncoder:
+    """A trained dog encoder bound to its model (see the module docstring).
+
+    Parameters
+    ----------
+    net
+        The :class:`~hgplvm.encoder.LatentEncoder` (kind ``"dog_joints_canonical"``).
+    """
+
+    def __init__(self, net: LatentEncoder) -> None:
+        if net.kind != _KIND:
+            raise ValueError(f"not a dog-joints encoder (kind {net.kind!r})")
+        self.net = net
+        self.num_points = int(net.extra["num_points"])
+        self.template = torch.tensor(net.extra["template"], dtype=torch.float64)  # (P, 3), model frame
+
+    def canonicalise(self, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor, sigma: torch.Tensor,
+                     loss: str = "huber", c: float = 4.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Frames a (B, P, 3) (0 where missing) with weights w (B, P) -> canonical points (B, P, 3) in the
+        template's (model) frame, and the template's rotation (B, 3, 3) and translation (B, 3) model ->
+        camera. P may be the skeleton's joints only; the end sites are then missing."""
+        B, P = w.shape
+        if P > self.num_points:
+            raise ValueError(f"the encoder reads {self.num_points} points, got {P}")
+        Tq = self.template[:P].to(a.dtype) @ U.T
+        R, t = robust_yaw_align(a, w, Tq.expand(B, P, 3), u, sigma, loss, c)
+        R = R @ U
+        canon = (a - t[:, None]) @ R  # R^T (a - t), row vectors
+        return canon, R, t
+
+    def latents(self, canon: torch.Tensor, visible: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Every node's latent (B, q) from canonical points (B, P, 3) and visibility (B, P) bool."""
+        B, P = visible.shape
+        if P < self.num_points:
+            canon = torch.cat([canon, canon.new_zeros(B, self.num_points - P, 3)], 1)
+            visible = torch.cat([visible, visible.new_zeros(B, self.num_points - P)], 1)
+        x = canon.reshape(B, -1)
+        m = visible[..., None].expand(B, self.num_points, 3).reshape(B, -1)
+        with torch.no_grad():
+            return {k: v.to(canon.dtype) for k, v in self.net(x, m).items()}
+
+
+def dog_encoder(model: Any) -> DogEncoder | None:
+    """The dog encoder of a :class:`~estimators.dog.DogModel` (or its prior), or None."""
+    prior = getattr(model, "prior", model)
+    net = get_encoder(prior, ENCODER_NAME) if hasattr(prior, "nodes") else None
+    return None if net is None else DogEncoder(net)
+
+
+def _training_points(dm: Any) -> torch.Tensor:
+    """The model's training poses as points (N, J + E, 3) in the model frame (metres)."""
+    from skeleton import forward_kinematics
+
+    F = dm.training_features().to(torch.float64)
+    sk = dm.skeleton
+    R, root = dm.layout.from_features(F)
+    return forward_kinematics(sk, R, root, offsets=torch.tensor(np.array(sk.offsets), dtype=torch.float64),
+                              include_end_sites=True,
+                              end_site_offsets=torch.tensor(np.array(sk.end_site_offsets), dtype=torch.float64))
+
+
+def _simulate_samples(dm: Any, pts: np.ndarray, draws: int, noise: NoiseModel, rng: np.random.Generator,
+                      group: int = 8, drop_sites: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``draws`` simulated network outputs of every training pose: joints (M, P, 3) with NaN, weights
+    (M, P), and the training index of each (M,). Frames go through the simulator in random groups of
+    ``group`` (one rigid transform per group); ``drop_sites`` of the samples lose their end sites."""
+    sk = dm.skeleton
+    pp = point_parts(dm.layout.parts, sk.names, sk.end_site_parents)
+    N = pts.shape[0]
+    Xs, Ws, idx = [], [], []
+    for _ in range(draws):
+        order = rng.permutation(N)
+        for s in range(0, N, group):
+            sel = order[s:s + group]
+            sim = simulate_network(pts[sel], pp, noise, seed=rng)
+            X = sim.joints.copy()
+            C = sim.confidence.copy()
+            drop = rng.random(len(sel)) < drop_sites
+            X[drop, sk.num_joints:] = np.nan
+            C[drop, sk.num_joints:] = 0.0
+            Xs.append(X)
+            Ws.append(fitting_weights(X, sk, C))
+            idx.append(sel)
+    return np.concatenate(Xs), np.concatenate(Ws), np.concatenate(idx)
+
+
+def train_dog_encoder(
+    dm: Any,
+    *,
+    hidden: Sequence[int] = (512, 512),
+    draws: int = 16,
+    steps: int = 4000,
+    batch: int = 256,
+    lr: float = 1e-3,
+    noise: NoiseModel | str = "default",
+    rows: Any = None,
+    motions: Sequence[Any] = (),
+    every: int = 10,
+    seed: int = 0,
+    attach: bool = True,
+    progress: bool = False,
+) -> tuple[DogEncoder, dict[str, Any]]:
+    """Train the dog encoder of a :class:`~estimators.dog.DogModel` (an H-GPLVM prior).
+
+    Parameters
+    ----------
+    dm
+        The trained dog model; its training frames are the encoder's training data.
+    hidden
+        Hidden layer widths of the MLP.
+    draws
+        Simulated network outputs per training frame (the data set: ``draws * N`` samples, made once).
+    steps, batch, lr
+        Adam steps on mini-batches of that set, cosine-decayed learning rate.
+    noise
+        The simulated network (default: the public protocol's).
+    rows
+        Training frames (indices into the model's) to train on; default all (a validation study
+        leaves out the frames of its validation clips).
+    motions, every
+        More training poses: every ``every``-th frame of these clips (training clips only), with the
+        latents that the multi-start fit (one hypothesis) finds for their clean joints as targets.
+    attach
+        Keep it on the model (``dm.prior``) under :data:`ENCODER_NAME`, so that ``dm.save`` stores it.
+
+    Returns
+    -------
+    (DogEncoder, record) with ``record["seconds"]`` the training time (simulation included).
+    """
+    from .fitting import _align_up
+
+    prior = dm.prior
+    if not hasattr(prior, "nodes"):
+        raise ValueError(f"a dog encoder needs an H-GPLVM prior, this model is {dm.kind!r}")
+    if isinstance(noise, str):
+        from .simulate import SETTINGS
+
+        if noise not in SETTINGS:
+            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(SETTINGS)}")
+        noise = SETTINGS[noise]
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    pts = _training_points(dm)  # (N, P, 3)
+    P = pts.shape[1]
+    template = (pts - pts.mean(1, keepdim=True)).mean(0)  # (P, 3) mean pose, centred
+    use = np.arange(pts.shape[0]) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+    if use.size == 0 or use.min() < 0 or use.max() >= pts.shape[0]:
+        raise ValueError(f"rows must be indices of the model's {pts.shape[0]} training frames")
+    names = list(prior.nodes)
+    net = LatentEncoder(3 * P, [(n, prior.nodes[n].latent_dim) for n in names], hidden, kind=_KIND,
+                        extra={"num_points": P, "template": np.round(template.numpy(), 6).tolist(),
+                               "noise": noise.to_dict(), "draws": draws})
+    enc = DogEncoder(net)
+    Zall = torch.cat([prior.nodes[n].X.detach().float() for n in names], dim=1)[torch.as_tensor(use)]
+    pts_use = pts.numpy()[use]
+    fit_seconds = 0.0
+    if motions:
+        from .fitting import fit_to_joints
+
+        t1 = time.perf_counter()
+        extra = np.concatenate([m.subsample(every).positions(include_end_sites=True) for m in motions])
+        res = fit_to_joints(dm, extra, hypotheses=1)
+        Zall = torch.cat([Zall, torch.cat([torch.as_tensor(res.latents[n]).float() for n in names], 1)])
+        pts_use = np.concatenate([pts_use, extra])
+        fit_seconds = time.perf_counter() - t1
+    X, W, idx = _simulate_samples(dm, pts_use, draws, noise, rng)
+    u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    U = _align_up(u)
+    sigma = torch.full((3,), 0.015, dtype=torch.float64)
+    canon = []
+    for s in range(0, X.shape[0], 8192):
+        a = torch.as_tensor(np.nan_to_num(X[s:s + 8192]))
+        c, _, _ = enc.canonicalise(a, torch.as_tensor(W[s:s + 8192]), u, U, sigma)
+        canon.append(c)
+    Xc = torch.cat(canon).reshape(X.shape[0], -1).float()
+    vis = torch.as_tensor(W > 0)
+    Mc = vis[..., None].expand(-1, -1, 3).reshape(X.shape[0], -1)
+    Z = Zall[torch.as_tensor(idx)]
+    sim_seconds = time.perf_counter() - t0 - fit_seconds
+
+    def sample(g: np.random.Generator, b: int):
+        i = torch.as_tensor(g.integers(0, Xc.shape[0], b))
+        return Xc[i], Mc[i], Z[i]
+
+    rec = train_encoder(net, sample, steps=steps, batch=batch, lr=lr, seed=seed, progress=progress,
+                        loss_weights=latent_loss_weights(prior, names))
+    rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "fit_seconds": fit_seconds,
+                "samples": int(X.shape[0]), "hidden": list(hidden), "draws": draws})
+    net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "batch", "lr", "samples")}
+    if attach:
+        attach_encoder(prior, net, ENCODER_NAME)
+    return enc, rec
+
+
+# ---------------------------------------------------------------------------------------------- fitting
+def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor, refine: int, progress: bool,
+                timings: dict[str, float]):
+    """The encoder path of :func:`~estimators.fitting.fit_to_joints`: latents from the encoder, the rigid
+    transform in closed form, then ``refine`` iterations of the all-latent stage. Returns (z, R, t, f,
+    start index (-1: no training start)) per fitted frame, as the multi-start path."""
+    from .fitting import _keep, _Problem
+
+    t0 = time.perf_counter()
+    opt = fitter.opt
+    a, w = fitter.y[frames], fitter.w[frames]
+    canon, _, _ = enc.canonicalise(a.double(), w.double(), fitter.u.double(), fitter.U.double(),
+                                   fitter.sigma.double(), opt.loss, opt.loss_scale)
+    z = {k: v.to(fitter.dtype) for k, v in enc.latents(canon, w > 0).items()}
+    if "residual" in decoder.dims:
+        z["residual"] = torch.zeros(frames.numel(), decoder.num_columns, dtype=fitter.dtype)
+    z = {k: z[k] for k in decoder.dims}
+    ref = decoder.nearest_training(z) if hasattr(decoder, "nearest_training") else None
+    decoder.set_reference(z, ref)
+    with torch.no_grad():
+        q = fitter.body.points(decoder.features(z)) @ fitter.U.T
+        R, t = robust_yaw_align(a, w, q, fitter.u, fitter.sigma, opt.loss, opt.loss_scale)
+        R = R @ fitter.U
+        rows = torch.arange(frames.numel())
+        prob = _Problem(fitter, decoder, frames, R, opt.rotation)
+        f = prob(prob.pack(z, t), rows)
+    timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
+    if refine > 0:
+        t1 = time.perf_counter()
+        zs, Rs, ts, fs, st = fitter.run_stage(decoder, z, R, t, frames, refine, "fine", progress, ref)
+        z, R, t, f = _keep(torch.isfinite(fs) & (fs <= f), (zs, Rs, ts, fs), (z, R, t, f))
+        timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t1
+        timings["fine_row_evals"] = timings.get("fine_row_evals", 0.0) + st["evaluations"] / max(1, frames.numel())
+    fitter._final = decoder
+    fitter._combined = None
+    pick = torch.full((frames.numel(),), -1, dtype=torch.int64)
+    f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf))
+    return z, R, t, f, pick
+
+
+# ---------------------------------------------------------------------------------------------- command line
+def train_encoder_into(dm: Any, motions: Sequence[Any] = (), *, every: int = 10, progress: bool = False,
+                       **options: Any) -> dict[str, Any]:
+    """Train the dog encoder of ``dm`` (attached, so that ``dm.save`` stores it) and note it in ``dm.info``."""
+    _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, **options)
+    dm.info["encoder"] = {k: rec[k] for k in ("seconds", "fit_seconds", "samples", "hidden", "draws", "steps")}
+    dm.info["encoder"]["torch_threads"] = torch.get_num_threads()
+    return rec
+
+
+def add_encoder_command(subparsers: Any) -> Any:
+    """``hgplvm train-encoder MODEL``: add (or replace) the dog encoder of a trained model file."""
+    p = subparsers.add_parser(
+        "train-encoder", help="add the dog encoder (fast fitting) to a trained model file",
+        description="Train the dog encoder (estimators.dog_encoder) of a trained H-GPLVM dog model on its "
+                    "training frames (and every --every-th frame of --clips, training clips only) with the "
+                    "protocol's simulated noise, and store it in the model file.")
+    p.add_argument("model", help="trained model file (.safetensors from `hgplvm train`)")
+    p.add_argument("--out", default=None, help="write here (default: replace MODEL, atomically)")
+    p.add_argument("--clips", nargs="*", default=[], help="training BVH clips or folders for more poses")
+    p.add_argument("--every", type=int, default=10, help="every k-th frame of --clips (default 10)")
+    p.add_argument("--hidden", default="512,512", help="hidden layer widths (default 512,512)")
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--draws", type=int, default=16, help="simulated inputs per training pose")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
+    p.set_defaults(func=_cmd_train_encoder)
+    return p
+
+
+def _cmd_train_encoder(args: Any) -> int:
+    from .dog import DogModel, read_motions
+
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
+    try:
+        hidden = tuple(int(h) for h in args.hidden.split(","))
+    except ValueError:
+        raise ValueError(f"--hidden must be integers a,b,..., got {args.hidden!r}") from None
+    dm = DogModel.load(args.model)
+    motions = read_motions(args.clips, progress=args.progress) if args.clips else []
+    rec = train_encoder_into(dm, motions, every=args.every, progress=args.progress, hidden=hidden,
+                             steps=args.steps, draws=args.draws, lr=args.lr, seed=args.seed)
+    out = args.out or args.model
+    dm.save(out)
+    print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "
+          f"{args.steps} steps); saved {out}")
+    return 0

@@ -1,0 +1,100 @@
+"""The dog encoder (estimators.dog_encoder): training, saving in the model file, the fit's encoder path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from estimators.cli import main
+from estimators.dog import DogModel
+from estimators.dog_encoder import dog_encoder, train_dog_encoder
+from estimators.fitting import fit_to_joints
+from estimators.simulate import point_parts, simulate_network
+
+
+@pytest.fixture(scope="module")
+def encoded(tiny_model, tmp_path_factory):
+    """A copy of the tiny model with a small dog encoder, saved and loaded back."""
+    path = tmp_path_factory.mktemp("enc") / "enc.safetensors"
+    tiny_model.save(path)
+    dm = DogModel.load(path)
+    enc, rec = train_dog_encoder(dm, hidden=(64, 64), draws=4, steps=300, batch=128, seed=0)
+    dm.save(path)
+    return path, dm, enc, rec
+
+
+@pytest.fixture(scope="module")
+def sim(tiny_model, test_truth):
+    sk = tiny_model.skeleton
+    pp = point_parts(tiny_model.layout.parts, sk.names, sk.end_site_parents)
+    return simulate_network(test_truth, pp, "default", seed=1)
+
+
+def test_encoder_is_saved_in_the_model_file(encoded, sim):
+    path, dm, enc, rec = encoded
+    assert rec["samples"] == 4 * dm.prior.num_frames and rec["seconds"] > 0
+    back = DogModel.load(path)
+    enc2 = dog_encoder(back)
+    assert enc2 is not None and enc2.net.config() == enc.net.config()
+    a = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=0)
+    b = fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=0)
+    np.testing.assert_allclose(a.joints, b.joints, atol=1e-9)
+    for k in dm.prior.nodes:
+        assert a.latents[k].shape == (sim.joints.shape[0], dm.prior.nodes[k].latent_dim)
+
+
+def test_encoder_fit_shapes_and_refinement_lowers_the_objective(encoded, sim, test_truth):
+    _, dm, _, _ = encoded
+    T = sim.joints.shape[0]
+    r0 = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=0)
+    r5 = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=5)
+    for r in (r0, r5):
+        assert r.joints.shape == (T, 27, 3) and np.isfinite(r.joints).all()
+        assert (r.start_index == -1).all() and not r.flagged.any()
+    assert (r5.objective <= r0.objective + 1e-9).all() and r5.objective.mean() < r0.objective.mean()
+    # the encoder alone already lands near the pose: closer than the noisy input on visible joints
+    vis = ~sim.occluded
+    err0 = np.linalg.norm(r0.joints - sim.truth, axis=-1)[vis].mean()
+    raw = np.linalg.norm(np.nan_to_num(sim.joints) - sim.truth, axis=-1)[vis].mean()
+    assert err0 < raw
+    # joints only (no end sites): the encoder reads the end sites as missing
+    rj = fit_to_joints(dm, sim.joints[:, :21], sim.confidence[:, :21], init="encoder", refine=0)
+    assert rj.joints.shape == (T, 21, 3) and np.isfinite(rj.joints).all()
+
+
+def test_model_without_encoder_still_fits_and_names_what_is_missing(tiny_model, sim):
+    assert dog_encoder(tiny_model) is None
+    res = fit_to_joints(tiny_model, sim.joints[:3], sim.confidence[:3], init="starts")
+    assert np.isfinite(res.joints).all()
+    with pytest.raises(ValueError, match="train-encoder"):
+        fit_to_joints(tiny_model, sim.joints[:3], init="encoder")
+    with pytest.raises(ValueError, match="refine"):
+        fit_to_joints(tiny_model, sim.joints[:3], refine=3)
+    with pytest.raises(ValueError, match="init must be"):
+        fit_to_joints(tiny_model, sim.joints[:3], init="fast")
+
+
+def test_bad_input_is_a_clear_error_on_the_encoder_path(encoded):
+    _, dm, _, _ = encoded
+    with pytest.raises(ValueError, match="no frame has at least"):
+        fit_to_joints(dm, np.full((2, 27, 3), np.nan), init="encoder")
+    with pytest.raises(ValueError, match="points per frame"):
+        fit_to_joints(dm, np.zeros((2, 25, 3)), init="encoder")
+    with pytest.raises(ValueError, match="free='all'"):
+        fit_to_joints(dm, np.zeros((2, 27, 3)), init="encoder", free="root")
+
+
+def test_cli_adds_an_encoder_and_fit_uses_it(tiny_model, sim, tmp_path, capsys):
+    path = tmp_path / "m.safetensors"
+    tiny_model.save(path)
+    joints = tmp_path / "j.npz"
+    np.savez(joints, joints=sim.joints[:4], confidence=sim.confidence[:4])
+    assert main(["train-encoder", str(path), "--hidden", "16", "--steps", "20", "--draws", "1",
+                 "--no-progress"]) == 0
+    assert dog_encoder(DogModel.load(path)) is not None
+    assert main(["fit", "--model", str(path), "--joints", str(joints), "--out", str(tmp_path / "f.npz"),
+                 "--refine", "0"]) == 0
+    with np.load(tmp_path / "f.npz") as f:
+        assert (f["start_index"] == -1).all()  # the encoder's start, not a training frame's
+    assert main(["train-encoder", str(tmp_path / "none.safetensors")]) == 2
+    assert "no model file" in capsys.readouterr().err
