@@ -129,14 +129,14 @@ def _training_points(dm: Any) -> torch.Tensor:
 
 
 def _simulate_samples(dm: Any, pts: np.ndarray, draws: int, noise: NoiseModel, rng: np.random.Generator,
-                      group: int = 8, drop_sites: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      group: int = 8, drop_sites: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``draws`` simulated network outputs of every training pose: joints (M, P, 3) with NaN, weights
-    (M, P), and the training index of each (M,). Frames go through the simulator in random groups of
+    (M, P), the index of each pose (M,) and the true joints (M, P, 3) in the same camera frame. Frames go through the simulator in random groups of
     ``group`` (one rigid transform per group); ``drop_sites`` of the samples lose their end sites."""
     sk = dm.skeleton
     pp = point_parts(dm.layout.parts, sk.names, sk.end_site_parents)
     N = pts.shape[0]
-    Xs, Ws, idx = [], [], []
+    Xs, Ws, idx, Gs = [], [], [], []
     for _ in range(draws):
         order = rng.permutation(N)
         for s in range(0, N, group):
@@ -148,19 +148,23 @@ def _simulate_samples(dm: Any, pts: np.ndarray, draws: int, noise: NoiseModel, r
             X[drop, sk.num_joints:] = np.nan
             C[drop, sk.num_joints:] = 0.0
             Xs.append(X)
+            Gs.append(sim.truth)
             Ws.append(fitting_weights(X, sk, C))
             idx.append(sel)
-    return np.concatenate(Xs), np.concatenate(Ws), np.concatenate(idx)
+    return np.concatenate(Xs), np.concatenate(Ws), np.concatenate(idx), np.concatenate(Gs)
 
 
 def train_dog_encoder(
     dm: Any,
     *,
-    hidden: Sequence[int] = (512, 512),
-    draws: int = 16,
-    steps: int = 4000,
+    hidden: Sequence[int] = (256, 256),
+    draws: int = 8,
+    steps: int = 1500,
+    tune_steps: int = 1500,
     batch: int = 256,
+    tune_batch: int = 128,
     lr: float = 1e-3,
+    tune_lr: float = 3e-4,
     noise: NoiseModel | str = "default",
     rows: Any = None,
     motions: Sequence[Any] = (),
@@ -171,24 +175,28 @@ def train_dog_encoder(
 ) -> tuple[DogEncoder, dict[str, Any]]:
     """Train the dog encoder of a :class:`~estimators.dog.DogModel` (an H-GPLVM prior).
 
+    Two stages on simulated network outputs (the data set: ``draws`` per pose, made once):
+
+    1. ``steps`` Adam steps regressing the latents of the model's own training frames (squared error in
+       units of each node's lengthscales);
+    2. ``tune_steps`` steps on the decoded pose: the predicted latents go through the GP means and forward
+       kinematics, the pose is aligned to the true canonical joints in closed form (yaw and translation)
+       and the loss is the mean squared joint error. This stage also uses the poses of ``motions``
+       (every ``every``-th frame; training clips only), whose latents are unknown: the inverse map from
+       poses to latents is not smooth where the GPLVM folded its latent space, and a decoded-pose loss
+       lets the network pick any latent that decodes to the pose.
+
     Parameters
     ----------
     dm
-        The trained dog model; its training frames are the encoder's training data.
+        The trained dog model.
     hidden
         Hidden layer widths of the MLP.
-    draws
-        Simulated network outputs per training frame (the data set: ``draws * N`` samples, made once).
-    steps, batch, lr
-        Adam steps on mini-batches of that set, cosine-decayed learning rate.
     noise
         The simulated network (default: the public protocol's).
     rows
-        Training frames (indices into the model's) to train on; default all (a validation study
-        leaves out the frames of its validation clips).
-    motions, every
-        More training poses: every ``every``-th frame of these clips (training clips only), with the
-        latents that the multi-start fit (one hypothesis) finds for their clean joints as targets.
+        Training frames (indices into the model's) to use; default all (a validation study leaves out
+        the frames of its validation clips).
     attach
         Keep it on the model (``dm.prior``) under :data:`ENCODER_NAME`, so that ``dm.save`` stores it.
 
@@ -196,7 +204,8 @@ def train_dog_encoder(
     -------
     (DogEncoder, record) with ``record["seconds"]`` the training time (simulation included).
     """
-    from .fitting import _align_up
+    from .decoding import TreeDecoder
+    from .fitting import _align_up, _Body, _sum3, _yaw_align_pairs, _yaw_rotation
 
     prior = dm.prior
     if not hasattr(prior, "nodes"):
@@ -209,6 +218,7 @@ def train_dog_encoder(
         noise = SETTINGS[noise]
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
     pts = _training_points(dm)  # (N, P, 3)
     P = pts.shape[1]
     template = (pts - pts.mean(1, keepdim=True)).mean(0)  # (P, 3) mean pose, centred
@@ -220,42 +230,74 @@ def train_dog_encoder(
                         extra={"num_points": P, "template": np.round(template.numpy(), 6).tolist(),
                                "noise": noise.to_dict(), "draws": draws})
     enc = DogEncoder(net)
-    Zall = torch.cat([prior.nodes[n].X.detach().float() for n in names], dim=1)[torch.as_tensor(use)]
-    pts_use = pts.numpy()[use]
-    fit_seconds = 0.0
+    poses = pts.numpy()[use]
     if motions:
-        from .fitting import fit_to_joints
-
-        t1 = time.perf_counter()
-        extra = np.concatenate([m.subsample(every).positions(include_end_sites=True) for m in motions])
-        res = fit_to_joints(dm, extra, hypotheses=1)
-        Zall = torch.cat([Zall, torch.cat([torch.as_tensor(res.latents[n]).float() for n in names], 1)])
-        pts_use = np.concatenate([pts_use, extra])
-        fit_seconds = time.perf_counter() - t1
-    X, W, idx = _simulate_samples(dm, pts_use, draws, noise, rng)
+        poses = np.concatenate([poses] + [m.subsample(every).positions(include_end_sites=True) for m in motions])
+    X, W, idx, G = _simulate_samples(dm, poses, draws, noise, rng)
     u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
     U = _align_up(u)
     sigma = torch.full((3,), 0.015, dtype=torch.float64)
-    canon = []
+    canon, truth = [], []
     for s in range(0, X.shape[0], 8192):
         a = torch.as_tensor(np.nan_to_num(X[s:s + 8192]))
-        c, _, _ = enc.canonicalise(a, torch.as_tensor(W[s:s + 8192]), u, U, sigma)
+        c, R, t = enc.canonicalise(a, torch.as_tensor(W[s:s + 8192]), u, U, sigma)
         canon.append(c)
+        truth.append((torch.as_tensor(G[s:s + 8192]) - t[:, None]) @ R)
     Xc = torch.cat(canon).reshape(X.shape[0], -1).float()
+    Tc = torch.cat(truth).float()
     vis = torch.as_tensor(W > 0)
     Mc = vis[..., None].expand(-1, -1, 3).reshape(X.shape[0], -1)
-    Z = Zall[torch.as_tensor(idx)]
-    sim_seconds = time.perf_counter() - t0 - fit_seconds
+    sim_seconds = time.perf_counter() - t0
+    # stage 1: latents of the model's own frames
+    Z = torch.cat([prior.nodes[n].X.detach().float() for n in names], dim=1)[torch.as_tensor(use)]
+    own = torch.as_tensor(np.flatnonzero(idx < use.size))
+    Zs = Z[torch.as_tensor(idx[own.numpy()])]
 
     def sample(g: np.random.Generator, b: int):
-        i = torch.as_tensor(g.integers(0, Xc.shape[0], b))
-        return Xc[i], Mc[i], Z[i]
+        i = torch.as_tensor(g.integers(0, own.numel(), b))
+        return Xc[own[i]], Mc[own[i]], Zs[i]
 
     rec = train_encoder(net, sample, steps=steps, batch=batch, lr=lr, seed=seed, progress=progress,
                         loss_weights=latent_loss_weights(prior, names))
-    rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "fit_seconds": fit_seconds,
-                "samples": int(X.shape[0]), "hidden": list(hidden), "draws": draws})
-    net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "batch", "lr", "samples")}
+    # stage 2: the decoded pose
+    t2 = time.perf_counter()
+    tune_loss = None
+    if tune_steps > 0:
+        dec = TreeDecoder(prior, "all", dtype=torch.float32)
+        body = _Body(dm.layout, dm.skeleton, P, torch.float32)
+        uf = u.float()
+        eye = torch.eye(3)
+        ones = torch.ones(tune_batch, P)
+        opt = torch.optim.Adam(net.parameters(), lr=tune_lr)
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, tune_steps) / tune_steps)))
+        net.train()
+        for _ in range(tune_steps):
+            i = torch.as_tensor(rng.integers(0, Xc.shape[0], tune_batch))
+            flat = net.forward_flat(Xc[i], Mc[i])
+            z = dict(zip(names, torch.split(flat, [q for _, q in net.outputs], dim=1), strict=True))
+            q = body.points(dec.features(z))
+            a = Tc[i]
+            _, th, a0 = _yaw_align_pairs(a, ones, q, uf)
+            Rr = _yaw_rotation(th, uf, eye)
+            q0 = q.mean(1)
+            res = (q - q0[:, None]) @ Rr.transpose(-1, -2) + a0[:, None] - a
+            loss = _sum3(res * res).mean() / 0.03**2
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            lv = float(loss.detach())
+            tune_loss = lv if tune_loss is None else 0.98 * tune_loss + 0.02 * lv
+        net.eval()
+        if not all(torch.isfinite(p).all() for p in net.parameters()):
+            raise RuntimeError("dog encoder fine-tuning diverged (non-finite weights); lower tune_lr")
+    rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds,
+                "tune_seconds": time.perf_counter() - t2, "tune_loss": tune_loss,
+                "tune_rmse_mm": None if tune_loss is None else 30.0 * math.sqrt(tune_loss),
+                "samples": int(X.shape[0]), "poses": int(poses.shape[0]), "hidden": list(hidden), "draws": draws,
+                "tune_steps": tune_steps})
+    net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses")}
     if attach:
         attach_encoder(prior, net, ENCODER_NAME)
     return enc, rec
@@ -306,7 +348,8 @@ def train_encoder_into(dm: Any, motions: Sequence[Any] = (), *, every: int = 10,
                        **options: Any) -> dict[str, Any]:
     """Train the dog encoder of ``dm`` (attached, so that ``dm.save`` stores it) and note it in ``dm.info``."""
     _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, **options)
-    dm.info["encoder"] = {k: rec[k] for k in ("seconds", "fit_seconds", "samples", "hidden", "draws", "steps")}
+    dm.info["encoder"] = {k: rec[k] for k in ("seconds", "samples", "poses", "hidden", "draws", "steps",
+                                              "tune_steps")}
     dm.info["encoder"]["torch_threads"] = torch.get_num_threads()
     return rec
 
@@ -322,10 +365,10 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--out", default=None, help="write here (default: replace MODEL, atomically)")
     p.add_argument("--clips", nargs="*", default=[], help="training BVH clips or folders for more poses")
     p.add_argument("--every", type=int, default=10, help="every k-th frame of --clips (default 10)")
-    p.add_argument("--hidden", default="512,512", help="hidden layer widths (default 512,512)")
-    p.add_argument("--steps", type=int, default=4000)
-    p.add_argument("--draws", type=int, default=16, help="simulated inputs per training pose")
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--hidden", default="256,256", help="hidden layer widths (default 256,256)")
+    p.add_argument("--steps", type=int, default=1500, help="Adam steps on the latents of the model's frames")
+    p.add_argument("--tune-steps", type=int, default=1500, help="Adam steps on the decoded pose")
+    p.add_argument("--draws", type=int, default=8, help="simulated inputs per training pose")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
@@ -347,9 +390,9 @@ def _cmd_train_encoder(args: Any) -> int:
     dm = DogModel.load(args.model)
     motions = read_motions(args.clips, progress=args.progress) if args.clips else []
     rec = train_encoder_into(dm, motions, every=args.every, progress=args.progress, hidden=hidden,
-                             steps=args.steps, draws=args.draws, lr=args.lr, seed=args.seed)
+                             steps=args.steps, tune_steps=args.tune_steps, draws=args.draws, seed=args.seed)
     out = args.out or args.model
     dm.save(out)
     print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "
-          f"{args.steps} steps); saved {out}")
+          f"{args.steps} + {args.tune_steps} steps); saved {out}")
     return 0

@@ -18,7 +18,8 @@ def encoded(tiny_model, tmp_path_factory):
     path = tmp_path_factory.mktemp("enc") / "enc.safetensors"
     tiny_model.save(path)
     dm = DogModel.load(path)
-    enc, rec = train_dog_encoder(dm, hidden=(64, 64), draws=4, steps=300, batch=128, seed=0)
+    enc, rec = train_dog_encoder(dm, hidden=(64, 64), draws=4, steps=300, batch=128, tune_steps=30,
+                                 tune_batch=32, seed=0)
     dm.save(path)
     return path, dm, enc, rec
 
@@ -89,7 +90,7 @@ def test_cli_adds_an_encoder_and_fit_uses_it(tiny_model, sim, tmp_path, capsys):
     tiny_model.save(path)
     joints = tmp_path / "j.npz"
     np.savez(joints, joints=sim.joints[:4], confidence=sim.confidence[:4])
-    assert main(["train-encoder", str(path), "--hidden", "16", "--steps", "20", "--draws", "1",
+    assert main(["train-encoder", str(path), "--hidden", "16", "--steps", "20", "--tune-steps", "2", "--draws", "1",
                  "--no-progress"]) == 0
     assert dog_encoder(DogModel.load(path)) is not None
     assert main(["fit", "--model", str(path), "--joints", str(joints), "--out", str(tmp_path / "f.npz"),
