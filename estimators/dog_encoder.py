@@ -304,8 +304,17 @@ def train_dog_encoder(
 
 
 # ---------------------------------------------------------------------------------------------- fitting
+def _unseen_leaves(fitter: Any, frames: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per leaf (body part) of the layout, (B,) True where the frame has no point of it with positive weight."""
+    layout, sk = fitter.body.layout, fitter.body.sk
+    P = fitter.w.shape[1]
+    pp = point_parts(layout.parts, sk.names, sk.end_site_parents)[:P]
+    seen = fitter.w[frames] > 0
+    return {leaf: ~seen[:, torch.as_tensor(pp == leaf)].any(1) for leaf in layout.parts}
+
+
 def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor, refine: int, progress: bool,
-                timings: dict[str, float]):
+                timings: dict[str, float], keep_unseen: bool = True):
     """The encoder path of :func:`~estimators.fitting.fit_to_joints`: latents from the encoder, the rigid
     transform in closed form, then ``refine`` iterations of the all-latent stage. Returns (z, R, t, f,
     start index (-1: no training start)) per fitted frame, as the multi-start path."""
@@ -333,7 +342,18 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
     if refine > 0:
         t1 = time.perf_counter()
         zs, Rs, ts, fs, st = fitter.run_stage(decoder, z, R, t, frames, refine, "fine", progress, ref)
-        z, R, t, f = _keep(torch.isfinite(fs) & (fs <= f), (zs, Rs, ts, fs), (z, R, t, f))
+        if keep_unseen:
+            # a leaf without a visible point keeps the encoder's latent: trained on the decoded pose, it is
+            # the network's estimate of the unseen part, where the refinement only pulls it to the prior mode
+            unseen = _unseen_leaves(fitter, frames)
+            zs = {k: torch.where(unseen[k][:, None], z[k], v) if k in unseen else v for k, v in zs.items()}
+            with torch.no_grad():
+                fs = _Problem(fitter, decoder, frames, Rs, opt.rotation)(
+                    _Problem(fitter, decoder, frames, Rs, opt.rotation).pack(zs, ts), rows)
+            zs, Rs, ts, fs = _keep(torch.isfinite(fs), (zs, Rs, ts, fs), (z, R, t, f))
+            z, R, t, f = zs, Rs, ts, fs
+        else:
+            z, R, t, f = _keep(torch.isfinite(fs) & (fs <= f), (zs, Rs, ts, fs), (z, R, t, f))
         timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t1
         timings["fine_row_evals"] = timings.get("fine_row_evals", 0.0) + st["evaluations"] / max(1, frames.numel())
     fitter._final = decoder
