@@ -31,6 +31,8 @@ import torch
 
 from hgplvm.encoder import LatentEncoder, attach_encoder, get_encoder, latent_loss_weights, train_encoder
 
+from .alignment import sum3, up_rotation, weighted_centroid, yaw_align_pairs, yaw_rotation
+from .robust import irls_weight
 from .simulate import NoiseModel, point_parts, simulate_network
 from .weights import fitting_weights
 
@@ -50,20 +52,15 @@ def robust_yaw_align(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch
 
     a, q (B, P, 3) (q with up = u), w (B, P) >= 0. Returns R (B, 3, 3), t (B, 3).
     """
-    from .fitting import _rho_weight, _sum3, _yaw_align_pairs, _yaw_rotation
-
     ww = w
     eye = torch.eye(3, dtype=a.dtype)
     for r in range(rounds):
-        _, th, _ = _yaw_align_pairs(a, ww, q, u)
-        R = _yaw_rotation(th, u, eye)
-        W = ww.sum(-1).clamp_min(1e-12)
-        a0 = (ww.unsqueeze(-2) @ a).squeeze(-2) / W[..., None]
-        q0 = (ww.unsqueeze(-2) @ q).squeeze(-2) / W[..., None]
-        t = a0 - (R @ q0[..., None])[..., 0]
+        _, th, _ = yaw_align_pairs(a, ww, q, u)
+        R = yaw_rotation(th, u, eye)
+        t = weighted_centroid(a, ww) - (R @ weighted_centroid(q, ww)[..., None])[..., 0]
         if r + 1 < rounds:
             res = (q @ R.transpose(-1, -2) + t[..., None, :] - a) / sigma
-            ww = w * _rho_weight(_sum3(res * res), loss, c)
+            ww = w * irls_weight(sum3(res * res), loss, c)
     return R, t
 
 
@@ -205,7 +202,7 @@ def train_dog_encoder(
     (DogEncoder, record) with ``record["seconds"]`` the training time (simulation included).
     """
     from .decoding import TreeDecoder
-    from .fitting import _align_up, _Body, _sum3, _yaw_align_pairs, _yaw_rotation
+    from .fit_problem import Body
 
     prior = dm.prior
     if not hasattr(prior, "nodes"):
@@ -235,7 +232,7 @@ def train_dog_encoder(
         poses = np.concatenate([poses] + [m.subsample(every).positions(include_end_sites=True) for m in motions])
     X, W, idx, G = _simulate_samples(dm, poses, draws, noise, rng)
     u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
-    U = _align_up(u)
+    U = up_rotation(u)
     sigma = torch.full((3,), 0.015, dtype=torch.float64)
     canon, truth = [], []
     for s in range(0, X.shape[0], 8192):
@@ -264,7 +261,7 @@ def train_dog_encoder(
     tune_loss = None
     if tune_steps > 0:
         dec = TreeDecoder(prior, "all", dtype=torch.float32)
-        body = _Body(dm.layout, dm.skeleton, P, torch.float32)
+        body = Body(dm.layout, dm.skeleton, P, torch.float32)
         uf = u.float()
         eye = torch.eye(3)
         ones = torch.ones(tune_batch, P)
@@ -278,11 +275,11 @@ def train_dog_encoder(
             z = dict(zip(names, torch.split(flat, [q for _, q in net.outputs], dim=1), strict=True))
             q = body.points(dec.features(z))
             a = Tc[i]
-            _, th, a0 = _yaw_align_pairs(a, ones, q, uf)
-            Rr = _yaw_rotation(th, uf, eye)
+            _, th, a0 = yaw_align_pairs(a, ones, q, uf)
+            Rr = yaw_rotation(th, uf, eye)
             q0 = q.mean(1)
             res = (q - q0[:, None]) @ Rr.transpose(-1, -2) + a0[:, None] - a
-            loss = _sum3(res * res).mean() / 0.03**2
+            loss = sum3(res * res).mean() / 0.03**2
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -314,53 +311,55 @@ def _unseen_leaves(fitter: Any, frames: torch.Tensor) -> dict[str, torch.Tensor]
 
 
 def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor, refine: int, progress: bool,
-                timings: dict[str, float], keep_unseen: bool = True):
+                timings: dict[str, float], keep_unseen: bool = True) -> Any:
     """The encoder path of :func:`~estimators.fitting.fit_to_joints`: latents from the encoder, the rigid
-    transform in closed form, then ``refine`` iterations of the all-latent stage. Returns (z, R, t, f,
-    start index (-1: no training start)) per fitted frame, as the multi-start path."""
-    from .fitting import _keep, _Problem
+    transform in closed form (the multi-start's robust re-alignment), then ``refine`` iterations of the
+    all-latent stage. Returns the :class:`~estimators.fit_state.FrameFits` of the fitted frames (start index
+    -1: no training start)."""
+    from .fit_problem import StageProblem
+    from .fit_state import FrameFits, Hypotheses
 
     t0 = time.perf_counter()
     opt = fitter.opt
+    B = frames.numel()
     a, w = fitter.y[frames], fitter.w[frames]
     canon, _, _ = enc.canonicalise(a.double(), w.double(), fitter.u.double(), fitter.U.double(),
                                    fitter.sigma.double(), opt.loss, opt.loss_scale)
     z = {k: v.to(fitter.dtype) for k, v in enc.latents(canon, w > 0).items()}
     if "residual" in decoder.dims:
-        z["residual"] = torch.zeros(frames.numel(), decoder.num_columns, dtype=fitter.dtype)
+        z["residual"] = torch.zeros(B, decoder.num_columns, dtype=fitter.dtype)
     z = {k: z[k] for k in decoder.dims}
     ref = decoder.nearest_training(z) if hasattr(decoder, "nearest_training") else None
     decoder.set_reference(z, ref)
+    rows = torch.arange(B)
     with torch.no_grad():
         q = fitter.body.points(decoder.features(z)) @ fitter.U.T
-        R, t = robust_yaw_align(a, w, q, fitter.u, fitter.sigma, opt.loss, opt.loss_scale)
-        R = R @ fitter.U
-        rows = torch.arange(frames.numel())
-        prob = _Problem(fitter, decoder, frames, R, opt.rotation)
+        R, t, _ = fitter._realign(a, w, q, rows[:, None])
+        R, t = R[:, 0] @ fitter.U, t[:, 0]
+        prob = StageProblem(fitter, decoder, frames, R)
         f = prob(prob.pack(z, t), rows)
+    state = Hypotheses(z, R, t, f)
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
     if refine > 0:
         t1 = time.perf_counter()
-        zs, Rs, ts, fs, st = fitter.run_stage(decoder, z, R, t, frames, refine, "fine", progress, ref)
+        run = fitter.run_stage(decoder, state, frames, refine, "fine", progress, ref)
+        new = run.hypotheses
         if keep_unseen:
             # a leaf without a visible point keeps the encoder's latent: trained on the decoded pose, it is
             # the network's estimate of the unseen part, where the refinement only pulls it to the prior mode
             unseen = _unseen_leaves(fitter, frames)
-            zs = {k: torch.where(unseen[k][:, None], z[k], v) if k in unseen else v for k, v in zs.items()}
+            lat = {k: torch.where(unseen[k][:, None], z[k], v) if k in unseen else v for k, v in new.latents.items()}
             with torch.no_grad():
-                fs = _Problem(fitter, decoder, frames, Rs, opt.rotation)(
-                    _Problem(fitter, decoder, frames, Rs, opt.rotation).pack(zs, ts), rows)
-            zs, Rs, ts, fs = _keep(torch.isfinite(fs), (zs, Rs, ts, fs), (z, R, t, f))
-            z, R, t, f = zs, Rs, ts, fs
+                p2 = StageProblem(fitter, decoder, frames, new.rotation)
+                f2 = p2(p2.pack(lat, new.translation), rows)
+            new = Hypotheses(lat, new.rotation, new.translation, f2)
+            state = new.where(torch.isfinite(new.objective), state)
         else:
-            z, R, t, f = _keep(torch.isfinite(fs) & (fs <= f), (zs, Rs, ts, fs), (z, R, t, f))
+            state = new.where(torch.isfinite(new.objective) & (new.objective <= state.objective), state)
         timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t1
-        timings["fine_row_evals"] = timings.get("fine_row_evals", 0.0) + st["evaluations"] / max(1, frames.numel())
-    fitter._final = decoder
-    fitter._combined = None
-    pick = torch.full((frames.numel(),), -1, dtype=torch.int64)
-    f = torch.where(torch.isfinite(f), f, torch.full_like(f, math.inf))
-    return z, R, t, f, pick
+        timings["fine_row_evals"] = timings.get("fine_row_evals", 0.0) + run.evaluations / max(1, B)
+    state = Hypotheses(state.latents, state.rotation, state.translation, state.finite_objective())
+    return FrameFits(state, torch.full((B,), -1, dtype=torch.int64), decoder, None)
 
 
 # ---------------------------------------------------------------------------------------------- command line

@@ -318,6 +318,28 @@ def _check_skeleton(model_sk: Skeleton, sk: Skeleton | None) -> Skeleton:
     return sk
 
 
+def _encoder_option(model: Any, init: Any, refine: int | None) -> tuple[Any, FitResult | None, int | None]:
+    """(dog encoder or None, the streaming init or None, refine iterations) of fit_to_joints' arguments."""
+    if isinstance(init, str):
+        if init not in ("encoder", "starts"):
+            raise ValueError(f"init must be a FitResult, 'encoder' or 'starts', got {init!r}")
+        if init == "encoder":
+            from .dog_encoder import DEFAULT_REFINE, dog_encoder
+
+            enc = dog_encoder(model)
+            if enc is None:
+                raise ValueError("init='encoder' needs a model file with a dog encoder: add one with "
+                                 "`hgplvm train-encoder MODEL` (or train with `hgplvm train --encoder`)")
+            refine = DEFAULT_REFINE if refine is None else int(refine)
+            if refine < 0:
+                raise ValueError(f"refine must be >= 0, got {refine}")
+            return enc, None, refine
+        init = None
+    if refine is not None:
+        raise ValueError(f"refine (got {refine}) needs init='encoder'")
+    return None, init, None
+
+
 def _check_options(opt: FitOptions) -> None:
     if opt.free not in ("all", "root", "none"):
         raise ValueError(f"free must be 'all', 'root' or 'none', got {opt.free!r}")
@@ -658,7 +680,8 @@ def fit_to_joints(
     confidence: Any = None,
     *,
     skeleton: Skeleton | None = None,
-    init: FitResult | None = None,
+    init: FitResult | str | None = None,
+    refine: int | None = None,
     options: FitOptions | None = None,
     progress: bool = False,
     **overrides: Any,
@@ -680,6 +703,12 @@ def fit_to_joints(
         the shape model's starting point.
     init
         A previous result: every frame also starts from its last frame (streaming warm start).
+        ``"encoder"``: one start per frame from the model's dog encoder (:mod:`estimators.dog_encoder`)
+        instead of the multi-start, then ``refine`` iterations; ``"starts"`` or None: the multi-start.
+    refine
+        With ``init="encoder"``: L-BFGS iterations of the all-latent stage from the encoder's start
+        (default :data:`estimators.dog_encoder.DEFAULT_REFINE`); 0: the encoder's latents, decoded and
+        aligned in closed form, are the answer.
     options
         :class:`FitOptions`; keyword ``overrides`` replace single fields, e.g. ``free="root"``,
         ``loss="squared"``, ``starts=8``, ``rotation="full"``, ``sigma=(0.02, 0.02, 0.04)``.
@@ -702,6 +731,7 @@ def fit_to_joints(
     t_start = time.perf_counter()
     if not isinstance(model, DogModel):
         model = DogModel.load(model)
+    encoder, init, refine = _encoder_option(model, init, refine)
     opt = _resolve_options(options, overrides)
     sk_base = _check_skeleton(model.skeleton, skeleton)
     sk = sk_base
@@ -729,6 +759,13 @@ def fit_to_joints(
     frames = torch.as_tensor(np.flatnonzero(~flagged))
     timings: dict[str, float] = {}
     stages = _stages(model, opt)
+    if encoder is not None:
+        from .dog_encoder import encoder_fit
+
+        if opt.free != "all" or opt.estimate_shape or opt.sequence or model.kind != "hgplvm":
+            raise ValueError("init='encoder' fits an H-GPLVM with free='all', without estimate_shape or sequence")
+        fits = encoder_fit(fitter, stages[-1].decoder, encoder, frames, refine, progress, timings)
+        return _result(fitter, fits, X, W, flagged, frames, sk, coeffs, time.perf_counter() - t_start, timings)
     fits = _fit_frames(fitter, stages, frames, init, progress, timings)
     if shape_model is not None and coeffs is not None:
         for _ in range(opt.shape_rounds):

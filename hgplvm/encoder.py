@@ -12,8 +12,8 @@ refinement, as the answer.
 is the model's own encoder: its inputs are the model's standardised data columns, and it is trained on the
 training frames with random masks of whole leaves (the tree's parts), to the training latents.
 
-Encoders are kept on the model by name (:func:`attach_encoder`, :func:`get_encoder`; ``"targets"`` is the
-model's own) outside its ``state_dict``, so training and the posterior caches never see them. They are
+Encoders are kept beside the model by name (:func:`attach_encoder`, :func:`get_encoder`; ``"targets"`` is
+the model's own), outside its ``state_dict``, so training and the posterior caches never see them. They are
 saved in the model file: tensors under ``encoder.<name>.``, their config as JSON under the header key
 :data:`HEADER_KEY` (:mod:`hgplvm.io`).
 """
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -42,7 +43,8 @@ HEADER_KEY = "hgplvm.encoders"
 #: Name of a model's own encoder (inputs: its standardised data columns).
 TARGETS = "targets"
 _VERSION = 1
-_ATTR = "_hgplvm_encoders"
+#: model -> {name: encoder}, beside the model (weak keys), never inside it
+_ENCODERS: weakref.WeakKeyDictionary[Any, dict[str, LatentEncoder]] = weakref.WeakKeyDictionary()
 
 
 class LatentEncoder(torch.nn.Module):
@@ -212,23 +214,23 @@ def attach_encoder(model: HGPLVM, encoder: LatentEncoder, name: str = TARGETS) -
                              f"predict every node (missing {missing})")
     if not name or "." in name:
         raise ValueError(f"encoder name must be non-empty without dots, got {name!r}")
-    model.__dict__.setdefault(_ATTR, {})[name] = encoder.to(device=model.device)
+    _ENCODERS.setdefault(model, {})[name] = encoder.to(device=model.device)
 
 
 def get_encoder(model: HGPLVM, name: str = TARGETS) -> LatentEncoder | None:
     """The encoder named ``name`` on ``model``, or None."""
-    return model.__dict__.get(_ATTR, {}).get(name)
+    return _ENCODERS.get(model, {}).get(name)
 
 
 def encoder_names(model: HGPLVM) -> list[str]:
-    return sorted(model.__dict__.get(_ATTR, {}))
+    return sorted(_ENCODERS.get(model, {}))
 
 
 def encoder_tensors(model: HGPLVM) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """What :mod:`hgplvm.io` writes: tensors ``encoder.<name>.<key>`` and configs ``{name: config}``."""
     tensors: dict[str, torch.Tensor] = {}
     configs: dict[str, Any] = {}
-    for name, enc in model.__dict__.get(_ATTR, {}).items():
+    for name, enc in _ENCODERS.get(model, {}).items():
         configs[name] = enc.config()
         for k, v in enc.state_dict().items():
             tensors[f"encoder.{name}.{k}"] = v.detach().contiguous().cpu()
