@@ -1,0 +1,94 @@
+"""Validation study of the dog encoder (estimators.dog_encoder) on held-out TRAINING clips.
+
+Trains a dog encoder on a trained model with the frames of the validation clips left out (the model itself
+may have seen some of them: say so when you report), then fits the protocol's default simulated network
+output (seed 0, every 20th frame) of the validation clips (training clips 4, 13, 22, 31 of the sorted
+folder, the fitting section's split) with the multi-start default and with the encoder (alone, and with
+``--refine`` iterations), printing frames/s, MPJPE all / visible / occluded (mm) and the load average.
+Test clips are never read.
+
+Run: ``python bench/bench_encoder.py --model MODEL [--hidden 256,256] [--steps 800] [--tune-steps 800]
+[--draws 6] [--every 20] [--refine 0,5,10] [--save OUT]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from estimators.dog import DogModel, bvh_files, read_motions  # noqa: E402
+from estimators.dog_encoder import train_dog_encoder  # noqa: E402
+from estimators.fitting import fit_to_joints  # noqa: E402
+from estimators.metrics import score_frames  # noqa: E402
+from estimators.simulate import point_parts, simulate_network  # noqa: E402
+
+VALIDATION = (4, 13, 22, 31)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--train", default=str(ROOT.parent / "shared" / "data" / "mann-dog" / "train"))
+    ap.add_argument("--hidden", default="256,256")
+    ap.add_argument("--steps", type=int, default=800)
+    ap.add_argument("--tune-steps", type=int, default=800)
+    ap.add_argument("--draws", type=int, default=6)
+    ap.add_argument("--every", type=int, default=20, help="extra poses: every k-th frame of the other training clips")
+    ap.add_argument("--refine", default="0,5,10")
+    ap.add_argument("--no-starts", action="store_true", help="skip the multi-start reference")
+    ap.add_argument("--save", default=None, help="write the model with the encoder here")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    dm = DogModel.load(args.model)
+    files = bvh_files(args.train)
+    val_names = [files[i].stem for i in VALIDATION]
+    clips = sorted(dm.info.get("clips", []))
+    held = [clips.index(n) for n in val_names if n in clips]
+    seq = dm.prior.sequences.numpy()
+    rows = np.flatnonzero(~np.isin(seq, held)) if clips else None
+    others = [read_motions(f)[0] for i, f in enumerate(files) if i not in VALIDATION]
+    print(f"validation clips {val_names}; encoder trained on {len(rows) if rows is not None else '?'} of "
+          f"{seq.size} model frames + every {args.every}th frame of {len(others)} other training clips; "
+          f"load {os.getloadavg()[0]:.1f}", flush=True)
+    _, rec = train_dog_encoder(dm, hidden=tuple(int(h) for h in args.hidden.split(",")), steps=args.steps,
+                               tune_steps=args.tune_steps, draws=args.draws, rows=rows, motions=others,
+                               every=args.every, seed=0)
+    print(f"encoder: {rec['seconds']:.0f} s ({rec['samples']} samples of {rec['poses']} poses; stage 1 loss "
+          f"{rec['loss']:.2f}, decoded-pose RMSE {rec['tune_rmse_mm']:.1f} mm); load {os.getloadavg()[0]:.1f}",
+          flush=True)
+    if args.save:
+        dm.save(args.save)
+    sk = dm.skeleton
+    pp = point_parts(dm.layout.parts, sk.names, sk.end_site_parents)
+    val = [read_motions(files[i])[0].subsample(20) for i in VALIDATION]
+    sims = [simulate_network(m.positions(include_end_sites=True), pp, "default",
+                             seed=np.random.default_rng(np.random.SeedSequence([0, i]))) for i, m in enumerate(val)]
+    X = np.concatenate([s.joints for s in sims])
+    C = np.concatenate([s.confidence for s in sims])
+    G = np.concatenate([s.truth for s in sims])
+    O = np.concatenate([s.occluded for s in sims])
+    fit_to_joints(dm, X[:4], C[:4])
+    fit_to_joints(dm, X[:4], C[:4], init="encoder", refine=2)
+    configs = [] if args.no_starts else [("starts", {})]
+    configs += [(f"enc{k}", {"init": "encoder", "refine": int(k)}) for k in args.refine.split(",")]
+    for name, kw in configs:
+        l0 = os.getloadavg()[0]
+        t0 = time.perf_counter()
+        res = fit_to_joints(dm, X, C, **kw)
+        dt = time.perf_counter() - t0
+        sc = score_frames(res.joints, G, visible=~O, occluded=O, parts=pp, skeleton=sk)
+        print(f"{name:<8}{X.shape[0] / dt:9.1f} fps {sc['mpjpe']:7.1f}{sc['mpjpe_visible']:7.1f}"
+              f"{sc['mpjpe_occluded']:7.1f}   load {l0:.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
