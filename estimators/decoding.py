@@ -81,11 +81,14 @@ class GPMean:
         The H-GPLVM and the node.
     dtype
         Computation dtype (float64 default; float32 halves the time with errors ~1e-6 of the signal).
+    posteriors
+        ``model.posteriors()`` when the caller has it already (building many means at once).
     """
 
-    def __init__(self, model: HGPLVM, name: str, dtype: torch.dtype = torch.float64) -> None:
+    def __init__(self, model: HGPLVM, name: str, dtype: torch.dtype = torch.float64,
+                 posteriors: Mapping[str, Any] | None = None) -> None:
         node = model.nodes[name]
-        post = model.posteriors()[name]
+        post = (model.posteriors() if posteriors is None else posteriors)[name]
         self.node, self.post, self.dtype = node, post, dtype
         self.fast = node.kernel_name == "rbf"
         if self.fast:
@@ -205,7 +208,8 @@ class TreeDecoder(Decoder):
         spec = model.spec
         self.order = list(spec.top_down())
         self.internal = [n for n in self.order if not spec[n].is_leaf]
-        self.means = {n: GPMean(model, n, dtype) for n in self.order}
+        posts = model.posteriors()  # once: its cache check walks every parameter
+        self.means = {n: GPMean(model, n, dtype, posts) for n in self.order}
         names = [self.root] if free == "root" else self.order
         self.dims = {n: model.nodes[n].latent_dim for n in names}
         self.num_columns = model.num_columns
