@@ -41,8 +41,9 @@ __all__ = ["DogEncoder", "ENCODER_NAME", "DEFAULT_REFINE", "train_dog_encoder", 
 #: Name of the dog encoder in a model file.
 ENCODER_NAME = "dog_joints"
 _KIND = "dog_joints_canonical"
-#: Refinement iterations of ``fit_to_joints(init="encoder")`` by default (chosen on a validation split of
-#: training clips; bench/RESULTS.md "estimators: the dog encoder").
+#: Refinement iterations of ``fit_to_joints(init="encoder")`` by default: on the validation split of
+#: training clips 5 iterations took all joints from 43.1 to 34.6 mm at a sixth of the encoder's speed, 10
+#: to 32.4 mm at half of that (bench/RESULTS.md "estimators: the dog encoder").
 DEFAULT_REFINE = 5
 
 
