@@ -328,7 +328,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                          checkpoint_every=args.checkpoint_every or 25, progress=args.progress,
                          on_start=_time_estimate(args.iters), keep_on_interrupt=True)
     dm.info["source"] = [str(p) for p in args.data] if args.data else f"procedural gaits ({args.gaits} clips)"
-    if args.encoder:  # the dog encoder (estimators.dog_encoder), from the same training clips
+    if args.encoder and dm.info["status"] != "interrupted":  # the dog encoder, from the same clips
         from .dog_encoder import train_encoder_into
 
         train_encoder_into(dm, motions, progress=args.progress)
@@ -577,7 +577,7 @@ PLUGINS = {
     "frontend": ("estimators.frontend.cli", "add_frontend_commands"),
     "sample": ("estimators.sample_cli", "add_sample_command"),
     "explore": ("estimators.explore.cli", "add_parser"),
-    "train-encoder": ("estimators.dog_encoder", "add_encoder_command"),
+    "train-encoder": ("estimators.encoder_cli", "add_encoder_command"),
 }
 
 

@@ -1,0 +1,57 @@
+"""``hgplvm train-encoder MODEL``: add (or replace) the dog encoder of a trained model file.
+
+A plugin of :mod:`estimators.cli` (registered in its ``PLUGINS``); it imports nothing heavy until run.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["add_encoder_command"]
+
+
+def add_encoder_command(subparsers: Any) -> Any:
+    """``hgplvm train-encoder MODEL``: add (or replace) the dog encoder of a trained model file."""
+    p = subparsers.add_parser(
+        "train-encoder", help="add the dog encoder (fast fitting) to a trained model file",
+        description="Train the dog encoder (estimators.dog_encoder) of a trained H-GPLVM dog model on its "
+                    "training frames (and every --every-th frame of --clips, training clips only) with the "
+                    "protocol's simulated noise, and store it in the model file.")
+    p.add_argument("model", help="trained model file (.safetensors from `hgplvm train`)")
+    p.add_argument("--out", default=None, help="write here (default: replace MODEL, atomically)")
+    p.add_argument("--clips", nargs="*", default=[], help="training BVH clips or folders for more poses")
+    p.add_argument("--every", type=int, default=10, help="every k-th frame of --clips (default 10)")
+    p.add_argument("--hidden", default="256,256", help="hidden layer widths (default 256,256)")
+    p.add_argument("--steps", type=int, default=1500, help="Adam steps on the latents of the model's frames")
+    p.add_argument("--tune-steps", type=int, default=1500, help="Adam steps on the decoded pose")
+    p.add_argument("--draws", type=int, default=8, help="simulated inputs per training pose")
+    p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
+    p.set_defaults(func=_cmd_train_encoder)
+    return p
+
+
+def _cmd_train_encoder(args: Any) -> int:
+    import torch
+
+    from .dog import DogModel, read_motions
+    from .dog_encoder import train_encoder_into
+
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
+    try:
+        hidden = tuple(int(h) for h in args.hidden.split(","))
+    except ValueError:
+        raise ValueError(f"--hidden must be integers a,b,..., got {args.hidden!r}") from None
+    dm = DogModel.load(args.model)
+    motions = read_motions(args.clips, progress=args.progress) if args.clips else []
+    rec = train_encoder_into(dm, motions, every=args.every, progress=args.progress, hidden=hidden,
+                             steps=args.steps, tune_steps=args.tune_steps, draws=args.draws, seed=args.seed)
+    out = args.out or args.model
+    dm.save(out)
+    print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "
+          f"{args.steps} + {args.tune_steps} steps); saved {out}")
+    return 0
