@@ -9,11 +9,13 @@ their visibility and predicts all node latents. The fit decodes them, aligns the
 the same way, and optionally refines latents and rigid transform by ``refine`` L-BFGS iterations of the
 all-latent objective (one start, one hypothesis).
 
-Training (:func:`train_dog_encoder`) uses the model's own training frames, whose latents are known: each
-frame's pose is passed through the public protocol's simulated network (:func:`estimators.simulate.
-simulate_network`: random yaw and translation, 20/20/40 mm noise, 5 % outliers, one leg missing in 30 %
-of frames) many times, canonicalised like a test frame, and the MLP regresses the frame's latents (squared
-error in units of each node's lengthscales). No test clip is involved.
+Training (:func:`train_dog_encoder`): training poses (the model's own training frames, whose latents
+are known, and optionally every k-th frame of the training clips) go through the public protocol's
+simulated network (:func:`estimators.simulate.simulate_network`: random yaw and translation, 20/20/40 mm
+noise, 5 % outliers, one leg missing in 30 % of frames) several times and are canonicalised like a test
+frame; the MLP first regresses the latents of the model's frames, then is trained on the decoded pose
+(GP means and forward kinematics, closed-form aligned to the true joints) of all poses. No test clip is
+involved.
 
 The network is stored in the model file as the encoder ``"dog_joints"`` (:mod:`hgplvm.encoder`), with the
 template and the number of points in its JSON config.
