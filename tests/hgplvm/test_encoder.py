@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -117,6 +119,17 @@ def test_corrupt_encoder_tensors_are_a_model_file_error(toy_encoded, tmp_path):
         tensors = {k: f.get_tensor(k) for k in f.keys()}
     key = next(k for k in tensors if k.startswith("encoder.targets.net"))
     tensors[key] = tensors[key][:1].contiguous()
+    save_file(tensors, str(path), metadata=meta)
+    with pytest.raises(ModelFileError, match="checksum mismatch"):  # the checksum covers the encoder
+        HGPLVM.load(path)
+    # a consistent file whose encoder config does not match its tensors names the encoder
+    cfg = json.loads(meta["hgplvm.encoders"])
+    cfg["targets"]["hidden"] = [32]
+    model.save(path)
+    with safe_open(str(path), framework="pt") as f:
+        meta = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    meta["hgplvm.encoders"] = json.dumps(cfg)
     save_file(tensors, str(path), metadata=meta)
     with pytest.raises(ModelFileError, match="encoder 'targets'"):
         HGPLVM.load(path)
