@@ -34,19 +34,14 @@ Chosen over Bokeh and Panel on three facts checked before writing it:
 
 from __future__ import annotations
 
-from .core import Explanation, Explorer, Grid, Pose, Source, clip_sources, fit_source, load_model
+from .._lazy import lazy_exports
 
 __all__ = ["Explorer", "Source", "Grid", "Explanation", "Pose", "load_model", "fit_source", "clip_sources",
            "build_app", "AppServer"]
 
-
-def __getattr__(name: str):  # the Dash parts load only when used
-    if name == "build_app":
-        from .app import build_app
-
-        return build_app
-    if name == "AppServer":
-        from .server import AppServer
-
-        return AppServer
-    raise AttributeError(name)
+# lazy, so that ``hgplvm --help`` (which imports .cli) does not load torch or Dash
+__getattr__, __dir__ = lazy_exports(__name__, {
+    **{name: ".core" for name in ("Explorer", "Source", "Grid", "Explanation", "Pose", "load_model",
+                                  "fit_source", "clip_sources")},
+    "build_app": ".app", "AppServer": ".server",
+})
