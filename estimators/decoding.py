@@ -151,6 +151,10 @@ class Decoder:
         """Every latent group the prior has, given the optimised ones ``z`` (default: ``z`` itself)."""
         return dict(z)
 
+    def start_from(self, z: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """A start for this decoder from another stage's :meth:`all_latents` (default: ``z`` itself)."""
+        return dict(z)
+
     def subset(self, idx: torch.Tensor) -> Decoder:
         """A view whose per-row state (references) holds rows ``idx`` (for batched line searches)."""
         return self
@@ -236,6 +240,15 @@ class TreeDecoder(Decoder):
             q = self.model.nodes[c].latent_dim
             out[c] = m[..., start:start + q]
             start += q
+        return out
+
+    def start_from(self, z: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``z`` plus a zero feature residual when this decoder has one and ``z`` (another stage's latents,
+        e.g. the root-only coarse stage's) does not."""
+        out = dict(z)
+        if self.residual > 0 and "residual" not in out:
+            rows = next(iter(out.values())).shape[0]
+            out["residual"] = torch.zeros(rows, self.num_columns, dtype=self._res_var.dtype)
         return out
 
     def all_latents(self, z: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -489,7 +489,7 @@ def _fit_frames(fitter: Fitter, stages: list[Stage], frames: torch.Tensor, init:
     rows = frames.repeat_interleave(H)
     for prev, stage in pairwise(stages):
         t1 = time.perf_counter()
-        start = replace(state, latents=prev.decoder.all_latents(state.latents))
+        start = replace(state, latents=stage.decoder.start_from(prev.decoder.all_latents(state.latents)))
         run = fitter.run_stage(stage.decoder, start, rows, stage.iterations, stage.name, progress)
         # the objectives of two stages differ (priors): keep the new stage wherever it is finite
         state = run.hypotheses.where(torch.isfinite(run.hypotheses.objective), start)

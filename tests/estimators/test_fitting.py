@@ -306,3 +306,13 @@ def test_baseline_priors_fit_through_the_same_code(tiny_model, test_truth):
         assert np.linalg.norm(fit.joints - sim.truth, axis=-1).mean() < 0.1
     with pytest.raises(ValueError, match="pose library"):
         fit_to_joints(pose_library(tiny_model), sim.joints, free="all")
+
+
+def test_a_root_only_coarse_stage_hands_over_to_the_residual_stage(tiny_model):
+    # coarse_iter > 0 runs a root-only stage first; its latents have no feature residual, which the
+    # all-latent stage (residual > 0 by default) needs: it starts from a zero residual
+    idx = np.array([5, 40])
+    truth = _training_joints(tiny_model, idx) @ _yaw(0.7).T + np.array([0.3, 0.1, 2.0])
+    fit = fit_to_joints(tiny_model, truth, free="all", coarse_iter=3)
+    assert fit.map_joints.shape == truth.shape and np.isfinite(fit.objective).all()
+    assert np.linalg.norm(fit.map_joints - truth, axis=-1).mean() < 1e-2
