@@ -321,9 +321,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         options.setdefault("lengthscale_floor", args.lengthscale_floor)
     _threads(args.threads)
     motions = _training_motions(args)
+    if args.dynamics:
+        from .sequence_cli import dynamics_arg
+
+        options = dict(options or {})
+        options.setdefault("dynamics", dynamics_arg(args.dynamics))
     t0 = time.perf_counter()
     dm = train_dog_model(motions, tree=tree, latent_dims=args.latent_dims, num_frames=args.frames,
-                         every=args.every, max_iter=args.iters, model_options=options, seed=args.seed,
+                         every=args.every, run=args.run, max_iter=args.iters, model_options=options, seed=args.seed,
                          checkpoint=args.out if args.checkpoint_every else None,
                          checkpoint_every=args.checkpoint_every or 25, progress=args.progress,
                          on_start=_time_estimate(args.iters), keep_on_interrupt=True)
@@ -645,6 +650,11 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     t.add_argument("--frames", type=_int_at_least(1), default=2000, help="training frames spread evenly over the clips")
     t.add_argument("--every", type=_int_at_least(1), default=None,
                    help="instead of --frames: every k-th frame of each clip")
+    t.add_argument("--run", type=_int_at_least(2), default=None,
+                   help="--frames as runs of k consecutive frames (--every source frames apart), spread over "
+                   "the clips: training sequences for --dynamics")
+    t.add_argument("--dynamics", default=None, help="GP dynamics on latents: 'root', node names (a,b,...), "
+                   "or JSON {'nodes': [...], 'order': 1|2, 'weight': w} (hgplvm.dynamics)")
     t.add_argument("--gaits", type=_int_at_least(1, 1000), default=12, help="procedural clips when no data is given")
     t.add_argument("--gait-seconds", type=_float_at_least(0.1, hi=600.0), default=2.0,
                    help="length of each procedural clip (s)")

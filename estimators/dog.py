@@ -162,19 +162,36 @@ def read_motions(paths: Any, *, progress: bool = False) -> list[Motion]:
 
 
 def training_frames(motions: Sequence[Motion], num_frames: int | None = 2000, every: int | None = None,
-                    ) -> list[Motion]:
+                    run: int | None = None) -> list[Motion]:
     """Frames spread evenly over motions: ``num_frames`` in total (evenly spaced over the concatenation of
-    all clips), or every ``every``-th frame of each clip. Returns the sub-sampled motions."""
+    all clips), or every ``every``-th frame of each clip. Returns the sub-sampled motions.
+
+    ``run`` (for a dynamics prior): ``num_frames`` frames as runs of ``run`` consecutive frames, ``every``
+    source frames apart inside a run (default 1), the runs spread evenly over the clips; each run is its
+    own motion (its own training sequence). :func:`training_frame_times` gives the frames' time stamps."""
+    return [m for m, _ in _training_selection(motions, num_frames, every, run)]
+
+
+def training_frame_times(motions: Sequence[Motion], num_frames: int | None = 2000, every: int | None = None,
+                         run: int | None = None) -> list[np.ndarray]:
+    """Time stamps (s, from the start of the source clip) of the frames :func:`training_frames` picks."""
+    return [t for _, t in _training_selection(motions, num_frames, every, run)]
+
+
+def _training_selection(motions: Sequence[Motion], num_frames: int | None, every: int | None, run: int | None
+                        ) -> list[tuple[Motion, np.ndarray]]:
     if not motions:
         raise ValueError("no motions to take training frames from")
+    if every is not None and every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    if run is not None:
+        return _training_runs(motions, num_frames, every or 1, run)
     if every is not None:
-        if every < 1:
-            raise ValueError(f"every must be >= 1, got {every}")
-        return [m.subsample(every) for m in motions]
+        return [(m.subsample(every), np.arange(0, m.num_frames, every) / m.fps) for m in motions]
     lengths = np.array([m.num_frames for m in motions])
     total = int(lengths.sum())
     if num_frames is None or num_frames >= total:
-        return list(motions)
+        return [(m, np.arange(m.num_frames) / m.fps) for m in motions]
     if num_frames < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
     pick = np.unique(np.round(np.linspace(0, total - 1, num_frames)).astype(np.int64))
@@ -183,7 +200,29 @@ def training_frames(motions: Sequence[Motion], num_frames: int | None = 2000, ev
     for m, s, n in zip(motions, starts, lengths, strict=True):
         idx = pick[(pick >= s) & (pick < s + n)] - s
         if idx.size:
-            out.append(_take(m, idx))
+            out.append((_take(m, idx), idx / m.fps))
+    return out
+
+
+def _training_runs(motions: Sequence[Motion], num_frames: int | None, step: int, run: int
+                   ) -> list[tuple[Motion, np.ndarray]]:
+    if run < 2:
+        raise ValueError(f"run must be >= 2 frames, got {run}")
+    span = (run - 1) * step + 1
+    # possible run starts: every source frame whose run fits inside its clip
+    cands = [(i, k) for i, m in enumerate(motions) for k in range(max(0, m.num_frames - span + 1))]
+    if not cands:
+        raise ValueError(f"no clip has {span} frames for a run of {run} frames {step} apart")
+    n_runs = len(cands) if num_frames is None else max(1, min(len(cands), num_frames // run))
+    chosen = [cands[j] for j in np.unique(np.round(np.linspace(0, len(cands) - 1, n_runs)).astype(np.int64))]
+    out = []
+    last: dict[int, int] = {}
+    for i, k in chosen:
+        if k < last.get(i, -1):  # runs of one clip never overlap
+            continue
+        idx = k + step * np.arange(run)
+        last[i] = int(idx[-1]) + 1
+        out.append((_take(motions[i], idx), idx / motions[i].fps))
     return out
 
 
@@ -394,6 +433,7 @@ def train_dog_model(
     latent_dims: int | Mapping[str, int] = 3,
     num_frames: int | None = 2000,
     every: int | None = None,
+    run: int | None = None,
     max_iter: int = 300,
     representation: str = "sixd",
     parts: Mapping[str, Sequence[str]] | None = None,
@@ -416,8 +456,9 @@ def train_dog_model(
         mapping (JSON) or a :class:`hgplvm.TreeSpec` over the layout's columns.
     latent_dims
         Latent dimension(s), see :func:`dog_tree_spec`.
-    num_frames, every
-        Frame selection, see :func:`training_frames`.
+    num_frames, every, run
+        Frame selection, see :func:`training_frames`. With the model option ``dynamics`` the frames'
+        time stamps (s) go to the model, so that subsampled frames keep their time step.
     max_iter
         L-BFGS iterations.
     representation
@@ -441,7 +482,8 @@ def train_dog_model(
         if not m.skeleton.same_topology(sk):
             raise ValueError(f"motion {m.name!r} has another skeleton than {motions[0].name!r}")
     parts = dict(parts) if parts is not None else parts_for_skeleton(sk)
-    frames = training_frames(motions, num_frames, every)
+    selection = _training_selection(motions, num_frames, every, run)
+    frames = [m for m, _ in selection]
     layout = FeatureLayout.for_skeleton(sk, parts, representation=representation, ignore_joint_translations=True)
     Ys, seqs = [], []
     for i, m in enumerate(frames):
@@ -461,7 +503,11 @@ def train_dog_model(
         spec = TreeSpec.from_dict(tree)
     else:
         raise ValueError(f"tree must be 'dog', 'flat', a spec mapping or a TreeSpec, got {tree!r}")
-    model = HGPLVM(spec, Y, sequences=np.concatenate(seqs), seed=seed, **dict(model_options or {}))
+    opts = dict(model_options or {})
+    if opts.get("dynamics") or (isinstance(spec, TreeSpec) and spec.root_prior == "gp_time"):
+        opts.setdefault("times", np.concatenate([t for _, t in selection]))
+    times = opts.pop("times", None)
+    model = HGPLVM(spec, Y, times=times, sequences=np.concatenate(seqs), seed=seed, **opts)
     t0 = time.perf_counter()
     info: dict[str, Any] = {}
     last = None
