@@ -112,7 +112,10 @@ class FitOptions:
     Frames and sequences
         ``min_visible``: fewer visible points of positive weight flag the frame. ``sequence``: frames are
         consecutive (neighbour starts); ``smoothness``, ``smooth_iter``: the temporal term and its L-BFGS
-        iterations. ``estimate_shape``, ``shape_rounds``: fit the bone lengths with the shape model.
+        iterations. ``dynamics``: with ``sequence=True`` and a model with learnt dynamics, fit the whole
+        clip jointly with them (:mod:`estimators.sequence`; ``sequence_options``: a mapping of
+        :class:`~estimators.sequence.SequenceOptions` fields); False: the smoothing above.
+        ``estimate_shape``, ``shape_rounds``: fit the bone lengths with the shape model.
     """
 
     free: str = "all"
@@ -142,6 +145,8 @@ class FitOptions:
     sequence: bool = False
     smoothness: float = 0.0
     smooth_iter: int = 50
+    dynamics: bool = True
+    sequence_options: Any = None
     estimate_shape: bool = False
     shape_rounds: int = 2
     dtype: str = "float64"
@@ -733,6 +738,11 @@ def fit_to_joints(
         model = DogModel.load(model)
     encoder, init, refine = _encoder_option(model, init, refine)
     opt = _resolve_options(options, overrides)
+    if opt.sequence and opt.dynamics:
+        from .sequence import fit_sequence, has_dynamics
+
+        if has_dynamics(model):
+            return fit_sequence(model, joints, confidence, skeleton=skeleton, options=opt, progress=progress)
     sk_base = _check_skeleton(model.skeleton, skeleton)
     sk = sk_base
     X, C = _check_input(joints, confidence, sk)

@@ -1,11 +1,84 @@
-"""Whole-clip fitting with a learnt dynamics prior (filled in below)."""
+"""Whole-clip fitting with a learnt dynamics prior: ``fit_to_joints(..., sequence=True)`` on a model whose
+H-GPLVM has dynamics (:mod:`hgplvm.dynamics`).
+
+Model
+-----
+All frames of a clip are fitted jointly. Per frame the objective of :mod:`estimators.fitting` (robust data
+term, the tree as the prior of every node's latent); over time
+
+- the learnt GP dynamics of every node that has them: ``-dynamics_weight * log p(x_1..x_T)``, each step's
+  predictive density given the training pairs (:meth:`hgplvm.dynamics.GPDynamics.trajectory_log_density`;
+  its GP variance held at the starting trajectory, so the hot loop costs ``O(T M q)`` for M training pairs);
+- a slowly varying rigid transform: ``0.5 |t_{k+1} - 2 t_k + t_{k-1}|^2 / accel^2`` on the translation and
+  ``0.5 |R_{k+1} - 2 R_k + R_{k-1}|_F^2 / rot_accel^2`` on the rotation (the dog's path through the scene).
+
+Frames with too few visible joints (per-frame fitting flags and freezes them) are free here: their latents
+start from a linear interpolation between the neighbouring fitted frames, and the dynamics and the
+transform's smoothness fill them.
+
+Stages: (1) the per-frame fit (``sequence=True``: neighbour starts, no smoothing) as the starting point;
+(2) joint L-BFGS over overlapping windows of ``window`` frames (memory ``O(window M)`` whatever the clip's
+length): every window starts from the previous window's result where they overlap, and each frame takes
+the value of the window in which it lies farthest from an edge.
+
+A model without dynamics falls back to :mod:`estimators.fitting`'s smoothing (``smoothness``).
+"""
 
 from __future__ import annotations
 
 import json
+import math
+import time
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
-__all__ = ["dynamics_arg"]
+import numpy as np
+import torch
+
+__all__ = ["SequenceOptions", "fit_sequence", "has_dynamics", "dynamics_arg"]
+
+
+@dataclass(frozen=True)
+class SequenceOptions:
+    """Options of whole-clip fitting (``FitOptions.sequence_options``, a mapping of these fields).
+
+    ``fps``: frame rate of the clip (the step given to the dynamics is ``1 / fps`` in the model's time unit,
+    seconds for the dog models). ``dynamics_weight``: multiplies the dynamics' log density. ``accel``:
+    scale (m / frame^2) of the translation's second difference; ``rot_accel``: of the rotation's
+    (Frobenius, per frame^2). ``window``, ``overlap``: frames per window and shared by consecutive windows.
+    ``iters``: L-BFGS iterations per window. ``init``: FitOptions overrides of the per-frame start.
+    """
+
+    fps: float = 30.0
+    dynamics_weight: float = 1.0
+    accel: float = 0.01
+    rot_accel: float = 0.02
+    window: int = 90
+    overlap: int = 30
+    iters: int = 40
+    init: tuple[tuple[str, Any], ...] = ()
+
+    @classmethod
+    def from_mapping(cls, d: Any) -> SequenceOptions:
+        if d is None:
+            return cls()
+        if isinstance(d, SequenceOptions):
+            return d
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown sequence options {sorted(unknown)}; known: {sorted(names)}")
+        d = dict(d)
+        if "init" in d and isinstance(d["init"], dict):
+            d["init"] = tuple(sorted(d["init"].items()))
+        out = cls(**d)
+        if not (out.fps > 0 and math.isfinite(out.fps)):
+            raise ValueError(f"fps must be positive, got {out.fps}")
+        if out.dynamics_weight < 0 or not out.accel > 0 or not out.rot_accel > 0:
+            raise ValueError("dynamics_weight must be >= 0, accel and rot_accel positive")
+        if out.window < 3 or not 0 <= out.overlap < out.window:
+            raise ValueError(f"window must be >= 3 and 0 <= overlap < window, got {out.window}, {out.overlap}")
+        return out
 
 
 def dynamics_arg(text: str) -> Any:
@@ -19,3 +92,189 @@ def dynamics_arg(text: str) -> Any:
     if text in ("root", "true", "1"):
         return True
     return [n.strip() for n in text.split(",") if n.strip()]
+
+
+def has_dynamics(model: Any) -> bool:
+    """Whether a :class:`~estimators.dog.DogModel`'s prior is an H-GPLVM with learnt dynamics."""
+    dyn = getattr(getattr(model, "prior", None), "dynamics", None)
+    return dyn is not None and len(dyn) > 0
+
+
+def _windows(T: int, window: int, overlap: int) -> list[tuple[int, int]]:
+    if T <= window:
+        return [(0, T)]
+    step = window - overlap
+    starts = list(range(0, T - window, step)) + [T - window]
+    return [(s, s + window) for s in dict.fromkeys(starts)]
+
+
+def _interpolate(values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Linear interpolation over time of ``values`` (T, ...) at the rows where ``known`` is False."""
+    if known.all() or not known.any():
+        return values
+    idx = np.flatnonzero(known)
+    out = values.copy()
+    flat = out.reshape(out.shape[0], -1)
+    for c in range(flat.shape[1]):
+        flat[:, c] = np.interp(np.arange(out.shape[0]), idx, flat[idx, c])
+    return out
+
+
+def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: Any = None, options: Any = None,
+                 progress: bool = False) -> Any:
+    """Fit a whole clip jointly with the model's learnt dynamics (see the module docstring).
+
+    Parameters and result as :func:`estimators.fitting.fit_to_joints` (which calls this for
+    ``sequence=True`` on a model with dynamics); ``options.sequence_options`` holds
+    :class:`SequenceOptions` fields. ``FitResult.flagged`` is all False: every frame is fitted.
+
+    Raises
+    ------
+    ValueError
+        Bad input as for per-frame fitting, or a clip in which no joint is visible at all.
+    """
+    from . import fitting as F
+    from .decoding import make_decoder
+    from .weights import fitting_weights
+
+    t_start = time.perf_counter()
+    opt = options or F.FitOptions()
+    so = SequenceOptions.from_mapping(opt.sequence_options)
+    if not has_dynamics(model):
+        raise ValueError("fit_sequence needs an H-GPLVM with dynamics (train with --dynamics)")
+    if opt.estimate_shape:
+        raise ValueError("whole-clip fitting with dynamics does not estimate the shape; fit per frame for that")
+    sk = F._check_skeleton(model.skeleton, skeleton)
+    X, C = F._check_input(joints, confidence, sk)
+    T = X.shape[0]
+    W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
+    if not (W > 0).any():
+        raise ValueError(f"no joint is visible (positive weight) in any of the clip's {T} frames: "
+                         "nothing to fit, the dynamics need at least some frames with data")
+    # (1) per-frame start
+    init_opt = replace(opt, dynamics=False, smoothness=0.0, sequence=True, **dict(so.init))
+    t0 = time.perf_counter()
+    start = F.fit_to_joints(model, X, C, skeleton=sk, options=init_opt, progress=progress)
+    timings = {"per_frame": time.perf_counter() - t0}
+    known = ~start.flagged
+    # (2) joint windows
+    prior = model.prior
+    fitter = F._Fitter(model, X, W, sk, opt)
+    dec = make_decoder(prior, "all", prior_variance=opt.prior_variance, dtype=F._DTYPES[opt.gp_dtype],
+                       variance_floor=opt.variance_floor, residual=opt.residual)
+    z_all = {k: torch.as_tensor(_interpolate(v, known), dtype=fitter.dtype) for k, v in start.latents.items()
+             if k in dec.dims}
+    if set(z_all) != set(dec.dims):
+        raise RuntimeError(f"internal error: per-frame latents {sorted(z_all)} but the decoder needs {sorted(dec.dims)}")
+    R_all = torch.as_tensor(start.rotation, dtype=fitter.dtype)
+    t_all = torch.as_tensor(_interpolate(start.translation, known), dtype=fitter.dtype)
+    dt = 1.0 / so.fps
+    dyn = prior.dynamics
+    posts = {n: prior.dynamics_posterior(n) for n in dyn}
+    means = {n: _DynamicsMean(dyn[n], posts[n], fitter.dtype) for n in dyn}
+    out_z = {k: v.clone() for k, v in z_all.items()}
+    out_R, out_t = R_all.clone(), t_all.clone()
+    out_f = torch.zeros(T, dtype=fitter.dtype)
+    margin = np.full(T, -1)
+    t1 = time.perf_counter()
+    for a, b in _windows(T, so.window, so.overlap):
+        frames = torch.arange(a, b)
+        zw = {k: out_z[k][a:b].clone() for k in z_all}
+        with torch.no_grad():
+            dec.set_reference(zw)
+        prob = F._Problem(fitter, dec, frames, out_R[a:b].clone(), opt.rotation)
+        rows = torch.arange(b - a)
+        x = prob.pack(zw, out_t[a:b]).detach().requires_grad_(True)
+        ref_var = {}
+        with torch.no_grad():
+            for n in dyn:
+                if b - a > dyn[n].order:
+                    _, ref_var[n] = dyn[n].predict(posts[n], _inputs(zw[n].to(prior.dtype), dyn[n].order, dt)[0])
+
+        def objective(x: torch.Tensor) -> torch.Tensor:
+            z, R, t = prob.unpack(x, rows)
+            per_frame = prob(x, rows)
+            total = per_frame.sum()
+            for n in ref_var:
+                total = total - so.dynamics_weight * _dyn_logp(means[n], z[n], dt, ref_var[n])
+            if b - a >= 3:
+                acc_t = t[2:] - 2 * t[1:-1] + t[:-2]
+                acc_R = R[2:] - 2 * R[1:-1] + R[:-2]
+                total = total + 0.5 * (acc_t * acc_t).sum() / so.accel**2 + 0.5 * (acc_R * acc_R).sum() / so.rot_accel**2
+            return total
+
+        lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.iters, max_eval=int(so.iters * 1.5), history_size=20,
+                                  line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
+
+        def closure() -> torch.Tensor:
+            lbfgs.zero_grad()
+            loss = objective(x)
+            loss.backward()
+            return loss
+
+        with torch.no_grad():
+            f0 = float(objective(x.detach()))
+        lbfgs.step(closure)
+        with torch.no_grad():
+            f1 = float(objective(x.detach()))
+            xs = x.detach() if math.isfinite(f1) and f1 <= f0 else prob.pack(zw, out_t[a:b])
+            z, R, t = prob.unpack(xs, rows)
+            fr = prob(xs, rows)
+        # each frame from the window where it is farthest from an edge (the clip's own ends do not count)
+        pos = np.arange(a, b)
+        m = np.minimum(pos - a if a > 0 else 10**9, (b - 1 - pos) if b < T else 10**9)
+        take = m > margin[a:b]
+        sel = torch.as_tensor(np.flatnonzero(take))
+        margin[a:b] = np.where(take, m, margin[a:b])
+        for k in out_z:
+            out_z[k][a + sel] = z[k][sel].to(fitter.dtype)
+        out_R[a + sel], out_t[a + sel], out_f[a + sel] = R[sel], t[sel], fr[sel].to(out_f.dtype)
+    timings["windows"] = time.perf_counter() - t1
+    fitter._combined = None
+    fitter._final = dec
+    flagged = np.zeros(T, dtype=bool)
+    pick = torch.as_tensor(start.start_index, dtype=torch.int64)
+    return F._result(fitter, model, dec, X, W, flagged, torch.arange(T), out_z, out_R, out_t, out_f, pick, sk,
+                     None, time.perf_counter() - t_start, timings)
+
+
+class _DynamicsMean:
+    """The mean velocity of an RBF + linear dynamics GP as two matrix products (no gpytorch dispatch in the
+    hot loop), in the fitting's dtype; checked against :meth:`hgplvm.dynamics.GPDynamics.predict` in the
+    tests."""
+
+    def __init__(self, dyn: Any, post: Any, dtype: torch.dtype) -> None:
+        rbf, lin = dyn.kernel.kernels
+        with torch.no_grad():
+            self.ls = rbf.base_kernel.lengthscale.detach().reshape(-1).to(dtype)
+            self.os = float(rbf.outputscale.detach())
+            self.lv = lin.variance.detach().reshape(-1).to(dtype)
+            self.Zs = (post.Z / self.ls.to(post.Z.dtype)).to(dtype)
+            self.Z2 = (self.Zs * self.Zs).sum(-1)
+            self.Zl = (post.Z.to(dtype) * self.lv)
+            self.alpha = post.alpha.to(dtype)
+        self.order, self.noise = dyn.order, float(dyn.noise.detach())
+
+    def __call__(self, z: torch.Tensor) -> torch.Tensor:
+        zs = z / self.ls
+        d2 = (zs * zs).sum(-1, keepdim=True) - 2 * zs @ self.Zs.T + self.Z2
+        K = self.os * torch.exp(-0.5 * d2.clamp_min(0.0)) + z @ self.Zl.T
+        return K @ self.alpha
+
+
+def _inputs(x: torch.Tensor, order: int, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """GP inputs (T - order, order q) and velocities (T - order, q) of a trajectory x (T, q)."""
+    xp = x[order - 1:-1]
+    z = xp if order == 1 else torch.cat([xp, (xp - x[:-2]) / dt], -1)
+    return z, (x[order:] - xp) / dt
+
+
+def _dyn_logp(mean_fn: _DynamicsMean, x: torch.Tensor, dt: float, ref_var: torch.Tensor) -> torch.Tensor:
+    """Trajectory log density with the GP's variance held at the reference (``ref_var`` per step)."""
+    if x.shape[0] < mean_fn.order + 1:
+        return torch.zeros((), dtype=x.dtype)
+    z, v = _inputs(x, mean_fn.order, dt)
+    s2 = ref_var.to(x.dtype) + mean_fn.noise / dt
+    q = x.shape[-1]
+    r2 = (v - mean_fn(z)).pow(2).sum(-1)
+    return (-0.5 * (r2 / s2 + q * torch.log(2 * math.pi * s2)) - q * math.log(dt)).sum()

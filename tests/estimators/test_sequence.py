@@ -1,0 +1,82 @@
+"""Whole-clip fitting with learnt dynamics (estimators.sequence): a hidden segment filled by the dynamics
+and not by per-frame fitting, overlapping windows, the fast dynamics mean, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from estimators.dog import procedural_motions, train_dog_model
+from estimators.fitting import fit_to_joints
+from estimators.sequence import _DynamicsMean, _windows, has_dynamics
+
+LEGS = ["back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg"]
+
+
+@pytest.fixture(scope="module")
+def trots():
+    clips = procedural_motions(8, duration=1.6, fps=20.0, seed=3)
+    return [c for i, c in enumerate(clips) if i % 3 == 1]  # three trots
+
+
+@pytest.fixture(scope="module")
+def dyn_model(trots):
+    torch.set_num_threads(1)
+    return train_dog_model(trots[:2], num_frames=None, max_iter=20, latent_dims=2, seed=0,
+                           model_options={"dynamics": ["root"] + LEGS})
+
+
+def test_model_has_dynamics_with_clip_time_steps(dyn_model):
+    assert has_dynamics(dyn_model)
+    dyn = dyn_model.prior.dynamics["root"]
+    assert torch.allclose(dyn.dt, torch.full_like(dyn.dt, 1 / 20.0))
+    assert dyn.num_pairs == dyn_model.prior.num_frames - 2  # two clips, no pair across them
+
+
+def test_dynamics_mean_matches_the_gp(dyn_model):
+    prior = dyn_model.prior
+    for n in ("root", "front_left_leg"):
+        post = prior.dynamics_posterior(n)
+        z = torch.randn(6, prior.nodes[n].latent_dim, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        want, _ = prior.dynamics[n].predict(post, z)
+        got = _DynamicsMean(prior.dynamics[n], post, torch.float64)(z)
+        assert torch.allclose(got, want, atol=1e-8)
+
+
+def test_hidden_segment_is_filled_by_the_dynamics(dyn_model, trots):
+    truth = trots[2].positions(include_end_sites=True)
+    X = truth + np.random.default_rng(0).normal(scale=0.01, size=truth.shape)
+    hidden = slice(12, 22)  # half a second with nothing visible
+    X[hidden] = np.nan
+    per_frame = fit_to_joints(dyn_model, X, sequence=True, dynamics=False, starts=2, hypotheses=2)
+    whole = fit_to_joints(dyn_model, X, sequence=True, starts=2, hypotheses=2,
+                          sequence_options={"fps": 20.0, "window": 20, "overlap": 8, "iters": 25})
+    assert per_frame.flagged[hidden].all() and not whole.flagged.any()
+    err = lambda r: np.linalg.norm(r.joints - truth, axis=-1)  # noqa: E731
+    e_pf, e_w = err(per_frame), err(whole)
+    assert e_w[hidden].mean() < 0.5 * e_pf[hidden].mean()
+    vis = np.ones(len(truth), bool)
+    vis[hidden] = False
+    assert e_w[vis].mean() < e_pf[vis].mean() + 0.005
+    assert np.isfinite(whole.joints).all() and whole.joints.shape == truth.shape
+
+
+def test_windows_cover_the_clip():
+    for T, w, o in [(5, 10, 3), (100, 30, 10), (31, 30, 10)]:
+        ws = _windows(T, w, o)
+        cover = np.zeros(T, int)
+        for a, b in ws:
+            assert b - a <= w
+            cover[a:b] += 1
+        assert (cover >= 1).all() and ws[-1][1] == T
+
+
+def test_bad_input(dyn_model, trots):
+    truth = trots[2].positions(include_end_sites=True)
+    with pytest.raises(ValueError, match="no joint is visible"):
+        fit_to_joints(dyn_model, np.full_like(truth, np.nan), sequence=True)
+    with pytest.raises(ValueError, match="unknown sequence options"):
+        fit_to_joints(dyn_model, truth, sequence=True, sequence_options={"lag": 2})
+    with pytest.raises(ValueError, match="window"):
+        fit_to_joints(dyn_model, truth, sequence=True, sequence_options={"window": 10, "overlap": 10})
