@@ -169,9 +169,12 @@ def flat_model(dog_model: Any, latent_dim: int, *, max_iter: int = 300, progress
 
     Y = dog_model.training_features()
     opts = dict(getattr(dog_model.prior, "options", {}) or {})
+    if opts.get("dynamics"):  # the same dynamics, on the flat model's one node
+        opts["dynamics"] = {**opts["dynamics"], "nodes": ["root"]}
     opts.update(options or {})
     seq = getattr(dog_model.prior, "sequences", None)
-    model = HGPLVM(TreeSpec.flat(Y.shape[1], latent_dim), Y,
+    times = getattr(dog_model.prior, "times", None) if getattr(dog_model.prior, "_times", None) else None
+    model = HGPLVM(TreeSpec.flat(Y.shape[1], latent_dim), Y, times=None if times is None else times.numpy(),
                    sequences=None if seq is None else seq.numpy(), **opts)
     t0 = time.perf_counter()
     states = model.fit(max_iter=max_iter, progress=progress)

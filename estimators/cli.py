@@ -376,6 +376,9 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     if args.estimate_shape:
         opts["estimate_shape"] = True
     _threads(args.threads)
+    from .sequence_cli import fit_sequence_options
+
+    fit_sequence_options(args, opts)
     if args.inputs or args.out_dir or args.scheduler:  # many clips (estimators.batch)
         from .batch import fit_command
 
@@ -404,6 +407,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------- evaluate
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     _check_output(args.json, "--json", inputs=[args.model, args.clips])
+    if getattr(args, "protocol", "frames") == "sequence":
+        from .evaluate_sequence import run_cli
+
+        return run_cli(args)
     import inspect
 
     from .baselines import pose_library
@@ -690,7 +697,8 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
                    "level camera with image y pointing down: 0,-1,0)")
     f.add_argument("--loss", choices=("squared", "huber", "geman_mcclure"), default=None,
                    help="data term (default huber)")
-    f.add_argument("--sequence", action="store_true", help="frames are consecutive (neighbour starts)")
+    f.add_argument("--sequence", action="store_true", help="frames are consecutive: a whole-clip fit with the "
+                   "model's learnt dynamics (a model trained with --dynamics), else neighbour starts")
     f.add_argument("--smoothness", type=_float_at_least(0.0), default=0.0,
                    help="temporal smoothness weight (implies --sequence)")
     f.add_argument("--estimate-shape", action="store_true", help="estimate the skeleton with the shape model")
@@ -699,6 +707,9 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
                    help="start from the model's dog encoder or the multi-start (auto: the encoder when the file has one)")
     f.add_argument("--refine", type=_int_at_least(0), default=None,
                    help="L-BFGS iterations after the encoder (0: the encoder alone)")
+    from .sequence_cli import add_evaluate_arguments, add_fit_arguments
+
+    add_fit_arguments(f)
     common(f)
     f.set_defaults(func=_cmd_fit)
 
@@ -724,6 +735,7 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     e.add_argument("--nn-every", type=_int_at_least(1), default=5, help="every k-th frame of --nn-data")
     e.add_argument("--fit-options", type=_json_object, default=None,
                    help="FitOptions fields as a JSON object, for every fitted method")
+    add_evaluate_arguments(e)
     e.add_argument("--no-record-command", dest="record_command", action="store_false",
                    help="leave the command line out of the JSON")
     common(e)

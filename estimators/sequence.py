@@ -26,7 +26,6 @@ A model without dynamics falls back to :mod:`estimators.fitting`'s smoothing (``
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, fields, replace
@@ -35,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["SequenceOptions", "fit_sequence", "has_dynamics", "dynamics_arg"]
+__all__ = ["SequenceOptions", "fit_sequence", "has_dynamics"]
 
 
 @dataclass(frozen=True)
@@ -79,19 +78,6 @@ class SequenceOptions:
         if out.window < 3 or not 0 <= out.overlap < out.window:
             raise ValueError(f"window must be >= 3 and 0 <= overlap < window, got {out.window}, {out.overlap}")
         return out
-
-
-def dynamics_arg(text: str) -> Any:
-    """The ``--dynamics`` command-line value: ``root``, names ``a,b`` or a JSON object."""
-    text = text.strip()
-    if text.startswith("{"):
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"--dynamics is not valid JSON: {e}") from None
-    if text in ("root", "true", "1"):
-        return True
-    return [n.strip() for n in text.split(",") if n.strip()]
 
 
 def has_dynamics(model: Any) -> bool:
@@ -160,7 +146,10 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     # (2) joint windows
     prior = model.prior
     fitter = F._Fitter(model, X, W, sk, opt)
-    dec = make_decoder(prior, "all", prior_variance=opt.prior_variance, dtype=F._DTYPES[opt.gp_dtype],
+    if opt.free == "none":
+        raise ValueError("whole-clip fitting with dynamics needs latents: free='all' or 'root', not 'none'")
+    free = "all" if opt.free == "all" and model.kind == "hgplvm" else "root"
+    dec = make_decoder(prior, free, prior_variance=opt.prior_variance, dtype=F._DTYPES[opt.gp_dtype],
                        variance_floor=opt.variance_floor, residual=opt.residual)
     z_all = {k: torch.as_tensor(_interpolate(v, known), dtype=fitter.dtype) for k, v in start.latents.items()
              if k in dec.dims}
@@ -168,7 +157,6 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
         raise RuntimeError(f"internal error: per-frame latents {sorted(z_all)} but the decoder needs {sorted(dec.dims)}")
     R_all = torch.as_tensor(start.rotation, dtype=fitter.dtype)
     t_all = torch.as_tensor(_interpolate(start.translation, known), dtype=fitter.dtype)
-    dt = 1.0 / so.fps
     dyn = prior.dynamics
     posts = {n: prior.dynamics_posterior(n) for n in dyn}
     means = {n: _DynamicsMean(dyn[n], posts[n], fitter.dtype) for n in dyn}
@@ -178,48 +166,9 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     margin = np.full(T, -1)
     t1 = time.perf_counter()
     for a, b in _windows(T, so.window, so.overlap):
-        frames = torch.arange(a, b)
         zw = {k: out_z[k][a:b].clone() for k in z_all}
-        with torch.no_grad():
-            dec.set_reference(zw)
-        prob = F._Problem(fitter, dec, frames, out_R[a:b].clone(), opt.rotation)
-        rows = torch.arange(b - a)
-        x = prob.pack(zw, out_t[a:b]).detach().requires_grad_(True)
-        ref_var = {}
-        with torch.no_grad():
-            for n in dyn:
-                if b - a > dyn[n].order:
-                    _, ref_var[n] = dyn[n].predict(posts[n], _inputs(zw[n].to(prior.dtype), dyn[n].order, dt)[0])
-
-        def objective(x: torch.Tensor) -> torch.Tensor:
-            z, R, t = prob.unpack(x, rows)
-            per_frame = prob(x, rows)
-            total = per_frame.sum()
-            for n in ref_var:
-                total = total - so.dynamics_weight * _dyn_logp(means[n], z[n], dt, ref_var[n])
-            if b - a >= 3:
-                acc_t = t[2:] - 2 * t[1:-1] + t[:-2]
-                acc_R = R[2:] - 2 * R[1:-1] + R[:-2]
-                total = total + 0.5 * (acc_t * acc_t).sum() / so.accel**2 + 0.5 * (acc_R * acc_R).sum() / so.rot_accel**2
-            return total
-
-        lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.iters, max_eval=int(so.iters * 1.5), history_size=20,
-                                  line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
-
-        def closure() -> torch.Tensor:
-            lbfgs.zero_grad()
-            loss = objective(x)
-            loss.backward()
-            return loss
-
-        with torch.no_grad():
-            f0 = float(objective(x.detach()))
-        lbfgs.step(closure)
-        with torch.no_grad():
-            f1 = float(objective(x.detach()))
-            xs = x.detach() if math.isfinite(f1) and f1 <= f0 else prob.pack(zw, out_t[a:b])
-            z, R, t = prob.unpack(xs, rows)
-            fr = prob(xs, rows)
+        z, R, t, fr = _fit_window(fitter, dec, free, zw, out_R[a:b].clone(), out_t[a:b], torch.arange(a, b),
+                                  means, so, opt.rotation)
         # each frame from the window where it is farthest from an edge (the clip's own ends do not count)
         pos = np.arange(a, b)
         m = np.minimum(pos - a if a > 0 else 10**9, (b - 1 - pos) if b < T else 10**9)
@@ -238,6 +187,56 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
                      None, time.perf_counter() - t_start, timings)
 
 
+def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
+                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions, rotation: str):
+    """Joint L-BFGS of one window's latents and transforms; returns (z, R, t, per-frame objective)."""
+    from . import fitting as F
+
+    dt = 1.0 / so.fps
+    n_fr = frames.numel()
+    with torch.no_grad():
+        dec.set_reference(zw)
+    prob = F._Problem(fitter, dec, frames, R0, rotation)
+    rows = torch.arange(n_fr)
+    x = prob.pack(zw, t0).detach().requires_grad_(True)
+    ref_var = {}
+    with torch.no_grad():
+        lat0 = dec.all_latents(zw)
+        for n, mf in means.items():
+            if n_fr > mf.order:
+                _, ref_var[n] = mf.dyn.predict(mf.post, _inputs(lat0[n].to(mf.post.Z.dtype), mf.order, dt)[0])
+
+    def objective(v: torch.Tensor) -> torch.Tensor:
+        z, R, t = prob.unpack(v, rows)
+        total = prob(v, rows).sum()
+        lat = dec.all_latents(z) if free == "root" else z
+        for n in ref_var:
+            total = total - so.dynamics_weight * _dyn_logp(means[n], lat[n].to(fitter.dtype), dt, ref_var[n])
+        if n_fr >= 3:
+            acc_t = t[2:] - 2 * t[1:-1] + t[:-2]
+            acc_R = R[2:] - 2 * R[1:-1] + R[:-2]
+            total = total + 0.5 * (acc_t * acc_t).sum() / so.accel**2 + 0.5 * (acc_R * acc_R).sum() / so.rot_accel**2
+        return total
+
+    lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.iters, max_eval=int(so.iters * 1.5), history_size=20,
+                              line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
+
+    def closure() -> torch.Tensor:
+        lbfgs.zero_grad()
+        loss = objective(x)
+        loss.backward()
+        return loss
+
+    with torch.no_grad():
+        f0 = float(objective(x.detach()))
+    lbfgs.step(closure)
+    with torch.no_grad():
+        f1 = float(objective(x.detach()))
+        xs = x.detach() if math.isfinite(f1) and f1 <= f0 else prob.pack(zw, t0)
+        z, R, t = prob.unpack(xs, rows)
+        return z, R, t, prob(xs, rows)
+
+
 class _DynamicsMean:
     """The mean velocity of an RBF + linear dynamics GP as two matrix products (no gpytorch dispatch in the
     hot loop), in the fitting's dtype; checked against :meth:`hgplvm.dynamics.GPDynamics.predict` in the
@@ -254,6 +253,7 @@ class _DynamicsMean:
             self.Zl = (post.Z.to(dtype) * self.lv)
             self.alpha = post.alpha.to(dtype)
         self.order, self.noise = dyn.order, float(dyn.noise.detach())
+        self.dyn, self.post = dyn, post
 
     def __call__(self, z: torch.Tensor) -> torch.Tensor:
         zs = z / self.ls
