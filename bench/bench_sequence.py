@@ -26,15 +26,17 @@ import torch
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", required=True, help="per-frame H-GPLVM (today's model)")
-    p.add_argument("--dynamics-model", required=True, help="H-GPLVM trained with --dynamics")
+    p.add_argument("--dynamics-model", default=None, help="H-GPLVM trained with --dynamics (hgplvm_dynamics)")
     p.add_argument("--flat-model", default=None, help="flat GPLVM trained with the same dynamics")
     p.add_argument("--train-clips", required=True)
     p.add_argument("--clips", required=True, help="test clips")
     p.add_argument("--seeds", default="0")
     p.add_argument("--windows-per-clip", type=int, default=1)
+    p.add_argument("--max-clips", type=int, default=None, help="test on this many clips (evenly spaced, sorted)")
     p.add_argument("--window-seconds", type=float, default=4.0)
     p.add_argument("--validation-clips", type=int, default=4)
-    p.add_argument("--smoothness", default="0.3,1,3", help="candidates for hgplvm_smooth (validation)")
+    p.add_argument("--smoothness", default="0.3,1,3", help="candidates for hgplvm_smooth (validation; one value: "
+                   "no validation run)")
     p.add_argument("--methods", default="raw,hgplvm,hgplvm_smooth,hgplvm_dynamics,flat_dynamics,pca,nn")
     p.add_argument("--sequence-options", default=None, help="SequenceOptions as JSON")
     p.add_argument("--json", default=None)
@@ -51,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     base = DogModel.load(args.model)
-    dyn = DogModel.load(args.dynamics_model)
+    dyn = DogModel.load(args.dynamics_model) if args.dynamics_model else base
     flat = DogModel.load(args.flat_model) if args.flat_model else None
     so = json.loads(args.sequence_options) if args.sequence_options else {}
     t0 = time.perf_counter()
@@ -63,20 +65,25 @@ def main(argv: list[str] | None = None) -> int:
     vproto = SequenceProtocol(window_seconds=args.window_seconds, windows_per_clip=1)
     cands = [float(s) for s in args.smoothness.split(",") if s.strip()]
     val_scores = {}
-    for s in cands:
+    for s in cands if len(cands) > 1 else []:
         m = sequence_methods(base, ["hgplvm_smooth"], smoothness=s)
         r = evaluate_sequence(m, val, protocol=vproto, seeds=[100])
         val_scores[s] = r["methods"]["hgplvm_smooth"]["mpjpe"]
         print(f"validation smoothness {s:g}: MPJPE {val_scores[s]:.2f} mm", flush=True)
-    best = min(val_scores, key=val_scores.get)
+    best = min(val_scores, key=val_scores.get) if val_scores else cands[0]
     print(f"chosen smoothness {best:g} ({time.perf_counter() - t0:.0f} s)", flush=True)
     names = [n.strip() for n in args.methods.split(",") if n.strip()]
     if flat is None and "flat_dynamics" in names:
         names.remove("flat_dynamics")
+    if args.dynamics_model is None and "hgplvm_dynamics" in names:
+        names.remove("hgplvm_dynamics")
     meths = sequence_methods(dyn, names, smoothness=best, flat_dynamics=flat, per_frame_model=base,
                              sequence_options=so)
     proto = SequenceProtocol(window_seconds=args.window_seconds, windows_per_clip=args.windows_per_clip)
-    res = evaluate_sequence(meths, args.clips, protocol=proto, seeds=[int(s) for s in args.seeds.split(",")])
+    test = sorted(bvh_files(args.clips))
+    if args.max_clips is not None and args.max_clips < len(test):
+        test = [test[round(i * (len(test) - 1) / max(1, args.max_clips - 1))] for i in range(args.max_clips)]
+    res = evaluate_sequence(meths, read_motions(test), protocol=proto, seeds=[int(s) for s in args.seeds.split(",")])
     res["validation"] = {"clips": [os.path.basename(f) for f in val_files], "smoothness_mpjpe": val_scores,
                          "chosen_smoothness": best}
     res["command"] = "python bench/bench_sequence.py " + " ".join(sys.argv[1:] if argv is None else argv)

@@ -10,7 +10,9 @@ term, the tree as the prior of every node's latent); over time
   predictive density given the training pairs (:meth:`hgplvm.dynamics.GPDynamics.trajectory_log_density`;
   its GP variance held at the starting trajectory, so the hot loop costs ``O(T M q)`` for M training pairs);
 - a slowly varying rigid transform: ``0.5 |t_{k+1} - 2 t_k + t_{k-1}|^2 / accel^2`` on the translation and
-  ``0.5 |R_{k+1} - 2 R_k + R_{k-1}|_F^2 / rot_accel^2`` on the rotation (the dog's path through the scene).
+  ``0.5 |R_{k+1} - 2 R_k + R_{k-1}|_F^2 / rot_accel^2`` on the rotation (the dog's path through the scene);
+- a weak acceleration prior on the fitted points, ``0.5 |p_{k+1} - 2 p_k + p_{k-1}|^2 / (joint_accel dt^2)^2``,
+  against the jitter of what the dynamics do not cover (nodes without dynamics, the feature residual).
 
 Frames with too few visible joints (per-frame fitting flags and freezes them) are free here: their latents
 start from a linear interpolation between the neighbouring fitted frames, and the dynamics and the
@@ -27,6 +29,7 @@ A model without dynamics falls back to :mod:`estimators.fitting`'s smoothing (``
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, fields, replace
 from typing import Any
@@ -35,6 +38,8 @@ import numpy as np
 import torch
 
 __all__ = ["SequenceOptions", "fit_sequence", "has_dynamics"]
+
+_DEBUG = bool(os.environ.get("HGPLVM_SEQUENCE_DEBUG"))
 
 
 @dataclass(frozen=True)
@@ -46,12 +51,15 @@ class SequenceOptions:
     scale (m / frame^2) of the translation's second difference; ``rot_accel``: of the rotation's
     (Frobenius, per frame^2). ``window``, ``overlap``: frames per window and shared by consecutive windows.
     ``iters``: L-BFGS iterations per window. ``init``: FitOptions overrides of the per-frame start.
+    ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none), a weak
+    prior against the jitter of what the dynamics do not cover (nodes without dynamics, the residual).
     """
 
     fps: float = 30.0
     dynamics_weight: float = 1.0
     accel: float = 0.01
     rot_accel: float = 0.02
+    joint_accel: float = 30.0
     window: int = 90
     overlap: int = 30
     iters: int = 40
@@ -206,9 +214,24 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
             if n_fr > mf.order:
                 _, ref_var[n] = mf.dyn.predict(mf.post, _inputs(lat0[n].to(mf.post.Z.dtype), mf.order, dt)[0])
 
-    def objective(v: torch.Tensor) -> torch.Tensor:
+    y, w = fitter.y[frames], fitter.w[frames]
+    opt = fitter.opt
+
+    def per_frame(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict, torch.Tensor, torch.Tensor]:
+        """The per-frame objective of estimators.fitting (data + tree prior) and the camera-space points."""
         z, R, t = prob.unpack(v, rows)
-        total = prob(v, rows).sum()
+        d = prob.decoder.subset(rows)
+        cam = fitter.body.points(d.features(z)) @ R.transpose(-1, -2) + t[:, None, :]
+        res = (cam - y) / fitter.sigma
+        data = (w * F._rho(F._sum3(res * res), opt.loss, opt.loss_scale)).sum(-1)
+        return data + opt.prior_weight * d.neg_log_prior(z), cam, z, R, t
+
+    def objective(v: torch.Tensor) -> torch.Tensor:
+        f, cam, z, R, t = per_frame(v)
+        total = f.sum()
+        if n_fr >= 3 and so.joint_accel > 0:
+            acc = cam[2:] - 2 * cam[1:-1] + cam[:-2]
+            total = total + 0.5 * (acc * acc).sum() / (so.joint_accel * dt * dt) ** 2
         lat = dec.all_latents(z) if free == "root" else z
         for n in ref_var:
             total = total - so.dynamics_weight * _dyn_logp(means[n], lat[n].to(fitter.dtype), dt, ref_var[n])
@@ -232,9 +255,11 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     lbfgs.step(closure)
     with torch.no_grad():
         f1 = float(objective(x.detach()))
+        if _DEBUG:
+            print(f"window {int(frames[0])}-{int(frames[-1])}: objective {f0:.1f} -> {f1:.1f}")
         xs = x.detach() if math.isfinite(f1) and f1 <= f0 else prob.pack(zw, t0)
-        z, R, t = prob.unpack(xs, rows)
-        return z, R, t, prob(xs, rows)
+        f, _, z, R, t = per_frame(xs)
+        return z, R, t, f
 
 
 class _DynamicsMean:

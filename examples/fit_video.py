@@ -43,13 +43,17 @@ HIDDEN_LEG = "front_left_leg"
 LEGS = ("back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg")
 
 
-def test_motion(frames: int, fps: float, start_seconds: float):
+def test_motion(frames: int, fps: float):
+    """``frames`` frames at ``fps`` of the test clip, from where the dog moves fastest (a gait, not a pause)."""
     path = shared_data() / "mann-dog" / "test" / f"{TEST_CLIP}.bvh"
     if path.is_file():
         m = read_bvh(path)
         step = max(1, int(round(m.fps / fps)))
-        s = int(start_seconds * m.fps)
-        return m.slice(s, s + frames * step, step), f"MANN test clip {TEST_CLIP}"
+        span = frames * step
+        root = m.root_translation[:, [0, 2]]
+        speed = np.linalg.norm(np.diff(root, axis=0), axis=-1)
+        s = int(np.argmax(np.convolve(speed, np.ones(span), mode="valid"))) if len(speed) >= span else 0
+        return m.slice(s, s + span, step), f"MANN test clip {TEST_CLIP} from {s / m.fps:.1f} s"
     m = gaits.generate(dogs.mann_skeleton(), "trot", duration=frames / fps, fps=fps, seed=123, name="trot")
     return m, "procedural trot (seed 123)"
 
@@ -85,7 +89,7 @@ def main() -> None:
     fps = 15.0 if args.quick else 30.0
     model = dynamics_model(args, fps)
     seconds = 3.0 if args.quick else 4.0
-    motion, what = test_motion(int(seconds * fps), fps, start_seconds=2.0)
+    motion, what = test_motion(int(seconds * fps), fps)
     sk = motion.skeleton
     T = motion.num_frames
     truth_world = motion.positions(include_end_sites=True)

@@ -24,7 +24,7 @@ from tests.conftest import ROOT, require_data
 
 EXAMPLES = ROOT / "examples"
 #: run order: train_dog first (it saves the model the other dog examples reuse)
-ORDER = ["train_dog", "latent_space", "fit_noisy_joints", "uncertainty", "walk_run_cmu"]
+ORDER = ["train_dog", "latent_space", "fit_noisy_joints", "uncertainty", "walk_run_cmu", "fit_video"]
 NEEDS = {"walk_run_cmu": ("cmu",), "fit_noisy_joints": ("mann-dog",), "uncertainty": ("mann-dog",)}
 
 
