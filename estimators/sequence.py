@@ -129,6 +129,8 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     """
     from . import fitting as F
     from .decoding import make_decoder
+    from .fit_problem import Fitter
+    from .fit_state import FrameFits, Hypotheses
     from .weights import fitting_weights
 
     t_start = time.perf_counter()
@@ -153,7 +155,7 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     known = ~start.flagged
     # (2) joint windows
     prior = model.prior
-    fitter = F._Fitter(model, X, W, sk, opt)
+    fitter = Fitter(model, X, W, sk, opt)
     if opt.free == "none":
         raise ValueError("whole-clip fitting with dynamics needs latents: free='all' or 'root', not 'none'")
     free = "all" if opt.free == "all" and model.kind == "hgplvm" else "root"
@@ -176,7 +178,7 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     for a, b in _windows(T, so.window, so.overlap):
         zw = {k: out_z[k][a:b].clone() for k in z_all}
         z, R, t, fr = _fit_window(fitter, dec, free, zw, out_R[a:b].clone(), out_t[a:b], torch.arange(a, b),
-                                  means, so, opt.rotation)
+                                  means, so)
         # each frame from the window where it is farthest from an edge (the clip's own ends do not count)
         pos = np.arange(a, b)
         m = np.minimum(pos - a if a > 0 else 10**9, (b - 1 - pos) if b < T else 10**9)
@@ -187,24 +189,23 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
             out_z[k][a + sel] = z[k][sel].to(fitter.dtype)
         out_R[a + sel], out_t[a + sel], out_f[a + sel] = R[sel], t[sel], fr[sel].to(out_f.dtype)
     timings["windows"] = time.perf_counter() - t1
-    fitter._combined = None
-    fitter._final = dec
-    flagged = np.zeros(T, dtype=bool)
-    pick = torch.as_tensor(start.start_index, dtype=torch.int64)
-    return F._result(fitter, model, dec, X, W, flagged, torch.arange(T), out_z, out_R, out_t, out_f, pick, sk,
-                     None, time.perf_counter() - t_start, timings)
+    fits = FrameFits(Hypotheses(out_z, out_R, out_t, out_f), torch.as_tensor(start.start_index, dtype=torch.int64), dec)
+    return F._result(fitter, fits, X, W, np.zeros(T, dtype=bool), torch.arange(T), sk, None,
+                     time.perf_counter() - t_start, timings)
 
 
 def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
-                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions, rotation: str):
+                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions):
     """Joint L-BFGS of one window's latents and transforms; returns (z, R, t, per-frame objective)."""
-    from . import fitting as F
+    from .alignment import sum3
+    from .fit_problem import StageProblem
+    from .robust import rho
 
     dt = 1.0 / so.fps
     n_fr = frames.numel()
     with torch.no_grad():
         dec.set_reference(zw)
-    prob = F._Problem(fitter, dec, frames, R0, rotation)
+    prob = StageProblem(fitter, dec, frames, R0)
     rows = torch.arange(n_fr)
     x = prob.pack(zw, t0).detach().requires_grad_(True)
     ref_var = {}
@@ -223,7 +224,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         d = prob.decoder.subset(rows)
         cam = fitter.body.points(d.features(z)) @ R.transpose(-1, -2) + t[:, None, :]
         res = (cam - y) / fitter.sigma
-        data = (w * F._rho(F._sum3(res * res), opt.loss, opt.loss_scale)).sum(-1)
+        data = (w * rho(sum3(res * res), opt.loss, opt.loss_scale)).sum(-1)
         return data + opt.prior_weight * d.neg_log_prior(z), cam, z, R, t
 
     def objective(v: torch.Tensor) -> torch.Tensor:

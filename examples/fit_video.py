@@ -128,8 +128,13 @@ def main() -> None:
     d[:, 1] = 0
     fwd = np.linalg.svd(d, full_matrices=False)[2][0] if np.abs(d).sum() > 0 else np.array([1.0, 0, 0])
     fig, axes = plt.subplots(2, 1, figsize=(8, 5.6), sharex=True)
-    for ax, axis, label in ((axes[0], up, "height (m)"), (axes[1], fwd, "forward position rel. to the root (m)")):
-        rel = (lambda p: p[:, paw] @ axis) if axis is up else (lambda p: (p[:, paw] - p[:, 0]) @ axis)
+    def height(p: np.ndarray) -> np.ndarray:
+        return p[:, paw] @ up
+
+    def forward(p: np.ndarray) -> np.ndarray:
+        return (p[:, paw] - p[:, 0]) @ fwd
+
+    for ax, rel, label in ((axes[0], height, "height (m)"), (axes[1], forward, "forward position rel. to the root (m)")):
         ax.axvspan(tt[hidden][0], tt[hidden][-1], color="0.85", label="leg hidden")
         ax.plot(tt, rel(sim.truth), color="k", lw=2, label="truth")
         ax.plot(tt, rel(np.where(np.isnan(X), np.nan, X)), ".", color="tab:orange", ms=4, label="noisy input")
