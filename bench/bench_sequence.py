@@ -39,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
                    "no validation run)")
     p.add_argument("--methods", default="raw,hgplvm,hgplvm_smooth,hgplvm_dynamics,flat_dynamics,pca,nn")
     p.add_argument("--sequence-options", default=None, help="SequenceOptions as JSON")
+    p.add_argument("--fit-options", default=None, help="FitOptions fields as JSON for the test methods (e.g. "
+                   "smoothness for hgplvm_dynamics; hgplvm_smooth keeps its chosen smoothness)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -78,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.dynamics_model is None and "hgplvm_dynamics" in names:
         names.remove("hgplvm_dynamics")
     meths = sequence_methods(dyn, names, smoothness=best, flat_dynamics=flat, per_frame_model=base,
-                             sequence_options=so)
+                             sequence_options=so,
+                             fit_options=json.loads(args.fit_options) if args.fit_options else None)
     proto = SequenceProtocol(window_seconds=args.window_seconds, windows_per_clip=args.windows_per_clip)
     test = sorted(bvh_files(args.clips))
     if args.max_clips is not None and args.max_clips < len(test):

@@ -12,7 +12,9 @@ term, the tree as the prior of every node's latent); over time
 - a slowly varying rigid transform: ``0.5 |t_{k+1} - 2 t_k + t_{k-1}|^2 / accel^2`` on the translation and
   ``0.5 |R_{k+1} - 2 R_k + R_{k-1}|_F^2 / rot_accel^2`` on the rotation (the dog's path through the scene);
 - a weak acceleration prior on the fitted points, ``0.5 |p_{k+1} - 2 p_k + p_{k-1}|^2 / (joint_accel dt^2)^2``,
-  against the jitter of what the dynamics do not cover (nodes without dynamics, the feature residual).
+  against the jitter of what the dynamics do not cover (nodes without dynamics, the feature residual);
+- with ``smoothness > 0`` (FitOptions) also the per-frame path's velocity term,
+  ``0.5 smoothness |(p_{k+1} - p_k) / sigma|^2``.
 
 Frames with too few visible joints (per-frame fitting flags and freezes them) are free here: their latents
 start from a linear interpolation between the neighbouring fitted frames, and the dynamics and the
@@ -148,7 +150,7 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
         raise ValueError(f"no joint is visible (positive weight) in any of the clip's {T} frames: "
                          "nothing to fit, the dynamics need at least some frames with data")
     # (1) per-frame start
-    init_opt = replace(opt, dynamics=False, smoothness=0.0, sequence=True, **dict(so.init))
+    init_opt = replace(opt, dynamics=False, smoothness=0.0, sequence=True, **dict(so.init))  # no smoothing yet
     t0 = time.perf_counter()
     start = F.fit_to_joints(model, X, C, skeleton=sk, options=init_opt, progress=progress)
     timings = {"per_frame": time.perf_counter() - t0}
@@ -230,6 +232,9 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     def objective(v: torch.Tensor) -> torch.Tensor:
         f, cam, z, R, t = per_frame(v)
         total = f.sum()
+        if n_fr >= 2 and opt.smoothness > 0:  # the per-frame path's smoothing term, when asked for
+            vel = (cam[1:] - cam[:-1]) / fitter.sigma
+            total = total + 0.5 * opt.smoothness * (vel * vel).sum()
         if n_fr >= 3 and so.joint_accel > 0:
             acc = cam[2:] - 2 * cam[1:-1] + cam[:-2]
             total = total + 0.5 * (acc * acc).sum() / (so.joint_accel * dt * dt) ** 2
