@@ -80,3 +80,22 @@ def test_bad_input(dyn_model, trots):
         fit_to_joints(dyn_model, truth, sequence=True, sequence_options={"lag": 2})
     with pytest.raises(ValueError, match="window"):
         fit_to_joints(dyn_model, truth, sequence=True, sequence_options={"window": 10, "overlap": 10})
+
+
+def test_command_line_options():
+    from estimators.cli import build_parser
+    from estimators.sequence_cli import dynamics_arg
+
+    assert dynamics_arg("root") is True
+    assert dynamics_arg("root, front_left_leg") == ["root", "front_left_leg"]
+    assert dynamics_arg('{"nodes": ["root"], "order": 2}') == {"nodes": ["root"], "order": 2}
+    with pytest.raises(ValueError, match="JSON"):
+        dynamics_arg("{bad")
+    p = build_parser()
+    a = p.parse_args(["train", "--out", "m.safetensors", "--dynamics", "root", "--run", "5", "--every", "4"])
+    assert a.dynamics == "root" and a.run == 5
+    a = p.parse_args(["evaluate", "--model", "m", "--clips", "c", "--protocol", "sequence", "--window-seconds", "2"])
+    assert a.protocol == "sequence" and a.window_seconds == 2.0
+    a = p.parse_args(["fit", "--model", "m", "--joints", "j.npy", "--out", "o.npz", "--sequence",
+                      "--sequence-options", '{"window": 60}'])
+    assert a.sequence and a.sequence_options == '{"window": 60}'
