@@ -31,7 +31,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from hgplvm.encoder import LatentEncoder, attach_encoder, get_encoder, latent_loss_weights, train_encoder
+from hgplvm.encoder import (
+    LatentEncoder,
+    attach_encoder,
+    get_encoder,
+    latent_loss_weights,
+    train_encoder,
+)
 
 from .alignment import sum3, up_rotation, weighted_centroid, yaw_align_pairs, yaw_rotation
 from .robust import irls_weight
