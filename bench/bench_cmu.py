@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.cmu import LEAF_ORDER, cmu_tree_spec, load_cmu35, pca_reconstruct, rms  # noqa: E402
-from hgplvm import HGPLVM, TreeSpec  # noqa: E402
+from bench.cmu import LEAF_ORDER, cmu_tree_spec, load_cmu35, pca_reconstruct, rms
+from hgplvm import HGPLVM, TreeSpec
 
 
 def main() -> None:

@@ -29,10 +29,10 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.cmu import LEAF_ORDER, cmu_tree_spec, load_cmu35  # noqa: E402
-from hgplvm import HGPLVM  # noqa: E402
+from bench.cmu import LEAF_ORDER, cmu_tree_spec, load_cmu35
+from hgplvm import HGPLVM
 
-SETTINGS = {
+NOISE_PRESETS = {
     "raw": {"standardise_latents": False, "lengthscale_prior": None},
     "std": {"lengthscale_prior": None},
     "std+floor": {"lengthscale_prior": None, "lengthscale_floor": 0.25},
@@ -47,7 +47,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--step", type=int, default=8, help="frame subsampling of the training trials")
     ap.add_argument("--iters", type=int, default=150)
-    ap.add_argument("--settings", default=",".join(SETTINGS))
+    ap.add_argument("--settings", default=",".join(NOISE_PRESETS))
     ap.add_argument("--json", default=None)
     ap.add_argument("--parts", default="all", help="'all' (each part masked in turn) or one part name")
     args = ap.parse_args()
@@ -68,7 +68,7 @@ def main() -> None:
           + f" {'mean':>6}")
     rows = []
     for name in args.settings.split(","):
-        model = HGPLVM(cmu_tree_spec(parts), Ytr, **SETTINGS[name])
+        model = HGPLVM(cmu_tree_spec(parts), Ytr, **NOISE_PRESETS[name])
         t0 = time.perf_counter()
         states = model.fit(max_iter=args.iters)
         t = time.perf_counter() - t0

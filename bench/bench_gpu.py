@@ -32,8 +32,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.bench_scale import train_dog_tree  # noqa: E402
-from bench.bench_sparse import (  # noqa: E402
+from bench.bench_scale import train_dog_tree
+from bench.bench_sparse import (
     DogData,
     dog_spec,
     eval_grad_seconds,
@@ -46,7 +46,7 @@ from bench.bench_sparse import (  # noqa: E402
     shared_data_dir,
     throughput,
 )
-from hgplvm import HGPLVM  # noqa: E402
+from hgplvm import HGPLVM
 
 #: Sizes of each section: (GPU run, --tiny CPU check).
 SIZES = {

@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.cmu import shared_data_dir  # noqa: E402
-from hgplvm import HGPLVM, TreeSpec  # noqa: E402
+from bench.cmu import shared_data_dir
+from hgplvm import HGPLVM, TreeSpec
 
 
 def load(n: int) -> np.ndarray:

@@ -19,8 +19,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.bench_gpy import matched, pca_start, theirs  # noqa: E402
-from bench.cmu import shared_data_dir  # noqa: E402
+from bench.bench_gpy import matched, pca_start, theirs
+from bench.cmu import shared_data_dir
 
 
 def main() -> None:

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import hgplvm.linalg as hl  # noqa: E402
+import hgplvm.linalg as hl
 
 
 def best(fn, reps: int) -> float:

@@ -120,7 +120,7 @@ def main() -> int:
     torch.set_num_threads(1)
 
     from estimators.dog import DogModel, read_motions, train_dog_model
-    from estimators.evaluate import test_frames
+    from estimators.evaluate import subsample_clips
     from estimators.sampling import (
         ModelErrorCovariance,
         estimate_model_error,
@@ -128,7 +128,7 @@ def main() -> int:
         leave_clips_out_model_error,
         sample_pose_posterior,
     )
-    from estimators.simulate import SETTINGS, point_parts, simulate_network, with_overrides
+    from estimators.simulate import NOISE_PRESETS, point_parts, simulate_network, with_overrides
     from skeleton import dogs
 
     out: dict = {"machine": f"{platform.machine()}, {torch.get_num_threads()} torch thread, python "
@@ -152,7 +152,7 @@ def main() -> int:
     sk = model.skeleton
     parts = point_parts(dogs.MANN_PARTS, sk.names, sk.end_site_parents)
 
-    noise = with_overrides(SETTINGS["default"], outlier_rate=0.0)
+    noise = with_overrides(NOISE_PRESETS["default"], outlier_rate=0.0)
     sigma = (noise.sigma_xy, noise.sigma_xy, noise.sigma_z)
 
     def lco_error():
@@ -208,8 +208,8 @@ def main() -> int:
 
     # --- test frames and simulated network output (seeded per clip)
     clips = read_motions(DATA / "test")
-    sub = test_frames(clips, 20)
-    noise = with_overrides(SETTINGS["default"], outlier_rate=0.0)
+    sub = subsample_clips(clips, 20)
+    noise = with_overrides(NOISE_PRESETS["default"], outlier_rate=0.0)
     if args.occlusion_rate is not None:
         noise = with_overrides(noise, occlusion_rate=args.occlusion_rate)
     sims, names = [], []

@@ -30,7 +30,7 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.bench_sparse import (  # noqa: E402
+from bench.bench_sparse import (
     DogData,
     dog_spec,
     eval_grad_seconds,
@@ -40,7 +40,7 @@ from bench.bench_sparse import (  # noqa: E402
     peak_rss_gib,
     sync,
 )
-from hgplvm import HGPLVM  # noqa: E402
+from hgplvm import HGPLVM
 
 
 def train_dog_tree(data: DogData, frames: int, *, M: int = 100, q: int = 3, method: str = "vfe", iters: int = 100,

@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -34,6 +32,7 @@ import torch  # noqa: E402
 from estimators.frontend.hourglass import HourglassConfig  # noqa: E402
 from estimators.frontend.synthetic import SyntheticRGBD, mann_poses  # noqa: E402
 from estimators.frontend.train import FrontendTrainer, TrainConfig  # noqa: E402
+from hgplvm.atomic import atomic_write  # noqa: E402
 from tests.conftest import shared_data_dir  # noqa: E402
 
 PRESETS = {
@@ -99,10 +98,8 @@ def main(argv: list[str] | None = None) -> int:
         "checkpoint": str(args.out),
     }
     out = Path(str(args.out) + ".json")
-    fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
+    with atomic_write(out) as tmp, open(tmp, "w") as fh:
         json.dump(summary, fh, indent=2)
-    os.replace(tmp, out)
     print(json.dumps(summary, indent=2))
     return 0
 

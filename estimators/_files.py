@@ -1,34 +1,33 @@
-"""Atomic file writes shared by the estimators' savers (nothing half-written is ever left at the target)."""
+"""Atomic file writes shared by the estimators' savers (nothing half-written is ever left at the target).
+
+:func:`atomic_write` is :func:`hgplvm.atomic.atomic_write` (files get the mode a plain ``open`` would give).
+"""
 
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["savez_atomic", "jsonable"]
+from hgplvm.atomic import atomic_write
+
+__all__ = ["atomic_write", "savez_atomic", "jsonable"]
 
 
-def savez_atomic(path: str | os.PathLike[str], *, compressed: bool = False, **arrays: Any) -> Path:
-    """Write ``arrays`` to the ``.npz`` file ``path`` through a temporary file in the same folder and a rename.
+def savez_atomic(path: str | os.PathLike[str], arrays: Mapping[str, Any] | None = None, /, *,
+                 compressed: bool = False, **more: Any) -> Path:
+    """Write ``arrays`` (a mapping, and/or keywords) to the ``.npz`` file ``path`` through a temporary file in
+    the same folder and a rename.
 
     The folder is created if missing; on any error the temporary file is removed and the target is untouched.
     Returns the path written.
     """
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp.npz", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            (np.savez_compressed if compressed else np.savez)(fh, **arrays)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(p, suffix=".tmp.npz") as tmp, open(tmp, "wb") as fh:
+        (np.savez_compressed if compressed else np.savez)(fh, **{**(arrays or {}), **more})
     return p
 
 

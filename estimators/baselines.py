@@ -6,22 +6,47 @@
 - :class:`PoseLibrary`: a set of training poses (features) without a model; fitting with ``free="none"``
   picks the training pose whose joints best match after a rigid alignment (nearest neighbour).
 - :func:`flat_model`: the flat GPLVM (one node over all columns) trained on a model's own training frames.
+
+This module is a leaf of :mod:`estimators`: the functions that build a baseline from a trained model see
+it through :class:`PriorBundle` (a prior with its feature layout; :class:`estimators.dog.DogModel` is one)
+and return the same kind of bundle (:meth:`PriorBundle.with_prior`), so nothing here imports
+:mod:`estimators.dog`.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
-from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 import torch
 
-__all__ = ["PCAPrior", "PoseLibrary", "pca_model", "flat_model", "pose_library"]
+from hgplvm.atomic import atomic_write
+from skeleton import Motion
+from skeleton.features import FeatureLayout
+
+__all__ = ["PCAPrior", "PoseLibrary", "PriorBundle", "pca_model", "flat_model", "pose_library"]
+
+
+class PriorBundle(Protocol):
+    """A motion prior with its feature layout (what the baseline builders read and return)."""
+
+    prior: Any
+    layout: FeatureLayout
+
+    def training_features(self) -> torch.Tensor:
+        """``(N, D)`` the prior's training features in the layout's units."""
+        ...
+
+    def with_prior(self: _B, prior: Any, info: dict[str, Any]) -> _B:
+        """The same kind of bundle with another prior over the same layout."""
+        ...
+
+
+_B = TypeVar("_B", bound=PriorBundle)
 
 _KEY = "estimators_pca"
 
@@ -86,22 +111,18 @@ class PCAPrior:
     def num_frames(self) -> int:
         return int(self.Yn.shape[0])
 
+    def to_safetensors(self) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+        """The tensors (the training features) and header metadata :meth:`save` writes."""
+        Y = (self.Yn * self.Y_scale + self.Y_mean).contiguous()
+        return {"Y": Y}, {_KEY: json.dumps({"num_components": self.num_components, "leaves": self.leaves})}
+
     def save(self, path: str | os.PathLike[str]) -> None:
         """Safetensors file with the training features (the PCA is recomputed on load)."""
         from safetensors.torch import save_file
 
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        Y = (self.Yn * self.Y_scale + self.Y_mean).contiguous()
-        meta = {_KEY: json.dumps({"num_components": self.num_components, "leaves": self.leaves})}
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            save_file({"Y": Y}, tmp, metadata=meta)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        tensors, meta = self.to_safetensors()
+        with atomic_write(path) as tmp:
+            save_file(tensors, str(tmp), metadata=meta)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> PCAPrior:
@@ -136,36 +157,31 @@ class PoseLibrary:
         return int(self.Yn.shape[0])
 
 
-def pca_model(dog_model: Any, num_components: int) -> Any:
+def pca_model(dog_model: _B, num_components: int) -> _B:
     """A :class:`~estimators.dog.DogModel` with a PCA prior on ``dog_model``'s own training frames."""
-    from .dog import DogModel
-
     prior = PCAPrior(dog_model.training_features(), num_components, dog_model.layout.part_columns)
-    return DogModel(prior, dog_model.layout, {"num_frames": prior.num_frames, "num_components": num_components})
+    return dog_model.with_prior(prior, {"num_frames": prior.num_frames, "num_components": num_components})
 
 
-def pose_library(dog_model: Any, motions: Sequence[Any] | None = None, every: int = 1) -> Any:
+def pose_library(dog_model: _B, motions: Sequence[Motion] | None = None, every: int = 1) -> _B:
     """A :class:`~estimators.dog.DogModel` holding poses: ``dog_model``'s training frames, or every
     ``every``-th frame of ``motions`` (of the model's skeleton)."""
-    from .dog import DogModel
-
+    Y: torch.Tensor | np.ndarray
     if motions is None:
         Y = dog_model.training_features()
     else:
         Y = np.concatenate([dog_model.layout.to_features(m.subsample(every))[0] for m in motions])
     lib = PoseLibrary(Y)
-    return DogModel(lib, dog_model.layout, {"num_frames": lib.num_frames})
+    return dog_model.with_prior(lib, {"num_frames": lib.num_frames})
 
 
-def flat_model(dog_model: Any, latent_dim: int, *, max_iter: int = 300, progress: bool = False,
-               options: Mapping[str, Any] | None = None) -> Any:
+def flat_model(dog_model: _B, latent_dim: int, *, max_iter: int = 300, progress: bool = False,
+               options: Mapping[str, Any] | None = None) -> _B:
     """The flat GPLVM (one node, ``latent_dim``) on ``dog_model``'s own training frames, trained by L-BFGS.
 
     The model options default to those of ``dog_model``'s prior (when it is an H-GPLVM).
     """
     from hgplvm import HGPLVM, TreeSpec
-
-    from .dog import DogModel
 
     Y = dog_model.training_features()
     opts = dict(getattr(dog_model.prior, "options", {}) or {})
@@ -178,4 +194,4 @@ def flat_model(dog_model: Any, latent_dim: int, *, max_iter: int = 300, progress
     info = {"num_frames": int(Y.shape[0]), "latent_dim": int(latent_dim), "max_iter": int(max_iter),
             "iterations": int(states[-1].step) if states else 0,
             "status": states[-1].status if states else "none", "train_seconds": time.perf_counter() - t0}
-    return DogModel(model, dog_model.layout, info)
+    return dog_model.with_prior(model, info)

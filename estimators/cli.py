@@ -396,7 +396,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .baselines import pose_library
     from .dog import DogModel, read_motions
     from .evaluate import default_methods, evaluate, format_table, write_json
-    from .simulate import SETTINGS, NoiseModel
+    from .simulate import NOISE_PRESETS, NoiseModel
 
     known = inspect.signature(default_methods).parameters["names"].default
     bad = [m for m in args.methods if m not in known]
@@ -404,8 +404,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise CLIError(f"--methods: unknown method(s) {bad}; known: {', '.join(known)}")
     noise: Any = args.noise
     if isinstance(noise, str):
-        if noise not in SETTINGS:
-            raise CLIError(f"--noise: unknown setting {noise!r}; known: {', '.join(SETTINGS)} (or NoiseModel "
+        if noise not in NOISE_PRESETS:
+            raise CLIError(f"--noise: unknown setting {noise!r}; known: {', '.join(NOISE_PRESETS)} (or NoiseModel "
                            "fields as JSON)")
     else:
         noise = NoiseModel(**_dataclass_kwargs(NoiseModel, noise, "--noise"))
@@ -495,7 +495,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .dog import procedural_motions, read_motions, train_dog_model
-    from .evaluate import default_methods, evaluate, format_table, test_frames, write_json
+    from .evaluate import default_methods, evaluate, format_table, subsample_clips, write_json
     from .fitting import fit_to_joints
     from .plots import latent_space_figure, pose_figure, save_figure
     from .simulate import point_parts, simulate_network
@@ -541,7 +541,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     write_json(res, out / "results.json")
     (out / "results.txt").write_text(table + "\n")
     # figures of one held-out clip, seed 0
-    clip = test_frames(test[:1], every)[0]
+    clip = subsample_clips(test[:1], every)[0]
     sk = model.skeleton
     pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)
     sim = simulate_network(clip.positions(include_end_sites=True), pp, "default", seed=0)

@@ -23,13 +23,17 @@ never computes an ``O(n^2)`` variance.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from hgplvm import HGPLVM
 
 from ._cache import cache_of
+
+if TYPE_CHECKING:
+    from .baselines import PCAPrior, PoseLibrary
+
 
 __all__ = ["Decoder", "GPMean", "TreeDecoder", "LinearDecoder", "PoolDecoder", "make_decoder"]
 
@@ -161,8 +165,8 @@ class Decoder:
         return sum(self.dims.values())
 
 
-def _unscale(model: Any, Yn: torch.Tensor) -> torch.Tensor:
-    return Yn * model.Y_scale.to(Yn.dtype) + model.Y_mean.to(Yn.dtype)
+def _unscale(prior: HGPLVM | PCAPrior | PoseLibrary, Yn: torch.Tensor) -> torch.Tensor:
+    return Yn * prior.Y_scale.to(Yn.dtype) + prior.Y_mean.to(Yn.dtype)
 
 
 class TreeDecoder(Decoder):

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -30,8 +29,12 @@ import numpy as np
 import torch
 
 from hgplvm import HGPLVM, TreeSpec
+from hgplvm.atomic import atomic_write
+from hgplvm.io import to_safetensors
 from skeleton import Motion, Skeleton, dogs, read_bvh
 from skeleton.features import DOG_LEAF_ORDER, FeatureLayout
+
+from .baselines import PCAPrior
 
 __all__ = [
     "DOG_TREE",
@@ -50,7 +53,7 @@ __all__ = [
 
 #: Internal nodes of the dog tree and their children (leaves are the seven parts).
 DOG_TREE: dict[str, tuple[str, ...]] = {
-    "legs": ("back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg"),
+    "legs": dogs.LEGS,
     "root": ("tail", "legs", "spine", "head"),
 }
 
@@ -285,9 +288,11 @@ class DogModel:
         """``"hgplvm"`` (a tree of several nodes), ``"flat"`` (one GP node), ``"pca"`` or ``"poses"``."""
         if isinstance(self.prior, HGPLVM):
             return "hgplvm" if len(self.prior.nodes) > 1 else "flat"
-        from .baselines import PCAPrior
-
         return "pca" if isinstance(self.prior, PCAPrior) else "poses"
+
+    def with_prior(self, prior: Any, info: dict[str, Any]) -> DogModel:
+        """A model with another prior over this model's feature layout (the baselines build these)."""
+        return DogModel(prior, self.layout, info)
 
     def training_features(self) -> torch.Tensor:
         """``(N, D)`` the training features in the layout's units (float64)."""
@@ -296,27 +301,18 @@ class DogModel:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """One safetensors file: the prior's own file plus the layout under the header key "estimators"."""
-        from safetensors import safe_open
         from safetensors.torch import save_file
 
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            self.prior.save(tmp)
-            with safe_open(tmp, framework="pt", device="cpu") as f:
-                meta = dict(f.metadata() or {})
-                tensors = {k: f.get_tensor(k) for k in f.keys()}
-            meta[_BUNDLE_KEY] = json.dumps({
-                "version": _BUNDLE_VERSION, "layout": layout_to_dict(self.layout), "info": self.info,
-                "kind": self.kind,
-            })
-            save_file(tensors, tmp, metadata=meta)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        if isinstance(self.prior, HGPLVM):
+            tensors, meta = to_safetensors(self.prior)
+        else:
+            tensors, meta = self.prior.to_safetensors()
+        meta[_BUNDLE_KEY] = json.dumps({
+            "version": _BUNDLE_VERSION, "layout": layout_to_dict(self.layout), "info": self.info,
+            "kind": self.kind,
+        })
+        with atomic_write(path) as tmp:
+            save_file(tensors, str(tmp), metadata=meta)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> DogModel:
@@ -342,8 +338,6 @@ class DogModel:
         except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
             raise ModelBundleError(f"{path}: corrupt skeleton/layout header ({e})") from None
         if cfg.get("kind") == "pca":
-            from .baselines import PCAPrior
-
             prior: Any = PCAPrior.load(path)
         else:
             prior = HGPLVM.load(path)

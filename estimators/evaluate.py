@@ -26,7 +26,6 @@ import json
 import math
 import os
 import platform
-import tempfile
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -40,13 +39,14 @@ from tqdm.auto import tqdm
 
 from skeleton import Motion
 
+from ._files import atomic_write
 from .dog import DogModel, read_motions
 from .fitting import fit_to_joints
 from .metrics import score_frames
-from .simulate import SETTINGS, NoiseModel, point_parts, simulate_network
+from .simulate import NOISE_PRESETS, NoiseModel, point_parts, simulate_network
 
 __all__ = ["Method", "evaluate", "evaluate_clip", "assemble", "prepare", "warm_up", "default_methods", "format_table",
-           "write_json", "METRICS", "test_frames"]
+           "write_json", "METRICS", "subsample_clips"]
 
 #: Scalar metrics reported per method (mm; PCK as fractions; fps in frames/s).
 METRICS = ("mpjpe", "mpjpe_visible", "mpjpe_occluded", "pa_mpjpe", "pck50", "pck100", "bone_error", "fps")
@@ -62,11 +62,21 @@ class Method:
     description: str = ""
 
 
-def test_frames(clips: Sequence[Motion], every: int = 20) -> list[Motion]:
-    """Every ``every``-th frame of each clip."""
+def subsample_clips(clips: Sequence[Motion], every: int = 20) -> list[Motion]:
+    """Every ``every``-th frame of each clip (the evaluation frames of the protocol)."""
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
     return [m.subsample(every) for m in clips]
+
+
+def test_frames(clips: Sequence[Motion], every: int = 20) -> list[Motion]:
+    """Deprecated name of :func:`subsample_clips` (a library function, not a test)."""
+    warnings.warn("estimators.evaluate.test_frames is deprecated: use subsample_clips", DeprecationWarning,
+                  stacklevel=2)
+    return subsample_clips(clips, every)
+
+
+test_frames.__test__ = False  # type: ignore[attr-defined]  # not a pytest test
 
 
 def default_methods(model: DogModel, names: Sequence[str] = ("raw", "hgplvm", "hgplvm_root", "flat", "flat_total",
@@ -150,7 +160,7 @@ def evaluate(
     seeds
         Seeds of the simulation.
     noise
-        A :class:`NoiseModel` or a name in :data:`estimators.simulate.SETTINGS`.
+        A :class:`NoiseModel` or a name in :data:`estimators.simulate.NOISE_PRESETS`.
     """
     clips, noise_name, noise, frames, pp = prepare(methods, clips, every, noise, progress=progress)
     truths = [m.positions(include_end_sites=True) for m in frames]
@@ -198,16 +208,16 @@ def evaluate(
 def prepare(methods: Sequence[Method], clips: Sequence[Motion] | str | os.PathLike[str], every: int,
             noise: NoiseModel | str, *, progress: bool = False
             ) -> tuple[list[Motion], str, NoiseModel, list[Motion], np.ndarray]:
-    """Check the protocol's inputs; returns ``(clips, noise_name, noise, test_frames, parts)`` (``parts``: the
+    """Check the protocol's inputs; returns ``(clips, noise_name, noise, frames, parts)`` (``parts``: the
     ``(P,)`` part of every point, :func:`estimators.simulate.point_parts`)."""
     if isinstance(clips, (str, os.PathLike)):
         clips = read_motions(clips, progress=progress)
     if not clips:
         raise ValueError("no test clips")
     if isinstance(noise, str):
-        if noise not in SETTINGS:
-            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(SETTINGS)}")
-        noise_name, noise = noise, SETTINGS[noise]
+        if noise not in NOISE_PRESETS:
+            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(NOISE_PRESETS)}")
+        noise_name, noise = noise, NOISE_PRESETS[noise]
     else:
         noise_name = "custom"
     ref = next((m.model for m in methods if m.model is not None), None)
@@ -218,7 +228,7 @@ def prepare(methods: Sequence[Method], clips: Sequence[Motion] | str | os.PathLi
         if not c.skeleton.same_topology(sk):
             raise ValueError(f"clip {c.name!r} is not of the model's skeleton")
     pp = point_parts(ref.layout.parts, sk.names, sk.end_site_parents)
-    return list(clips), noise_name, noise, test_frames(clips, every), pp
+    return list(clips), noise_name, noise, subsample_clips(clips, every), pp
 
 
 def warm_up(methods: Sequence[Method], joints: np.ndarray) -> None:
@@ -420,14 +430,6 @@ def format_table(results: Mapping[str, Any], *, parts: bool = True) -> str:
 
 def write_json(results: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
     """Write results as JSON atomically."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(results, fh, indent=2, default=float)
-            fh.write("\n")
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as tmp, open(tmp, "w") as fh:
+        json.dump(results, fh, indent=2, default=float)
+        fh.write("\n")

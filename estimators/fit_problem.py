@@ -41,7 +41,7 @@ from .robust import irls_weight, rho
 
 if TYPE_CHECKING:
     from .dog import DogModel
-    from .fitting import FitOptions
+    from .fit_options import FitOptions
 
 __all__ = ["Body", "StageProblem", "Fitter"]
 

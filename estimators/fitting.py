@@ -48,9 +48,9 @@ get the pose and transform of the nearest fitted frame (``FitResult.flagged``).
 from __future__ import annotations
 
 import math
+import os
 import time
 import warnings
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from itertools import pairwise
 from typing import TYPE_CHECKING, Any
@@ -63,6 +63,7 @@ from skeleton import Motion, Skeleton, forward_kinematics
 from ._files import savez_atomic
 from .alignment import sum3
 from .decoding import Decoder, PoolDecoder, make_decoder
+from .fit_options import FitOptions
 from .fit_problem import Fitter, StageProblem
 from .fit_state import CombinedPose, FrameFits, Hypotheses, Stage
 from .robust import LOSSES, check_loss, rho
@@ -76,77 +77,6 @@ if TYPE_CHECKING:
 __all__ = ["fit_to_joints", "FitResult", "FitOptions", "LOSSES"]
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
-
-
-# ---------------------------------------------------------------------------------------------- options
-@dataclass(frozen=True)
-class FitOptions:
-    """Options of :func:`fit_to_joints`. Frozen; pass single fields as keywords to ``fit_to_joints``.
-
-    Defaults were chosen on held-out *training* clips (4 of the 34 MANN training clips, never the test
-    clips); see "estimators: fitting and evaluation" in bench/RESULTS.md.
-
-    Model and objective
-        ``free``: ``"all"`` every node's latent with the tree as prior / ``"root"`` the root latent only
-        (flat GPLVM and PCA: their one latent) / ``"none"`` the best training pose (nearest neighbour).
-        ``rotation``: ``"yaw"`` about ``up`` (camera-space up axis; a level camera) or ``"full"``.
-        ``sigma``: the data term's noise scale (m; scalar or per camera axis). The default 0.015 m is
-        below the simulated network's noise (20-40 mm): weighing the data four times more than a
-        30 mm scale against the prior measured better on held-out training clips (equivalently: prior
-        weight 0.25 at 30 mm); ``loss_scale`` 4 puts the robust threshold at 60 mm. ``loss``: ``"squared"``, ``"huber"`` or
-        ``"geman_mcclure"`` with threshold ``loss_scale`` (in sigmas). ``prior_weight`` multiplies
-        ``-log p(z)``. ``w2_rule`` / ``w2_scale``: see :mod:`estimators.weights`.
-        ``prior_variance`` / ``variance_floor``: the tree prior's variances (:class:`~estimators.decoding.TreeDecoder`).
-    Starts and hypotheses
-        ``candidates`` training poses per frame survive the closed-form pre-alignment; the robustly
-        re-aligned best ``starts`` are optimised; after ``prune_iter`` iterations the best ``hypotheses``
-        continue. With ``hypotheses > 1`` the result is their combination (``combine``: ``"mean"``
-        uniform; ``"softmin"`` weights ``exp(-(f - f_min) / temperature)``; ``"parts"`` softmin for
-        visible parts, uniform for unseen ones).
-    Optimiser
-        ``coarse_iter``: root-only iterations before the all-latent stage (0: start the all-latent stage
-        from the training latents of every node); ``fine_iter``: iterations of the main stage;
-        ``history``, ``tol``: L-BFGS memory and stopping; ``scale_latents``: optimise latents in units
-        of their lengthscales. ``dtype``: poses and FK; ``gp_dtype``: the GP products (float32 measured as
-        accurate as float64, and faster).
-    Frames and sequences
-        ``min_visible``: fewer visible points of positive weight flag the frame. ``sequence``: frames are
-        consecutive (neighbour starts); ``smoothness``, ``smooth_iter``: the temporal term and its L-BFGS
-        iterations. ``estimate_shape``, ``shape_rounds``: fit the bone lengths with the shape model.
-    """
-
-    free: str = "all"
-    rotation: str = "yaw"
-    up: tuple[float, float, float] = (0.0, 1.0, 0.0)
-    sigma: float | tuple[float, float, float] = 0.015
-    loss: str = "huber"
-    loss_scale: float = 4.0
-    prior_weight: float = 1.0
-    w2_rule: str | Callable[[np.ndarray], np.ndarray] = "literal"
-    w2_scale: float = 0.5
-    starts: int = 4
-    candidates: int = 16
-    prune_iter: int = 5
-    hypotheses: int = 4
-    combine: str = "mean"
-    temperature: float = 1.0
-    coarse_iter: int = 0
-    fine_iter: int = 10
-    history: int = 8
-    tol: float = 1e-6
-    scale_latents: bool = True
-    prior_variance: str = "reference"
-    variance_floor: float = 0.0
-    residual: float = 4.0
-    min_visible: int = 6
-    sequence: bool = False
-    smoothness: float = 0.0
-    smooth_iter: int = 50
-    estimate_shape: bool = False
-    shape_rounds: int = 2
-    dtype: str = "float64"
-    gp_dtype: str = "float32"
-    chunk: int = 4096
 
 
 # ---------------------------------------------------------------------------------------------- result
@@ -230,13 +160,13 @@ class FitResult:
         """The fitted motion (camera space) as a :class:`skeleton.Motion`."""
         return Motion(self.skeleton, self.local_rotations, self.root_translation, None, fps=fps, name=name)
 
-    def write_bvh(self, path: Any, fps: float = 30.0, unit: str = "cm") -> None:
+    def write_bvh(self, path: str | os.PathLike[str], fps: float = 30.0, unit: str = "cm") -> None:
         """Write the fitted motion as BVH (camera space; open it in Blender or any BVH viewer)."""
         from skeleton import write_bvh
 
         write_bvh(path, self.to_motion(fps), unit=unit)
 
-    def save_npz(self, path: Any) -> None:
+    def save_npz(self, path: str | os.PathLike[str]) -> None:
         """Write every array to an ``.npz`` (atomically)."""
         arrays = {
             "joints": self.joints, "map_joints": self.map_joints, "local_rotations": self.local_rotations,
@@ -249,7 +179,7 @@ class FitResult:
             arrays[f"latent_{k}"] = v
         if self.shape_coefficients is not None:
             arrays["shape_coefficients"] = self.shape_coefficients
-        savez_atomic(path, **arrays)
+        savez_atomic(path, arrays)
 
 
 # ---------------------------------------------------------------------------------------------- checks
@@ -625,7 +555,7 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
 
 # ---------------------------------------------------------------------------------------------- driver
 def fit_to_joints(
-    model: Any,
+    model: DogModel | str | os.PathLike[str],
     joints: Any,
     confidence: Any = None,
     *,

@@ -7,9 +7,13 @@ only and returns a matplotlib ``Figure``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from hgplvm import HGPLVM
+
 
 __all__ = ["latent_space_figure", "pose_figure", "save_figure"]
 
@@ -30,7 +34,7 @@ def _has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def latent_space_figure(model: Any, node: str | None = None, *, fitted: np.ndarray | None = None,
+def latent_space_figure(model: HGPLVM, node: str | None = None, *, fitted: np.ndarray | None = None,
                         labels: Sequence[Any] | None = None, title: str | None = None):
     """Training latents of one node (default the root) in its two most relevant dimensions (smallest
     lengthscales), the predictive variance shaded, and optional fitted latents ``(T, q)`` on top.
@@ -151,19 +155,12 @@ def pose_figure(skeleton: Any, truth: np.ndarray, fitted: np.ndarray, observed: 
 
 def save_figure(fig: Any, path: Any, dpi: int = 110) -> None:
     """Save a figure atomically (temporary file + rename) and close it."""
-    import os
-    import tempfile
     from pathlib import Path
 
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=p.suffix, dir=p.parent)
-    os.close(fd)
+    from hgplvm.atomic import atomic_write
+
     try:
-        fig.savefig(tmp, dpi=dpi)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        with atomic_write(path, suffix=Path(path).suffix) as tmp:
+            fig.savefig(tmp, dpi=dpi)
     finally:
         _plt().close(fig)

@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -88,17 +87,10 @@ def summary_dict(res: Any, frames: Sequence[int], names: Sequence[str]) -> dict[
 
 
 def _write_json(path: Path, data: Any) -> None:
-    from ._files import jsonable
+    from ._files import atomic_write, jsonable
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(jsonable(data), f, indent=1)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as tmp, open(tmp, "w") as f:
+        json.dump(jsonable(data), f, indent=1)
 
 
 def _cmd_sample(args: argparse.Namespace) -> int:

@@ -12,7 +12,7 @@ From the ground-truth joints of a clip, in this order:
    ``occlusion_groups`` (chosen at random; default one of the four legs): those joints become NaN with
    confidence 0.
 
-Named settings in :data:`SETTINGS`: ``default`` (the protocol), ``clean`` (rigid transform only),
+Named settings in :data:`NOISE_PRESETS`: ``default`` (the protocol), ``clean`` (rigid transform only),
 ``heavy_tails``, ``two_limbs``, ``tail_and_head``.
 """
 
@@ -24,9 +24,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["NoiseModel", "SimulatedJoints", "SETTINGS", "simulate_network", "LEGS", "point_parts", "with_overrides"]
+from skeleton.dogs import LEGS
 
-LEGS = ("back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg")
+__all__ = ["NoiseModel", "SimulatedJoints", "NOISE_PRESETS", "simulate_network", "LEGS", "point_parts", "with_overrides"]
+
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,7 @@ class NoiseModel:
 
 
 #: Named settings of the harness.
-SETTINGS: dict[str, NoiseModel] = {
+NOISE_PRESETS: dict[str, NoiseModel] = {
     "default": NoiseModel(),
     "clean": NoiseModel(sigma_xy=0.0, sigma_z=0.0, outlier_rate=0.0, occlusion_rate=0.0),
     "heavy_tails": NoiseModel(noise_df=3.0, outlier_rate=0.10),
@@ -124,14 +125,14 @@ def simulate_network(truth: Any, parts_of_points: Sequence[str], noise: NoiseMod
     parts_of_points
         ``(P,)`` the part of every point (see :func:`point_parts`): occlusion removes whole parts.
     noise
-        A :class:`NoiseModel` or the name of one of :data:`SETTINGS`.
+        A :class:`NoiseModel` or the name of one of :data:`NOISE_PRESETS`.
     seed
         Seed or generator.
     """
     if isinstance(noise, str):
-        if noise not in SETTINGS:
-            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(SETTINGS)}")
-        noise = SETTINGS[noise]
+        if noise not in NOISE_PRESETS:
+            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(NOISE_PRESETS)}")
+        noise = NOISE_PRESETS[noise]
     G = np.asarray(truth, dtype=np.float64)
     if G.ndim != 3 or G.shape[-1] != 3 or not np.isfinite(G).all():
         raise ValueError(f"truth must be finite (T, P, 3), got shape {G.shape}")
@@ -179,3 +180,12 @@ def simulate_network(truth: Any, parts_of_points: Sequence[str], noise: NoiseMod
 def with_overrides(noise: NoiseModel, **kw: Any) -> NoiseModel:
     """A copy of ``noise`` with fields replaced (validated)."""
     return replace(noise, **kw)
+
+
+def __getattr__(name: str) -> Any:
+    if name == "SETTINGS":
+        import warnings
+
+        warnings.warn("estimators.simulate.SETTINGS is deprecated: use NOISE_PRESETS", DeprecationWarning, stacklevel=2)
+        return NOISE_PRESETS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

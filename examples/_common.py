@@ -166,19 +166,19 @@ def save_figure(fig, path: Path, dpi: int = 80, colours: int | None = 256) -> Pa
     """
     import matplotlib.pyplot as plt
 
-    path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-        if colours is not None and path.suffix.lower() == ".png":
-            from PIL import Image
+    from hgplvm.atomic import atomic_write
 
-            with Image.open(tmp) as im:
-                small = im.convert("RGB").quantize(colors=colours, method=Image.Quantize.FASTOCTREE)
-            small.save(tmp, optimize=True)
-        os.replace(tmp, path)
+    path = Path(path)
+    try:
+        with atomic_write(path, suffix=path.suffix) as tmp:
+            fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+            if colours is not None and path.suffix.lower() == ".png":
+                from PIL import Image
+
+                with Image.open(tmp) as im:
+                    small = im.convert("RGB").quantize(colors=colours, method=Image.Quantize.FASTOCTREE)
+                small.save(tmp, optimize=True)
     finally:
-        tmp.unlink(missing_ok=True)
         plt.close(fig)
     print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KB)")
     return path

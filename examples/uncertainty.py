@@ -38,7 +38,7 @@ from fit_noisy_joints import test_motion
 
 from estimators.dog import DogModel
 from estimators.sampling import sample_pose_posterior
-from estimators.simulate import SETTINGS, point_parts, simulate_network, with_overrides
+from estimators.simulate import NOISE_PRESETS, point_parts, simulate_network, with_overrides
 from skeleton import dogs
 from skeleton import plot as splot
 
@@ -58,7 +58,7 @@ def main() -> None:
     motion, what = test_motion(8, 15.0)
     truth_world = motion.positions()[4:5]  # one frame
     parts = point_parts(dogs.MANN_PARTS, sk.names)
-    noise = with_overrides(SETTINGS["default"], outlier_rate=0.0, occlusion_rate=1.0)
+    noise = with_overrides(NOISE_PRESETS["default"], outlier_rate=0.0, occlusion_rate=1.0)
     sim = simulate_network(truth_world, parts, noise, seed=args.seed + 1)
     occ = sim.occluded[0]
     leg = sorted({parts[j] for j in np.flatnonzero(occ)})

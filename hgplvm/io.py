@@ -11,16 +11,17 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 
+from .atomic import atomic_write
+
 if TYPE_CHECKING:
     from .model import HGPLVM
 
-__all__ = ["ModelFileError", "save", "load", "FORMAT", "FORMAT_VERSION"]
+__all__ = ["ModelFileError", "save", "load", "to_safetensors", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "hgplvm"
 FORMAT_VERSION = 1
@@ -44,22 +45,20 @@ def _config(model: HGPLVM) -> dict[str, Any]:
     }
 
 
+def to_safetensors(model: HGPLVM) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The tensors and header metadata :func:`save` writes (for a caller that adds its own header keys
+    and writes the file once)."""
+    tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    return tensors, {FORMAT: json.dumps(_config(model))}
+
+
 def save(model: HGPLVM, path: str | os.PathLike[str]) -> None:
     """Write ``model`` to ``path`` atomically (temporary file + rename)."""
     from safetensors.torch import save_file
 
-    path = Path(path)
-    tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
-    meta = {FORMAT: json.dumps(_config(model))}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=meta)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    tensors, meta = to_safetensors(model)
+    with atomic_write(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
 
 
 def load(path: str | os.PathLike[str], *, device: torch.device | str | None = None) -> HGPLVM:

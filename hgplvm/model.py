@@ -173,10 +173,12 @@ class HGPLVM(gpytorch.Module):
                 lengthscale_floor=self.options["lengthscale_floor"],
                 lengthscale_prior=self.options["lengthscale_prior"], dtype=dtype, device=device,
             )
-        self._rows = {
-            ns.name: torch.as_tensor(ns.rows, device=device) for ns in spec.nodes if ns.rows is not None
-        }
-        self._cols = {leaf: torch.as_tensor(spec[leaf].columns, device=device) for leaf in spec.leaves}
+        # index tensors as (non-persistent) buffers, so that model.to(...) moves them; model files unchanged
+        self._row_nodes = tuple(ns.name for ns in spec.nodes if ns.rows is not None)
+        for i, name in enumerate(self._row_nodes):
+            self.register_buffer(f"_rows{i}", torch.as_tensor(spec[name].rows, device=device), persistent=False)
+        for i, leaf in enumerate(spec.leaves):
+            self.register_buffer(f"_cols{i}", torch.as_tensor(spec[leaf].columns, device=device), persistent=False)
         self._cache: tuple[tuple[int, ...], dict[str, NodePosterior]] | None = None
         if init == "pca":
             self.initialise_pca(seed=seed)
@@ -215,18 +217,31 @@ class HGPLVM(gpytorch.Module):
         return {k: n.hyperparameters() for k, n in self.nodes.items()}
 
     def leaf_columns(self, name: str) -> torch.Tensor:
-        return self._cols[name]
+        """``(d,)`` int64: the columns of Y a leaf models."""
+        leaves = self.spec.leaves
+        if name not in leaves:
+            raise KeyError(f"{name!r} is not a leaf; leaves: {list(leaves)}")
+        return getattr(self, f"_cols{leaves.index(name)}")
+
+    def node_rows(self, name: str) -> torch.Tensor | None:
+        """``(n_i,)`` int64: the training frames a node's latents stand for, or None for every frame."""
+        if name not in self._row_nodes:
+            return None
+        return getattr(self, f"_rows{self._row_nodes.index(name)}")
+
+    def _apply(self, fn: Any, recurse: bool = True) -> HGPLVM:
+        self._cache = None  # posteriors of the old tensors (device or dtype changes)
+        return super()._apply(fn, recurse)
 
     def _targets(self, name: str, X: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
         ns = self.spec[name]
         if ns.is_leaf:
-            T = self.Yn[:, self._cols[name]]
+            T = self.Yn[:, self.leaf_columns(name)]
         else:
             get = (lambda c: self.nodes[c].X) if X is None else (lambda c: X[c])
             T = torch.cat([get(c) for c in ns.children], dim=1)
-        if name in self._rows:
-            T = T[self._rows[name]]
-        return T
+        rows = self.node_rows(name)
+        return T if rows is None else T[rows]
 
     # ------------------------------------------------------------------ initialisation
     @torch.no_grad()
@@ -296,7 +311,7 @@ class HGPLVM(gpytorch.Module):
             elif self.spec.root_prior == "gp_time":
                 from .linalg import gaussian_log_density
 
-                Kt = self._time_covariance(self._rows.get(r))
+                Kt = self._time_covariance(self.node_rows(r))
                 total = total + gaussian_log_density(Kt, X, where=f"time prior of root {r!r}")
         for node in self.nodes.values():
             total = total + node.log_hyperprior()
@@ -362,7 +377,7 @@ class HGPLVM(gpytorch.Module):
             means.append(m)
             if v is not None:
                 vars_.append(v[..., None].expand_as(m))
-            cols.append(self._cols[leaf])
+            cols.append(self.leaf_columns(leaf))
         order = torch.argsort(torch.cat(cols))
         mean = torch.cat(means, dim=-1)[..., order] * self.Y_scale + self.Y_mean
         var = None
@@ -376,16 +391,17 @@ class HGPLVM(gpytorch.Module):
         Each child's latent is its parent's posterior mean; leaf outputs are posterior means and variances
         in Y's units. Batched over B and differentiable with respect to ``root_latents`` (a tensor).
         """
-        root = self._pick_root(root)
+        root = self.resolve_root(root)
         lat: dict[str, torch.Tensor] = {root: self._check_latent(root, root_latents)}
-        for name in self._below(root):
+        for name in self.nodes_below(root):
             if not self.spec[name].is_leaf:
                 ch, _ = self.children_means(name, lat[name])
                 lat.update(ch)
         mean, var = self.decode_latents(lat, with_var=with_var)
         return Decoded(mean, var if var is not None else torch.zeros_like(mean), lat)
 
-    def _pick_root(self, root: str | None) -> str:
+    def resolve_root(self, root: str | None) -> str:
+        """``root`` checked to be a root, or the one root when None (``ValueError`` with several)."""
         roots = self.spec.roots
         if root is None:
             if len(roots) > 1:
@@ -395,7 +411,7 @@ class HGPLVM(gpytorch.Module):
             raise ValueError(f"{root!r} is not a root; roots: {list(roots)}")
         return root
 
-    def _below(self, root: str) -> list[str]:
+    def nodes_below(self, root: str) -> list[str]:
         """Nodes under ``root`` (itself included), parents before children."""
         order = [n for n in self.spec.top_down()]
         keep: set[str] = {root}
@@ -410,7 +426,7 @@ class HGPLVM(gpytorch.Module):
         ``log p(x_root) + sum_internal log N(x_children | mean(x_node), var(x_node) + noise)`` for every node
         under ``root``; differentiable in the latents. Used when projecting or fitting with all latents free.
         """
-        root = self._pick_root(root)
+        root = self.resolve_root(root)
         posts = self.posteriors()
         xr = latents[root]
         if self.spec.root_prior == "none":
@@ -418,7 +434,7 @@ class HGPLVM(gpytorch.Module):
         else:
             # the time prior's marginal at one frame is N(0, I) as well (unit prior variance)
             total = -0.5 * (xr**2).sum(-1) - 0.5 * xr.shape[-1] * math.log(2 * math.pi)
-        for name in self._below(root):
+        for name in self.nodes_below(root):
             ns = self.spec[name]
             if ns.is_leaf:
                 continue

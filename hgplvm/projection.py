@@ -147,7 +147,7 @@ def project(
     if starts < 1:
         raise ValueError(f"starts must be >= 1, got {starts}")
     Yn, m = _prepare(model, Y_new, mask)
-    roots = [model._pick_root(root)] if root is not None or len(model.spec.roots) == 1 else list(model.spec.roots)
+    roots = [model.resolve_root(root)] if root is not None or len(model.spec.roots) == 1 else list(model.spec.roots)
     best: Projection | None = None
     for r in tqdm(roots, desc="project", disable=not progress or len(roots) == 1, leave=False):
         res = _project_under(model, r, Yn, m, starts, max_iter, free)
@@ -171,11 +171,11 @@ def project(
 def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, starts: int,
                    max_iter: int, free: str) -> Projection:
     B = Yn.shape[0]
-    rows = model._rows.get(root)
+    rows = model.node_rows(root)
     idx = nearest_training_frames(model, Yn, m, starts, rows)  # (B, S) local to the root's rows
     S = idx.shape[1]
     global_idx = idx if rows is None else rows[idx]
-    names = model._below(root)
+    names = model.nodes_below(root)
     init: dict[str, torch.Tensor] = {}
     for name in names:
         X = model.nodes[name].X.detach()

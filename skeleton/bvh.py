@@ -22,9 +22,7 @@ line; nothing is partly returned.
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 import warnings
 from collections.abc import Iterable
 from itertools import chain
@@ -34,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ._atomic import atomic_write
 from .errors import BVHError
 from .rotations import matrix_to_euler
 from .skeleton import CHANNEL_NAMES, Motion, Skeleton
@@ -609,14 +608,5 @@ def write_bvh(path: str | PathLike[str], motion: Motion, unit: str | float = "cm
     back in depth-first order. End sites are written after their parent's child joints.
     """
     text = format_bvh(motion, unit)
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; give the file ordinary permissions
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(path) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as fh:
+        fh.write(text)

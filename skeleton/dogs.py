@@ -35,6 +35,7 @@ import numpy as np
 from .skeleton import Skeleton
 
 __all__ = [
+    "LEGS",
     "LEAF_NAMES",
     "MANN_JOINTS",
     "MANN_PARTS",
@@ -53,8 +54,11 @@ __all__ = [
     "part_of_joint",
 ]
 
+#: The four legs, in the tree's leaf order (the one place these names are written; the rest of the tree
+#: and of the code reads them from here).
+LEGS = ("back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg")
 #: The seven leaves of the dog tree, in the tree's leaf order (X1..X7).
-LEAF_NAMES = ("tail", "back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg", "spine", "head")
+LEAF_NAMES = ("tail", *LEGS, "spine", "head")
 
 _ROT = ("Zrotation", "Xrotation", "Yrotation")
 _POS = ("Xposition", "Yposition", "Zposition")

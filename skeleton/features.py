@@ -76,6 +76,7 @@ import numpy as np
 import torch
 
 from . import rotations as rot
+from .dogs import LEAF_NAMES
 from .skeleton import Motion, Skeleton
 
 __all__ = [
@@ -89,7 +90,7 @@ __all__ = [
 ]
 
 #: The leaf order of the dog tree (RGBD-Dog, Fig. 14): X1 .. X7.
-DOG_LEAF_ORDER = ("tail", "back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg", "spine", "head")
+DOG_LEAF_ORDER = LEAF_NAMES
 
 #: Rotation representations and their number of columns per joint.
 REPRESENTATIONS: dict[str, int] = {"sixd": 6, "axis_angle": 3, "quaternion": 4, "euler": 3}

@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .dogs import LEGS
 from .kinematics import forward_kinematics
 from .rotations import axis_angle_to_matrix, rotation_between
 from .skeleton import Motion, Skeleton
@@ -66,7 +67,7 @@ __all__ = [
     "NeutralPose",
 ]
 
-LEG_PARTS = ("back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg")
+LEG_PARTS = LEGS
 
 #: MANN training clips whose upright frames give the built-in MANN neutral pose.
 NEUTRAL_CLIPS = (

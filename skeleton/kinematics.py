@@ -7,7 +7,7 @@ rotations, the root translation, the offsets and the joint translations.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, overload
 
 import torch
 
@@ -17,6 +17,22 @@ if TYPE_CHECKING:
     from .skeleton import Skeleton
 
 __all__ = ["forward_kinematics"]
+
+
+@overload
+def forward_kinematics(
+    skeleton: Skeleton, local_rotations: Any, root_translation: Any, offsets: Any = ...,
+    joint_translations: Any = ..., include_end_sites: bool = ..., return_global_rotations: Literal[False] = ...,
+    end_site_offsets: Any = ...,
+) -> torch.Tensor: ...
+
+
+@overload
+def forward_kinematics(
+    skeleton: Skeleton, local_rotations: Any, root_translation: Any, offsets: Any = ...,
+    joint_translations: Any = ..., include_end_sites: bool = ..., *, return_global_rotations: Literal[True],
+    end_site_offsets: Any = ...,
+) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
 def forward_kinematics(
@@ -72,7 +88,7 @@ def forward_kinematics(
         raise ValueError(f"root_translation must have shape (..., 3), got {tuple(root.shape)}")
     batch = torch.broadcast_shapes(R.shape[:-3], root.shape[:-1])
     if offsets is None:
-        off = skeleton._tensor("offsets", dtype, device)
+        off = skeleton.as_torch("offsets", dtype, device)
     else:
         off = as_tensor(offsets, dtype).to(device)
         if off.ndim < 2 or tuple(off.shape[-2:]) != (J, 3):
@@ -97,13 +113,11 @@ def forward_kinematics(
         glob.append(Gp @ R[..., j, :, :])
         pos.append(pos[p] + (Gp @ t.unsqueeze(-1)).squeeze(-1))
     P = torch.stack(pos, dim=-2)
-    G = None
-    if include_end_sites or return_global_rotations:
-        G = torch.stack(glob, dim=-3)
-    if include_end_sites and skeleton.num_end_sites:
-        esp = skeleton._tensor("end_site_parents", torch.int64, device)
+    G = torch.stack(glob, dim=-3) if include_end_sites or return_global_rotations else None
+    if G is not None and include_end_sites and skeleton.num_end_sites:
+        esp = skeleton.as_torch("end_site_parents", torch.int64, device)
         if end_site_offsets is None:
-            eo = skeleton._tensor("end_site_offsets", dtype, device)
+            eo = skeleton.as_torch("end_site_offsets", dtype, device)
         else:
             eo = as_tensor(end_site_offsets, dtype).to(device)
             E = skeleton.num_end_sites
@@ -112,6 +126,6 @@ def forward_kinematics(
         Ge = G.index_select(-3, esp)
         Pe = P.index_select(-2, esp) + (Ge @ eo.unsqueeze(-1)).squeeze(-1)
         P = torch.cat([P, Pe], dim=-2)
-    if return_global_rotations:
+    if G is not None and return_global_rotations:
         return P, G
     return P

@@ -17,13 +17,13 @@ matplotlib is imported inside the functions. This module knows nothing of Gaussi
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ._atomic import atomic_write
 from .skeleton import Skeleton
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -419,18 +419,9 @@ def animate(
         return out
 
     anim = animation.FuncAnimation(fig, update, frames=T, interval=1000.0 / fps, blit=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=suffix, dir=path.parent)
-    os.close(fd)
     try:
-        anim.save(tmp, writer=writer, dpi=dpi)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; give it the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        with atomic_write(path, suffix=suffix) as tmp:
+            anim.save(tmp, writer=writer, dpi=dpi)
     finally:
         plt.close(fig)
     return path

@@ -50,7 +50,6 @@ import csv
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -60,6 +59,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ._atomic import atomic_write
 from .skeleton import Skeleton
 
 __all__ = [
@@ -575,18 +575,9 @@ class ShapeModel:
 
 def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
     """Write ``data`` as indented JSON to ``path`` via a temporary file in the same folder and a rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1)
-            f.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(path) as tmp, open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+        f.write("\n")
 
 
 # ---------------------------------------------------------------------------------------------- dog data

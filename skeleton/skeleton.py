@@ -23,7 +23,19 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Skeleton", "Motion", "CHANNEL_NAMES", "default_channels"]
+__all__ = ["Skeleton", "Motion", "CHANNEL_NAMES", "default_channels", "end_site_names"]
+
+
+def end_site_names(names: Sequence[str], end_site_parents: Sequence[int] | np.ndarray) -> tuple[str, ...]:
+    """The one naming of end sites: the parent joint's name + ``"Site"``, numbered from the second site
+    of a joint on (``"Head"`` -> ``"HeadSite"``, ``"HeadSite2"``)."""
+    counts: dict[int, int] = {}
+    out = []
+    for p in np.asarray(end_site_parents, dtype=np.int64).tolist():
+        k = counts.get(p, 0)
+        counts[p] = k + 1
+        out.append(f"{names[p]}Site" + (str(k + 1) if k else ""))
+    return tuple(out)
 
 #: Every channel name a skeleton may carry.
 CHANNEL_NAMES = (
@@ -162,10 +174,13 @@ class Skeleton:
         object.__setattr__(self, "_index", seen)
         object.__setattr__(self, "_tensor_cache", {})
 
-    def _tensor(self, what: str, dtype: Any, device: Any) -> Any:
-        """Cached torch copy of ``offsets`` / ``end_site_offsets`` / ``end_site_parents`` (internal)."""
+    def as_torch(self, what: str, dtype: Any, device: Any = None) -> Any:
+        """A cached, read-only-by-convention torch copy of ``offsets``, ``end_site_offsets`` or
+        ``end_site_parents`` in ``dtype`` on ``device`` (forward kinematics reads these every call)."""
         import torch
 
+        if what not in ("offsets", "end_site_offsets", "end_site_parents"):
+            raise ValueError(f"as_torch: what must be 'offsets', 'end_site_offsets' or 'end_site_parents', got {what!r}")
         key = (what, dtype, str(device))
         cache = self._tensor_cache  # type: ignore[attr-defined]
         t = cache.get(key)
@@ -188,13 +203,12 @@ class Skeleton:
     @property
     def end_site_names(self) -> tuple[str, ...]:
         """Names of the end sites: the parent's name + ``"Site"`` (numbered when a joint has several)."""
-        counts: dict[int, int] = {}
-        out = []
-        for p in self.end_site_parents.tolist():
-            k = counts.get(p, 0)
-            counts[p] = k + 1
-            out.append(f"{self.names[p]}Site" + (str(k + 1) if k else ""))
-        return tuple(out)
+        return end_site_names(self.names, self.end_site_parents)
+
+    @property
+    def point_names(self) -> tuple[str, ...]:
+        """The joints' names, then the end sites' (the order of ``positions(include_end_sites=True)``)."""
+        return tuple(self.names) + self.end_site_names
 
     @property
     def num_channels(self) -> int:

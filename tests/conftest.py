@@ -13,8 +13,8 @@ from pathlib import Path
 # 30x slower than one thread (431 s against 14 s, measured 2026-12-13). Subprocesses (examples) inherit it.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import pytest  # noqa: E402
-import torch  # noqa: E402
+import pytest
+import torch
 
 torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 

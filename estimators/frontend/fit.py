@@ -15,18 +15,32 @@ against :func:`model_point_names` when given).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from estimators.dog import DogModel
+
 
 __all__ = ["PriorFit", "model_point_names", "segments_of"]
 
 
-def model_point_names(model: Any) -> tuple[str, ...]:
-    """Point names of a :class:`~estimators.dog.DogModel`: its joints, then ``<parent>_end`` per end site."""
-    sk = model.skeleton
-    return tuple(sk.names) + tuple(sk.names[p] + "_end" for p in sk.end_site_parents)
+def model_point_names(model: DogModel) -> tuple[str, ...]:
+    """Point names of a :class:`~estimators.dog.DogModel`: its joints, then its end sites
+    (:attr:`skeleton.Skeleton.point_names`: ``<parent>Site``)."""
+    return model.skeleton.point_names
+
+
+def _legacy_end_sites(names: Sequence[str], points: Sequence[str], num_joints: int) -> tuple[str, ...]:
+    """``names`` with end sites in the former ``<parent>_end`` form renamed as ``points`` names them."""
+    out = list(names)
+    for i in range(num_joints, min(len(out), len(points))):
+        if out[i].endswith("_end") and points[i].startswith(out[i].removesuffix("_end")):
+            out[i] = points[i]
+    return tuple(out)
 
 
 def segments_of(labels: Sequence[Any]) -> list[np.ndarray]:
@@ -75,7 +89,7 @@ class PriorFit:
 
     def __init__(
         self,
-        model: Any,
+        model: DogModel | str | os.PathLike[str],
         *,
         segments: Sequence[Any] | None = None,
         names: Sequence[str] | None = None,
@@ -98,6 +112,8 @@ class PriorFit:
         if not (np.isfinite(min_confidence) and min_confidence >= 0):
             raise ValueError(f"PriorFit: min_confidence must be finite and >= 0, got {min_confidence}")
         self.points = model_point_names(self.model)
+        if names is not None:
+            names = _legacy_end_sites(names, self.points, self.model.skeleton.num_joints)
         if names is not None and tuple(names) != self.points:
             bad = next((i for i, (a, b) in enumerate(zip(names, self.points, strict=False)) if a != b), min(len(names), len(self.points)))
             raise ValueError(
@@ -163,7 +179,7 @@ class PriorFit:
         return out
 
     @classmethod
-    def per_frontend(cls, model: Any, options: Mapping[str, Mapping[str, Any]], **common: Any) -> dict[str, PriorFit]:
+    def per_frontend(cls, model: DogModel | str | os.PathLike[str], options: Mapping[str, Mapping[str, Any]], **common: Any) -> dict[str, PriorFit]:
         """One :class:`PriorFit` per frontend name, sharing the loaded model: ``{name: PriorFit(model, **common, **options[name])}``."""
         from estimators.dog import DogModel
 

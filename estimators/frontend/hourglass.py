@@ -36,6 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .checkpoint import CheckpointFile, read_checkpoint, save_checkpoint
+
 __all__ = [
     "HourglassConfig",
     "StackedHourglass",
@@ -260,16 +262,23 @@ class StackedHourglass(nn.Module):
 
     def save(self, path: str | Path) -> None:
         """Save the weights and config to a safetensors file (written to a temp file, then renamed)."""
-        from .train import save_checkpoint
-
         save_checkpoint(path, self)
 
     @classmethod
     def load(cls, path: str | Path, map_location: str | torch.device = "cpu") -> StackedHourglass:
         """Load a network saved by :meth:`save` or by the training loop's checkpoints."""
-        from .train import load_checkpoint
+        return cls.from_checkpoint(read_checkpoint(path), path, map_location)
 
-        return load_checkpoint(path, map_location=map_location).model
+    @classmethod
+    def from_checkpoint(cls, raw: CheckpointFile, path: str | Path = "checkpoint",
+                        map_location: str | torch.device = "cpu") -> StackedHourglass:
+        """The network of a read checkpoint (``path`` names it in errors)."""
+        model = cls(HourglassConfig.from_json(raw.config))
+        missing, unexpected = model.load_state_dict(raw.model_state, strict=False)
+        if missing or unexpected:
+            raise ValueError(f"load_checkpoint: {path} does not match its config (missing {missing[:3]}, "
+                             f"unexpected {unexpected[:3]})")
+        return model.to(map_location)
 
 
 @dataclass(frozen=True)

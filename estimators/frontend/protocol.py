@@ -17,6 +17,7 @@ Joints a frontend cannot give are NaN with confidence 0.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +25,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
+
+from skeleton.dogs import LEGS
 
 from .._files import savez_atomic
 from .camera import PinholeCamera
@@ -148,7 +151,9 @@ class HourglassFrontend:
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str | torch.device = "cpu", batch_size: int = 16) -> HourglassFrontend:
         """Load a network saved by the training loop (its joint names and normalisation come along)."""
-        from .train import load_checkpoint
+        from .train import (
+            load_checkpoint,  # the checkpoint with its metadata (joint names, normalisation)
+        )
 
         ck = load_checkpoint(path, map_location=device)
         return cls(
@@ -292,11 +297,18 @@ def save_joints(path: str | Path, joints: np.ndarray, confidence: np.ndarray, jo
     savez_atomic(path, joints=joints, confidence=confidence, joint_names=np.array(joint_names, dtype=str), **extra)
 
 
-_LEGS = ("front_left_leg", "front_right_leg", "back_left_leg", "back_right_leg")
+# the legs, front ones first (the order in which the noisy oracle draws occlusions)
+_LEGS = (LEGS[1], LEGS[3], LEGS[0], LEGS[2])
+
+
+def _site_parent(name: str) -> str:
+    """The joint an end-site name belongs to (``"LeftHandSite"``, ``"LeftHandSite2"``, ``"LeftHand_end"``)."""
+    return re.sub(r"(Site\d*|_end)$", "", name)
 
 
 def mann_limbs(names: Sequence[str], parts: Sequence[str] = _LEGS) -> dict[str, tuple[int, ...]]:
-    """Indices of body parts' points among MANN point ``names`` (joints and ``<joint>_end`` sites).
+    """Indices of body parts' points among MANN point ``names`` (joints and ``<joint>Site`` end sites;
+    the former ``<joint>_end`` is read too).
 
     Parts are those of :data:`skeleton.dogs.MANN_PARTS` (the four legs by default); an end site
     belongs to the part of its joint.
@@ -309,7 +321,7 @@ def mann_limbs(names: Sequence[str], parts: Sequence[str] = _LEGS) -> dict[str, 
         if part not in MANN_PARTS:
             raise ValueError(f"mann_limbs: unknown part {part!r}; known: {sorted(MANN_PARTS)}")
         joints = MANN_PARTS[part]
-        out[part] = tuple(i for i, n in enumerate(names) if n in joints or n.removesuffix("_end") in joints)
+        out[part] = tuple(i for i, n in enumerate(names) if n in joints or _site_parent(n) in joints)
     empty = [k for k, v in out.items() if not v]
     if empty:
         raise ValueError(f"mann_limbs: no joints of {empty} among the names given")

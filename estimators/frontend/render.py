@@ -23,6 +23,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from skeleton.skeleton import end_site_names
+
 from .camera import PinholeCamera
 
 __all__ = [
@@ -101,26 +103,26 @@ class BodyModel:
         return BodyModel(self.start, self.end, self.radius, colour, self.overhang)
 
 
-# radii in metres of the MANN dog's bones, keyed by the bone's child joint ("<Joint>_end" for end sites)
+# radii in metres of the MANN dog's bones, keyed by the bone's child joint (``<Joint>Site`` for end sites, :func:`skeleton.skeleton.end_site_names`)
 _MANN_RADII = {
     "Hips_sphere": 0.095,
     "Head_sphere": 0.07,
     "Spine1": 0.105,
     "Neck": 0.115,
     "Head": 0.06,
-    "Head_end": 0.042,
+    "HeadSite": 0.042,
     "LeftShoulder": 0.07,
     "LeftArm": 0.055,
     "LeftForeArm": 0.04,
     "LeftHand": 0.026,
-    "LeftHand_end": 0.024,
+    "LeftHandSite": 0.024,
     "LeftUpLeg": 0.07,
     "LeftLeg": 0.05,
     "LeftFoot": 0.028,
-    "LeftFoot_end": 0.024,
+    "LeftFootSite": 0.024,
     "Tail": 0.03,
     "Tail1": 0.024,
-    "Tail1_end": 0.018,
+    "Tail1Site": 0.018,
 }
 
 
@@ -156,7 +158,7 @@ def mann_body(
         raise ValueError(f"mann_body: parents must have shape ({j},), got {parents.shape}")
     start, end, radius, tint = [], [], [], []
     bones = [(int(parents[i]), i, names[i]) for i in range(j) if parents[i] >= 0]
-    bones += [(int(p), j + k, names[p] + "_end") for k, p in enumerate(ends)]
+    bones += [(int(p), j + k, site) for k, (p, site) in enumerate(zip(ends, end_site_names(names, ends), strict=True))]
     # spheres: the skull on the head joint, the rump on the hips
     bones += [(names.index(n), names.index(n), n + "_sphere") for n in ("Head", "Hips") if n in names]
     base = np.asarray(colour, dtype=np.float64)
@@ -167,7 +169,7 @@ def mann_body(
         radius.append(size * _MANN_RADII.get(generic, 0.03))
         if generic in ("Spine1", "Neck"):
             tint.append(np.clip(base * 1.15, 0, 1))
-        elif generic.endswith("_end") and ("Hand" in generic or "Foot" in generic):
+        elif generic.endswith("Site") and ("Hand" in generic or "Foot" in generic):
             tint.append(base * 0.6)
         else:
             tint.append(base)

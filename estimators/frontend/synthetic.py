@@ -51,7 +51,7 @@ class PosePool:
     positions : float64 array (N, P, 3)
         World points in metres (Y up): joints, then end sites.
     names : tuple of str (P,)
-        Point names; end site k of joint ``Head`` is ``Head_end``.
+        Point names (:attr:`skeleton.Skeleton.point_names`: the end site of joint ``Head`` is ``HeadSite``).
     parents : int array (P,)
         Parent point of each point (-1 for the root).
     body : BodyModel
@@ -119,7 +119,7 @@ def mann_poses(paths: Sequence[str | Path] | str | Path, *, step: int = 1, progr
         clips += [f.stem] * motion.num_frames
         frames.append(np.arange(motion.num_frames) * step)
     ends = np.asarray(sk.end_site_parents, dtype=np.int64)
-    names = tuple(sk.names) + tuple(sk.names[p] + "_end" for p in ends)
+    names = sk.point_names
     parents = np.concatenate([np.asarray(sk.parents, dtype=np.int64), ends])
     body = mann_body(sk.names, sk.parents, ends)
     return PosePool(np.concatenate(chunks), names, parents, body, tuple(clips), np.concatenate(frames))

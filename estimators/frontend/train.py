@@ -5,16 +5,14 @@ resumed from a checkpoint sees exactly the batches it would have seen without th
 (the network's state, the optimiser's state and the step count are in the checkpoint).
 ``FrontendTrainer.iter_train`` yields a small frozen state per step; ``run`` (and ``train``) drain it.
 
-Checkpoints are safetensors files: the network's tensors under ``model.``, the optimiser's tensors
-under ``optim.<param>.<name>``, and JSON metadata (network config, step, optimiser settings, joint
-names, depth normalisation). They are written to a temporary file and renamed into place.
+Checkpoints are safetensors files (:mod:`estimators.frontend.checkpoint`: the network's tensors, the
+optimiser's, and JSON metadata: network config, step, optimiser settings, joint names, depth
+normalisation), written atomically; :func:`save_checkpoint` and :func:`load_checkpoint` are re-exported
+here.
 """
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -23,10 +21,9 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import safe_open
-from safetensors.torch import save_file
 from tqdm.auto import tqdm
 
+from .checkpoint import read_checkpoint, save_checkpoint
 from .depth import DepthNormalisation
 from .hourglass import HourglassConfig, StackedHourglass, hourglass_loss
 from .synthetic import SyntheticRGBD, TrainingBatch
@@ -41,8 +38,6 @@ __all__ = [
     "load_checkpoint",
     "resolve_device",
 ]
-
-FORMAT = "hgplvm-frontend-hourglass/1"
 
 
 @dataclass(frozen=True)
@@ -120,74 +115,11 @@ def _make_optimiser(model: StackedHourglass, config: TrainConfig) -> torch.optim
     return torch.optim.RMSprop(model.parameters(), lr=config.lr)
 
 
-def save_checkpoint(
-    path: str | Path,
-    model: StackedHourglass,
-    optimiser: torch.optim.Optimizer | None = None,
-    step: int = 0,
-    extra: dict[str, Any] | None = None,
-) -> None:
-    """Write network (and optimiser) state to a safetensors file atomically."""
-    path = Path(path)
-    tensors = {f"model.{k}": v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
-    meta: dict[str, str] = {
-        "format": FORMAT,
-        "config": model.config.to_json(),
-        "step": str(int(step)),
-        "extra": json.dumps(extra or {}),
-    }
-    if optimiser is not None:
-        state = optimiser.state_dict()
-        scalars: dict[str, dict[str, Any]] = {}
-        for pid, pstate in state["state"].items():
-            for name, value in pstate.items():
-                if torch.is_tensor(value):
-                    tensors[f"optim.{pid}.{name}"] = value.detach().cpu().contiguous().clone()
-                else:
-                    scalars.setdefault(str(pid), {})[name] = value
-        meta["optimiser"] = json.dumps({"param_groups": state["param_groups"], "scalars": scalars, "type": type(optimiser).__name__})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".safetensors.tmp")
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=meta)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
     """Read a checkpoint written by :func:`save_checkpoint` (no pickle: a file cannot run code)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"load_checkpoint: no file {path}")
-    try:
-        with safe_open(str(path), framework="pt", device="cpu") as f:
-            meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as err:  # safetensors raises its own error types
-        raise ValueError(f"load_checkpoint: {path} is not a safetensors file: {err}") from err
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"load_checkpoint: {path} is not a frontend checkpoint (format {meta.get('format')!r})")
-    model = StackedHourglass(HourglassConfig.from_json(meta["config"]))
-    state = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise ValueError(f"load_checkpoint: {path} does not match its config (missing {missing[:3]}, unexpected {unexpected[:3]})")
-    model.to(map_location)
-    opt_state = None
-    if "optimiser" in meta:
-        info = json.loads(meta["optimiser"])
-        per: dict[int, dict[str, Any]] = {}
-        for k, v in tensors.items():
-            if k.startswith("optim."):
-                _, pid, name = k.split(".", 2)
-                per.setdefault(int(pid), {})[name] = v
-        for pid, values in info["scalars"].items():
-            per.setdefault(int(pid), {}).update(values)
-        opt_state = {"state": per, "param_groups": info["param_groups"], "type": info["type"]}
-    return Checkpoint(model, int(meta.get("step", 0)), opt_state, json.loads(meta.get("extra", "{}")))
+    raw = read_checkpoint(path)
+    model = StackedHourglass.from_checkpoint(raw, path, map_location)
+    return Checkpoint(model, raw.step, raw.optimiser_state, raw.extra)
 
 
 def _to_device(batch: TrainingBatch, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:

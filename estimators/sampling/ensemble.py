@@ -81,7 +81,7 @@ class _Lockstep:
         frames = np.repeat(np.asarray(keys, dtype=np.int64), sizes)
         try:
             lp = self.post.log_prob_numpy(np.concatenate(coords), frames)
-        except BaseException as e:  # noqa: BLE001 - handed to every waiting thread
+        except BaseException as e:
             self.error = e
             self.cv.notify_all()
             raise
@@ -118,49 +118,38 @@ class _Lockstep:
                 self._evaluate()
 
 
-def run_ensemble(posterior: BatchedPosterior, p0: np.ndarray, steps: int, *, thin_by: int = 1, seed: int = 0,
-                 moves: Any = None, backend: str | os.PathLike[str] | None = None,
-                 progress: bool = False) -> list[emcee.EnsembleSampler]:
-    """Run one emcee sampler per frame of ``posterior`` from walkers ``p0`` (T, W, n), in lockstep.
-
-    Every log-probability call of every sampler is batched into one evaluation of
-    ``posterior.log_prob_numpy`` (see :class:`_Lockstep`; one frame needs no thread). ``backend``: an
-    HDF5 file (groups ``frame_<t>``) written while running. Returns the samplers (``steps`` stored states
-    each, every ``thin_by``-th move). Seeded: one random stream per frame from ``seed``.
-    """
-    T, W, n = p0.shape
+def _check_walkers(W: int, n: int) -> None:
     if W < 2 * n:
         raise ValueError(f"emcee's ensemble moves need at least 2 x {n} = {2 * n} walkers for {n} parameters, "
                          f"got {W}")
     if W % 2:
         raise ValueError(f"use an even number of walkers, got {W}")
+
+
+def _samplers(posterior: BatchedPosterior, p0: np.ndarray, lock: _Lockstep | None, seed: int, moves: Any,
+              backend: str | os.PathLike[str] | None) -> list[emcee.EnsembleSampler]:
+    """One seeded sampler per frame, its log probability through ``lock`` (None: one frame, called directly)."""
+    T, W, n = p0.shape
     backends: list[Any] = [None] * T
     if backend is not None:
         hdf5_available()
         backends = [_LockedHDFBackend(str(backend), name=f"frame_{t}") for t in range(T)]
     seeds = np.random.SeedSequence(seed).generate_state(T)
-    bar = tqdm(total=steps * thin_by, desc="emcee", disable=not progress, leave=False)
-    lock = None if T == 1 else _Lockstep(posterior, T)
+
+    def direct(c: np.ndarray) -> np.ndarray:
+        return posterior.log_prob_numpy(c, np.zeros(c.shape[0], dtype=np.int64))
+
     samplers = []
     for t in range(T):
-        if lock is None:
-            def fn(c: np.ndarray) -> np.ndarray:
-                return posterior.log_prob_numpy(c, np.zeros(c.shape[0], dtype=np.int64))
-        else:
-            fn = lock.function(t)
+        fn = direct if lock is None else lock.function(t)
         s = emcee.EnsembleSampler(W, n, fn, vectorize=True, moves=moves, backend=backends[t])
         s.random_state = np.random.RandomState(int(seeds[t])).get_state()
         samplers.append(s)
+    return samplers
 
-    def work(t: int) -> None:
-        for _ in samplers[t].sample(p0[t], iterations=steps, thin_by=thin_by, store=True):
-            if t == 0:
-                bar.update(thin_by)
 
-    if lock is None:
-        work(0)
-        bar.close()
-        return samplers
+def _run_threads(work: Any, lock: _Lockstep, T: int) -> None:
+    """``work(t)`` for every frame in its own thread; the first error (of the lockstep or a frame) is raised."""
     errors: list[BaseException | None] = [None] * T
 
     def thread(t: int) -> None:
@@ -176,12 +165,41 @@ def run_ensemble(posterior: BatchedPosterior, p0: np.ndarray, steps: int, *, thi
         th.start()
     for th in threads:
         th.join()
-    bar.close()
     if lock.error is not None:
         raise lock.error
     for e in errors:
         if e is not None:
             raise e
+
+
+def run_ensemble(posterior: BatchedPosterior, p0: np.ndarray, steps: int, *, thin_by: int = 1, seed: int = 0,
+                 moves: Any = None, backend: str | os.PathLike[str] | None = None,
+                 progress: bool = False) -> list[emcee.EnsembleSampler]:
+    """Run one emcee sampler per frame of ``posterior`` from walkers ``p0`` (T, W, n), in lockstep.
+
+    Every log-probability call of every sampler is batched into one evaluation of
+    ``posterior.log_prob_numpy`` (see :class:`_Lockstep`; one frame needs no thread). ``backend``: an
+    HDF5 file (groups ``frame_<t>``) written while running. Returns the samplers (``steps`` stored states
+    each, every ``thin_by``-th move). Seeded: one random stream per frame from ``seed``.
+    """
+    T, W, n = p0.shape
+    _check_walkers(W, n)
+    lock = None if T == 1 else _Lockstep(posterior, T)
+    samplers = _samplers(posterior, p0, lock, seed, moves, backend)
+    bar = tqdm(total=steps * thin_by, desc="emcee", disable=not progress, leave=False)
+
+    def work(t: int) -> None:
+        for _ in samplers[t].sample(p0[t], iterations=steps, thin_by=thin_by, store=True):
+            if t == 0:
+                bar.update(thin_by)
+
+    try:
+        if lock is None:
+            work(0)
+        else:
+            _run_threads(work, lock, T)
+    finally:
+        bar.close()
     return samplers
 
 

@@ -11,12 +11,18 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from .._files import jsonable, savez_atomic
+
+if TYPE_CHECKING:
+    from skeleton import Motion
+
+    from ..dog import DogModel
+
 
 __all__ = ["ModelErrorCovariance", "estimate_model_error", "leave_clips_out_model_error", "leave_clips_out_folds"]
 
@@ -87,7 +93,8 @@ class ModelErrorCovariance:
             extra["occluded"] = self.occluded
         if self.hidden is not None:
             extra["hidden"], extra["hidden_points"] = self.hidden, np.asarray(self.hidden_points)
-        savez_atomic(path, covariance=self.covariance, info=np.array(json.dumps(jsonable(self.info))), **extra)
+        extra["covariance"], extra["info"] = self.covariance, np.array(json.dumps(jsonable(self.info)))
+        savez_atomic(path, extra)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ModelErrorCovariance:
@@ -123,6 +130,7 @@ class ModelErrorCovariance:
             num = np.zeros((P, 3, 3))
             cnt = np.zeros(P)
             for e in errors:
+                assert e.occluded is not None
                 c = np.asarray(e.info["occluded"]["counts"], dtype=np.float64)
                 ok = c > 0
                 num[ok] += c[ok, None, None] * e.occluded[ok]
@@ -137,12 +145,13 @@ class ModelErrorCovariance:
                                 "point_rms_mm": [None if not np.isfinite(o).all() else float(np.sqrt(np.trace(o)) * 1000)
                                                  for o in occ]}
         hid = hp = None
-        if all(e.hidden is not None for e in errors):
+        hidden = [e.hidden for e in errors if e.hidden is not None]
+        if len(hidden) == len(errors):
             hp = np.asarray(errors[0].hidden_points)
-            if any(not np.array_equal(e.hidden_points, hp) for e in errors):
+            if any(not np.array_equal(np.asarray(e.hidden_points), hp) for e in errors):
                 raise ValueError("pooled model errors must share their occlusion groups")
             m = np.array([e.info["hidden_frames"] for e in errors], dtype=np.float64)  # (F, G)
-            hid = np.einsum("fg,fgij->gij", m, np.stack([e.hidden for e in errors])) / m.sum(0)[:, None, None]
+            hid = np.einsum("fg,fgij->gij", m, np.stack(hidden)) / m.sum(0)[:, None, None]
             info["hidden_frames"] = m.sum(0).astype(int).tolist()
             info["hidden_seen_rms_mm"] = _seen_rms_mm(hid, hp)
             info["clean_seen_rms_mm"] = _seen_rms_mm(np.broadcast_to(cov, hid.shape), hp)
@@ -158,7 +167,7 @@ def _seen_rms_mm(hidden: np.ndarray, hidden_points: np.ndarray) -> list[float]:
     return out
 
 
-def estimate_model_error(model: Any, motions: Sequence[Any], *, include_end_sites: bool = True,
+def estimate_model_error(model: DogModel, motions: Sequence[Motion], *, include_end_sites: bool = True,
                          free: str = "all", sigma: Any = (0.02, 0.02, 0.04),
                          occlusion_groups: Sequence[Sequence[str]] | None = None, parts: Mapping[str, Any] | None = None,
                          allow_training_clips: bool = False, progress: bool = False,
@@ -225,7 +234,7 @@ def estimate_model_error(model: Any, motions: Sequence[Any], *, include_end_site
     if groups:
         sk = model.skeleton
         pp = point_parts(dict(parts) if parts is not None else dict(model.layout.parts), sk.names,
-                         sk.end_site_parents if P > sk.num_joints else [])
+                         sk.end_site_parents.tolist() if P > sk.num_joints else [])
         hp = np.stack([np.isin(pp, g) for g in groups])  # (G, P)
         if not hp.any(1).all():
             raise ValueError(f"occlusion groups {[g for g, h in zip(groups, hp, strict=True) if not h.any()]} "

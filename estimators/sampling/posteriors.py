@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -19,6 +19,12 @@ from skeleton.rotations import axis_angle_to_matrix
 
 from .model_error import ModelErrorCovariance
 from .options import MODEL_ERRORS, NOISE_MODELS, PosePosteriorOptions
+
+if TYPE_CHECKING:
+    from hgplvm import HGPLVM
+
+    from ..dog import DogModel
+
 
 __all__ = ["BatchedPosterior", "PosePosterior", "LatentPosterior"]
 
@@ -48,8 +54,8 @@ class BatchedPosterior:
         """Float64, no gradients; non-finite values become ``-inf``."""
         with torch.no_grad():
             lp = self.log_prob(torch.as_tensor(theta, dtype=_DT), torch.as_tensor(frames, dtype=torch.int64))
-        lp = lp.detach().cpu().numpy().astype(np.float64)
-        return np.where(np.isfinite(lp), lp, -np.inf)
+        out = lp.detach().cpu().numpy().astype(np.float64)
+        return np.where(np.isfinite(out), out, -np.inf)
 
 
 def _check_pose_options(o: PosePosteriorOptions) -> None:
@@ -146,7 +152,7 @@ class PosePosterior(BatchedPosterior):
         accepted for ``rotation``).
     """
 
-    def __init__(self, model: Any, joints: Any, weights: Any, latents: Mapping[str, Any], rotation: Any,
+    def __init__(self, model: DogModel, joints: Any, weights: Any, latents: Mapping[str, Any], rotation: Any,
                  translation: Any, *, skeleton: Any = None, shape_model: Any = None,
                  shape_coefficients: Any = None, options: PosePosteriorOptions | None = None,
                  **overrides: Any) -> None:
@@ -248,6 +254,7 @@ class PosePosterior(BatchedPosterior):
         if self.ntr:
             parts.append(self.t0)
         if self.nshape:
+            assert self.c0 is not None
             parts.append(torch.as_tensor(np.broadcast_to(self.c0, (T, self.nshape)).copy(), dtype=_DT))
         return torch.cat(parts, 1).numpy()
 
@@ -435,7 +442,7 @@ class LatentPosterior(BatchedPosterior):
         The root to sample under (models with several roots).
     """
 
-    def __init__(self, model: Any, Y: Any, mask: Any = None, *, free: str = "all", root: str | None = None) -> None:
+    def __init__(self, model: HGPLVM | DogModel, Y: Any, mask: Any = None, *, free: str = "all", root: str | None = None) -> None:
         from hgplvm import HGPLVM
 
         prior = getattr(model, "prior", model)
@@ -456,22 +463,22 @@ class LatentPosterior(BatchedPosterior):
             m = np.asarray(mask)
             if m.dtype != bool:
                 raise ValueError(f"mask must be boolean (True = observed), got dtype {m.dtype}")
-            m = np.broadcast_to(m, Yt.shape).copy() if m.shape in ((D,), Yt.shape) else None
-            if m is None:
+            if m.shape not in ((D,), Yt.shape):
                 raise ValueError(f"mask must have shape ({D},) or {Yt.shape}")
+            m = np.broadcast_to(m, Yt.shape).copy()
         bad = m & ~np.isfinite(Yt)
         if bad.any():
             r, c = np.argwhere(bad)[0]
             raise ValueError(f"Y has a non-finite observed value at row {r}, column {c} (mask it out)")
         if not m.any(1).all():
             raise ValueError(f"row {int(np.flatnonzero(~m.any(1))[0])} of Y has no observed column")
-        self.root = prior._pick_root(root)
+        self.root = prior.resolve_root(root)
         self.num_frames = Yt.shape[0]
         self.mask = torch.as_tensor(m)
         Yn = (torch.as_tensor(np.nan_to_num(Yt), dtype=_DT) - prior.Y_mean) / prior.Y_scale
         self.Yn = torch.where(self.mask, Yn, torch.zeros_like(Yn))
-        self.nodes = [self.root] if free == "root" else prior._below(self.root)
-        self.dims = {n: prior.nodes[n].latent_dim for n in self.nodes}
+        self.nodes = [self.root] if free == "root" else prior.nodes_below(self.root)
+        self.dims = {n: prior.node(n).latent_dim for n in self.nodes}
         self.names = tuple(f"{n}[{k}]" for n, q in self.dims.items() for k in range(q))
 
     def unpack(self, theta: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -500,7 +507,7 @@ class LatentPosterior(BatchedPosterior):
             if leaf not in z:
                 continue
             cols = prior.leaf_columns(leaf)
-            lp = lp + prior.nodes[leaf].predictive_log_density(posts[leaf], z[leaf], Yn[:, cols], m[:, cols])
+            lp = lp + prior.node(leaf).predictive_log_density(posts[leaf], z[leaf], Yn[:, cols], m[:, cols])
         return lp
 
     def features(self, theta: Any) -> tuple[torch.Tensor, torch.Tensor]:

@@ -122,17 +122,22 @@ class PosteriorSamples:
         if self.joint_mean is None or self.joint_cov is None:
             raise ValueError("these samples have no joint positions (a latent posterior)")
 
+    def _joint_cov(self) -> np.ndarray:
+        self._need_joints()
+        assert self.joint_cov is not None
+        return self.joint_cov
+
     @property
     def joint_std(self) -> np.ndarray:
         """``(T, P, 3)`` posterior standard deviation of every joint coordinate (m)."""
-        self._need_joints()
-        return np.sqrt(np.clip(np.diagonal(self.joint_cov, axis1=-2, axis2=-1), 0.0, None))
+        cov = self._joint_cov()
+        return np.sqrt(np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0.0, None))
 
     @property
     def joint_spread(self) -> np.ndarray:
         """``(T, P)`` RMS radius of every joint's posterior cloud, ``sqrt(trace(cov))`` (m)."""
-        self._need_joints()
-        return np.sqrt(np.clip(np.trace(self.joint_cov, axis1=-2, axis2=-1), 0.0, None))
+        cov = self._joint_cov()
+        return np.sqrt(np.clip(np.trace(cov, axis1=-2, axis2=-1), 0.0, None))
 
     def credible_ellipsoids(self, level: float = 0.9) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Central ``level`` ellipsoid of every joint: centre ``(T, P, 3)``, semi-axis lengths ``(T, P, 3)``

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -14,10 +15,18 @@ from .options import PosePosteriorOptions, SamplerOptions, split_overrides
 from .posteriors import LatentPosterior, PosePosterior
 from .results import PosteriorSamples
 
+if TYPE_CHECKING:
+    from hgplvm import HGPLVM
+    from skeleton import Skeleton
+
+    from ..dog import DogModel
+    from ..fitting import FitResult
+
+
 __all__ = ["sample_pose_posterior", "sample_latent_posterior"]
 
 
-def _observations(model: Any, joints: Any, confidence: Any, skeleton: Any) -> tuple[np.ndarray, np.ndarray]:
+def _observations(model: DogModel, joints: Any, confidence: Any, skeleton: Any) -> tuple[np.ndarray, np.ndarray]:
     """Joints (T, P, 3) and confidences (T, P) (0 for missing joints), checked against the skeleton."""
     X = np.array(joints, dtype=np.float64)
     if X.ndim == 2:
@@ -48,11 +57,11 @@ def _likelihood_weights(weights: Any, X: np.ndarray, C: np.ndarray, fit: Any) ->
     return np.where(~np.isfinite(X).all(-1), 0.0, W)
 
 
-def _fit_first(model: Any, X: np.ndarray, C: np.ndarray, po: PosePosteriorOptions, skeleton: Any,
+def _fit_first(model: DogModel, X: np.ndarray, C: np.ndarray, po: PosePosteriorOptions, skeleton: Any,
                fit_options: Mapping[str, Any] | None, progress: bool) -> Any:
     from ..fitting import fit_to_joints
 
-    fo = {"free": po.free, "loss": "squared", "sigma": tuple(np.broadcast_to(np.asarray(po.sigma, float), (3,))),
+    fo: dict[str, Any] = {"free": po.free, "loss": "squared", "sigma": tuple(np.broadcast_to(np.asarray(po.sigma, float), (3,))),
           "rotation": "yaw" if po.rotation == "fixed" else po.rotation, "estimate_shape": po.shape,
           "up": tuple(float(v) for v in np.asarray(po.up, float).reshape(3))}
     fo.update(fit_options or {})
@@ -78,12 +87,12 @@ def _joint_posterior(res: PosteriorSamples, post: PosePosterior, max_samples: in
 
 
 def sample_pose_posterior(
-    model: Any,
+    model: DogModel | str | os.PathLike[str],
     joints: Any,
     confidence: Any = None,
     *,
-    fit: Any = None,
-    skeleton: Any = None,
+    fit: FitResult | None = None,
+    skeleton: Skeleton | None = None,
     posterior: PosePosteriorOptions | None = None,
     sampler: SamplerOptions | None = None,
     fit_options: Mapping[str, Any] | None = None,
@@ -177,7 +186,7 @@ def sample_pose_posterior(
 
 
 def sample_latent_posterior(
-    model: Any,
+    model: HGPLVM | DogModel,
     Y: Any,
     mask: Any = None,
     *,
@@ -228,9 +237,9 @@ def sample_latent_posterior(
     rng = np.random.default_rng(so.seed + 1)
     sub = thinned(res, so.max_samples, rng)
     Tm, M = sub.shape[:2]
-    mean, var = post.features(sub.reshape(-1, n))
-    mean = mean.numpy().reshape(Tm, M, -1)
-    var = var.numpy().reshape(Tm, M, -1)
+    mean_t, var_t = post.features(sub.reshape(-1, n))
+    mean = mean_t.numpy().reshape(Tm, M, -1)
+    var = var_t.numpy().reshape(Tm, M, -1)
     res.feature_mean = mean.mean(1)
     res.feature_var = mean.var(1) + var.mean(1)
     res.info["seconds"] = time.perf_counter() - t_start

@@ -17,7 +17,7 @@ from estimators.fitting import FitOptions, fit_to_joints
 from estimators.simulate import NoiseModel, point_parts, simulate_network
 from estimators.weights import fitting_weights
 from skeleton import dogs, forward_kinematics, read_bvh
-from skeleton.rotations import axis_angle_to_matrix, rotation_between
+from skeleton.rotations import axis_angle_to_matrix
 
 
 def _yaw(a: float) -> np.ndarray:
@@ -83,13 +83,6 @@ def test_gp_mean_matches_the_node_and_its_gradient(tiny_model):
 
 
 def test_rotvec_kabsch_and_yaw_alignment():
-    # the minimal rotation between two directions (skeleton.rotations) takes the one to the other
-    for a, b in (([0.0, 1.0, 0.0], [0.3, -0.2, 0.9]), ([0.0, 1.0, 0.0], [0.0, -1.0, 0.0]), ([1.0, 2.0, 3.0], [2.0, 4.0, 6.0])):
-        Rab = rotation_between(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64))
-        ua, ub = np.array(a) / np.linalg.norm(a), np.array(b) / np.linalg.norm(b)
-        assert np.allclose(Rab.numpy() @ ua, ub, atol=1e-12)
-        assert np.allclose(Rab.numpy() @ Rab.numpy().T, np.eye(3), atol=1e-12) and np.linalg.det(Rab.numpy()) > 0
-
     g = torch.Generator().manual_seed(2)
     w = torch.randn(5, 3, generator=g, dtype=torch.float64)
     R = axis_angle_to_matrix(w)

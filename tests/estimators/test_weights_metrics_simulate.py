@@ -15,7 +15,7 @@ from estimators.metrics import (
 )
 from estimators.simulate import (
     LEGS,
-    SETTINGS,
+    NOISE_PRESETS,
     NoiseModel,
     point_parts,
     simulate_network,
@@ -144,9 +144,9 @@ def test_simulation_follows_the_protocol(sk):
     assert max(len(set(pp[two.occluded[t]])) for t in range(T)) == 2
     th = simulate_network(G, pp, "tail_and_head", seed=1)
     assert set(pp[th.occluded.any(0)]) == {"tail", "head"}
-    assert set(SETTINGS) >= {"default", "clean", "heavy_tails", "two_limbs", "tail_and_head"}
+    assert set(NOISE_PRESETS) >= {"default", "clean", "heavy_tails", "two_limbs", "tail_and_head"}
     with pytest.raises(ValueError, match="probability"):
         NoiseModel(outlier_rate=1.5)
     with pytest.raises(ValueError, match="unknown noise setting"):
         simulate_network(G, pp, "loud")
-    assert with_overrides(SETTINGS["default"], sigma_z=0.0).sigma_z == 0.0
+    assert with_overrides(NOISE_PRESETS["default"], sigma_z=0.0).sigma_z == 0.0

@@ -6,14 +6,14 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import torch  # noqa: E402
-from matplotlib.colors import to_rgba  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+import torch
+from matplotlib.colors import to_rgba
 
-from hgplvm import HGPLVM, TreeSpec  # noqa: E402
-from hgplvm import plot as hplot  # noqa: E402
+from hgplvm import HGPLVM, TreeSpec
+from hgplvm import plot as hplot
 
 
 def _data(n: int = 40, seed: int = 0) -> np.ndarray:

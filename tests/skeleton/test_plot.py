@@ -6,14 +6,14 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from matplotlib import animation  # noqa: E402
-from PIL import Image  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+from matplotlib import animation
+from PIL import Image
 
-from skeleton import dogs  # noqa: E402
-from skeleton import plot as splot  # noqa: E402
+from skeleton import dogs
+from skeleton import plot as splot
 
 
 @pytest.fixture(scope="module")

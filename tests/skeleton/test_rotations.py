@@ -165,3 +165,26 @@ def test_gradcheck_conversions():
     d = torch.randn(5, 6, generator=g, dtype=torch.float64).requires_grad_()
     assert _gradcheck(rot.sixd_to_matrix, d)
     assert _gradcheck(rot.matrix_to_sixd, R.clone().requires_grad_())
+
+
+def test_rotation_between_takes_one_direction_to_the_other():
+    from skeleton.rotations import rotation_between
+
+    g = np.random.default_rng(5)
+    a = g.standard_normal((50, 3))
+    b = g.standard_normal((50, 3))
+    b[0], b[1], b[2] = 2.5 * a[0], -a[1], [0.0, 1.0, 0.0]  # parallel, opposite, and a generic pair
+    a[2] = [0.0, -1.0, 0.0]  # exactly opposite about an axis
+    R = rotation_between(a, b).numpy()
+    ua = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    ub = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    assert np.allclose(np.einsum("nij,nj->ni", R, ua), ub, atol=1e-12)
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    assert np.allclose(R[0], np.eye(3), atol=1e-12)  # same direction: the identity
+    # the smallest such rotation: its angle is the angle between the directions
+    ang = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    assert np.allclose(ang, np.arccos(np.clip((ua * ub).sum(-1), -1, 1)), atol=1e-6)
+    with pytest.raises(ValueError, match="shape"):
+        rotation_between(np.zeros(2), np.ones(3))
+

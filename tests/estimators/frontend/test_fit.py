@@ -31,7 +31,7 @@ def test_segments_and_point_names(tiny_model):
     assert [s.tolist() for s in segments_of(["a", "a", "b", "a"])] == [[0, 1], [2], [3]]
     assert segments_of([]) == []
     names = model_point_names(tiny_model)
-    assert len(names) == 27 and names[21] == "Head_end"
+    assert len(names) == 27 and names[21] == "HeadSite"
     with pytest.raises(ValueError, match="first difference at point 1"):
         PriorFit(tiny_model, names=(names[0], names[2], *names[2:]))
     with pytest.raises(ValueError, match="unknown fit options"):

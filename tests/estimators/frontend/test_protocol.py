@@ -100,7 +100,7 @@ def test_precomputed_file_round_trip_and_lookup(tmp_path):
 def test_noisy_oracle_statistics():
     names = (
         "Hips LeftShoulder LeftArm LeftForeArm LeftHand RightShoulder RightArm RightForeArm RightHand "
-        "LeftUpLeg LeftLeg LeftFoot RightUpLeg RightLeg RightFoot LeftHand_end"
+        "LeftUpLeg LeftLeg LeftFoot RightUpLeg RightLeg RightFoot LeftHandSite"
     ).split()
     limbs = mann_limbs(names)
     assert limbs["front_left_leg"] == (1, 2, 3, 4, 15)

@@ -1,0 +1,68 @@
+"""Every writer goes through one atomic writer that gives files the mode a plain ``open`` gives
+(``0o666 & ~umask``, or the existing file's mode) and leaves no temporary file on failure."""
+
+from __future__ import annotations
+
+import os
+import stat
+
+import numpy as np
+import pytest
+
+from hgplvm.atomic import atomic_write
+
+
+@pytest.fixture
+def umask_027():
+    old = os.umask(0o027)
+    try:
+        yield 0o640
+    finally:
+        os.umask(old)
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_the_writers_honour_the_umask(tmp_path, umask_027):
+    from estimators._files import savez_atomic
+    from estimators.evaluate import write_json
+    from hgplvm import HGPLVM
+    from skeleton import Motion, dogs, write_bvh
+    from skeleton._atomic import atomic_write as skeleton_atomic_write
+    from tests.hgplvm.helpers import toy_data, toy_tree
+
+    with atomic_write(tmp_path / "a.txt") as tmp:
+        tmp.write_text("a")
+    with skeleton_atomic_write(tmp_path / "b.txt") as tmp:
+        tmp.write_text("b")
+    savez_atomic(tmp_path / "c.npz", x=np.zeros(3))
+    write_json({"x": 1}, tmp_path / "d.json")
+    sk = dogs.mann_skeleton()
+    J = sk.num_joints
+    write_bvh(tmp_path / "e.bvh", Motion(sk, np.broadcast_to(np.eye(3), (2, J, 3, 3)).copy(), np.zeros((2, 3)),
+                                          None, fps=30.0, name="still"))
+    HGPLVM(toy_tree(), toy_data(30)).save(tmp_path / "f.safetensors")
+    written = sorted(p.name for p in tmp_path.iterdir())
+    assert written == ["a.txt", "b.txt", "c.npz", "d.json", "e.bvh", "f.safetensors"]
+    assert {n: _mode(tmp_path / n) for n in written} == {n: umask_027 for n in written}
+    # an existing file keeps its own mode, as with open(path, "w")
+    os.chmod(tmp_path / "a.txt", 0o600)
+    with atomic_write(tmp_path / "a.txt") as tmp:
+        tmp.write_text("again")
+    assert _mode(tmp_path / "a.txt") == 0o600 and (tmp_path / "a.txt").read_text() == "again"
+
+
+def test_a_failed_write_leaves_the_target_and_no_temporary(tmp_path):
+    target = tmp_path / "keep.txt"
+    target.write_text("old")
+    for error in (ValueError("boom"), KeyboardInterrupt()):
+        with pytest.raises(type(error)), atomic_write(target) as tmp:
+            tmp.write_text("half")
+            raise error
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
+    with pytest.raises(RuntimeError), atomic_write(tmp_path / "sub" / "new.bin") as tmp:
+        raise RuntimeError
+    assert not (tmp_path / "sub" / "new.bin").exists() and list((tmp_path / "sub").iterdir()) == []
