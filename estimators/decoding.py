@@ -88,7 +88,7 @@ class GPMean:
     """
 
     def __init__(self, model: HGPLVM, name: str, dtype: torch.dtype = torch.float64) -> None:
-        node = model.nodes[name]
+        node = model.node(name)
         post = model.posteriors()[name]
         self.node, self.post, self.dtype = node, post, dtype
         self.fast = node.kernel_name == "rbf"
@@ -211,21 +211,21 @@ class TreeDecoder(Decoder):
         self.internal = [n for n in self.order if not spec[n].is_leaf]
         self.means = {n: GPMean(model, n, dtype) for n in self.order}
         names = [self.root] if free == "root" else self.order
-        self.dims = {n: model.nodes[n].latent_dim for n in names}
+        self.dims = {n: model.node(n).latent_dim for n in names}
         self.num_columns = model.num_columns
         self.residual = float(residual) if free == "all" else 0.0
         if self.residual > 0:
             self.dims["residual"] = self.num_columns
             rv = torch.empty(self.num_columns, dtype=torch.float64)
             for leaf in spec.leaves:
-                rv[model.leaf_columns(leaf)] = float(model.nodes[leaf].noise.detach())
+                rv[model.leaf_columns(leaf)] = float(model.node(leaf).noise.detach())
             self._res_var = rv * self.residual**2
         cols = torch.cat([model.leaf_columns(leaf) for leaf in spec.leaves])
         self._perm = torch.argsort(cols)
         self._scale = model.Y_scale.detach()
         self._mean = model.Y_mean.detach()
         self._train = model.latents
-        self._noise = {n: float(model.nodes[n].noise.detach()) for n in self.internal}
+        self._noise = {n: float(model.node(n).noise.detach()) for n in self.internal}
         self._var: dict[str, torch.Tensor] | None = None  # per internal node (B,)
         self._pool: torch.Tensor | None = None
 
@@ -233,7 +233,7 @@ class TreeDecoder(Decoder):
         m = self.means[name](x)
         out, start = {}, 0
         for c in self.model.spec[name].children:
-            q = self.model.nodes[c].latent_dim
+            q = self.model.node(c).latent_dim
             out[c] = m[..., start:start + q]
             start += q
         return out
@@ -326,7 +326,7 @@ class TreeDecoder(Decoder):
 
     def latent_scales(self) -> dict[str, torch.Tensor]:
         """Each node's lengthscales, capped at 1 (a unit-variance latent); the residual's prior std."""
-        out = {n: self.model.nodes[n].lengthscale.detach().clamp(max=1.0) for n in self.dims if n != "residual"}
+        out = {n: self.model.node(n).lengthscale.detach().clamp(max=1.0) for n in self.dims if n != "residual"}
         if self.residual > 0:
             out["residual"] = self._res_var.sqrt()
         return out

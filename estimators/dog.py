@@ -223,7 +223,7 @@ def _skeleton_to_dict(sk: Skeleton) -> dict[str, Any]:
         "names": list(sk.names),
         "parents": sk.parents.tolist(),
         "offsets": sk.offsets.tolist(),
-        "channels": [list(c) for c in sk.channels],
+        "channels": [list(c) for c in sk.channels or ()],
         "end_site_parents": sk.end_site_parents.tolist(),
         "end_site_offsets": sk.end_site_offsets.tolist(),
     }

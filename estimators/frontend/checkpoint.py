@@ -29,7 +29,8 @@ class _Config(Protocol):
 
 
 class _Network(Protocol):
-    config: _Config
+    @property
+    def config(self) -> _Config: ...
 
     def state_dict(self) -> dict[str, Any]: ...
 

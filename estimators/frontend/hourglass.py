@@ -208,6 +208,7 @@ class StackedHourglass(nn.Module):
                 )
             )
             head = nn.Conv2d(w, out, 1)
+            assert head.bias is not None
             with torch.no_grad():  # depth channels start at zero: joints on the observed surface
                 head.weight[config.num_joints :].zero_()
                 head.bias[config.num_joints :].zero_()
