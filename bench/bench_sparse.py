@@ -45,6 +45,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.cmu import shared_data_dir
 from hgplvm import HGPLVM, TreeSpec
+from skeleton import dogs
 
 __all__ = [
     "DogData",
@@ -61,8 +62,8 @@ __all__ = [
     "peak_rss_gib",
 ]
 
-LEAVES = ("tail", "back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg", "spine", "head")
-INTERNAL = {"legs": LEAVES[1:5], "root": ("tail", "legs", "spine", "head")}
+LEAVES = dogs.LEAF_NAMES
+INTERNAL = {"legs": dogs.LEGS, "root": ("tail", "legs", "spine", "head")}
 
 
 # ---------------------------------------------------------------------------------------------- data

@@ -118,7 +118,7 @@ def dog_spec(layout: FeatureLayout, leaf_dim: int = 2, legs_dim: int = 3, root_d
         {"name": p, "columns": [list(layout.part_columns[p])], "latent_dim": leaf_dim} for p in DOG_LEAF_ORDER
     ]
     nodes.append({"name": "legs", "latent_dim": legs_dim,
-                  "children": ["back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg"]})
+                  "children": list(dogs.LEGS)})
     nodes.append({"name": "root", "latent_dim": root_dim, "children": ["tail", "legs", "spine", "head"]})
     return TreeSpec.from_dict({"nodes": nodes})
 
