@@ -27,10 +27,13 @@ def _mode(path) -> int:
 
 def test_the_writers_honour_the_umask(tmp_path, umask_027):
     from estimators._files import savez_atomic
+    from estimators.baselines import PCAPrior
+    from estimators.dog import DogModel
     from estimators.evaluate import write_json
     from hgplvm import HGPLVM
     from skeleton import Motion, dogs, write_bvh
     from skeleton._atomic import atomic_write as skeleton_atomic_write
+    from skeleton.features import FeatureLayout
     from tests.hgplvm.helpers import toy_data, toy_tree
 
     with atomic_write(tmp_path / "a.txt") as tmp:
@@ -44,8 +47,12 @@ def test_the_writers_honour_the_umask(tmp_path, umask_027):
     write_bvh(tmp_path / "e.bvh", Motion(sk, np.broadcast_to(np.eye(3), (2, J, 3, 3)).copy(), np.zeros((2, 3)),
                                           None, fps=30.0, name="still"))
     HGPLVM(toy_tree(), toy_data(30)).save(tmp_path / "f.safetensors")
+    layout = FeatureLayout.for_skeleton(sk, dogs.MANN_PARTS)
+    Y = np.random.default_rng(0).standard_normal((12, layout.num_columns))
+    DogModel(PCAPrior(Y, 3, layout.part_columns), layout).save(tmp_path / "g.safetensors")  # written once
+    assert DogModel.load(tmp_path / "g.safetensors").kind == "pca"
     written = sorted(p.name for p in tmp_path.iterdir())
-    assert written == ["a.txt", "b.txt", "c.npz", "d.json", "e.bvh", "f.safetensors"]
+    assert written == ["a.txt", "b.txt", "c.npz", "d.json", "e.bvh", "f.safetensors", "g.safetensors"]
     assert {n: _mode(tmp_path / n) for n in written} == {n: umask_027 for n in written}
     # an existing file keeps its own mode, as with open(path, "w")
     os.chmod(tmp_path / "a.txt", 0o600)
