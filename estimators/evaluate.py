@@ -406,7 +406,8 @@ def format_table(results: Mapping[str, Any], *, parts: bool = True) -> str:
                  "simulated network output on motion capture)")
     if not parts:
         return "\n".join(lines)
-    names = [n for n in next(iter(results["methods"].values()), {}).get("parts", {})]
+    first: Mapping[str, Any] = next(iter(results["methods"].values()), {})
+    names = list(first.get("parts", {}))
     short = {n: n.replace("front_", "f").replace("back_", "b").replace("_leg", "").replace("left", "L")
              .replace("right", "R") for n in names}
     lines.append("")

@@ -54,7 +54,7 @@ def latent_space_figure(model: HGPLVM, node: str | None = None, *, fitted: np.nd
 
     plt = _plt()
     node = node or model.spec.roots[0]
-    n = model.nodes[node]
+    n = model.node(node)
     X = n.X.detach().cpu().numpy()
     q = X.shape[1]
     ls = n.lengthscale.detach().cpu().numpy()
@@ -68,6 +68,7 @@ def latent_space_figure(model: HGPLVM, node: str | None = None, *, fitted: np.nd
         post = model.posteriors()[node]
         with torch.no_grad():
             _, var = n.predict(post, torch.as_tensor(grid, dtype=model.dtype), with_var=True)
+        assert var is not None
         im = ax.imshow(np.log(var.cpu().numpy().reshape(g0.shape)), origin="lower", cmap="Greys",
                        extent=(lo[0], hi[0], lo[1], hi[1]), aspect="auto", alpha=0.6)
         fig.colorbar(im, ax=ax, label="log predictive variance")

@@ -18,7 +18,7 @@ Named settings in :data:`NOISE_PRESETS`: ``default`` (the protocol), ``clean`` (
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -105,8 +105,8 @@ class SimulatedJoints:
     info: dict[str, Any] = field(default_factory=dict)
 
 
-def point_parts(parts: dict[str, Sequence[str]], names: Sequence[str], end_site_parents: Sequence[int] = ()
-                ) -> np.ndarray:
+def point_parts(parts: Mapping[str, Sequence[str]], names: Sequence[str],
+                end_site_parents: Sequence[int] | np.ndarray = ()) -> np.ndarray:
     """``(P,)`` part name of every point: joints by the partition, end sites by their parent joint."""
     owner = {n: p for p, js in parts.items() for n in js}
     out = [owner.get(n, "") for n in names]
@@ -114,7 +114,7 @@ def point_parts(parts: dict[str, Sequence[str]], names: Sequence[str], end_site_
     return np.array(out, dtype=object)
 
 
-def simulate_network(truth: Any, parts_of_points: Sequence[str], noise: NoiseModel | str = "default",
+def simulate_network(truth: Any, parts_of_points: Sequence[str] | np.ndarray, noise: NoiseModel | str = "default",
                      seed: int | np.random.Generator | None = 0) -> SimulatedJoints:
     """Simulate the network's output for one clip of ground-truth joints ``(T, P, 3)`` (world, metres).
 
@@ -146,7 +146,7 @@ def simulate_network(truth: Any, parts_of_points: Sequence[str], noise: NoiseMod
     c, s = np.cos(a), np.sin(a)
     R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
     d = rng.normal(size=3)
-    d /= max(np.linalg.norm(d), 1e-12)
+    d /= max(float(np.linalg.norm(d)), 1e-12)
     t = d * rng.uniform(0.0, noise.max_translation)
     cam = G @ R.T + t
     # 2. noise

@@ -110,7 +110,7 @@ def _objective(model: HGPLVM, root: str, lat: dict[str, torch.Tensor], Yn: torch
         if leaf not in lat:
             continue
         cols = model.leaf_columns(leaf)
-        total = total + model.nodes[leaf].predictive_log_density(posts[leaf], lat[leaf], Yn[:, cols], m[:, cols])
+        total = total + model.node(leaf).predictive_log_density(posts[leaf], lat[leaf], Yn[:, cols], m[:, cols])
     return total
 
 
@@ -178,7 +178,7 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
     names = model.nodes_below(root)
     init: dict[str, torch.Tensor] = {}
     for name in names:
-        X = model.nodes[name].X.detach()
+        X = model.node(name).X.detach()
         sel = idx if name == root else global_idx
         init[name] = X[sel.reshape(-1)].clone()
     free_names = [root] if free == "root" else names
@@ -217,4 +217,5 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
             lat = model.decode(lat[root], root=root, with_var=False).latents
         best_lp = score(lat, Yn, m)
         mean, var = model.decode_latents(lat)
+    assert var is not None
     return Projection(lat, mean, var, best_lp, [root] * B)
