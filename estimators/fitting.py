@@ -74,7 +74,7 @@ if TYPE_CHECKING:
 
     from .dog import DogModel
 
-__all__ = ["fit_to_joints", "FitResult", "FitOptions", "LOSSES"]
+__all__ = ["fit_to_joints", "FitResult", "LOSSES"]  # FitOptions (estimators.fit_options) is importable from here too
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
