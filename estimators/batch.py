@@ -565,7 +565,7 @@ def evaluate_many(
                         s, i = futs[fut]
                         try:
                             results.append(fut.result())
-                        except Exception as e:  # noqa: BLE001
+                        except Exception as e:
                             raise RuntimeError(f"evaluate: clip {clips[i].name!r} seed {s} failed: "
                                                f"{type(e).__name__}: {e}") from e
                         bar.update(1)

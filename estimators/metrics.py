@@ -100,7 +100,7 @@ def bone_length_error(pred: Any, sk: Skeleton, mask: Any = None) -> float:
     return float(err[both].mean()) if both.any() else float("nan")
 
 
-def score_frames(pred: Any, truth: Any, *, visible: Any, occluded: Any, parts: Sequence[str],
+def score_frames(pred: Any, truth: Any, *, visible: Any, occluded: Any, parts: Sequence[str] | np.ndarray,
                  skeleton: Skeleton, pred_valid: Any = None) -> dict[str, Any]:
     """The protocol's metrics of one set of frames.
 

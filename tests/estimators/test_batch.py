@@ -12,13 +12,13 @@ import pytest
 
 pytest.importorskip("distributed", reason="the Dask tests need the extra hgplvm[dask]")
 
-from estimators.batch import SUMMARY, evaluate_many, fit_many, open_client, read_joints_file  # noqa: E402
-from estimators.cli import main  # noqa: E402
-from estimators.dog import read_motions  # noqa: E402
-from estimators.evaluate import default_methods, evaluate  # noqa: E402
-from estimators.fitting import fit_to_joints  # noqa: E402
-from estimators.simulate import point_parts, simulate_network  # noqa: E402
-from tests.conftest import require_data  # noqa: E402
+from estimators.batch import SUMMARY, evaluate_many, fit_many, open_client, read_joints_file
+from estimators.cli import main
+from estimators.dog import read_motions
+from estimators.evaluate import default_methods, evaluate
+from estimators.fitting import fit_to_joints
+from estimators.simulate import point_parts, simulate_network
+from tests.conftest import require_data
 
 # cheap fits: the tests are about the batch machinery, not accuracy
 OPTS = {"starts": 1, "candidates": 4, "hypotheses": 1, "fine_iter": 4}
