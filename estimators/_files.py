@@ -8,13 +8,22 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hgplvm.atomic import atomic_write
+if TYPE_CHECKING:
+    from contextlib import AbstractContextManager
 
 __all__ = ["atomic_write", "savez_atomic", "jsonable"]
+
+
+def atomic_write(path: str | os.PathLike[str], *, suffix: str = ".tmp") -> AbstractContextManager[Path]:
+    """:func:`hgplvm.atomic.atomic_write`, imported when first used (so that importing this module, e.g. for
+    the command line's ``--help``, does not import torch through the ``hgplvm`` package)."""
+    from hgplvm.atomic import atomic_write as write
+
+    return write(path, suffix=suffix)
 
 
 def savez_atomic(path: str | os.PathLike[str], arrays: Mapping[str, Any] | None = None, /, *,
