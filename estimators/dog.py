@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,9 +29,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from hgplvm import HGPLVM, TreeSpec
+from hgplvm import HGPLVM, ModelFileWarning, TreeSpec
 from hgplvm.atomic import atomic_write
-from hgplvm.io import to_safetensors
+from hgplvm.io import digest, to_safetensors
 from skeleton import Motion, Skeleton, dogs, read_bvh
 from skeleton.features import DOG_LEAF_ORDER, FeatureLayout
 
@@ -256,6 +257,34 @@ def layout_from_dict(d: Mapping[str, Any]) -> FeatureLayout:
                          np.asarray(d["modelled"], dtype=bool), bool(d.get("ignore_joint_translations", False)))
 
 
+def _read_bundle_header(path: Path, text: str, tensors: Mapping[str, torch.Tensor]) -> tuple[dict[str, Any], FeatureLayout]:
+    """The bundle config of a model file, checked (JSON, keys, checksum, layout), and its layout."""
+    try:
+        cfg = json.loads(text)
+    except RecursionError:
+        raise ModelBundleError(f"{path}: corrupt skeleton/layout header (nested too deeply)") from None
+    except ValueError as e:
+        raise ModelBundleError(f"{path}: corrupt skeleton/layout header ({e})") from None
+    if not isinstance(cfg, dict) or cfg.get("version") != _BUNDLE_VERSION or not isinstance(cfg.get("info", {}), dict):
+        raise ModelBundleError(f"{path}: corrupt skeleton/layout header (not a version {_BUNDLE_VERSION} bundle)")
+    unknown = sorted(set(cfg) - {"version", "layout", "info", "kind", "checksum"})
+    if unknown or cfg.get("kind") not in ("hgplvm", "flat", "pca", "poses"):
+        raise ModelBundleError(f"{path}: corrupt skeleton/layout header (keys {unknown[:5]}, kind "
+                               f"{cfg.get('kind')!r:.40})")
+    checksum = cfg.get("checksum")
+    if checksum is None:
+        warnings.warn(f"{path}: the model bundle has no checksum (saved by an older version); load and save it "
+                      "again to add one", ModelFileWarning, stacklevel=3)
+    elif checksum != digest(cfg, tensors):
+        raise ModelBundleError(f"{path}: checksum mismatch: the file is corrupt (its data or layout changed after "
+                               "it was saved)")
+    try:
+        layout = layout_from_dict(cfg["layout"])
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RecursionError) as e:
+        raise ModelBundleError(f"{path}: corrupt skeleton/layout header ({type(e).__name__}: {str(e)[:200]})") from None
+    return cfg, layout
+
+
 @dataclass(eq=False)
 class DogModel:
     """A trained motion prior with the feature layout of its skeleton.
@@ -304,19 +333,26 @@ class DogModel:
         from safetensors.torch import save_file
 
         if isinstance(self.prior, HGPLVM):
-            tensors, meta = to_safetensors(self.prior)
+            tensors, meta = to_safetensors(self.prior, path)
         else:
             tensors, meta = self.prior.to_safetensors()
-        meta[_BUNDLE_KEY] = json.dumps({
+        bundle = json.loads(json.dumps({
             "version": _BUNDLE_VERSION, "layout": layout_to_dict(self.layout), "info": self.info,
             "kind": self.kind,
-        })
-        with atomic_write(path) as tmp:
+        }))
+        bundle["checksum"] = digest(bundle, tensors)  # the layout and every tensor (PCA priors too)
+        meta[_BUNDLE_KEY] = json.dumps(bundle)
+        with atomic_write(path) as tmp:  # written once
             save_file(tensors, str(tmp), metadata=meta)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> DogModel:
-        """Read a file written by :meth:`save` (:class:`ModelBundleError` if it has no layout)."""
+        """Read a file written by :meth:`save`.
+
+        Raises :class:`ModelBundleError` for a file without a layout, a layout header that is not what
+        :meth:`save` writes, or a checksum mismatch (bundles saved before the checksum existed load with a
+        :class:`hgplvm.ModelFileWarning`); the prior's own file checks raise :class:`hgplvm.ModelFileError`.
+        """
         from safetensors import safe_open
 
         path = Path(path)
@@ -325,22 +361,22 @@ class DogModel:
         try:
             with safe_open(str(path), framework="pt", device="cpu") as f:
                 meta = dict(f.metadata() or {})
+                tensors = {k: f.get_tensor(k) for k in f.keys()}
         except Exception as e:  # noqa: BLE001 - any reader failure is a bad file
-            raise ModelBundleError(f"{path}: not a readable safetensors model file ({e})") from None
+            raise ModelBundleError(f"{path}: not a readable safetensors model file ({str(e)[:200]})") from None
         if _BUNDLE_KEY not in meta:
             raise ModelBundleError(
                 f"{path}: the model file has no skeleton/feature layout (it was not written by "
                 "estimators.DogModel.save, e.g. `hgplvm train`)"
             )
+        cfg, layout = _read_bundle_header(path, meta[_BUNDLE_KEY], tensors)
         try:
-            cfg = json.loads(meta[_BUNDLE_KEY])
-            layout = layout_from_dict(cfg["layout"])
-        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
-            raise ModelBundleError(f"{path}: corrupt skeleton/layout header ({e})") from None
-        if cfg.get("kind") == "pca":
-            prior: Any = PCAPrior.load(path)
-        else:
-            prior = HGPLVM.load(path)
+            if cfg["kind"] == "pca":
+                prior: Any = PCAPrior.load(path)
+            else:
+                prior = HGPLVM.load(path)
+        except (KeyError, TypeError, RuntimeError, IndexError) as e:  # ValueErrors pass: ModelFileError et al.
+            raise ModelBundleError(f"{path}: the prior in the file cannot be read ({str(e)[:200]})") from None
         return cls(prior, layout, dict(cfg.get("info", {})))
 
 
