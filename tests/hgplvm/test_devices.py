@@ -54,7 +54,7 @@ def test_to_moves_every_tensor_and_round_trips_the_dtype(tmp_path):
     m32.to(torch.float64)
     assert np.isclose(m32.log_joint().item(), ref, rtol=1e-5)
     # the index tensors are derived from the spec: not saved
-    m32.save(tmp_path / "m.safetensors")
+    HGPLVM(_two_roots(), toy_data(40)).save(tmp_path / "m.safetensors")
     back = HGPLVM.load(tmp_path / "m.safetensors")
     assert not [k for k in back.state_dict() if "_rows" in k or "_cols" in k]
     assert back.node_rows("b").tolist() == list(range(20, 40))
