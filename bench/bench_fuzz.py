@@ -22,9 +22,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import torch  # noqa: E402
+import torch
 
-from tests.fuzz_cases import FAMILIES, families, run_case  # noqa: E402
+from tests.fuzz_cases import FAMILIES, families, run_case
 
 __all__ = ["main", "run_family"]
 

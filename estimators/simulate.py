@@ -12,21 +12,22 @@ From the ground-truth joints of a clip, in this order:
    ``occlusion_groups`` (chosen at random; default one of the four legs): those joints become NaN with
    confidence 0.
 
-Named settings in :data:`SETTINGS`: ``default`` (the protocol), ``clean`` (rigid transform only),
+Named settings in :data:`NOISE_PRESETS`: ``default`` (the protocol), ``clean`` (rigid transform only),
 ``heavy_tails``, ``two_limbs``, ``tail_and_head``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-__all__ = ["NoiseModel", "SimulatedJoints", "SETTINGS", "simulate_network", "LEGS", "point_parts", "with_overrides"]
+from skeleton.dogs import LEGS
 
-LEGS = ("back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg")
+__all__ = ["NoiseModel", "SimulatedJoints", "NOISE_PRESETS", "simulate_network", "LEGS", "point_parts", "with_overrides"]
+
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,7 @@ class NoiseModel:
 
 
 #: Named settings of the harness.
-SETTINGS: dict[str, NoiseModel] = {
+NOISE_PRESETS: dict[str, NoiseModel] = {
     "default": NoiseModel(),
     "clean": NoiseModel(sigma_xy=0.0, sigma_z=0.0, outlier_rate=0.0, occlusion_rate=0.0),
     "heavy_tails": NoiseModel(noise_df=3.0, outlier_rate=0.10),
@@ -104,8 +105,8 @@ class SimulatedJoints:
     info: dict[str, Any] = field(default_factory=dict)
 
 
-def point_parts(parts: dict[str, Sequence[str]], names: Sequence[str], end_site_parents: Sequence[int] = ()
-                ) -> np.ndarray:
+def point_parts(parts: Mapping[str, Sequence[str]], names: Sequence[str],
+                end_site_parents: Sequence[int] | np.ndarray = ()) -> np.ndarray:
     """``(P,)`` part name of every point: joints by the partition, end sites by their parent joint."""
     owner = {n: p for p, js in parts.items() for n in js}
     out = [owner.get(n, "") for n in names]
@@ -113,7 +114,7 @@ def point_parts(parts: dict[str, Sequence[str]], names: Sequence[str], end_site_
     return np.array(out, dtype=object)
 
 
-def simulate_network(truth: Any, parts_of_points: Sequence[str], noise: NoiseModel | str = "default",
+def simulate_network(truth: Any, parts_of_points: Sequence[str] | np.ndarray, noise: NoiseModel | str = "default",
                      seed: int | np.random.Generator | None = 0) -> SimulatedJoints:
     """Simulate the network's output for one clip of ground-truth joints ``(T, P, 3)`` (world, metres).
 
@@ -124,14 +125,14 @@ def simulate_network(truth: Any, parts_of_points: Sequence[str], noise: NoiseMod
     parts_of_points
         ``(P,)`` the part of every point (see :func:`point_parts`): occlusion removes whole parts.
     noise
-        A :class:`NoiseModel` or the name of one of :data:`SETTINGS`.
+        A :class:`NoiseModel` or the name of one of :data:`NOISE_PRESETS`.
     seed
         Seed or generator.
     """
     if isinstance(noise, str):
-        if noise not in SETTINGS:
-            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(SETTINGS)}")
-        noise = SETTINGS[noise]
+        if noise not in NOISE_PRESETS:
+            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(NOISE_PRESETS)}")
+        noise = NOISE_PRESETS[noise]
     G = np.asarray(truth, dtype=np.float64)
     if G.ndim != 3 or G.shape[-1] != 3 or not np.isfinite(G).all():
         raise ValueError(f"truth must be finite (T, P, 3), got shape {G.shape}")
@@ -145,7 +146,7 @@ def simulate_network(truth: Any, parts_of_points: Sequence[str], noise: NoiseMod
     c, s = np.cos(a), np.sin(a)
     R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
     d = rng.normal(size=3)
-    d /= max(np.linalg.norm(d), 1e-12)
+    d /= max(float(np.linalg.norm(d)), 1e-12)
     t = d * rng.uniform(0.0, noise.max_translation)
     cam = G @ R.T + t
     # 2. noise
@@ -179,3 +180,12 @@ def simulate_network(truth: Any, parts_of_points: Sequence[str], noise: NoiseMod
 def with_overrides(noise: NoiseModel, **kw: Any) -> NoiseModel:
     """A copy of ``noise`` with fields replaced (validated)."""
     return replace(noise, **kw)
+
+
+def __getattr__(name: str) -> Any:
+    if name == "SETTINGS":
+        import warnings
+
+        warnings.warn("estimators.simulate.SETTINGS is deprecated: use NOISE_PRESETS", DeprecationWarning, stacklevel=2)
+        return NOISE_PRESETS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -118,7 +118,7 @@ def dog_spec(layout: FeatureLayout, leaf_dim: int = 2, legs_dim: int = 3, root_d
         {"name": p, "columns": [list(layout.part_columns[p])], "latent_dim": leaf_dim} for p in DOG_LEAF_ORDER
     ]
     nodes.append({"name": "legs", "latent_dim": legs_dim,
-                  "children": ["back_left_leg", "front_left_leg", "back_right_leg", "front_right_leg"]})
+                  "children": list(dogs.LEGS)})
     nodes.append({"name": "root", "latent_dim": root_dim, "children": ["tail", "legs", "spine", "head"]})
     return TreeSpec.from_dict({"nodes": nodes})
 
@@ -166,19 +166,19 @@ def save_figure(fig, path: Path, dpi: int = 80, colours: int | None = 256) -> Pa
     """
     import matplotlib.pyplot as plt
 
-    path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-        if colours is not None and path.suffix.lower() == ".png":
-            from PIL import Image
+    from hgplvm.atomic import atomic_write
 
-            with Image.open(tmp) as im:
-                small = im.convert("RGB").quantize(colors=colours, method=Image.Quantize.FASTOCTREE)
-            small.save(tmp, optimize=True)
-        os.replace(tmp, path)
+    path = Path(path)
+    try:
+        with atomic_write(path, suffix=path.suffix) as tmp:
+            fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+            if colours is not None and path.suffix.lower() == ".png":
+                from PIL import Image
+
+                with Image.open(tmp) as im:
+                    small = im.convert("RGB").quantize(colors=colours, method=Image.Quantize.FASTOCTREE)
+                small.save(tmp, optimize=True)
     finally:
-        tmp.unlink(missing_ok=True)
         plt.close(fig)
     print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KB)")
     return path

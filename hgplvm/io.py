@@ -31,7 +31,6 @@ import hashlib
 import json
 import os
 import re
-import tempfile
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -39,11 +38,13 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from .atomic import atomic_write
+
 if TYPE_CHECKING:
     from .model import HGPLVM
 
-__all__ = ["ModelFileError", "ModelFileWarning", "save", "load", "digest", "FORMAT", "FORMAT_VERSION",
-           "CONFIG_KEYS"]
+__all__ = ["ModelFileError", "ModelFileWarning", "save", "load", "digest", "to_safetensors", "FORMAT",
+           "FORMAT_VERSION", "CONFIG_KEYS"]
 
 FORMAT = "hgplvm"
 FORMAT_VERSION = 1
@@ -133,7 +134,15 @@ def save(model: HGPLVM, path: str | os.PathLike[str]) -> None:
     """
     from safetensors.torch import save_file
 
-    path = Path(path)
+    tensors, meta = to_safetensors(model, path)
+    with atomic_write(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
+
+
+def to_safetensors(model: HGPLVM, path: str | os.PathLike[str] = "model") -> tuple[dict[str, torch.Tensor],
+                                                                                  dict[str, str]]:
+    """The tensors and header metadata (config with its checksum) :func:`save` writes, for a caller that
+    adds its own header keys and writes the file once; ``path`` names the file in errors."""
     tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     bad = _nonfinite({k: v for k, v in tensors.items() if not _is_fixed(k)})
     if bad is not None:
@@ -147,15 +156,7 @@ def save(model: HGPLVM, path: str | os.PathLike[str]) -> None:
     meta = {FORMAT: json.dumps(cfg)}
     if enc_configs:
         meta[HEADER_KEY] = json.dumps(enc_configs)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=meta)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    return tensors, meta
 
 
 def read_config(path: str | os.PathLike[str], meta: Mapping[str, str]) -> dict[str, Any]:

@@ -125,8 +125,8 @@ def _objective(model: HGPLVM, root: str, lat: dict[str, torch.Tensor], Yn: torch
         if leaf not in lat:
             continue
         cols = model.leaf_columns(leaf)
-        total = total + model.nodes[leaf].predictive_log_density(posts[leaf], lat[leaf], Yn[:, cols], m[:, cols],
-                                                                 missing=missing)
+        total = total + model.node(leaf).predictive_log_density(posts[leaf], lat[leaf], Yn[:, cols], m[:, cols],
+                                                                missing=missing)
     return total
 
 
@@ -193,7 +193,7 @@ def project(
         if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
     Yn, m = _prepare(model, Y_new, mask)
-    roots = [model._pick_root(root)] if root is not None or len(model.spec.roots) == 1 else list(model.spec.roots)
+    roots = [model.resolve_root(root)] if root is not None or len(model.spec.roots) == 1 else list(model.spec.roots)
     best: Projection | None = None
     for r in tqdm(roots, desc="project", disable=not progress or len(roots) == 1, leave=False):
         res = _project_under(model, r, Yn, m, starts, max_iter, free, missing, encoder)
@@ -217,7 +217,7 @@ def project(
 def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, starts: int,
                    max_iter: int, free: str, missing: str = "marginal", encoder: Any = None) -> Projection:
     B = Yn.shape[0]
-    names = model._below(root)
+    names = model.nodes_below(root)
     init: dict[str, torch.Tensor] = {}
     if encoder is not None:
         S = 1
@@ -225,12 +225,12 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
             out = encoder(Yn, m)
         init = {name: out[name].to(model.dtype) for name in names}
     else:
-        rows = model._rows.get(root)
+        rows = model.node_rows(root)
         idx = nearest_training_frames(model, Yn, m, starts, rows)  # (B, S) local to the root's rows
         S = idx.shape[1]
         global_idx = idx if rows is None else rows[idx]
         for name in names:
-            X = model.nodes[name].X.detach()
+            X = model.node(name).X.detach()
             sel = idx if name == root else global_idx
             init[name] = X[sel.reshape(-1)].clone()
     free_names = [root] if free == "root" else names
@@ -269,4 +269,5 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
             lat = model.decode(lat[root], root=root, with_var=False).latents
         best_lp = score(lat, Yn, m)
         mean, var = model.decode_latents(lat)
+    assert var is not None
     return Projection(lat, mean, var, best_lp, [root] * B)

@@ -152,7 +152,7 @@ def run_case(family: Family, ctx: Any, seed: int, workdir: Path, timeout: float 
     """Run one case; returns (verdict, detail) with verdict one of "accepted", "library_error", "other",
     "hang", "silent"; ``detail`` says what happened (the exception's type and message)."""
 
-    def alarm(signum, frame):  # noqa: ARG001
+    def alarm(signum, frame):
         raise Hang(f"case {seed} ran past {timeout} s")
 
     rng = np.random.default_rng(seed)
