@@ -333,7 +333,7 @@ class TreeDecoder(Decoder):
         at ``O(n q)`` a point instead of the predictive variance's ``O(n^2)``."""
         out = {}
         for n in self.internal:
-            ls = self.model.nodes[n].lengthscale.detach().to(z[n].dtype)
+            ls = self.model.node(n).lengthscale.detach().to(z[n].dtype)
             X = self._train[n].to(z[n].dtype) / ls
             x = z[n].detach() / ls
             d = (X * X).sum(-1)[None] - 2 * x @ X.T

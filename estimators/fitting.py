@@ -699,7 +699,7 @@ def fit_to_joints(
 
         if opt.free != "all" or opt.estimate_shape or opt.sequence or model.kind != "hgplvm":
             raise ValueError("init='encoder' fits an H-GPLVM with free='all', without estimate_shape or sequence")
-        fits = encoder_fit(fitter, stages[-1].decoder, encoder, frames, refine, progress, timings)
+        fits = encoder_fit(fitter, stages[-1].decoder, encoder, frames, int(refine or 0), progress, timings)
         return _result(fitter, fits, X, W, flagged, frames, sk, coeffs, time.perf_counter() - t_start, timings)
     fits = _fit_frames(fitter, stages, frames, init, progress, timings)
     if shape_model is not None and coeffs is not None:

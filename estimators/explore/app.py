@@ -170,7 +170,7 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
         State("spread", "data"),
         prevent_initial_call=True,
     )
-    def on_event(click, relayouts, frame, source, data, dimx, dimy, spread):  # noqa: ANN001
+    def on_event(click, relayouts, frame, source, data, dimx, dimy, spread):
         t0 = time.perf_counter()
         trig = ctx.triggered_id
         out_nodes = [o["id"]["node"] for o in ctx.outputs_list[0]]
@@ -254,7 +254,7 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
 
     @app.callback(Output("pose", "figure", allow_duplicate=True), Output("spread", "data"),
                   Output("spread-readout", "children"), Input("state", "data"), prevent_initial_call=True)
-    def on_spread(data):  # noqa: ANN001
+    def on_spread(data):
         """The second half of an update: the leaves' O(n^2) variances, as joint spreads or error bars."""
         t0 = time.perf_counter()
         state = _state_from_json(ex, data)
@@ -278,7 +278,7 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
         State("state", "data"),
         prevent_initial_call=True,
     )
-    def on_dims(d0, d1, data):  # noqa: ANN001
+    def on_dims(d0, d1, data):
         node = ctx.triggered_id["node"]
         if d0 is None or d1 is None or (d0 == d1 and ex.q[node] > 1):
             raise PreventUpdate
@@ -289,25 +289,25 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
 
     @app.callback(Output("frame", "max"), Output("frame", "value"), Input("source", "value"),
                   prevent_initial_call=True)
-    def on_source(source):  # noqa: ANN001
+    def on_source(source):
         if source is None:
             raise PreventUpdate
         return max(ex.sources[int(source)].num_frames - 1, 1), 0
 
     @app.callback(Output("timer", "disabled"), Output("play", "children"), Input("play", "n_clicks"),
                   State("timer", "disabled"), prevent_initial_call=True)
-    def on_play(_, disabled):  # noqa: ANN001
+    def on_play(_, disabled):
         return (not disabled), ("pause" if disabled else "play")
 
     @app.callback(Output("frame", "value", allow_duplicate=True), Input("timer", "n_intervals"),
                   State("frame", "value"), State("frame", "max"), prevent_initial_call=True)
-    def on_tick(_, frame, fmax):  # noqa: ANN001
+    def on_tick(_, frame, fmax):
         f = int(frame or 0) + 1
         return 0 if f > int(fmax or 0) else f
 
     @app.callback(Output("download", "data"), Input("export", "n_clicks"), State("state", "data"),
                   prevent_initial_call=True)
-    def on_export(_, data):  # noqa: ANN001
+    def on_export(_, data):
         state = _state_from_json(ex, data)
         if ex.layout is not None:
             return dcc.send_string(ex.bvh_text(state), "hgplvm_pose.bvh")
