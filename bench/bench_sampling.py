@@ -98,7 +98,8 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=800)
     ap.add_argument("--burn", type=int, default=200)
     ap.add_argument("--walkers", type=int, default=64)
-    ap.add_argument("--configs", nargs="+", default=["none", "lco"], choices=("none", "gp", "within", "lco"))
+    ap.add_argument("--configs", nargs="+", default=["none", "lco"], choices=("none", "gp", "within", "lco", "stored"),
+                    help="stored: the model error in the --model file (made by `hgplvm train`)")
     ap.add_argument("--tree-variance", default="map", choices=("map", "exact"))
     ap.add_argument("--folds", type=int, default=5, help="leave-clips-out folds over the training clips")
     ap.add_argument("--use-folds", type=int, nargs="+", default=None, help="folds to use (default all)")
@@ -248,9 +249,14 @@ def main() -> int:
     errors: dict = {}  # the measured model errors, for the throughput runs
     for cfg in args.configs:
         me = cfg
-        if cfg in ("within", "lco"):
+        if cfg in ("within", "lco", "stored"):
             t0 = time.perf_counter()
-            if cfg == "within":
+            if cfg == "stored":
+                if model.model_error is None:
+                    raise SystemExit(f"--configs stored: {mp} stores no model error (train it with hgplvm train)")
+                me = model.model_error
+                print(f"stored model error of {mp}: {me.info.get('method')}, {me.info.get('fold_recipe')}", flush=True)
+            elif cfg == "within":
                 held, pick, half = held_out_training_frames(train_clips, n_train, args.held_out)
                 me = estimate_model_error(model, held, sigma=sigma, allow_training_clips=True)
                 print(f"within-clip model error from {me.info['frames']} held-out frames of the training clips "

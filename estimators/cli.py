@@ -326,6 +326,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         options = dict(options or {})
         options.setdefault("dynamics", dynamics_arg(args.dynamics))
+    from .sample_cli import check_model_error_options
+
+    check_model_error_options(args, motions)
     t0 = time.perf_counter()
     dm = train_dog_model(motions, tree=tree, latent_dims=args.latent_dims, num_frames=args.frames,
                          every=args.every, run=args.run, max_iter=args.iters, model_options=options, seed=args.seed,
@@ -345,6 +348,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     print(dm.prior.summary() if hasattr(dm.prior, "summary") else dm.kind)
     print(f"trained on {dm.info['num_frames']} frames in {time.perf_counter() - t0:.1f} s "
           f"({dm.info['iterations']} iterations, {dm.info['status']}); saved {args.out}")
+    if args.model_error_folds:
+        from .sample_cli import train_and_store_model_error
+
+        return train_and_store_model_error(args, dm, motions, tree=tree, options=options)
     return 0
 
 
@@ -674,6 +681,9 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     t.add_argument("--seed", type=int, default=0, help="random seed (initialisation, procedural gaits)")
     t.add_argument("--encoder", action="store_true",
                    help="also train the dog encoder (fast fitting; see `hgplvm train-encoder`)")
+    from .sample_cli import add_model_error_training_options
+
+    add_model_error_training_options(t, _int_at_least)
     common(t)
     t.set_defaults(func=_cmd_train)
 

@@ -58,6 +58,8 @@ DOG_TREE: dict[str, tuple[str, ...]] = {
 
 _BUNDLE_KEY = "estimators"
 _BUNDLE_VERSION = 1
+#: Header key of the model error stored with the model (``ModelErrorCovariance.to_header``); optional.
+_MODEL_ERROR_KEY = "estimators.model_error"
 
 
 class ModelBundleError(ValueError):
@@ -334,16 +336,26 @@ class DogModel:
         The feature layout whose columns the prior models.
     info
         Free JSON-able information (training data, iterations, training time in seconds, ...).
+    model_error
+        The prior's error on clips it never saw (:class:`estimators.sampling.ModelErrorCovariance` over
+        the skeleton's joints and end sites, as ``hgplvm train`` makes it), or None. ``hgplvm sample``
+        uses it by default.
     """
 
     prior: Any
     layout: FeatureLayout
     info: dict[str, Any] = field(default_factory=dict)
+    model_error: Any = None
 
     def __post_init__(self) -> None:
         D = self.prior.num_columns
         if D != self.layout.num_columns:
             raise ModelBundleError(f"the prior models {D} columns but the layout has {self.layout.num_columns}")
+        if self.model_error is not None:
+            P = self.skeleton.num_joints + len(self.skeleton.end_site_names)
+            if getattr(self.model_error, "num_points", None) != P:
+                raise ModelBundleError(f"the model error covers {getattr(self.model_error, 'num_points', None)} "
+                                       f"points; the skeleton has {P} (joints and end sites)")
 
     @property
     def skeleton(self) -> Skeleton:
@@ -383,6 +395,8 @@ class DogModel:
             }))
             bundle["checksum"] = digest(bundle, tensors)  # the layout and every tensor (PCA priors too)
             meta[_BUNDLE_KEY] = json.dumps(bundle)
+            if self.model_error is not None:  # its own header key, checksummed per array
+                meta[_MODEL_ERROR_KEY] = self.model_error.to_header()
             save_file(tensors, tmp, metadata=meta)
             os.replace(tmp, path)
         except BaseException:
@@ -423,7 +437,16 @@ class DogModel:
                 prior = HGPLVM.load(path)
         except (KeyError, TypeError, RuntimeError, IndexError) as e:  # ValueErrors pass: ModelFileError et al.
             raise ModelBundleError(f"{path}: the prior in the file cannot be read ({str(e)[:200]})") from None
-        return cls(prior, layout, dict(cfg.get("info", {})))
+        me = None
+        if _MODEL_ERROR_KEY in meta:  # optional: files without it (older ones) load with model_error None
+            from .sampling.model_error import ModelErrorCovariance
+
+            sk = layout.skeleton
+            try:
+                me = ModelErrorCovariance.from_header(meta[_MODEL_ERROR_KEY], sk.num_joints + len(sk.end_site_names))
+            except ValueError as e:
+                raise ModelBundleError(f"{path}: {e}") from None
+        return cls(prior, layout, dict(cfg.get("info", {})), me)
 
 
 def train_dog_model(

@@ -36,7 +36,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["add_sample_command", "main", "read_joints", "summary_dict"]
+__all__ = ["add_model_error_training_options", "add_sample_command", "check_model_error_options", "main", "read_joints", "summary_dict",
+           "train_and_store_model_error"]
+
+#: Defaults of ``hgplvm train``'s model error (folds; a fold model's frames and iterations are capped so that
+#: the model error costs a small share of the training: bench/RESULTS.md, "calibrated uncertainty by default").
+MODEL_ERROR_FOLDS = 5
+MODEL_ERROR_MAX_FRAMES = 500
+MODEL_ERROR_MAX_ITERS = 100
 
 
 def read_joints(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray | None]:
@@ -101,6 +108,87 @@ def _write_json(path: Path, data: Any) -> None:
         raise
 
 
+def add_model_error_training_options(p: argparse.ArgumentParser, int_at_least: Any) -> None:
+    """``hgplvm train``'s options of the model error made at training time (stored in the model file)."""
+    p.add_argument("--model-error-folds", type=int_at_least(0), default=MODEL_ERROR_FOLDS,
+                   help="leave-clips-out folds of the model error stored in the model file, which `hgplvm sample` "
+                        "uses for calibrated uncertainty (0: none)")
+    p.add_argument("--model-error-frames", type=int_at_least(2), default=None,
+                   help=f"frames of a fold model (scaled by the share of clips it keeps; default min(--frames, "
+                        f"{MODEL_ERROR_MAX_FRAMES}))")
+    p.add_argument("--model-error-iters", type=int_at_least(1), default=None,
+                   help=f"L-BFGS iterations of a fold model (default min(--iters, {MODEL_ERROR_MAX_ITERS}))")
+    p.add_argument("--model-error-every", type=int_at_least(1), default=10,
+                   help="score a fold model on every n-th frame of the clips it left out")
+
+
+def check_model_error_options(args: argparse.Namespace, motions: Sequence[Any]) -> None:
+    """Before ``hgplvm train`` trains anything: ``ValueError`` if its model error folds cannot be made."""
+    if args.model_error_folds and len({str(m.name) for m in motions}) >= 2:
+        from .sampling.model_error import leave_clips_out_splits
+
+        try:
+            leave_clips_out_splits(motions, args.model_error_folds)
+        except ValueError as e:
+            raise ValueError(f"--model-error-folds {args.model_error_folds}: {e} (or --model-error-folds 0)") from None
+
+
+def train_and_store_model_error(args: argparse.Namespace, dm: Any, motions: Sequence[Any], *, tree: Any,
+                                options: dict[str, Any]) -> int:
+    """After ``hgplvm train`` saved ``dm`` to ``args.out``: make the leave-clips-out model error
+    (:func:`estimators.sampling.train_model_error`) and save the model again with it."""
+    import time
+
+    from .sampling.model_error import train_model_error
+
+    names = {str(m.name) for m in motions}
+    if len(names) < 2:
+        print(f"hgplvm train: warning: {len(names)} clip(s): no leave-clips-out model error (needs 2 or more); "
+              "`hgplvm sample` will be over-confident", file=sys.stderr)
+        return 0
+    K = min(args.model_error_folds, len(names))
+    n = args.model_error_frames or (min(args.frames, MODEL_ERROR_MAX_FRAMES) if args.every is None else None)
+    iters = args.model_error_iters or min(max(args.iters, 1), MODEL_ERROR_MAX_ITERS)
+    main_secs = float(dm.info.get("train_seconds", 0.0))
+    run = {"run": args.run} if getattr(args, "run", None) else {}  # fold models trained like the model
+    print(f"model error (for `hgplvm sample`; --model-error-folds 0 turns it off): {K} fold models of about "
+          f"{n if n is not None else 'every --every-th'} x {K - 1}/{K} frames, {iters} iterations each, each "
+          f"scored on every {args.model_error_every}th frame of the clips it leaves out", flush=True)
+
+    def hook(model: Any) -> None:
+        t = []
+        for _ in range(2):
+            t1 = time.perf_counter()
+            (-model.log_joint() / model.num_frames).backward()
+            t.append(time.perf_counter() - t1)
+        for q in model.parameters():
+            q.grad = None
+        from .cli import EVALS_PER_ITERATION, _format_seconds
+
+        est = t[-1] * iters * EVALS_PER_ITERATION * K
+        print(f"  one fold objective takes {t[-1]:.3f} s: training the {K} folds takes about "
+              f"{_format_seconds(est)} ({100 * est / max(main_secs, 1e-9):.0f} % of the model's "
+              f"{_format_seconds(main_secs)}), plus scoring", flush=True)
+
+    try:
+        me = train_model_error(motions, folds=K, num_frames=n, max_iter=iters,
+                               score_every=args.model_error_every,
+                               progress=args.progress, on_fold_start=hook, log=lambda s: print("  " + s, flush=True),
+                               tree=tree, latent_dims=args.latent_dims, every=None if n is not None else args.every,
+                               model_options=options, seed=args.seed, **run)
+    except KeyboardInterrupt:
+        print(f"hgplvm train: interrupted: {args.out} has no model error", file=sys.stderr)
+        return 130
+    dm.model_error = me
+    dm.info["model_error"] = {k: me.info[k] for k in ("method", "fold_recipe", "frames", "mean_error_mm", "seconds")}
+    dm.save(args.out)
+    print(f"model error from {me.info['frames']} left-out frames of {len(me.info['clips'])} clips: mean error "
+          f"{me.info['mean_error_mm']:.1f} mm (seen), {me.info['occluded']['mean_error_mm']:.1f} mm (leg hidden); "
+          f"{me.info['seconds']:.0f} s ({100 * me.info['seconds'] / max(main_secs, 1e-9):.0f} % of the training); "
+          f"stored in {args.out}")
+    return 0
+
+
 def _cmd_sample(args: argparse.Namespace) -> int:
     import torch
 
@@ -118,6 +206,13 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     if len(args.sigma) not in (1, 3):
         raise ValueError(f"--sigma takes 1 or 3 values (m), got {len(args.sigma)}")
     me: Any = args.model_error
+    if me is None and not (args.model_error_folds or args.model_error_from):
+        if model.model_error is not None:
+            me = model.model_error
+            print(f"model error: the one stored in {args.model} ({me.info.get('method', '?')}, "
+                  f"{me.info.get('frames', '?')} frames)", flush=True)
+        else:
+            me = "none"
     if args.model_error_folds or args.model_error_from:
         from .dog import read_motions
         from .sampling import (
@@ -142,11 +237,16 @@ def _cmd_sample(args: argparse.Namespace) -> int:
         if args.save_model_error:
             me.save(args.save_model_error)
             print(f"wrote {args.save_model_error}")
-    elif me not in ("none", "gp"):
+    elif isinstance(me, str) and me not in ("none", "gp"):
         me = ModelErrorCovariance.load(me)
     elif me == "none":
-        print("hgplvm sample: warning: no model error (--model-error none): the prior is taken as exact and the "
-              "credible regions are too small; see --model-error-folds", file=sys.stderr)
+        if args.model_error is None:
+            print(f"hgplvm sample: warning: {args.model} stores no model error (train it with `hgplvm train "
+                  "--model-error-folds K`) and none was given: the prior is taken as exact and the credible "
+                  "regions are too small", file=sys.stderr)
+        else:
+            print("hgplvm sample: warning: --model-error none: the prior is taken as exact and the credible regions "
+                  "are too small", file=sys.stderr)
     res = sample_pose_posterior(
         model, X, C, sigma=sigma, noise=args.noise, df=args.df, weights=args.weights, free=args.free,
         rotation=args.rotation, tree_variance=args.tree_variance, model_error=me, shape=args.shape,
@@ -189,8 +289,9 @@ def add_sample_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
                    help="sampled rotation (fixed: rigid transform held at the fit)")
     p.add_argument("--tree-variance", choices=("exact", "map"), default="exact",
                    help="internal nodes' predictive variances at the samples (exact) or held at the MAP (map)")
-    p.add_argument("--model-error", default="none",
-                   help="none, gp, or a .npz written by ModelErrorCovariance.save (e.g. by --save-model-error)")
+    p.add_argument("--model-error", default=None,
+                   help="none, gp, or a .npz written by ModelErrorCovariance.save (e.g. by --save-model-error); "
+                        "default: the model error stored in MODEL by `hgplvm train`, else none (with a warning)")
     p.add_argument("--model-error-folds", nargs="+", default=None, metavar="MODEL",
                    help="leave-clips-out model error (the default way): fold models trained like MODEL without "
                         "some training clips; each is fitted to the --model-error-clips it left out")

@@ -18,7 +18,11 @@ from tqdm.auto import tqdm
 
 from .._files import jsonable, savez_atomic
 
-__all__ = ["ModelErrorCovariance", "estimate_model_error", "leave_clips_out_model_error", "leave_clips_out_folds"]
+__all__ = ["ModelErrorCovariance", "estimate_model_error", "leave_clips_out_model_error", "leave_clips_out_folds",
+           "leave_clips_out_splits", "train_model_error"]
+
+#: Format tag of :meth:`ModelErrorCovariance.to_header` (the model file's ``"estimators.model_error"`` key).
+HEADER_FORMAT = "estimators.model_error/1"
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,6 +102,64 @@ class ModelErrorCovariance:
             hid = np.asarray(f["hidden"], dtype=np.float64) if "hidden" in f.files else None
             hp = np.asarray(f["hidden_points"], dtype=bool) if "hidden_points" in f.files else None
             return cls(np.asarray(f["covariance"], dtype=np.float64), occ, json.loads(str(f["info"])), hid, hp)
+
+    def to_header(self) -> str:
+        """The measurement as one JSON string (arrays as base64 float64 with a SHA-256 each), for a model
+        file's header (:meth:`estimators.dog.DogModel.save`); :meth:`from_header` reads it back."""
+        import base64
+        import hashlib
+        import json
+
+        arrays: dict[str, Any] = {}
+        for name in ("covariance", "occluded", "hidden", "hidden_points"):
+            a = getattr(self, name)
+            if a is None:
+                continue
+            b = np.ascontiguousarray(np.asarray(a, dtype=np.float64)).tobytes()
+            arrays[name] = {"shape": list(np.shape(a)), "sha256": hashlib.sha256(b).hexdigest(),
+                            "data": base64.b64encode(b).decode("ascii")}
+        return json.dumps({"format": HEADER_FORMAT, "arrays": arrays, "info": jsonable(self.info)})
+
+    @classmethod
+    def from_header(cls, text: str, num_points: int | None = None) -> ModelErrorCovariance:
+        """Read :meth:`to_header`'s string; ``ValueError`` naming the part on any inconsistency (format,
+        checksum, shape, non-finite or non-symmetric covariance, ``num_points`` other than the model's)."""
+        import base64
+        import hashlib
+        import json
+
+        try:
+            d = json.loads(text)
+            if not isinstance(d, dict) or d.get("format") != HEADER_FORMAT:
+                raise ValueError(f"format {d.get('format') if isinstance(d, dict) else d!r}, expected {HEADER_FORMAT}")
+            arrays = {}
+            for name, a in dict(d["arrays"]).items():
+                b = base64.b64decode(a["data"], validate=True)
+                if hashlib.sha256(b).hexdigest() != a["sha256"]:
+                    raise ValueError(f"{name}: checksum mismatch")
+                shape = tuple(int(n) for n in a["shape"])
+                if int(np.prod(shape)) * 8 != len(b):
+                    raise ValueError(f"{name}: {len(b)} bytes for shape {shape}")
+                arrays[name] = np.frombuffer(b, dtype=np.float64).reshape(shape).copy()
+            cov = arrays["covariance"]
+            info = dict(d.get("info", {}))
+        except (KeyError, TypeError, AttributeError, json.JSONDecodeError, base64.binascii.Error) as e:
+            raise ValueError(f"model error header: {type(e).__name__}: {e}") from None
+        except ValueError as e:
+            raise ValueError(f"model error header: {e}") from None
+        if cov.ndim != 2 or not np.isfinite(cov).all() or not np.allclose(cov, cov.T, rtol=0, atol=1e-12):
+            raise ValueError(f"model error header: the covariance {cov.shape} is not a finite symmetric matrix")
+        if num_points is not None and cov.shape != (3 * num_points, 3 * num_points):
+            raise ValueError(f"model error header: covariance {cov.shape} for a model of {num_points} points "
+                             f"({3 * num_points} x {3 * num_points} expected)")
+        if "hidden" in arrays and not np.isfinite(arrays["hidden"]).all():
+            raise ValueError("model error header: hidden contains NaN or inf")
+        hp = arrays.get("hidden_points")
+        if hp is not None:
+            if not np.isin(hp, (0.0, 1.0)).all():
+                raise ValueError("model error header: hidden_points is not boolean")
+            hp = hp.astype(bool)
+        return cls(cov, arrays.get("occluded"), info, arrays.get("hidden"), hp)
 
     @classmethod
     def pool(cls, errors: Sequence[ModelErrorCovariance]) -> ModelErrorCovariance:
@@ -327,3 +389,93 @@ def leave_clips_out_folds(fold_models: Sequence[Any], clips: Sequence[Any], *, e
     return folds
 
 
+
+
+def leave_clips_out_splits(motions: Sequence[Any], folds: int) -> list[tuple[list[Any], list[Any]]]:
+    """``(kept, left_out)`` clips of each fold: the clips in name order, clip ``i`` left out by fold
+    ``i % K`` (``K = min(folds, clips)``). ``ValueError`` (before any work) when there are fewer than 2
+    clips or folds, duplicate names, or a fold leaves out fewer frames than a full-rank covariance needs
+    (3 per coordinate: ``3 x 3P`` for ``P`` points with end sites)."""
+    clips = sorted(motions, key=lambda m: str(m.name))
+    names = [str(m.name) for m in clips]
+    if len(set(names)) != len(names):
+        raise ValueError(f"leave-clips-out needs distinct clip names, got duplicates in {names}")
+    if len(clips) < 2 or folds < 2:
+        raise ValueError(f"leave-clips-out needs at least 2 clips and 2 folds, got {len(clips)} clip(s), {folds} fold(s)")
+    K = min(int(folds), len(clips))
+    P = clips[0].skeleton.num_joints + len(clips[0].skeleton.end_site_names)
+    out = []
+    for k in range(K):
+        left = [m for i, m in enumerate(clips) if i % K == k]
+        n = sum(m.num_frames for m in left)
+        if n < 3 * P:
+            raise ValueError(f"leave-clips-out fold {k + 1}/{K} leaves out {n} frames ({[m.name for m in left]}); a "
+                             f"{3 * P} x {3 * P} model error needs at least {3 * P}: use fewer folds or longer clips")
+        out.append(([m for i, m in enumerate(clips) if i % K != k], left))
+    return out
+
+
+def train_model_error(motions: Sequence[Any], *, folds: int = 5, num_frames: int | None = 400,
+                      max_iter: int = 100, score_every: int = 10, sigma: Any = (0.02, 0.02, 0.04),
+                      progress: bool = False, on_fold_start: Any = None, log: Any = None,
+                      **train_options: Any) -> ModelErrorCovariance:
+    """Leave-clips-out model error made at training time: train ``folds`` cheap fold models and pool their
+    errors on the clips each left out (:func:`leave_clips_out_model_error`).
+
+    Fold ``k`` is trained (:func:`estimators.dog.train_dog_model`, ``train_options`` as the model under
+    test: tree, latent dims, model options, seed) on the clips whose index in name order ``i`` has
+    ``i % folds != k``, on ``num_frames`` frames scaled by the share of frames those clips hold (the frame
+    spacing of a ``num_frames``-frame model), ``max_iter`` L-BFGS iterations; it is then fitted to every
+    ``score_every``-th frame of the clips it left out (fewer if the left-out clips would give less than 4 frames
+    per covariance row).
+
+    Parameters
+    ----------
+    motions
+        The training clips (:class:`skeleton.Motion`, distinct names), at least 2.
+    folds
+        Number of folds (capped at the number of clips).
+    num_frames, max_iter
+        Size and iterations of a fold model trained on all clips (the folds' are scaled as above).
+    sigma
+        Noise scale (m) of the scoring fits (:func:`estimate_model_error`).
+    on_fold_start
+        ``on_start`` hook of :func:`estimators.dog.train_dog_model` for fold 0 (e.g. a time estimate).
+    log
+        Called with one line per fold (default: nothing).
+
+    Returns
+    -------
+    ModelErrorCovariance
+        Pooled; ``info`` has the fold recipe, ``seconds`` and per-fold training seconds.
+    """
+    import time
+
+    from ..dog import train_dog_model
+
+    splits = leave_clips_out_splits(motions, folds)
+    K = len(splits)
+    total = sum(m.num_frames for m in motions)
+    P = motions[0].positions(include_end_sites=True).shape[1]
+    t0 = time.perf_counter()
+    errs, train_secs = [], []
+    for k, (kept, left) in enumerate(splits):
+        n = None if num_frames is None else max(2, round(num_frames * sum(m.num_frames for m in kept) / total))
+        t1 = time.perf_counter()
+        fm = train_dog_model(kept, num_frames=n, max_iter=max_iter, progress=progress,
+                             on_start=on_fold_start if k == 0 else None, **train_options)
+        train_secs.append(time.perf_counter() - t1)
+        n_left = sum(m.num_frames for m in left)
+        ev = max(1, min(int(score_every), n_left // (4 * 3 * P)))
+        e = estimate_model_error(fm, [m.subsample(ev) for m in left], sigma=sigma, progress=progress)
+        errs.append(e)
+        if log is not None:
+            log(f"model error fold {k + 1}/{K}: trained on {fm.info['num_frames']} frames of {len(kept)} clips "
+                f"({train_secs[-1]:.0f} s), scored on {e.info['frames']} frames of {len(left)} left-out clips: "
+                f"seen {e.info['mean_error_mm']:.1f} mm, leg hidden {e.info['occluded']['mean_error_mm']:.1f} mm")
+    out = ModelErrorCovariance.pool(errs)
+    out.info.update({"method": f"leave-clips-out, {K} fold(s), made at training time",
+                     "fold_recipe": {"folds": K, "num_frames": num_frames, "max_iter": int(max_iter),
+                                     "score_every": int(score_every), "sigma": list(np.broadcast_to(np.asarray(sigma, float), (3,)))},
+                     "fold_train_seconds": train_secs, "seconds": time.perf_counter() - t0})
+    return out
