@@ -10,7 +10,10 @@ writes; or an ``.npy`` of joints), samples each frame's pose posterior with emce
 and prints a summary; ``--summary`` also writes it as JSON (per frame: acceptance, autocorrelation times,
 effective sample sizes, per-joint standard deviations and RMS spread in mm).
 
-Calibrated uncertainty needs the prior's own error on clips it never saw. The default way to measure it
+Calibrated uncertainty needs the prior's own error on clips it never saw. ``hgplvm train`` makes it by
+default (``--model-error-folds K``: K cheap fold models, each scored on the training clips it left out,
+:func:`estimators.sampling.train_model_error`) and stores it in the model file; ``hgplvm sample`` uses
+that stored model error unless another is given. For a model file without one, the way to measure it
 is **leave-clips-out** (:func:`estimators.sampling.leave_clips_out_model_error`): train fold models the
 same way as MODEL but each without some training clips (``hgplvm train CLIPS... --frames N``, e.g. five
 folds of every 5th clip, ``N`` scaled to keep the frame spacing), then
@@ -20,7 +23,7 @@ the training clips it left out (every ``--model-error-every``-th frame) and the 
 training clips are refused: frames between its training frames are far easier than a new clip).
 ``--save-model-error`` keeps the measurement, ``--model-error FILE.npz`` reuses it (``bench/
 bench_sampling.py --save-model-error`` writes one); ``--model-error none`` (the default when nothing is
-given, with a warning) takes the prior as exact and is over-confident.
+stored or given, with a warning) takes the prior as exact and is over-confident.
 """
 
 from __future__ import annotations
@@ -110,9 +113,10 @@ def _write_json(path: Path, data: Any) -> None:
 
 def add_model_error_training_options(p: argparse.ArgumentParser, int_at_least: Any) -> None:
     """``hgplvm train``'s options of the model error made at training time (stored in the model file)."""
-    p.add_argument("--model-error-folds", type=int_at_least(0), default=MODEL_ERROR_FOLDS,
+    p.add_argument("--model-error-folds", type=int_at_least(0), default=None,
                    help="leave-clips-out folds of the model error stored in the model file, which `hgplvm sample` "
-                        "uses for calibrated uncertainty (0: none)")
+                        f"uses for calibrated uncertainty (0: none; default {MODEL_ERROR_FOLDS}, or none with a "
+                        "warning when the clips are too few or too short)")
     p.add_argument("--model-error-frames", type=int_at_least(2), default=None,
                    help=f"frames of a fold model (scaled by the share of clips it keeps; default min(--frames, "
                         f"{MODEL_ERROR_MAX_FRAMES}))")
@@ -123,14 +127,24 @@ def add_model_error_training_options(p: argparse.ArgumentParser, int_at_least: A
 
 
 def check_model_error_options(args: argparse.Namespace, motions: Sequence[Any]) -> None:
-    """Before ``hgplvm train`` trains anything: ``ValueError`` if its model error folds cannot be made."""
-    if args.model_error_folds and len({str(m.name) for m in motions}) >= 2:
-        from .sampling.model_error import leave_clips_out_splits
+    """Before ``hgplvm train`` trains anything: ``ValueError`` if the model error folds asked for cannot be
+    made; without ``--model-error-folds`` the default folds, or none (with a warning) if the clips cannot
+    give them (``args.model_error_folds`` is set to what will be done)."""
+    from .sampling.model_error import leave_clips_out_splits
 
-        try:
-            leave_clips_out_splits(motions, args.model_error_folds)
-        except ValueError as e:
-            raise ValueError(f"--model-error-folds {args.model_error_folds}: {e} (or --model-error-folds 0)") from None
+    asked = args.model_error_folds
+    K = MODEL_ERROR_FOLDS if asked is None else asked
+    if not K:
+        return
+    try:
+        leave_clips_out_splits(motions, K)
+    except ValueError as e:
+        if asked is not None:
+            raise ValueError(f"--model-error-folds {asked}: {e} (or --model-error-folds 0)") from None
+        print(f"hgplvm train: warning: no model error ({e}); `hgplvm sample` with this model will be over-confident",
+              file=sys.stderr)
+        K = 0
+    args.model_error_folds = K
 
 
 def train_and_store_model_error(args: argparse.Namespace, dm: Any, motions: Sequence[Any], *, tree: Any,
@@ -141,19 +155,16 @@ def train_and_store_model_error(args: argparse.Namespace, dm: Any, motions: Sequ
 
     from .sampling.model_error import train_model_error
 
-    names = {str(m.name) for m in motions}
-    if len(names) < 2:
-        print(f"hgplvm train: warning: {len(names)} clip(s): no leave-clips-out model error (needs 2 or more); "
-              "`hgplvm sample` will be over-confident", file=sys.stderr)
-        return 0
-    K = min(args.model_error_folds, len(names))
+    K = min(args.model_error_folds, len({str(m.name) for m in motions}))
     n = args.model_error_frames or (min(args.frames, MODEL_ERROR_MAX_FRAMES) if args.every is None else None)
     iters = args.model_error_iters or min(max(args.iters, 1), MODEL_ERROR_MAX_ITERS)
     main_secs = float(dm.info.get("train_seconds", 0.0))
     run = {"run": args.run} if getattr(args, "run", None) else {}  # fold models trained like the model
     print(f"model error (for `hgplvm sample`; --model-error-folds 0 turns it off): {K} fold models of about "
           f"{n if n is not None else 'every --every-th'} x {K - 1}/{K} frames, {iters} iterations each, each "
-          f"scored on every {args.model_error_every}th frame of the clips it leaves out", flush=True)
+          f"scored on every {args.model_error_every}th frame of the clips it leaves out (about "
+          f"{sum(m.num_frames for m in motions) // args.model_error_every} frames in all, each fitted twice: "
+          "all points seen, one leg hidden)", flush=True)
 
     def hook(model: Any) -> None:
         t = []

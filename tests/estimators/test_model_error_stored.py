@@ -120,7 +120,7 @@ def test_train_refuses_folds_it_cannot_make_before_training(tmp_path, capsys) ->
     from estimators.cli import main
 
     rc = main(["train", "--out", str(tmp_path / "m.safetensors"), "--gaits", "4", "--gait-seconds", "1",
-               "--frames", "20", "--iters", "1", "--threads", "1", "--no-progress"])
+               "--frames", "20", "--iters", "1", "--model-error-folds", "5", "--threads", "1", "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 2 and "--model-error-folds" in err and "needs at least 81" in err
     assert not (tmp_path / "m.safetensors").exists()
