@@ -132,6 +132,7 @@ class ModelErrorCovariance:
         """Read :meth:`to_header`'s string; ``ValueError`` naming the part on any inconsistency (format,
         checksum, shape, non-finite or non-symmetric covariance, ``num_points`` other than the model's)."""
         import base64
+        import binascii
         import hashlib
         import json
 
@@ -150,7 +151,7 @@ class ModelErrorCovariance:
                 arrays[name] = np.frombuffer(b, dtype=np.float64).reshape(shape).copy()
             cov = arrays["covariance"]
             info = dict(d.get("info", {}))
-        except (KeyError, TypeError, AttributeError, json.JSONDecodeError, base64.binascii.Error) as e:
+        except (KeyError, TypeError, AttributeError, json.JSONDecodeError, binascii.Error) as e:
             raise ValueError(f"model error header: {type(e).__name__}: {e}") from None
         except ValueError as e:
             raise ValueError(f"model error header: {e}") from None
