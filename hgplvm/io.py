@@ -7,7 +7,7 @@ temporary file beside the target and renames it, so a failed save never leaves a
 refuses a model that could not be loaded back (a non-finite parameter).
 
 What loading checks (anything wrong is a :class:`ModelFileError` naming the file and the field)
-----------------------------------------------------------------------------------------------
+-----------------------------------------------------------------------------------------------
 - the safetensors container (truncated, garbage, a header nested too deeply or too large);
 - the config against a schema: only the keys of :data:`CONFIG_KEYS`, each of its type and range (frames
   and columns positive integers, a known dtype, a boolean ``has_times``), the spec through
