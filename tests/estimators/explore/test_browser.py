@@ -103,8 +103,16 @@ def test_page_click_slider_console(browser, served, explorer):
     area = drv.find_element(By.CSS_SELECTOR, f"[id='{ROOT}'] .nsewdrag")
     w, h = area.size["width"], area.size["height"]
     changed = f"return JSON.stringify({_gd('pose')}.data[1].x) !== {json.dumps(before)}"
-    ActionChains(drv).move_to_element_with_offset(area, int(0.3 * w), int(-0.3 * h)).click().perform()
-    _wait(drv, changed)
+    # the page can be drawn before Dash has wired its callbacks (a click then goes nowhere, seen once in a
+    # fresh CI run under load): click again, at the same place, up to three times
+    for attempt in range(3):
+        ActionChains(drv).move_to_element_with_offset(area, int(0.3 * w), int(-0.3 * h)).click().perform()
+        try:
+            _wait(drv, changed, timeout=20.0)
+            break
+        except AssertionError:
+            if attempt == 2:
+                raise
     # the root's marker went where the click was (the panel's own axes turn pixels into latents)
     x_click = drv.execute_script(f"return {_gd(ROOT)}._fullLayout.xaxis.p2d(arguments[0])", w / 2 + int(0.3 * w))
     x_marker = drv.execute_script(f"return {_gd(ROOT)}.data[3].x[0]")
