@@ -133,8 +133,15 @@ class Decoder:
     def features(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:  # (B, D)
         raise NotImplementedError
 
-    def neg_log_prior(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:  # (B,)
+    def neg_log_prior(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor | None = None,
+                      ) -> torch.Tensor:  # (B,)
+        """``-log p(z)`` (B,); ``hidden`` (B, L) bool: the rows' leaves (:meth:`leaf_columns` order) that no
+        point of positive weight depends on (used by a tree with ``missing="mode"``; others ignore it)."""
         raise NotImplementedError
+
+    def leaf_columns(self) -> list[torch.Tensor] | None:
+        """Feature columns of each leaf whose hidden-ness :meth:`neg_log_prior` uses, or None (default)."""
+        return None
 
     def pool_latents(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         """Latents ``{group: (M, q)}`` of training frames ``idx`` (M,)."""
@@ -200,12 +207,26 @@ class TreeDecoder(Decoder):
         ``e_d ~ N(0, residual^2 * noise_leaf(d))`` (standardised units): the leaf GP's own likelihood
         ``y ~ N(mean, noise)`` instead of its mean alone, so a pose can leave the mean manifold by what the
         model calls noise (0: the mean, as in the classic decoding).
+    missing
+        ``"marginal"`` (default): a leaf that no weighted point depends on (``hidden`` in
+        :meth:`neg_log_prior`) is pulled by its parent's term alone. ``"mode"`` (with ``free="all"``): such a
+        leaf also adds ``d_leaf / 2 * log v_leaf(x_leaf)``, its GP's predictive variance with noise at its
+        latent: the exact maximum over its unobserved feature values of ``log N(y | mean(x), v(x))``
+        (constant ``log 2 pi`` dropped), so that the fit is joint MAP over latents and the hidden leaf's
+        columns, as ``HGPLVM.project(..., missing="mode")``. It keeps a hidden leaf's latent where its GP is
+        confident (near its training latents) instead of wherever its parent's mean points. Visible
+        leaves are unchanged (their columns are pinned by the data; their residual prior keeps the fixed
+        noise). Costs ``O(n^2)`` per hidden leaf and row per evaluation.
     """
 
     def __init__(self, model: HGPLVM, free: str = "all", *, dtype: torch.dtype = torch.float64,
-                 prior_variance: str = "reference", variance_floor: float = 0.0, residual: float = 0.0) -> None:
+                 prior_variance: str = "reference", variance_floor: float = 0.0, residual: float = 0.0,
+                 missing: str = "marginal") -> None:
         if free not in ("root", "all"):
             raise ValueError(f"free must be 'root' or 'all', got {free!r}")
+        if missing not in ("marginal", "mode"):
+            raise ValueError(f"missing must be 'marginal' or 'mode', got {missing!r}")
+        self.missing = missing
         if prior_variance not in ("reference", "noise"):
             raise ValueError(f"prior_variance must be 'reference' or 'noise', got {prior_variance!r}")
         if len(model.spec.roots) != 1:
@@ -272,7 +293,12 @@ class TreeDecoder(Decoder):
             Yn = Yn + z["residual"]
         return Yn * self._scale.to(Yn.dtype) + self._mean.to(Yn.dtype)
 
-    def neg_log_prior(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    def leaf_columns(self) -> list[torch.Tensor] | None:
+        if self.free != "all" or self.missing != "mode":
+            return None
+        return [self.model.leaf_columns(leaf) for leaf in self.model.spec.leaves]
+
+    def neg_log_prior(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor | None = None) -> torch.Tensor:
         xr = z[self.root]
         if self.model.spec.root_prior == "none":
             total = torch.zeros(xr.shape[:-1], dtype=xr.dtype, device=xr.device)
@@ -287,7 +313,28 @@ class TreeDecoder(Decoder):
             ch = self._children(n, z[n])
             r2 = sum(((z[c] - m) ** 2).sum(-1) for c, m in ch.items())
             total = total + 0.5 * r2 / self._variance(n, z[n])
+        if self.missing == "mode" and hidden is not None:
+            total = total + self._hidden_log_variance(z, hidden)
         return total
+
+    def _hidden_log_variance(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor) -> torch.Tensor:
+        """``sum over hidden leaves of d_leaf / 2 * log v_leaf(x_leaf)`` (B,), differentiable in the latents."""
+        leaves = self.model.spec.leaves
+        xr = z[self.root]
+        if hidden.shape != (xr.shape[0], len(leaves)):
+            raise ValueError(f"hidden must have shape ({xr.shape[0]}, {len(leaves)}), got {tuple(hidden.shape)}")
+        out = torch.zeros(xr.shape[0], dtype=xr.dtype, device=xr.device)
+        for k, leaf in enumerate(leaves):
+            rows = hidden[:, k].nonzero()[:, 0]
+            if rows.numel() == 0:
+                continue
+            mean = self.means[leaf]
+            x = z[leaf][rows]
+            _, v = mean.node.predict(mean.post, x.to(mean.post.X.dtype), include_noise=True)
+            assert v is not None
+            d = float(mean.post.alpha.shape[1])
+            out = out.index_add(0, rows, (0.5 * d * torch.log(v)).to(out.dtype))
+        return out
 
     def _variance(self, name: str, x: torch.Tensor) -> torch.Tensor:
         if self.prior_variance == "noise" or self._var is None:
@@ -397,7 +444,7 @@ class LinearDecoder(Decoder):
         c = z["pca"]
         return _unscale(self.prior, c @ self._basis.to(c.dtype))
 
-    def neg_log_prior(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    def neg_log_prior(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor | None = None) -> torch.Tensor:
         c = z["pca"]
         return 0.5 * (c * c).sum(-1)
 
@@ -431,7 +478,7 @@ class PoolDecoder(Decoder):
             raise RuntimeError("PoolDecoder.features needs set_rows first")
         return self._pool[self._rows]
 
-    def neg_log_prior(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    def neg_log_prior(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor | None = None) -> torch.Tensor:
         assert self._rows is not None
         return torch.zeros(self._rows.shape[0], dtype=self._pool.dtype)
 

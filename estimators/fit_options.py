@@ -29,6 +29,9 @@ class FitOptions:
         ``"geman_mcclure"`` with threshold ``loss_scale`` (in sigmas). ``prior_weight`` multiplies
         ``-log p(z)``. ``w2_rule`` / ``w2_scale``: see :mod:`estimators.weights`.
         ``prior_variance`` / ``variance_floor``: the tree prior's variances (:class:`~estimators.decoding.TreeDecoder`).
+        ``missing``: ``"marginal"`` or ``"mode"``, how a leaf that no weighted point depends on enters the
+        tree prior of the all-latent stage (``"mode"`` adds its GP's log predictive variance: joint MAP
+        over latents and the hidden leaf's columns; see :class:`~estimators.decoding.TreeDecoder`).
     Starts and hypotheses
         ``candidates`` training poses per frame survive the closed-form pre-alignment; the robustly
         re-aligned best ``starts`` are optimised; after ``prune_iter`` iterations the best ``hypotheses``
@@ -72,6 +75,7 @@ class FitOptions:
     scale_latents: bool = True
     prior_variance: str = "reference"
     variance_floor: float = 0.0
+    missing: str = "marginal"
     residual: float = 4.0
     min_visible: int = 6
     sequence: bool = False

@@ -102,6 +102,8 @@ class StageProblem:
         # r_scale radians, the translation in units of sigma
         scales = decoder.latent_scales() if fitter.opt.scale_latents else {}
         self.zs = {k: scales.get(k, torch.ones(q, dtype=fitter.dtype)).to(fitter.dtype) for k, q in self.dims.items()}
+        cols = decoder.leaf_columns()
+        self.hidden = None if cols is None else fitter.hidden_leaves(cols, data_rows)  # (M, L) or None
 
     def pack(self, z: Mapping[str, torch.Tensor], t: torch.Tensor) -> torch.Tensor:
         """``(M, n)`` optimiser variables of latents ``z`` and translations ``t`` (M, 3) (no rotation increment)."""
@@ -134,7 +136,8 @@ class StageProblem:
         res = (cam - self.f.y[d]) / self.f.sigma
         opt = self.f.opt
         data = (self.f.w[d] * rho(sum3(res * res), opt.loss, opt.loss_scale)).sum(-1)
-        prior = dec.neg_log_prior(z) if self.nlat else torch.zeros_like(data)
+        hidden = None if self.hidden is None else self.hidden[rows]
+        prior = dec.neg_log_prior(z, hidden) if self.nlat else torch.zeros_like(data)
         return data + opt.prior_weight * prior
 
 
@@ -253,6 +256,33 @@ class Fitter:
         known = jp >= 0
         out[:, known] = ~seen[:, jp[known]]
         return out
+
+    def column_points(self) -> torch.Tensor:
+        """(D, P) bool: the points whose position depends on each feature column (a rotation column moves
+        its joint's descendants, the root's height column every point)."""
+        layout, sk = self.body.layout, self.body.sk
+        P = self.w.shape[1]
+        J = sk.num_joints
+        parents = np.asarray(sk.parents)
+        anc = np.zeros((J, J), dtype=bool)  # anc[i, j]: j is a strict ancestor of joint i
+        for i in range(1, J):
+            anc[i] = anc[parents[i]]
+            anc[i, parents[i]] = True
+        esp = np.asarray(sk.end_site_parents, dtype=np.int64)
+        # moved[j, p]: point p moves with the rotation of joint j (joints then end sites, as the input)
+        moved = np.concatenate([anc.T, (anc[esp] | (np.arange(J)[None, :] == esp[:, None])).T], axis=1)[:, :P]
+        dep = np.zeros((layout.num_columns, P), dtype=bool)
+        for name, (a, b) in layout.joint_columns.items():
+            dep[a:b] = moved[sk.index(name)]
+        if layout.height_column >= 0:
+            dep[layout.height_column] = True
+        return torch.as_tensor(dep)
+
+    def hidden_leaves(self, leaf_columns: list[torch.Tensor], frames: torch.Tensor) -> torch.Tensor:
+        """(M, L) bool: leaves no point of positive weight of frame ``frames[m]`` depends on."""
+        dep = self.column_points()
+        leaf_pts = torch.stack([dep[c].any(0) for c in leaf_columns], 1).to(self.w.dtype)  # (P, L)
+        return ((self.w[frames] > 0).to(self.w.dtype) @ leaf_pts) == 0
 
     # -------------------------------------------------------------- stages
     def run_stage(self, decoder: Decoder, start: Hypotheses, data_rows: torch.Tensor, iters: int, desc: str,

@@ -289,6 +289,8 @@ def _check_options(opt: FitOptions) -> None:
         raise ValueError(f"temperature must be positive, got {opt.temperature}")
     if opt.min_visible < 1:
         raise ValueError(f"min_visible must be >= 1, got {opt.min_visible}")
+    if opt.missing not in ("marginal", "mode"):
+        raise ValueError(f"missing must be 'marginal' or 'mode', got {opt.missing!r}")
     _check_option_numbers(opt)
 
 
@@ -342,7 +344,8 @@ def _stages(model: DogModel, opt: FitOptions) -> list[Stage]:
     if opt.coarse_iter > 0:
         stages.append(Stage("coarse", root, opt.coarse_iter))
     stages.append(Stage("fine", make_decoder(model.prior, "all", prior_variance=opt.prior_variance, dtype=dt,
-                                             variance_floor=opt.variance_floor, residual=opt.residual),
+                                             variance_floor=opt.variance_floor, residual=opt.residual,
+                                             missing=opt.missing),
                         opt.fine_iter))
     return stages
 

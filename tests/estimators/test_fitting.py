@@ -309,3 +309,69 @@ def test_a_root_only_coarse_stage_hands_over_to_the_residual_stage(tiny_model):
     fit = fit_to_joints(tiny_model, truth, free="all", coarse_iter=3)
     assert fit.map_joints.shape == truth.shape and np.isfinite(fit.objective).all()
     assert np.linalg.norm(fit.map_joints - truth, axis=-1).mean() < 1e-2
+
+
+# ---------------------------------------------------------------------------------------------- hidden leaves
+def _hide_leaf(model: DogModel, W: np.ndarray, leaf: str) -> np.ndarray:
+    sk = model.skeleton
+    pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)[:W.shape[1]]
+    W = W.copy()
+    W[:, pp == leaf] = 0.0
+    return W
+
+
+def test_missing_mode_adds_the_hidden_leafs_log_variance(tiny_model):
+    """A leaf is hidden exactly when no weighted point depends on its columns; ``missing="mode"`` adds
+    ``d/2 log v(x)`` of the hidden leaves only (the node's own mode density), with the right gradient."""
+    prior = tiny_model.prior
+    leaves = list(prior.spec.leaves)
+    leg = "back_left_leg"
+    idx = np.array([3, 40])
+    X = _training_joints(tiny_model, idx)
+    W = _hide_leaf(tiny_model, fitting_weights(X, tiny_model.skeleton), leg)
+    W[1] = fitting_weights(X, tiny_model.skeleton)[1]  # frame 1 sees everything
+    fitter = Fitter(tiny_model, X, W, tiny_model.skeleton, FitOptions(missing="mode"))
+    dec = TreeDecoder(prior, "all", missing="mode")
+    hidden = fitter.hidden_leaves(dec.leaf_columns(), torch.arange(2))
+    assert hidden[0].tolist() == [n == leg for n in leaves] and not hidden[1].any()
+    z = {k: v[torch.as_tensor(idx)] + 0.05 for k, v in prior.latents.items()}
+    dec.set_reference(z)
+    base = TreeDecoder(prior, "all")
+    base.set_reference(z)
+    extra = dec.neg_log_prior(z, hidden) - base.neg_log_prior(z)
+    node, post = prior.nodes[leg], prior.posteriors()[leg]
+    d = post.alpha.shape[1]
+    none = torch.zeros(1, d, dtype=torch.bool)
+    mode = node.predictive_log_density(post, z[leg][:1], torch.zeros(1, d, dtype=torch.float64), none,
+                                       missing="mode")
+    assert torch.allclose(extra[0], -mode[0] - 0.5 * d * math.log(2 * math.pi), atol=1e-9)
+    assert float(extra[1]) == 0.0
+    # the objective with the term has the gradient of its finite differences
+    R0 = torch.eye(3, dtype=torch.float64).expand(2, 3, 3).clone()
+    prob = StageProblem(fitter, dec, torch.arange(2), R0)
+    x = prob.pack(z, torch.zeros(2, 3, dtype=torch.float64))
+    x = (x + 0.01 * torch.randn(x.shape, generator=torch.Generator().manual_seed(1), dtype=x.dtype))
+    x.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v: prob(v, torch.arange(2)), (x,), eps=1e-6, atol=1e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="missing"):
+        fit_to_joints(tiny_model, X, missing="bogus")
+
+
+def test_fit_with_missing_mode_keeps_a_hidden_leg_where_its_gp_is_confident(tiny_model, test_truth):
+    """With one leg unseen, ``missing="mode"`` fits finite poses whose hidden leaf latent has a predictive
+    variance no larger (mean over frames) than the default's."""
+    X = test_truth[::4]
+    prior = tiny_model.prior
+    leg = "back_left_leg"
+    W = _hide_leaf(tiny_model, fitting_weights(X, tiny_model.skeleton), leg)
+    conf = (W > 0).astype(np.float64)
+    v = {}
+    for missing in ("marginal", "mode"):
+        fit = fit_to_joints(tiny_model, np.where(conf[..., None] > 0, X, np.nan), conf, missing=missing,
+                            hypotheses=1)
+        assert np.isfinite(fit.joints).all()
+        node, post = prior.nodes[leg], prior.posteriors()[leg]
+        with torch.no_grad():
+            _, var = node.predict(post, torch.as_tensor(fit.latents[leg], dtype=torch.float64), include_noise=True)
+        v[missing] = float(var.log().mean())
+    assert v["mode"] <= v["marginal"] + 1e-9
