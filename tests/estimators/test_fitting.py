@@ -345,14 +345,16 @@ def test_missing_mode_adds_the_hidden_leafs_log_variance(tiny_model):
     mode = node.predictive_log_density(post, z[leg][:1], torch.zeros(1, d, dtype=torch.float64), none,
                                        missing="mode")
     assert torch.allclose(extra[0], -mode[0] - 0.5 * d * math.log(2 * math.pi), atol=1e-9)
-    assert float(extra[1]) == 0.0
-    # the objective with the term has the gradient of its finite differences
+    assert float(extra[1].detach()) == 0.0
+    # the objective with the term has the gradient of its finite differences; the variance is a small
+    # difference of O(1) numbers (Kinv of an ill-conditioned K), so the differences take a step of 1e-4
+    dec.set_reference(z)
     R0 = torch.eye(3, dtype=torch.float64).expand(2, 3, 3).clone()
     prob = StageProblem(fitter, dec, torch.arange(2), R0)
     x = prob.pack(z, torch.zeros(2, 3, dtype=torch.float64))
     x = (x + 0.01 * torch.randn(x.shape, generator=torch.Generator().manual_seed(1), dtype=x.dtype))
     x.requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda v: prob(v, torch.arange(2)), (x,), eps=1e-6, atol=1e-5, rtol=1e-4)
+    assert torch.autograd.gradcheck(lambda v: prob(v, torch.arange(2)), (x,), eps=1e-4, atol=1e-3, rtol=1e-3)
     with pytest.raises(ValueError, match="missing"):
         fit_to_joints(tiny_model, X, missing="bogus")
 
