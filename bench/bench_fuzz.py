@@ -6,7 +6,10 @@ exception, hung (ran past ``--timeout`` seconds) or loaded a corrupted model wit
 ``tests.fuzz_cases.run_case`` replays. The exit status is 1 when there is any finding.
 
 Run: ``python bench/bench_fuzz.py --cases 1000`` (``--families bvh,model_bytes`` for some; ``--seed`` moves the
-seed range). A family is a function pair in ``tests/fuzz_cases.py``; new ones (the CLI's) go there.
+seed range). A family is a function pair in ``tests/fuzz_cases.py``; new ones go there. The ``cli`` family
+runs ``estimators.cli.main`` in-process: its "library" column counts exit 2 (a one-line error), "other" an
+exit 1 or 130, a traceback without ``--debug``, a temporary or unreadable output left behind, and "silent" a
+changed model file.
 """
 
 from __future__ import annotations

@@ -135,7 +135,7 @@ def save(model: HGPLVM, path: str | os.PathLike[str]) -> None:
     from safetensors.torch import save_file
 
     tensors, meta = to_safetensors(model, path)
-    with atomic_write(path) as tmp:
+    with atomic_write(path) as tmp:  # Ctrl-C in here waits until the file is complete (hgplvm.atomic)
         save_file(tensors, str(tmp), metadata=meta)
 
 
@@ -143,7 +143,9 @@ def to_safetensors(model: HGPLVM, path: str | os.PathLike[str] = "model") -> tup
                                                                                   dict[str, str]]:
     """The tensors and header metadata (config with its checksum) :func:`save` writes, for a caller that
     adds its own header keys and writes the file once; ``path`` names the file in errors."""
-    tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    # copies in contiguous CPU memory, not views of the live parameters: safetensors reads them through raw
+    # pointers, and nothing (an optimiser step, a restored best state) may change them under the writer
+    tensors = {k: v.detach().to("cpu", copy=True).contiguous() for k, v in model.state_dict().items()}
     bad = _nonfinite({k: v for k, v in tensors.items() if not _is_fixed(k)})
     if bad is not None:
         raise ValueError(f"not saving {path}: tensor {bad!r} of the model contains NaN or inf")

@@ -11,8 +11,11 @@ seeded ``numpy`` generator and feeds the result to the library. A case either
 anything else is a finding: an ``other`` exception, a ``hang`` (over the time limit) or a ``silent`` change
 (a corrupted model file loaded with different values). :func:`run_case` classifies one case;
 ``tests/test_fuzz.py`` runs a few dozen per family under hypothesis (seeded, derandomised) and
-``bench/bench_fuzz.py`` runs many and prints the counts. A new family (the CLI's, say) is one more entry in
-:data:`FAMILIES`.
+``bench/bench_fuzz.py`` runs many and prints the counts. A new family is one more entry in
+:data:`FAMILIES`. The ``cli`` family runs ``hgplvm fit/train/evaluate/sample`` in-process
+(``estimators.cli.main``) on a tiny model trained once: exit 2 (a one-line error) is its "library error";
+exit 1 or 130, a traceback without ``--debug``, a temporary file or an unreadable output left behind are
+findings, and a changed model file is a silent change.
 """
 
 from __future__ import annotations
@@ -488,6 +491,228 @@ def _bundle_errors() -> tuple[type[BaseException], ...]:
     return (ModelBundleError, ModelFileError)
 
 
+# ---------------------------------------------------------------------------------------------- CLI
+class CLIRefused(Exception):
+    """``estimators.cli.main`` exited 2: a one-line error for bad input (this family's "library error")."""
+
+
+@dataclass
+class _CLIBase:
+    model: Path
+    model_hash: str
+    model_bytes: bytes
+    joints: dict[str, bytes]  # suffix -> the bytes of a valid joints file of 3 frames
+    clips: Path  # a folder with one short BVH clip
+
+
+def _sha(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _cli_setup(workdir: Path) -> _CLIBase:
+    import torch
+
+    from estimators.cli import main
+    from estimators.dog import DogModel, procedural_motions
+    from skeleton import write_bvh
+
+    model = workdir / "m.safetensors"
+    with _quiet():
+        code = main(["train", "--gaits", "2", "--gait-seconds", "1", "--frames", "24", "--iters", "2",
+                     "--latent-dims", "1", "--out", str(model), "--no-progress", "--threads", "1"])
+    torch.set_num_threads(1)
+    assert code == 0, "the CLI fuzz family's tiny model did not train"
+    sk = DogModel.load(model).skeleton
+    clip = procedural_motions(1, duration=1.0, fps=10.0, seed=3)[0]
+    X = clip.subsample(3).positions(include_end_sites=False)[:3]
+    names = list(sk.names)
+    joints: dict[str, bytes] = {}
+    import io as _io
+
+    buf = _io.BytesIO()
+    np.savez(buf, joints=X, confidence=np.ones(X.shape[:2]), joint_names=np.array(names), fps=np.array(10.0))
+    joints[".npz"] = buf.getvalue()
+    header = ["time"] + [f"{n}_{a}" for n in names for a in "xyz"]
+    rows = [",".join([f"{t / 10:.3f}"] + [f"{v:.6f}" for v in X[t].reshape(-1)]) for t in range(len(X))]
+    joints[".csv"] = (",".join(header) + "\n" + "\n".join(rows) + "\n").encode()
+    joints[".json"] = json.dumps({"joints": X.tolist(), "names": names, "fps": 10}).encode()
+    clips = workdir / "clips"
+    clips.mkdir()
+    write_bvh(clips / "c.bvh", clip)
+    return _CLIBase(model, _sha(model), model.read_bytes(), joints, clips)
+
+
+class _quiet:
+    """Capture stdout and stderr (``.out``, ``.err``)."""
+
+    def __enter__(self) -> _quiet:
+        import contextlib
+        import io as _io
+
+        self._o, self._e = _io.StringIO(), _io.StringIO()
+        self._cm = [contextlib.redirect_stdout(self._o), contextlib.redirect_stderr(self._e)]
+        for c in self._cm:
+            c.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for c in reversed(self._cm):
+            c.__exit__(*exc)
+        self.out, self.err = self._o.getvalue(), self._e.getvalue()
+
+
+_BAD_NUMBERS = ["nan", "inf", "-inf", "1e300", "-1", "-0.5", "0", "abc", "", "99999999999999999999", "1e-320",
+                "0x10", "1,2", "--"]
+_BAD_JSON = ['{"starts": "a"}', '{"history": 0}', '{', '[1, 2]', '"text"', 'null', '{"nope": 1}',
+             '{"fine_iter": -3}', '{"fine_iter": 1e300}', '{"lr": 0}', '{"hypotheses": 0}', '{"starts": 1.5}',
+             '{"noise_floor": "abc"}', '{"lengthscale_prior": {"type": "gamma"}}', '{"init": 1}',
+             '[' * 2000, '{"a": ' * 50 + '1' + '}' * 50, '{"sigma": NaN}', '{"free": "all"}']
+
+
+def _mutate_file(data: bytes, suffix: str, rng: np.random.Generator) -> bytes:
+    """Truncate, flip bits or change the shape of a joints file."""
+    op = int(rng.integers(4))
+    if op == 0:
+        return data[: int(rng.integers(len(data)))]
+    if op == 1:
+        b = bytearray(data)
+        for _ in range(int(rng.integers(1, 6))):
+            i = int(rng.integers(len(b)))
+            b[i] ^= 1 << int(rng.integers(8))
+        return bytes(b)
+    if op == 2 and suffix == ".npz":
+        import io as _io
+
+        with np.load(_io.BytesIO(data)) as f:
+            arrays = {k: f[k] for k in f.files}
+        key = str(rng.choice(sorted(arrays)))
+        a = np.atleast_1d(arrays[key])
+        arrays[key] = [a.reshape(-1), a[..., :1], a.astype(bool), a[:0], np.full(a.shape, np.nan)
+                       if a.dtype.kind == "f" else a.astype(str), a * 1e300 if a.dtype.kind == "f" else a,
+                       np.stack([a, a], -1)][int(rng.integers(7))]
+        buf = _io.BytesIO()
+        np.savez(buf, **arrays)
+        return buf.getvalue()
+    if op == 2 and suffix == ".json":
+        return json.dumps(mutate_json(json.loads(data), rng)).encode()
+    return mutate_text(data, rng)
+
+
+def _cli_argv(base: _CLIBase, rng: np.random.Generator, w: Path) -> tuple[list[str], list[Path]]:
+    """A valid, cheap command line for one of train/fit/evaluate/sample, then 1 or 2 mutations of it."""
+    cmd = str(rng.choice(["fit", "fit", "train", "evaluate", "sample"]))
+    suffix = str(rng.choice([".npz", ".csv", ".json"])) if cmd != "sample" else ".npz"
+    joints = w / f"joints{suffix}"
+    joints.write_bytes(base.joints[suffix])
+    m = str(base.model)
+    if cmd == "fit":
+        outs = [w / "out.npz", w / "out.bvh"]
+        argv = ["fit", "--model", m, "--joints", str(joints), "--out", str(outs[0]), "--bvh", str(outs[1]),
+                "--fps", "10", "--smoothness", "0", "--options", '{"fine_iter": 2, "starts": 1, "hypotheses": 1}']
+    elif cmd == "train":
+        outs = [w / "new.safetensors"]
+        argv = ["train", "--out", str(outs[0]), "--gaits", "1", "--gait-seconds", "0.5", "--frames", "8",
+                "--iters", "1", "--latent-dims", "1", "--lengthscale-floor", "0.3", "--checkpoint-every", "0",
+                "--options", '{"noise_floor": 1e-5}', "--tree", "flat"]
+    elif cmd == "evaluate":
+        outs = [w / "eval.json"]
+        argv = ["evaluate", "--model", m, "--clips", str(base.clips), "--json", str(outs[0]), "--every", "10",
+                "--seeds", "0", "--methods", "raw,nn", "--noise", "clean", "--fit-options", '{"fine_iter": 1}']
+    else:
+        outs = [w / "samples.npz", w / "summary.json"]
+        argv = ["sample", m, str(joints), "--out", str(outs[0]), "--summary", str(outs[1]), "--frames", "0",
+                "--steps", "3", "--walkers", "28", "--burn", "0", "--sigma", "0.02", "0.02", "0.04"]
+    argv += ["--no-progress", "--threads", "1"] if cmd != "sample" else ["--no-progress", "--threads", "1"]
+    for _ in range(int(rng.integers(1, 3))):
+        op = int(rng.integers(4))
+        flags = [i for i, a in enumerate(argv) if a.startswith("--") and i + 1 < len(argv)
+                 and not argv[i + 1].startswith("--")]
+        i = flags[int(rng.integers(len(flags)))] + 1
+        if op == 0:  # a number (or anything) replaced by a bad number
+            argv[i] = str(rng.choice(_BAD_NUMBERS))
+        elif op == 1:  # a JSON option malformed, of the wrong type or with unknown keys
+            js = [k + 1 for k, a in enumerate(argv) if a in ("--options", "--fit-options", "--tree", "--noise")]
+            argv[js[int(rng.integers(len(js)))] if js else i] = str(rng.choice(_BAD_JSON))
+        elif op == 2:  # a path: a folder, '', the model itself, a missing file, an input
+            ps = [k + 1 for k, a in enumerate(argv) if a in ("--out", "--bvh", "--json", "--summary", "--model",
+                                                               "--joints", "--clips")]
+            if cmd == "sample":
+                ps += [1, 2]
+            k = ps[int(rng.integers(len(ps)))]
+            # (train reads no model: its --out may replace one, as asked)
+            argv[k] = str(rng.choice([str(w), "", str(joints) if cmd == "train" else m, str(w / "missing.npz"),
+                                      str(joints), str(base.clips), str(w / "no" / "such" / "dir" / "x.npz")]))
+        else:  # the joints file mutated
+            joints.write_bytes(_mutate_file(base.joints[suffix], suffix, rng))
+    return argv, outs
+
+
+def _check_outputs(outs: list[Path], code: int) -> None:
+    from skeleton import read_bvh
+
+    for o in outs:
+        if not o.is_file():
+            continue
+        try:
+            if o.suffix == ".npz":
+                with np.load(o) as f:
+                    [f[k] for k in f.files]
+            elif o.suffix == ".json":
+                json.loads(o.read_text())
+            elif o.suffix == ".bvh":
+                read_bvh(o)
+            elif o.suffix == ".safetensors":
+                from estimators.dog import DogModel
+
+                DogModel.load(o)
+        except Exception as e:  # noqa: BLE001
+            raise AssertionError(f"exit {code} left an unreadable output {o.name}: {type(e).__name__}: {e}") from None
+
+
+def _cli_case(base: _CLIBase, rng: np.random.Generator, workdir: Path) -> str:
+    import contextlib
+    import shutil
+
+    import torch
+
+    from estimators.cli import main
+
+    w = workdir / "case"
+    shutil.rmtree(w, ignore_errors=True)
+    w.mkdir()
+    argv, outs = _cli_argv(base, rng, w)
+    code: Any
+    try:
+        with _quiet() as q, contextlib.chdir(w):  # a mutated output path may be relative: it lands in w
+            code = main(argv)
+    except SystemExit as e:  # argparse: bad value of an option (exit 2, usage on stderr)
+        code = e.code
+    finally:
+        torch.set_num_threads(1)
+    if _sha(base.model) != base.model_hash:
+        base.model.write_bytes(base.model_bytes)  # for the next cases
+        raise SilentChange(f"the model file changed: {argv}")
+    if "unexpected Hang" in q.err:
+        raise Hang(q.err.strip()[-200:])
+    if "Traceback" in q.err:
+        raise AssertionError(f"a traceback without --debug: {q.err.strip()[-300:]} ({argv})")
+    left = sorted(p.name for p in list(w.iterdir()) + list(base.model.parent.iterdir()) if ".tmp" in p.name)
+    if left:
+        raise AssertionError(f"temporary files left: {left} ({argv})")
+    _check_outputs(outs, code)
+    if code == 0:
+        return "accepted (exit 0)"
+    if code == 2:
+        raise CLIRefused(q.err.strip().splitlines()[-1] if q.err.strip() else "exit 2")
+    raise AssertionError(f"exit {code}: {q.err.strip()[-300:]} ({argv})")
+
+
+def _cli_errors() -> tuple[type[BaseException], ...]:
+    return (CLIRefused,)
+
+
 def _family(name: str, errors: Callable[[], tuple[type[BaseException], ...]], setup: Callable[[Path], Any],
             case: Callable[[Any, np.random.Generator, Path], str], description: str) -> Family:
     return Family(name, errors(), setup, case, description)
@@ -518,8 +743,13 @@ def families() -> dict[str, Family]:
         "treespec": _family("treespec", _spec_errors, _spec_setup, _spec_case,
                             "tree-spec JSON mutated; accepted specs round-trip and build a model (or a "
                             "ValueError) on 12 random frames"),
+        "cli": _family("cli", _cli_errors, _cli_setup, _cli_case,
+                       "hgplvm fit/train/evaluate/sample in-process (estimators.cli.main) with mutated numbers, "
+                       "JSON options, paths and joints files (.npz/.csv/.json): exit 0 or 2 only, no traceback, "
+                       "the model file unchanged, no temporary or unreadable output left"),
     }
 
 
 #: Family names, in the order the bench prints them.
-FAMILIES = ("bvh", "asf_amc", "model_header", "model_header_crafted", "model_bytes", "dog_bundle", "treespec")
+FAMILIES = ("bvh", "asf_amc", "model_header", "model_header_crafted", "model_bytes", "dog_bundle", "treespec",
+            "cli")

@@ -1,6 +1,6 @@
 """Mutation fuzzing of every reader (issue #19): mutated BVH, ASF/AMC, model files (JSON config and bytes)
 and tree-spec JSON raise only the library's own errors, never hang, and never load a corrupted model with
-changed values. Seeded (hypothesis draws the seeds of :mod:`tests.fuzz_cases`, derandomised), a few
+changed values; mutated command lines of ``hgplvm`` exit 0 or 2 with no traceback, the model unchanged. Seeded (hypothesis draws the seeds of :mod:`tests.fuzz_cases`, derandomised), a few
 seconds per family; ``bench/bench_fuzz.py`` runs the same families longer and counts."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from tests.fuzz_cases import FAMILIES, families, run_case
 
 _EXAMPLES = {"bvh": 60, "asf_amc": 40, "model_header": 40, "model_header_crafted": 30, "model_bytes": 60,
-             "dog_bundle": 30, "treespec": 50}
+             "dog_bundle": 30, "treespec": 50, "cli": 25}
 
 
 @pytest.fixture(scope="module")

@@ -303,3 +303,25 @@ def test_json_options_are_checked_against_the_dataclass_fields():
                 {"tol": float("nan")}):
         with pytest.raises(CLIError):
             _fit_options(bad, "--options")
+
+
+def test_an_interrupted_checkpoint_save_leaves_the_old_model_and_no_temporary(small_model_file, tmp_path,
+                                                                              monkeypatch):
+    import safetensors.torch
+
+    path = tmp_path / "m.safetensors"
+    path.write_bytes(small_model_file.read_bytes())
+    dm = DogModel.load(path)
+    real = safetensors.torch.save_file
+    calls = []
+
+    def interrupted(tensors, filename, metadata=None):
+        calls.append(filename)
+        real(tensors, filename, metadata=metadata)  # the temporary file written, then Ctrl-C as an exception
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(safetensors.torch, "save_file", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        dm.save(path)
+    assert path.read_bytes() == small_model_file.read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.safetensors"]

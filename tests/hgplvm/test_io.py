@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import struct
 
 import numpy as np
@@ -255,3 +256,76 @@ def test_save_refuses_a_model_that_could_not_be_loaded(tmp_path):
     with pytest.raises(ValueError, match="raw_outputscale"):
         model.save(tmp_path / "m.safetensors")
     assert not list(tmp_path.iterdir())
+
+
+def test_an_interrupt_inside_the_writer_leaves_the_old_file_and_no_temporary(tmp_path, trained, monkeypatch):
+    path = tmp_path / "m.safetensors"
+    trained.save(path)
+    before = path.read_bytes()
+    import safetensors.torch
+
+    real = safetensors.torch.save_file
+
+    def interrupted(tensors, filename, metadata=None):
+        real(tensors, filename, metadata=metadata)  # half the work done, then Ctrl-C as a raised exception
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(safetensors.torch, "save_file", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        trained.save(path)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.safetensors"]
+
+
+def test_a_sigint_during_the_save_is_deferred_until_the_new_file_is_complete(tmp_path, trained, monkeypatch):
+    import signal
+
+    path = tmp_path / "m.safetensors"
+    path.write_bytes(b"old")
+    import safetensors.torch
+
+    real = safetensors.torch.save_file
+    seen = {}
+
+    def signalled(tensors, filename, metadata=None):
+        # a real SIGINT arrives while the file is being written, and the tensors are copies, not the live ones
+        seen["copies"] = all(t.data_ptr() != trained.state_dict()[k].data_ptr() for k, t in tensors.items()
+                             if k in trained.state_dict())
+        os.kill(os.getpid(), signal.SIGINT)
+        real(tensors, filename, metadata=metadata)
+
+    monkeypatch.setattr(safetensors.torch, "save_file", signalled)
+    with pytest.raises(KeyboardInterrupt):
+        trained.save(path)
+    assert seen["copies"]
+    loaded = HGPLVM.load(path)  # the new file, complete
+    assert torch.equal(loaded.nodes["root"].X, trained.nodes["root"].X)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.safetensors"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_killed_writers_temporary_file_is_removed_by_the_next_save(tmp_path, trained):
+    import subprocess
+    import sys
+
+    from hgplvm.atomic import stale_temporaries
+
+    path = tmp_path / "m.safetensors"
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(proc.stdout)  # a process id that has exited
+    killed = tmp_path / f".m.safetensors.{dead}.abcd1234.tmp"  # what a SIGKILLed save leaves
+    killed.write_bytes(b"half")
+    older = tmp_path / "m.safetensors.k3j_x9qa.tmp"  # the namings before (no process id)
+    older.write_bytes(b"half")
+    older2 = tmp_path / ".m.safetensors.k3j_x9qb.tmp"
+    older2.write_bytes(b"half")
+    users = tmp_path / ".m.safetensors.backup12.old"  # not a temporary name: left alone
+    users.write_bytes(b"mine")
+    alive = tmp_path / f".m.safetensors.{os.getppid()}.zzzz.tmp"  # a writer still running: left alone
+    alive.write_bytes(b"busy")
+    other = tmp_path / f".other.safetensors.{dead}.abcd1234.tmp"  # another target's: left alone
+    other.write_bytes(b"x")
+    assert set(stale_temporaries(path)) == {killed, older, older2}
+    trained.save(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["m.safetensors", alive.name, other.name,
+                                                                 users.name])
