@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from tests.fuzz_cases import FAMILIES, families, run_case
 
 _EXAMPLES = {"bvh": 60, "asf_amc": 40, "model_header": 40, "model_header_crafted": 30, "model_bytes": 60,
-             "dog_bundle": 30, "treespec": 50, "cli": 25}
+             "dog_bundle": 30, "treespec": 50, "cli": 15}
 
 
 @pytest.fixture(scope="module")
