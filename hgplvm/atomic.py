@@ -67,7 +67,7 @@ def deferred_interrupt() -> Iterator[None]:
         return
     caught: list[int] = []
 
-    def hold(signum: int, frame: Any) -> None:  # noqa: ARG001
+    def hold(signum: int, frame: Any) -> None:
         caught.append(signum)
 
     try:
