@@ -60,14 +60,17 @@ def default_mode(path: str | os.PathLike[str]) -> int:
 @contextlib.contextmanager
 def deferred_interrupt() -> Iterator[None]:
     """Hold back ``SIGINT`` inside the block and deliver it (once) when the block is left: the handler that was
-    in place runs then (Python's raises ``KeyboardInterrupt``). Outside the main thread, where no handler can
-    be installed, the block runs unprotected."""
+    in place runs then (Python's raises ``KeyboardInterrupt``). A second ``SIGINT`` inside the block raises
+    ``KeyboardInterrupt`` at once. Outside the main thread, where no handler can be installed, the block runs
+    unprotected."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     caught: list[int] = []
 
     def hold(signum: int, frame: Any) -> None:
+        if caught:  # a second Ctrl-C: the user insists, stop now (atomic_write still removes its file)
+            raise KeyboardInterrupt
         caught.append(signum)
 
     try:

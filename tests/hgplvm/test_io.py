@@ -329,3 +329,19 @@ def test_a_killed_writers_temporary_file_is_removed_by_the_next_save(tmp_path, t
     trained.save(path)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["m.safetensors", alive.name, other.name,
                                                                  users.name])
+
+
+def test_a_second_sigint_stops_the_write_at_once_and_leaves_no_temporary(tmp_path):
+    import signal
+
+    from hgplvm.atomic import atomic_write
+
+    path = tmp_path / "f.txt"
+    path.write_text("old")
+    with pytest.raises(KeyboardInterrupt), atomic_write(path) as tmp:
+        tmp.write_text("half")
+        os.kill(os.getpid(), signal.SIGINT)  # deferred
+        tmp.write_text("more")  # still running
+        os.kill(os.getpid(), signal.SIGINT)  # the second one stops it here
+        tmp.write_text("never")
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]
