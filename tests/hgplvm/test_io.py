@@ -295,13 +295,14 @@ def test_a_sigint_during_the_save_is_deferred_until_the_new_file_is_complete(tmp
         real(tensors, filename, metadata=metadata)
 
     monkeypatch.setattr(safetensors.torch, "save_file", signalled)
+    handler = signal.getsignal(signal.SIGINT)  # Python's default, or one an earlier test's library installed
     with pytest.raises(KeyboardInterrupt):
         trained.save(path)
     assert seen["copies"]
     loaded = HGPLVM.load(path)  # the new file, complete
     assert torch.equal(loaded.nodes["root"].X, trained.nodes["root"].X)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.safetensors"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is handler  # the writer put back what it found
 
 
 def test_a_killed_writers_temporary_file_is_removed_by_the_next_save(tmp_path, trained):
