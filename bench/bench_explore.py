@@ -114,7 +114,8 @@ def browser(ex: Explorer, clicks: int, seed: int, screenshot: str | None) -> dic
     rng = np.random.default_rng(seed)
     app = build_app(ex)
     opts = webdriver.ChromeOptions()
-    opts.binary_location = "/usr/bin/chromium"
+    # the system browser (Debian's chromium); HGPLVM_CHROMIUM / HGPLVM_CHROMEDRIVER as in the browser test
+    opts.binary_location = os.environ.get("HGPLVM_CHROMIUM") or shutil.which("chromium") or "chromium"
     for f in FLAGS + ("--window-size=1600,1400",):
         opts.add_argument(f)
     profile = tempfile.mkdtemp(prefix="hgplvm-bench-chromium-")
@@ -123,7 +124,7 @@ def browser(ex: Explorer, clicks: int, seed: int, screenshot: str | None) -> dic
     res: dict[str, list[float]] = {"load": [], "click->pose": [], "click->spread": [], "frame->marker": []}
     root_id = json.dumps({"node": ex.roots[0], "type": "latent"}, separators=(",", ":"))
     with AppServer(app) as srv:
-        drv = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=opts)
+        drv = webdriver.Chrome(service=Service(os.environ.get("HGPLVM_CHROMEDRIVER") or shutil.which("chromedriver") or "chromedriver"), options=opts)
         try:
             t = time.perf_counter()
             drv.get(srv.url)

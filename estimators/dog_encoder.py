@@ -217,11 +217,11 @@ def train_dog_encoder(
     if not hasattr(prior, "nodes"):
         raise ValueError(f"a dog encoder needs an H-GPLVM prior, this model is {dm.kind!r}")
     if isinstance(noise, str):
-        from .simulate import SETTINGS
+        from .simulate import NOISE_PRESETS
 
-        if noise not in SETTINGS:
-            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(SETTINGS)}")
-        noise = SETTINGS[noise]
+        if noise not in NOISE_PRESETS:
+            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(NOISE_PRESETS)}")
+        noise = NOISE_PRESETS[noise]
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)

@@ -41,7 +41,7 @@ from skeleton import Motion
 from .dog import DogModel, read_motions
 from .fitting import fit_to_joints
 from .metrics import score_frames
-from .simulate import LEGS, SETTINGS, point_parts, simulate_network
+from .simulate import LEGS, NOISE_PRESETS, point_parts, simulate_network
 
 __all__ = ["SequenceProtocol", "sequence_windows", "simulate_sequence", "acceleration_error", "evaluate_sequence",
            "format_sequence_table", "sequence_methods", "SEQUENCE_METRICS", "run_cli"]
@@ -72,8 +72,8 @@ class SequenceProtocol:
         for name in ("occlusion_fraction", "dropout_fraction"):
             if not 0 <= getattr(self, name) < 1:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
-        if self.noise not in SETTINGS:
-            raise ValueError(f"unknown noise setting {self.noise!r}; choose from {list(SETTINGS)}")
+        if self.noise not in NOISE_PRESETS:
+            raise ValueError(f"unknown noise setting {self.noise!r}; choose from {list(NOISE_PRESETS)}")
 
 
 def sequence_windows(clips: Sequence[Motion], protocol: SequenceProtocol) -> list[Motion]:
@@ -127,7 +127,7 @@ def simulate_sequence(truth: Any, parts_of_points: Sequence[str], protocol: Sequ
     from dataclasses import replace
 
     rng = np.random.default_rng(seed)
-    base = replace(SETTINGS[protocol.noise], occlusion_rate=0.0)
+    base = replace(NOISE_PRESETS[protocol.noise], occlusion_rate=0.0)
     sim = simulate_network(truth, parts_of_points, base, seed=rng)
     T = sim.joints.shape[0]
     pp = np.asarray(parts_of_points, dtype=object)
@@ -345,7 +345,7 @@ def run_cli(args: argparse.Namespace) -> int:
                              flat_dynamics=DogModel.load(args.flat_model) if args.flat_model else None,
                              per_frame_model=DogModel.load(args.per_frame_model) if args.per_frame_model else None,
                              fit_options=as_dict(args.fit_options), sequence_options=as_dict(args.sequence_options))
-    noise = args.noise if isinstance(args.noise, str) and args.noise in SETTINGS else "default"
+    noise = args.noise if isinstance(args.noise, str) and args.noise in NOISE_PRESETS else "default"
     proto = SequenceProtocol(window_seconds=args.window_seconds, windows_per_clip=args.windows_per_clip,
                              dropout_fraction=args.dropout_fraction, noise=noise)
     seeds = [int(s) for s in as_list(args.seeds)]

@@ -21,7 +21,7 @@ The model comes from ``train_dog.py`` (``--model``) when it was trained on the s
 trained here. Run::
 
     python examples/fit_noisy_joints.py
-    CI=1 python examples/fit_noisy_joints.py --out /tmp/figs
+    CI=1 python examples/fit_noisy_joints.py --out out/figs
 """
 
 from __future__ import annotations

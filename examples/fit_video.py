@@ -19,7 +19,7 @@ Figures:
 else a small one is trained here. Run::
 
     python examples/fit_video.py
-    CI=1 python examples/fit_video.py --out /tmp/figs
+    CI=1 python examples/fit_video.py --out out/figs
 """
 
 from __future__ import annotations
