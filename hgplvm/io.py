@@ -309,6 +309,11 @@ def load(path: str | os.PathLike[str], *, device: torch.device | str | None = No
     if missing or unexpected:
         raise ModelFileError(f"{path}: tensors do not match the spec (missing {missing[:5]}, unexpected {unexpected[:5]})")
     for k, v in expected.items():
+        t = tensors.get(k)
+        if _is_fixed(k) and t is not None and t.is_floating_point() and v.is_floating_point():
+            # constraint bounds and prior parameters: gpytorch keeps them in torch's default dtype, but a
+            # model moved with ``.to(dtype)`` (and back) saves them in its own; their values are checked below
+            tensors[k] = t.to(v.dtype)
         check_tensor(k, v.dtype, tuple(v.shape))
     bad = _nonfinite(tensors, expected)
     if bad is not None:

@@ -53,6 +53,9 @@ def test_to_moves_every_tensor_and_round_trips_the_dtype(tmp_path):
     assert m32.leaf_columns("upper").dtype == torch.int64 and m32.node_rows("b").dtype == torch.int64
     m32.to(torch.float64)
     assert np.isclose(m32.log_joint().item(), ref, rtol=1e-5)
+    # and the moved model saves a file that loads (its constraint bounds are float64 now)
+    m32.save(tmp_path / "moved.safetensors")
+    assert np.isclose(HGPLVM.load(tmp_path / "moved.safetensors").log_joint().item(), m32.log_joint().item(), rtol=1e-12)
     # the index tensors are derived from the spec: not saved
     HGPLVM(_two_roots(), toy_data(40)).save(tmp_path / "m.safetensors")
     back = HGPLVM.load(tmp_path / "m.safetensors")
