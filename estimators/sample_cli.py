@@ -166,12 +166,12 @@ def train_and_store_model_error(args: argparse.Namespace, dm: Any, motions: Sequ
             t.append(time.perf_counter() - t1)
         for q in model.parameters():
             q.grad = None
-        from .cli import EVALS_PER_ITERATION, _format_seconds
+        from .cli.train import EVALS_PER_ITERATION, format_seconds
 
         est = t[-1] * iters * EVALS_PER_ITERATION * K
         print(f"  one fold objective takes {t[-1]:.3f} s: training the {K} folds takes about "
-              f"{_format_seconds(est)} ({100 * est / max(main_secs, 1e-9):.0f} % of the model's "
-              f"{_format_seconds(main_secs)}), plus scoring", flush=True)
+              f"{format_seconds(est)} ({100 * est / max(main_secs, 1e-9):.0f} % of the model's "
+              f"{format_seconds(main_secs)}), plus scoring", flush=True)
 
     try:
         me = train_model_error(motions, folds=K, num_frames=n, max_iter=iters,

@@ -140,7 +140,7 @@ def test_unexpected_errors_one_line_exit_1_and_debug_shows_the_traceback(monkeyp
     def bug(args):
         raise TypeError("something internal")
 
-    monkeypatch.setattr(cli, "_cmd_demo", bug)
+    monkeypatch.setattr(cli.demo, "run", bug)
     assert main(["demo", "--out", str(tmp_path / "d")]) == 1
     err = capsys.readouterr().err
     assert "unexpected TypeError: something internal" in err and err.count("\n") == 1
@@ -150,7 +150,7 @@ def test_unexpected_errors_one_line_exit_1_and_debug_shows_the_traceback(monkeyp
     def interrupted(args):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "_cmd_demo", interrupted)
+    monkeypatch.setattr(cli.demo, "run", interrupted)
     assert main(["demo", "--out", str(tmp_path / "d")]) == 130
     assert "interrupted" in capsys.readouterr().err
 
@@ -235,7 +235,7 @@ def test_train_prints_an_estimate_and_ctrl_c_saves_the_best_state(gait_clips, tm
     data.mkdir()
     for m in gait_clips[:3]:
         write_bvh(data / f"{m.name}.bvh", m)
-    real_hook = cli._time_estimate
+    real_hook = cli.train._time_estimate
 
     def interrupting_hook(iters):
         estimate = real_hook(iters)
@@ -255,7 +255,7 @@ def test_train_prints_an_estimate_and_ctrl_c_saves_the_best_state(gait_clips, tm
 
         return hook
 
-    monkeypatch.setattr(cli, "_time_estimate", interrupting_hook)
+    monkeypatch.setattr(cli.train, "_time_estimate", interrupting_hook)
     out = tmp_path / "m.safetensors"
     assert main(["train", str(data), "--out", str(out), "--frames", "40", "--iters", "50", "--latent-dims", "2",
                  "--no-progress", "--threads", "1"]) == 130

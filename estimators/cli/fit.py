@@ -1,0 +1,114 @@
+"""``hgplvm fit``: fit a model to 3D joints, one clip or many (:mod:`estimators.batch`)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from ._args import (
+    CLIError,
+    add_command,
+    add_common,
+    check_output,
+    checked_fit_options,
+    float_at_least,
+    int_at_least,
+    json_object,
+    set_threads,
+    up_axis_arg,
+)
+
+
+def _model_points(model: Any) -> tuple[list[tuple[str, ...]], int]:
+    """The model's points with their accepted names (end sites: ``<parent>Site`` or ``<parent>_end``)."""
+    sk = model.skeleton
+    points = [(n,) for n in sk.names]
+    points += [(e, sk.names[p] + "_end") for e, p in zip(sk.end_site_names, sk.end_site_parents.tolist(), strict=True)]
+    return points, len(sk.names)
+
+
+def run(args: argparse.Namespace) -> int:
+    check_output(args.out, "--out", inputs=[p for p in (args.model, args.joints) if p])
+    check_output(args.bvh, "--bvh", inputs=[p for p in (args.model, args.joints, args.out) if p])
+    from ..dog import DogModel
+    from ..fitting import fit_to_joints
+    from ..joints_file import read_joints
+
+    opts = checked_fit_options(args.options or {}, "--options")
+    for k in ("free", "rotation", "loss", "up"):
+        if getattr(args, k) is not None:
+            opts[k] = getattr(args, k)
+    if args.sequence:
+        opts["sequence"] = True
+    if args.smoothness:
+        opts["smoothness"] = args.smoothness
+        opts["sequence"] = True
+    if args.estimate_shape:
+        opts["estimate_shape"] = True
+    set_threads(args.threads)
+    from ..sequence_cli import fit_sequence_options
+
+    fit_sequence_options(args, opts)
+    if args.inputs or args.out_dir or args.scheduler:  # many clips (estimators.batch)
+        from ..batch import fit_command
+
+        return fit_command(args, opts)
+    if not (args.joints and args.out):
+        raise CLIError("fit needs --joints FILE --out FIT.npz (one clip) or INPUT... --out-dir DIR (many)")
+    model = DogModel.load(args.model)
+    points, num_joints = _model_points(model)
+    jf = read_joints(args.joints, points, num_joints)
+    from ..dog_encoder import dog_encoder
+
+    init = args.init if args.init != "auto" else ("encoder" if dog_encoder(model) is not None else "starts")
+    extra = {"refine": args.refine} if init == "encoder" and args.refine is not None else {}
+    res = fit_to_joints(model, jf.joints, jf.confidence, progress=args.progress, init=init, **extra, **opts)
+    res.save_npz(args.out)
+    print(f"fitted {res.num_frames} frames in {res.seconds:.2f} s ({res.frames_per_second:.1f} frames/s); "
+          f"{int(res.flagged.sum())} flagged; wrote {args.out}")
+    if args.bvh:
+        fps = args.fps or jf.fps or 30.0
+        where = "--fps" if args.fps else "the joints file" if jf.fps else "default: the joints file gives none"
+        res.write_bvh(args.bvh, fps=fps)
+        print(f"wrote {args.bvh} (camera space, {fps:g} fps, {where})")
+    return 0
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    """Add ``hgplvm fit`` to the subparsers ``sub``."""
+    f = add_command(sub, "fit", "fit a model to 3D joints (.npz, .npy, .csv or .json), one clip or many",
+                    epilog="Joints files: .npz with joints (T, P, 3) m [confidence (T, P), joint_names, fps]; .npy of "
+                           "joints; .csv with a header <point>_x,<point>_y,<point>_z[,<point>_confidence][,time]; "
+                           ".json {\"joints\": T x P x 3 (null = missing), \"confidence\", \"names\", \"fps\"}. "
+                           "Named points are matched to the model's (see estimators.joints_file). Many clips: "
+                           "INPUT... --out-dir DIR (estimators.batch).")
+    f.add_argument("--model", required=True, help="trained model file (.safetensors from hgplvm train)")
+    f.add_argument("--joints", default=None, help="3D joints of one clip in metres, camera space (layouts below)")
+    f.add_argument("--out", default=None, help="fitted result of one clip (.npz)")
+    f.add_argument("--bvh", default=None, help="also write the fitted motion as BVH")
+    f.add_argument("--fps", type=float_at_least(0.0, open_=True), default=None,
+                   help="frame rate written to the BVH (default: the joints file's, else 30)")
+    f.add_argument("--free", choices=("all", "root", "none"), default=None,
+                   help="latents fitted: every node's, the root's, or none (nearest training pose; default all)")
+    f.add_argument("--rotation", choices=("yaw", "full"), default=None,
+                   help="'yaw' (default): about --up, for a level camera; 'full': any camera orientation")
+    f.add_argument("--up", type=up_axis_arg, default=None, help="camera-space up axis as x,y,z (default 0,1,0; a "
+                   "level camera with image y pointing down: 0,-1,0)")
+    f.add_argument("--loss", choices=("squared", "huber", "geman_mcclure"), default=None,
+                   help="data term (default huber)")
+    f.add_argument("--sequence", action="store_true", help="frames are consecutive: a whole-clip fit with the "
+                   "model's learnt dynamics (a model trained with --dynamics), else neighbour starts")
+    f.add_argument("--smoothness", type=float_at_least(0.0), default=0.0,
+                   help="temporal smoothness weight (implies --sequence)")
+    f.add_argument("--estimate-shape", action="store_true", help="estimate the skeleton with the shape model")
+    f.add_argument("--options", type=json_object, default=None, help="FitOptions fields as a JSON object")
+    f.add_argument("--init", choices=("auto", "encoder", "starts"), default="auto",
+                   help="start from the model's dog encoder or the multi-start (auto: the encoder when the file has one)")
+    f.add_argument("--refine", type=int_at_least(0), default=None,
+                   help="L-BFGS iterations after the encoder (0: the encoder alone)")
+    from ..sequence_cli import add_fit_arguments
+
+    add_fit_arguments(f)
+    add_common(f)
+    f.set_defaults(func=run)
+    return f
