@@ -16,7 +16,6 @@ Data are centred per column and, by default, each leaf is divided by the RMS of 
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -25,92 +24,13 @@ import gpytorch
 import numpy as np
 import torch
 
+from .data import as_real_tensor as _as_tensor
+from .data import sequence_ids, standardise
 from .node import LatentNode, NodePosterior
+from .options import DEFAULT_OPTIONS, check_options
 from .spec import TreeSpec
 
 __all__ = ["HGPLVM", "Decoded", "DEFAULT_OPTIONS", "check_options"]
-
-#: Model options and their defaults. They are saved with the model. See ``bench/RESULTS.md`` ("hgplvm:
-#: degeneracies") for the measurement behind the lengthscale defaults.
-DEFAULT_OPTIONS: dict[str, Any] = {
-    "scaling": "leaf",  # "leaf" | "column" | "none"
-    "noise_floor": 1e-6,
-    "lengthscale_floor": None,
-    "lengthscale_prior": {"type": "gamma", "concentration": 2.0, "rate": 2.0},
-    "time_lengthscale": None,  # gp_time root prior: lengthscale in time units (None: 5 median frame steps)
-    "time_noise": 1e-3,  # gp_time root prior: white-noise variance added to the time kernel
-    "standardise_latents": True,  # pin non-root latents to zero mean, unit variance (see hgplvm.node)
-    "sparse_method": "vfe",  # nodes with "inducing" in the spec: "vfe" | "dtc" | "fitc" (see hgplvm.sparse)
-    "dynamics": None,  # GP dynamics on node latents (see hgplvm.dynamics.dynamics_config); None: none
-}
-
-
-def _finite_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _check_prior(v: Any) -> str | None:
-    if v is None:
-        return None
-    if not isinstance(v, Mapping):
-        return "must be null or a mapping such as {'type': 'gamma', 'concentration': 2, 'rate': 2}"
-    fields = {"gamma": {"concentration": True, "rate": True}, "lognormal": {"loc": False, "scale": True}}
-    kind = v.get("type")
-    if not isinstance(kind, str) or kind not in fields:
-        return f"has type {kind!r:.40}; use 'gamma' or 'lognormal'"
-    want = fields[kind]
-    if set(v) != {"type", *want}:
-        return f"of type {kind!r} needs exactly the keys {sorted(want)} (and 'type'), got {sorted(map(str, v))[:6]}"
-    for k, positive in want.items():
-        x = v[k]
-        if not _finite_number(x) or (positive and not x > 0):
-            return f"{k!r} must be a {'positive ' if positive else ''}finite number, got {x!r:.40}"
-    return None
-
-
-def _check_sparse_method(v: Any) -> str | None:
-    from .sparse import SPARSE_METHODS
-
-    return None if isinstance(v, str) and v in SPARSE_METHODS else f"names an unknown sparse method; choose one of {SPARSE_METHODS}"
-
-
-#: One check per option: returns None when the value is good, else what is wrong. Options without a check
-#: here (added by other modules to :data:`DEFAULT_OPTIONS`) are passed through unchecked.
-_OPTION_CHECKS: dict[str, Any] = {
-    "scaling": lambda v: None if v in ("leaf", "column", "none") else "must be 'leaf', 'column' or 'none'",
-    "noise_floor": lambda v: None if _finite_number(v) and 0 < v < 1e10 else "must be a positive finite number",
-    "lengthscale_floor": lambda v: None if v is None or (_finite_number(v) and 0 <= v < 1e10)
-    else "must be null or a finite number >= 0",
-    "lengthscale_prior": _check_prior,
-    "time_lengthscale": lambda v: None if v is None or (_finite_number(v) and v > 0)
-    else "must be null or a positive finite number",
-    "time_noise": lambda v: None if _finite_number(v) and 0 < v <= 1 else "must be a number in (0, 1]",
-    "standardise_latents": lambda v: None if isinstance(v, bool) else "must be true or false",
-    "sparse_method": _check_sparse_method,
-}
-
-
-def check_options(options: Mapping[str, Any]) -> dict[str, Any]:
-    """:data:`DEFAULT_OPTIONS` updated with ``options``, every value checked.
-
-    Raises
-    ------
-    ValueError
-        Naming the option: an unknown name, a wrong type, a non-finite or out-of-range number.
-    """
-    if not isinstance(options, Mapping):
-        raise ValueError(f"model options must be a mapping, got {type(options).__name__}")
-    unknown = set(options) - set(DEFAULT_OPTIONS)
-    if unknown:
-        raise ValueError(f"unknown model options {sorted(map(str, unknown))[:5]}; known: {sorted(DEFAULT_OPTIONS)}")
-    out = {**DEFAULT_OPTIONS, **options}
-    for k, v in options.items():
-        check = _OPTION_CHECKS.get(k)
-        problem = check(v) if check is not None else None
-        if problem:
-            raise ValueError(f"model option {k!r} {problem}, got {v!r:.60}" if "got" not in problem
-                             else f"model option {k!r} {problem}")
-    return out
 
 
 @dataclass(frozen=True)
@@ -133,70 +53,12 @@ class Decoded:
     latents: dict[str, torch.Tensor]
 
 
-def _as_tensor(Y: Any, dtype: torch.dtype, device: Any, what: str) -> torch.Tensor:
-    """``Y`` as a real floating tensor; complex, boolean and non-numeric input is refused (not cast)."""
-    if isinstance(Y, torch.Tensor):
-        if Y.is_complex() or Y.dtype == torch.bool:
-            raise ValueError(f"{what} must be real numbers, got a {Y.dtype} tensor")
-        return Y.detach().to(dtype=dtype, device=device)
-    arr = np.asarray(Y) if not isinstance(Y, np.ndarray) else Y
-    if arr.dtype == object and arr.size:
-        try:
-            arr = np.asarray(arr.tolist(), dtype=np.float64)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{what} must be a numeric array: {e}") from None
-    if arr.dtype.kind not in "iuf" and not (arr.dtype == object and not arr.size):
-        raise ValueError(f"{what} must be real numbers, got an array of dtype {arr.dtype}")
-    return torch.as_tensor(arr.astype(np.float64, copy=False), dtype=dtype, device=device)
-
-
-#: Columns whose values vary (max |y - mean|) by no more than this fraction of their magnitude (or of the
-#: largest magnitude in Y) never move: they are modelled as constant (their standardised targets are
-#: exactly zero). Columns that do vary must
-#: vary by at least :data:`MIN_SPREAD` and at most :data:`MAX_SPREAD` (squares of Y's units must be finite).
-CONSTANT_TOL = 1e-12
-MIN_SPREAD = 1e-150
-MAX_SPREAD = 1e150
-
-
-def _robust_rms(Yc: torch.Tensor) -> torch.Tensor:
-    """RMS over all entries without under- or overflow in the squares."""
-    m = Yc.abs().amax()
-    if not m > 0:
-        return m
-    if 1e-100 < m < 1e100:  # the plain formula (bitwise what models trained before this check used)
-        return Yc.pow(2).mean().sqrt()
-    return m * (Yc / m).pow(2).mean().sqrt()
-
-
 def _should_check(check: bool | None, latents: Any) -> bool:
     if check is not None:
         return bool(check)
     if not isinstance(latents, Mapping):
         return True
     return not any(isinstance(v, torch.Tensor) and v.requires_grad for v in latents.values())
-
-
-def _sequence_ids(sequences: Any) -> np.ndarray:
-    """Integer sequence ids (N,) from integers or integral floats; NaN, fractions, strings refused."""
-    if isinstance(sequences, torch.Tensor):
-        sequences = sequences.detach().cpu().numpy()
-    a = np.asarray(sequences).reshape(-1)
-    if a.dtype.kind in "iu":
-        return a.astype(np.int64)
-    if a.dtype.kind == "f" or (a.dtype == object and a.size):
-        try:
-            f = a.astype(np.float64)
-        except (TypeError, ValueError):
-            raise ValueError("sequences must be integer ids") from None
-        bad = ~np.isfinite(f) | (f != np.round(f)) | (np.abs(f) > 2**62)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"sequences must be integer ids; entry {i} is {a[i]!r}")
-        return f.astype(np.int64)
-    if a.size == 0:
-        return a.astype(np.int64)
-    raise ValueError(f"sequences must be integer ids, got an array of dtype {a.dtype}")
 
 
 class HGPLVM(gpytorch.Module):
@@ -251,44 +113,10 @@ class HGPLVM(gpytorch.Module):
         qmax = max(n.latent_dim for n in spec.nodes)
         if N < max(3, qmax + 1):
             raise ValueError(f"too few frames: N = {N}, need at least max(3, largest latent_dim + 1) = {max(3, qmax + 1)}")
-        self.register_buffer("Y_mean", Yt.mean(0))
-        Yc = Yt - self.Y_mean
-        spread = Yc.abs().amax(0)
-        # rounding noise scales with the data's magnitude, not only the column's (a column that is 0 up to
-        # rounding has |y| ~ 1e-17 too), so the tolerance is relative to the larger of the two
-        magnitude = Yt.abs().amax(0)
-        constant = spread <= CONSTANT_TOL * torch.maximum(magnitude, magnitude.max())
-        Yc[:, constant] = 0.0
-        odd = ~constant & ((spread < MIN_SPREAD) | (spread > MAX_SPREAD))
-        if odd.any():
-            c = int(odd.nonzero()[0])
-            raise ValueError(
-                f"column {c} of Y varies by {float(spread[c]):.3g} (max |y - mean|): outside "
-                f"[{MIN_SPREAD:g}, {MAX_SPREAD:g}]; rescale the data"
-            )
-        self.constant_columns = tuple(int(c) for c in constant.nonzero().reshape(-1).tolist())
-        scale = torch.ones(D, dtype=dtype, device=device)
-        if self.options["scaling"] == "column":
-            std = Yc.std(0)
-            for c in (~constant).nonzero().reshape(-1).tolist():
-                scale[c] = std[c] if 0 < std[c] < math.inf else (
-                    _robust_rms(Yc[:, c] - Yc[:, c].mean()) * math.sqrt(N / max(N - 1, 1)))
-        elif self.options["scaling"] == "leaf":
-            for leaf in spec.leaves:
-                cols = list(spec[leaf].columns)
-                rms = _robust_rms(Yc[:, cols])
-                if rms > 0:
-                    scale[cols] = rms
-        frozen = [leaf for leaf in spec.leaves if bool(constant[list(spec[leaf].columns)].all())]
-        if len(frozen) == len(spec.leaves):
-            raise ValueError("Y does not vary: every column is constant (nothing to model)")
-        if frozen:
-            from .training import TrainingWarning
-
-            warnings.warn(f"leaves {frozen} never move (their columns are constant): modelled as constant",
-                          TrainingWarning, stacklevel=2)
+        mean, scale, Yn, self.constant_columns = standardise(Yt, spec, self.options["scaling"])
+        self.register_buffer("Y_mean", mean)
         self.register_buffer("Y_scale", scale)
-        self.register_buffer("Yn", Yc / scale)
+        self.register_buffer("Yn", Yn)
         self._times = None
         if times is not None:
             tt = _as_tensor(times, dtype, device, "times").reshape(-1)
@@ -300,7 +128,7 @@ class HGPLVM(gpytorch.Module):
                                  "overflow; use time stamps in seconds or frames")
             self.register_buffer("times", tt)
             self._times = True
-        seq = np.zeros(N, dtype=np.int64) if sequences is None else _sequence_ids(sequences)
+        seq = np.zeros(N, dtype=np.int64) if sequences is None else sequence_ids(sequences)
         if seq.shape[0] != N:
             raise ValueError(f"sequences must have {N} entries, got {seq.shape[0]}")
         self.register_buffer("sequences", torch.as_tensor(seq, device=device))

@@ -60,9 +60,9 @@ MAX_STANDARDISED = 1e150
 
 
 def _prepare(model: HGPLVM, Y_new: Any, mask: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    from .model import _as_tensor
+    from .data import as_real_tensor
 
-    Y = _as_tensor(Y_new, model.dtype, model.device, "Y_new")
+    Y = as_real_tensor(Y_new, model.dtype, model.device, "Y_new")
     if Y.ndim == 1:
         Y = Y[None]
     if Y.ndim != 2 or Y.shape[1] != model.num_columns:
