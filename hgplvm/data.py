@@ -12,7 +12,7 @@ import torch
 if TYPE_CHECKING:
     from .spec import TreeSpec
 
-__all__ = ["as_real_tensor", "robust_rms", "sequence_ids", "standardise", "CONSTANT_TOL", "MIN_SPREAD", "MAX_SPREAD"]
+__all__ = ["as_real_tensor", "robust_rms", "sequence_ids", "check_times", "standardise", "CONSTANT_TOL", "MIN_SPREAD", "MAX_SPREAD"]
 
 
 def as_real_tensor(Y: Any, dtype: torch.dtype, device: Any, what: str) -> torch.Tensor:
@@ -71,6 +71,18 @@ def sequence_ids(sequences: Any) -> np.ndarray:
     if a.size == 0:
         return a.astype(np.int64)
     raise ValueError(f"sequences must be integer ids, got an array of dtype {a.dtype}")
+
+
+def check_times(times: Any, N: int, dtype: torch.dtype, device: Any) -> torch.Tensor:
+    """Frame time stamps (N,) as a tensor: ``N`` finite values whose differences do not overflow."""
+    tt = as_real_tensor(times, dtype, device, "times").reshape(-1)
+    if tt.shape[0] != N or not torch.isfinite(tt).all():
+        raise ValueError(f"times must be {N} finite values, got shape {tuple(tt.shape)}")
+    span = tt.max() - tt.min()
+    if not torch.isfinite(span):
+        raise ValueError(f"times span {float(tt.min()):.3g} .. {float(tt.max()):.3g}: the differences "
+                         "overflow; use time stamps in seconds or frames")
+    return tt
 
 
 def standardise(Yt: torch.Tensor, spec: TreeSpec, scaling: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .data import as_real_tensor as _as_tensor
-from .data import sequence_ids, standardise
+from .data import check_times, sequence_ids, standardise
 from .node import LatentNode, NodePosterior
 from .options import DEFAULT_OPTIONS, check_options
 from .spec import TreeSpec
@@ -119,14 +119,7 @@ class HGPLVM(gpytorch.Module):
         self.register_buffer("Yn", Yn)
         self._times = None
         if times is not None:
-            tt = _as_tensor(times, dtype, device, "times").reshape(-1)
-            if tt.shape[0] != N or not torch.isfinite(tt).all():
-                raise ValueError(f"times must be {N} finite values, got shape {tuple(tt.shape)}")
-            span = tt.max() - tt.min()
-            if not torch.isfinite(span):
-                raise ValueError(f"times span {float(tt.min()):.3g} .. {float(tt.max()):.3g}: the differences "
-                                 "overflow; use time stamps in seconds or frames")
-            self.register_buffer("times", tt)
+            self.register_buffer("times", check_times(times, N, dtype, device))
             self._times = True
         seq = np.zeros(N, dtype=np.int64) if sequences is None else sequence_ids(sequences)
         if seq.shape[0] != N:
