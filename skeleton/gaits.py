@@ -70,6 +70,7 @@ __all__ = [
     "LEG_PARTS",
     "NEUTRAL_CLIPS",
     "generate",
+    "Route",
     "neutral_pose",
     "fit_neutral_pose",
     "NeutralPose",
@@ -241,17 +242,39 @@ def _ground_frame(points: np.ndarray, tm: np.ndarray, path: tuple, inverse: bool
     return np.einsum("tji,tj->ti", Ry, points - origin)
 
 
+@dataclass(frozen=True)
+class Route:
+    """How the body travels: forward at ``speed`` along a circle (a line when ``turn_rate`` is 0).
+
+    Parameters
+    ----------
+    speed
+        Forward speed (m/s); None: the gait's. Without a stride frequency given, the stride frequency
+        follows ``f = f_gait * sqrt(speed / speed_gait)`` (faster dogs take longer and quicker strides).
+    turn_rate
+        Rate of turning (rad/s, positive: to the left, about +y).
+    heading
+        Initial heading (rad).
+    start
+        Initial ground position ``(x, z)`` (m).
+    """
+
+    speed: float | None = None
+    turn_rate: float = 0.0
+    heading: float = 0.0
+    start: tuple[float, float] = (0.0, 0.0)
+
+
+_ROUTE_FIELDS = ("speed", "turn_rate", "heading", "start")
+
+
 def generate(
     skeleton: Skeleton,
     gait: str | GaitParameters = "trot",
     *,
     duration: float = 4.0,
     fps: float = 60.0,
-    speed: float | None = None,
-    stride_frequency: float | None = None,
-    turn_rate: float = 0.0,
-    heading: float = 0.0,
-    start: Sequence[float] = (0.0, 0.0),
+    route: Route | None = None,
     parts: Mapping[str, Sequence[str]] | None = None,
     neutral: NeutralPose | np.ndarray | None = None,
     variation: float = 0.1,
@@ -269,16 +292,10 @@ def generate(
         ``"walk"``, ``"trot"``, ``"canter"`` or :class:`GaitParameters`.
     duration, fps
         Length (s) and frame rate (Hz) of the motion.
-    speed
-        Forward speed (m/s); default the gait's. Without ``stride_frequency`` the stride frequency follows
-        ``f = f_gait * sqrt(speed / speed_gait)`` (faster dogs take longer and quicker strides).
-    stride_frequency
-        Strides per second (used as given). Otherwise the frequency is raised where needed so that
-        the stance sweep ``speed * duty_factor / f`` stays within :data:`MAX_SWEEP` leg lengths.
-    turn_rate
-        Rate of turning (rad/s, positive: to the left, about +y).
-    heading, start
-        Initial heading (rad) and ground position ``(x, z)`` (m).
+    route
+        How the body travels (:class:`Route`: speed, turn rate, initial heading and ground position);
+        its fields can also be given as keywords (``speed=``, ``turn_rate=``, ``heading=``, ``start=``),
+        not both.
     parts
         Part name -> joint names; needs the four legs, ``spine`` (with the root), ``head`` and ``tail``.
     neutral
@@ -291,8 +308,10 @@ def generate(
     name
         The motion's name (default ``"<gait> <speed> m/s"``).
     **overrides
-        Any other :class:`GaitParameters` field (e.g. ``duty_factor``, ``phases``, ``step_height``,
-        ``head_bob``, ``tail_wag``).
+        A :class:`Route` field, or any other :class:`GaitParameters` field (e.g. ``duty_factor``,
+        ``phases``, ``step_height``, ``head_bob``, ``tail_wag``). ``stride_frequency`` is used as given;
+        otherwise the frequency is raised where needed so that the stance sweep ``speed * duty_factor / f``
+        stays within :data:`MAX_SWEEP` leg lengths.
 
     Returns
     -------
@@ -301,6 +320,46 @@ def generate(
     """
     if not isinstance(skeleton, Skeleton):
         raise ValueError(f"skeleton must be a Skeleton, got {type(skeleton).__name__}")
+    route = _route(route, overrides)
+    g, user_frequency = _gait(gait, route.speed, overrides)
+    n = _num_frames(duration, fps, route)
+    rng = np.random.default_rng(seed)
+    parts_idx = _check_parts(skeleton, parts if parts is not None else _default_parts(skeleton))
+    pose = _neutral(skeleton, parts, neutral)
+    chains = {leg: _leg_chain(skeleton, parts_idx[leg], leg) for leg in LEG_PARTS}
+    v = _Variation.draw(g, variation, rng)
+    geo = _Geometry.of(skeleton, pose, parts_idx, chains)
+    f = g.stride_frequency
+    if not user_frequency:
+        f = max(f, g.speed * g.duty_factor / (MAX_SWEEP * geo.leg_len))
+    t = np.arange(n) / fps
+    path = (g.speed, route.turn_rate, route.heading, _start(route.start))
+    rots, root = _body_motion(skeleton, g, geo, parts_idx, v, f, t, path)
+    # body FK (legs neutral) gives each leg's base and its frame
+    P, G = _fk(skeleton, rots, root)
+    for leg in LEG_PARTS:
+        theta = _leg_angles(chains[leg], leg, g, geo, v, f, t, path, P, G)
+        for i, j in enumerate(chains[leg].joints):
+            a = geo.G0[skeleton.parents[j]].T @ geo.flex_axes[j]  # the joint's axis in its parent's frame
+            rots[:, j] = _axis_angle(a, theta[:, i]) @ rots[:, j]
+    label = name if name is not None else f"{g.name} {g.speed:g} m/s"
+    return Motion(skeleton, rots, root, None, float(fps), label)
+
+
+def _route(route: Route | None, overrides: dict[str, Any]) -> Route:
+    """``route`` (default ``Route()``) with the route keywords of ``overrides`` (taken out of it)."""
+    given = {k: overrides.pop(k) for k in _ROUTE_FIELDS if k in overrides}
+    if route is None:
+        return Route(**given)
+    if not isinstance(route, Route):
+        raise ValueError(f"route must be a Route, got {type(route).__name__}")
+    if given:
+        raise ValueError(f"give {sorted(given)} in route or as keywords, not both")
+    return route
+
+
+def _gait(gait: str | GaitParameters, speed: float | None, overrides: dict[str, Any]) -> tuple[GaitParameters, bool]:
+    """The gait's parameters with the overrides and the speed; and whether the stride frequency was given."""
     if isinstance(gait, str):
         if gait not in GAITS:
             raise ValueError(f"unknown gait {gait!r}; choose from {list(GAITS)} or pass GaitParameters")
@@ -312,96 +371,144 @@ def generate(
     bad = sorted(set(overrides) - set(GaitParameters.__dataclass_fields__) - {"name"})
     if bad:
         raise ValueError(f"unknown gait parameters {bad}")
-    user_frequency = stride_frequency is not None or "stride_frequency" in overrides
+    user_frequency = "stride_frequency" in overrides
     if speed is not None:
         if not (speed >= 0 and math.isfinite(speed)):
             raise ValueError(f"speed must be >= 0 m/s, got {speed}")
-        if stride_frequency is None:
-            stride_frequency = g.stride_frequency * math.sqrt(max(speed, 0.05 * g.speed) / g.speed)
+        if not user_frequency:
+            overrides["stride_frequency"] = g.stride_frequency * math.sqrt(max(speed, 0.05 * g.speed) / g.speed)
         overrides["speed"] = speed
-    if stride_frequency is not None:
-        overrides["stride_frequency"] = stride_frequency
-    g = replace(g, **overrides) if overrides else g
+    return (replace(g, **overrides) if overrides else g), user_frequency
+
+
+def _num_frames(duration: float, fps: float, route: Route) -> int:
     if not (duration > 0 and math.isfinite(duration)) or not (fps > 0 and math.isfinite(fps)):
         raise ValueError(f"duration and fps must be positive, got {duration}, {fps}")
-    if not math.isfinite(turn_rate):
-        raise ValueError(f"turn_rate must be finite, got {turn_rate}")
+    if not math.isfinite(route.turn_rate):
+        raise ValueError(f"turn_rate must be finite, got {route.turn_rate}")
     n = int(round(duration * fps))
     if n < 1:
         raise ValueError(f"duration * fps gives no frames ({duration} s at {fps} Hz)")
-    rng = np.random.default_rng(seed)
-    parts_idx = _check_parts(skeleton, parts if parts is not None else _default_parts(skeleton))
-    J = skeleton.num_joints
+    return n
+
+
+def _start(start: Sequence[float]) -> np.ndarray:
+    start_xz = np.asarray(start, dtype=np.float64)
+    if start_xz.shape != (2,) or not np.all(np.isfinite(start_xz)):
+        raise ValueError(f"start must be a ground position (x, z), got {start}")
+    return start_xz
+
+
+def _neutral(skeleton: Skeleton, parts: Mapping[str, Sequence[str]] | None,
+             neutral: NeutralPose | np.ndarray | None) -> NeutralPose:
     if neutral is None:
         pose = neutral_pose(skeleton, parts)
     elif isinstance(neutral, NeutralPose):
         pose = neutral
     else:
         pose = NeutralPose(neutral)
-    N = pose.rotations
-    if N.shape != (J, 3, 3):
-        raise ValueError(f"neutral must have shape ({J}, 3, 3), got {N.shape}")
-    chains = {leg: _leg_chain(skeleton, parts_idx[leg], leg) for leg in LEG_PARTS}
+    J = skeleton.num_joints
+    if pose.rotations.shape != (J, 3, 3):
+        raise ValueError(f"neutral must have shape ({J}, 3, 3), got {pose.rotations.shape}")
+    return pose
 
-    def vary(x: float) -> float:
-        return x * (1 + variation * rng.uniform(-1, 1))
 
-    amp = {k: vary(getattr(g, k)) for k in ("bob", "pitch", "roll", "yaw", "spine_bend", "spine_flex",
-                                             "head_bob", "tail_wag", "step_height", "paw_fold")}
-    tail_f = vary(g.tail_frequency)
-    tail_phase = rng.uniform(0, 2 * np.pi)
-    leg_phase = {leg: g.phases[leg] + 0.2 * variation * rng.uniform(-0.1, 0.1) for leg in LEG_PARTS}
+@dataclass(frozen=True)
+class _Variation:
+    """The seeded variation of one motion: amplitudes, the tail's frequency and phase, the legs' phases."""
 
-    # --- neutral geometry (root heading 0, root at the origin). The body faces psi in that frame (MANN's
-    # dog faces -x of its hip frame: psi = pi); Bpsi turns the body frame (x forward, y up, z left) into it.
-    P0, G0 = _fk(skeleton, N[None], np.zeros((1, 3)))
-    P0, G0 = P0[0], G0[0]
-    fwd = P0[parts_idx["head"][0]] - P0[0]
-    psi = math.atan2(-fwd[2], fwd[0])
-    Bpsi = _yaw(np.array(psi))
-    ex, ey, ez = Bpsi @ np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), Bpsi @ np.array([0, 0, 1.0])
-    # each leg joint's flexion axis in the neutral root-heading frame, pointing to the body's left
-    flex_axes: dict[int, np.ndarray] = {}
-    flex_ranges: dict[int, tuple[float, float]] | None = None if pose.flexion_axes is None else {}
-    for ch in chains.values():
-        for j in ch.joints:
-            if pose.flexion_axes is None:
-                flex_axes[j] = ez
-                continue
-            a = G0[j] @ pose.flexion_axes[j]
-            lo, hi = pose.flexion_ranges[j]
-            if a @ ez < 0:
-                a, lo, hi = -a, -hi, -lo
-            flex_axes[j] = a
-            flex_ranges[j] = (lo, hi)
-    tips = [chains[leg].points[-1] for leg in LEG_PARTS]
-    leg_len = np.mean([
-        sum(np.linalg.norm(P0[b] - P0[a]) for a, b in zip(c.points[:-1], c.points[1:], strict=True))
-        for c in chains.values()
-    ])
-    height0 = -P0[tips, 1].mean() - CROUCH * leg_len
-    f = g.stride_frequency
-    if not user_frequency:
-        f = max(f, g.speed * g.duty_factor / (MAX_SWEEP * leg_len))
-    t = np.arange(n) / fps
+    amp: dict[str, float]
+    tail_f: float
+    tail_phase: float
+    leg_phase: dict[str, float]
+
+    @classmethod
+    def draw(cls, g: GaitParameters, variation: float, rng: np.random.Generator) -> _Variation:
+        def vary(x: float) -> float:
+            return x * (1 + variation * rng.uniform(-1, 1))
+
+        amp = {k: vary(getattr(g, k)) for k in ("bob", "pitch", "roll", "yaw", "spine_bend", "spine_flex",
+                                                 "head_bob", "tail_wag", "step_height", "paw_fold")}
+        tail_f = vary(g.tail_frequency)
+        tail_phase = rng.uniform(0, 2 * np.pi)
+        leg_phase = {leg: g.phases[leg] + 0.2 * variation * rng.uniform(-0.1, 0.1) for leg in LEG_PARTS}
+        return cls(amp, tail_f, tail_phase, leg_phase)
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    """The neutral geometry (root heading 0, root at the origin). The body faces ``psi`` in that frame
+    (MANN's dog faces -x of its hip frame: psi = pi); ``Bpsi`` turns the body frame (x forward, y up, z
+    left) into it; ``ex, ey, ez`` are the body's axes; each leg joint's flexion axis points to the body's
+    left (``flex_axes``), with its range where the pose has one (``flex_ranges``); ``N`` (J, 3, 3) are the
+    neutral local rotations, ``P0`` and ``G0`` the neutral joint positions and global rotations."""
+
+    N: np.ndarray
+    P0: np.ndarray
+    G0: np.ndarray
+    psi: float
+    Bpsi: np.ndarray
+    ex: np.ndarray
+    ey: np.ndarray
+    ez: np.ndarray
+    flex_axes: dict[int, np.ndarray]
+    flex_ranges: dict[int, tuple[float, float]] | None
+    leg_len: float
+    height0: float
+
+    @classmethod
+    def of(cls, skeleton: Skeleton, pose: NeutralPose, parts_idx: Mapping[str, Sequence[int]],
+           chains: Mapping[str, Any]) -> _Geometry:
+        P0, G0 = _fk(skeleton, pose.rotations[None], np.zeros((1, 3)))
+        P0, G0 = P0[0], G0[0]
+        fwd = P0[parts_idx["head"][0]] - P0[0]
+        psi = math.atan2(-fwd[2], fwd[0])
+        Bpsi = _yaw(np.array(psi))
+        ex, ey, ez = Bpsi @ np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), Bpsi @ np.array([0, 0, 1.0])
+        flex_axes: dict[int, np.ndarray] = {}
+        flex_ranges: dict[int, tuple[float, float]] | None = None if pose.flexion_axes is None else {}
+        for ch in chains.values():
+            for j in ch.joints:
+                if pose.flexion_axes is None:
+                    flex_axes[j] = ez
+                    continue
+                assert flex_ranges is not None and pose.flexion_ranges is not None
+                a = G0[j] @ pose.flexion_axes[j]
+                lo, hi = pose.flexion_ranges[j]
+                if a @ ez < 0:
+                    a, lo, hi = -a, -hi, -lo
+                flex_axes[j] = a
+                flex_ranges[j] = (lo, hi)
+        tips = [chains[leg].points[-1] for leg in LEG_PARTS]
+        leg_len = np.mean([
+            sum(np.linalg.norm(P0[b] - P0[a]) for a, b in zip(c.points[:-1], c.points[1:], strict=True))
+            for c in chains.values()
+        ])
+        height0 = -P0[tips, 1].mean() - CROUCH * leg_len
+        return cls(pose.rotations, P0, G0, psi, Bpsi, ex, ey, ez, flex_axes, flex_ranges, leg_len, height0)
+
+
+def _body_motion(skeleton: Skeleton, g: GaitParameters, geo: _Geometry, parts_idx: Mapping[str, Sequence[int]],
+                 v: _Variation, f: float, t: np.ndarray, path: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Local rotations ``(n, J, 3, 3)`` (legs neutral) and root translation ``(n, 3)``: the root travels
+    along ``path`` (its own heading is the travel heading - psi) with its bob, pitch, roll and yaw; the
+    spine, head and tail bend about body axes, the angle shared among the part's joints."""
+    n, J = len(t), skeleton.num_joints
+    N = geo.N
+    amp, ex, ey, ez = v.amp, geo.ex, geo.ey, geo.ez
     phi = 2 * np.pi * f * t
-
-    # --- root: the body travels along `travel`; the root's own heading is travel - psi
-    start_xz = np.asarray(start, dtype=np.float64)
-    if start_xz.shape != (2,) or not np.all(np.isfinite(start_xz)):
-        raise ValueError(f"start must be a ground position (x, z), got {start}")
-    ground, travel = _root_path(t, g.speed, turn_rate, heading, start_xz)
+    ground, travel = _root_path(t, *path)
     k = g.bob_per_stride
-    height = height0 + amp["bob"] * np.cos(k * phi)
+    height = geo.height0 + amp["bob"] * np.cos(k * phi)
     pitch = amp["pitch"] * np.sin(k * phi + 0.5 * np.pi)
     roll = amp["roll"] * np.sin(phi)
     yaw = amp["yaw"] * np.sin(phi)
-    body = _yaw(travel - psi + yaw) @ _axis_angle(ez, pitch) @ _axis_angle(ex, roll)  # (n, 3, 3)
+    body = _yaw(travel - geo.psi + yaw) @ _axis_angle(ez, pitch) @ _axis_angle(ex, roll)  # (n, 3, 3)
     rots = np.broadcast_to(N, (n, J, 3, 3)).copy()
     rots[:, 0] = body @ N[0]
     root = np.stack([ground[:, 0], height, ground[:, 1]], axis=-1)
+    G0 = geo.G0
 
-    # --- spine, head and tail: bend about body axes, shared among the part's joints
     def bend(joints: Sequence[int], axis: np.ndarray, angle: np.ndarray) -> None:
         js = [j for j in joints if j != 0]
         for j in js:
@@ -415,59 +522,53 @@ def generate(
     for i, j in enumerate(tail):
         a_up = G0[skeleton.parents[j]].T @ ey
         a_lat = G0[skeleton.parents[j]].T @ ez
-        wag = amp["tail_wag"] / len(tail) * np.sin(2 * np.pi * tail_f * t + tail_phase - 0.6 * i)
+        wag = amp["tail_wag"] / len(tail) * np.sin(2 * np.pi * v.tail_f * t + v.tail_phase - 0.6 * i)
         # tail_raise > 0 lifts the tail: a rotation about -lateral turns a backward bone upward
         rots[:, j] = _axis_angle(a_up, wag) @ _axis_angle(a_lat, np.full(n, -g.tail_raise / len(tail))) @ rots[:, j]
+    return rots, root
 
-    # --- body FK (legs neutral) gives each leg's base and its frame
-    P, G = _fk(skeleton, rots, root)
 
-    # --- legs
+def _leg_angles(ch: Any, leg: str, g: GaitParameters, geo: _Geometry, v: _Variation, f: float, t: np.ndarray,
+                path: tuple, P: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """Flexion angles ``(n, m)`` of one leg's joints: stance on the planted footfall, swing along an arc to
+    the next, the paw folding in swing (see the module docstring)."""
+    P0, G0, Bpsi = geo.P0, geo.G0, geo.Bpsi
     duty = g.duty_factor
-    path = (g.speed, turn_rate, heading, start_xz)
-    for leg in LEG_PARTS:
-        ch = chains[leg]
-        base = ch.points[0]
-        # the neutral chain's bone vectors in the body frame (x forward, y up, z left)
-        W = np.diff(P0[list(ch.points)], axis=0) @ Bpsi  # rows: Bpsi^T w
-        tip0 = P0[ch.points[-1]]
-        u = f * t + leg_phase[leg]  # strides
-        m = np.floor(u)
-        frac = u - m
-        # footfall m is planted where the neutral tip is under the body at mid-stance of stride m
-        F0 = _footfall((m + duty / 2 - leg_phase[leg]) / f, tip0, path, psi)
-        F1 = _footfall((m + 1 + duty / 2 - leg_phase[leg]) / f, tip0, path, psi)
-        stance = frac < duty
-        s = np.clip((frac - duty) / (1 - duty), 0, 1)
-        w = 0.5 * (1 - np.cos(np.pi * s))
-        # swing: from the lift-off point to the next footfall, smoothly in the body's ground frame
-        rel0 = _ground_frame(F0, (m + duty - leg_phase[leg]) / f, path)
-        rel1 = _ground_frame(F1, (m + 1 - leg_phase[leg]) / f, path)
-        swing = _ground_frame(rel0 + (rel1 - rel0) * w[:, None], t, path, inverse=True)
-        target = np.where(stance[:, None], F0, swing)
-        target[:, 1] = np.where(stance, 0.0, amp["step_height"] * np.sin(np.pi * s))
-        # in the neutral body frame of the chain: Q = G_parent(t) G0_parent^T, then Bpsi^T
-        Q = G[:, ch.parent] @ G0[ch.parent].T
-        local = np.einsum("tji,tj->ti", Q, target - P[:, base]) @ Bpsi
-        front = leg.startswith("front")
-        table = FRONT_LEG_STIFFNESS if front else HIND_LEG_STIFFNESS
-        stiff = np.array([table[min(i, len(table) - 1)] for i in range(len(ch.joints))])
-        # the paw (last bone) keeps its neutral angle to the body in stance and folds in swing: a front
-        # paw back (carpus flexion), a hind paw forward (hock flexion)
-        fold = np.where(stance, 0.0, (-1.0 if front else 1.0) * amp["paw_fold"] * np.sin(np.pi * s))
-        paw_weight = np.where(stance, PAW_WEIGHT[0], PAW_WEIGHT[1])
-        axes = np.array([flex_axes[j] for j in ch.joints]) @ Bpsi  # body frame
-        limits = _flexion_limits(W)
-        if flex_ranges is not None:
-            limits = (np.array([flex_ranges[j][0] for j in ch.joints]),
-                      np.array([flex_ranges[j][1] for j in ch.joints]))
-        theta = _chain_ik(W, axes, local, stiff, fold, paw_weight, limits)
-        for i, j in enumerate(ch.joints):
-            a = G0[skeleton.parents[j]].T @ flex_axes[j]  # the joint's axis in its parent's frame
-            rots[:, j] = _axis_angle(a, theta[:, i]) @ rots[:, j]
-
-    label = name if name is not None else f"{g.name} {g.speed:g} m/s"
-    return Motion(skeleton, rots, root, None, float(fps), label)
+    base = ch.points[0]
+    # the neutral chain's bone vectors in the body frame (x forward, y up, z left)
+    W = np.diff(P0[list(ch.points)], axis=0) @ Bpsi  # rows: Bpsi^T w
+    tip0 = P0[ch.points[-1]]
+    u = f * t + v.leg_phase[leg]  # strides
+    m = np.floor(u)
+    frac = u - m
+    # footfall m is planted where the neutral tip is under the body at mid-stance of stride m
+    F0 = _footfall((m + duty / 2 - v.leg_phase[leg]) / f, tip0, path, geo.psi)
+    F1 = _footfall((m + 1 + duty / 2 - v.leg_phase[leg]) / f, tip0, path, geo.psi)
+    stance = frac < duty
+    s = np.clip((frac - duty) / (1 - duty), 0, 1)
+    w = 0.5 * (1 - np.cos(np.pi * s))
+    # swing: from the lift-off point to the next footfall, smoothly in the body's ground frame
+    rel0 = _ground_frame(F0, (m + duty - v.leg_phase[leg]) / f, path)
+    rel1 = _ground_frame(F1, (m + 1 - v.leg_phase[leg]) / f, path)
+    swing = _ground_frame(rel0 + (rel1 - rel0) * w[:, None], t, path, inverse=True)
+    target = np.where(stance[:, None], F0, swing)
+    target[:, 1] = np.where(stance, 0.0, v.amp["step_height"] * np.sin(np.pi * s))
+    # in the neutral body frame of the chain: Q = G_parent(t) G0_parent^T, then Bpsi^T
+    Q = G[:, ch.parent] @ G0[ch.parent].T
+    local = np.einsum("tji,tj->ti", Q, target - P[:, base]) @ Bpsi
+    front = leg.startswith("front")
+    table = FRONT_LEG_STIFFNESS if front else HIND_LEG_STIFFNESS
+    stiff = np.array([table[min(i, len(table) - 1)] for i in range(len(ch.joints))])
+    # the paw (last bone) keeps its neutral angle to the body in stance and folds in swing: a front
+    # paw back (carpus flexion), a hind paw forward (hock flexion)
+    fold = np.where(stance, 0.0, (-1.0 if front else 1.0) * v.amp["paw_fold"] * np.sin(np.pi * s))
+    paw_weight = np.where(stance, PAW_WEIGHT[0], PAW_WEIGHT[1])
+    axes = np.array([geo.flex_axes[j] for j in ch.joints]) @ Bpsi  # body frame
+    limits = _flexion_limits(W)
+    if geo.flex_ranges is not None:
+        limits = (np.array([geo.flex_ranges[j][0] for j in ch.joints]),
+                  np.array([geo.flex_ranges[j][1] for j in ch.joints]))
+    return _chain_ik(W, axes, local, stiff, fold, paw_weight, limits)
 
 
 def _flexion_limits(W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

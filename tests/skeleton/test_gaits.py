@@ -179,3 +179,16 @@ def test_shipped_neutral_pose_regenerates_from_the_clips():
     for key in ("quaternions_wxyz", "flexion_axes", "flexion_ranges_rad"):
         for n in shipped["joints"]:
             assert np.allclose(shipped[key][n], fresh[key][n], rtol=0, atol=1e-9), (key, n)
+
+
+def test_a_route_is_the_same_as_its_keywords():
+    from skeleton.gaits import Route
+
+    sk = mann_skeleton()
+    kw = dict(speed=1.3, turn_rate=0.4, heading=0.7, start=(1.0, -2.0))
+    a = generate(sk, "walk", duration=0.5, fps=30, seed=4, **kw)
+    b = generate(sk, "walk", duration=0.5, fps=30, seed=4, route=Route(**kw))
+    assert np.array_equal(a.rotations, b.rotations) and np.array_equal(a.root_translation, b.root_translation)
+    assert a.name == b.name == "walk 1.3 m/s"
+    with pytest.raises(ValueError, match="not both"):
+        generate(sk, "walk", route=Route(speed=1.0), turn_rate=0.2)
