@@ -25,7 +25,9 @@ its inverse. Dimensions that are not plotted are held at the mean of the trainin
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -38,7 +40,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from .model import HGPLVM
     from .training import FitState
 
-__all__ = ["relevant_dims", "latent_grid_variance", "plot_latent", "plot_tree", "plot_objective"]
+__all__ = ["relevant_dims", "latent_grid_variance", "plot_latent", "plot_tree", "plot_objective", "LatentStyle",
+           "TreeStyle", "PosePanel"]
 
 SHADES = ("relative", "variance", "precision", None)
 
@@ -179,6 +182,100 @@ def _category_colours(labels: np.ndarray | None, palette: Mapping[Any, Any] | No
     return out
 
 
+# ---------------------------------------------------------------------------------------------- options
+@dataclass(frozen=True)
+class LatentStyle:
+    """How a latent panel is drawn (:func:`plot_latent`; every panel of :func:`plot_tree`).
+
+    Attributes
+    ----------
+    shade
+        ``"relative"`` (default), ``"variance"``, ``"precision"`` or None; see the module docstring.
+    resolution, margin
+        Grid of the shading (points per axis) and the room around the latents (fraction of their range).
+    trajectories
+        Join consecutive training frames of a sequence by a line.
+    cmap, shade_cmap
+        Colour maps of continuous labels and of the shading.
+    colorbar, legend
+        Add the shading's colour bar (and the labels' one, when continuous) and the legend of categories.
+    point_size
+        Marker size of the training latents (the highlight's star is 12 times larger).
+    highlight_label
+        Legend entry of the highlighted latents.
+    """
+
+    shade: str | None = "relative"
+    resolution: int = 60
+    margin: float = 0.15
+    trajectories: bool = True
+    cmap: str = "viridis"
+    shade_cmap: str = "Greys"
+    colorbar: bool = True
+    legend: bool = True
+    point_size: float = 14.0
+    highlight_label: str = "chosen latent"
+
+    def __post_init__(self) -> None:
+        if self.shade not in SHADES:
+            raise ValueError(f"shade must be one of {SHADES}, got {self.shade!r}")
+
+
+@dataclass(frozen=True)
+class TreeStyle(LatentStyle):
+    """:class:`LatentStyle` of the tree figure's panels (a coarser shading grid by default), and the size
+    of a panel: ``panel_size`` inches."""
+
+    resolution: int = 40
+    panel_size: float = 2.3
+
+
+@dataclass(frozen=True)
+class PosePanel:
+    """The pose panel of :func:`plot_tree`: what the chosen root latent decodes to.
+
+    Attributes
+    ----------
+    pose_fn
+        ``pose_fn(columns (D,) in Y's units) -> joints (J, 3)``: turns the decoded data row into joint
+        positions (the caller's skeleton code).
+    parents
+        ``(J,)`` parent index of each joint (-1 for the root) for drawing bones.
+    up
+        The world's vertical axis, ``"y"`` or ``"z"``, drawn upwards.
+    view
+        ``(elevation, azimuth)`` of the camera in degrees (matplotlib's convention; the default looks at
+        the side of a skeleton facing world +x, slightly from the front).
+    title
+        Default: the root and its latent.
+    """
+
+    pose_fn: Callable[[np.ndarray], np.ndarray]
+    parents: Any
+    up: str = "y"
+    view: tuple[float, float] = (12.0, 30.0)
+    title: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.parents is None:
+            raise ValueError("pose_fn needs the joints' parents array (parents=...) to draw bones")
+        if self.up not in ("y", "z"):
+            raise ValueError(f"up must be 'y' or 'z', got {self.up!r}")
+
+
+def _with_fields(cls: Any, given: Any, fields: dict[str, Any], func: str) -> Any:
+    """``given`` (default ``cls()``) with ``fields`` replaced: the options may come as one object or as
+    keywords."""
+    bad = sorted(set(fields) - {f.name for f in dataclasses.fields(cls)})
+    if bad:
+        raise TypeError(f"{func}() got unexpected keyword arguments {bad}")
+    if given is None:
+        return cls(**fields)
+    if not isinstance(given, cls):
+        raise ValueError(f"{func}: style must be a {cls.__name__}, got {type(given).__name__}")
+    return dataclasses.replace(given, **fields) if fields else given
+
+
 # ---------------------------------------------------------------------------------------------- one node
 def plot_latent(
     model: HGPLVM,
@@ -190,18 +287,10 @@ def plot_latent(
     label_name: str | None = None,
     palette: Mapping[Any, Any] | None = None,
     sequences: Any = None,
-    trajectories: bool = True,
-    shade: str | None = "relative",
-    resolution: int = 60,
-    margin: float = 0.15,
-    cmap: str = "viridis",
-    shade_cmap: str = "Greys",
-    colorbar: bool = True,
-    legend: bool = True,
-    title: str | None = None,
-    point_size: float = 14.0,
     highlight: Any = None,
-    highlight_label: str = "chosen latent",
+    title: str | None = None,
+    style: LatentStyle | None = None,
+    **style_fields: Any,
 ) -> Axes:
     """Plot one node's latent space.
 
@@ -227,20 +316,15 @@ def plot_latent(
     sequences
         ``(N,)`` sequence ids; consecutive training frames of the same sequence are joined by a line.
         Default: the model's ``sequences`` (one sequence unless given when the model was built).
-    trajectories
-        Draw those lines.
-    shade
-        ``"relative"`` (default), ``"variance"``, ``"precision"`` or None; see the module docstring.
-    resolution, margin
-        Grid of the shading (points per axis) and the room around the latents (fraction of their range).
-    cmap, shade_cmap
-        Colour maps of continuous labels and of the shading.
-    colorbar, legend
-        Add the shading's colour bar (and the labels' one, when continuous) and the legend of categories.
-    title
-        Default: the node's name and its latent dimension.
     highlight
         ``(k, q)`` latent points of this node to mark with a star (e.g. a decoded or fitted latent).
+    title
+        Default: the node's name and its latent dimension.
+    style
+        How the panel is drawn (:class:`LatentStyle`: shading, colour maps, colour bar, legend, sizes).
+    **style_fields
+        :class:`LatentStyle` fields as keywords (``shade="variance"``, ``point_size=6``, ...), replacing
+        those of ``style``.
 
     Returns
     -------
@@ -249,13 +333,47 @@ def plot_latent(
     import matplotlib.pyplot as plt
 
     name = _node_name(model, node)
-    if shade not in SHADES:
-        raise ValueError(f"shade must be one of {SHADES}, got {shade!r}")
+    st: LatentStyle = _with_fields(LatentStyle, style, style_fields, "plot_latent")
     if ax is None:
         _, ax = plt.subplots(figsize=(5.2, 4.2))
     n = model.nodes[name]
     X = n.X.detach().cpu().numpy()
     q = X.shape[1]
+    lab, cat_map, seq = _panel_labels(model, name, labels, palette, sequences)
+    if q == 1:
+        xy, axis_labels, im = _shade_1d(ax, model, name, X[:, 0], st)
+    else:
+        dims = tuple(relevant_dims(model, name, 2) if dims is None else dims)
+        if len(dims) != 2 or len(set(dims)) != 2 or not all(0 <= d < q for d in dims):
+            raise ValueError(f"dims must be two different dimensions in 0..{q - 1} of node {name!r}, got {dims}")
+        xy, axis_labels, im = _shade_2d(ax, model, name, X, dims, st)
+    x, y = xy
+    if st.trajectories:
+        _draw_trajectories(ax, x, y, seq, lab, cat_map)
+    _draw_latents(ax, x, y, lab, cat_map, st, label_name)
+    if highlight is not None:
+        h = np.asarray(highlight.detach().cpu() if isinstance(highlight, torch.Tensor) else highlight,
+                       dtype=np.float64).reshape(-1, q)
+        hx = h[:, 0] if q == 1 else h[:, dims[0]]
+        hy = np.full(h.shape[0], -0.5 + 0.0) if q == 1 else h[:, dims[1]]
+        ax.scatter(hx, hy, s=st.point_size * 12, marker="*", color="red", edgecolors="black", linewidths=0.6,
+                   zorder=3, label=st.highlight_label)
+    if st.shade is not None and st.colorbar:
+        cb = ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+        cb.set_label(_SHADE_LABEL[st.shade], fontsize=8)
+    ax.set_xlabel(axis_labels[0])
+    ax.set_ylabel(axis_labels[1])
+    ax.set_title(title if title is not None else f"{name} (q = {q})")
+    if st.legend and (cat_map is not None or highlight is not None):
+        ax.legend(title=label_name if cat_map is not None else None, fontsize=7, title_fontsize=7,
+                  loc="best", framealpha=0.8)
+    return ax
+
+
+def _panel_labels(model: HGPLVM, name: str, labels: Any, palette: Mapping[Any, Any] | None,
+                  sequences: Any) -> tuple[np.ndarray | None, dict[Any, Any] | None, np.ndarray]:
+    """The labels of the node's frames, the colours of the categories among them (None: not categorical)
+    and the sequence ids of its frames."""
     rows = _frame_rows(model, name)
     lab = _per_frame(model, labels, "labels")
     cat_map = _category_colours(lab, palette)
@@ -266,88 +384,88 @@ def plot_latent(
     seq = _per_frame(model, sequences, "sequences")
     if seq is None:
         seq = model.sequences.detach().cpu().numpy()
-    seq = seq[rows]
+    return lab, cat_map, seq[rows]
+
+
+def _shade_1d(ax: Any, model: HGPLVM, name: str, x: np.ndarray,
+              st: LatentStyle) -> tuple[tuple[np.ndarray, np.ndarray], tuple[str, str], Any]:
+    """A one-dimensional node: its latent against the frame index, shaded along the latent axis."""
+    n = model.nodes[name]
     ls = n.lengthscale.detach().cpu().numpy()
+    y = np.arange(x.shape[0], dtype=np.float64)
+    axis_labels = (f"latent dim 0 (lengthscale {ls[0]:.2g})", "training frame (order in the node)")
+    im = None
+    if st.shade is not None:
+        lo, hi = x.min(), x.max()
+        pad = st.margin * max(hi - lo, 1e-6)
+        g = np.linspace(lo - pad, hi + pad, st.resolution)
+        post = model.posteriors()[name]
+        with torch.no_grad():
+            gt = torch.as_tensor(g[:, None], dtype=n.X.dtype, device=n.X.device)
+            _, var = n.predict(post, gt, with_var=True)
+            assert var is not None
+            if st.shade == "relative":
+                v = (var / n.kernel(gt, diag=True).clamp_min(1e-12)).clamp(0, 1)
+            else:
+                v = var if st.shade == "variance" else 1.0 / var
+        vals = v.cpu().numpy()[None, :]
+        im = ax.imshow(np.repeat(vals, 2, 0), extent=(g[0], g[-1], y[0] - 0.5, y[-1] + 0.5), origin="lower",
+                       aspect="auto", cmap=st.shade_cmap, vmin=0 if st.shade == "relative" else None,
+                       vmax=1 if st.shade == "relative" else None, interpolation="bilinear", zorder=0)
+    return (x, y), axis_labels, im
 
-    if q == 1:
-        x = X[:, 0]
-        y = np.arange(x.shape[0], dtype=np.float64)
-        xlabel = f"latent dim 0 (lengthscale {ls[0]:.2g})"
-        ylabel = "training frame (order in the node)"
-        if shade is not None:
-            lo, hi = x.min(), x.max()
-            pad = margin * max(hi - lo, 1e-6)
-            g = np.linspace(lo - pad, hi + pad, resolution)
-            post = model.posteriors()[name]
-            with torch.no_grad():
-                gt = torch.as_tensor(g[:, None], dtype=n.X.dtype, device=n.X.device)
-                _, var = n.predict(post, gt, with_var=True)
-                assert var is not None
-                if shade == "relative":
-                    v = (var / n.kernel(gt, diag=True).clamp_min(1e-12)).clamp(0, 1)
-                else:
-                    v = var if shade == "variance" else 1.0 / var
-            v = v.cpu().numpy()[None, :]
-            im = ax.imshow(np.repeat(v, 2, 0), extent=(g[0], g[-1], y[0] - 0.5, y[-1] + 0.5), origin="lower",
-                           aspect="auto", cmap=shade_cmap, vmin=0 if shade == "relative" else None,
-                           vmax=1 if shade == "relative" else None, interpolation="bilinear", zorder=0)
-    else:
-        dims = tuple(relevant_dims(model, name, 2) if dims is None else dims)
-        if len(dims) != 2 or len(set(dims)) != 2 or not all(0 <= d < q for d in dims):
-            raise ValueError(f"dims must be two different dimensions in 0..{q - 1} of node {name!r}, got {dims}")
-        x, y = X[:, dims[0]], X[:, dims[1]]
-        xlabel = f"latent dim {dims[0]} (lengthscale {ls[dims[0]]:.2g})"
-        ylabel = f"latent dim {dims[1]} (lengthscale {ls[dims[1]]:.2g})"
-        if shade is not None:
-            gx, gy, vals = latent_grid_variance(model, name, dims=dims, resolution=resolution, margin=margin,
-                                                shade=shade)
-            im = ax.imshow(vals, extent=(gx[0], gx[-1], gy[0], gy[-1]), origin="lower", aspect="auto",
-                           cmap=shade_cmap, vmin=0 if shade == "relative" else None,
-                           vmax=1 if shade == "relative" else None, interpolation="bilinear", zorder=0)
 
-    if trajectories:
-        for s in dict.fromkeys(seq.tolist()):
-            idx = np.flatnonzero(seq == s)
-            # break the line where frames of a sequence are not consecutive in the training order
-            breaks = np.flatnonzero(np.diff(idx) != 1) + 1
-            for part in np.split(idx, breaks):
-                if part.size < 2:
-                    continue
-                c = "0.35"
-                if cat_map is not None and lab is not None and len(set(lab[part].tolist())) == 1:
-                    c = cat_map[lab[part[0]]]
-                ax.plot(x[part], y[part], "-", color=c, lw=0.8, alpha=0.6, zorder=1)
+def _shade_2d(ax: Any, model: HGPLVM, name: str, X: np.ndarray, dims: tuple[int, ...],
+              st: LatentStyle) -> tuple[tuple[np.ndarray, np.ndarray], tuple[str, str], Any]:
+    """Two latent dimensions of a node, shaded on a grid."""
+    ls = model.nodes[name].lengthscale.detach().cpu().numpy()
+    x, y = X[:, dims[0]], X[:, dims[1]]
+    axis_labels = (f"latent dim {dims[0]} (lengthscale {ls[dims[0]]:.2g})",
+                   f"latent dim {dims[1]} (lengthscale {ls[dims[1]]:.2g})")
+    im = None
+    if st.shade is not None:
+        gx, gy, vals = latent_grid_variance(model, name, dims=dims, resolution=st.resolution, margin=st.margin,
+                                            shade=st.shade)
+        im = ax.imshow(vals, extent=(gx[0], gx[-1], gy[0], gy[-1]), origin="lower", aspect="auto",
+                       cmap=st.shade_cmap, vmin=0 if st.shade == "relative" else None,
+                       vmax=1 if st.shade == "relative" else None, interpolation="bilinear", zorder=0)
+    return (x, y), axis_labels, im
+
+
+def _draw_trajectories(ax: Any, x: np.ndarray, y: np.ndarray, seq: np.ndarray, lab: np.ndarray | None,
+                       cat_map: dict[Any, Any] | None) -> None:
+    """Lines through consecutive training frames of each sequence (in a category's colour when the line
+    stays in one category)."""
+    for s in dict.fromkeys(seq.tolist()):
+        idx = np.flatnonzero(seq == s)
+        # break the line where frames of a sequence are not consecutive in the training order
+        breaks = np.flatnonzero(np.diff(idx) != 1) + 1
+        for part in np.split(idx, breaks):
+            if part.size < 2:
+                continue
+            c = "0.35"
+            if cat_map is not None and lab is not None and len(set(lab[part].tolist())) == 1:
+                c = cat_map[lab[part[0]]]
+            ax.plot(x[part], y[part], "-", color=c, lw=0.8, alpha=0.6, zorder=1)
+
+
+def _draw_latents(ax: Any, x: np.ndarray, y: np.ndarray, lab: np.ndarray | None, cat_map: dict[Any, Any] | None,
+                  st: LatentStyle, label_name: str | None) -> None:
+    """The training latents, coloured by category or by a continuous label (with its colour bar)."""
     if cat_map is not None:
         assert lab is not None
         for cat, col in cat_map.items():
             m = lab == cat
-            ax.scatter(x[m], y[m], s=point_size, color=col, edgecolors="white", linewidths=0.3, label=str(cat),
-                       zorder=2)
-    else:
-        sc = ax.scatter(x, y, s=point_size, c="C0" if lab is None else lab.astype(np.float64),
-                        cmap=cmap if lab is not None else None,
-                        edgecolors="white", linewidths=0.3, zorder=2,
-                        label="training latents" if lab is None else None)
-        if lab is not None and colorbar:
-            cb = ax.figure.colorbar(sc, ax=ax, fraction=0.046, pad=0.02)
-            cb.set_label(label_name or "label")
-    if highlight is not None:
-        h = np.asarray(highlight.detach().cpu() if isinstance(highlight, torch.Tensor) else highlight,
-                       dtype=np.float64).reshape(-1, q)
-        hx = h[:, 0] if q == 1 else h[:, dims[0]]
-        hy = np.full(h.shape[0], -0.5 + 0.0) if q == 1 else h[:, dims[1]]
-        ax.scatter(hx, hy, s=point_size * 12, marker="*", color="red", edgecolors="black", linewidths=0.6,
-                   zorder=3, label=highlight_label)
-    if shade is not None and colorbar:
-        cb = ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
-        cb.set_label(_SHADE_LABEL[shade], fontsize=8)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title if title is not None else f"{name} (q = {q})")
-    if legend and (cat_map is not None or highlight is not None):
-        ax.legend(title=label_name if cat_map is not None else None, fontsize=7, title_fontsize=7,
-                  loc="best", framealpha=0.8)
-    return ax
+            ax.scatter(x[m], y[m], s=st.point_size, color=col, edgecolors="white", linewidths=0.3,
+                       label=str(cat), zorder=2)
+        return
+    sc = ax.scatter(x, y, s=st.point_size, c="C0" if lab is None else lab.astype(np.float64),
+                    cmap=st.cmap if lab is not None else None,
+                    edgecolors="white", linewidths=0.3, zorder=2,
+                    label="training latents" if lab is None else None)
+    if lab is not None and st.colorbar:
+        cb = ax.figure.colorbar(sc, ax=ax, fraction=0.046, pad=0.02)
+        cb.set_label(label_name or "label")
 
 
 # ---------------------------------------------------------------------------------------------- the tree
@@ -441,6 +559,9 @@ def _pose_room(fig: Any, axes: Mapping[str, Any], model: HGPLVM, x_lo: float, x_
     return best
 
 
+_POSE_KEYWORDS = {"pose_fn": "pose_fn", "parents": "parents", "up": "up", "pose_view": "view", "pose_title": "title"}
+
+
 def plot_tree(
     model: HGPLVM,
     *,
@@ -450,16 +571,11 @@ def plot_tree(
     sequences: Any = None,
     root: str | None = None,
     root_latent: Any = None,
-    pose_fn: Callable[[np.ndarray], np.ndarray] | None = None,
-    parents: Any = None,
-    up: str = "y",
-    pose_view: tuple[float, float] = (12.0, 30.0),
-    shade: str | None = "relative",
-    resolution: int = 40,
-    panel_size: float = 2.3,
+    pose: PosePanel | None = None,
+    style: TreeStyle | None = None,
     titles: Mapping[str, str] | None = None,
     suptitle: str | None = None,
-    pose_title: str | None = None,
+    **keywords: Any,
 ) -> Figure:
     """The whole tree at once: one latent panel per node, laid out as the tree, and a pose panel.
 
@@ -474,50 +590,31 @@ def plot_tree(
     root_latent
         ``(q_root,)`` latent of ``root`` to decode; its decoded latent in every node below is marked with a
         red star. Default: the root's training latent nearest the mean of its training latents.
-    pose_fn
-        ``pose_fn(columns (D,) in Y's units) -> joints (J, 3)``: turns the decoded data row into joint
-        positions (the caller's skeleton code). Without it there is no pose panel.
-    parents
-        ``(J,)`` parent index of each joint (-1 for the root) for drawing bones; needed with ``pose_fn``.
-    up
-        The world's vertical axis, ``"y"`` or ``"z"``, drawn upwards in the pose panel.
-    pose_view
-        ``(elevation, azimuth)`` of the pose panel's camera in degrees (matplotlib's convention; the
-        default looks at the side of a skeleton facing world +x, slightly from the front).
-    shade, resolution
-        As in :func:`plot_latent`; one colour bar serves every panel when ``shade="relative"``.
-    panel_size
-        Inches per latent panel.
+    pose
+        The pose panel (:class:`PosePanel`: the caller's ``pose_fn`` from a decoded data row to joints, the
+        joints' parents, the up axis, the view). Without it there is no pose panel.
+    style
+        How the panels are drawn and their size (:class:`TreeStyle`); one colour bar serves every panel
+        when ``shade="relative"``.
     titles
         Node name -> panel title (default: the name and q).
+    suptitle
+        The figure's title.
+    **keywords
+        :class:`TreeStyle` fields (``shade=``, ``resolution=``, ``panel_size=``, ...), and the pose panel's
+        fields as ``pose_fn=``, ``parents=``, ``up=``, ``pose_view=``, ``pose_title=`` (instead of ``pose``).
 
     Returns
     -------
     matplotlib.figure.Figure
     """
     import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
 
-    if pose_fn is not None and parents is None:
-        raise ValueError("pose_fn needs the joints' parents array (parents=...) to draw bones")
-    if up not in ("y", "z"):
-        raise ValueError(f"up must be 'y' or 'z', got {up!r}")
+    pose = _pose_panel(pose, {k: keywords.pop(k) for k in _POSE_KEYWORDS if k in keywords})
+    st: TreeStyle = _with_fields(TreeStyle, style, keywords, "plot_tree")
     layout = _tree_layout(model)
-    n_cols = int(round(max(x for x, _ in layout.values()))) + 1
-    n_rows = max(lv for _, lv in layout.values()) + 1
-    cell_w, cell_h = panel_size, panel_size * 1.05
-    top_pad, bottom_pad, side_pad = 0.7, 0.35, 0.35
-    # empty room beside the internal nodes (in slots) takes the pose panel (right) and the legend (left)
-    inner = [x for x, lv in layout.values() if lv < n_rows - 1]
-    right_free = (n_cols - 1) - max(inner) if inner else 0.0
-    left_free = min(inner) if inner else 0.0
-    pose_inside = pose_fn is not None and right_free >= 1.5
-    legend_inside = left_free >= 1.5
-    pose_extra = 2.0 if (pose_fn is not None and not pose_inside) else 0.0
-    legend_extra = 0.0 if legend_inside else 0.9
-    W = side_pad * 2 + (n_cols + pose_extra + legend_extra) * cell_w
-    H = top_pad + n_rows * cell_h + bottom_pad
-    fig = plt.figure(figsize=(W, H))
+    grid = _TreeGrid.of(layout, st.panel_size, pose is not None)
+    fig = plt.figure(figsize=(grid.W, grid.H))
     if root is not None and root not in model.spec.roots:
         raise ValueError(f"{root!r} is not a root; roots: {list(model.spec.roots)}")
     rname = root if root is not None else model.spec.roots[0]
@@ -530,17 +627,101 @@ def plot_tree(
     with torch.no_grad():
         dec = model.decode(rl, root=rname)
     marks = {k: v.detach().cpu().numpy() for k, v in dec.latents.items()}
-
     lab = _per_frame(model, labels, "labels")
+    axes = _tree_panels(fig, model, layout, grid, st, lab, palette, sequences, marks, titles)
+    lx = _tree_legend(fig, grid, lab, palette, label_name, rname)
+    if st.shade is not None:
+        _tree_colorbar(fig, grid, st, lx)
+    if pose is not None:
+        joints = _decoded_joints(pose, dec.mean[0].detach().cpu().numpy())
+        pax = _pose_axes(fig, axes, model, grid)
+        _draw_pose(pax, joints, np.asarray(pose.parents, dtype=np.int64).reshape(-1), pose.up, pose.view)
+        lat_txt = ", ".join(f"{v:.2f}" for v in rl[0].tolist())
+        pax.set_title(pose.title or f"pose decoded from\n{rname} latent ({lat_txt})", fontsize=8)
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10, y=1 - 0.15 / grid.H)
+    return fig
+
+
+def _pose_panel(pose: PosePanel | None, given: dict[str, Any]) -> PosePanel | None:
+    """``pose``, or the pose panel of the keywords ``pose_fn``, ``parents``, ``up``, ``pose_view``,
+    ``pose_title`` (None without ``pose_fn``)."""
+    if pose is not None:
+        if given:
+            raise ValueError(f"give the pose panel as pose=PosePanel(...) or as keywords {sorted(given)}, not both")
+        if not isinstance(pose, PosePanel):
+            raise ValueError(f"pose must be a PosePanel, got {type(pose).__name__}")
+        return pose
+    fields = {_POSE_KEYWORDS[k]: v for k, v in given.items()}
+    if fields.get("up", "y") not in ("y", "z"):
+        raise ValueError(f"up must be 'y' or 'z', got {fields['up']!r}")
+    if fields.get("pose_fn") is None:
+        return None
+    return PosePanel(**{"parents": None, **fields})
+
+
+@dataclass(frozen=True)
+class _TreeGrid:
+    """The tree figure's geometry in inches: cells of the latent panels, pads, and where the pose panel and
+    the legend go (in the empty room beside the internal nodes, or in extra columns)."""
+
+    n_cols: int
+    n_rows: int
+    cell_w: float
+    cell_h: float
+    inner: tuple[float, ...]
+    left_free: float
+    pose_inside: bool
+    legend_inside: bool
+    pose_extra: float
+    W: float
+    H: float
+    top_pad: float = 0.7
+    bottom_pad: float = 0.35
+    side_pad: float = 0.35
+
+    @classmethod
+    def of(cls, layout: Mapping[str, tuple[float, int]], panel_size: float, with_pose: bool) -> _TreeGrid:
+        n_cols = int(round(max(x for x, _ in layout.values()))) + 1
+        n_rows = max(lv for _, lv in layout.values()) + 1
+        cell_w, cell_h = panel_size, panel_size * 1.05
+        top_pad, bottom_pad, side_pad = 0.7, 0.35, 0.35
+        # empty room beside the internal nodes (in slots) takes the pose panel (right) and the legend (left)
+        inner = tuple(x for x, lv in layout.values() if lv < n_rows - 1)
+        right_free = (n_cols - 1) - max(inner) if inner else 0.0
+        left_free = min(inner) if inner else 0.0
+        pose_inside = with_pose and right_free >= 1.5
+        legend_inside = left_free >= 1.5
+        pose_extra = 2.0 if (with_pose and not pose_inside) else 0.0
+        legend_extra = 0.0 if legend_inside else 0.9
+        W = side_pad * 2 + (n_cols + pose_extra + legend_extra) * cell_w
+        H = top_pad + n_rows * cell_h + bottom_pad
+        return cls(n_cols, n_rows, cell_w, cell_h, inner, left_free, pose_inside, legend_inside, pose_extra, W, H,
+                   top_pad, bottom_pad, side_pad)
+
+    @property
+    def upper_h(self) -> float:
+        """Inches of the levels above the leaves."""
+        return (self.n_rows - 1) * self.cell_h
+
+
+def _tree_panels(fig: Any, model: HGPLVM, layout: Mapping[str, tuple[float, int]], grid: _TreeGrid,
+                 st: TreeStyle, lab: np.ndarray | None, palette: Mapping[Any, Any] | None, sequences: Any,
+                 marks: Mapping[str, np.ndarray], titles: Mapping[str, str] | None) -> dict[str, Any]:
+    """One latent panel per node at its place in the tree, and the edges parent -> child."""
+    from matplotlib.lines import Line2D
+
+    W, H = grid.W, grid.H
+    panel = dataclasses.replace(LatentStyle(**{f.name: getattr(st, f.name) for f in dataclasses.fields(LatentStyle)}),
+                                colorbar=False, legend=False, point_size=6)
     axes: dict[str, Any] = {}
-    w_frac, h_frac = 0.64 * cell_w / W, 0.60 * cell_h / H
+    w_frac, h_frac = 0.64 * grid.cell_w / W, 0.60 * grid.cell_h / H
     for name, (x, lv) in layout.items():
-        cx = (side_pad + (x + 0.5) * cell_w) / W
-        cy = 1 - (top_pad + (lv + 0.5) * cell_h) / H
+        cx = (grid.side_pad + (x + 0.5) * grid.cell_w) / W
+        cy = 1 - (grid.top_pad + (lv + 0.5) * grid.cell_h) / H
         ax = fig.add_axes((cx - w_frac / 2, cy - h_frac / 2, w_frac, h_frac))
         q = model.nodes[name].latent_dim
-        plot_latent(model, name, ax=ax, labels=lab, palette=palette, sequences=sequences, shade=shade, resolution=resolution,
-                    colorbar=False, legend=False, point_size=6,
+        plot_latent(model, name, ax=ax, labels=lab, palette=palette, sequences=sequences, style=panel,
                     highlight=marks.get(name), title=(titles or {}).get(name, f"{name} (q={q})"))
         ax.title.set_fontsize(9)
         ax.xaxis.label.set_fontsize(7)
@@ -554,7 +735,15 @@ def plot_tree(
             fig.add_artist(Line2D([pa.x0 + pa.width / 2, ca.x0 + ca.width / 2],
                                   [pa.y0 - 0.34 / H, ca.y1 + 0.24 / H],
                                   transform=fig.transFigure, color="0.55", lw=1.0, zorder=0))
-    # legend and colour bar in the right-hand strip
+    return axes
+
+
+def _tree_legend(fig: Any, grid: _TreeGrid, lab: np.ndarray | None, palette: Mapping[Any, Any] | None,
+                 label_name: str | None, rname: str) -> float:
+    """The figure's legend (categories and the decoded star), left of the tree or in the right-hand strip;
+    returns its left edge (figure fraction)."""
+    from matplotlib.lines import Line2D
+
     handles, names_ = [], []
     if lab is not None and _is_categorical(lab):
         for cat, col in (_category_colours(lab, palette) or {}).items():
@@ -562,52 +751,59 @@ def plot_tree(
             names_.append(str(cat))
     handles.append(Line2D([], [], marker="*", ls="", color="red", markeredgecolor="k", markersize=10))
     names_.append(f"decoded from {rname}")
-    upper_h = (n_rows - 1) * cell_h  # inches of the levels above the leaves
-    if legend_inside:
-        lx, ly = side_pad / W, 1 - top_pad / H
+    if grid.legend_inside:
+        lx, ly = grid.side_pad / grid.W, 1 - grid.top_pad / grid.H
     else:
-        lx, ly = (side_pad + (n_cols + pose_extra) * cell_w) / W, 1 - top_pad / H
+        lx, ly = (grid.side_pad + (grid.n_cols + grid.pose_extra) * grid.cell_w) / grid.W, 1 - grid.top_pad / grid.H
     fig.legend(handles, names_, loc="upper left", bbox_to_anchor=(lx, ly), fontsize=7,
                title=label_name, title_fontsize=7, frameon=False)
-    if shade is not None:
-        import matplotlib as mpl
+    return lx
 
-        if legend_inside:
-            cw = min(left_free * cell_w - 0.5, 2.4)
-            cax = fig.add_axes((side_pad / W + 0.1 / W, 1 - (top_pad + max(upper_h - 0.9, 1.6)) / H,
-                                cw / W, 0.12 / H))
-            orient = "horizontal"
-        else:
-            cax = fig.add_axes((lx + 0.15 / W, bottom_pad / H + 0.05, 0.12 / W, min(0.35, 2.0 / H)))
-            orient = "vertical"
-        if shade == "relative":
-            norm = mpl.colors.Normalize(0, 1)
-            cb = fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap="Greys"), cax=cax, orientation=orient)
-            cb.set_label("shading: posterior / prior variance\nof each node's GP (0 = pinned by data, 1 = unknown)",
-                         fontsize=7)
-        else:
-            cb = fig.colorbar(mpl.cm.ScalarMappable(cmap="Greys"), cax=cax, orientation=orient)
-            cb.set_label(f"shading: {shade} (own scale per panel)", fontsize=6)
-        cb.ax.tick_params(labelsize=7)
-    if pose_fn is not None:
-        par = np.asarray(parents, dtype=np.int64).reshape(-1)
-        cols = dec.mean[0].detach().cpu().numpy()
-        joints = np.asarray(pose_fn(cols), dtype=np.float64)
-        if joints.ndim != 2 or joints.shape[1] != 3 or joints.shape[0] != par.shape[0]:
-            raise ValueError(f"pose_fn must return ({par.shape[0]}, 3) joints to match parents, got {joints.shape}")
-        if pose_inside:
-            x0, pw_in, ph_in = _pose_room(fig, axes, model, side_pad + (max(inner) + 0.8) * cell_w,
-                                          side_pad + n_cols * cell_w, top_pad, max(upper_h - 0.3, 0.6 * cell_h))
-        else:
-            x0 = side_pad + n_cols * cell_w
-            pw_in, ph_in = pose_extra * cell_w, min(H - top_pad - bottom_pad, pose_extra * cell_w)
-        pax = fig.add_axes((x0 / W, 1 - (top_pad + ph_in) / H, pw_in / W, ph_in / H), projection="3d")
-        _draw_pose(pax, joints, par, up, pose_view)
-        lat_txt = ", ".join(f"{v:.2f}" for v in rl[0].tolist())
-        pax.set_title(pose_title or f"pose decoded from\n{rname} latent ({lat_txt})", fontsize=8)
-    if suptitle:
-        fig.suptitle(suptitle, fontsize=10, y=1 - 0.15 / H)
-    return fig
+
+def _tree_colorbar(fig: Any, grid: _TreeGrid, st: TreeStyle, lx: float) -> None:
+    """One colour bar of the shading for every panel (below the legend)."""
+    import matplotlib as mpl
+
+    W, H = grid.W, grid.H
+    if grid.legend_inside:
+        cw = min(grid.left_free * grid.cell_w - 0.5, 2.4)
+        cax = fig.add_axes((grid.side_pad / W + 0.1 / W, 1 - (grid.top_pad + max(grid.upper_h - 0.9, 1.6)) / H,
+                            cw / W, 0.12 / H))
+        orient = "horizontal"
+    else:
+        cax = fig.add_axes((lx + 0.15 / W, grid.bottom_pad / H + 0.05, 0.12 / W, min(0.35, 2.0 / H)))
+        orient = "vertical"
+    if st.shade == "relative":
+        norm = mpl.colors.Normalize(0, 1)
+        cb = fig.colorbar(mpl.cm.ScalarMappable(norm=norm, cmap=st.shade_cmap), cax=cax, orientation=orient)
+        cb.set_label("shading: posterior / prior variance\nof each node's GP (0 = pinned by data, 1 = unknown)",
+                     fontsize=7)
+    else:
+        cb = fig.colorbar(mpl.cm.ScalarMappable(cmap=st.shade_cmap), cax=cax, orientation=orient)
+        cb.set_label(f"shading: {st.shade} (own scale per panel)", fontsize=6)
+    cb.ax.tick_params(labelsize=7)
+
+
+def _decoded_joints(pose: PosePanel, cols: np.ndarray) -> np.ndarray:
+    par = np.asarray(pose.parents, dtype=np.int64).reshape(-1)
+    joints = np.asarray(pose.pose_fn(cols), dtype=np.float64)
+    if joints.ndim != 2 or joints.shape[1] != 3 or joints.shape[0] != par.shape[0]:
+        raise ValueError(f"pose_fn must return ({par.shape[0]}, 3) joints to match parents, got {joints.shape}")
+    return joints
+
+
+def _pose_axes(fig: Any, axes: Mapping[str, Any], model: HGPLVM, grid: _TreeGrid) -> Any:
+    """The pose panel's 3D axes: in the room right of the internal nodes, or in the extra columns."""
+    if grid.pose_inside:
+        x0, pw_in, ph_in = _pose_room(fig, axes, model, grid.side_pad + (max(grid.inner) + 0.8) * grid.cell_w,
+                                      grid.side_pad + grid.n_cols * grid.cell_w, grid.top_pad,
+                                      max(grid.upper_h - 0.3, 0.6 * grid.cell_h))
+    else:
+        x0 = grid.side_pad + grid.n_cols * grid.cell_w
+        pw_in, ph_in = grid.pose_extra * grid.cell_w, min(grid.H - grid.top_pad - grid.bottom_pad,
+                                                          grid.pose_extra * grid.cell_w)
+    return fig.add_axes((x0 / grid.W, 1 - (grid.top_pad + ph_in) / grid.H, pw_in / grid.W, ph_in / grid.H),
+                        projection="3d")
 
 
 # ---------------------------------------------------------------------------------------------- training

@@ -220,3 +220,29 @@ def test_plotting_leaves_the_model_unchanged(model):
     hplot.plot_tree(model, resolution=6)
     after = model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_style_and_pose_objects_draw_what_their_keywords_draw(model):
+    """The options objects (LatentStyle, TreeStyle, PosePanel) and the keywords are two spellings of one figure."""
+    def pixels(fig):
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba()).copy()
+
+    a = hplot.plot_latent(model, "root", shade="variance", point_size=30, trajectories=False)
+    b = hplot.plot_latent(model, "root", style=hplot.LatentStyle(shade="variance", point_size=30, trajectories=False))
+    assert np.array_equal(pixels(a.figure), pixels(b.figure))
+    parents = np.array([-1, 0, 1])
+
+    def pose_fn(cols):
+        return np.c_[cols[:3], cols[3:6], np.arange(3.0)]
+
+    f1 = hplot.plot_tree(model, pose_fn=pose_fn, parents=parents, up="z", resolution=8, panel_size=1.8)
+    f2 = hplot.plot_tree(model, pose=hplot.PosePanel(pose_fn, parents, up="z"),
+                         style=hplot.TreeStyle(resolution=8, panel_size=1.8))
+    assert np.array_equal(pixels(f1), pixels(f2))
+    with pytest.raises(ValueError, match="not both"):
+        hplot.plot_tree(model, pose=hplot.PosePanel(pose_fn, parents), up="y")
+    with pytest.raises(ValueError, match="parents"):
+        hplot.PosePanel(pose_fn, None)
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        hplot.plot_latent(model, "root", colour="red")
