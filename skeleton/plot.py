@@ -16,8 +16,10 @@ matplotlib is imported inside the functions. This module knows nothing of Gaussi
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,6 +43,9 @@ __all__ = [
     "ellipsoid_surface",
     "plot_ellipsoids",
     "OVERLAY_STYLES",
+    "View",
+    "PoseStyle",
+    "EllipsoidStyle",
 ]
 
 _PERM = {"y": (2, 0, 1), "z": (0, 1, 2)}
@@ -139,26 +144,88 @@ def set_equal_3d(ax: Any, plot_points: np.ndarray, margin: float = 0.05, up: str
     ax.set_zlabel(lz, rotation=90)
 
 
+# ---------------------------------------------------------------------------------------------- options
+@dataclass(frozen=True)
+class View:
+    """The world's vertical axis and the camera of a new 3D axes.
+
+    Attributes
+    ----------
+    up
+        The world's vertical axis (``"y"`` or ``"z"``), drawn upwards.
+    elev, azim
+        The camera of a new axes (degrees; matplotlib's convention).
+    """
+
+    up: str = "y"
+    elev: float = 15.0
+    azim: float = -60.0
+
+    def __post_init__(self) -> None:
+        _check_up(self.up)
+
+
+@dataclass(frozen=True)
+class PoseStyle:
+    """How :func:`plot_pose` draws bones (lines) and joints (markers; ``marker=""`` for none)."""
+
+    color: Any = "tab:blue"
+    linestyle: str = "-"
+    linewidth: float = 2.0
+    marker: str = "o"
+    markersize: float = 14.0
+    alpha: float = 1.0
+
+
+@dataclass(frozen=True)
+class EllipsoidStyle:
+    """How :func:`plot_ellipsoids` draws the ellipsoids: colour, opacity, mesh ``resolution`` (longitudes),
+    and ``magnify``: every ellipsoid drawn this many times larger about its centre (small spreads are
+    invisible at the scale of a skeleton; the legend says so when it is not 1)."""
+
+    color: Any = "tab:purple"
+    alpha: float = 0.25
+    resolution: int = 12
+    magnify: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.magnify) and self.magnify > 0):
+            raise ValueError(f"magnify must be positive, got {self.magnify}")
+
+
+def _options(func: str, keywords: dict[str, Any], *given: tuple[type, Any]) -> list[Any]:
+    """The options objects of ``func``: each ``(class, object or None)`` with its fields in ``keywords``
+    replaced (the options may come as objects or as keywords)."""
+    known = {f.name: cls for cls, _ in given for f in dataclasses.fields(cls)}
+    bad = sorted(set(keywords) - set(known))
+    if bad:
+        raise TypeError(f"{func}() got unexpected keyword arguments {bad}")
+    out = []
+    for cls, obj in given:
+        fields = {k: v for k, v in keywords.items() if known[k] is cls}
+        if obj is None:
+            out.append(cls(**fields))
+        elif not isinstance(obj, cls):
+            raise ValueError(f"{func}: expected a {cls.__name__}, got {type(obj).__name__}")
+        else:
+            out.append(dataclasses.replace(obj, **fields) if fields else obj)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- poses
 def plot_pose(
     joints: Any,
     skeleton: Skeleton | Sequence[int] | np.ndarray,
     *,
     ax: Axes | None = None,
-    color: Any = "tab:blue",
-    linestyle: str = "-",
-    linewidth: float = 2.0,
-    marker: str = "o",
-    markersize: float = 14.0,
-    alpha: float = 1.0,
+    style: PoseStyle | None = None,
     label: str | None = None,
     occluded: Any = None,
     hidden: Any = None,
-    up: str = "y",
-    elev: float = 15.0,
-    azim: float = -60.0,
+    view: View | None = None,
     set_limits: bool = True,
     title: str | None = None,
+    **keywords: Any,
 ) -> Any:
     """Draw one pose: bones as lines from each point to its parent, joints as markers.
 
@@ -171,25 +238,33 @@ def plot_pose(
         A :class:`~skeleton.Skeleton` or the ``(J,)`` parents array (-1 for the root).
     ax
         A 3D axes; a new figure when None.
+    style
+        Colour, line and marker (:class:`PoseStyle`).
+    label
+        Legend entry of the pose.
     occluded
         ``(J,)`` bool, True where a joint was not observed: drawn as a red cross instead of a marker.
     hidden
         ``(J,)`` bool, True for points not to draw at all (nor their bones), e.g. the missing joints of a
         noisy observation.
-    up
-        The world's vertical axis (``"y"`` or ``"z"``).
-    elev, azim
-        The camera of a new axes (degrees; matplotlib's convention).
+    view
+        The world's up axis and the camera of a new axes (:class:`View`).
     set_limits
         Fit the axes' cube to this pose (turn off when drawing several poses; see :func:`plot_overlay`).
+    title
+        The axes' title.
+    **keywords
+        :class:`PoseStyle` and :class:`View` fields (``color=``, ``linewidth=``, ``up=``, ``elev=``, ...),
+        replacing those of ``style`` and ``view``.
 
     Returns
     -------
     mpl_toolkits.mplot3d.axes3d.Axes3D
     """
+    st, vw = _options("plot_pose", keywords, (PoseStyle, style), (View, view))
     P = _check_points(joints, "joints", allow_missing=True)
     par = bone_parents(skeleton, P.shape[0])
-    perm = list(_check_up(up))
+    perm = list(_check_up(vw.up))
     new = ax is None
     ax = _new_3d_axes(ax)
     Q = P[:, perm]
@@ -204,21 +279,21 @@ def plot_pose(
     for j, p in enumerate(par):
         if p < 0 or hid[j] or hid[p]:
             continue
-        ax.plot(Q[[p, j], 0], Q[[p, j], 1], Q[[p, j], 2], linestyle=linestyle, color=color, lw=linewidth,
-                alpha=alpha, label=label if first else None)
+        ax.plot(Q[[p, j], 0], Q[[p, j], 1], Q[[p, j], 2], linestyle=st.linestyle, color=st.color, lw=st.linewidth,
+                alpha=st.alpha, label=label if first else None)
         first = False
     vis = ~occ & ~hid
     occ = occ & ~hid
-    if marker:
-        ax.scatter(Q[vis, 0], Q[vis, 1], Q[vis, 2], marker=marker, s=markersize, color=color, alpha=alpha,
+    if st.marker:
+        ax.scatter(Q[vis, 0], Q[vis, 1], Q[vis, 2], marker=st.marker, s=st.markersize, color=st.color, alpha=st.alpha,
                    depthshade=False, label=label if first else None)
     if occ.any():
-        ax.scatter(Q[occ, 0], Q[occ, 1], Q[occ, 2], marker="x", s=markersize * 3.5, color="red",
+        ax.scatter(Q[occ, 0], Q[occ, 1], Q[occ, 2], marker="x", s=st.markersize * 3.5, color="red",
                    linewidths=2.0, depthshade=False)
     if set_limits:
-        set_equal_3d(ax, Q[~hid] if (~hid).any() else Q, up=up)
+        set_equal_3d(ax, Q[~hid] if (~hid).any() else Q, up=vw.up)
     if new:
-        ax.view_init(elev=elev, azim=azim)
+        ax.view_init(elev=vw.elev, azim=vw.azim)
     if title is not None:
         ax.set_title(title)
     return ax
@@ -346,32 +421,9 @@ def animate(
 
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix not in (".gif", ".mp4"):
-        raise ValueError(f"animation path must end in .gif or .mp4, got {path.name!r}")
-    if not (np.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps must be positive, got {fps}")
-    if suffix == ".gif":
-        try:
-            import PIL  # noqa: F401
-        except ImportError:  # pragma: no cover - pillow is a matplotlib dependency
-            raise ImportError("writing a GIF needs pillow: pip install 'hgplvm[plot]'") from None
-        writer: Any = animation.PillowWriter(fps=fps)
-    else:
-        if not animation.FFMpegWriter.isAvailable():
-            raise RuntimeError("writing an MP4 needs the ffmpeg program on PATH; write a .gif instead")
-        writer = animation.FFMpegWriter(fps=fps)
-    if isinstance(motions, Mapping):
-        arrs = {k: _check_points(v, f"motion {k!r}", ndim=3) for k, v in motions.items()}
-    else:
-        arrs = {"": _check_points(motions, "motion", ndim=3)}
-    if not arrs:
-        raise ValueError("motions is empty")
-    shapes = {v.shape[:2] for v in arrs.values()}
-    if len(shapes) != 1:
-        raise ValueError(f"all motions must have the same (T, J), got { {k: v.shape for k, v in arrs.items()} }")
-    T, n = shapes.pop()
-    if T < 1:
-        raise ValueError("motions have no frames")
+    writer = _animation_writer(path, fps)
+    arrs = _check_motions(motions)
+    T, n = next(iter(arrs.values())).shape[:2]
     par = bone_parents(skeleton, n)
     perm = list(_check_up(up))
     Q = {k: v[..., perm] for k, v in arrs.items()}
@@ -379,20 +431,7 @@ def animate(
     ax = fig.add_subplot(projection="3d")
     ax.view_init(elev=elev, azim=azim)
     allp = np.concatenate([v.reshape(-1, 3) for v in Q.values()])
-    lines: dict[str, list[Any]] = {}
-    dots: dict[str, Any] = {}
-    for i, (name, P) in enumerate(Q.items()):
-        st = dict(OVERLAY_STYLES.get(name, {"color": f"C{i}", "linestyle": "-"}))
-        st.update((styles or {}).get(name, {}))
-        col, ls, lw = st.get("color", f"C{i}"), st.get("linestyle", "-"), st.get("linewidth", 2.0)
-        lines[name] = []
-        for j, p in enumerate(par):
-            if p < 0:
-                continue
-            (ln,) = ax.plot(P[0, [p, j], 0], P[0, [p, j], 1], P[0, [p, j], 2], color=col, ls=ls, lw=lw,
-                            label=(name or None) if not lines[name] else None)
-            lines[name].append((ln, p, j))
-        (dots[name],) = ax.plot(P[0, :, 0], P[0, :, 1], P[0, :, 2], ls="", marker="o", ms=3, color=col)
+    lines, dots = _first_frame(ax, Q, par, styles)
     set_equal_3d(ax, allp if not follow else next(iter(Q.values()))[0], up=up, margin=0.05)
     span = None
     if follow:
@@ -425,6 +464,62 @@ def animate(
     finally:
         plt.close(fig)
     return path
+
+
+def _animation_writer(path: Path, fps: float) -> Any:
+    """matplotlib's writer for ``path``'s suffix: pillow for ``.gif``, ffmpeg for ``.mp4``."""
+    from matplotlib import animation
+
+    suffix = path.suffix.lower()
+    if suffix not in (".gif", ".mp4"):
+        raise ValueError(f"animation path must end in .gif or .mp4, got {path.name!r}")
+    if not (np.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be positive, got {fps}")
+    if suffix == ".gif":
+        try:
+            import PIL  # noqa: F401
+        except ImportError:  # pragma: no cover - pillow is a matplotlib dependency
+            raise ImportError("writing a GIF needs pillow: pip install 'hgplvm[plot]'") from None
+        return animation.PillowWriter(fps=fps)
+    if not animation.FFMpegWriter.isAvailable():
+        raise RuntimeError("writing an MP4 needs the ffmpeg program on PATH; write a .gif instead")
+    return animation.FFMpegWriter(fps=fps)
+
+
+def _check_motions(motions: Any) -> dict[str, np.ndarray]:
+    """Name -> ``(T, J, 3)`` motions, all of one ``(T, J)`` with at least one frame (one motion: name "")."""
+    if isinstance(motions, Mapping):
+        arrs = {k: _check_points(v, f"motion {k!r}", ndim=3) for k, v in motions.items()}
+    else:
+        arrs = {"": _check_points(motions, "motion", ndim=3)}
+    if not arrs:
+        raise ValueError("motions is empty")
+    shapes = {v.shape[:2] for v in arrs.values()}
+    if len(shapes) != 1:
+        raise ValueError(f"all motions must have the same (T, J), got { {k: v.shape for k, v in arrs.items()} }")
+    if shapes.pop()[0] < 1:
+        raise ValueError("motions have no frames")
+    return arrs
+
+
+def _first_frame(ax: Any, Q: Mapping[str, np.ndarray], par: np.ndarray,
+                 styles: Mapping[str, Mapping[str, Any]] | None) -> tuple[dict[str, list[Any]], dict[str, Any]]:
+    """Draw the first frame of every motion (plot coordinates); its bone lines and joint dots by name."""
+    lines: dict[str, list[Any]] = {}
+    dots: dict[str, Any] = {}
+    for i, (name, P) in enumerate(Q.items()):
+        st = dict(OVERLAY_STYLES.get(name, {"color": f"C{i}", "linestyle": "-"}))
+        st.update((styles or {}).get(name, {}))
+        col, ls, lw = st.get("color", f"C{i}"), st.get("linestyle", "-"), st.get("linewidth", 2.0)
+        lines[name] = []
+        for j, p in enumerate(par):
+            if p < 0:
+                continue
+            (ln,) = ax.plot(P[0, [p, j], 0], P[0, [p, j], 1], P[0, [p, j], 2], color=col, ls=ls, lw=lw,
+                            label=(name or None) if not lines[name] else None)
+            lines[name].append((ln, p, j))
+        (dots[name],) = ax.plot(P[0, :, 0], P[0, :, 1], P[0, :, 2], ls="", marker="o", ms=3, color=col)
+    return lines, dots
 
 
 # ---------------------------------------------------------------------------------------------- uncertainty
@@ -477,16 +572,12 @@ def plot_ellipsoids(
     skeleton: Skeleton | Sequence[int] | np.ndarray | None = None,
     *,
     level: float = 0.95,
-    magnify: float = 1.0,
     ax: Axes | None = None,
-    color: Any = "tab:purple",
-    alpha: float = 0.25,
-    resolution: int = 12,
-    up: str = "y",
-    elev: float = 15.0,
-    azim: float = -60.0,
+    style: EllipsoidStyle | None = None,
+    view: View | None = None,
     label: str | None = None,
     title: str | None = None,
+    **keywords: Any,
 ) -> Any:
     """Per-joint credible ellipsoids around a mean pose.
 
@@ -504,14 +595,22 @@ def plot_ellipsoids(
         Draw the mean pose's bones too (a Skeleton or the parents array); None draws only ellipsoids.
     level
         Probability inside each ellipsoid.
-    magnify
-        Draw every ellipsoid this many times larger about its centre (small spreads are invisible at the
-        scale of a skeleton); the legend says so when it is not 1.
+    ax
+        A 3D axes; a new figure when None.
+    style
+        Colour, opacity, mesh resolution and magnification of the ellipsoids (:class:`EllipsoidStyle`).
+    view
+        The world's up axis and the camera of a new axes (:class:`View`).
+    label, title
+        Legend entry of the mean pose; the axes' title.
+    **keywords
+        :class:`EllipsoidStyle` and :class:`View` fields (``magnify=``, ``color=``, ``up=``, ...).
 
     Returns
     -------
     mpl_toolkits.mplot3d.axes3d.Axes3D
     """
+    st, vw = _options("plot_ellipsoids", keywords, (EllipsoidStyle, style), (View, view))
     M = _check_points(mean, "mean")
     C = np.asarray(cov, dtype=np.float64)
     if C.shape != (M.shape[0], 3, 3):
@@ -524,29 +623,27 @@ def plot_ellipsoids(
     if (w < -1e-12 * max(1.0, np.abs(w).max())).any():
         j = int(np.flatnonzero((w < -1e-12 * max(1.0, np.abs(w).max())).any(1))[0])
         raise ValueError(f"cov of joint {j} is not positive semi-definite (eigenvalues {w[j]})")
-    perm = list(_check_up(up))
+    perm = list(_check_up(vw.up))
     new = ax is None
     ax = _new_3d_axes(ax)
     pts = [M[:, perm]]
-    if not (np.isfinite(magnify) and magnify > 0):
-        raise ValueError(f"magnify must be positive, got {magnify}")
     for j in range(M.shape[0]):
-        E = ellipsoid_surface(M[j], C[j] * magnify**2, level, resolution)[..., perm]
-        ax.plot_surface(E[..., 0], E[..., 1], E[..., 2], color=color, alpha=alpha, linewidth=0, shade=True)
+        E = ellipsoid_surface(M[j], C[j] * st.magnify**2, level, st.resolution)[..., perm]
+        ax.plot_surface(E[..., 0], E[..., 1], E[..., 2], color=st.color, alpha=st.alpha, linewidth=0, shade=True)
         pts.append(E.reshape(-1, 3))
     if skeleton is not None:
-        plot_pose(M, skeleton, ax=ax, color="black", linewidth=1.2, markersize=6, set_limits=False, up=up,
+        plot_pose(M, skeleton, ax=ax, color="black", linewidth=1.2, markersize=6, set_limits=False, up=vw.up,
                   label=label or "mean pose")
-    set_equal_3d(ax, np.concatenate(pts), up=up)
+    set_equal_3d(ax, np.concatenate(pts), up=vw.up)
     if new:
-        ax.view_init(elev=elev, azim=azim)
+        ax.view_init(elev=vw.elev, azim=vw.azim)
     if skeleton is not None:
         from matplotlib.patches import Patch
 
         handles, labels = ax.get_legend_handles_labels()
-        handles.append(Patch(color=color, alpha=min(1.0, alpha * 2)))
+        handles.append(Patch(color=st.color, alpha=min(1.0, st.alpha * 2)))
         labels.append(f"{100 * level:g}% credible region per joint"
-                      + (f" (drawn x{magnify:g})" if magnify != 1 else ""))
+                      + (f" (drawn x{st.magnify:g})" if st.magnify != 1 else ""))
         ax.legend(handles, labels, fontsize=7, loc="upper left")
     if title is not None:
         ax.set_title(title)

@@ -198,3 +198,26 @@ def test_new_axes_only_when_none_given(dog):
         splot.plot_pose(P, sk, ax=ax)
     ax3 = fig.add_subplot(projection="3d")
     assert splot.plot_pose(P, sk, ax=ax3) is ax3
+
+
+def test_options_objects_draw_what_their_keywords_draw(dog):
+    """View, PoseStyle and EllipsoidStyle are the keywords of plot_pose / plot_ellipsoids as objects."""
+    sk, P, _ = dog
+
+    def pixels(ax):
+        ax.figure.canvas.draw()
+        return np.asarray(ax.figure.canvas.buffer_rgba()).copy()
+
+    a = splot.plot_pose(P, sk, color="red", linewidth=1.0, markersize=5, up="z", elev=30.0)
+    b = splot.plot_pose(P, sk, style=splot.PoseStyle(color="red", linewidth=1.0, markersize=5),
+                        view=splot.View(up="z", elev=30.0))
+    assert np.array_equal(pixels(a), pixels(b))
+    cov = np.tile(np.eye(3) * 1e-4, (P.shape[0], 1, 1))
+    c = splot.plot_ellipsoids(P, cov, magnify=2.0, resolution=6, azim=10.0)
+    d = splot.plot_ellipsoids(P, cov, style=splot.EllipsoidStyle(magnify=2.0, resolution=6),
+                              view=splot.View(azim=10.0))
+    assert np.array_equal(pixels(c), pixels(d))
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        splot.plot_pose(P, sk, colour="red")
+    with pytest.raises(ValueError, match="up must be"):
+        splot.View(up="x")
