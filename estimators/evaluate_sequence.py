@@ -107,7 +107,7 @@ def _segments(T: int, fps: float, lo: float, hi: float, fraction: float, rng: np
         return []
     mean_len = 0.5 * (lo + hi)
     gap_mean = mean_len * (1 - fraction) / fraction
-    out = []
+    out: list[tuple[int, int]] = []
     t = rng.exponential(gap_mean) * rng.random()  # the window starts inside a gap
     while True:
         start = int(round(t * fps))
@@ -119,7 +119,7 @@ def _segments(T: int, fps: float, lo: float, hi: float, fraction: float, rng: np
         t = stop / fps + rng.exponential(gap_mean)
 
 
-def simulate_sequence(truth: Any, parts_of_points: Sequence[str], protocol: SequenceProtocol,
+def simulate_sequence(truth: Any, parts_of_points: Sequence[str] | np.ndarray, protocol: SequenceProtocol,
                       seed: int | np.random.Generator | None = 0):
     """One window's simulated network output (a :class:`~estimators.simulate.SimulatedJoints`), with
     contiguous leg occlusions and optional whole-frame drop-outs; ``info["segments"]`` lists them as

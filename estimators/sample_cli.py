@@ -74,7 +74,7 @@ def _frames(spec: str | None, T: int) -> np.ndarray:
     return idx
 
 
-def summary_dict(res: Any, frames: Sequence[int], names: Sequence[str]) -> dict[str, Any]:
+def summary_dict(res: Any, frames: Sequence[int] | np.ndarray, names: Sequence[str]) -> dict[str, Any]:
     """JSON-able summary of :class:`estimators.sampling.PosteriorSamples` of a pose posterior."""
     out: dict[str, Any] = {
         "parameters": list(res.parameter_names), "walkers": res.num_walkers, "info": res.info, "frames": [],

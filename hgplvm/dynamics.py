@@ -144,6 +144,13 @@ class GPDynamics(gpytorch.Module):
         Multiplies the log density.
     """
 
+    # buffers (not saved: derived from the model's times and sequences), registered in __init__
+    prev2: torch.Tensor
+    prev: torch.Tensor
+    cur: torch.Tensor
+    dt: torch.Tensor
+    dt_prev: torch.Tensor
+
     def __init__(self, node: str, latent_dim: int, times: Any, sequences: Any, *, order: int = 1,
                  weight: float = 1.0, noise_floor: float = 1e-6, dtype: torch.dtype = torch.float64,
                  device: torch.device | str | None = None) -> None:
@@ -303,7 +310,7 @@ class GPDynamics(gpytorch.Module):
             raise ValueError("x0 contains NaN or inf")
         S = samples if sample else 1
         hist = x0.reshape(-1, q)[None].expand(S, -1, q)
-        prev2 = hist[:, 0] if self.order == 2 else None
+        prev2 = hist[:, 0]  # the step before (order 2; unused by order 1)
         prev = hist[:, -1]
         out = [prev]
         for _ in range(steps):
@@ -311,6 +318,7 @@ class GPDynamics(gpytorch.Module):
             mean, var = self.predict(post, z, with_var=sample)
             v = mean
             if sample:
+                assert var is not None  # predict(with_var=True) returns it
                 sd = (var + self.noise / h).sqrt()[:, None]
                 e = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device="cpu").to(mean.device)
                 v = mean + sd * e

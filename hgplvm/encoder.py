@@ -65,6 +65,12 @@ class LatentEncoder(torch.nn.Module):
         JSON-able data its user needs beside the weights (saved in the file's header; keep it small).
     """
 
+    # buffers, registered in __init__: the input and output standardisation
+    in_mean: torch.Tensor
+    in_scale: torch.Tensor
+    out_mean: torch.Tensor
+    out_scale: torch.Tensor
+
     def __init__(self, num_inputs: int, outputs: Sequence[tuple[str, int]], hidden: Sequence[int] = (256, 256),
                  *, kind: str = TARGETS, extra: Mapping[str, Any] | None = None) -> None:
         super().__init__()

@@ -18,17 +18,21 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gpytorch
 import numpy as np
 import torch
 
+from ._modules import ModuleMap
 from .data import as_real_tensor as _as_tensor
 from .data import check_times, sequence_ids, standardise
 from .node import LatentNode, NodePosterior
 from .options import DEFAULT_OPTIONS, check_options
 from .spec import TreeSpec
+
+if TYPE_CHECKING:
+    from .dynamics import DynamicsPosterior, GPDynamics
 
 __all__ = ["HGPLVM", "Decoded", "DEFAULT_OPTIONS", "check_options"]
 
@@ -82,6 +86,14 @@ class HGPLVM(gpytorch.Module):
         float64 by default; everything follows ``device``.
     """
 
+    # buffers, registered in __init__ (``times`` only with time stamps)
+    Y_mean: torch.Tensor
+    Y_scale: torch.Tensor
+    Yn: torch.Tensor
+    sequences: torch.Tensor
+    times: torch.Tensor
+    _dyn_cache: tuple[tuple[int, ...], dict[str, DynamicsPosterior]]
+
     def __init__(
         self,
         spec: TreeSpec | Mapping[str, Any],
@@ -128,7 +140,7 @@ class HGPLVM(gpytorch.Module):
         if spec.root_prior == "gp_time" and times is None:
             raise ValueError("root_prior 'gp_time' needs frame time stamps: pass times=...")
 
-        self.nodes = torch.nn.ModuleDict()
+        self.nodes: ModuleMap[LatentNode] = ModuleMap()
         roots = set(spec.roots)
         for ns in spec.nodes:
             n_rows = len(ns.rows) if ns.rows is not None else N
@@ -223,7 +235,7 @@ class HGPLVM(gpytorch.Module):
 
         cfg = dynamics_config(self.options["dynamics"], self.spec.roots, self.spec.names)
         self.options["dynamics"] = cfg
-        self.dynamics = torch.nn.ModuleDict()
+        self.dynamics: ModuleMap[GPDynamics] = ModuleMap()
         if cfg is None:
             return
         # without time stamps, consecutive rows of a sequence are one unit apart
@@ -240,7 +252,7 @@ class HGPLVM(gpytorch.Module):
         if name not in self.dynamics:
             raise ValueError(f"node {name!r} has no dynamics; nodes with dynamics: {list(self.dynamics)}")
         v = self._version()
-        cache = getattr(self, "_dyn_cache", None)
+        cache: tuple[tuple[int, ...], dict[str, DynamicsPosterior]] | None = getattr(self, "_dyn_cache", None)
         if cache is None or cache[0] != v:
             cache = (v, {})
             self._dyn_cache = cache

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, overload
 
 import gpytorch
 import torch
@@ -242,6 +242,18 @@ class LatentNode(gpytorch.Module):
             alpha = torch.cholesky_solve(T.detach(), L)
             Kinv = torch.cholesky_inverse(L)
         return NodePosterior(X, L, alpha, Kinv)
+
+    @overload
+    def predict(self, post: NodePosterior, x: torch.Tensor, *, with_var: Literal[True] = ...,
+                include_noise: bool = ...) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+    @overload
+    def predict(self, post: NodePosterior, x: torch.Tensor, *, with_var: Literal[False],
+                include_noise: bool = ...) -> tuple[torch.Tensor, None]: ...
+
+    @overload
+    def predict(self, post: NodePosterior, x: torch.Tensor, *, with_var: bool,
+                include_noise: bool = ...) -> tuple[torch.Tensor, torch.Tensor | None]: ...
 
     def predict(
         self, post: NodePosterior, x: torch.Tensor, *, with_var: bool = True, include_noise: bool = False

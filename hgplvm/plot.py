@@ -340,13 +340,14 @@ def plot_latent(
     X = n.X.detach().cpu().numpy()
     q = X.shape[1]
     lab, cat_map, seq = _panel_labels(model, name, labels, palette, sequences)
+    shown: tuple[int, ...] = (0, 0)  # the dimensions drawn on x and y (q = 1: the latent on x)
     if q == 1:
         xy, axis_labels, im = _shade_1d(ax, model, name, X[:, 0], st)
     else:
-        dims = tuple(relevant_dims(model, name, 2) if dims is None else dims)
-        if len(dims) != 2 or len(set(dims)) != 2 or not all(0 <= d < q for d in dims):
-            raise ValueError(f"dims must be two different dimensions in 0..{q - 1} of node {name!r}, got {dims}")
-        xy, axis_labels, im = _shade_2d(ax, model, name, X, dims, st)
+        shown = tuple(relevant_dims(model, name, 2) if dims is None else dims)
+        if len(shown) != 2 or len(set(shown)) != 2 or not all(0 <= d < q for d in shown):
+            raise ValueError(f"dims must be two different dimensions in 0..{q - 1} of node {name!r}, got {shown}")
+        xy, axis_labels, im = _shade_2d(ax, model, name, X, shown, st)
     x, y = xy
     if st.trajectories:
         _draw_trajectories(ax, x, y, seq, lab, cat_map)
@@ -354,8 +355,8 @@ def plot_latent(
     if highlight is not None:
         h = np.asarray(highlight.detach().cpu() if isinstance(highlight, torch.Tensor) else highlight,
                        dtype=np.float64).reshape(-1, q)
-        hx = h[:, 0] if q == 1 else h[:, dims[0]]
-        hy = np.full(h.shape[0], -0.5 + 0.0) if q == 1 else h[:, dims[1]]
+        hx = h[:, shown[0]]
+        hy = np.full(h.shape[0], -0.5 + 0.0) if q == 1 else h[:, shown[1]]
         ax.scatter(hx, hy, s=st.point_size * 12, marker="*", color="red", edgecolors="black", linewidths=0.6,
                    zorder=3, label=st.highlight_label)
     if st.shade is not None and st.colorbar:

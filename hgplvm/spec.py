@@ -26,7 +26,7 @@ import json
 import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeGuard
 
 __all__ = ["NodeSpec", "TreeSpec", "SpecError", "KERNELS", "ROOT_PRIORS", "MAX_NODES", "MAX_INDICES"]
 
@@ -52,7 +52,7 @@ MAX_LATENT_DIM = 1_000
 MAX_INDICES = 1 << 22
 
 
-def _is_int(v: Any) -> bool:
+def _is_int(v: Any) -> TypeGuard[int]:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
@@ -339,10 +339,10 @@ class TreeSpec:
             # non-root node must sit below roots whose rows together cover all frames (checked with N later).
         owner: dict[int, str] = {}
         for n in self.nodes:
-            for c in n.columns:
-                if c in owner:
-                    raise SpecError(f"column {c} is owned by both {owner[c]!r} and {n.name!r}")
-                owner[c] = n.name
+            for col in n.columns:
+                if col in owner:
+                    raise SpecError(f"column {col} is owned by both {owner[col]!r} and {n.name!r}")
+                owner[col] = n.name
         if self.num_columns != len(owner):
             missing = sorted(set(range(self.num_columns)) - set(owner))
             raise SpecError(f"columns {missing[:10]} are owned by no leaf (columns must cover 0..D-1)")

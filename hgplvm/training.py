@@ -198,7 +198,7 @@ def iter_fit(
     try:
         for step in range(1, max_iter + 1):
             failed = False
-            opt.step(closure)
+            opt.step(closure)  # type: ignore[arg-type]  # torch's stub types the closure's loss as float; LBFGS takes a tensor
             hit = cached()
             if hit is not None:
                 f = float(hit)

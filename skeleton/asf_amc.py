@@ -220,10 +220,10 @@ def read_asf(path: str | PathLike[str]) -> AcclaimSkeleton:
                     raise err("axis: expected three angles and an order", ln)
                 cur["order"] = _order(toks[4], err, ln)
             elif key == "dof":
-                d = tuple(t.lower() for t in toks[1:])
-                if any(t not in _DOFS for t in d) or len(set(d)) != len(d):
+                dof = tuple(t.lower() for t in toks[1:])
+                if any(t not in _DOFS for t in dof) or len(set(dof)) != len(dof):
                     raise err(f"dof must list distinct rx ry rz tx ty tz l, got {' '.join(toks[1:])!r}", ln)
-                cur["dof"] = d
+                cur["dof"] = dof
                 cur["dof_line"] = ln
             # id, limits (and their continuation lines), bodymass, cofmass: not needed
         elif section == "hierarchy":
@@ -434,7 +434,7 @@ def read_asf_amc(
     esp = np.array([jidx[nm] for nm in leaves], dtype=np.int64)
     eso = np.array([vec[nm] for nm in leaves]).reshape(-1, 3)
     rot_ch = ("Zrotation", "Yrotation", "Xrotation")
-    channels = [("Xposition", "Yposition", "Zposition") + rot_ch]
+    channels: list[tuple[str, ...]] = [("Xposition", "Yposition", "Zposition") + rot_ch]
     for nm in order[1:]:
         channels.append(rot_ch if any(d.startswith("r") for d in asf.dof[bi[nm]]) else ())
     if not np.isfinite(offsets).all() or not np.isfinite(eso).all():
@@ -448,10 +448,10 @@ def read_asf_amc(
     # root
     root_trans = np.broadcast_to(asf.root_position * scale, (T, 3)).copy()
     rot_cols = [(k, c) for k, c in enumerate(asf.root_order) if c.startswith("r")]
-    for k, c in enumerate(asf.root_order):
+    for col, c in enumerate(asf.root_order):
         if c.startswith("t"):
             with np.errstate(over="ignore"):  # an overflow is refused just below, naming the frame
-                root_trans[:, "xyz".index(c[1])] += values[:, k] * scale
+                root_trans[:, "xyz".index(c[1])] += values[:, col] * scale
     bad = ~np.isfinite(root_trans).all(axis=1)
     if bad.any():
         f = int(np.flatnonzero(bad)[0])

@@ -200,7 +200,7 @@ def _build_skeleton(nodes: list[_Node], scale: float, err, line: int) -> Skeleto
     names = tuple(nodes[k].name for k in joints)
     parents = np.array([-1 if nodes[k].parent < 0 else new_index[nodes[k].parent] for k in joints])
     offsets = np.array([nodes[k].offset for k in joints], dtype=np.float64) * scale
-    channels = tuple(nodes[k].channels for k in joints)
+    channels = tuple(nodes[k].channels or () for k in joints)  # a joint always has CHANNELS (checked above)
     sites = [nd for nd in nodes if nd.is_site]
     esp = np.array([new_index[nd.parent] for nd in sites], dtype=np.int64)
     eso = np.array([nd.offset for nd in sites], dtype=np.float64).reshape(-1, 3) * scale
@@ -482,7 +482,7 @@ def _channel_matrix(motion: Motion, scale: float) -> np.ndarray:
     cols = _channel_columns(sk)
     raw = motion.channel_values
     raw_rot_ok = raw_pos_ok = False
-    if raw is not None and T:
+    if raw is not None and motion.channel_scale is not None and T:  # Motion checks: values come with a scale
         rot, root, jt = _motion_from_channels(sk, raw, motion.channel_scale)
         raw_rot_ok = bool(np.allclose(rot, motion.rotations, rtol=0, atol=1e-9))
         same_pos = np.allclose(root, motion.root_translation, rtol=0, atol=1e-12)
@@ -527,10 +527,10 @@ def _channel_matrix(motion: Motion, scale: float) -> np.ndarray:
                     )
     for j, c, col in cols:
         if c.endswith("rotation"):
-            out[:, col] = raw[:, col] if raw_rot_ok else angles[:, j, sk.euler_order(j).index(c[0])]
+            out[:, col] = raw[:, col] if raw is not None and raw_rot_ok else angles[:, j, sk.euler_order(j).index(c[0])]
         else:
             with np.errstate(over="ignore"):  # an overflow is refused by the caller, naming the frame
-                out[:, col] = raw[:, col] if raw_pos_ok else trans[:, j, "XYZ".index(c[0])] / scale
+                out[:, col] = raw[:, col] if raw is not None and raw_pos_ok else trans[:, j, "XYZ".index(c[0])] / scale
     return out
 
 

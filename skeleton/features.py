@@ -118,9 +118,9 @@ def yaw_matrix(angle: Any) -> Any:
         o, z = torch.ones_like(c), torch.zeros_like(c)
         return torch.stack([c, z, s, z, o, z, -s, z, c], dim=-1).reshape(angle.shape + (3, 3))
     a = np.asarray(angle, dtype=np.float64)
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(c), np.zeros_like(c)
-    return np.stack([c, z, s, z, o, z, -s, z, c], axis=-1).reshape(a.shape + (3, 3))
+    ca, sa = np.cos(a), np.sin(a)
+    one, zero = np.ones_like(ca), np.zeros_like(ca)
+    return np.stack([ca, zero, sa, zero, one, zero, -sa, zero, ca], axis=-1).reshape(a.shape + (3, 3))
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,6 +205,13 @@ class FeatureLayout:
     joint_columns: dict[str, tuple[int, int]] = field(init=False)
     height_column: int = field(init=False)
     num_columns: int = field(init=False)
+    # index arrays of the batched maps and a per-dtype/device tensor cache, derived in __post_init__
+    _order: np.ndarray = field(init=False, repr=False)
+    _others: np.ndarray = field(init=False, repr=False)
+    _rot_cols: np.ndarray = field(init=False, repr=False)
+    _perm: np.ndarray = field(init=False, repr=False)
+    _euler_groups: dict[str, np.ndarray] = field(init=False, repr=False)
+    _cache: dict[tuple[Any, ...], torch.Tensor] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         sk = self.skeleton
@@ -322,7 +329,8 @@ class FeatureLayout:
         modelled[0] = True
         modelled[[skeleton.index(n) for n in exclude]] = False
         ref = _reference(skeleton, reference)
-        return cls(skeleton, parts, representation, ref, modelled, ignore_joint_translations)
+        return cls(skeleton, {k: tuple(v) for k, v in parts.items()}, representation, ref, modelled,
+                   ignore_joint_translations)
 
     def with_representation(self, representation: str) -> FeatureLayout:
         """The same layout with another rotation representation (same reference)."""
@@ -470,11 +478,11 @@ class FeatureLayout:
         R = rot.as_tensor(local_rotations)
         p = rot.as_tensor(root_translation, R.dtype).to(R.device)
         if isinstance(heading, Heading):
-            angle, pos = heading.angle.copy(), heading.position.copy()
+            angle0, pos0 = heading.angle.copy(), heading.position.copy()
         else:
-            angle, pos = heading
-        angle = rot.as_tensor(angle, R.dtype).to(R.device)
-        pos = rot.as_tensor(pos, R.dtype).to(R.device)
+            angle0, pos0 = heading
+        angle = rot.as_tensor(angle0, R.dtype).to(R.device)
+        pos = rot.as_tensor(pos0, R.dtype).to(R.device)
         if tuple(angle.shape) != tuple(R.shape[:-3]) or tuple(pos.shape) != tuple(R.shape[:-3]) + (2,):
             raise ValueError(
                 f"heading of shape {tuple(angle.shape)} / position {tuple(pos.shape)} does not match rotations "

@@ -480,10 +480,10 @@ class _Geometry:
                 flex_axes[j] = a
                 flex_ranges[j] = (lo, hi)
         tips = [chains[leg].points[-1] for leg in LEG_PARTS]
-        leg_len = np.mean([
+        leg_len = float(np.mean([
             sum(np.linalg.norm(P0[b] - P0[a]) for a, b in zip(c.points[:-1], c.points[1:], strict=True))
             for c in chains.values()
-        ])
+        ]))
         height0 = -P0[tips, 1].mean() - CROUCH * leg_len
         return cls(pose.rotations, P0, G0, psi, Bpsi, ex, ey, ez, flex_axes, flex_ranges, leg_len, height0)
 

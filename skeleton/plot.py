@@ -29,7 +29,7 @@ from ._atomic import atomic_write
 from .skeleton import Skeleton
 
 if TYPE_CHECKING:  # pragma: no cover
-    from matplotlib.axes import Axes
+    from mpl_toolkits.mplot3d.axes3d import Axes3D
 
 __all__ = [
     "bone_parents",
@@ -111,7 +111,7 @@ def to_plot_coords(points: Any, up: str = "y") -> np.ndarray:
     return P[..., list(_check_up(up))]
 
 
-def _new_3d_axes(ax: Axes | None, figsize: tuple[float, float] = (4.5, 4.5)) -> Any:
+def _new_3d_axes(ax: Axes3D | None, figsize: tuple[float, float] = (4.5, 4.5)) -> Axes3D:
     import matplotlib.pyplot as plt
 
     if ax is None:
@@ -193,7 +193,7 @@ class EllipsoidStyle:
             raise ValueError(f"magnify must be positive, got {self.magnify}")
 
 
-def _options(func: str, keywords: dict[str, Any], *given: tuple[type, Any]) -> list[Any]:
+def _options(func: str, keywords: dict[str, Any], *given: tuple[Any, Any]) -> list[Any]:
     """The options objects of ``func``: each ``(class, object or None)`` with its fields in ``keywords``
     replaced (the options may come as objects or as keywords)."""
     known = {f.name: cls for cls, _ in given for f in dataclasses.fields(cls)}
@@ -217,7 +217,7 @@ def plot_pose(
     joints: Any,
     skeleton: Skeleton | Sequence[int] | np.ndarray,
     *,
-    ax: Axes | None = None,
+    ax: Axes3D | None = None,
     style: PoseStyle | None = None,
     label: str | None = None,
     occluded: Any = None,
@@ -305,7 +305,7 @@ def plot_overlay(
     *,
     occluded: Any = None,
     occluded_on: str | None = None,
-    ax: Axes | None = None,
+    ax: Axes3D | None = None,
     styles: Mapping[str, Mapping[str, Any]] | None = None,
     up: str = "y",
     elev: float = 15.0,
@@ -480,10 +480,10 @@ def _animation_writer(path: Path, fps: float) -> Any:
             import PIL  # noqa: F401
         except ImportError:  # pragma: no cover - pillow is a matplotlib dependency
             raise ImportError("writing a GIF needs pillow: pip install 'hgplvm[plot]'") from None
-        return animation.PillowWriter(fps=fps)
+        return animation.PillowWriter(fps=fps)  # type: ignore[arg-type]  # the stub says int; a float rate works
     if not animation.FFMpegWriter.isAvailable():
         raise RuntimeError("writing an MP4 needs the ffmpeg program on PATH; write a .gif instead")
-    return animation.FFMpegWriter(fps=fps)
+    return animation.FFMpegWriter(fps=fps)  # type: ignore[arg-type]  # the stub says int; a float rate works
 
 
 def _check_motions(motions: Any) -> dict[str, np.ndarray]:
@@ -572,7 +572,7 @@ def plot_ellipsoids(
     skeleton: Skeleton | Sequence[int] | np.ndarray | None = None,
     *,
     level: float = 0.95,
-    ax: Axes | None = None,
+    ax: Axes3D | None = None,
     style: EllipsoidStyle | None = None,
     view: View | None = None,
     label: str | None = None,

@@ -328,8 +328,8 @@ class ShapeModel:
         logr = np.zeros_like(lengths)
         logr[:, live] = np.log(lengths[:, live] / ref[live])
         mean = logr.mean(0)
-        _, s, vt = np.linalg.svd(logr - mean, full_matrices=False)
-        var = s**2 / (N - 1)
+        _, sv, vt = np.linalg.svd(logr - mean, full_matrices=False)
+        var = sv**2 / (N - 1)
         keep = var > 1e-12 * max(var.max(), 1e-300)
         var, vt = var[keep], vt[keep]
         if var.size == 0:

@@ -103,7 +103,8 @@ class Skeleton:
     names: tuple[str, ...]
     parents: np.ndarray
     offsets: np.ndarray
-    channels: tuple[tuple[str, ...], ...] | None = None
+    # None (the default) is replaced by default_channels(J) in __post_init__: never None afterwards
+    channels: tuple[tuple[str, ...], ...] = None  # type: ignore[assignment]
     end_site_parents: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     end_site_offsets: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 

@@ -69,9 +69,9 @@ def latent_dims_arg(text: str) -> int | dict[str, int]:
         return q
     out: dict[str, int] = {}
     for item in text.split(","):
-        name, _, q = item.partition("=")
+        name, _, qs = item.partition("=")
         try:
-            v = int(q)
+            v = int(qs)
         except ValueError:
             raise argparse.ArgumentTypeError(f"bad entry {item!r} (use name=q, q an integer)") from None
         if not name.strip() or not 1 <= v <= 64:

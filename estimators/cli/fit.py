@@ -22,7 +22,7 @@ from ._args import (
 def _model_points(model: Any) -> tuple[list[tuple[str, ...]], int]:
     """The model's points with their accepted names (end sites: ``<parent>Site`` or ``<parent>_end``)."""
     sk = model.skeleton
-    points = [(n,) for n in sk.names]
+    points: list[tuple[str, ...]] = [(n,) for n in sk.names]
     points += [(e, sk.names[p] + "_end") for e, p in zip(sk.end_site_names, sk.end_site_parents.tolist(), strict=True)]
     return points, len(sk.names)
 

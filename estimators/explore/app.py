@@ -99,8 +99,9 @@ def build_app(ex: Explorer, *, title: str = "hgplvm explore", play_interval_ms: 
     src0 = 0 if ex.sources else None
     source0 = ex.sources[src0] if src0 is not None else None
     has_fit = any(s.kind == "fit" for s in ex.sources)
-    graph_config = {"edits": {"shapePosition": True}, "displaylogo": False, "scrollZoom": False,
-                    "displayModeBar": False}
+    # dcc.Graph's config (dash types it as a TypedDict of its own)
+    graph_config: Any = {"edits": {"shapePosition": True}, "displaylogo": False, "scrollZoom": False,
+                         "displayModeBar": False}
 
     def panel(n: str) -> Any:
         q = ex.q[n]

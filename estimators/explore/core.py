@@ -361,12 +361,12 @@ class Explorer:
             pts = pts.repeat(2, 1)
             mean, var = (m.repeat(2, 1), (v + node.noise.detach()).repeat(2)) if self.children[name] else (None, None)
             return Grid(dims, xs, ys, shade, pts, mean, var)
-        xs, ys, var = latent_grid_variance(model, name, dims=dims, resolution=G, shade="variance")
+        xs, ys, grid_var = latent_grid_variance(model, name, dims=dims, resolution=G, shade="variance")
         GX, GY = np.meshgrid(xs, ys)
         pts = X.mean(0).expand(G * G, q).clone()
         pts[:, dims[0]] = torch.as_tensor(GX.reshape(-1), dtype=X.dtype)
         pts[:, dims[1]] = torch.as_tensor(GY.reshape(-1), dtype=X.dtype)
-        v = torch.as_tensor(var.reshape(-1), dtype=X.dtype)
+        v = torch.as_tensor(grid_var.reshape(-1), dtype=X.dtype)
         with torch.no_grad():
             kss = node.kernel(pts, diag=True).clamp_min(1e-12)
             mean = None
@@ -486,7 +486,7 @@ class Explorer:
             best_x, best_ll, best_v = Xt[i], float(ll[i]), V[i]
             g = self.grid(name, dims)
             gmap = None
-            if g.mean is not None:
+            if g.mean is not None and g.var is not None:  # set together (nodes with children)
                 gll = self._log_density(name, g.mean, g.var, t, g.points)
                 gmap = _np(gll).reshape(g.shade.shape)
                 j = int(torch.argmax(gll))

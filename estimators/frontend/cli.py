@@ -19,6 +19,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -104,7 +105,9 @@ def _cmd_predict(args: argparse.Namespace) -> int:
             if key not in f:
                 raise SystemExit(f"frontend predict: {args.input} has no {key!r} array")
         rgbd, mask = f["rgbd"], f["mask"]
-        camera = PinholeCamera(*f["camera"][:4], int(f["camera"][4]), int(f["camera"][5])) if "camera" in f else _camera(args)
+        c = f["camera"] if "camera" in f else None
+        camera = _camera(args) if c is None else PinholeCamera(float(c[0]), float(c[1]), float(c[2]), float(c[3]),
+                                                               int(c[4]), int(c[5]))
     out = frontend.predict(rgbd, mask, camera)
     save_joints(args.output, out.joints, out.confidence, out.joint_names, clipped=out.clipped)
     print(json.dumps({"frames": int(out.joints.shape[0]), "joints": int(out.joints.shape[1]), "output": str(args.output)}))
@@ -142,7 +145,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     _threads(args)
     frontend = HourglassFrontend.from_checkpoint(args.checkpoint, device=args.device, batch_size=args.batch_size)
     test = SyntheticRGBD(mann_poses(_bvh_files(args.data), step=args.frame_step), _camera(args))
-    results = {}
+    results: dict[str, Any] = {}
     ev = evaluate_frontend(frontend, test, seed=args.seed, progress=not args.no_progress)
     results["hourglass"] = {"mpjpe_mm": ev.scores.mpjpe_mm, "root_relative_mm": ev.scores.root_relative_mm}
     if args.baseline_data:

@@ -218,8 +218,8 @@ class CroppedRGBD:
 def _resize(num: torch.Tensor, den: torch.Tensor, out: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Resize ``num (1, C, s, s)`` and ``den (1, 1, s, s)`` to ``out`` x ``out`` (bilinear)."""
     shrink = num.shape[-1] > out
-    kw = {"size": (out, out), "mode": "bilinear", "align_corners": False, "antialias": shrink}
-    return F.interpolate(num, **kw), F.interpolate(den, **kw)
+    return (F.interpolate(num, size=(out, out), mode="bilinear", align_corners=False, antialias=shrink),
+            F.interpolate(den, size=(out, out), mode="bilinear", align_corners=False, antialias=shrink))
 
 
 def _crop_single(

@@ -294,7 +294,8 @@ class PrecomputedFrontend:
 
 def save_joints(path: str | Path, joints: np.ndarray, confidence: np.ndarray, joint_names: Sequence[str] = (), **extra: np.ndarray) -> None:
     """Write joints ``(N, J, 3)``, confidence ``(N, J)`` and names to an ``.npz`` atomically."""
-    savez_atomic(path, joints=joints, confidence=confidence, joint_names=np.array(joint_names, dtype=str), **extra)
+    savez_atomic(path, {"joints": joints, "confidence": confidence, "joint_names": np.array(joint_names, dtype=str),
+                        **extra})
 
 
 # the legs, front ones first (the order in which the noisy oracle draws occlusions)
@@ -333,7 +334,7 @@ class _Noise:
     sigma_xy: float
     sigma_z: float
     outlier_rate: float
-    outlier_range: tuple[float, float]
+    outlier_range: tuple[float, ...]  # (low, high) metres
     occlusion_rate: float
 
 
@@ -391,10 +392,10 @@ class NoisyOracleFrontend:
         n = self.noise
         j = self.truth.shape[1]
         out = self.truth[frame] + rng.normal(size=(j, 3)) * np.array([n.sigma_xy, n.sigma_xy, n.sigma_z])
-        hit = rng.random(j) < n.outlier_rate
+        hit = np.asarray(rng.random(j) < n.outlier_rate)
         direction = rng.normal(size=(j, 3))
         direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
-        out = out + hit[:, None] * direction * rng.uniform(*n.outlier_range, size=(j, 1))
+        out = out + hit[:, None] * direction * rng.uniform(n.outlier_range[0], n.outlier_range[1], size=(j, 1))
         conf = np.ones(j)
         if self.limbs and rng.random() < n.occlusion_rate:
             names = sorted(self.limbs)

@@ -90,7 +90,8 @@ class BodyModel:
 
     @classmethod
     def from_parents(
-        cls, parents: Sequence[int], radius: float | Sequence[float] = 0.03, colour: Sequence[float] = (0.6, 0.45, 0.3)
+        cls, parents: Sequence[int] | np.ndarray, radius: float | Sequence[float] | np.ndarray = 0.03,
+        colour: Sequence[float] = (0.6, 0.45, 0.3)
     ) -> BodyModel:
         """One ellipsoid per bone ``parents[i] -> i`` (radius per child point, or one for all)."""
         parents = np.asarray(parents, dtype=np.int64)
@@ -128,8 +129,8 @@ _MANN_RADII = {
 
 def mann_body(
     names: Sequence[str],
-    parents: Sequence[int],
-    end_site_parents: Sequence[int] = (),
+    parents: Sequence[int] | np.ndarray,
+    end_site_parents: Sequence[int] | np.ndarray = (),
     *,
     size: float = 1.0,
     colour: Sequence[float] = (0.55, 0.38, 0.22),
@@ -310,7 +311,7 @@ def render(
     radii: np.ndarray | None = None,
     ambient: float = 0.35,
     depth_noise: float = 0.0,
-    seed: int | np.random.Generator | None = None,
+    seed: int | Sequence[int] | np.random.Generator | None = None,
     chunk: int = 8,
     progress: bool = False,
 ) -> Rendering:
@@ -393,7 +394,8 @@ def render(
     return Rendering(depth, rgb, mask)
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: Sequence[float] = (0.0, 1.0, 0.0), roll: np.ndarray | float = 0.0) -> np.ndarray:
+def look_at(eye: np.ndarray, target: np.ndarray, up: Sequence[float] | np.ndarray = (0.0, 1.0, 0.0),
+            roll: np.ndarray | float = 0.0) -> np.ndarray:
     """World-to-camera rotations ``(..., 3, 3)`` of cameras at ``eye (..., 3)`` looking at ``target``.
 
     Rows of the result are the camera's x (right), y (down) and z (forward) axes in world
@@ -433,7 +435,7 @@ def random_views(
     elevation_deg: tuple[float, float] = (-5.0, 40.0),
     roll_deg: float = 5.0,
     target_jitter: float = 0.3,
-    up: Sequence[float] = (0.0, 1.0, 0.0),
+    up: Sequence[float] | np.ndarray = (0.0, 1.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Random cameras around points ``targets (T, 3)`` (e.g. the dog's root) in a Y-up world.
 
@@ -443,16 +445,16 @@ def random_views(
     centres ``(T, 3)``.
     """
     targets = np.asarray(targets, dtype=np.float64)
-    t = targets.shape[0]
-    up_v = np.asarray(up, dtype=np.float64)
+    t = int(targets.shape[0])
+    up_v: np.ndarray = np.asarray(up, dtype=np.float64)
     up_v = up_v / np.linalg.norm(up_v)
     # an orthonormal frame (h1, up, h2) of the world
     h1 = np.cross(up_v, [1.0, 0.0, 0.0] if abs(up_v[0]) < 0.9 else [0.0, 0.0, 1.0])
     h1 /= np.linalg.norm(h1)
     h2 = np.cross(h1, up_v)
-    dist = rng.uniform(*distance, size=t)
+    dist = rng.uniform(distance[0], distance[1], size=t)
     az = rng.uniform(0.0, 2 * np.pi, size=t)
-    el = np.deg2rad(rng.uniform(*elevation_deg, size=t))
+    el = np.deg2rad(rng.uniform(elevation_deg[0], elevation_deg[1], size=t))
     roll = np.deg2rad(rng.uniform(-roll_deg, roll_deg, size=t))
     aim = targets + rng.uniform(-target_jitter, target_jitter, size=(t, 3))
     direction = (
@@ -466,6 +468,6 @@ def views_inside(points_cam: np.ndarray, camera: PinholeCamera, *, min_depth: fl
     """Frames ``(T,)`` whose points ``(T, P, 3)`` all lie in front of the camera and project inside the image."""
     points_cam = np.asarray(points_cam, dtype=np.float64)
     z = points_cam[..., 2]
-    ok = (z > min_depth).all(-1) & (z < max_depth).all(-1)
+    ok = np.asarray((z > min_depth).all(-1) & (z < max_depth).all(-1))
     safe = np.where(ok[:, None, None], points_cam, np.array([0.0, 0.0, 1.0]))
     return ok & camera.contains(camera.project(safe)).all(-1)

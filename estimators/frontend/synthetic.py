@@ -118,6 +118,7 @@ def mann_poses(paths: Sequence[str | Path] | str | Path, *, step: int = 1, progr
         chunks.append(motion.positions(include_end_sites=True))
         clips += [f.stem] * motion.num_frames
         frames.append(np.arange(motion.num_frames) * step)
+    assert sk is not None  # files is not empty
     ends = np.asarray(sk.end_site_parents, dtype=np.int64)
     names = sk.point_names
     parents = np.concatenate([np.asarray(sk.parents, dtype=np.int64), ends])
@@ -281,14 +282,14 @@ class SyntheticRGBD:
         return pose_index, world_to_camera(world, rotation, eye), rotation, eye
 
     def label_joints(
-        self, n: int | None = None, seed: int | np.random.Generator | None = None, *, pose_index: np.ndarray | None = None
+        self, n: int | None = None, seed: int | Sequence[int] | np.random.Generator | None = None, *, pose_index: np.ndarray | None = None
     ) -> np.ndarray:
         """Camera-space label joints ``(B, J, 3)`` that :meth:`render` with the same arguments gives, without rendering."""
         _, cam, _, _ = self._draw(n, np.random.default_rng(seed), pose_index)
         return cam[:, self.labels]
 
     def render(
-        self, n: int | None = None, seed: int | np.random.Generator | None = None, *, pose_index: np.ndarray | None = None,
+        self, n: int | None = None, seed: int | Sequence[int] | np.random.Generator | None = None, *, pose_index: np.ndarray | None = None,
         progress: bool = False,
     ) -> SyntheticFrames:
         """Render ``n`` random pool frames (or the frames ``pose_index``) from random cameras."""
@@ -309,7 +310,7 @@ class SyntheticRGBD:
     def training_batch(
         self,
         n: int | None = None,
-        seed: int | np.random.Generator | None = None,
+        seed: int | Sequence[int] | np.random.Generator | None = None,
         *,
         pose_index: np.ndarray | None = None,
         normalisation: DepthNormalisation | None = None,

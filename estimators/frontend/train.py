@@ -198,7 +198,7 @@ class FrontendTrainer:
             "train_config": asdict(config),
             "camera": data.camera.to_dict(),
         }
-        self._loss_kw = {
+        self._loss_kw: dict[str, Any] = {
             "heatmap_weight": config.heatmap_weight,
             "sigma": config.sigma,
             "depth_scale": normalisation.scale,
