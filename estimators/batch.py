@@ -260,7 +260,12 @@ def _evaluate_task(key: str, frames: Any, clip: int, seed: int, noise: Any, part
 # ---------------------------------------------------------------------------------------------- inputs
 def read_joints_file(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray | None]:
     """Joints ``(T, P, 3)`` and confidences ``(T, P)`` (or None) from an ``.npz`` (``joints``[,
-    ``confidence``]) or an ``.npy`` (joints) file; ``ValueError`` naming the file for anything unreadable."""
+    ``confidence``]) or an ``.npy`` (joints) file; ``ValueError`` naming the file for anything unreadable.
+
+    The file's first bytes are checked first (a corrupt file is named as such); the rest is
+    :func:`estimators.joints_file.read_joints`, with the checks of ``hgplvm fit --joints``."""
+    from .joints_file import read_joints
+
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"{p}: no such joints file")
@@ -272,24 +277,8 @@ def read_joints_file(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarr
     if not head.startswith(magic):
         what = "a numpy .npy array" if p.suffix == ".npy" else "an .npz (zip) archive"
         raise ValueError(f"{p}: not {what} (the file starts with {head!r}); corrupt or of another format")
-    try:
-        if p.suffix == ".npy":
-            joints, conf = np.load(p, allow_pickle=False), None
-            keys: list[str] = ["joints"]
-        else:
-            with np.load(p, allow_pickle=False) as f:
-                keys = list(f.keys())
-                joints = f["joints"] if "joints" in f else None
-                conf = f["confidence"] if "confidence" in f else None
-    except Exception as e:  # noqa: BLE001 - whatever numpy or zipfile raise, the file is unreadable
-        raise ValueError(f"{p}: not a readable {p.suffix} file ({type(e).__name__}: {e})") from None
-    if joints is None:
-        raise ValueError(f"{p}: an .npz of joints needs the array 'joints' (T, P, 3); it has {keys}")
-    if joints.ndim != 3 or joints.shape[-1] != 3:
-        raise ValueError(f"{p}: joints must be (T, P, 3), got shape {joints.shape}")
-    if conf is not None and conf.shape != joints.shape[:2]:
-        raise ValueError(f"{p}: confidence must be (T, P) = {joints.shape[:2]}, got {conf.shape}")
-    return joints, conf
+    jf = read_joints(p)
+    return jf.joints, jf.confidence
 
 
 def _expand_inputs(inputs: Sequence[str | os.PathLike[str]] | str | os.PathLike[str]) -> list[Path]:
