@@ -262,18 +262,7 @@ def load(path: str | os.PathLike[str], *, device: torch.device | str | None = No
     except (SafetensorError, OSError, ValueError, RuntimeError, TypeError, OverflowError, MemoryError) as e:
         raise ModelFileError(f"{path}: not a readable safetensors model file ({str(e)[:200]})") from None
     cfg = read_config(path, meta)
-    checksum = cfg.get("checksum")
-    if checksum is None:
-        if require_checksum:
-            raise ModelFileError(f"{path}: the model file has no checksum (saved by an older version); "
-                                 "load and save it again to add one")
-        warnings.warn(f"{path}: the model file has no checksum (saved by an older version); its data cannot be "
-                      "verified: load and save it again to add one", ModelFileWarning, stacklevel=2)
-    elif not isinstance(checksum, str) or not _CHECKSUM.fullmatch(checksum):
-        raise ModelFileError(f"{path}: config field 'checksum' must be 'sha256:' and 64 hex digits")
-    elif digest(cfg, tensors) != checksum:
-        raise ModelFileError(f"{path}: checksum mismatch: the file is corrupt (its data or config changed after "
-                             "it was saved)")
+    _check_checksum(path, cfg, tensors, require_checksum)
     spec, options, N, D, dtype, has_times = _check_config(path, cfg)
     enc_tensors = {k: tensors.pop(k) for k in list(tensors) if k.startswith("encoder.")}
 
@@ -330,6 +319,24 @@ def load(path: str | os.PathLike[str], *, device: torch.device | str | None = No
         raise ModelFileError(f"{path}: tensors do not fit the model ({str(e)[:300]})") from None
     _load_encoders(model, path, meta, enc_tensors)
     return model
+
+
+def _check_checksum(path: Path, cfg: Mapping[str, Any], tensors: Mapping[str, torch.Tensor],
+                    require_checksum: bool) -> None:
+    """The config's checksum against the data: a mismatch or a malformed one is an error; none at all is
+    a :class:`ModelFileWarning` (an error with ``require_checksum``)."""
+    checksum = cfg.get("checksum")
+    if checksum is None:
+        if require_checksum:
+            raise ModelFileError(f"{path}: the model file has no checksum (saved by an older version); "
+                                 "load and save it again to add one")
+        warnings.warn(f"{path}: the model file has no checksum (saved by an older version); its data cannot be "
+                      "verified: load and save it again to add one", ModelFileWarning, stacklevel=3)
+    elif not isinstance(checksum, str) or not _CHECKSUM.fullmatch(checksum):
+        raise ModelFileError(f"{path}: config field 'checksum' must be 'sha256:' and 64 hex digits")
+    elif digest(cfg, tensors) != checksum:
+        raise ModelFileError(f"{path}: checksum mismatch: the file is corrupt (its data or config changed after "
+                             "it was saved)")
 
 
 def _load_encoders(model: HGPLVM, path: Path, meta: Mapping[str, str], tensors: dict[str, torch.Tensor]) -> None:

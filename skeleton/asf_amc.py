@@ -130,142 +130,168 @@ def _order(tok: str, err, line: int) -> str:
 def read_asf(path: str | PathLike[str]) -> AcclaimSkeleton:
     """Parse an ASF file (see the module notes for the conventions)."""
     p = Path(path)
-
-    def err(msg: str, line: int | None = None) -> AcclaimError:
-        return AcclaimError(msg, str(p), line)
-
     try:
         lines = p.read_text(encoding="utf-8", errors="strict").split("\n")
     except UnicodeDecodeError as exc:
-        raise err(f"not UTF-8 text ({exc.reason})", _bad_byte_line(p, exc)) from None
+        raise AcclaimError(f"not UTF-8 text ({exc.reason})", str(p), _bad_byte_line(p, exc)) from None
+    st = _AsfParser(p, {"end": max(1, len(lines) - (lines[-1] == "" if lines else 0))})
+    handlers = {"units": st.units, "root": st.root, "bonedata": st.bonedata, "hierarchy": st.hierarchy}
     section = None
-    length_unit, degrees = 1.0, True
-    root_order: tuple[str, ...] = ("tx", "ty", "tz", "rx", "ry", "rz")
-    root_axis, root_pos, root_ori = "XYZ", [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
-    bones: list[dict] = []
-    cur: dict | None = None
-    children: dict[str, tuple[str, ...]] = {}
-    in_hier = False
-    seen_sections: set[str] = set()
-    where: dict[str, int] = {"end": max(1, len(lines) - (lines[-1] == "" if lines else 0))}
     for ln, raw in enumerate(lines, start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
         toks = line.split()
         if toks[0].startswith(":"):
-            if cur is not None:
-                raise err(f"bone {cur.get('name')!r} not closed with 'end' before {toks[0]}", ln)
+            if st.cur is not None:
+                raise st.err(f"bone {st.cur.get('name')!r} not closed with 'end' before {toks[0]}", ln)
             section = toks[0][1:].lower()
-            seen_sections.add(section)
+            st.seen_sections.add(section)
             continue
-        key = toks[0].lower()
-        if section == "units":
-            if key == "length":
-                length_unit = _floats(toks[1:], 1, "units length", err, ln)[0]
-                if not length_unit > 0 or not np.isfinite(INCH / length_unit):
-                    raise err(f"units length must be a positive number (not tiny), got {toks[1]!r}", ln)
-                where["units"] = ln
-            elif key == "angle":
-                if len(toks) != 2 or toks[1].lower() not in ("deg", "rad"):
-                    raise err(f"units angle must be 'deg' or 'rad', got {line!r}", ln)
-                degrees = toks[1].lower() == "deg"
-        elif section == "root":
-            if key == "order":
-                ro = tuple(t.lower() for t in toks[1:])
-                if any(t not in _DOFS[:6] for t in ro) or len(set(ro)) != len(ro):
-                    raise err(f"root order must list distinct TX TY TZ RX RY RZ, got {' '.join(toks[1:])!r}", ln)
-                root_order = ro
-            elif key == "axis":
-                if len(toks) != 2:
-                    raise err("root axis: expected one rotation order", ln)
-                root_axis = _order(toks[1], err, ln)
-            elif key == "position":
-                root_pos = _floats(toks[1:], 3, "root position", err, ln)
-            elif key == "orientation":
-                root_ori = _floats(toks[1:], 3, "root orientation", err, ln)
-        elif section == "bonedata":
-            if key == "begin":
-                if cur is not None:
-                    raise err("'begin' inside a bone", ln)
-                cur = {"line": ln, "dof": (), "axis": [0.0, 0.0, 0.0], "order": "XYZ"}
-            elif key == "end":
-                if cur is None:
-                    raise err("'end' without 'begin'", ln)
-                for need in ("name", "direction", "length"):
-                    if need not in cur:
-                        raise err(f"bone starting on line {cur['line']} has no {need}", ln)
-                bones.append(cur)
-                cur = None
-            elif cur is None:
-                raise err(f"unexpected {toks[0]!r} outside a bone", ln)
-            elif key == "name":
-                if len(toks) != 2:
-                    raise err("bone name: expected one name", ln)
-                if toks[1] == "root" or any(b["name"] == toks[1] for b in bones):
-                    raise err(f"duplicate bone name {toks[1]!r}", ln)
-                cur["name"] = toks[1]
-                where[f"bone:{toks[1]}"] = ln
-            elif key == "direction":
-                d = np.array(_floats(toks[1:], 3, "direction", err, ln))
-                n = np.linalg.norm(d)
-                cur["direction"] = d / n if n > 0 else d
-            elif key == "length":
-                cur["length"] = _floats(toks[1:], 1, "length", err, ln)[0]
-                if cur["length"] < 0:
-                    raise err(f"bone length must be >= 0, got {toks[1]!r}", ln)
-            elif key == "axis":
-                cur["axis"] = _floats(toks[1:4], 3, "axis", err, ln)
-                if len(toks) != 5:
-                    raise err("axis: expected three angles and an order", ln)
-                cur["order"] = _order(toks[4], err, ln)
-            elif key == "dof":
-                dof = tuple(t.lower() for t in toks[1:])
-                if any(t not in _DOFS for t in dof) or len(set(dof)) != len(dof):
-                    raise err(f"dof must list distinct rx ry rz tx ty tz l, got {' '.join(toks[1:])!r}", ln)
-                cur["dof"] = dof
-                cur["dof_line"] = ln
-            # id, limits (and their continuation lines), bodymass, cofmass: not needed
-        elif section == "hierarchy":
-            if key == "begin":
-                in_hier = True
-            elif key == "end":
-                in_hier = False
-            elif in_hier:
-                if toks[0] in children:
-                    raise err(f"{toks[0]!r} listed twice in :hierarchy", ln)
-                children[toks[0]] = tuple(toks[1:])
-                where[f"hierarchy:{toks[0]}"] = ln
-    if cur is not None:
-        raise err(f"bone {cur.get('name')!r} not closed (truncated?)", len(lines))
-    if "hierarchy" not in seen_sections or "bonedata" not in seen_sections:
-        raise err("missing :bonedata or :hierarchy section", where["end"])
-    names = [b["name"] for b in bones]
-    known = set(names) | {"root"}
-    for par, kids in children.items():
-        for nm in (par, *kids):
-            if nm not in known:
-                raise err(f":hierarchy names an unknown bone {nm!r}", where[f"hierarchy:{par}"])
-    for b in bones:
-        if "dof_line" in b:
-            where[f"dof:{b['name']}"] = b["dof_line"]
-    return AcclaimSkeleton(
-        bones=tuple(names),
-        direction=np.array([b["direction"] for b in bones]).reshape(-1, 3),
-        length=np.array([b["length"] for b in bones], dtype=np.float64),
-        axis=np.array([b["axis"] for b in bones], dtype=np.float64).reshape(-1, 3),
-        axis_order=tuple(b["order"] for b in bones),
-        dof=tuple(b["dof"] for b in bones),
-        root_order=root_order,
-        root_axis=root_axis,
-        root_position=np.array(root_pos),
-        root_orientation=np.array(root_ori),
-        children=children,
-        length_unit=length_unit,
-        degrees=degrees,
-        path=str(p),
-        lines=where,
-    )
+        handler = handlers.get(section or "")
+        if handler is not None:
+            handler(toks[0].lower(), toks, line, ln)
+    if st.cur is not None:
+        raise st.err(f"bone {st.cur.get('name')!r} not closed (truncated?)", len(lines))
+    return st.finish()
+
+
+@dataclass
+class _AsfParser:
+    """The state of :func:`read_asf` while it reads the lines, with one method per section."""
+
+    path: Path
+    where: dict[str, int]
+    length_unit: float = 1.0
+    degrees: bool = True
+    root_order: tuple[str, ...] = ("tx", "ty", "tz", "rx", "ry", "rz")
+    root_axis: str = "XYZ"
+    root_pos: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    root_ori: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    bones: list[dict] = field(default_factory=list)
+    cur: dict | None = None
+    children: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    in_hier: bool = False
+    seen_sections: set[str] = field(default_factory=set)
+
+    def err(self, msg: str, line: int | None = None) -> AcclaimError:
+        return AcclaimError(msg, str(self.path), line)
+
+    def units(self, key: str, toks: list[str], line: str, ln: int) -> None:
+        if key == "length":
+            self.length_unit = _floats(toks[1:], 1, "units length", self.err, ln)[0]
+            if not self.length_unit > 0 or not np.isfinite(INCH / self.length_unit):
+                raise self.err(f"units length must be a positive number (not tiny), got {toks[1]!r}", ln)
+            self.where["units"] = ln
+        elif key == "angle":
+            if len(toks) != 2 or toks[1].lower() not in ("deg", "rad"):
+                raise self.err(f"units angle must be 'deg' or 'rad', got {line!r}", ln)
+            self.degrees = toks[1].lower() == "deg"
+
+    def root(self, key: str, toks: list[str], line: str, ln: int) -> None:
+        if key == "order":
+            ro = tuple(t.lower() for t in toks[1:])
+            if any(t not in _DOFS[:6] for t in ro) or len(set(ro)) != len(ro):
+                raise self.err(f"root order must list distinct TX TY TZ RX RY RZ, got {' '.join(toks[1:])!r}", ln)
+            self.root_order = ro
+        elif key == "axis":
+            if len(toks) != 2:
+                raise self.err("root axis: expected one rotation order", ln)
+            self.root_axis = _order(toks[1], self.err, ln)
+        elif key == "position":
+            self.root_pos = _floats(toks[1:], 3, "root position", self.err, ln)
+        elif key == "orientation":
+            self.root_ori = _floats(toks[1:], 3, "root orientation", self.err, ln)
+
+    def bonedata(self, key: str, toks: list[str], line: str, ln: int) -> None:
+        if key == "begin":
+            if self.cur is not None:
+                raise self.err("'begin' inside a bone", ln)
+            self.cur = {"line": ln, "dof": (), "axis": [0.0, 0.0, 0.0], "order": "XYZ"}
+        elif key == "end":
+            if self.cur is None:
+                raise self.err("'end' without 'begin'", ln)
+            for need in ("name", "direction", "length"):
+                if need not in self.cur:
+                    raise self.err(f"bone starting on line {self.cur['line']} has no {need}", ln)
+            self.bones.append(self.cur)
+            self.cur = None
+        elif self.cur is None:
+            raise self.err(f"unexpected {toks[0]!r} outside a bone", ln)
+        else:
+            self._bone_field(self.cur, key, toks, ln)
+
+    def _bone_field(self, cur: dict, key: str, toks: list[str], ln: int) -> None:
+        if key == "name":
+            if len(toks) != 2:
+                raise self.err("bone name: expected one name", ln)
+            if toks[1] == "root" or any(b["name"] == toks[1] for b in self.bones):
+                raise self.err(f"duplicate bone name {toks[1]!r}", ln)
+            cur["name"] = toks[1]
+            self.where[f"bone:{toks[1]}"] = ln
+        elif key == "direction":
+            d = np.array(_floats(toks[1:], 3, "direction", self.err, ln))
+            n = np.linalg.norm(d)
+            cur["direction"] = d / n if n > 0 else d
+        elif key == "length":
+            cur["length"] = _floats(toks[1:], 1, "length", self.err, ln)[0]
+            if cur["length"] < 0:
+                raise self.err(f"bone length must be >= 0, got {toks[1]!r}", ln)
+        elif key == "axis":
+            cur["axis"] = _floats(toks[1:4], 3, "axis", self.err, ln)
+            if len(toks) != 5:
+                raise self.err("axis: expected three angles and an order", ln)
+            cur["order"] = _order(toks[4], self.err, ln)
+        elif key == "dof":
+            dof = tuple(t.lower() for t in toks[1:])
+            if any(t not in _DOFS for t in dof) or len(set(dof)) != len(dof):
+                raise self.err(f"dof must list distinct rx ry rz tx ty tz l, got {' '.join(toks[1:])!r}", ln)
+            cur["dof"] = dof
+            cur["dof_line"] = ln
+        # id, limits (and their continuation lines), bodymass, cofmass: not needed
+
+    def hierarchy(self, key: str, toks: list[str], line: str, ln: int) -> None:
+        if key == "begin":
+            self.in_hier = True
+        elif key == "end":
+            self.in_hier = False
+        elif self.in_hier:
+            if toks[0] in self.children:
+                raise self.err(f"{toks[0]!r} listed twice in :hierarchy", ln)
+            self.children[toks[0]] = tuple(toks[1:])
+            self.where[f"hierarchy:{toks[0]}"] = ln
+
+    def finish(self) -> AcclaimSkeleton:
+        """The skeleton read, after the checks that need the whole file."""
+        where, bones = self.where, self.bones
+        if "hierarchy" not in self.seen_sections or "bonedata" not in self.seen_sections:
+            raise self.err("missing :bonedata or :hierarchy section", where["end"])
+        names = [b["name"] for b in bones]
+        known = set(names) | {"root"}
+        for par, kids in self.children.items():
+            for nm in (par, *kids):
+                if nm not in known:
+                    raise self.err(f":hierarchy names an unknown bone {nm!r}", where[f"hierarchy:{par}"])
+        for b in bones:
+            if "dof_line" in b:
+                where[f"dof:{b['name']}"] = b["dof_line"]
+        return AcclaimSkeleton(
+            bones=tuple(names),
+            direction=np.array([b["direction"] for b in bones]).reshape(-1, 3),
+            length=np.array([b["length"] for b in bones], dtype=np.float64),
+            axis=np.array([b["axis"] for b in bones], dtype=np.float64).reshape(-1, 3),
+            axis_order=tuple(b["order"] for b in bones),
+            dof=tuple(b["dof"] for b in bones),
+            root_order=self.root_order,
+            root_axis=self.root_axis,
+            root_position=np.array(self.root_pos),
+            root_orientation=np.array(self.root_ori),
+            children=self.children,
+            length_unit=self.length_unit,
+            degrees=self.degrees,
+            path=str(self.path),
+            lines=where,
+        )
 
 
 def _read_amc(path: Path, asf: AcclaimSkeleton) -> tuple[np.ndarray, bool, list[int]]:
@@ -398,9 +424,26 @@ def read_asf_amc(
     if isinstance(fps, bool) or not isinstance(fps, (int, float, np.floating, np.integer)) or not (
             np.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be a positive finite number, got {fps!r}")
-    conv = np.pi / 180.0 if degrees else 1.0
-    ang_conv = np.pi / 180.0 if asf.degrees else 1.0
-    # joints: root then bones, depth first along :hierarchy
+    order, parent_of = _joint_order(asf)
+    skeleton = _skeleton(asf, order, parent_of, scale)
+    root_trans = np.broadcast_to(asf.root_position * scale, (values.shape[0], 3)).copy()
+    for col, c in enumerate(asf.root_order):
+        if c.startswith("t"):
+            with np.errstate(over="ignore"):  # an overflow is refused just below, naming the frame
+                root_trans[:, "xyz".index(c[1])] += values[:, col] * scale
+    bad = ~np.isfinite(root_trans).all(axis=1)
+    if bad.any():
+        f = int(np.flatnonzero(bad)[0])
+        raise AcclaimError("the root position overflows once converted to metres", str(amc), frame_lines[f])
+    rotations = _rotations(asf, values, {nm: i for i, nm in enumerate(order)}, degrees)
+    try:
+        return Motion(skeleton, rotations, root_trans, None, fps, amc.stem)
+    except ValueError as exc:
+        raise AcclaimError(f"invalid motion: {exc}", str(amc), frame_lines[0]) from None
+
+
+def _joint_order(asf: AcclaimSkeleton) -> tuple[list[str], dict[str, str]]:
+    """The joints, root then bones depth first along :hierarchy, and each bone's parent."""
     order: list[str] = []
     parent_of: dict[str, str] = {}
     stack = ["root"]
@@ -420,12 +463,16 @@ def read_asf_amc(
     missing = [b for b in asf.bones if b not in seen]
     if missing:
         raise asf.error(f"bones not reachable from the root in :hierarchy: {missing[:5]}", f"bone:{missing[0]}")
+    return order, parent_of
+
+
+def _skeleton(asf: AcclaimSkeleton, order: list[str], parent_of: dict[str, str], scale: float) -> Skeleton:
+    """The skeleton in metres: a joint's offset is its parent bone's vector, leaves end in end sites."""
     bi = {b: i for i, b in enumerate(asf.bones)}
     jidx = {nm: i for i, nm in enumerate(order)}
-    J, T = len(order), values.shape[0]
     vec = {b: asf.length[bi[b]] * asf.direction[bi[b]] * scale for b in asf.bones}
     parents = np.array([-1] + [jidx[parent_of[nm]] for nm in order[1:]])
-    offsets = np.zeros((J, 3))
+    offsets = np.zeros((len(order), 3))
     offsets[0] = asf.root_position * scale
     for nm in order[1:]:
         par = parent_of[nm]
@@ -440,22 +487,19 @@ def read_asf_amc(
     if not np.isfinite(offsets).all() or not np.isfinite(eso).all():
         raise asf.error("a bone vector overflows once converted to metres", "units")
     try:
-        skeleton = Skeleton(tuple(order), parents, offsets, tuple(channels), esp, eso)
+        return Skeleton(tuple(order), parents, offsets, tuple(channels), esp, eso)
     except ValueError as exc:
         raise asf.error(f"invalid skeleton: {exc}") from None
 
+
+def _rotations(asf: AcclaimSkeleton, values: np.ndarray, jidx: dict[str, int], degrees: bool) -> np.ndarray:
+    """Local rotations ``(T, J, 3, 3)`` from the raw AMC channels: ``C M C^T`` per bone (``C`` its ASF axis)."""
+    T, J = values.shape[0], len(jidx)
+    conv = np.pi / 180.0 if degrees else 1.0
+    ang_conv = np.pi / 180.0 if asf.degrees else 1.0
+    bi = {b: i for i, b in enumerate(asf.bones)}
     rotations = np.empty((T, J, 3, 3))
-    # root
-    root_trans = np.broadcast_to(asf.root_position * scale, (T, 3)).copy()
     rot_cols = [(k, c) for k, c in enumerate(asf.root_order) if c.startswith("r")]
-    for col, c in enumerate(asf.root_order):
-        if c.startswith("t"):
-            with np.errstate(over="ignore"):  # an overflow is refused just below, naming the frame
-                root_trans[:, "xyz".index(c[1])] += values[:, col] * scale
-    bad = ~np.isfinite(root_trans).all(axis=1)
-    if bad.any():
-        f = int(np.flatnonzero(bad)[0])
-        raise AcclaimError("the root position overflows once converted to metres", str(amc), frame_lines[f])
     C0 = _rot(asf.root_orientation * ang_conv, asf.root_axis)
     if rot_cols:
         M = _rot(values[:, [k for k, _ in rot_cols]] * conv, "".join(c[1] for _, c in rot_cols).upper())
@@ -475,7 +519,4 @@ def read_asf_amc(
         Cb = _rot(asf.axis[bi[b]] * ang_conv, asf.axis_order[bi[b]])
         M = _rot(values[:, [k for k, _ in rcols]] * conv, "".join(c[1] for _, c in rcols).upper())
         rotations[:, j] = Cb @ M @ Cb.T
-    try:
-        return Motion(skeleton, rotations, root_trans, None, fps, amc.stem)
-    except ValueError as exc:
-        raise AcclaimError(f"invalid motion: {exc}", str(amc), frame_lines[0]) from None
+    return rotations
