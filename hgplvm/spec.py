@@ -245,6 +245,94 @@ def _node_from_dict(d: Mapping[str, Any], index: int, num_columns: int | None = 
     return NodeSpec(name, q, columns, children, kernel, noise, rows, inducing)
 
 
+def _parents_of(nodes: tuple[NodeSpec, ...], by_name: Mapping[str, NodeSpec]) -> dict[str, list[str]]:
+    """Node name -> the names of its parents; unknown children and self-loops refused."""
+    parents: dict[str, list[str]] = {n.name: [] for n in nodes}
+    for n in nodes:
+        for c in n.children:
+            if c not in by_name:
+                raise SpecError(f"node {n.name!r}: unknown child {c!r}")
+            if c == n.name:
+                raise SpecError(f"node {n.name!r} lists itself as a child (cycle)")
+            parents[c].append(n.name)
+    return parents
+
+
+def _check_acyclic(nodes: tuple[NodeSpec, ...], by_name: Mapping[str, NodeSpec]) -> None:
+    """Refuse a cycle: iterative depth-first search with colours (a chain of thousands of nodes must not
+    overflow the interpreter's stack)."""
+    state: dict[str, int] = {}
+    for start in nodes:
+        if state.get(start.name):
+            continue
+        path: list[str] = [start.name]
+        stack: list[Iterator[str]] = [iter(start.children)]
+        state[start.name] = 1
+        while stack:
+            nxt = next(stack[-1], None)
+            if nxt is None:
+                stack.pop()
+                state[path.pop()] = 2
+                continue
+            s = state.get(nxt, 0)
+            if s == 1:
+                cyc = path[path.index(nxt):] + [nxt]
+                shown = " -> ".join(cyc) if len(cyc) <= 12 else " -> ".join(cyc[:6] + ["..."] + cyc[-5:])
+                raise SpecError(f"cycle in tree spec: {shown}")
+            if s == 0:
+                state[nxt] = 1
+                path.append(nxt)
+                stack.append(iter(by_name[nxt].children))
+
+
+def _check_roots(nodes: tuple[NodeSpec, ...], by_name: Mapping[str, NodeSpec],
+                 parents: Mapping[str, list[str]]) -> None:
+    """At least one root; several parents only for roots that restrict 'rows'; roots with rows partition
+    the frames."""
+    roots = [n.name for n in nodes if not parents[n.name]]
+    if not roots:
+        raise SpecError("tree spec has no root (every node has a parent)")
+    for n in nodes:
+        ps = parents[n.name]
+        if n.rows is not None and ps:
+            raise SpecError(f"node {n.name!r}: only roots may restrict 'rows'")
+        if len(ps) > 1:
+            bad = [p for p in ps if parents[p] or by_name[p].rows is None]
+            if bad:
+                raise SpecError(
+                    f"node {n.name!r} has several parents {ps}; that is allowed only for roots that "
+                    f"each cover a subset of the frames ('rows'); {bad} do not"
+                )
+    with_rows = [r for r in roots if by_name[r].rows is not None]
+    if with_rows and len(with_rows) != len(roots):
+        raise SpecError(f"either every root restricts 'rows' or none does; {with_rows} do, {roots} are roots")
+    if len(roots) > 1 and not with_rows:
+        raise SpecError(
+            f"several roots {roots} without 'rows': roots of one model must partition the frames"
+        )
+    seen: dict[int, str] = {}
+    for r in with_rows:
+        for i in by_name[r].rows or ():
+            if i in seen:
+                raise SpecError(f"frame {i} is covered by roots {seen[i]!r} and {r!r}")
+            seen[i] = r
+    # every descendant of a root must descend from all roots sharing it is not required; but each
+    # non-root node must sit below roots whose rows together cover all frames (checked with N later).
+
+
+def _check_columns(nodes: tuple[NodeSpec, ...], num_columns: int) -> None:
+    """Every column 0 .. D-1 owned by exactly one leaf."""
+    owner: dict[int, str] = {}
+    for n in nodes:
+        for col in n.columns:
+            if col in owner:
+                raise SpecError(f"column {col} is owned by both {owner[col]!r} and {n.name!r}")
+            owner[col] = n.name
+    if num_columns != len(owner):
+        missing = sorted(set(range(num_columns)) - set(owner))
+        raise SpecError(f"columns {missing[:10]} are owned by no leaf (columns must cover 0..D-1)")
+
+
 @dataclass(frozen=True)
 class TreeSpec:
     """A validated tree (or forest) of latent nodes.
@@ -275,77 +363,10 @@ class TreeSpec:
         object.__setattr__(self, "_by_name", by_name)
         if not isinstance(self.root_prior, str) or self.root_prior not in ROOT_PRIORS:
             raise SpecError(f"unknown root_prior {self.root_prior!r}; choose one of {ROOT_PRIORS}")
-        parents: dict[str, list[str]] = {n.name: [] for n in self.nodes}
-        for n in self.nodes:
-            for c in n.children:
-                if c not in by_name:
-                    raise SpecError(f"node {n.name!r}: unknown child {c!r}")
-                if c == n.name:
-                    raise SpecError(f"node {n.name!r} lists itself as a child (cycle)")
-                parents[c].append(n.name)
-        # cycles: iterative depth-first search with colours (a chain of thousands of nodes must not overflow
-        # the interpreter's stack)
-        state: dict[str, int] = {}
-        for start in self.nodes:
-            if state.get(start.name):
-                continue
-            path: list[str] = [start.name]
-            stack: list[Iterator[str]] = [iter(start.children)]
-            state[start.name] = 1
-            while stack:
-                nxt = next(stack[-1], None)
-                if nxt is None:
-                    stack.pop()
-                    state[path.pop()] = 2
-                    continue
-                s = state.get(nxt, 0)
-                if s == 1:
-                    cyc = path[path.index(nxt):] + [nxt]
-                    shown = " -> ".join(cyc) if len(cyc) <= 12 else " -> ".join(cyc[:6] + ["..."] + cyc[-5:])
-                    raise SpecError(f"cycle in tree spec: {shown}")
-                if s == 0:
-                    state[nxt] = 1
-                    path.append(nxt)
-                    stack.append(iter(by_name[nxt].children))
-        roots = [n.name for n in self.nodes if not parents[n.name]]
-        if not roots:
-            raise SpecError("tree spec has no root (every node has a parent)")
-        for n in self.nodes:
-            ps = parents[n.name]
-            if n.rows is not None and ps:
-                raise SpecError(f"node {n.name!r}: only roots may restrict 'rows'")
-            if len(ps) > 1:
-                bad = [p for p in ps if parents[p] or by_name[p].rows is None]
-                if bad:
-                    raise SpecError(
-                        f"node {n.name!r} has several parents {ps}; that is allowed only for roots that "
-                        f"each cover a subset of the frames ('rows'); {bad} do not"
-                    )
-        with_rows = [r for r in roots if by_name[r].rows is not None]
-        if with_rows and len(with_rows) != len(roots):
-            raise SpecError(f"either every root restricts 'rows' or none does; {with_rows} do, {roots} are roots")
-        if len(roots) > 1 and not with_rows:
-            raise SpecError(
-                f"several roots {roots} without 'rows': roots of one model must partition the frames"
-            )
-        if with_rows:
-            seen: dict[int, str] = {}
-            for r in with_rows:
-                for i in by_name[r].rows or ():
-                    if i in seen:
-                        raise SpecError(f"frame {i} is covered by roots {seen[i]!r} and {r!r}")
-                    seen[i] = r
-            # every descendant of a root must descend from all roots sharing it is not required; but each
-            # non-root node must sit below roots whose rows together cover all frames (checked with N later).
-        owner: dict[int, str] = {}
-        for n in self.nodes:
-            for col in n.columns:
-                if col in owner:
-                    raise SpecError(f"column {col} is owned by both {owner[col]!r} and {n.name!r}")
-                owner[col] = n.name
-        if self.num_columns != len(owner):
-            missing = sorted(set(range(self.num_columns)) - set(owner))
-            raise SpecError(f"columns {missing[:10]} are owned by no leaf (columns must cover 0..D-1)")
+        parents = _parents_of(self.nodes, by_name)
+        _check_acyclic(self.nodes, by_name)
+        _check_roots(self.nodes, by_name, parents)
+        _check_columns(self.nodes, self.num_columns)
         object.__setattr__(self, "_parents", {k: tuple(v) for k, v in parents.items()})
 
     # ------------------------------------------------------------------ construction
