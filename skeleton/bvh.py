@@ -29,6 +29,7 @@ from collections.abc import Iterable
 from itertools import chain
 from os import PathLike
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -85,113 +86,130 @@ def _number(tok: str, line: int, what: str, err) -> float:
 
 def _parse_hierarchy(text: str, err) -> tuple[list[_Node], int]:
     """Parse the HIERARCHY section (the text before the MOTION line). Returns nodes and the last line."""
-    toks: list[tuple[str, int]] = []
-    last_line = 1
-    for ln, line in enumerate(text.split("\n"), start=1):
-        for t in line.split():
-            toks.append((t, ln))
-        if line.strip():
-            last_line = ln
-    n = len(toks)
-    pos = 0
-
-    def take(what: str) -> tuple[str, int]:
-        nonlocal pos
-        if pos >= n:
-            raise err(f"hierarchy ends early (truncated?): expected {what}", last_line)
-        t = toks[pos]
-        pos += 1
-        return t
-
-    def expect(word: str) -> int:
-        t, ln = take(repr(word))
-        if t != word:
-            raise err(f"expected {word!r}, got {t!r}", ln)
-        return ln
-
-    expect("HIERARCHY")
-    t, ln = take("'ROOT'")
+    hp = _HierarchyParser(text, err)
+    hp.expect("HIERARCHY")
+    t, ln = hp.take("'ROOT'")
     if t != "ROOT":
         raise err(f"expected 'ROOT', got {t!r}", ln)
-    nodes: list[_Node] = []
-    names: dict[str, int] = {}
-
-    def new_joint(parent: int) -> int:
-        name, ln = take("a joint name")
-        if name in _KEYWORDS:
-            raise err(f"expected a joint name, got the keyword {name!r}", ln)
-        if name in names:
-            raise err(f"duplicate joint name {name!r} (first defined on line {nodes[names[name]].line})", ln)
-        names[name] = len(nodes)
-        nodes.append(_Node(name, parent, ln, False))
-        expect("{")
-        return len(nodes) - 1
-
-    stack = [new_joint(-1)]
-    while stack:
-        top = nodes[stack[-1]]
-        t, ln = take("'}'" if top.is_site else "OFFSET, CHANNELS, JOINT, End Site or '}'")
-        if t == "OFFSET":
-            if top.offset is not None:
-                raise err(f"second OFFSET in {'the end site of ' if top.is_site else ''}{top.name!r}", ln)
-            vals = []
-            for _ in range(3):
-                v, vln = take("three OFFSET numbers")
-                vals.append(_number(v, vln, f"OFFSET of {top.name!r}", err))
-            top.offset = vals
-        elif t == "CHANNELS":
-            if top.is_site:
-                raise err(f"an End Site (under {top.name!r}) cannot have CHANNELS", ln)
-            if top.channels is not None:
-                raise err(f"second CHANNELS in {top.name!r}", ln)
-            c, cln = take("the number of channels")
-            try:
-                count = int(c)
-            except ValueError:
-                raise err(f"CHANNELS of {top.name!r}: expected a channel count, got {c!r}", cln) from None
-            if not 0 <= count <= 6:
-                raise err(f"CHANNELS of {top.name!r}: count must be 0..6, got {count}", cln)
-            chans = []
-            for _ in range(count):
-                c, cln = take(f"{count} channel names")
-                canon = _CANON.get(c.lower())
-                if canon is None:
-                    raise err(f"unknown channel name {c!r} in {top.name!r}; expected one of {CHANNEL_NAMES}", cln)
-                if canon in chans:
-                    raise err(f"channel {canon!r} repeated in {top.name!r}", cln)
-                chans.append(canon)
-            top.channels = tuple(chans)
-        elif t == "JOINT":
-            if top.is_site:
-                raise err(f"an End Site (under {top.name!r}) cannot have child joints", ln)
-            if top.offset is None or top.channels is None:
-                raise err(f"JOINT inside {top.name!r} before its OFFSET and CHANNELS", ln)
-            stack.append(new_joint(stack[-1]))
-        elif t == "End":
-            expect("Site")
-            if top.is_site:
-                raise err(f"an End Site (under {top.name!r}) cannot have an End Site", ln)
-            if top.offset is None or top.channels is None:
-                raise err(f"End Site inside {top.name!r} before its OFFSET and CHANNELS", ln)
-            nodes.append(_Node(top.name, stack[-1], ln, True))
-            expect("{")
-            stack.append(len(nodes) - 1)
-        elif t == "}":
-            if top.offset is None:
-                raise err(f"{'the End Site of ' if top.is_site else 'joint '}{top.name!r} has no OFFSET", ln)
-            if not top.is_site and top.channels is None:
-                raise err(f"joint {top.name!r} has no CHANNELS", ln)
-            stack.pop()
+    hp.stack.append(hp.new_joint(-1))
+    handlers = {"OFFSET": hp.offset, "CHANNELS": hp.channels, "JOINT": hp.joint, "End": hp.end_site,
+                "}": hp.close}
+    while hp.stack:
+        top = hp.nodes[hp.stack[-1]]
+        t, ln = hp.take("'}'" if top.is_site else "OFFSET, CHANNELS, JOINT, End Site or '}'")
+        handler = handlers.get(t)
+        if handler is not None:
+            handler(top, ln)
         elif t == "ROOT":
             raise err("ROOT inside another joint (missing '}'?)", ln)
         else:
             raise err(f"unexpected {t!r} in {top.name!r}", ln)
-    if pos < n:
-        t, ln = toks[pos]
+    if hp.pos < len(hp.toks):
+        t, ln = hp.toks[hp.pos]
         if t == "ROOT":
             raise err("a second ROOT: only one skeleton per file is supported", ln)
         raise err(f"unexpected {t!r} after the hierarchy", ln)
-    return nodes, last_line
+    return hp.nodes, hp.last_line
+
+
+class _HierarchyParser:
+    """The tokens of a HIERARCHY section and the joints read so far (``stack``: the open ones), with one
+    method per keyword."""
+
+    def __init__(self, text: str, err: Any) -> None:
+        self.err = err
+        self.toks: list[tuple[str, int]] = []
+        self.last_line = 1
+        for ln, line in enumerate(text.split("\n"), start=1):
+            for t in line.split():
+                self.toks.append((t, ln))
+            if line.strip():
+                self.last_line = ln
+        self.pos = 0
+        self.nodes: list[_Node] = []
+        self.names: dict[str, int] = {}
+        self.stack: list[int] = []
+
+    def take(self, what: str) -> tuple[str, int]:
+        if self.pos >= len(self.toks):
+            raise self.err(f"hierarchy ends early (truncated?): expected {what}", self.last_line)
+        t = self.toks[self.pos]
+        self.pos += 1
+        return t
+
+    def expect(self, word: str) -> int:
+        t, ln = self.take(repr(word))
+        if t != word:
+            raise self.err(f"expected {word!r}, got {t!r}", ln)
+        return ln
+
+    def new_joint(self, parent: int) -> int:
+        name, ln = self.take("a joint name")
+        if name in _KEYWORDS:
+            raise self.err(f"expected a joint name, got the keyword {name!r}", ln)
+        if name in self.names:
+            raise self.err(f"duplicate joint name {name!r} (first defined on line {self.nodes[self.names[name]].line})", ln)
+        self.names[name] = len(self.nodes)
+        self.nodes.append(_Node(name, parent, ln, False))
+        self.expect("{")
+        return len(self.nodes) - 1
+
+    def offset(self, top: _Node, ln: int) -> None:
+        if top.offset is not None:
+            raise self.err(f"second OFFSET in {'the end site of ' if top.is_site else ''}{top.name!r}", ln)
+        vals = []
+        for _ in range(3):
+            v, vln = self.take("three OFFSET numbers")
+            vals.append(_number(v, vln, f"OFFSET of {top.name!r}", self.err))
+        top.offset = vals
+
+    def channels(self, top: _Node, ln: int) -> None:
+        err = self.err
+        if top.is_site:
+            raise err(f"an End Site (under {top.name!r}) cannot have CHANNELS", ln)
+        if top.channels is not None:
+            raise err(f"second CHANNELS in {top.name!r}", ln)
+        c, cln = self.take("the number of channels")
+        try:
+            count = int(c)
+        except ValueError:
+            raise err(f"CHANNELS of {top.name!r}: expected a channel count, got {c!r}", cln) from None
+        if not 0 <= count <= 6:
+            raise err(f"CHANNELS of {top.name!r}: count must be 0..6, got {count}", cln)
+        chans: list[str] = []
+        for _ in range(count):
+            c, cln = self.take(f"{count} channel names")
+            canon = _CANON.get(c.lower())
+            if canon is None:
+                raise err(f"unknown channel name {c!r} in {top.name!r}; expected one of {CHANNEL_NAMES}", cln)
+            if canon in chans:
+                raise err(f"channel {canon!r} repeated in {top.name!r}", cln)
+            chans.append(canon)
+        top.channels = tuple(chans)
+
+    def joint(self, top: _Node, ln: int) -> None:
+        if top.is_site:
+            raise self.err(f"an End Site (under {top.name!r}) cannot have child joints", ln)
+        if top.offset is None or top.channels is None:
+            raise self.err(f"JOINT inside {top.name!r} before its OFFSET and CHANNELS", ln)
+        self.stack.append(self.new_joint(self.stack[-1]))
+
+    def end_site(self, top: _Node, ln: int) -> None:
+        self.expect("Site")
+        if top.is_site:
+            raise self.err(f"an End Site (under {top.name!r}) cannot have an End Site", ln)
+        if top.offset is None or top.channels is None:
+            raise self.err(f"End Site inside {top.name!r} before its OFFSET and CHANNELS", ln)
+        self.nodes.append(_Node(top.name, self.stack[-1], ln, True))
+        self.expect("{")
+        self.stack.append(len(self.nodes) - 1)
+
+    def close(self, top: _Node, ln: int) -> None:
+        if top.offset is None:
+            raise self.err(f"{'the End Site of ' if top.is_site else 'joint '}{top.name!r} has no OFFSET", ln)
+        if not top.is_site and top.channels is None:
+            raise self.err(f"joint {top.name!r} has no CHANNELS", ln)
+        self.stack.pop()
 
 
 def _build_skeleton(nodes: list[_Node], scale: float, err, line: int) -> Skeleton:
