@@ -421,8 +421,48 @@ def fit_many(
             todo.append(c)
     # the largest inputs (the longest clips) first: less time with workers idle at the end
     todo.sort(key=lambda c: -(c.path.stat().st_size if c.path.is_file() else 0))
+    with _session(client, scheduler, workers, threads) as (cl, desc):
+        summary["scheduler"] = desc
+        rec = _FitRecorder(summary, model_sha, opts, tqdm(total=len(todo), desc="fit", unit="clip",
+                                                          disable=not progress), callback)
+        pending: dict[Any, _Clip] = {}
+        try:
+            if cl is None:
+                _LOADED[model_sha] = model
+                for c in todo:
+                    data = rec.read(c)
+                    if data is not None:
+                        rec.record(c, _fit_task(model_sha, data[0], data[1], opts))
+            else:
+                cl.register_plugin(model_plugin(model_sha, "model", blob, threads))
+                _fit_on_cluster(cl, todo, rec, pending, retries)
+        except BaseException as e:
+            for fut in pending:
+                fut.cancel()
+            summary["interrupted"] = f"{type(e).__name__}: {e}"
+            raise
+        finally:
+            rec.bar.close()
+            _release(cl, model_sha, "model")
+            wall = time.perf_counter() - t0
+            summary["counts"] = {k: len(summary[k]) for k in ("done", "failed", "skipped")}
+            summary["wall_seconds"] = wall
+            summary["clips_per_second"] = len(summary["done"]) / wall if wall > 0 else None
+            summary["load_average"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+            _write_json(summary, out / SUMMARY)
+    return summary
 
-    def record(clip: _Clip, res: Mapping[str, Any]) -> None:
+
+class _FitRecorder:
+    """Writes each clip's result as it arrives: its ``.fit.npz`` and done-marker, its record in the
+    summary, the progress bar, the caller's callback."""
+
+    def __init__(self, summary: dict[str, Any], model_sha: str, opts: Mapping[str, Any], bar: Any,
+                 callback: Callable[[dict[str, Any]], None] | None) -> None:
+        self.summary, self.model_sha, self.opts, self.bar, self.callback = summary, model_sha, opts, bar, callback
+
+    def record(self, clip: _Clip, res: Mapping[str, Any]) -> None:
+        summary = self.summary
         if "error" in res:
             rec = {"input": str(clip.path), "error": f"{clip.path}: {res['error']}", "worker": res.get("worker")}
             summary["failed"].append(rec)
@@ -432,77 +472,54 @@ def fit_many(
             rec = {"input": str(clip.path), "output": str(clip.out), "frames": fit.num_frames,
                    "flagged": int(fit.flagged.sum()), "seconds": float(fit.seconds),
                    "cpu_seconds": float(res["cpu_seconds"]), "worker": res["worker"]}
-            _write_json({**rec, "input_sha256": clip.sha256, "model_sha256": model_sha, "options": opts,
+            _write_json({**rec, "input_sha256": clip.sha256, "model_sha256": self.model_sha, "options": self.opts,
                          "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}, clip.marker)
             summary["done"].append(rec)
-        bar.update(1)
-        bar.set_postfix(failed=len(summary["failed"]), skipped=len(summary["skipped"]))
-        if callback is not None:
-            callback(rec)
+        self.bar.update(1)
+        self.bar.set_postfix(failed=len(summary["failed"]), skipped=len(summary["skipped"]))
+        if self.callback is not None:
+            self.callback(rec)
 
-    def read(clip: _Clip) -> tuple[np.ndarray, np.ndarray | None] | None:
+    def read(self, clip: _Clip) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """The clip's joints and confidences, or None (recorded as failed) for an unreadable file."""
         try:
             return read_joints_file(clip.path)
         except ValueError as e:
-            record(clip, {"error": str(e).removeprefix(f"{clip.path}: ")})
+            self.record(clip, {"error": str(e).removeprefix(f"{clip.path}: ")})
             return None
 
-    with _session(client, scheduler, workers, threads) as (cl, desc):
-        summary["scheduler"] = desc
-        bar = tqdm(total=len(todo), desc="fit", unit="clip", disable=not progress)
-        pending: dict[Any, _Clip] = {}
+
+def _fit_on_cluster(cl: Any, todo: list[_Clip], rec: _FitRecorder, pending: dict[Any, _Clip], retries: int) -> None:
+    """One task per clip on the cluster; inputs are read as the run goes, a few tasks ahead of the workers
+    (``pending``: the futures not yet recorded, for the caller to cancel on an interruption)."""
+    dd = _distributed()
+    n_workers = max(1, len(cl.scheduler_info().get("workers", {})))
+    window = 2 * n_workers + 2
+    queue = iter(todo)
+    ac = dd.as_completed()
+
+    def feed() -> None:
+        while len(pending) < window:
+            c = next(queue, None)
+            if c is None:
+                return
+            data = rec.read(c)
+            if data is None:
+                continue
+            fut = cl.submit(_fit_task, rec.model_sha, data[0], data[1], rec.opts, pure=False, retries=retries,
+                            key=f"hgplvm-fit-{c.path.stem}-{uuid.uuid4().hex[:8]}")
+            pending[fut] = c
+            ac.add(fut)
+
+    feed()
+    for fut in ac:
+        c = pending.pop(fut)
         try:
-            if cl is None:
-                _LOADED[model_sha] = model
-                for c in todo:
-                    data = read(c)
-                    if data is not None:
-                        record(c, _fit_task(model_sha, data[0], data[1], opts))
-            else:
-                dd = _distributed()
-                cl.register_plugin(model_plugin(model_sha, "model", blob, threads))
-                n_workers = max(1, len(cl.scheduler_info().get("workers", {})))
-                window = 2 * n_workers + 2  # inputs are read as the run goes, a few tasks ahead of the workers
-                queue = iter(todo)
-                ac = dd.as_completed()
-
-                def feed() -> None:
-                    while len(pending) < window:
-                        c = next(queue, None)
-                        if c is None:
-                            return
-                        data = read(c)
-                        if data is None:
-                            continue
-                        fut = cl.submit(_fit_task, model_sha, data[0], data[1], opts, pure=False, retries=retries,
-                                        key=f"hgplvm-fit-{c.path.stem}-{uuid.uuid4().hex[:8]}")
-                        pending[fut] = c
-                        ac.add(fut)
-
-                feed()
-                for fut in ac:
-                    c = pending.pop(fut)
-                    try:
-                        res = fut.result()
-                    except Exception as e:  # noqa: BLE001 - retries spent or workers lost: this clip fails
-                        res = {"error": f"{type(e).__name__}: {e}"}
-                    record(c, res)
-                    feed()
-        except BaseException as e:
-            for fut in pending:
-                fut.cancel()
-            summary["interrupted"] = f"{type(e).__name__}: {e}"
-            raise
-        finally:
-            bar.close()
-            _release(cl, model_sha, "model")
-            wall = time.perf_counter() - t0
-            summary["counts"] = {k: len(summary[k]) for k in ("done", "failed", "skipped")}
-            summary["wall_seconds"] = wall
-            summary["clips_per_second"] = len(summary["done"]) / wall if wall > 0 else None
-            summary["load_average"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-            _write_json(summary, out / SUMMARY)
-    return summary
+            res = fut.result()
+        except Exception as e:  # noqa: BLE001 - retries spent or workers lost: this clip fails
+            res = {"error": f"{type(e).__name__}: {e}"}
+        rec.record(c, res)
+        feed()
 
 
 # ---------------------------------------------------------------------------------------------- evaluate_many
