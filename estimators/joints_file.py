@@ -153,35 +153,7 @@ def _read_csv(p: Path) -> tuple[Any, Any, tuple[str, ...], float | None]:
         raise JointsFileError(f"{p}: empty CSV (needs a header row: <point>_x, <point>_y, <point>_z, ...)")
     (_, header), body = rows[0], rows[1:]
     header = [h.strip() for h in header]
-    names: list[str] = []
-    cols: dict[str, dict[str, int]] = {}
-    time_col = None
-    for j, h in enumerate(header):
-        low = h.lower()
-        if low in ("frame", "fnum", "frame_index"):
-            continue
-        if low in ("time", "t", "seconds"):
-            time_col = j
-            continue
-        if low.endswith(_IGNORED_SUFFIXES):
-            continue
-        for suf in ("_x", "_y", "_z", *_CONF_SUFFIXES):
-            if low.endswith(suf) and len(h) > len(suf):
-                name = h[: -len(suf)]
-                if name not in cols:
-                    cols[name] = {}
-                    names.append(name)
-                cols[name]["c" if suf in _CONF_SUFFIXES else suf[1]] = j
-                break
-        else:
-            raise JointsFileError(f"{p}, line {rows[0][0]}: unknown column {h!r} (expected <point>_x, <point>_y, "
-                                  "<point>_z, <point>_confidence, frame, time)")
-    if not names:
-        raise JointsFileError(f"{p}: no <point>_x/_y/_z columns in the header")
-    for n in names:
-        missing = [a for a in "xyz" if a not in cols[n]]
-        if missing:
-            raise JointsFileError(f"{p}: point {n!r} lacks the column(s) {', '.join(f'{n}_{a}' for a in missing)}")
+    names, cols, time_col = _csv_header(p, header, rows[0][0])
     has_conf = [n for n in names if "c" in cols[n]]
     if has_conf and len(has_conf) != len(names):
         raise JointsFileError(f"{p}: confidence columns for some points only (missing for "
@@ -204,6 +176,41 @@ def _read_csv(p: Path) -> tuple[Any, Any, tuple[str, ...], float | None]:
     if C is not None:
         C = np.where(np.isnan(C), 0.0, C)
     return X, C, tuple(names), _fps_of_times(times)
+
+
+def _csv_header(p: Path, header: list[str], line: int) -> tuple[list[str], dict[str, dict[str, int]], int | None]:
+    """The points named in the header (in order), each point's columns (``x``, ``y``, ``z``, ``c``
+    confidence) and the time column."""
+    names: list[str] = []
+    cols: dict[str, dict[str, int]] = {}
+    time_col = None
+    for j, h in enumerate(header):
+        low = h.lower()
+        if low in ("frame", "fnum", "frame_index"):
+            continue
+        if low in ("time", "t", "seconds"):
+            time_col = j
+            continue
+        if low.endswith(_IGNORED_SUFFIXES):
+            continue
+        for suf in ("_x", "_y", "_z", *_CONF_SUFFIXES):
+            if low.endswith(suf) and len(h) > len(suf):
+                name = h[: -len(suf)]
+                if name not in cols:
+                    cols[name] = {}
+                    names.append(name)
+                cols[name]["c" if suf in _CONF_SUFFIXES else suf[1]] = j
+                break
+        else:
+            raise JointsFileError(f"{p}, line {line}: unknown column {h!r} (expected <point>_x, <point>_y, "
+                                  "<point>_z, <point>_confidence, frame, time)")
+    if not names:
+        raise JointsFileError(f"{p}: no <point>_x/_y/_z columns in the header")
+    for n in names:
+        missing = [a for a in "xyz" if a not in cols[n]]
+        if missing:
+            raise JointsFileError(f"{p}: point {n!r} lacks the column(s) {', '.join(f'{n}_{a}' for a in missing)}")
+    return names, cols, time_col
 
 
 def _fps_of_times(times: Sequence[float]) -> float | None:
