@@ -110,62 +110,17 @@ class Skeleton:
 
     def __post_init__(self) -> None:
         names = tuple(self.names)
-        for i, n in enumerate(names):
-            if not isinstance(n, str) or not n or n != n.strip() or any(c.isspace() for c in n):
-                raise ValueError(f"joint {i}: name must be a non-empty string without spaces, got {n!r}")
-        seen: dict[str, int] = {}
-        for i, n in enumerate(names):
-            if n in seen:
-                raise ValueError(f"duplicate joint name {n!r} (joints {seen[n]} and {i})")
-            seen[n] = i
+        seen = _check_names(names)
         J = len(names)
-        if J == 0:
-            raise ValueError("a skeleton needs at least one joint")
-        parents = _frozen_array(self.parents, np.int64, "(J,)", "parents")
-        if parents.shape != (J,):
-            raise ValueError(f"parents must have shape ({J},) to match names, got {parents.shape}")
-        if parents[0] != -1:
-            raise ValueError(f"joint 0 ({names[0]!r}) must be the root (parent -1), got parent {parents[0]}")
-        for i in range(1, J):
-            if not 0 <= parents[i] < i:
-                raise ValueError(
-                    f"joint {i} ({names[i]!r}): parent must be in [0, {i}) (parents before children, "
-                    f"one root), got {parents[i]}"
-                )
+        parents = _check_parents(self.parents, names)
         offsets = _frozen_array(self.offsets, np.float64, "(J, 3)", "offsets")
         if offsets.shape != (J, 3):
             raise ValueError(f"offsets must have shape ({J}, 3), got {offsets.shape}")
         if not np.all(np.isfinite(offsets)):
             bad = int(np.flatnonzero(~np.isfinite(offsets).all(axis=1))[0])
             raise ValueError(f"offsets of joint {bad} ({names[bad]!r}) are not finite: {offsets[bad]}")
-        if self.channels is None:
-            channels = default_channels(J)
-        else:
-            channels = tuple(tuple(c) for c in self.channels)
-        if len(channels) != J:
-            raise ValueError(f"channels must have one entry per joint ({J}), got {len(channels)}")
-        for j, chs in enumerate(channels):
-            for c in chs:
-                if c not in CHANNEL_NAMES:
-                    raise ValueError(
-                        f"joint {j} ({names[j]!r}): unknown channel {c!r}; expected one of {CHANNEL_NAMES}"
-                    )
-            if len(set(chs)) != len(chs):
-                raise ValueError(f"joint {j} ({names[j]!r}): repeated channel in {chs}")
-        esp = _frozen_array(self.end_site_parents, np.int64, "(E,)", "end_site_parents").reshape(-1)
-        eso = _frozen_array(self.end_site_offsets, np.float64, "(E, 3)", "end_site_offsets")
-        if eso.size == 0:
-            eso = np.zeros((0, 3))
-            eso.setflags(write=False)
-        if eso.shape != (esp.shape[0], 3):
-            raise ValueError(
-                f"end_site_offsets must have shape ({esp.shape[0]}, 3) to match end_site_parents, got {eso.shape}"
-            )
-        if esp.size and (esp.min() < 0 or esp.max() >= J):
-            raise ValueError(f"end_site_parents must be joint indices in [0, {J}), got {esp.tolist()}")
-        if not np.all(np.isfinite(eso)):
-            raise ValueError("end_site_offsets are not finite")
-        esp.setflags(write=False)
+        channels = _check_channels(self.channels, names)
+        esp, eso = _check_end_sites(self.end_site_parents, self.end_site_offsets, J)
         object.__setattr__(self, "names", names)
         object.__setattr__(self, "parents", parents)
         object.__setattr__(self, "offsets", offsets)
@@ -333,6 +288,74 @@ def _rotation_error(R: np.ndarray) -> np.ndarray:
     e = np.maximum(e, np.abs(np.cross(c0, c1) - c2).max(-1))
     return e
 
+
+
+def _check_names(names: tuple[str, ...]) -> dict[str, int]:
+    """Joint name -> index; names non-empty, without spaces, unique; at least one."""
+    for i, n in enumerate(names):
+        if not isinstance(n, str) or not n or n != n.strip() or any(c.isspace() for c in n):
+            raise ValueError(f"joint {i}: name must be a non-empty string without spaces, got {n!r}")
+    seen: dict[str, int] = {}
+    for i, n in enumerate(names):
+        if n in seen:
+            raise ValueError(f"duplicate joint name {n!r} (joints {seen[n]} and {i})")
+        seen[n] = i
+    if not names:
+        raise ValueError("a skeleton needs at least one joint")
+    return seen
+
+
+def _check_parents(raw: Any, names: tuple[str, ...]) -> np.ndarray:
+    """``(J,)`` parents, frozen: joint 0 the root, every other joint's parent before it."""
+    J = len(names)
+    parents = _frozen_array(raw, np.int64, "(J,)", "parents")
+    if parents.shape != (J,):
+        raise ValueError(f"parents must have shape ({J},) to match names, got {parents.shape}")
+    if parents[0] != -1:
+        raise ValueError(f"joint 0 ({names[0]!r}) must be the root (parent -1), got parent {parents[0]}")
+    for i in range(1, J):
+        if not 0 <= parents[i] < i:
+            raise ValueError(
+                f"joint {i} ({names[i]!r}): parent must be in [0, {i}) (parents before children, "
+                f"one root), got {parents[i]}"
+            )
+    return parents
+
+
+def _check_channels(raw: Any, names: tuple[str, ...]) -> tuple[tuple[str, ...], ...]:
+    """Each joint's BVH channels (default: :func:`default_channels`), known names, none repeated."""
+    J = len(names)
+    channels = default_channels(J) if raw is None else tuple(tuple(c) for c in raw)
+    if len(channels) != J:
+        raise ValueError(f"channels must have one entry per joint ({J}), got {len(channels)}")
+    for j, chs in enumerate(channels):
+        for c in chs:
+            if c not in CHANNEL_NAMES:
+                raise ValueError(
+                    f"joint {j} ({names[j]!r}): unknown channel {c!r}; expected one of {CHANNEL_NAMES}"
+                )
+        if len(set(chs)) != len(chs):
+            raise ValueError(f"joint {j} ({names[j]!r}): repeated channel in {chs}")
+    return channels
+
+
+def _check_end_sites(raw_parents: Any, raw_offsets: Any, J: int) -> tuple[np.ndarray, np.ndarray]:
+    """End-site parents ``(E,)`` (joint indices) and offsets ``(E, 3)`` (finite), frozen."""
+    esp = _frozen_array(raw_parents, np.int64, "(E,)", "end_site_parents").reshape(-1)
+    eso = _frozen_array(raw_offsets, np.float64, "(E, 3)", "end_site_offsets")
+    if eso.size == 0:
+        eso = np.zeros((0, 3))
+        eso.setflags(write=False)
+    if eso.shape != (esp.shape[0], 3):
+        raise ValueError(
+            f"end_site_offsets must have shape ({esp.shape[0]}, 3) to match end_site_parents, got {eso.shape}"
+        )
+    if esp.size and (esp.min() < 0 or esp.max() >= J):
+        raise ValueError(f"end_site_parents must be joint indices in [0, {J}), got {esp.tolist()}")
+    if not np.all(np.isfinite(eso)):
+        raise ValueError("end_site_offsets are not finite")
+    esp.setflags(write=False)
+    return esp, eso
 
 @dataclass(frozen=True, eq=False)
 class Motion:
