@@ -22,6 +22,7 @@ never computes an ``O(n^2)`` variance.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
@@ -38,25 +39,31 @@ if TYPE_CHECKING:
 __all__ = ["Decoder", "GPMean", "TreeDecoder", "LinearDecoder", "PoolDecoder", "make_decoder"]
 
 
+#: ``log2(e)``: the kernel's exponent is scaled by it once, so that ``exp(E) = exp2(E log2 e)`` (torch's CPU
+#: ``exp2`` is faster than its ``exp``, bench/RESULTS.md; the result agrees to float rounding)
+LOG2E = 1.0 / math.log(2.0)
+
+
 class _RBFMeanFn(torch.autograd.Function):
     """``exp(xs Xs^T - |Xs|^2/2 - |xs|^2/2) @ A`` with a fused backward (gradient for ``xs`` only).
 
     The exponent is one product of augmented matrices, ``[xs, -|xs|^2/2, 1] @ [Xs^T; 1; -|Xs|^2/2]``, so
-    the kernel block ``K`` (rows, n) costs one ``mm`` and an in-place ``exp``; then ``K @ A`` (n, d).
-    Backward: ``G = (dM A^T) * K``, ``d[xs, s, 1] = G [Xs, 1, -|Xs|^2/2]`` and ``d xs = d_xs - xs * d_s``.
-    Rows go in blocks so that a block of ``K`` stays in cache between its uses.
+    the kernel block ``K`` (rows, n) costs one ``mm`` and an in-place ``exp2`` (the right factor comes
+    pre-multiplied by ``log2 e``: ``Xa2T``); then ``K @ A`` (n, d). Backward: ``G = (dM A^T) * K``,
+    ``d[xs, s, 1] = G [Xs, 1, -|Xs|^2/2]`` (the unscaled ``XaT``: ``d exp2(E log2 e) / dE = K``) and
+    ``d xs = d_xs - xs * d_s``. Rows go in blocks so that a block of ``K`` stays in cache between its uses.
     """
 
     #: rows per block
     block = 128
 
     @staticmethod
-    def forward(ctx, xs, XaT, A):  # type: ignore[override]
+    def forward(ctx, xs, XaT, Xa2T, A):  # type: ignore[override]
         xa = torch.cat([xs, -0.5 * (xs * xs).sum(-1, keepdim=True), torch.ones_like(xs[:, :1])], dim=1)
         out = xs.new_empty(xs.shape[0], A.shape[1])
         Ks = []
         for i in range(0, xs.shape[0], _RBFMeanFn.block):
-            K = torch.mm(xa[i:i + _RBFMeanFn.block], XaT).exp_()
+            K = torch.mm(xa[i:i + _RBFMeanFn.block], Xa2T).exp2_()
             torch.mm(K, A, out=out[i:i + _RBFMeanFn.block])
             Ks.append(K)
         ctx.save_for_backward(xs, XaT, A, *Ks)
@@ -73,7 +80,7 @@ class _RBFMeanFn(torch.autograd.Function):
             G = torch.mm(dM[sl], At).mul_(K)
             torch.mm(G, Xa, out=dxa[sl])
         dxs = dxa[:, :q] - xs * dxa[:, q:q + 1]
-        return dxs, None, None
+        return dxs, None, None, None
 
 
 class GPMean:
@@ -103,6 +110,7 @@ class GPMean:
                 half_sq = 0.5 * (Xs**2).sum(-1)
                 # augmented (q + 2, n): [Xs^T; 1; -|Xs|^2 / 2]
                 self.XaT = torch.cat([Xs.T, torch.ones_like(half_sq)[None], -half_sq[None]]).contiguous()
+                self.Xa2T = (self.XaT * LOG2E).contiguous()
                 self.A = (post.alpha * node.outputscale.detach()).to(dtype)  # (n, d)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -112,7 +120,7 @@ class GPMean:
             return m.to(x.dtype)
         batch = x.shape[:-1]
         xs = x.reshape(-1, x.shape[-1]).to(self.dtype) * self.inv_ls
-        m = _RBFMeanFn.apply(xs, self.XaT, self.A)
+        m = _RBFMeanFn.apply(xs, self.XaT, self.Xa2T, self.A)
         return m.reshape(*batch, -1).to(x.dtype)
 
     def variance(self, x: torch.Tensor) -> torch.Tensor:

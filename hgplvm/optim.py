@@ -99,20 +99,24 @@ def batched_lbfgs(
         if rows.numel() == 0:
             break
         gr = g[rows]
+        # the active rows' memory, gathered once (all rows active: the memory itself)
+        if rows.numel() == B:
+            Sr, Yr, rhor, vr = S, Y, rho, valid
+        else:
+            Sr, Yr, rhor, vr = S[:, rows], Y[:, rows], rho[:, rows], valid[:, rows]
+        vm = vr.to(dt)
         # two-loop recursion, newest pair first
         q = gr.clone()
         alphas = []
         order = [(head - 1 - k) % history for k in range(history)]
         for h in order:
-            vm = valid[h, rows].to(dt)
-            a = rho[h, rows] * (S[h, rows] * q).sum(-1) * vm
-            q = q - a[:, None] * Y[h, rows]
+            a = rhor[h] * (Sr[h] * q).sum(-1) * vm[h]
+            q = q - a[:, None] * Yr[h]
             alphas.append(a)
         r = q * gamma[rows, None]
         for h, a in zip(reversed(order), reversed(alphas), strict=True):
-            vm = valid[h, rows].to(dt)
-            b = rho[h, rows] * (Y[h, rows] * r).sum(-1) * vm
-            r = r + (a - b)[:, None] * S[h, rows]
+            b = rhor[h] * (Yr[h] * r).sum(-1) * vm[h]
+            r = r + (a - b)[:, None] * Sr[h]
         d = -r
         gd = (gr * d).sum(-1)
         reset = ~(gd < 0)
@@ -120,7 +124,8 @@ def batched_lbfgs(
             d = torch.where(reset[:, None], -gr, d)
             gd = torch.where(reset, -(gr * gr).sum(-1), gd)
             valid[:, rows[reset]] = False
-        fresh = ~valid[:, rows].any(0)
+            vr = valid[:, rows]
+        fresh = ~vr.any(0)
         step = torch.where(fresh, 1.0 / gr.abs().sum(-1).clamp_min(1.0), torch.ones_like(gd))
         # Armijo backtracking, only the rows still searching are evaluated
         x_r, f_r = x[rows], f[rows]
