@@ -8,7 +8,8 @@ folder, the fitting section's split) with the multi-start default and with the e
 Test clips are never read.
 
 Run: ``python bench/bench_encoder.py --model MODEL [--hidden 256,256] [--steps 800] [--tune-steps 800]
-[--draws 6] [--every 20] [--refine 0,5,10] [--save OUT]``
+[--draws 6] [--every 20] [--refine 0,5,10,10s1] [--save OUT]`` (``KsP``: the encoder's start and the
+multi-start's ``P`` best, ``K`` iterations, hypotheses combined: fit option ``encoder_starts=P``)
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def main() -> None:
     ap.add_argument("--tune-steps", type=int, default=800)
     ap.add_argument("--draws", type=int, default=6)
     ap.add_argument("--every", type=int, default=20, help="extra poses: every k-th frame of the other training clips")
-    ap.add_argument("--refine", default="0,5,10")
+    ap.add_argument("--refine", default="0,5,10", help="K or KsP items (see the module docstring)")
     ap.add_argument("--no-starts", action="store_true", help="skip the multi-start reference")
     ap.add_argument("--save", default=None, help="write the model with the encoder here")
     args = ap.parse_args()
@@ -79,15 +80,18 @@ def main() -> None:
     fit_to_joints(dm, X[:4], C[:4])
     fit_to_joints(dm, X[:4], C[:4], init="encoder", refine=2)
     configs = [] if args.no_starts else [("starts", {})]
-    configs += [(f"enc{k}", {"init": "encoder", "refine": int(k)}) for k in args.refine.split(",")]
+    for item in args.refine.split(","):  # K (encoder start + K iterations) or KsP (and P multi-start starts)
+        k, _, p = item.partition("s")
+        configs.append((f"enc{item}", {"init": "encoder", "refine": int(k), "encoder_starts": int(p or 0)}))
     for name, kw in configs:
         l0 = os.getloadavg()[0]
         t0 = time.perf_counter()
         res = fit_to_joints(dm, X, C, **kw)
         dt = time.perf_counter() - t0
         sc = score_frames(res.joints, G, visible=~O, occluded=O, parts=pp, skeleton=sk)
-        print(f"{name:<8}{X.shape[0] / dt:9.1f} fps {sc['mpjpe']:7.1f}{sc['mpjpe_visible']:7.1f}"
-              f"{sc['mpjpe_occluded']:7.1f}   load {l0:.1f}", flush=True)
+        evals = sum(v for k, v in res.timings.items() if k.endswith("_row_evals"))
+        print(f"{name:<8}{X.shape[0] / dt:9.1f} fps {evals:6.1f} evals/frame {sc['mpjpe']:7.2f}{sc['mpjpe_visible']:7.2f}"
+              f"{sc['mpjpe_occluded']:7.2f}   load {l0:.1f}", flush=True)
 
 
 if __name__ == "__main__":

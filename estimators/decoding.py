@@ -259,6 +259,11 @@ class TreeDecoder(Decoder):
             self._res_var = rv * self.residual**2
         cols = torch.cat([model.leaf_columns(leaf) for leaf in spec.leaves])
         self._perm = torch.argsort(cols)
+        # leaves whose columns are contiguous blocks (the dog layout's) concatenate in column order: no gather
+        first = {leaf: model.leaf_columns(leaf) for leaf in spec.leaves}
+        order = sorted(spec.leaves, key=lambda leaf: int(first[leaf][0]) if first[leaf].numel() else -1)
+        blocks = torch.cat([first[leaf] for leaf in order])
+        self._leaf_order = order if torch.equal(blocks, torch.arange(blocks.numel())) else None
         self._scale = model.Y_scale.detach()
         self._mean = model.Y_mean.detach()
         self._train = model.latents
@@ -295,8 +300,10 @@ class TreeDecoder(Decoder):
 
     def features(self, z: Mapping[str, torch.Tensor]) -> torch.Tensor:
         lat = self.all_latents(z)
-        outs = [self.means[leaf](lat[leaf]) for leaf in self.model.spec.leaves]
-        Yn = torch.cat(outs, dim=-1)[..., self._perm]
+        if self._leaf_order is not None:
+            Yn = torch.cat([self.means[leaf](lat[leaf]) for leaf in self._leaf_order], dim=-1)
+        else:
+            Yn = torch.cat([self.means[leaf](lat[leaf]) for leaf in self.model.spec.leaves], dim=-1)[..., self._perm]
         if self.residual > 0:
             Yn = Yn + z["residual"]
         return Yn * self._scale.to(Yn.dtype) + self._mean.to(Yn.dtype)

@@ -323,14 +323,19 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
                 timings: dict[str, float], keep_unseen: bool = True) -> Any:
     """The encoder path of :func:`~estimators.fitting.fit_to_joints`: latents from the encoder, the rigid
     transform in closed form (the multi-start's robust re-alignment), then ``refine`` iterations of the
-    all-latent stage. Returns the :class:`~estimators.fit_state.FrameFits` of the fitted frames (start index
-    -1: no training start)."""
+    all-latent stage. With ``encoder_starts = P > 0`` (fit option) the ``P`` best starts of the multi-start's
+    search are refined beside the encoder's and the ``1 + P`` hypotheses of a frame are combined as in the
+    multi-start (``combine``). Returns the :class:`~estimators.fit_state.FrameFits` of the fitted frames
+    (start index -1: the encoder's start)."""
     from .fit_problem import StageProblem
     from .fit_state import FrameFits, Hypotheses
 
     t0 = time.perf_counter()
     opt = fitter.opt
     B = frames.numel()
+    P = int(opt.encoder_starts) if refine > 0 else 0
+    if P > opt.starts:
+        raise ValueError(f"encoder_starts ({P}) must be at most starts ({opt.starts})")
     a, w = fitter.y[frames], fitter.w[frames]
     canon, _, _ = enc.canonicalise(a.double(), w.double(), fitter.u.double(), fitter.U.double(),
                                    fitter.sigma.double(), opt.loss, opt.loss_scale)
@@ -348,27 +353,56 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
         prob = StageProblem(fitter, decoder, frames, R)
         f = prob(prob.pack(z, t), rows)
     state = Hypotheses(z, R, t, f)
+    pool = torch.full((B,), -1, dtype=torch.int64)
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
-    if refine > 0:
-        t1 = time.perf_counter()
-        run = fitter.run_stage(decoder, state, frames, refine, "fine", progress, ref)
-        new = run.hypotheses
-        if keep_unseen:
-            # a leaf without a visible point keeps the encoder's latent: trained on the decoded pose, it is
-            # the network's estimate of the unseen part, where the refinement only pulls it to the prior mode
-            unseen = _unseen_leaves(fitter, frames)
-            lat = {k: torch.where(unseen[k][:, None], z[k], v) if k in unseen else v for k, v in new.latents.items()}
-            with torch.no_grad():
-                p2 = StageProblem(fitter, decoder, frames, new.rotation)
-                f2 = p2(p2.pack(lat, new.translation), rows)
-            new = Hypotheses(lat, new.rotation, new.translation, f2)
-            state = new.where(torch.isfinite(new.objective), state)
-        else:
-            state = new.where(torch.isfinite(new.objective) & (new.objective <= state.objective), state)
-        timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t1
-        timings["fine_row_evals"] = timings.get("fine_row_evals", 0.0) + run.evaluations / max(1, B)
+    if refine <= 0:
+        return FrameFits(Hypotheses(z, R, t, state.finite_objective()), pool, decoder, None)
+    H = 1 + P
+    if P:
+        t2 = time.perf_counter()
+        pick, Rp, tp = fitter.select_starts(decoder, frames, None)  # sorted best first
+        pick, Rp, tp = pick[:, :P], Rp[:, :P], tp[:, :P]
+        zp = {k: v.to(fitter.dtype) for k, v in decoder.pool_latents(pick.reshape(-1)).items()}
+
+        def rows_of(e: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # frame-major: the encoder's row first
+            return torch.cat([e[:, None], s.reshape(B, P, *e.shape[1:])], 1).reshape(B * H, *e.shape[1:])
+
+        state = Hypotheses({k: rows_of(v, zp[k]) for k, v in z.items()}, rows_of(R, Rp), rows_of(t, tp),
+                           rows_of(f, torch.zeros(B * P, dtype=f.dtype)))
+        if ref is not None:
+            ref = {n: rows_of(v, pick) for n, v in ref.items()}
+        pool = rows_of(pool, pick)
+        timings["starts"] = timings.get("starts", 0.0) + time.perf_counter() - t2
+    t1 = time.perf_counter()
+    data_rows = frames.repeat_interleave(H)
+    run = fitter.run_stage(decoder, state, data_rows, refine, "fine", progress, ref)
+    new = run.hypotheses
+    if keep_unseen:
+        # a leaf without a visible point keeps the encoder's latent: trained on the decoded pose, it is
+        # the network's estimate of the unseen part, where the refinement only pulls it to the prior mode
+        own = torch.arange(B * H) % H == 0  # the encoder's rows
+        unseen = {k: v.repeat_interleave(H) & own for k, v in _unseen_leaves(fitter, frames).items()}
+        lat = {k: torch.where(unseen[k][:, None], state.latents[k], v) if k in unseen else v
+               for k, v in new.latents.items()}
+        with torch.no_grad():
+            p2 = StageProblem(fitter, decoder, data_rows, new.rotation)
+            f2 = p2(p2.pack(lat, new.translation), torch.arange(B * H))
+        new = Hypotheses(lat, new.rotation, new.translation, f2)
+        state = new.where(torch.isfinite(new.objective), state)
+    else:
+        state = new.where(torch.isfinite(new.objective) & (new.objective <= state.objective), state)
+    timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t1
+    timings["fine_row_evals"] = timings.get("fine_row_evals", 0.0) + run.evaluations / max(1, B)
     state = Hypotheses(state.latents, state.rotation, state.translation, state.finite_objective())
-    return FrameFits(state, torch.full((B,), -1, dtype=torch.int64), decoder, None)
+    if H == 1:
+        return FrameFits(state, pool, decoder, None)
+    from .fitting import _combine
+
+    fs = state.objective.reshape(B, H)
+    best = fs.argmin(1)
+    sel = torch.arange(B) * H + best
+    combined = _combine(fitter, decoder, state, pool, frames)
+    return FrameFits(state.take(sel), pool[sel], decoder, combined)
 
 
 # ---------------------------------------------------------------------------------------------- command line

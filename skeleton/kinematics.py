@@ -104,13 +104,14 @@ def forward_kinematics(
         batch = torch.broadcast_shapes(batch, jt.shape[:-2])
     R = R.expand(batch + (J, 3, 3))
     parents = skeleton.parents.tolist()
-    glob: list[torch.Tensor] = [R[..., 0, :, :]]
+    Rj = R.unbind(-3)  # one backward node for all joints (indexing each joint zero-fills a full gradient)
+    glob: list[torch.Tensor] = [Rj[0]]
     pos: list[torch.Tensor] = [root.expand(batch + (3,))]
     for j in range(1, J):
         p = parents[j]
         t = jt[..., j, :] if (jt is not None and mask[j]) else off[..., j, :]
         Gp = glob[p]
-        glob.append(Gp @ R[..., j, :, :])
+        glob.append(Gp @ Rj[j])
         pos.append(pos[p] + (Gp @ t.unsqueeze(-1)).squeeze(-1))
     P = torch.stack(pos, dim=-2)
     G = torch.stack(glob, dim=-3) if include_end_sites or return_global_rotations else None
