@@ -63,6 +63,25 @@ def test_encoder_fit_shapes_and_refinement_lowers_the_objective(encoded, sim, te
     assert rj.joints.shape == (T, 21, 3) and np.isfinite(rj.joints).all()
 
 
+def test_encoder_beside_the_best_multistart_starts_combines_the_hypotheses(encoded, sim):
+    _, dm, _, _ = encoded
+    T = sim.joints.shape[0]
+    alone = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=5)
+    both = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=5, encoder_starts=2)
+    assert both.joints.shape == (T, 27, 3) and np.isfinite(both.joints).all()
+    # each frame's best of three hypotheses (the encoder's among them): a lower objective on average, a
+    # training frame's start where one of the multi-start's won, and a combined pose beside the best one
+    assert both.objective.mean() < alone.objective.mean()
+    assert ((both.start_index == -1) | ((both.start_index >= 0) & (both.start_index < dm.prior.num_frames))).all()
+    assert (both.start_index >= 0).any()
+    assert not np.allclose(both.joints, both.map_joints)
+    assert np.allclose(alone.joints, alone.map_joints)
+    with pytest.raises(ValueError, match="encoder_starts"):
+        fit_to_joints(dm, sim.joints[:2], init="encoder", refine=2, encoder_starts=5)
+    with pytest.raises(ValueError, match="encoder_starts"):
+        fit_to_joints(dm, sim.joints[:2], init="encoder", encoder_starts=-1)
+
+
 def test_model_without_encoder_still_fits_and_names_what_is_missing(tiny_model, sim):
     assert dog_encoder(tiny_model) is None
     res = fit_to_joints(tiny_model, sim.joints[:3], sim.confidence[:3], init="starts")
