@@ -11,7 +11,9 @@ products in float32), ``float64`` (the GP products in float64), ``single`` (1 hy
 (2 starts and hypotheses), ``root`` (root latent only), ``nn`` (nearest neighbour: the best training pose
 after the robust rigid alignment); with a model file that has a dog encoder (``hgplvm train-encoder``):
 ``encoder`` (the encoder alone: its latents decoded and aligned in closed form), ``encK`` (then K
-all-latent L-BFGS iterations, one start, one hypothesis); ``--configs`` picks, ``--option k=v`` adds
+all-latent L-BFGS iterations, one start, one hypothesis), ``encKsP`` (the encoder's start and the
+multi-start's P best starts, K iterations each, the 1 + P hypotheses combined); ``f32`` (poses, FK and
+the optimiser in float32 as well); ``--configs`` picks, ``--option k=v`` adds
 options to all. The model file's size and, with an encoder, the encoder's training time are printed.
 
 Timings are wall-clock on a machine shared with other jobs: the load average before and after each run is
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -44,15 +47,23 @@ CONFIGS = {
     "default": {},
     "nn": {"free": "none"},
     "encoder": {"init": "encoder", "refine": 0},
-    "enc2": {"init": "encoder", "refine": 2},
-    "enc5": {"init": "encoder", "refine": 5},
-    "enc10": {"init": "encoder", "refine": 10},
-    "enc20": {"init": "encoder", "refine": 20},
     "float64": {"gp_dtype": "float64"},
     "single": {"hypotheses": 1},
     "fast": {"starts": 2, "hypotheses": 2},
     "root": {"free": "root", "coarse_iter": 30, "hypotheses": 1},
+    "f32": {"dtype": "float32"},
 }
+
+
+def config(name: str) -> dict:
+    """The options of a configuration: a name of CONFIGS, ``encK`` (the encoder's start and K iterations) or
+    ``encKsP`` (and the multi-start's P best starts, hypotheses combined: ``encoder_starts=P``)."""
+    if name in CONFIGS:
+        return CONFIGS[name]
+    m = re.fullmatch(r"enc(\d+)(?:s(\d+))?", name)
+    if m is None:
+        raise SystemExit(f"unknown config {name!r}: one of {sorted(CONFIGS)}, encK or encKsP")
+    return {"init": "encoder", "refine": int(m.group(1)), "encoder_starts": int(m.group(2) or 0)}
 
 
 def cpu_name() -> str:
@@ -117,7 +128,7 @@ def main() -> None:
     print(f"{'config':<9}{'best fps':>10}{'median':>9}{'start s':>10}{'fit s':>8}{'evals/frame':>13}"
           f"{'all':>7}{'vis':>7}{'occ':>7}   load avg before/after")
     for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
-        opts = {**CONFIGS[name], **extra}
+        opts = {**config(name), **extra}
         fps, res = [], None
         load0 = os.getloadavg()[0]
         for _ in range(args.repeats):

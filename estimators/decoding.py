@@ -131,6 +131,20 @@ class GPMean:
         return v.to(x.dtype)
 
 
+def _gp_means(model: HGPLVM, dtype: torch.dtype) -> dict[str, GPMean]:
+    """Every node's :class:`GPMean` in ``dtype``, built once per model and parameter state and kept beside
+    the model (:func:`estimators._cache.cache_of`): each fit builds its decoders anew."""
+    cache = cache_of(model, "gp_means")
+    version = model._version()
+    if cache.get("version") != version:
+        cache.clear()
+        cache["version"] = version
+    if dtype not in cache:
+        posts = model.posteriors()  # once: its cache check walks every parameter
+        cache[dtype] = {n: GPMean(model, n, dtype, posts) for n in model.spec.top_down()}
+    return dict(cache[dtype])
+
+
 class Decoder:
     """Interface of a motion prior for fitting (see the module docstring)."""
 
@@ -245,8 +259,7 @@ class TreeDecoder(Decoder):
         spec = model.spec
         self.order = list(spec.top_down())
         self.internal = [n for n in self.order if not spec[n].is_leaf]
-        posts = model.posteriors()  # once: its cache check walks every parameter
-        self.means = {n: GPMean(model, n, dtype, posts) for n in self.order}
+        self.means = _gp_means(model, dtype)
         names = [self.root] if free == "root" else self.order
         self.dims = {n: model.node(n).latent_dim for n in names}
         self.num_columns = model.num_columns

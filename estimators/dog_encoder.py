@@ -347,11 +347,11 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
     decoder.set_reference(z, ref)
     rows = torch.arange(B)
     with torch.no_grad():
-        q = fitter.body.points(decoder.features(z)) @ fitter.U.T
+        F = decoder.features(z)
+        q = fitter.body.points(F) @ fitter.U.T
         R, t, _ = fitter._realign(a, w, q, rows[:, None])
         R, t = R[:, 0] @ fitter.U, t[:, 0]
-        prob = StageProblem(fitter, decoder, frames, R)
-        f = prob(prob.pack(z, t), rows)
+        f = StageProblem(fitter, decoder, frames, R).objective(z, R, t, rows, features=F)
     state = Hypotheses(z, R, t, f)
     pool = torch.full((B,), -1, dtype=torch.int64)
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
