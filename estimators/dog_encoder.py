@@ -7,7 +7,8 @@ alignment the multi-start path uses, re-weighted three times by the robust loss)
 into the template's frame. An MLP (:class:`hgplvm.encoder.LatentEncoder`) reads the canonical points and
 their visibility and predicts all node latents. The fit decodes them, aligns the decoded pose to the frame
 the same way, and optionally refines latents and rigid transform by ``refine`` L-BFGS iterations of the
-all-latent objective (one start, one hypothesis).
+all-latent objective: from the encoder's start alone, or (fit option ``encoder_starts``, default 2) beside
+the multi-start's best starts, the frame's hypotheses then combined as in the multi-start.
 
 Training (:func:`train_dog_encoder`): training poses (the model's own training frames, whose latents
 are known, and optionally every k-th frame of the training clips) go through the public protocol's
@@ -49,10 +50,11 @@ __all__ = ["DogEncoder", "ENCODER_NAME", "DEFAULT_REFINE", "train_dog_encoder", 
 #: Name of the dog encoder in a model file.
 ENCODER_NAME = "dog_joints"
 _KIND = "dog_joints_canonical"
-#: Refinement iterations of ``fit_to_joints(init="encoder")`` by default: on the validation split of
-#: training clips 5 iterations took all joints from 43.1 to 34.6 mm at a sixth of the encoder's speed, 10
-#: to 32.4 mm at half of that (bench/RESULTS.md "estimators: the dog encoder").
-DEFAULT_REFINE = 5
+#: Refinement iterations of ``fit_to_joints(init="encoder")`` by default. With the fit option
+#: ``encoder_starts`` (default 2: the encoder's start and the multi-start's two best) it was the setting
+#: within 0.5 mm of the multi-start on the validation split of training clips at three quarters of its
+#: objective evaluations (bench/RESULTS.md "estimators: the dog encoder").
+DEFAULT_REFINE = 10
 
 
 def robust_yaw_align(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Tensor, sigma: torch.Tensor,
@@ -333,9 +335,7 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
     t0 = time.perf_counter()
     opt = fitter.opt
     B = frames.numel()
-    P = int(opt.encoder_starts) if refine > 0 else 0
-    if P > opt.starts:
-        raise ValueError(f"encoder_starts ({P}) must be at most starts ({opt.starts})")
+    P = min(int(opt.encoder_starts), int(opt.starts)) if refine > 0 else 0
     a, w = fitter.y[frames], fitter.w[frames]
     canon, _, _ = enc.canonicalise(a.double(), w.double(), fitter.u.double(), fitter.U.double(),
                                    fitter.sigma.double(), opt.loss, opt.loss_scale)

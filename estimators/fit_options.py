@@ -39,7 +39,7 @@ class FitOptions:
         uniform; ``"softmin"`` weights ``exp(-(f - f_min) / temperature)``; ``"parts"`` softmin for
         visible parts, uniform for unseen ones). ``encoder_starts``: with ``init="encoder"``, this many of
         the multi-start's best starts are refined beside the encoder's start and all are combined as
-        hypotheses (0: the encoder's start alone; at most ``starts``).
+        hypotheses (0: the encoder's start alone; at most ``starts`` are used).
     Optimiser
         ``coarse_iter``: root-only iterations before the all-latent stage (0: start the all-latent stage
         from the training latents of every node); ``fine_iter``: iterations of the main stage;
@@ -69,7 +69,7 @@ class FitOptions:
     prune_iter: int = 5
     hypotheses: int = 4
     combine: str = "mean"
-    encoder_starts: int = 0
+    encoder_starts: int = 2
     temperature: float = 1.0
     coarse_iter: int = 0
     fine_iter: int = 10

@@ -518,8 +518,9 @@ def fit_to_joints(
         the shape model's starting point.
     init
         A previous result: every frame also starts from its last frame (streaming warm start).
-        ``"encoder"``: one start per frame from the model's dog encoder (:mod:`estimators.dog_encoder`)
-        instead of the multi-start, then ``refine`` iterations; ``"starts"`` or None: the multi-start.
+        ``"encoder"``: a start per frame from the model's dog encoder (:mod:`estimators.dog_encoder`)
+        beside the multi-start's ``encoder_starts`` best (fit option, default 2; 0: the encoder's alone),
+        ``refine`` iterations each, the hypotheses combined; ``"starts"`` or None: the multi-start.
     refine
         With ``init="encoder"``: L-BFGS iterations of the all-latent stage from the encoder's start
         (default :data:`estimators.dog_encoder.DEFAULT_REFINE`); 0: the encoder's latents, decoded and

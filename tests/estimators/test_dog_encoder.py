@@ -48,7 +48,7 @@ def test_encoder_fit_shapes_and_refinement_lowers_the_objective(encoded, sim, te
     _, dm, _, _ = encoded
     T = sim.joints.shape[0]
     r0 = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=0)
-    r5 = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=5)
+    r5 = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=5, encoder_starts=0)
     for r in (r0, r5):
         assert r.joints.shape == (T, 27, 3) and np.isfinite(r.joints).all()
         assert (r.start_index == -1).all() and not r.flagged.any()
@@ -66,8 +66,8 @@ def test_encoder_fit_shapes_and_refinement_lowers_the_objective(encoded, sim, te
 def test_encoder_beside_the_best_multistart_starts_combines_the_hypotheses(encoded, sim):
     _, dm, _, _ = encoded
     T = sim.joints.shape[0]
-    alone = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=5)
-    both = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=5, encoder_starts=2)
+    alone = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=5, encoder_starts=0)
+    both = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=5)  # encoder_starts=2: default
     assert both.joints.shape == (T, 27, 3) and np.isfinite(both.joints).all()
     # each frame's best of three hypotheses (the encoder's among them): a lower objective on average, a
     # training frame's start where one of the multi-start's won, and a combined pose beside the best one
@@ -76,8 +76,9 @@ def test_encoder_beside_the_best_multistart_starts_combines_the_hypotheses(encod
     assert (both.start_index >= 0).any()
     assert not np.allclose(both.joints, both.map_joints)
     assert np.allclose(alone.joints, alone.map_joints)
-    with pytest.raises(ValueError, match="encoder_starts"):
-        fit_to_joints(dm, sim.joints[:2], init="encoder", refine=2, encoder_starts=5)
+    # at most `starts` of them
+    one = fit_to_joints(dm, sim.joints[:3], sim.confidence[:3], init="encoder", refine=2, starts=1, encoder_starts=3)
+    assert np.isfinite(one.joints).all()
     with pytest.raises(ValueError, match="encoder_starts"):
         fit_to_joints(dm, sim.joints[:2], init="encoder", encoder_starts=-1)
 
