@@ -122,19 +122,7 @@ def iter_fit(
     progress : bool
         Show a tqdm progress bar.
     """
-    _check_int("max_iter", max_iter, 0)
-    _check_int("history_size", history_size, 1)
-    _check_int("patience", patience, 1)
-    if optimizer not in ("lbfgs", "adam"):
-        raise ValueError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
-    if lr is not None and not _positive(lr):
-        raise ValueError(f"lr must be a positive finite number (or None for the default), got {lr!r}")
-    for name, v in (("tol", tol), ("gtol", gtol)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-    if max_time is not None and (isinstance(max_time, bool) or not isinstance(max_time, (int, float))
-                                 or math.isnan(max_time) or max_time < 0):
-        raise ValueError(f"max_time must be a number of seconds >= 0 (or None), got {max_time!r}")
+    _check_fit_arguments(max_iter, optimizer, lr, tol, patience, gtol, max_time, history_size)
     params = [p for n, p in model.named_parameters() if train_latents or not n.endswith(".Z")]
     N = model.num_frames
     if optimizer == "lbfgs":
@@ -144,45 +132,7 @@ def iter_fit(
         )
     else:
         opt = torch.optim.Adam(params, lr=0.01 if lr is None else lr)
-
-    evals = 0
-    failed = False
-    # The last evaluated point, its loss and (in p.grad) its gradient. torch's L-BFGS run one step at a time
-    # evaluates the closure first at the point where the previous line search ended, and the loop below
-    # needs the objective there too; both are that last evaluation, so it is reused when the parameters
-    # are bitwise the same (they are: L-BFGS moves to x + t d by the same operation it evaluated).
-    last: dict[str, object] = {"x": None, "loss": None}
-
-    def current() -> torch.Tensor:
-        return torch.cat([p.detach().reshape(-1) for p in params])
-
-    def cached() -> torch.Tensor | None:
-        x = last["x"]
-        if x is not None and torch.equal(x, current()):  # type: ignore[arg-type]
-            return last["loss"]  # type: ignore[return-value]
-        return None
-
-    def closure() -> torch.Tensor:
-        nonlocal evals, failed
-        hit = cached()
-        if hit is not None:
-            return hit
-        opt.zero_grad(set_to_none=False)
-        evals += 1
-        last["x"] = None
-        try:
-            loss = -model.log_joint() / N
-        except NotPositiveDefiniteError:
-            failed = True
-            loss = None
-        if loss is None or not torch.isfinite(loss):
-            failed = True
-            # an infinite loss makes the line search back off; the gradient is left at zero
-            return torch.tensor(math.inf, dtype=model.dtype, device=model.device)
-        loss.backward()
-        last["x"], last["loss"] = current(), loss.detach()
-        return loss.detach()
-
+    obj = _Objective(model, params, opt)
     with torch.no_grad():
         f0 = float(-model.log_joint() / N)
     if not math.isfinite(f0):
@@ -197,17 +147,7 @@ def iter_fit(
     step = 0
     try:
         for step in range(1, max_iter + 1):
-            failed = False
-            opt.step(closure)  # type: ignore[arg-type]  # torch's stub types the closure's loss as float; LBFGS takes a tensor
-            hit = cached()
-            if hit is not None:
-                f = float(hit)
-            else:
-                with torch.no_grad():
-                    try:
-                        f = float(-model.log_joint() / N)
-                    except NotPositiveDefiniteError:
-                        f = math.nan
+            f = obj.step()
             finite = math.isfinite(f) and bool(torch.stack([torch.isfinite(p).all() for p in params]).all())
             if not finite:
                 model.load_state_dict(best_state)
@@ -234,7 +174,7 @@ def iter_fit(
                 done = "max_time"
             elif step == max_iter:
                 done = "max_iter"
-            yield FitState(step, -f * N, -f, closure_grad, evals, elapsed, done or "running")
+            yield FitState(step, -f * N, -f, closure_grad, obj.evals, elapsed, done or "running")
             if done:
                 status = done
                 break
@@ -246,7 +186,84 @@ def iter_fit(
     if status in ("max_iter", "max_time", "converged") and prev > best_f:
         model.load_state_dict(best_state)
     if max_iter == 0:
-        yield FitState(0, -f0 * N, -f0, math.nan, evals, 0.0, "max_iter")
+        yield FitState(0, -f0 * N, -f0, math.nan, obj.evals, 0.0, "max_iter")
+
+
+def _check_fit_arguments(max_iter: int, optimizer: str, lr: float | None, tol: float, patience: int, gtol: float,
+                         max_time: float | None, history_size: int) -> None:
+    _check_int("max_iter", max_iter, 0)
+    _check_int("history_size", history_size, 1)
+    _check_int("patience", patience, 1)
+    if optimizer not in ("lbfgs", "adam"):
+        raise ValueError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
+    if lr is not None and not _positive(lr):
+        raise ValueError(f"lr must be a positive finite number (or None for the default), got {lr!r}")
+    for name, v in (("tol", tol), ("gtol", gtol)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+    if max_time is not None and (isinstance(max_time, bool) or not isinstance(max_time, (int, float))
+                                 or math.isnan(max_time) or max_time < 0):
+        raise ValueError(f"max_time must be a number of seconds >= 0 (or None), got {max_time!r}")
+
+
+class _Objective:
+    """The per-frame objective ``-log_joint / N`` for the optimiser, and one optimiser step.
+
+    It keeps the last evaluated point, its loss and (in ``p.grad``) its gradient. torch's L-BFGS run one
+    step at a time evaluates the closure first at the point where the previous line search ended, and
+    the training loop needs the objective there too; both are that last evaluation, so it is reused when
+    the parameters are bitwise the same (they are: L-BFGS moves to x + t d by the same operation it
+    evaluated)."""
+
+    def __init__(self, model: HGPLVM, params: list[torch.nn.Parameter], opt: torch.optim.Optimizer) -> None:
+        self.model, self.params, self.opt = model, params, opt
+        self.N = model.num_frames
+        self.evals = 0
+        self.failed = False
+        self.last_x: torch.Tensor | None = None
+        self.last_loss: torch.Tensor | None = None
+
+    def current(self) -> torch.Tensor:
+        return torch.cat([p.detach().reshape(-1) for p in self.params])
+
+    def cached(self) -> torch.Tensor | None:
+        if self.last_x is not None and torch.equal(self.last_x, self.current()):
+            return self.last_loss
+        return None
+
+    def closure(self) -> torch.Tensor:
+        hit = self.cached()
+        if hit is not None:
+            return hit
+        model = self.model
+        self.opt.zero_grad(set_to_none=False)
+        self.evals += 1
+        self.last_x = None
+        try:
+            loss = -model.log_joint() / self.N
+        except NotPositiveDefiniteError:
+            self.failed = True
+            loss = None
+        if loss is None or not torch.isfinite(loss):
+            self.failed = True
+            # an infinite loss makes the line search back off; the gradient is left at zero
+            return torch.tensor(math.inf, dtype=model.dtype, device=model.device)
+        loss.backward()
+        self.last_x, self.last_loss = self.current(), loss.detach()
+        return loss.detach()
+
+    def step(self) -> float:
+        """One optimiser step; the objective where it ends (NaN where the kernel matrix fails)."""
+        self.failed = False
+        self.opt.step(self.closure)  # type: ignore[arg-type]  # torch's stub types the closure's loss as float; LBFGS takes a tensor
+        hit = self.cached()
+        if hit is not None:
+            return float(hit)
+        with torch.no_grad():
+            try:
+                return float(-self.model.log_joint() / self.N)
+            except NotPositiveDefiniteError:
+                return math.nan
 
 
 def fit(model: HGPLVM, **kwargs) -> list[FitState]:
