@@ -267,14 +267,7 @@ def load(path: str | os.PathLike[str], *, device: torch.device | str | None = No
     enc_tensors = {k: tensors.pop(k) for k in list(tensors) if k.startswith("encoder.")}
 
     def check_tensor(k: str, dt: torch.dtype, shape: tuple[int, ...]) -> torch.Tensor:
-        if k not in tensors:
-            raise ModelFileError(f"{path}: tensor {k!r} is missing")
-        t = tensors[k]
-        if t.dtype != dt:
-            raise ModelFileError(f"{path}: tensor {k!r} has dtype {t.dtype}, expected {dt}")
-        if tuple(t.shape) != shape:
-            raise ModelFileError(f"{path}: tensor {k!r} has shape {tuple(t.shape)}, expected {shape}")
-        return t
+        return _checked_tensor(path, tensors, k, dt, shape)
 
     Yn = check_tensor("Yn", dtype, (N, D))
     if not torch.isfinite(Yn).all():
@@ -292,7 +285,32 @@ def load(path: str | os.PathLike[str], *, device: torch.device | str | None = No
             model = HGPLVM(spec, Yn, init="none", dtype=dtype, device=device, **kwargs, **options)
     except (ValueError, TypeError, RuntimeError, IndexError, KeyError, OverflowError) as e:
         raise ModelFileError(f"{path}: stored data do not fit the stored spec ({str(e)[:300]})") from None
-    expected = model.state_dict()
+    _check_state(path, tensors, model.state_dict())
+    try:
+        model.load_state_dict({k: t.to(device=model.device) for k, t in tensors.items()})
+    except (RuntimeError, ValueError) as e:
+        raise ModelFileError(f"{path}: tensors do not fit the model ({str(e)[:300]})") from None
+    _load_encoders(model, path, meta, enc_tensors)
+    return model
+
+
+def _checked_tensor(path: Path, tensors: Mapping[str, torch.Tensor], k: str, dt: torch.dtype,
+                    shape: tuple[int, ...]) -> torch.Tensor:
+    """``tensors[k]``, which must be there with dtype ``dt`` and ``shape``."""
+    if k not in tensors:
+        raise ModelFileError(f"{path}: tensor {k!r} is missing")
+    t = tensors[k]
+    if t.dtype != dt:
+        raise ModelFileError(f"{path}: tensor {k!r} has dtype {t.dtype}, expected {dt}")
+    if tuple(t.shape) != shape:
+        raise ModelFileError(f"{path}: tensor {k!r} has shape {tuple(t.shape)}, expected {shape}")
+    return t
+
+
+def _check_state(path: Path, tensors: dict[str, torch.Tensor], expected: Mapping[str, torch.Tensor]) -> None:
+    """The file's tensors against the state dict of a model built from its config: the same names, dtypes
+    and shapes, finite values, the fixed ones (constraint bounds, prior parameters) equal to what the
+    config gives, a positive ``Y_scale``. Fixed floating tensors are cast to the model's dtype in place."""
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
     if missing or unexpected:
@@ -303,7 +321,7 @@ def load(path: str | os.PathLike[str], *, device: torch.device | str | None = No
             # constraint bounds and prior parameters: gpytorch keeps them in torch's default dtype, but a
             # model moved with ``.to(dtype)`` (and back) saves them in its own; their values are checked below
             tensors[k] = t.to(v.dtype)
-        check_tensor(k, v.dtype, tuple(v.shape))
+        _checked_tensor(path, tensors, k, v.dtype, tuple(v.shape))
     bad = _nonfinite(tensors, expected)
     if bad is not None:
         raise ModelFileError(f"{path}: tensor {bad!r} contains NaN or inf")
@@ -313,12 +331,6 @@ def load(path: str | os.PathLike[str], *, device: torch.device | str | None = No
                                  f"config's options give ({v.flatten()[:3].tolist()})")
     if not (tensors["Y_scale"] > 0).all():
         raise ModelFileError(f"{path}: tensor 'Y_scale' has an entry <= 0")
-    try:
-        model.load_state_dict({k: t.to(device=model.device) for k, t in tensors.items()})
-    except (RuntimeError, ValueError) as e:
-        raise ModelFileError(f"{path}: tensors do not fit the model ({str(e)[:300]})") from None
-    _load_encoders(model, path, meta, enc_tensors)
-    return model
 
 
 def _check_checksum(path: Path, cfg: Mapping[str, Any], tensors: Mapping[str, torch.Tensor],
