@@ -32,7 +32,7 @@ def as_real_tensor(Y: Any, dtype: torch.dtype, device: Any, what: str) -> torch.
     return torch.as_tensor(arr.astype(np.float64, copy=False), dtype=dtype, device=device)
 
 
-#: Columns whose values vary (max |y - mean|) by no more than this fraction of their magnitude (or of the
+#: Columns whose values vary (``max |y - mean|``) by no more than this fraction of their magnitude (or of the
 #: largest magnitude in Y) never move: they are modelled as constant (their standardised targets are
 #: exactly zero). Columns that do vary must
 #: vary by at least :data:`MIN_SPREAD` and at most :data:`MAX_SPREAD` (squares of Y's units must be finite).
