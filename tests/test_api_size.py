@@ -75,7 +75,7 @@ def _public_functions() -> dict[str, tuple[int, int]]:
 def test_the_walk_finds_the_public_api():
     found = _public_functions()
     # a few that must be there (a walk that finds nothing would pass the test below)
-    for name in ("hgplvm/model.py:HGPLVM.__init__", "hgplvm/plot.py:plot_tree", "skeleton/gaits.py:generate",
+    for name in ("hgplvm/model.py:HGPLVM.__init__", "hgplvm/plot/tree.py:plot_tree", "skeleton/gaits.py:generate",
                  "estimators/fitting.py:fit_to_joints", "estimators/cli/__init__.py:main"):
         assert name in found, name
     assert len(found) > 200, len(found)
