@@ -1,5 +1,5 @@
-"""The public API stays small enough to read: no public function or method over 12 parameters or about
-80 lines.
+"""The code stays small enough to read: no public function or method over 12 parameters or about 80
+lines, no module of the three packages over 700 lines.
 
 Public means: named in the ``__all__`` of a public module (no leading underscore in its path) of
 ``hgplvm``, ``skeleton`` or ``estimators``; for a class, its ``__init__`` and its methods without a
@@ -88,3 +88,14 @@ def test_no_public_function_over_12_parameters_or_80_lines():
     assert not new, f"over {MAX_PARAMETERS} parameters or {MAX_LINES} lines (split it, or group options): {new}"
     stale = sorted(set(EXCEPTIONS) - set(over))
     assert not stale, f"no longer over a limit: remove from EXCEPTIONS: {stale}"
+
+
+MAX_MODULE_LINES = 700
+
+
+def test_no_module_over_700_lines():
+    sizes = {rel.as_posix(): len((ROOT / rel).read_text().splitlines())
+             for pkg in PACKAGES for rel in (f.relative_to(ROOT) for f in (ROOT / pkg).rglob("*.py"))}
+    assert len(sizes) > 80, len(sizes)
+    over = {k: n for k, n in sizes.items() if n > MAX_MODULE_LINES}
+    assert not over, f"modules over {MAX_MODULE_LINES} lines (split by concept): {over}"
