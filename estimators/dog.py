@@ -442,6 +442,22 @@ class DogModel:
         return cls(prior, layout, dict(cfg.get("info", {})), me)
 
 
+def _tree_spec(tree: str | Mapping[str, Any] | TreeSpec, layout: FeatureLayout,
+               latent_dims: int | Mapping[str, int]) -> TreeSpec:
+    """The tree of :func:`train_dog_model`'s ``tree`` argument over ``layout``'s columns."""
+    if isinstance(tree, TreeSpec):
+        return tree
+    if tree == "dog":
+        return dog_tree_spec(layout, latent_dims)
+    if tree == "flat":
+        if not isinstance(latent_dims, int):
+            raise ValueError("a flat tree needs one integer latent_dims")
+        return flat_spec(layout, latent_dims)
+    if isinstance(tree, Mapping):
+        return TreeSpec.from_dict(tree)
+    raise ValueError(f"tree must be 'dog', 'flat', a spec mapping or a TreeSpec, got {tree!r}")
+
+
 def train_dog_model(
     motions: Sequence[Motion],
     *,
@@ -507,18 +523,7 @@ def train_dog_model(
         Ys.append(Y)
         seqs.append(np.full(Y.shape[0], i))
     Y = np.concatenate(Ys)
-    if isinstance(tree, TreeSpec):
-        spec = tree
-    elif tree == "dog":
-        spec = dog_tree_spec(layout, latent_dims)
-    elif tree == "flat":
-        if not isinstance(latent_dims, int):
-            raise ValueError("a flat tree needs one integer latent_dims")
-        spec = flat_spec(layout, latent_dims)
-    elif isinstance(tree, Mapping):
-        spec = TreeSpec.from_dict(tree)
-    else:
-        raise ValueError(f"tree must be 'dog', 'flat', a spec mapping or a TreeSpec, got {tree!r}")
+    spec = _tree_spec(tree, layout, latent_dims)
     opts = dict(model_options or {})
     if opts.get("dynamics") or (isinstance(spec, TreeSpec) and spec.root_prior == "gp_time"):
         opts.setdefault("times", np.concatenate([t for _, t in selection]))
