@@ -297,70 +297,83 @@ class _AsfParser:
 def _read_amc(path: Path, asf: AcclaimSkeleton) -> tuple[np.ndarray, bool, list[int]]:
     """Raw AMC channels ``(T, C)`` in ASF bone order, whether the AMC declared degrees, and the line of
     every frame's number."""
-
-    def err(msg: str, line: int | None = None) -> AcclaimError:
-        return AcclaimError(msg, str(path), line)
-
     try:
         lines = path.read_text(encoding="utf-8", errors="strict").split("\n")
     except UnicodeDecodeError as exc:
-        raise err(f"not UTF-8 text ({exc.reason})", _bad_byte_line(path, exc)) from None
-    width = {"root": len(asf.root_order)}
-    start = {"root": 0}
-    col = len(asf.root_order)
-    for b, d in zip(asf.bones, asf.dof, strict=True):
-        start[b], width[b] = col, len(d)
-        col += len(d)
-    C = col
-    frames: list[np.ndarray] = []
-    frame_lines: list[int] = []
-    filled: np.ndarray | None = None
-    degrees = asf.degrees
-    frame_line = 0
-    expected_frame = None
-
-    def close(ln: int) -> None:
-        if filled is not None and not filled.all():
-            missing = [lbl for lbl, f in zip(asf.channel_labels, filled, strict=True) if not f]
-            raise err(f"frame starting on line {frame_line} lacks {missing[0].split('.')[0]!r}", ln)
-
+        raise AcclaimError(f"not UTF-8 text ({exc.reason})", str(path), _bad_byte_line(path, exc)) from None
+    st = _AmcParser(path, asf)
     for ln, raw in enumerate(lines, start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
         if line.startswith(":"):
             if line.upper() == ":RADIANS":
-                degrees = False
+                st.degrees = False
             elif line.upper() == ":DEGREES":
-                degrees = True
+                st.degrees = True
             continue
         toks = line.split()
         if len(toks) == 1 and toks[0].isascii() and toks[0].isdigit():
-            close(ln)
-            k = int(toks[0])
-            if expected_frame is not None and k != expected_frame:
-                raise err(f"frame {k} follows frame {expected_frame - 1}: frames must be consecutive", ln)
-            expected_frame = k + 1
-            frames.append(np.zeros(C))
-            frame_lines.append(ln)
-            filled = np.zeros(C, dtype=bool)
-            frame_line = ln
-            continue
-        if filled is None:
-            raise err(f"{toks[0]!r} before the first frame number", ln)
+            st.new_frame(int(toks[0]), ln)
+        else:
+            st.bone(toks, ln)
+    st.close(len(lines))
+    if not st.frames:
+        raise st.err("no frames", max(1, len(lines)))
+    return np.stack(st.frames), st.degrees, st.frame_lines
+
+
+class _AmcParser:
+    """The frames of an AMC file read so far (the last one being filled) and the columns of each bone."""
+
+    def __init__(self, path: Path, asf: AcclaimSkeleton) -> None:
+        self.path, self.asf = path, asf
+        self.width = {"root": len(asf.root_order)}
+        self.start = {"root": 0}
+        col = len(asf.root_order)
+        for b, d in zip(asf.bones, asf.dof, strict=True):
+            self.start[b], self.width[b] = col, len(d)
+            col += len(d)
+        self.C = col
+        self.frames: list[np.ndarray] = []
+        self.frame_lines: list[int] = []
+        self.filled: np.ndarray | None = None
+        self.degrees = asf.degrees
+        self.frame_line = 0
+        self.expected_frame: int | None = None
+
+    def err(self, msg: str, line: int | None = None) -> AcclaimError:
+        return AcclaimError(msg, str(self.path), line)
+
+    def close(self, ln: int) -> None:
+        """The frame being filled must have every channel."""
+        if self.filled is not None and not self.filled.all():
+            missing = [lbl for lbl, f in zip(self.asf.channel_labels, self.filled, strict=True) if not f]
+            raise self.err(f"frame starting on line {self.frame_line} lacks {missing[0].split('.')[0]!r}", ln)
+
+    def new_frame(self, k: int, ln: int) -> None:
+        self.close(ln)
+        if self.expected_frame is not None and k != self.expected_frame:
+            raise self.err(f"frame {k} follows frame {self.expected_frame - 1}: frames must be consecutive", ln)
+        self.expected_frame = k + 1
+        self.frames.append(np.zeros(self.C))
+        self.frame_lines.append(ln)
+        self.filled = np.zeros(self.C, dtype=bool)
+        self.frame_line = ln
+
+    def bone(self, toks: list[str], ln: int) -> None:
+        if self.filled is None:
+            raise self.err(f"{toks[0]!r} before the first frame number", ln)
         bone = toks[0]
-        if bone not in width:
-            raise err(f"unknown bone {bone!r}", ln)
-        vals = _floats(toks[1:], width[bone], f"bone {bone!r}", err, ln)
-        s = start[bone]
-        if filled[s : s + width[bone]].any():
-            raise err(f"bone {bone!r} given twice in one frame", ln)
-        frames[-1][s : s + width[bone]] = vals
-        filled[s : s + width[bone]] = True
-    close(len(lines))
-    if not frames:
-        raise err("no frames", max(1, len(lines)))
-    return np.stack(frames), degrees, frame_lines
+        if bone not in self.width:
+            raise self.err(f"unknown bone {bone!r}", ln)
+        w = self.width[bone]
+        vals = _floats(toks[1:], w, f"bone {bone!r}", self.err, ln)
+        s = self.start[bone]
+        if self.filled[s : s + w].any():
+            raise self.err(f"bone {bone!r} given twice in one frame", ln)
+        self.frames[-1][s : s + w] = vals
+        self.filled[s : s + w] = True
 
 
 def read_amc_channels(
