@@ -392,8 +392,28 @@ def parse_bvh(data: bytes | str, unit: str | float = "cm", name: str = "", path:
     motion_line = header.count("\n") + 1
     skeleton = _build_skeleton(nodes, scale, err, motion_line)
 
-    # MOTION header: "Frames: N" and "Frame Time: dt" on the next non-blank lines
-    pos = m.end()
+    num_frames, frame_time, ft_line, pos = _motion_header(data, m.end(), motion_line, err)
+
+    # MOTION rows: numpy's C parser on the whole block; only a file it rejects goes through the
+    # line-by-line checks, which find the first bad line for the error message
+    C = skeleton.num_channels
+    lines = data[pos:].split(b"\n")
+    values = _fast_rows(lines, num_frames, C)
+    if values is None:
+        values = _checked_rows(lines, num_frames, C, ft_line, err)
+    rot, root, jt = _motion_from_channels(skeleton, values, scale)
+    if not (np.isfinite(root).all() and (jt is None or np.isfinite(jt).all())):
+        raise err("a position value overflows once converted to metres", ft_line + 1)
+    try:
+        return Motion(skeleton, rot, root, jt, 1.0 / frame_time, name, values, scale)
+    except ValueError as exc:  # e.g. a frame time so small that the frame rate overflows
+        raise err(f"invalid motion: {exc}", ft_line) from None
+
+
+def _motion_header(data: bytes, pos: int, motion_line: int, err: Any) -> tuple[int, float, int, int]:
+    """The MOTION header after the MOTION line (ending at ``pos``): "Frames: N" and "Frame Time: dt" on the
+    next non-blank lines. Returns the frame count, the frame time (s), the frame time's line and where the
+    rows start."""
     pos = data.find(b"\n", pos)
     pos = len(data) if pos < 0 else pos + 1
     line_no = motion_line
@@ -425,21 +445,7 @@ def parse_bvh(data: bytes | str, unit: str | float = "cm", name: str = "", path:
         raise err(f"frame time is not a number: {mt.group(1)[:30].decode('utf-8', 'replace')!r}", ft_line) from None
     if not (np.isfinite(frame_time) and frame_time > 0):
         raise err(f"frame time must be positive, got {frame_time}", ft_line)
-
-    # MOTION rows: numpy's C parser on the whole block; only a file it rejects goes through the
-    # line-by-line checks, which find the first bad line for the error message
-    C = skeleton.num_channels
-    lines = data[pos:].split(b"\n")
-    values = _fast_rows(lines, num_frames, C)
-    if values is None:
-        values = _checked_rows(lines, num_frames, C, ft_line, err)
-    rot, root, jt = _motion_from_channels(skeleton, values, scale)
-    if not (np.isfinite(root).all() and (jt is None or np.isfinite(jt).all())):
-        raise err("a position value overflows once converted to metres", ft_line + 1)
-    try:
-        return Motion(skeleton, rot, root, jt, 1.0 / frame_time, name, values, scale)
-    except ValueError as exc:  # e.g. a frame time so small that the frame rate overflows
-        raise err(f"invalid motion: {exc}", ft_line) from None
+    return num_frames, frame_time, ft_line, pos
 
 
 def read_bvh(path: str | PathLike[str], unit: str | float = "cm") -> Motion:
