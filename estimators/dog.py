@@ -22,7 +22,7 @@ import os
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ from .baselines import PCAPrior
 
 __all__ = [
     "DOG_TREE",
+    "TrainOptions",
     "dog_tree_spec",
     "flat_spec",
     "DogModel",
@@ -458,31 +459,12 @@ def _tree_spec(tree: str | Mapping[str, Any] | TreeSpec, layout: FeatureLayout,
     raise ValueError(f"tree must be 'dog', 'flat', a spec mapping or a TreeSpec, got {tree!r}")
 
 
-def train_dog_model(
-    motions: Sequence[Motion],
-    *,
-    tree: str | Mapping[str, Any] | TreeSpec = "dog",
-    latent_dims: int | Mapping[str, int] = 3,
-    num_frames: int | None = 2000,
-    every: int | None = None,
-    run: int | None = None,
-    max_iter: int = 300,
-    representation: str = "sixd",
-    parts: Mapping[str, Sequence[str]] | None = None,
-    model_options: Mapping[str, Any] | None = None,
-    seed: int = 0,
-    checkpoint: str | os.PathLike[str] | None = None,
-    checkpoint_every: int = 25,
-    progress: bool = False,
-    on_start: Callable[[HGPLVM], None] | None = None,
-    keep_on_interrupt: bool = False,
-) -> DogModel:
-    """Train a motion prior on motions: features -> H-GPLVM (dog tree, flat, or a given spec) -> L-BFGS.
+@dataclass(frozen=True)
+class TrainOptions:
+    """What :func:`train_dog_model` trains and how (all but the motions and the run's hooks).
 
-    Parameters
+    Attributes
     ----------
-    motions
-        Training motions (one skeleton).
     tree
         ``"dog"`` (the 9-node tree), ``"flat"`` (one node with ``latent_dims`` dimensions; an int), a spec
         mapping (JSON) or a :class:`hgplvm.TreeSpec` over the layout's columns.
@@ -499,24 +481,70 @@ def train_dog_model(
         Part partition (default: the skeleton's built-in dog parts).
     model_options
         Options of :class:`hgplvm.HGPLVM`.
+    seed
+        Seed of the initialisation.
     checkpoint, checkpoint_every
         Save the model so far to ``checkpoint`` every ``checkpoint_every`` iterations (long trainings).
-    on_start
-        Called with the built, untrained model just before training (e.g. to time one objective).
     keep_on_interrupt
         On ``KeyboardInterrupt`` return the model at its best state so far (``info["status"]`` is
         ``"interrupted"``) instead of raising.
     """
+
+    tree: str | Mapping[str, Any] | TreeSpec = "dog"
+    latent_dims: int | Mapping[str, int] = 3
+    num_frames: int | None = 2000
+    every: int | None = None
+    run: int | None = None
+    max_iter: int = 300
+    representation: str = "sixd"
+    parts: Mapping[str, Sequence[str]] | None = None
+    model_options: Mapping[str, Any] | None = None
+    seed: int = 0
+    checkpoint: str | os.PathLike[str] | None = None
+    checkpoint_every: int = 25
+    keep_on_interrupt: bool = False
+
+
+def train_dog_model(
+    motions: Sequence[Motion],
+    options: TrainOptions | None = None,
+    *,
+    progress: bool = False,
+    on_start: Callable[[HGPLVM], None] | None = None,
+    **fields: Any,
+) -> DogModel:
+    """Train a motion prior on motions: features -> H-GPLVM (dog tree, flat, or a given spec) -> L-BFGS.
+
+    Parameters
+    ----------
+    motions
+        Training motions (one skeleton).
+    options
+        What to train and how (:class:`TrainOptions`: the tree, the frames, iterations, checkpoints).
+    progress
+        Show progress bars.
+    on_start
+        Called with the built, untrained model just before training (e.g. to time one objective).
+    **fields
+        :class:`TrainOptions` fields as keywords (``tree="flat"``, ``num_frames=500``, ``max_iter=50``,
+        ...), replacing those of ``options``.
+    """
+    bad = sorted(set(fields) - set(TrainOptions.__dataclass_fields__))
+    if bad:
+        raise TypeError(f"train_dog_model() got unexpected keyword arguments {bad}")
+    o = replace(options or TrainOptions(), **fields)
+    tree, latent_dims, max_iter, seed = o.tree, o.latent_dims, o.max_iter, o.seed
+    checkpoint, checkpoint_every = o.checkpoint, o.checkpoint_every
     if not motions:
         raise ValueError("no training motions")
     sk = motions[0].skeleton
     for m in motions:
         if not m.skeleton.same_topology(sk):
             raise ValueError(f"motion {m.name!r} has another skeleton than {motions[0].name!r}")
-    parts = dict(parts) if parts is not None else parts_for_skeleton(sk)
-    selection = _training_selection(motions, num_frames, every, run)
+    parts = dict(o.parts) if o.parts is not None else parts_for_skeleton(sk)
+    selection = _training_selection(motions, o.num_frames, o.every, o.run)
     frames = [m for m, _ in selection]
-    layout = FeatureLayout.for_skeleton(sk, parts, representation=representation, ignore_joint_translations=True)
+    layout = FeatureLayout.for_skeleton(sk, parts, representation=o.representation, ignore_joint_translations=True)
     Ys, seqs = [], []
     for i, m in enumerate(frames):
         Y, _ = layout.to_features(m)
@@ -524,7 +552,7 @@ def train_dog_model(
         seqs.append(np.full(Y.shape[0], i))
     Y = np.concatenate(Ys)
     spec = _tree_spec(tree, layout, latent_dims)
-    opts = dict(model_options or {})
+    opts = dict(o.model_options or {})
     if opts.get("dynamics") or (isinstance(spec, TreeSpec) and spec.root_prior == "gp_time"):
         opts.setdefault("times", np.concatenate([t for _, t in selection]))
     times = opts.pop("times", None)
@@ -556,7 +584,7 @@ def train_dog_model(
                 DogModel(model, layout, dict(info)).save(checkpoint)
     except KeyboardInterrupt:
         states.close()  # restores the best state seen, wherever the interrupt landed
-        if not keep_on_interrupt:
+        if not o.keep_on_interrupt:
             raise
         fill(last, time.perf_counter() - t0)
         info["status"] = "interrupted"

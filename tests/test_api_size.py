@@ -23,7 +23,6 @@ EXCEPTIONS: dict[str, str] = {
     "estimators/explore/app.py:build_app": "the Dash layout and its callbacks share one closure (the app's state)",
     "hgplvm/optim.py:batched_lbfgs": "one L-BFGS loop over rows with its line search inlined (speed-critical)",
     "estimators/dog_encoder.py:train_dog_encoder": "16 parameters: training options to be grouped (owner: #13)",
-    "estimators/dog.py:train_dog_model": "16 parameters (75 lines): its training options to be grouped into a frozen options class",
 }
 
 
