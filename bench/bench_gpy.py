@@ -11,7 +11,6 @@ Prints per-size rows and the ratios GPy / hgplvm (> 1 means hgplvm is faster).
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 import warnings
@@ -21,6 +20,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench._timing import median_seconds
 from bench.cmu import shared_data_dir
 from hgplvm import HGPLVM, TreeSpec
 
@@ -65,16 +65,6 @@ def theirs(Y: np.ndarray, X0: np.ndarray):
     return m
 
 
-def time_eval(fn, reps: int) -> float:
-    fn()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="500,1000,2000")
@@ -109,8 +99,8 @@ def main() -> None:
             def ev_b(b=b, x=x):
                 b._objective_grads(x)
 
-            ta = time_eval(ev_a, args.reps)
-            tb = time_eval(ev_b, args.reps)
+            ta = median_seconds(ev_a, args.reps)
+            tb = median_seconds(ev_b, args.reps)
             t = time.perf_counter()
             a.fit(max_iter=args.iters, tol=0.0)
             tra = time.perf_counter() - t

@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,16 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import hgplvm.linalg as hl
-
-
-def best(fn, reps: int) -> float:
-    fn()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from bench._timing import median_seconds
 
 
 def spd(n: int, rng: np.random.Generator) -> torch.Tensor:
@@ -80,14 +69,14 @@ def main() -> None:
     rows.append(("fused density fwd+bwd, scipy LAPACK", fused))
     rows.append(("fused density fwd+bwd, torch routines", fused_torch))
     for name, fn in rows:
-        print(f"  {name:<40} {best(fn, args.reps):8.4f} s")
+        print(f"  {name:<40} {median_seconds(fn, args.reps):8.4f} s")
     from scipy.linalg import lapack
     from threadpoolctl import threadpool_limits
 
     K3 = spd(300, rng).numpy()
-    free = best(lambda: lapack.dpotrf(K3.T, lower=0), 20)
+    free = median_seconds(lambda: lapack.dpotrf(K3.T, lower=0), 20)
     with threadpool_limits(1):
-        one = best(lambda: lapack.dpotrf(K3.T, lower=0), 20)
+        one = median_seconds(lambda: lapack.dpotrf(K3.T, lower=0), 20)
     print(f"  potrf n = 300: scipy BLAS unlimited {free * 1e3:.2f} ms, one thread {one * 1e3:.2f} ms")
 
 

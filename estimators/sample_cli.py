@@ -320,18 +320,12 @@ def add_sample_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``sample``; ``argv`` without the leading ``sample`` (it is accepted too)."""
+    """Run ``sample``; ``argv`` without the leading ``sample`` (it is accepted too). The ``hgplvm`` command
+    line's own handling applies: exit 2 with one line for bad input, 1 for anything unexpected, 130 on Ctrl-C."""
+    from .cli import main as cli_main
+
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "sample":
-        argv = argv[1:]
-    parser = argparse.ArgumentParser(prog="hgplvm")
-    add_sample_command(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["sample", *argv])
-    try:
-        return args.func(args)
-    except (ValueError, ImportError) as err:
-        print(f"hgplvm sample: error: {err}", file=sys.stderr)
-        return 2
+    return cli_main(["sample", *(argv[1:] if argv and argv[0] == "sample" else argv)])
 
 
 if __name__ == "__main__":

@@ -224,18 +224,13 @@ def add_frontend_commands(subparsers: argparse._SubParsersAction) -> argparse.Ar
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``frontend`` sub-commands; ``argv`` without the leading ``frontend`` (it is accepted too)."""
+    """Run ``frontend`` sub-commands; ``argv`` without the leading ``frontend`` (it is accepted too). The
+    ``hgplvm`` command line's own handling applies: exit 2 with one line for bad input, 1 for anything
+    unexpected, 130 on Ctrl-C."""
+    from ..cli import main as cli_main
+
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "frontend":
-        argv = argv[1:]
-    parser = argparse.ArgumentParser(prog="hgplvm")
-    add_frontend_commands(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["frontend", *argv])
-    try:
-        return args.frontend_func(args)
-    except ValueError as err:
-        print(f"hgplvm frontend {args.frontend_command}: error: {err}", file=sys.stderr)
-        return 2
+    return cli_main(["frontend", *(argv[1:] if argv and argv[0] == "frontend" else argv)])
 
 
 if __name__ == "__main__":
