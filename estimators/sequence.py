@@ -7,8 +7,11 @@ All frames of a clip are fitted jointly. Per frame the objective of :mod:`estima
 term, the tree as the prior of every node's latent); over time
 
 - the learnt GP dynamics of every node that has them: ``-dynamics_weight * log p(x_1..x_T)``, each step's
-  predictive density given the training pairs (:meth:`hgplvm.dynamics.GPDynamics.trajectory_log_density`;
-  its GP variance held at the starting trajectory, so the hot loop costs ``O(T M q)`` for M training pairs);
+  predictive density given the training pairs (:meth:`hgplvm.dynamics.GPDynamics.trajectory_log_density`),
+  its mean the GP's (second order: from the previous latent and velocity) and its variance fixed during the
+  optimisation, so the hot loop costs ``O(T M q)`` for M training pairs: ``dynamics_variance="noise"`` the
+  learnt step noise alone, ``"reference"`` plus the GP's predictive variance at the starting trajectory
+  (which, for a noisy start far from the training pairs, is the kernel's full output scale: a weak term);
 - a slowly varying rigid transform: ``0.5 |t_{k+1} - 2 t_k + t_{k-1}|^2 / accel^2`` on the translation and
   ``0.5 |R_{k+1} - 2 R_k + R_{k-1}|_F^2 / rot_accel^2`` on the rotation (the dog's path through the scene);
 - a weak acceleration prior on the fitted points, ``0.5 |p_{k+1} - 2 p_k + p_{k-1}|^2 / (joint_accel dt^2)^2``,
@@ -55,6 +58,8 @@ class SequenceOptions:
     ``iters``: L-BFGS iterations per window. ``init``: FitOptions overrides of the per-frame start.
     ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none), a weak
     prior against the jitter of what the dynamics do not cover (nodes without dynamics, the residual).
+    ``dynamics_variance``: the variance of each dynamics step, ``"noise"`` (the learnt step noise) or
+    ``"reference"`` (plus the GP's variance at the start; see the module docstring).
     """
 
     fps: float = 30.0
@@ -66,6 +71,7 @@ class SequenceOptions:
     overlap: int = 30
     iters: int = 40
     init: tuple[tuple[str, Any], ...] = ()
+    dynamics_variance: str = "noise"
 
     @classmethod
     def from_mapping(cls, d: Any) -> SequenceOptions:
@@ -85,6 +91,8 @@ class SequenceOptions:
             raise ValueError(f"fps must be positive, got {out.fps}")
         if out.dynamics_weight < 0 or not out.accel > 0 or not out.rot_accel > 0:
             raise ValueError("dynamics_weight must be >= 0, accel and rot_accel positive")
+        if out.dynamics_variance not in ("noise", "reference"):
+            raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
         if out.window < 3 or not 0 <= out.overlap < out.window:
             raise ValueError(f"window must be >= 3 and 0 <= overlap < window, got {out.window}, {out.overlap}")
         return out
@@ -117,12 +125,14 @@ def _interpolate(values: np.ndarray, known: np.ndarray) -> np.ndarray:
 
 
 def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: Any = None, options: Any = None,
-                 progress: bool = False) -> Any:
+                 progress: bool = False, start: Any = None) -> Any:
     """Fit a whole clip jointly with the model's learnt dynamics (see the module docstring).
 
     Parameters and result as :func:`estimators.fitting.fit_to_joints` (which calls this for
     ``sequence=True`` on a model with dynamics); ``options.sequence_options`` holds
     :class:`SequenceOptions` fields. ``FitResult.flagged`` is all False: every frame is fitted.
+    ``start``: a per-frame fit of the same clip to start from (what stage 1 would compute; benchmarks
+    reuse one across settings).
 
     Raises
     ------
@@ -152,7 +162,10 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     # (1) per-frame start
     init_opt = replace(opt, dynamics=False, smoothness=0.0, sequence=True, **dict(so.init))  # no smoothing yet
     t0 = time.perf_counter()
-    start = F.fit_to_joints(model, X, C, skeleton=sk, options=init_opt, progress=progress)
+    if start is None:
+        start = F.fit_to_joints(model, X, C, skeleton=sk, options=init_opt, progress=progress)
+    elif start.joints.shape != X.shape:
+        raise ValueError(f"start has joints of shape {start.joints.shape}, the clip {X.shape}")
     timings = {"per_frame": time.perf_counter() - t0}
     known = ~start.flagged
     # (2) joint windows
@@ -171,7 +184,7 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     t_all = torch.as_tensor(_interpolate(start.translation, known), dtype=fitter.dtype)
     dyn = prior.dynamics
     posts = {n: prior.dynamics_posterior(n) for n in dyn}
-    means = {n: _DynamicsMean(dyn[n], posts[n], fitter.dtype) for n in dyn}
+    means = {n: _DynamicsMean(dyn[n], posts[n], F._DTYPES[opt.gp_dtype]) for n in dyn}
     out_z = {k: v.clone() for k, v in z_all.items()}
     out_R, out_t = R_all.clone(), t_all.clone()
     out_f = torch.zeros(T, dtype=fitter.dtype)
@@ -214,8 +227,10 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     with torch.no_grad():
         lat0 = dec.all_latents(zw)
         for n, mf in means.items():
-            if n_fr > mf.order:
+            if n_fr > mf.order and so.dynamics_variance == "reference":
                 _, ref_var[n] = mf.dyn.predict(mf.post, _inputs(lat0[n].to(mf.post.Z.dtype), mf.order, dt)[0])
+            elif n_fr > mf.order:
+                ref_var[n] = torch.zeros(n_fr - mf.order, dtype=fitter.dtype)
 
     y, w = fitter.y[frames], fitter.w[frames]
     opt = fitter.opt
@@ -270,27 +285,30 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
 
 class _DynamicsMean:
     """The mean velocity of an RBF + linear dynamics GP as two matrix products (no gpytorch dispatch in the
-    hot loop), in the fitting's dtype; checked against :meth:`hgplvm.dynamics.GPDynamics.predict` in the
-    tests."""
+    hot loop), computed in ``dtype`` (the fit's GP dtype; float32 by default) and returned in the input's
+    dtype; checked against :meth:`hgplvm.dynamics.GPDynamics.predict` in the tests."""
 
     def __init__(self, dyn: Any, post: Any, dtype: torch.dtype) -> None:
         rbf, lin = dyn.kernel.kernels
         with torch.no_grad():
-            self.ls = rbf.base_kernel.lengthscale.detach().reshape(-1).to(dtype)
+            ls = rbf.base_kernel.lengthscale.detach().reshape(-1).double()
+            Z = post.Z.double()
+            self.dtype = dtype
+            self.ls = ls.to(dtype)
             self.os = float(rbf.outputscale.detach())
-            self.lv = lin.variance.detach().reshape(-1).to(dtype)
-            self.Zs = (post.Z / self.ls.to(post.Z.dtype)).to(dtype)
+            self.Zs = (Z / ls).to(dtype)
             self.Z2 = (self.Zs * self.Zs).sum(-1)
-            self.Zl = (post.Z.to(dtype) * self.lv)
+            self.Zl = (Z * lin.variance.detach().reshape(-1).double()).to(dtype)
             self.alpha = post.alpha.to(dtype)
         self.order, self.noise = dyn.order, float(dyn.noise.detach())
         self.dyn, self.post = dyn, post
 
     def __call__(self, z: torch.Tensor) -> torch.Tensor:
-        zs = z / self.ls
+        zz = z.to(self.dtype)
+        zs = zz / self.ls
         d2 = (zs * zs).sum(-1, keepdim=True) - 2 * zs @ self.Zs.T + self.Z2
-        K = self.os * torch.exp(-0.5 * d2.clamp_min(0.0)) + z @ self.Zl.T
-        return K @ self.alpha
+        K = self.os * torch.exp(-0.5 * d2.clamp_min(0.0)) + zz @ self.Zl.T
+        return (K @ self.alpha).to(z.dtype)
 
 
 def _inputs(x: torch.Tensor, order: int, dt: float) -> tuple[torch.Tensor, torch.Tensor]:

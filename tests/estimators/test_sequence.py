@@ -99,3 +99,13 @@ def test_command_line_options():
     a = p.parse_args(["fit", "--model", "m", "--joints", "j.npy", "--out", "o.npz", "--sequence",
                       "--sequence-options", '{"window": 60}'])
     assert a.sequence and a.sequence_options == '{"window": 60}'
+
+
+def test_sequence_options_are_checked():
+    from estimators.sequence import SequenceOptions
+
+    assert SequenceOptions.from_mapping({"dynamics_variance": "reference"}).dynamics_variance == "reference"
+    with pytest.raises(ValueError, match="dynamics_variance"):
+        SequenceOptions.from_mapping({"dynamics_variance": "gp"})
+    with pytest.raises(ValueError, match="window"):
+        SequenceOptions.from_mapping({"window": 10, "overlap": 10})
