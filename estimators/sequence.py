@@ -14,10 +14,10 @@ term, the tree as the prior of every node's latent); over time
   (which, for a noisy start far from the training pairs, is the kernel's full output scale: a weak term);
 - a slowly varying rigid transform: ``0.5 |t_{k+1} - 2 t_k + t_{k-1}|^2 / accel^2`` on the translation and
   ``0.5 |R_{k+1} - 2 R_k + R_{k-1}|_F^2 / rot_accel^2`` on the rotation (the dog's path through the scene);
-- a weak acceleration prior on the fitted points, ``0.5 |p_{k+1} - 2 p_k + p_{k-1}|^2 / (joint_accel dt^2)^2``,
+- an acceleration prior on the fitted points, ``0.5 |p_{k+1} - 2 p_k + p_{k-1}|^2 / (joint_accel dt^2)^2``,
   against the jitter of what the dynamics do not cover (nodes without dynamics, the feature residual);
-- with ``smoothness > 0`` (FitOptions) also the per-frame path's velocity term,
-  ``0.5 smoothness |(p_{k+1} - p_k) / sigma|^2``.
+- the per-frame path's velocity term on the fitted points, ``0.5 smoothness |(p_{k+1} - p_k) / sigma|^2``
+  (``SequenceOptions.smoothness``, or ``FitOptions.smoothness`` when that is positive).
 
 Frames with too few visible joints (per-frame fitting flags and freezes them) are free here: their latents
 start from a linear interpolation between the neighbouring fitted frames, and the dynamics and the
@@ -58,20 +58,27 @@ class SequenceOptions:
     ``iters``: L-BFGS iterations per window. ``init``: FitOptions overrides of the per-frame start.
     ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none), a weak
     prior against the jitter of what the dynamics do not cover (nodes without dynamics, the residual).
+    The defaults were chosen on windows of training clips (bench/RESULTS.md, "whole-clip fitting with learnt
+    dynamics"), with ``smoothness=1`` in FitOptions; there the learnt dynamics of the 2000-frame dog model
+    made every figure worse, so the default ``dynamics_weight`` is 0 (the dynamics' posterior is still
+    built; pass a positive weight to use them).
+    ``smoothness``: weight of the joints' velocity term in the windows (the per-frame path's
+    ``FitOptions.smoothness`` term, which overrides it when positive).
     ``dynamics_variance``: the variance of each dynamics step, ``"noise"`` (the learnt step noise) or
     ``"reference"`` (plus the GP's variance at the start; see the module docstring).
     """
 
     fps: float = 30.0
-    dynamics_weight: float = 1.0
-    accel: float = 0.01
-    rot_accel: float = 0.02
-    joint_accel: float = 30.0
-    window: int = 90
+    dynamics_weight: float = 0.0
+    accel: float = 0.05
+    rot_accel: float = 0.1
+    joint_accel: float = 9.0
+    window: int = 150
     overlap: int = 30
-    iters: int = 40
+    iters: int = 100
+    smoothness: float = 1.0
     init: tuple[tuple[str, Any], ...] = ()
-    dynamics_variance: str = "noise"
+    dynamics_variance: str = "reference"
 
     @classmethod
     def from_mapping(cls, d: Any) -> SequenceOptions:
@@ -91,6 +98,8 @@ class SequenceOptions:
             raise ValueError(f"fps must be positive, got {out.fps}")
         if out.dynamics_weight < 0 or not out.accel > 0 or not out.rot_accel > 0:
             raise ValueError("dynamics_weight must be >= 0, accel and rot_accel positive")
+        if out.smoothness < 0 or out.joint_accel < 0 or out.iters < 1:
+            raise ValueError("smoothness and joint_accel must be >= 0, iters >= 1")
         if out.dynamics_variance not in ("noise", "reference"):
             raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
         if out.window < 3 or not 0 <= out.overlap < out.window:
@@ -226,7 +235,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     ref_var = {}
     with torch.no_grad():
         lat0 = dec.all_latents(zw)
-        for n, mf in means.items():
+        for n, mf in means.items() if so.dynamics_weight > 0 else ():  # weight 0: no dynamics term at all
             if n_fr > mf.order and so.dynamics_variance == "reference":
                 _, ref_var[n] = mf.dyn.predict(mf.post, _inputs(lat0[n].to(mf.post.Z.dtype), mf.order, dt)[0])
             elif n_fr > mf.order:
@@ -234,6 +243,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
 
     y, w = fitter.y[frames], fitter.w[frames]
     opt = fitter.opt
+    smooth = opt.smoothness if opt.smoothness > 0 else so.smoothness
 
     def per_frame(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict, torch.Tensor, torch.Tensor]:
         """The per-frame objective of estimators.fitting (data + tree prior) and the camera-space points."""
@@ -247,9 +257,9 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     def objective(v: torch.Tensor) -> torch.Tensor:
         f, cam, z, R, t = per_frame(v)
         total = f.sum()
-        if n_fr >= 2 and opt.smoothness > 0:  # the per-frame path's smoothing term, when asked for
+        if n_fr >= 2 and smooth > 0:  # the per-frame path's smoothing term
             vel = (cam[1:] - cam[:-1]) / fitter.sigma
-            total = total + 0.5 * opt.smoothness * (vel * vel).sum()
+            total = total + 0.5 * smooth * (vel * vel).sum()
         if n_fr >= 3 and so.joint_accel > 0:
             acc = cam[2:] - 2 * cam[1:-1] + cam[:-2]
             total = total + 0.5 * (acc * acc).sum() / (so.joint_accel * dt * dt) ** 2

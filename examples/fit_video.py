@@ -1,18 +1,23 @@
-"""Fit footage, not lone frames: a leg hidden for a second, filled in by the learnt dynamics.
+"""Fit footage, not lone frames: a leg hidden for a second, per-frame fitting against whole-clip fitting.
 
 The story: the H-GPLVM of the dog is trained with GP dynamics on its latents (``dynamics=`` of
 :class:`hgplvm.HGPLVM`; here on the root and the four leg nodes): within each training clip, the latents of
 consecutive frames follow a learnt velocity field. A MANN test clip the model never saw (``mann-dog/test``;
 a procedural trot when the shared data is missing) gets the simulated keypoint network's noise and
 outliers, and its front-left leg is hidden for one second. Per-frame fitting (``fit_to_joints``) fills the
-hidden leg from the other body parts alone, frame by frame; the whole-clip fit
-(``fit_to_joints(..., sequence=True)``) also knows how the leg moved before and after.
+hidden leg from the other body parts alone, frame by frame; per-frame fitting with smoothing
+(``sequence=True, dynamics=False, smoothness=1``) and the whole-clip fit (``fit_to_joints(...,
+sequence=True)``: the clip's frames jointly, a velocity and an acceleration prior on the points, a slowly
+varying transform, with the settings chosen on training clips) also know how the leg moved before and
+after. The whole-clip fit with the learnt dynamics switched on (``dynamics_weight=1``) is drawn too: on
+the 2000-frame dog model the dynamics made the fit worse on training windows (bench/RESULTS.md), which is
+why the default weight is 0.
 
 Figures:
 
-* ``fit_video_paw.png`` -- the hidden paw's height and forward position over time: truth, the per-frame
-  fit and the whole-clip fit with dynamics; the hidden second shaded;
-* ``fit_video_error.png`` -- per-frame error of the hidden leg's points for both fits;
+* ``fit_video_paw.png`` -- the hidden paw's height and forward position over time: truth, the fits; the
+  hidden second shaded;
+* ``fit_video_error.png`` -- per-frame error of the hidden leg's points for every fit;
 * ``fit_video.gif`` -- the clip: truth (black) and the whole-clip fit (blue).
 
 ``--model``: a model bundle trained with ``hgplvm train ... --dynamics ...`` (used when it has dynamics),
@@ -94,12 +99,11 @@ def main() -> None:
     T = motion.num_frames
     truth_world = motion.positions(include_end_sites=True)
     pp = point_parts(dogs.MANN_PARTS, sk.names, sk.end_site_parents)
-    noise = "default"
     from dataclasses import replace
 
-    from estimators.simulate import SETTINGS
+    from estimators.simulate import NOISE_PRESETS
 
-    sim = simulate_network(truth_world, pp, replace(SETTINGS[noise], occlusion_rate=0.0), seed=args.seed)
+    sim = simulate_network(truth_world, pp, replace(NOISE_PRESETS["default"], occlusion_rate=0.0), seed=args.seed)
     hidden = np.zeros(T, dtype=bool)
     a = int(round((seconds / 2 - 0.5) * fps))
     hidden[a:a + int(round(fps))] = True  # one second
@@ -107,16 +111,22 @@ def main() -> None:
     X = sim.joints.copy()
     X[np.ix_(hidden, leg)] = np.nan
     C = np.where(np.isnan(X[..., 0]), 0.0, 1.0)
-    per_frame = fit_to_joints(model, X, C)
-    whole = fit_to_joints(model, X, C, sequence=True, sequence_options={"fps": fps})
-    err = {name: np.linalg.norm(r.joints - sim.truth, axis=-1) for name, r in
-           (("per frame", per_frame), ("whole clip, dynamics", whole))}
+    fits = {
+        "per frame": fit_to_joints(model, X, C),
+        "per frame + smoothing": fit_to_joints(model, X, C, sequence=True, dynamics=False, smoothness=1.0),
+        "whole clip": fit_to_joints(model, X, C, sequence=True, sequence_options={"fps": fps}),
+        "whole clip, dynamics on": fit_to_joints(model, X, C, sequence=True,
+                                                 sequence_options={"fps": fps, "dynamics_weight": 1.0}),
+    }
+    whole = fits["whole clip"]
+    err = {name: np.linalg.norm(r.joints - sim.truth, axis=-1) for name, r in fits.items()}
     occ = np.zeros_like(C, dtype=bool)
     occ[np.ix_(hidden, leg)] = True
     for name, e in err.items():
-        print(f"{name}: hidden leg {1000 * e[occ].mean():.1f} mm, visible points {1000 * e[~occ].mean():.1f} mm")
-    print(f"whole-clip fit: {T} frames in {whole.seconds:.1f} s ({whole.fps:.1f} frames/s); "
-          f"per frame: {per_frame.seconds:.1f} s")
+        print(f"{name}: hidden leg {1000 * e[occ].mean():.1f} mm, visible points {1000 * e[~occ].mean():.1f} mm, "
+              f"{fits[name].fps:.1f} frames/s")
+    styles = {"per frame": ("--", "tab:red"), "per frame + smoothing": (":", "tab:green"),
+              "whole clip": ("-", "tab:blue"), "whole clip, dynamics on": ("-.", "tab:purple")}
 
     # 1. the hidden paw's trajectory: the end site below the front-left leg's last joint
     paw = int(np.flatnonzero(leg)[-1])
@@ -138,8 +148,8 @@ def main() -> None:
         ax.axvspan(tt[hidden][0], tt[hidden][-1], color="0.85", label="leg hidden")
         ax.plot(tt, rel(sim.truth), color="k", lw=2, label="truth")
         ax.plot(tt, rel(np.where(np.isnan(X), np.nan, X)), ".", color="tab:orange", ms=4, label="noisy input")
-        ax.plot(tt, rel(per_frame.joints), "--", color="tab:red", label="per-frame fit")
-        ax.plot(tt, rel(whole.joints), "-", color="tab:blue", label="whole-clip fit, dynamics")
+        for name, r in fits.items():
+            ax.plot(tt, rel(r.joints), styles[name][0], color=styles[name][1], label=name)
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
     axes[1].set_xlabel("time (s)")
@@ -150,8 +160,9 @@ def main() -> None:
     # 2. per-frame error of the hidden leg
     fig, ax = plt.subplots(figsize=(8, 3.4))
     ax.axvspan(tt[hidden][0], tt[hidden][-1], color="0.85", label="leg hidden")
-    for (name, e), c in zip(err.items(), ("tab:red", "tab:blue"), strict=True):
-        ax.plot(tt, 1000 * e[:, leg].mean(1), color=c, label=f"{name} ({1000 * e[occ].mean():.0f} mm while hidden)")
+    for name, e in err.items():
+        ax.plot(tt, 1000 * e[:, leg].mean(1), styles[name][0], color=styles[name][1],
+                label=f"{name} ({1000 * e[occ].mean():.0f} mm while hidden)")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("front-left leg error (mm)")
     ax.grid(alpha=0.3)

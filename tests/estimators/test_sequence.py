@@ -51,7 +51,9 @@ def test_hidden_segment_is_filled_by_the_dynamics(dyn_model, trots):
     X[hidden] = np.nan
     per_frame = fit_to_joints(dyn_model, X, sequence=True, dynamics=False, starts=2, hypotheses=2)
     whole = fit_to_joints(dyn_model, X, sequence=True, starts=2, hypotheses=2,
-                          sequence_options={"fps": 20.0, "window": 20, "overlap": 8, "iters": 25})
+                          sequence_options={"fps": 20.0, "window": 20, "overlap": 8, "iters": 25,
+                                            "dynamics_weight": 1.0, "joint_accel": 30.0, "accel": 0.01,
+                                            "rot_accel": 0.02, "smoothness": 0.0})
     assert per_frame.flagged[hidden].all() and not whole.flagged.any()
     err = lambda r: np.linalg.norm(r.joints - truth, axis=-1)  # noqa: E731
     e_pf, e_w = err(per_frame), err(whole)
