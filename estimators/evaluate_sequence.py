@@ -301,6 +301,10 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
         elif n == "hgplvm_dynamics":
             out.append(Method("hgplvm_dynamics", model, {**fo, "sequence": True, "sequence_options": so},
                               "H-GPLVM, whole clip with the learnt dynamics"))
+        elif n == "hgplvm_whole":
+            whole = {**so, "dynamics_weight": 0.0}
+            out.append(Method("hgplvm_whole", base, {**fo, "sequence": True, "sequence_options": whole},
+                              "H-GPLVM (the per-frame model), whole clip without dynamics"))
         elif n == "flat_dynamics":
             if flat_dynamics is None:
                 raise ValueError("flat_dynamics needs a trained flat GPLVM with dynamics (--flat-model)")
@@ -314,7 +318,7 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
             out.append(Method("nn", lib, {**fo, "free": "none"}, f"nearest of {lib.prior.num_frames} training poses"))
         else:
             raise ValueError(f"unknown method {n!r}; choose from raw, hgplvm, hgplvm_smooth, hgplvm_dynamics, "
-                             "flat_dynamics, pca, nn")
+                             "hgplvm_whole, flat_dynamics, pca, nn")
     return out
 
 

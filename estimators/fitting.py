@@ -552,7 +552,7 @@ def fit_to_joints(
     if opt.sequence and opt.dynamics:
         from .sequence import fit_sequence, has_dynamics
 
-        if has_dynamics(model):
+        if has_dynamics(model) or (opt.sequence_options is not None and model.kind in ("hgplvm", "flat")):
             return fit_sequence(model, joints, confidence, skeleton=skeleton, options=opt, progress=progress)
     sk_base = _check_skeleton(model.skeleton, skeleton)
     sk = sk_base

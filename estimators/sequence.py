@@ -28,7 +28,9 @@ Stages: (1) the per-frame fit (``sequence=True``: neighbour starts, no smoothing
 length): every window starts from the previous window's result where they overlap, and each frame takes
 the value of the window in which it lies farthest from an edge.
 
-A model without dynamics falls back to :mod:`estimators.fitting`'s smoothing (``smoothness``).
+A model without dynamics falls back to :mod:`estimators.fitting`'s smoothing (``smoothness``), unless
+``sequence_options`` are given: then (an H-GPLVM or flat GPLVM, ``dynamics_weight=0``) the whole-clip fit
+runs without a dynamics term.
 """
 
 from __future__ import annotations
@@ -157,8 +159,9 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     t_start = time.perf_counter()
     opt = options or F.FitOptions()
     so = SequenceOptions.from_mapping(opt.sequence_options)
-    if not has_dynamics(model):
-        raise ValueError("fit_sequence needs an H-GPLVM with dynamics (train with --dynamics)")
+    if so.dynamics_weight > 0 and not has_dynamics(model):
+        raise ValueError("fit_sequence with dynamics_weight > 0 needs an H-GPLVM with dynamics (train with "
+                         "--dynamics), or dynamics_weight=0")
     if opt.estimate_shape:
         raise ValueError("whole-clip fitting with dynamics does not estimate the shape; fit per frame for that")
     sk = F._check_skeleton(model.skeleton, skeleton)
@@ -191,7 +194,7 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
         raise RuntimeError(f"internal error: per-frame latents {sorted(z_all)} but the decoder needs {sorted(dec.dims)}")
     R_all = torch.as_tensor(start.rotation, dtype=fitter.dtype)
     t_all = torch.as_tensor(_interpolate(start.translation, known), dtype=fitter.dtype)
-    dyn = prior.dynamics
+    dyn = getattr(prior, "dynamics", None) or {}
     posts = {n: prior.dynamics_posterior(n) for n in dyn}
     means = {n: _DynamicsMean(dyn[n], posts[n], F._DTYPES[opt.gp_dtype]) for n in dyn}
     out_z = {k: v.clone() for k, v in z_all.items()}

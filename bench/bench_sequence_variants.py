@@ -1,0 +1,93 @@
+"""Whole-clip fitting settings on windows of TRAINING clips (model selection for ``estimators.sequence``):
+the per-frame fit (its 4-hypothesis combination and its best hypothesis), per-frame + smoothing
+(``smoothness=1``) and whole-clip variants, every variant starting from the same per-frame fits.
+
+    D=runs/dog_dyn.safetensors   # docs/sequence_protocol.md
+    python bench/bench_sequence_variants.py --model $D --variants '{"w0": {"fit": {"smoothness": 1.0},
+        "seq": {"dynamics_weight": 0}}, "w1": {"fit": {"smoothness": 1.0}, "seq": {"dynamics_weight": 1}}}'
+
+Windows: ``--clips`` training clips, 4 evenly spaced over the sorted list, 2 windows of 4 s at 30 fps each
+(the sequence protocol's, docs/sequence_protocol.md), seed 100; the first ``--windows`` of them. A variant:
+``{"fit": FitOptions fields, "seq": SequenceOptions fields}``. Prints MPJPE all / visible / occluded (mm),
+the acceleration error (mm/frame^2) and frames/s (the variant's window stage plus the per-frame start).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", required=True, help="H-GPLVM trained with --dynamics")
+    p.add_argument("--variants", default="{}", help="JSON: name -> {fit: {...}, seq: {...}}")
+    p.add_argument("--clips", default="../shared/data/mann-dog/train")
+    p.add_argument("--windows", type=int, default=8)
+    p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--no-smoothing", action="store_true", help="skip the per-frame + smoothing baseline")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+
+    from estimators.dog import DogModel, bvh_files, read_motions
+    from estimators.evaluate import write_json
+    from estimators.evaluate_sequence import SequenceProtocol, acceleration_error, sequence_windows, simulate_sequence
+    from estimators.fit_options import FitOptions
+    from estimators.fitting import fit_to_joints
+    from estimators.sequence import fit_sequence
+    from estimators.simulate import point_parts
+
+    variants = json.loads(args.variants)
+    model = DogModel.load(args.model)
+    files = sorted(bvh_files(args.clips))
+    val_files = [files[round(i * (len(files) - 1) / 3)] for i in range(4)]
+    proto = SequenceProtocol(window_seconds=4.0, windows_per_clip=2)
+    wins = sequence_windows(read_motions(val_files), proto)[:args.windows]
+    sk = model.skeleton
+    pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)
+    truths = [w.positions(include_end_sites=True) for w in wins]
+    sims = [simulate_sequence(t, pp, proto, seed=np.random.default_rng(np.random.SeedSequence([args.seed, i, 7])))
+            for i, t in enumerate(truths)]
+    fit_to_joints(model, truths[0][:8])  # warm-up
+    out: dict = {"windows": [w.name for w in wins], "model": args.model, "results": {}}
+
+    def score(name: str, preds: list, secs: float) -> None:
+        occ = np.concatenate([s.occluded for s in sims])
+        e = 1000 * np.linalg.norm(np.concatenate(preds) - np.concatenate([s.truth for s in sims]), axis=-1)
+        acc = float(np.mean([acceleration_error(q, s.truth) for q, s in zip(preds, sims, strict=True)]))
+        n = sum(len(q) for q in preds)
+        r = {"all": float(e.mean()), "visible": float(e[~occ].mean()), "occluded": float(e[occ].mean()),
+             "accel": acc, "fps": n / secs}
+        out["results"][name] = r
+        print(f"{name:<32} all {r['all']:6.1f} visible {r['visible']:6.1f} occluded {r['occluded']:6.1f} "
+              f"accel {acc:6.1f} fps {r['fps']:6.1f}", flush=True)
+
+    t0 = time.perf_counter()
+    starts = [fit_to_joints(model, s.joints, s.confidence, sequence=True, dynamics=False) for s in sims]
+    pf = time.perf_counter() - t0
+    score("per frame (combination)", [r.joints for r in starts], pf)
+    score("per frame (best hypothesis)", [r.map_joints for r in starts], pf)
+    if not args.no_smoothing:
+        t0 = time.perf_counter()
+        sm = [fit_to_joints(model, s.joints, s.confidence, sequence=True, dynamics=False, smoothness=1.0)
+              for s in sims]
+        score("per frame + smoothing 1", [r.joints for r in sm], time.perf_counter() - t0)
+    for name, v in variants.items():
+        opt = FitOptions(sequence=True, sequence_options=v.get("seq", {}), **v.get("fit", {}))
+        t0 = time.perf_counter()
+        res = [fit_sequence(model, s.joints, s.confidence, options=opt, start=st) for s, st in zip(sims, starts,
+                                                                                                    strict=True)]
+        score(name, [r.joints for r in res], time.perf_counter() - t0 + pf)
+    out["load_average"] = list(__import__("os").getloadavg())
+    if args.json:
+        write_json(out, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
