@@ -25,7 +25,8 @@ def main() -> None:
     p.add_argument("--every", type=int, default=4)
     p.add_argument("--run", type=int, default=5)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--dynamics", default="root,back_left_leg,front_left_leg,back_right_leg,front_right_leg")
+    p.add_argument("--dynamics", default="root,back_left_leg,front_left_leg,back_right_leg,front_right_leg",
+                   help="node names (first order) or the dynamics option as JSON")
     p.add_argument("--simulate", default=None, help="a trained model with dynamics: plot a generated gait instead")
     p.add_argument("--figure", default="dynamics_gait.png")
     p.add_argument("--seconds", type=float, default=2.0)
@@ -52,7 +53,10 @@ def main() -> None:
     seqs = np.concatenate([np.full(len(t), i) for i, (_, t) in enumerate(sel)])
     spec = dog_tree_spec(layout, 3)
     out = {}
-    for name, dyn in (("without", None), ("with", args.dynamics.split(","))):
+    import json
+
+    dynamics = json.loads(args.dynamics) if args.dynamics.lstrip().startswith("{") else args.dynamics.split(",")
+    for name, dyn in (("without", None), ("with", dynamics)):
         m = HGPLVM(spec, Y, times=times, sequences=seqs, lengthscale_floor=0.3, dynamics=dyn)
         secs = []
         for _ in range(args.repeats + 1):

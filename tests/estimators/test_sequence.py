@@ -111,3 +111,20 @@ def test_sequence_options_are_checked():
         SequenceOptions.from_mapping({"dynamics_variance": "gp"})
     with pytest.raises(ValueError, match="window"):
         SequenceOptions.from_mapping({"window": 10, "overlap": 10})
+
+
+def test_whole_clip_fit_of_a_model_without_dynamics(trots):
+    torch.set_num_threads(1)
+    plain = train_dog_model(trots[:2], num_frames=None, max_iter=5, latent_dims=2, seed=0)
+    assert not has_dynamics(plain)
+    truth = trots[2].positions(include_end_sites=True)[:12]
+    X = truth + np.random.default_rng(1).normal(scale=0.01, size=truth.shape)
+    X[4:8, 10:] = np.nan  # some points hidden for a while
+    whole = fit_to_joints(plain, X, sequence=True, starts=2, hypotheses=2,
+                          sequence_options={"fps": 20.0, "iters": 10})
+    assert whole.timings.get("windows") is not None and not whole.flagged.any()
+    assert np.isfinite(whole.joints).all() and whole.joints.shape == truth.shape
+    smooth = fit_to_joints(plain, X, sequence=True, starts=2, hypotheses=2, smoothness=1.0)  # no options: smoothing
+    assert "windows" not in smooth.timings
+    with pytest.raises(ValueError, match="dynamics_weight"):
+        fit_to_joints(plain, X, sequence=True, sequence_options={"dynamics_weight": 1.0})
