@@ -29,8 +29,8 @@ length): every window starts from the previous window's result where they overla
 the value of the window in which it lies farthest from an edge.
 
 A model without dynamics falls back to :mod:`estimators.fitting`'s smoothing (``smoothness``), unless
-``sequence_options`` are given: then (an H-GPLVM or flat GPLVM, ``dynamics_weight=0``) the whole-clip fit
-runs without a dynamics term.
+``sequence_options`` give ``dynamics_weight=0`` explicitly: then (an H-GPLVM or flat GPLVM) the whole-clip
+fit runs, without a dynamics term.
 """
 
 from __future__ import annotations

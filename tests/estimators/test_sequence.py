@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from estimators.dog import procedural_motions, train_dog_model
+from estimators.fit_options import FitOptions
 from estimators.fitting import fit_to_joints
 from estimators.sequence import _DynamicsMean, _windows, has_dynamics
 
@@ -121,10 +122,13 @@ def test_whole_clip_fit_of_a_model_without_dynamics(trots):
     X = truth + np.random.default_rng(1).normal(scale=0.01, size=truth.shape)
     X[4:8, 10:] = np.nan  # some points hidden for a while
     whole = fit_to_joints(plain, X, sequence=True, starts=2, hypotheses=2,
-                          sequence_options={"fps": 20.0, "iters": 10})
+                          sequence_options={"fps": 20.0, "iters": 10, "dynamics_weight": 0.0})
     assert whole.timings.get("windows") is not None and not whole.flagged.any()
     assert np.isfinite(whole.joints).all() and whole.joints.shape == truth.shape
-    smooth = fit_to_joints(plain, X, sequence=True, starts=2, hypotheses=2, smoothness=1.0)  # no options: smoothing
-    assert "windows" not in smooth.timings
+    for so in (None, {"fps": 20.0}):  # without dynamics_weight=0: today's smoothing
+        smooth = fit_to_joints(plain, X, sequence=True, starts=2, hypotheses=2, smoothness=1.0, sequence_options=so)
+        assert "windows" not in smooth.timings
+    from estimators.sequence import fit_sequence
+
     with pytest.raises(ValueError, match="dynamics_weight"):
-        fit_to_joints(plain, X, sequence=True, sequence_options={"dynamics_weight": 1.0})
+        fit_sequence(plain, X, options=FitOptions(sequence=True, sequence_options={"dynamics_weight": 1.0}))
