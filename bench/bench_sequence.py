@@ -1,12 +1,14 @@
 """The sequence protocol (docs/sequence_protocol.md) on the shared test clips: whole-clip fitting with the
 learnt dynamics against per-frame fitting, per-frame + smoothing (its smoothness chosen on windows of
-TRAINING clips), the flat GPLVM with the same dynamics, PCA and nearest neighbour.
+TRAINING clips), the same whole-clip fit with the per-frame model (``hgplvm_whole``), the flat GPLVM with
+the same dynamics, PCA and nearest neighbour.
 
     M=runs/dog.safetensors            # hgplvm train ../shared/data/mann-dog/train --out $M --frames 2000 ...
-    D=runs/dog_dyn.safetensors        # hgplvm train ... --run 5 --every 4 --dynamics root,back_left_leg,...
-    F=runs/flat_dyn.safetensors       # hgplvm train ... --tree flat --latent-dims 3 --run 5 --every 4 --dynamics root
-    python bench/bench_sequence.py --model $M --dynamics-model $D --flat-model $F \\
-        --train-clips ../shared/data/mann-dog/train --clips ../shared/data/mann-dog/test --seeds 0 --json out.json
+    D=runs/dog_dyn.safetensors        # hgplvm train ... --every 2 --run 10 --dynamics '{"nodes": [...], "order": 2}'
+    F=runs/flat_dyn.safetensors       # hgplvm train ... --tree flat --latent-dims 3 --every 2 --run 10 --dynamics ...
+    python bench/bench_sequence.py --model $M --dynamics-model $D --flat-model $F \
+        --train-clips ../shared/data/mann-dog/train --clips ../shared/data/mann-dog/test --seeds 0 \
+        --windows-per-clip 2 --fit-options '{"smoothness": 1.0}' --json out.json
 
 Validation (model selection): ``--validation-clips`` training clips (evenly spaced over the sorted list),
 one window each, seed 100; the smoothness of ``hgplvm_smooth`` with the lowest MPJPE (all points) is kept.
@@ -37,7 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--validation-clips", type=int, default=4)
     p.add_argument("--smoothness", default="0.3,1,3", help="candidates for hgplvm_smooth (validation; one value: "
                    "no validation run)")
-    p.add_argument("--methods", default="raw,hgplvm,hgplvm_smooth,hgplvm_dynamics,flat_dynamics,pca,nn")
+    p.add_argument("--methods", default="raw,hgplvm,hgplvm_smooth,hgplvm_dynamics,flat_dynamics,pca,nn",
+                   help="also hgplvm_whole: the whole-clip fit (dynamics weight 0) with --model")
     p.add_argument("--sequence-options", default=None, help="SequenceOptions as JSON")
     p.add_argument("--fit-options", default=None, help="FitOptions fields as JSON for the test methods (e.g. "
                    "smoothness for hgplvm_dynamics; hgplvm_smooth keeps its chosen smoothness)")

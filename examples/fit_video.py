@@ -124,7 +124,7 @@ def main() -> None:
     occ[np.ix_(hidden, leg)] = True
     for name, e in err.items():
         print(f"{name}: hidden leg {1000 * e[occ].mean():.1f} mm, visible points {1000 * e[~occ].mean():.1f} mm, "
-              f"{fits[name].fps:.1f} frames/s")
+              f"{fits[name].frames_per_second:.1f} frames/s")
     styles = {"per frame": ("--", "tab:red"), "per frame + smoothing": (":", "tab:green"),
               "whole clip": ("-", "tab:blue"), "whole clip, dynamics on": ("-.", "tab:purple")}
 
