@@ -104,7 +104,7 @@ def simulate_figure(args: argparse.Namespace) -> None:
     runs = [int(r) for r in args.runs.split(",")]
     steps = int(round(args.seconds / dyn.step))
     fig, axes = plt.subplots(len(runs), 1, figsize=(9, 2.6 * len(runs)), squeeze=False)
-    for ax, run in zip(axes[:, 0], runs):
+    for ax, run in zip(axes[:, 0], runs, strict=True):
         rows = np.flatnonzero(seqs == run)
         rows = rows[np.argsort(times[rows])]
         x0 = X[rows[:2]] if dyn.order == 2 else X[rows[1]]

@@ -36,7 +36,12 @@ def main(argv: list[str] | None = None) -> int:
 
     from estimators.dog import DogModel, bvh_files, read_motions
     from estimators.evaluate import write_json
-    from estimators.evaluate_sequence import SequenceProtocol, acceleration_error, sequence_windows, simulate_sequence
+    from estimators.evaluate_sequence import (
+        SequenceProtocol,
+        acceleration_error,
+        sequence_windows,
+        simulate_sequence,
+    )
     from estimators.fit_options import FitOptions
     from estimators.fitting import fit_to_joints
     from estimators.sequence import fit_sequence
