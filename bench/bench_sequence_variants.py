@@ -1,6 +1,6 @@
 """Whole-clip fitting settings on windows of TRAINING clips (model selection for ``estimators.sequence``):
 the per-frame fit (its 4-hypothesis combination and its best hypothesis), per-frame + smoothing
-(``smoothness=1``) and whole-clip variants, every variant starting from the same per-frame fits.
+(``--smoothing``, default 1) and whole-clip variants, every variant starting from the same per-frame fits.
 
     D=runs/dog_dyn.safetensors   # docs/sequence_protocol.md
     python bench/bench_sequence_variants.py --model $D --variants '{"w0": {"fit": {"smoothness": 1.0},
@@ -29,7 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clips", default="../shared/data/mann-dog/train")
     p.add_argument("--windows", type=int, default=8)
     p.add_argument("--seed", type=int, default=100)
-    p.add_argument("--no-smoothing", action="store_true", help="skip the per-frame + smoothing baseline")
+    p.add_argument("--smoothing", default="1", help="smoothness values of the per-frame + smoothing baselines "
+                   "(comma-separated; empty: none)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -77,11 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     pf = time.perf_counter() - t0
     score("per frame (combination)", [r.joints for r in starts], pf)
     score("per frame (best hypothesis)", [r.map_joints for r in starts], pf)
-    if not args.no_smoothing:
+    for lam in [float(x) for x in args.smoothing.split(",") if x.strip()]:
         t0 = time.perf_counter()
-        sm = [fit_to_joints(model, s.joints, s.confidence, sequence=True, dynamics=False, smoothness=1.0)
+        sm = [fit_to_joints(model, s.joints, s.confidence, sequence=True, dynamics=False, smoothness=lam)
               for s in sims]
-        score("per frame + smoothing 1", [r.joints for r in sm], time.perf_counter() - t0)
+        score(f"per frame + smoothing {lam:g}", [r.joints for r in sm], time.perf_counter() - t0)
     for name, v in variants.items():
         opt = FitOptions(sequence=True, sequence_options=v.get("seq", {}), **v.get("fit", {}))
         t0 = time.perf_counter()
