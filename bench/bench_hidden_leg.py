@@ -119,6 +119,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-iter", type=int, default=100, help="HGPLVM.project L-BFGS iterations")
     p.add_argument("--diagnostics", action="store_true", help="also NAME:full and NAME:leg")
     p.add_argument("--mode", action="store_true", help="also NAME:mode, projected with missing='mode'")
+    p.add_argument("--conditional", action="store_true",
+                   help="also NAME:cond (missing='conditional') and NAME:cmean@BW (its latents, each hidden leaf "
+                        "refitted to the conditional mean at bandwidth BW of --cmean-bandwidths)")
+    p.add_argument("--cond-bandwidth", type=float, default=2.0, help="LeafConditional bandwidth of NAME:cond")
+    p.add_argument("--cond-neighbours", type=int, default=None, help="LeafConditional neighbours")
+    p.add_argument("--cond-weights", default="latents", choices=("latents", "features"))
+    p.add_argument("--cond-adaptive", action="store_true", help="LeafConditional adaptive (with --cond-neighbours)")
+    p.add_argument("--cmean-bandwidths", default="2", help="comma-separated bandwidths for NAME:cmean")
     p.add_argument("--json", default=None, help="write the per-leg figures here")
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
@@ -176,15 +184,36 @@ def main(argv: list[str] | None = None) -> int:
             variants = {mname: (~hidden, "marginal")}
             if a.mode:
                 variants[mname + ":mode"] = (~hidden, "mode")
+            if a.conditional and len(dm.prior.spec.leaves) > 1:
+                variants[mname + ":cond"] = (~hidden, "conditional")
             if a.diagnostics:
                 variants[mname + ":full"] = (np.ones_like(hidden), "marginal")
                 variants[mname + ":leg"] = (hidden, "marginal")
             for vname, (mask, missing) in variants.items():
                 t0 = time.perf_counter()
+                kw = {}
+                if missing == "conditional":
+                    kw["conditional"] = {"bandwidth": a.cond_bandwidth, "neighbours": a.cond_neighbours,
+                                         "weights": a.cond_weights, "adaptive": a.cond_adaptive}
                 proj = dm.prior.project(Yt, torch.as_tensor(mask), starts=a.starts, max_iter=a.max_iter,
-                                        missing=missing)
+                                        missing=missing, **kw)
                 score(vname, leg, proj.mean[:, s:e].detach().numpy())
                 seconds[vname] = seconds.get(vname, 0.0) + time.perf_counter() - t0
+                if missing == "conditional":
+                    from hgplvm.conditional import LeafConditional
+                    from hgplvm.projection import _conditional_mean
+
+                    m = torch.as_tensor(mask)[None].expand(Yt.shape[0], -1)
+                    for bw in [float(b) for b in a.cmean_bandwidths.split(",")]:
+                        t1 = time.perf_counter()
+                        cond = LeafConditional(dm.prior, bandwidth=bw, neighbours=a.cond_neighbours,
+                                               weights=a.cond_weights, adaptive=a.cond_adaptive)
+                        lat = _conditional_mean(dm.prior, cond, proj.latents, m)
+                        with torch.no_grad():
+                            mean, _ = dm.prior.decode_latents(lat, with_var=False)
+                        name = f"{mname}:cmean@{bw:g}"
+                        score(name, leg, mean[:, s:e].numpy())
+                        seconds[name] = seconds.get(name, 0.0) + seconds[vname] / 1e9 + time.perf_counter() - t1
 
     short = {"back_left_leg": "bL", "front_left_leg": "fL", "back_right_leg": "bR", "front_right_leg": "fR"}
     print(f"\n{'method':<22}{'mean':>7}" + "".join(f"{short[leg]:>7}" for leg in LEGS) + f"{'s':>8}")

@@ -29,6 +29,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from hgplvm import HGPLVM
+from hgplvm.conditional import LeafConditional
+from hgplvm.projection import MISSING
 
 from ._cache import cache_of
 
@@ -165,6 +167,15 @@ class Decoder:
         """Feature columns of each leaf whose hidden-ness :meth:`neg_log_prior` uses, or None (default)."""
         return None
 
+    def reseat_hidden(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Latents ``z`` with the hidden leaves (``hidden`` (B, L), :meth:`leaf_columns` order) moved to a
+        start of their own (default: unchanged)."""
+        return dict(z)
+
+    def fill_hidden(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Latents ``z`` with the hidden leaves set by the prior after the fit (default: unchanged)."""
+        return dict(z)
+
     def pool_latents(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         """Latents ``{group: (M, q)}`` of training frames ``idx`` (M,)."""
         raise NotImplementedError
@@ -238,17 +249,25 @@ class TreeDecoder(Decoder):
         columns, as ``HGPLVM.project(..., missing="mode")``. It keeps a hidden leaf's latent where its GP is
         confident (near its training latents) instead of wherever its parent's mean points. Visible
         leaves are unchanged (their columns are pinned by the data; their residual prior keeps the fixed
-        noise). Costs ``O(n^2)`` per hidden leaf and row per evaluation.
+        noise). Costs ``O(n^2)`` per hidden leaf and row per evaluation. ``"conditional"``: such a leaf
+        leaves its parent's term and gets the particle conditional of
+        :class:`hgplvm.conditional.LeafConditional` given the row's other leaves (``conditional``: its
+        keywords), and :meth:`reseat_hidden` moves it to the particle of largest weight;
+        ``"conditional_mean"``: the same, and after the fit (:meth:`fill_hidden`) its latent is refitted
+        to the conditional's mean of its decoded training features. ``O(N sum q)`` per row.
     """
 
     def __init__(self, model: HGPLVM, free: str = "all", *, dtype: torch.dtype = torch.float64,
                  prior_variance: str = "reference", variance_floor: float = 0.0, residual: float = 0.0,
-                 missing: str = "marginal") -> None:
+                 missing: str = "marginal", conditional: Mapping[str, Any] | None = None) -> None:
         if free not in ("root", "all"):
             raise ValueError(f"free must be 'root' or 'all', got {free!r}")
-        if missing not in ("marginal", "mode"):
-            raise ValueError(f"missing must be 'marginal' or 'mode', got {missing!r}")
+        if missing not in MISSING:
+            raise ValueError(f"missing must be one of {MISSING}, got {missing!r}")
         self.missing = missing
+        self.conditional: LeafConditional | None = None
+        if missing.startswith("conditional") and free == "all" and len(model.spec.leaves) > 1:
+            self.conditional = LeafConditional(model, **dict(conditional or {}))
         if prior_variance not in ("reference", "noise"):
             raise ValueError(f"prior_variance must be 'reference' or 'noise', got {prior_variance!r}")
         if len(model.spec.roots) != 1:
@@ -322,9 +341,60 @@ class TreeDecoder(Decoder):
         return Yn * self._scale.to(Yn.dtype) + self._mean.to(Yn.dtype)
 
     def leaf_columns(self) -> list[torch.Tensor] | None:
-        if self.free != "all" or self.missing != "mode":
+        if self.free != "all" or self.missing == "marginal" or (self.missing != "mode" and self.conditional is None):
             return None
         return [self.model.leaf_columns(leaf) for leaf in self.model.spec.leaves]
+
+    def _leaf_index(self) -> dict[str, int]:
+        return {leaf: k for k, leaf in enumerate(self.model.spec.leaves)}
+
+    def _conditional_rows(self, hidden: torch.Tensor) -> torch.Tensor:
+        """Rows with a hidden leaf and a visible one (a row with every leaf hidden keeps the tree prior)."""
+        return (hidden.any(1) & ~hidden.all(1)).nonzero()[:, 0]
+
+    def reseat_hidden(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor) -> dict[str, torch.Tensor]:
+        out = dict(z)
+        cond = self.conditional
+        if cond is None:
+            return out
+        rows = self._conditional_rows(hidden)
+        if rows.numel() == 0:
+            return out
+        h = hidden[rows]
+        best = cond.best_particle({leaf: z[leaf][rows] for leaf in cond.leaves}, h)
+        for k, leaf in enumerate(cond.leaves):
+            r = rows[h[:, k]]
+            if r.numel():
+                new = out[leaf].clone()
+                new[r] = cond.particles[leaf][best[h[:, k]]].to(new.dtype)
+                out[leaf] = new
+        return out
+
+    def fill_hidden(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor) -> dict[str, torch.Tensor]:
+        out = dict(z)
+        cond = self.conditional
+        if cond is None or self.missing != "conditional_mean":
+            return out
+        rows = self._conditional_rows(hidden)
+        if rows.numel() == 0:
+            return out
+        h = hidden[rows]
+        with torch.no_grad():
+            lat = {leaf: z[leaf][rows].to(torch.float64) for leaf in cond.leaves}
+            logw, index = cond.log_weights(lat, h)
+            w = logw.exp()
+        for k, leaf in enumerate(cond.leaves):
+            sel = h[:, k]
+            if not sel.any():
+                continue
+            F = cond.training_means(leaf).to(w.dtype)
+            ws = w[sel]
+            target = ws @ F if index is None else (ws[..., None] * F[index[sel]]).sum(1)
+            x = cond.fit_leaf(leaf, target, lat[leaf][sel])
+            new = out[leaf].clone()
+            new[rows[sel]] = x.to(new.dtype)
+            out[leaf] = new
+        return out
 
     def neg_log_prior(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor | None = None) -> torch.Tensor:
         xr = z[self.root]
@@ -337,12 +407,28 @@ class TreeDecoder(Decoder):
         if self.residual > 0:
             r = z["residual"]
             total = total + 0.5 * (r * r / self._res_var.to(r.dtype)).sum(-1)
+        cond = self.conditional if hidden is not None else None
+        keep: dict[str, torch.Tensor] = {}
+        rows = None
+        if cond is not None:
+            assert hidden is not None
+            if hidden.shape != (xr.shape[0], len(cond.leaves)):
+                raise ValueError(f"hidden must have shape ({xr.shape[0]}, {len(cond.leaves)}), "
+                                 f"got {tuple(hidden.shape)}")
+            rows = self._conditional_rows(hidden)
+            if rows.numel():
+                for c, k in self._leaf_index().items():
+                    keep[c] = ~(hidden[:, k] & ~hidden.all(1))  # a row with every leaf hidden keeps the tree
         for n in self.internal:
             ch = self._children(n, z[n])
-            r2 = sum(((z[c] - m) ** 2).sum(-1) for c, m in ch.items())
+            r2 = sum(((z[c] - m) ** 2).sum(-1) * (keep[c].to(m.dtype) if c in keep else 1.0)
+                     for c, m in ch.items())
             total = total + 0.5 * r2 / self._variance(n, z[n])
         if self.missing == "mode" and hidden is not None:
             total = total + self._hidden_log_variance(z, hidden)
+        if cond is not None and rows is not None and rows.numel():
+            lp = cond.log_density({leaf: z[leaf][rows] for leaf in cond.leaves}, hidden[rows])
+            total = total.index_add(0, rows, -lp.to(total.dtype))
         return total
 
     def _hidden_log_variance(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor) -> torch.Tensor:

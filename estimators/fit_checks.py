@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hgplvm.projection import MISSING
 from skeleton import Skeleton
 
 from .fit_options import FitOptions
@@ -107,8 +108,14 @@ def _check_options(opt: FitOptions) -> None:
         raise ValueError(f"temperature must be positive, got {opt.temperature}")
     if opt.min_visible < 1:
         raise ValueError(f"min_visible must be >= 1, got {opt.min_visible}")
-    if opt.missing not in ("marginal", "mode"):
-        raise ValueError(f"missing must be 'marginal' or 'mode', got {opt.missing!r}")
+    if opt.missing not in MISSING:
+        raise ValueError(f"missing must be one of {MISSING}, got {opt.missing!r}")
+    if not opt.conditional_bandwidth > 0 or opt.conditional_hidden_bandwidth < 0 or opt.conditional_neighbours < 0:
+        raise ValueError("conditional_bandwidth must be > 0, conditional_hidden_bandwidth and conditional_neighbours "
+                         f">= 0; got {opt.conditional_bandwidth}, {opt.conditional_hidden_bandwidth}, "
+                         f"{opt.conditional_neighbours}")
+    if opt.conditional_weights not in ("latents", "features"):
+        raise ValueError(f"conditional_weights must be 'latents' or 'features', got {opt.conditional_weights!r}")
     _check_option_numbers(opt)
 
 

@@ -31,7 +31,14 @@ class FitOptions:
         ``prior_variance`` / ``variance_floor``: the tree prior's variances (:class:`~estimators.decoding.TreeDecoder`).
         ``missing``: ``"marginal"`` or ``"mode"``, how a leaf that no weighted point depends on enters the
         tree prior of the all-latent stage (``"mode"`` adds its GP's log predictive variance: joint MAP
-        over latents and the hidden leaf's columns; see :class:`~estimators.decoding.TreeDecoder`).
+        over latents and the hidden leaf's columns; see :class:`~estimators.decoding.TreeDecoder`),
+        ``"conditional"`` (such a leaf leaves its parent's term and gets the particle conditional of
+        :class:`hgplvm.conditional.LeafConditional` given the frame's other leaves, and is moved to its
+        particle of largest weight after the pruning) or ``"conditional_mean"`` (the same, and after the
+        fit its latent is refitted to the conditional's mean of its decoded training features);
+        ``conditional_bandwidth``, ``conditional_hidden_bandwidth`` (0: the same), ``conditional_neighbours``
+        (0: every training frame), ``conditional_weights``, ``conditional_adaptive``: the LeafConditional's
+        ``bandwidth``, ``hidden_bandwidth``, ``neighbours``, ``weights``, ``adaptive``.
     Starts and hypotheses
         ``candidates`` training poses per frame survive the closed-form pre-alignment; the robustly
         re-aligned best ``starts`` are optimised; after ``prune_iter`` iterations the best ``hypotheses``
@@ -79,6 +86,11 @@ class FitOptions:
     prior_variance: str = "reference"
     variance_floor: float = 0.0
     missing: str = "marginal"
+    conditional_bandwidth: float = 2.0
+    conditional_hidden_bandwidth: float = 0.0
+    conditional_neighbours: int = 0
+    conditional_weights: str = "latents"
+    conditional_adaptive: bool = False
     residual: float = 4.0
     min_visible: int = 6
     sequence: bool = False

@@ -227,9 +227,17 @@ def _stages(model: DogModel, opt: FitOptions) -> list[Stage]:
         stages.append(Stage("coarse", root, opt.coarse_iter))
     stages.append(Stage("fine", make_decoder(model.prior, "all", prior_variance=opt.prior_variance, dtype=dt,
                                              variance_floor=opt.variance_floor, residual=opt.residual,
-                                             missing=opt.missing),
+                                             missing=opt.missing, conditional=_conditional(opt)),
                         opt.fine_iter))
     return stages
+
+
+def _conditional(opt: FitOptions) -> dict[str, Any]:
+    """The :class:`hgplvm.conditional.LeafConditional` keywords of ``opt``."""
+    return {"bandwidth": float(opt.conditional_bandwidth),
+            "hidden_bandwidth": float(opt.conditional_hidden_bandwidth) or None,
+            "neighbours": int(opt.conditional_neighbours) or None, "weights": opt.conditional_weights,
+            "adaptive": bool(opt.conditional_adaptive) and opt.conditional_neighbours > 0}
 
 
 def _starts(fitter: Fitter, stage: Stage, frames: torch.Tensor, init: FitResult | None,
@@ -279,6 +287,10 @@ def _first_stage(fitter: Fitter, stage: Stage, frames: torch.Tensor, pick: torch
     if isinstance(dec, PoolDecoder):
         dec.set_rows(pool)
     rest = stage.iterations - it1
+    cols = dec.leaf_columns()
+    if rest > 0 and cols is not None:  # hidden leaves to the start the prior gives them after the pruning
+        hid = fitter.hidden_leaves(cols, frames.repeat_interleave(H))
+        state = replace(state, latents=dec.reseat_hidden(state.latents, hid))
     if rest > 0:
         more = fitter.run_stage(dec, state, frames.repeat_interleave(H), rest, stage.name, progress)
         evals += more.evaluations
@@ -310,6 +322,9 @@ def _fit_frames(fitter: Fitter, stages: list[Stage], frames: torch.Tensor, init:
         state = run.hypotheses.where(torch.isfinite(run.hypotheses.objective), start)
         _add_timing(timings, stage.name, time.perf_counter() - t1, run.evaluations / max(1, B))
     final = stages[-1].decoder
+    cols = final.leaf_columns()
+    if cols is not None:  # hidden leaves as the prior sets them after the fit (no data term depends on them)
+        state = replace(state, latents=final.fill_hidden(state.latents, fitter.hidden_leaves(cols, rows)))
     fs = state.finite_objective().reshape(B, H)
     best = fs.argmin(1)
     sel = torch.arange(B) * H + best

@@ -508,13 +508,16 @@ class HGPLVM(gpytorch.Module):
         return [n for n in order if n in keep]
 
     def latent_log_prior(self, latents: Mapping[str, torch.Tensor], *, root: str | None = None,
-                         check: bool | None = None) -> torch.Tensor:
+                         check: bool | None = None,
+                         unobserved: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
         """The tree as a prior over one frame's latents: (...,) log density.
 
         ``log p(x_root) + sum_internal log N(x_children | mean(x_node), var(x_node) + noise)`` for every node
         under ``root``; differentiable in the latents. Used when projecting or fitting with all latents free.
         Every latent under ``root`` must be given and finite (``check=False`` skips that, as in
-        :meth:`decode_latents`).
+        :meth:`decode_latents`). ``unobserved``: child name -> (...,) bool, rows where that child's latent
+        is left out of its parent's density (integrated out: a hidden leaf whose conditional is given
+        elsewhere, :mod:`hgplvm.conditional`).
         """
         root = self.resolve_root(root)
         if _should_check(check, latents):
@@ -531,7 +534,11 @@ class HGPLVM(gpytorch.Module):
             if ns.is_leaf:
                 continue
             t = torch.cat([latents[c] for c in ns.children], dim=-1)
-            total = total + self.nodes[name].predictive_log_density(posts[name], latents[name], t)
+            mask = None
+            if unobserved and any(c in unobserved for c in ns.children):
+                mask = torch.cat([(~unobserved[c])[..., None].expand_as(latents[c]) if c in unobserved
+                                  else torch.ones_like(latents[c], dtype=torch.bool) for c in ns.children], dim=-1)
+            total = total + self.nodes[name].predictive_log_density(posts[name], latents[name], t, mask)
         return total
 
     def summary(self) -> str:

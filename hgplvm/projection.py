@@ -109,10 +109,25 @@ def nearest_training_frames(
     return torch.topk(d, k, dim=1, largest=False).indices
 
 
+MISSING = ("marginal", "mode", "conditional", "conditional_mean")
+
+
+def hidden_leaves(model: HGPLVM, m: torch.Tensor) -> torch.Tensor:
+    """(B, L) bool: the leaves (``model.spec.leaves`` order) with no observed column in each row of ``m``."""
+    return torch.stack([~m[:, model.leaf_columns(leaf)].any(1) for leaf in model.spec.leaves], 1)
+
+
 def _objective(model: HGPLVM, root: str, lat: dict[str, torch.Tensor], Yn: torch.Tensor,
-               m: torch.Tensor, free: str, missing: str = "marginal") -> torch.Tensor:
+               m: torch.Tensor, free: str, missing: str = "marginal", cond: Any = None) -> torch.Tensor:
     posts = model.posteriors()
-    if free == "root":
+    if cond is not None:
+        # a hidden leaf leaves its parent's density and enters the particle conditional instead
+        hid = hidden_leaves(model, m)
+        unobs = {leaf: hid[:, k] for k, leaf in enumerate(model.spec.leaves)}
+        total = model.latent_log_prior(lat, root=root, check=False, unobserved=unobs)
+        total = total + cond.log_density({leaf: lat[leaf] for leaf in model.spec.leaves}, hid)
+        missing = "marginal"
+    elif free == "root":
         # children follow their parents' posterior means; only the root prior and the leaves remain
         lat = model.decode(lat[root], root=root, with_var=False).latents
         xr = lat[root]
@@ -140,6 +155,7 @@ def project(
     max_iter: int = 100,
     free: str = "all",
     missing: str = "marginal",
+    conditional: dict[str, Any] | None = None,
     init: str = "nearest",
     refine: int | None = None,
     progress: bool = False,
@@ -160,11 +176,20 @@ def project(
         L-BFGS iterations (each with a strong-Wolfe line search), for all rows and starts at once.
     free : {"all", "root"}
         Optimise every node's latent jointly (default), or only the root's with the children decoded.
-    missing : {"marginal", "mode"}
-        Unobserved columns are integrated out (default: they add nothing, so a hidden leaf's latent may
-        sit where its GP is unsure and decode towards the mean pose), or maximised over as well
-        (``"mode"``: each adds its log predictive variance, which keeps a hidden leaf where its GP has
-        training data; see :meth:`hgplvm.LatentNode.predictive_log_density`).
+    missing : {"marginal", "mode", "conditional", "conditional_mean"}
+        Unobserved columns are integrated out (``"marginal"``: they add nothing, so a hidden leaf's latent
+        follows its parent's mean, which reverts into the empty centre of the leaf's latent space and decodes
+        towards the mean pose), or maximised over as well (``"mode"``: each adds its log predictive variance,
+        which keeps a hidden leaf where its GP has training data; see
+        :meth:`hgplvm.LatentNode.predictive_log_density`). ``"conditional"`` (``free="all"``, one root): a
+        leaf with no observed column leaves its parent's density and gets the particle conditional of
+        :class:`hgplvm.conditional.LeafConditional` given the row's other leaves (the parent's uncertainty
+        integrated over with the training frames as samples); ``"conditional_mean"``: the same projection,
+        then each hidden leaf's latent is refitted to the conditional's mean of its decoded training
+        features (:meth:`~hgplvm.conditional.LeafConditional.fit_leaf`).
+    conditional : dict, optional
+        Keywords of :class:`~hgplvm.conditional.LeafConditional` (``bandwidth``, ``hidden_bandwidth``,
+        ``neighbours``) for the two conditional choices.
     init : {"nearest", "encoder"}
         Start from the latents of the nearest training frames (multi-start, default) or from the model's
         encoder (:mod:`hgplvm.encoder`, one start; the model must have a ``"targets"`` encoder).
@@ -172,8 +197,17 @@ def project(
         With ``init="encoder"``: L-BFGS iterations from the encoder's latents (default ``max_iter``); 0
         returns the encoder's latents themselves, decoded.
     """
-    if missing not in ("marginal", "mode"):
-        raise ValueError(f"missing must be 'marginal' or 'mode', got {missing!r}")
+    if missing not in MISSING:
+        raise ValueError(f"missing must be one of {MISSING}, got {missing!r}")
+    cond = None
+    if missing.startswith("conditional"):
+        if free != "all" or len(model.spec.roots) != 1:
+            raise ValueError(f"missing={missing!r} needs free='all' and a model with one root")
+        from .conditional import LeafConditional
+
+        cond = LeafConditional(model, **(conditional or {}))
+    elif conditional:
+        raise ValueError(f"conditional= is for missing='conditional' or 'conditional_mean', not {missing!r}")
     if init not in ("nearest", "encoder"):
         raise ValueError(f"init must be 'nearest' or 'encoder', got {init!r}")
     if refine is not None and (init != "encoder" or refine < 0):
@@ -196,7 +230,7 @@ def project(
     roots = [model.resolve_root(root)] if root is not None or len(model.spec.roots) == 1 else list(model.spec.roots)
     best: Projection | None = None
     for r in tqdm(roots, desc="project", disable=not progress or len(roots) == 1, leave=False):
-        res = _project_under(model, r, Yn, m, starts, max_iter, free, missing, encoder)
+        res = _project_under(model, r, Yn, m, starts, max_iter, free, missing, encoder, cond)
         if best is None:
             best = res
             continue
@@ -215,7 +249,8 @@ def project(
 
 
 def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, starts: int,
-                   max_iter: int, free: str, missing: str = "marginal", encoder: Any = None) -> Projection:
+                   max_iter: int, free: str, missing: str = "marginal", encoder: Any = None,
+                   cond: Any = None) -> Projection:
     B = Yn.shape[0]
     names = model.nodes_below(root)
     init: dict[str, torch.Tensor] = {}
@@ -242,7 +277,7 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
         def fun(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
             parts = dict(zip(free_names, torch.split(x, dims, dim=1), strict=True))
             lat = {k: parts[k] if k in parts else init[k][rows] for k in names}
-            return -_objective(model, root, lat, Yr[rows], mr[rows], free, missing)
+            return -_objective(model, root, lat, Yr[rows], mr[rows], free, missing, cond)
 
         if iters <= 0:
             return {k: v.detach() for k, v in init.items()}
@@ -252,7 +287,7 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
         return {k: parts[k].detach() if k in parts else init[k].detach() for k in names}
 
     def score(lat: dict[str, torch.Tensor], Yr: torch.Tensor, mr: torch.Tensor) -> torch.Tensor:
-        lp = _objective(model, root, lat, Yr, mr, free, missing)
+        lp = _objective(model, root, lat, Yr, mr, free, missing, cond)
         return torch.where(torch.isfinite(lp), lp, torch.full_like(lp, -torch.inf))
 
     # phase 1: every start for a few iterations; phase 2: the best start per row to the end
@@ -264,6 +299,8 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
         lat = {k: v[sel] for k, v in lat.items()}
     if max_iter > first:
         lat = optimise(lat, Yn, m, max_iter - first)
+    if missing == "conditional_mean":
+        lat = _conditional_mean(model, cond, lat, m)
     with torch.no_grad():
         if free == "root":
             lat = model.decode(lat[root], root=root, with_var=False).latents
@@ -271,3 +308,31 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
         mean, var = model.decode_latents(lat)
     assert var is not None
     return Projection(lat, mean, var, best_lp, [root] * B)
+
+
+def _conditional_mean(model: HGPLVM, cond: Any, lat: dict[str, torch.Tensor], m: torch.Tensor,
+                      ) -> dict[str, torch.Tensor]:
+    """``lat`` with every hidden leaf's latent refitted to the conditional's mean of its decoded training
+    features, starting from the particle of largest weight."""
+    hid = hidden_leaves(model, m)
+    if not hid.any():
+        return lat
+    leaves = list(model.spec.leaves)
+    out = dict(lat)
+    with torch.no_grad():
+        logw, index = cond.log_weights({leaf: lat[leaf] for leaf in leaves}, hid)
+        best = logw.argmax(1) if index is None else index.gather(1, logw.argmax(1)[:, None])[:, 0]
+        w = logw.exp()
+    for k, leaf in enumerate(leaves):
+        rows = hid[:, k].nonzero()[:, 0]
+        if rows.numel() == 0:
+            continue
+        F = cond.training_means(leaf).to(w.dtype)
+        wr = w[rows]
+        target = wr @ F if index is None else (wr[..., None] * F[index[rows]]).sum(1)
+        x0 = cond.particles[leaf][best[rows]]
+        x = cond.fit_leaf(leaf, target, x0)
+        new = out[leaf].clone()
+        new[rows] = x.to(new.dtype)
+        out[leaf] = new
+    return out

@@ -1,0 +1,298 @@
+"""The conditional of unseen leaves given the seen ones, as a kernel mixture over the training frames.
+
+Why. In the tree prior a leaf whose data are all missing is pulled only by its parent's GP mean. Away from
+the parent's own training latents that mean reverts towards the centre of the leaf's latent space, and a
+leaf's (standardised) training latents lie on a shell around an empty centre: the hidden leaf lands where
+its GP decodes the training mean pose. The parent's predictive *mean* ignores how uncertain the parent's
+latent is given the visible leaves.
+
+What. The training frames serve as particles of the joint distribution of every leaf's latent: frame ``n``
+has the training latents ``X_i[n]`` of every leaf ``i``. Given the latents ``x_i`` of the visible leaves ``V``
+of a row, the hidden leaves ``H`` get the mixture::
+
+    p(x_H | x_V) = sum_n w_n prod_{h in H} N(x_h | X_h[n], tau_h^2 I)
+    w_n          = prod_{i in V} N(x_i | X_i[n], s_i^2 I) / sum_m (same for m)
+
+the parent's uncertainty integrated out with the training frames as samples of the joint (a
+Nadaraya-Watson / kernel-density conditional). It is differentiable in every latent, costs
+``O(N sum_i q_i)`` per row, and its modes sit at training latents of the hidden leaf, never in the hole.
+The bandwidths are per leaf: ``s_i = bandwidth * h_i``, ``tau_h = hidden_bandwidth * h_h``, with ``h_i``
+the median distance of a training latent of leaf ``i`` to its nearest other one (the latents' own spacing).
+
+:class:`LeafConditional` gives the log density (as a prior term), the weights, the best particle (a start)
+and expectations under the weights (e.g. of the hidden leaf's decoded features, the mixture's mean), and
+:meth:`LeafConditional.fit_leaf` the latent whose decode is nearest to given features. Used by
+:func:`hgplvm.projection.project` with ``missing="conditional"`` / ``"conditional_mean"`` and by the
+fitting code of :mod:`estimators`.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from .optim import batched_lbfgs
+
+if TYPE_CHECKING:
+    from .model import HGPLVM
+
+__all__ = ["LeafConditional", "latent_spacing"]
+
+_CACHE: weakref.WeakKeyDictionary[Any, dict[Any, Any]] = weakref.WeakKeyDictionary()
+
+
+def cached(model: HGPLVM, key: Any, compute: Callable[[], torch.Tensor]) -> torch.Tensor:
+    """``compute()`` kept beside ``model`` (weakly) until one of its parameters changes."""
+    version = tuple(int(p._version) for p in model.parameters())
+    store = _CACHE.setdefault(model, {})
+    hit = store.get(key)
+    if hit is None or hit[0] != version:
+        hit = (version, compute())
+        store[key] = hit
+    return hit[1]
+
+
+def latent_spacing(X: torch.Tensor, max_rows: int = 2000) -> float:
+    """Median distance of a row of ``X`` (N, q) to its nearest other row (on at most ``max_rows`` rows,
+    evenly spaced); 0 for fewer than two rows."""
+    if X.shape[0] < 2:
+        return 0.0
+    step = max(1, X.shape[0] // max_rows)
+    Xs = X[::step]
+    d2 = (Xs * Xs).sum(1)[:, None] - 2 * Xs @ X.T + (X * X).sum(1)[None]
+    idx = torch.arange(Xs.shape[0]) * step
+    d2[torch.arange(Xs.shape[0]), idx] = torch.inf
+    return float(d2.min(1).values.clamp_min(0).sqrt().median())
+
+
+class LeafConditional:
+    """The particle conditional of hidden leaves of a trained :class:`~hgplvm.HGPLVM` (module docstring).
+
+    Parameters
+    ----------
+    model
+        A trained model whose leaves all have one latent per training frame (no node ``rows``).
+    bandwidth
+        ``s_i / h_i`` for the visible leaves' kernels (> 0).
+    hidden_bandwidth
+        ``tau_h / h_h`` for the hidden leaves' kernels (> 0; default ``bandwidth``).
+    neighbours
+        Only the ``neighbours`` particles of largest weight per row enter (their indices are chosen
+        without gradient); None: all ``N``.
+    weights
+        ``"latents"``: the weights compare the visible leaves' latents with the particles' (kernel width
+        ``s_i = bandwidth * h_i`` per leaf); ``"features"``: they compare what the visible leaves decode
+        to (each leaf's GP mean at ``x_i``) with what the particles decode to (the GP mean at the training
+        latents), standardised columns, one width ``s = bandwidth * h_F`` for all leaves, ``h_F`` the median
+        nearest-neighbour distance of the particles' decoded rows (a kernel regression on the pose itself,
+        where every column counts once; a leaf's latent distances need not follow its pose distances).
+    adaptive
+        With ``neighbours`` K: each row's widths are scaled by its distance to its K-th nearest particle
+        (in units of the widths above; without gradient), so that about K particles carry the weight
+        wherever the row lies (a k-nearest-neighbour kernel), and ``bandwidth`` is relative to that.
+
+    Attributes
+    ----------
+    leaves : list of str
+        The model's leaves: the order of the ``hidden`` masks' columns.
+    particles : dict str -> Tensor (N, q)
+        Each leaf's training latents.
+    spacing : dict str -> float
+        ``h_i`` of each leaf.
+    """
+
+    def __init__(self, model: HGPLVM, *, bandwidth: float = 2.0, hidden_bandwidth: float | None = None,
+                 neighbours: int | None = None, weights: str = "latents", adaptive: bool = False) -> None:
+        if adaptive and neighbours is None:
+            raise ValueError("adaptive=True needs neighbours (the K-th nearest particle sets each row's width)")
+        self.adaptive = bool(adaptive)
+        if weights not in ("latents", "features"):
+            raise ValueError(f"weights must be 'latents' or 'features', got {weights!r}")
+        self.weights = weights
+        hb = bandwidth if hidden_bandwidth is None else hidden_bandwidth
+        for name, v in (("bandwidth", bandwidth), ("hidden_bandwidth", hb)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if neighbours is not None and (isinstance(neighbours, bool) or not isinstance(neighbours, int)
+                                       or neighbours < 1):
+            raise ValueError(f"neighbours must be a positive integer or None, got {neighbours!r}")
+        self.model = model
+        self.leaves = list(model.spec.leaves)
+        if len(self.leaves) < 2:
+            raise ValueError(f"the conditional of a hidden leaf needs a model with at least two leaves; this one "
+                             f"has {self.leaves} (a flat model has nothing to condition on)")
+        with_rows = [leaf for leaf in self.leaves if model.node_rows(leaf) is not None]
+        if with_rows:
+            raise ValueError(f"leaves {with_rows} have latents for a subset of the training frames only (node "
+                             "rows): the conditional needs every leaf's training latent of every frame")
+        self.particles = {leaf: model.node(leaf).X.detach() for leaf in self.leaves}
+        N = next(iter(self.particles.values())).shape[0]
+        if N < 1:
+            raise ValueError("the model has no training latents (0 frames)")
+        self.num_particles = N
+        self.spacing = {leaf: max(latent_spacing(X), 1e-6) for leaf, X in self.particles.items()}
+        self.bandwidth, self.hidden_bandwidth = float(bandwidth), float(hb)
+        self.neighbours = neighbours
+        self._s2 = {leaf: (self.bandwidth * h) ** 2 for leaf, h in self.spacing.items()}
+        self._t2 = {leaf: (self.hidden_bandwidth * h) ** 2 for leaf, h in self.spacing.items()}
+        self._norms = {leaf: (X * X).sum(1) for leaf, X in self.particles.items()}
+        if weights == "features":
+            F = {leaf: self.training_means(leaf) for leaf in self.leaves}
+            hF = max(latent_spacing(torch.cat([F[leaf] for leaf in self.leaves], 1)), 1e-6)
+            self._coords = F
+            self._coord_norms = {leaf: (f * f).sum(1) for leaf, f in F.items()}
+            self._s2 = {leaf: (self.bandwidth * hF) ** 2 for leaf in self.leaves}
+            self.feature_spacing = hF
+
+    def training_means(self, leaf: str) -> torch.Tensor:
+        """(N, d_leaf) the leaf GP's mean at its own training latents (standardised columns: what a particle
+        decodes to), kept beside the model until its parameters change."""
+        model = self.model
+
+        def compute() -> torch.Tensor:
+            node, post = model.node(leaf), model.posteriors()[leaf]
+            with torch.no_grad():
+                return torch.cat([node.predict(post, post.X[i:i + 1024], with_var=False)[0]
+                                  for i in range(0, post.X.shape[0], 1024)])
+
+        return cached(model, ("training_means", leaf), compute)
+
+    # ------------------------------------------------------------------ checks
+    def _check(self, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor) -> tuple[int, torch.Tensor]:
+        hidden = torch.as_tensor(hidden)
+        if hidden.dtype != torch.bool or hidden.ndim != 2 or hidden.shape[1] != len(self.leaves):
+            raise ValueError(f"hidden must be a (B, {len(self.leaves)}) boolean mask over the leaves {self.leaves}, "
+                             f"got {hidden.dtype} of shape {tuple(hidden.shape)}")
+        B = hidden.shape[0]
+        for k, leaf in enumerate(self.leaves):
+            x = latents.get(leaf)
+            q = self.particles[leaf].shape[1]
+            if x is None:
+                raise ValueError(f"latents lack the leaf {leaf!r}")
+            if x.shape != (B, q):
+                raise ValueError(f"latent of leaf {leaf!r} must be ({B}, {q}), got {tuple(x.shape)}")
+        allh = hidden.all(1)
+        if allh.any():
+            r = int(allh.nonzero()[0])
+            raise ValueError(f"row {r} has every leaf hidden: nothing to condition on")
+        return B, hidden
+
+    def _sq(self, leaf: str, x: torch.Tensor) -> torch.Tensor:
+        """``|x - X_leaf[n]|^2`` (B, N)."""
+        X = self.particles[leaf].to(x.dtype)
+        return ((x * x).sum(1, keepdim=True) - 2 * x @ X.T + self._norms[leaf].to(x.dtype)[None]).clamp_min(0)
+
+    def _visible_sq(self, leaf: str, x: torch.Tensor) -> torch.Tensor:
+        """The weights' squared distance (B, N) of a visible leaf's latent ``x`` to the particles."""
+        if self.weights == "latents":
+            return self._sq(leaf, x)
+        node, post = self.model.node(leaf), self.model.posteriors()[leaf]
+        f, _ = node.predict(post, x.to(post.X.dtype), with_var=False)
+        f = f.to(x.dtype)
+        F = self._coords[leaf].to(x.dtype)
+        return ((f * f).sum(1, keepdim=True) - 2 * f @ F.T + self._coord_norms[leaf].to(x.dtype)[None]).clamp_min(0)
+
+    # ------------------------------------------------------------------ weights
+    def log_weights(self, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor,
+                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Normalised log weights of the particles and their indices.
+
+        Parameters
+        ----------
+        latents
+            Leaf name -> (B, q) latents (hidden leaves' values are not used here).
+        hidden
+            (B, L) bool, True where a leaf (:attr:`leaves` order) is hidden in a row.
+
+        Returns
+        -------
+        logw : (B, K)
+            ``log w_n`` over the particles kept (K = N, or ``neighbours``).
+        index : (B, K) int64 or None
+            The particles kept (None: all, in order).
+        """
+        B, hidden = self._check(latents, hidden)
+        x0 = latents[self.leaves[0]]
+        ll = torch.zeros(B, self.num_particles, dtype=x0.dtype, device=x0.device)
+        for k, leaf in enumerate(self.leaves):
+            vis = ~hidden[:, k]
+            if not vis.any():
+                continue
+            ll = ll - vis.to(ll.dtype)[:, None] * self._visible_sq(leaf, latents[leaf]) / (2 * self._s2[leaf])
+        index = None
+        if self.neighbours is not None and self.neighbours < self.num_particles:
+            top = torch.topk(ll.detach(), self.neighbours, dim=1)
+            index = top.indices
+            ll = ll.gather(1, index)
+            if self.adaptive:  # ll = -D^2 / (2 bw^2); the K-th nearest's D^2 / bw^2 becomes 1
+                kth = (-2 * top.values[:, -1:]).clamp_min(1e-12)
+                ll = ll / kth
+        elif self.adaptive:
+            kth = (-2 * ll.detach().max(1, keepdim=True).values).clamp_min(1e-12)
+            ll = ll / kth
+        return torch.log_softmax(ll, dim=1), index
+
+    def best_particle(self, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor) -> torch.Tensor:
+        """(B,) the training frame of largest weight (a start for the hidden leaves)."""
+        with torch.no_grad():
+            logw, index = self.log_weights(latents, hidden)
+            best = logw.argmax(1)
+            return best if index is None else index.gather(1, best[:, None])[:, 0]
+
+    def expectation(self, values: torch.Tensor, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor,
+                    ) -> torch.Tensor:
+        """``sum_n w_n values[n]`` (B, d) for per-particle ``values`` (N, d), e.g. a hidden leaf's decoded
+        training features: the mixture's mean of them."""
+        if values.ndim != 2 or values.shape[0] != self.num_particles:
+            raise ValueError(f"values must be ({self.num_particles}, d), got {tuple(values.shape)}")
+        logw, index = self.log_weights(latents, hidden)
+        w = logw.exp().to(values.dtype)
+        if index is None:
+            return w @ values
+        return (w[..., None] * values[index]).sum(1)
+
+    # ------------------------------------------------------------------ density
+    def log_density(self, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor) -> torch.Tensor:
+        """``log p(x_H | x_V)`` (B,) of each row's hidden leaves given its visible ones (0 where no leaf is
+        hidden); differentiable in every latent."""
+        logw, index = self.log_weights(latents, hidden)
+        B = logw.shape[0]
+        comp = torch.zeros_like(logw)
+        any_hidden = hidden.any(1)
+        for k, leaf in enumerate(self.leaves):
+            h = hidden[:, k]
+            if not h.any():
+                continue
+            x = latents[leaf]
+            q = x.shape[1]
+            d2 = self._sq(leaf, x)
+            if index is not None:
+                d2 = d2.gather(1, index)
+            t2 = self._t2[leaf]
+            lg = -d2 / (2 * t2) - 0.5 * q * math.log(2 * math.pi * t2)
+            comp = comp + h.to(lg.dtype)[:, None] * lg
+        out = torch.logsumexp(logw + comp, dim=1)
+        return torch.where(any_hidden, out, torch.zeros(B, dtype=out.dtype, device=out.device))
+
+    # ------------------------------------------------------------------ a leaf's latent for features
+    def fit_leaf(self, leaf: str, target: torch.Tensor, x0: torch.Tensor, *, max_iter: int = 30) -> torch.Tensor:
+        """The latent (B, q) of ``leaf`` of largest predictive density of ``target`` (B, d_leaf)
+        (standardised columns as the leaf's GP sees them), ``log N(target | mean(x), var(x))``, by L-BFGS
+        from ``x0`` (B, q). The variance keeps ``x`` where the GP has training latents (plain least
+        squares can run off to where the mean reverts to the training mean)."""
+        if leaf not in self.particles:
+            raise ValueError(f"{leaf!r} is not a leaf; leaves: {self.leaves}")
+        model = self.model
+        node = model.node(leaf)
+        post = model.posteriors()[leaf]
+        target = target.to(post.X.dtype).detach()
+
+        def fun(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+            return -node.predictive_log_density(post, x, target[rows])
+
+        x, _, _ = batched_lbfgs(fun, x0.to(post.X.dtype).detach().clone(), max_iter=max_iter, history=10, tol=1e-10)
+        return x.detach()
