@@ -127,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cond-weights", default="latents", choices=("latents", "features"))
     p.add_argument("--cond-adaptive", action="store_true", help="LeafConditional adaptive (with --cond-neighbours)")
     p.add_argument("--cmean-bandwidths", default="2", help="comma-separated bandwidths for NAME:cmean")
+    p.add_argument("--cmean-weights", default=None, help="comma-separated LeafConditional weights for NAME:cmean "
+                   "(default: --cond-weights); 'features' runs with --cmean-neighbours and adaptive widths")
+    p.add_argument("--cmean-neighbours", type=int, default=10)
+    p.add_argument("--no-base", action="store_true", help="skip NAME itself (the default projection)")
     p.add_argument("--json", default=None, help="write the per-leg figures here")
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
@@ -181,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
             for name in ("knn", "ridge"):
                 score(f"{name}@model_frames", leg, small[name])
         for mname, dm in models.items():
-            variants = {mname: (~hidden, "marginal")}
+            variants = {} if a.no_base else {mname: (~hidden, "marginal")}
             if a.mode:
                 variants[mname + ":mode"] = (~hidden, "mode")
             if a.conditional and len(dm.prior.spec.leaves) > 1:
@@ -204,14 +208,21 @@ def main(argv: list[str] | None = None) -> int:
                     from hgplvm.projection import _conditional_mean
 
                     m = torch.as_tensor(mask)[None].expand(Yt.shape[0], -1)
-                    for bw in [float(b) for b in a.cmean_bandwidths.split(",")]:
+                    kinds = (a.cmean_weights or a.cond_weights).split(",")
+                    for wk, bw in [(w, float(b)) for w in kinds for b in a.cmean_bandwidths.split(",")]:
                         t1 = time.perf_counter()
-                        cond = LeafConditional(dm.prior, bandwidth=bw, neighbours=a.cond_neighbours,
-                                               weights=a.cond_weights, adaptive=a.cond_adaptive)
-                        lat = _conditional_mean(dm.prior, cond, proj.latents, m)
+                        if wk in ("features", "data"):
+                            cond = LeafConditional(dm.prior, bandwidth=bw, neighbours=a.cmean_neighbours,
+                                                   weights="features", adaptive=True)
+                        else:
+                            cond = LeafConditional(dm.prior, bandwidth=bw, neighbours=a.cond_neighbours,
+                                                   weights=wk, adaptive=a.cond_adaptive)
+                        Yn = (torch.as_tensor(Yt) - dm.prior.Y_mean) / dm.prior.Y_scale
+                        Yn = torch.where(m, Yn, torch.zeros_like(Yn))
+                        lat = _conditional_mean(dm.prior, cond, proj.latents, m, Yn if wk == "data" else None)
                         with torch.no_grad():
                             mean, _ = dm.prior.decode_latents(lat, with_var=False)
-                        name = f"{mname}:cmean@{bw:g}"
+                        name = f"{mname}:cmean{dict(features='F', data='D').get(wk, '')}@{bw:g}"
                         score(name, leg, mean[:, s:e].numpy())
                         seconds[name] = seconds.get(name, 0.0) + seconds[vname] / 1e9 + time.perf_counter() - t1
 

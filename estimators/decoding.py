@@ -378,22 +378,11 @@ class TreeDecoder(Decoder):
         rows = self._conditional_rows(hidden)
         if rows.numel() == 0:
             return out
-        h = hidden[rows]
-        with torch.no_grad():
-            lat = {leaf: z[leaf][rows].to(torch.float64) for leaf in cond.leaves}
-            logw, index = cond.log_weights(lat, h)
-            w = logw.exp()
-        for k, leaf in enumerate(cond.leaves):
-            sel = h[:, k]
-            if not sel.any():
-                continue
-            F = cond.training_means(leaf).to(w.dtype)
-            ws = w[sel]
-            target = ws @ F if index is None else (ws[..., None] * F[index[sel]]).sum(1)
-            x = cond.fit_leaf(leaf, target, lat[leaf][sel])
-            new = out[leaf].clone()
-            new[rows[sel]] = x.to(new.dtype)
-            out[leaf] = new
+        new = cond.mean_latents({leaf: z[leaf][rows] for leaf in cond.leaves}, hidden[rows])
+        for leaf in cond.leaves:
+            v = out[leaf].clone()
+            v[rows] = new[leaf].to(v.dtype)
+            out[leaf] = v
         return out
 
     def neg_log_prior(self, z: Mapping[str, torch.Tensor], hidden: torch.Tensor | None = None) -> torch.Tensor:

@@ -21,7 +21,7 @@ the median distance of a training latent of leaf ``i`` to its nearest other one 
 
 :class:`LeafConditional` gives the log density (as a prior term), the weights, the best particle (a start)
 and expectations under the weights (e.g. of the hidden leaf's decoded features, the mixture's mean), and
-:meth:`LeafConditional.fit_leaf` the latent whose decode is nearest to given features. Used by
+:meth:`LeafConditional.mean_latents` a hidden leaf's latent refitted to the mixture's mean features. Used by
 :func:`hgplvm.projection.project` with ``missing="conditional"`` / ``"conditional_mean"`` and by the
 fitting code of :mod:`estimators`.
 """
@@ -57,8 +57,8 @@ def cached(model: HGPLVM, key: Any, compute: Callable[[], torch.Tensor]) -> torc
 
 
 def latent_spacing(X: torch.Tensor, max_rows: int = 2000) -> float:
-    """Median distance of a row of ``X`` (N, q) to its nearest other row (on at most ``max_rows`` rows,
-    evenly spaced); 0 for fewer than two rows."""
+    """Median distance of a row of ``X`` (N, q) to its nearest *distinct* row (on at most ``max_rows`` rows,
+    evenly spaced; repeated rows, e.g. a held pose, do not make it 0); 0 for fewer than two distinct rows."""
     if X.shape[0] < 2:
         return 0.0
     step = max(1, X.shape[0] // max_rows)
@@ -66,7 +66,11 @@ def latent_spacing(X: torch.Tensor, max_rows: int = 2000) -> float:
     d2 = (Xs * Xs).sum(1)[:, None] - 2 * Xs @ X.T + (X * X).sum(1)[None]
     idx = torch.arange(Xs.shape[0]) * step
     d2[torch.arange(Xs.shape[0]), idx] = torch.inf
-    return float(d2.min(1).values.clamp_min(0).sqrt().median())
+    scale = float((X * X).sum(1).max()) + 1e-300
+    d2 = torch.where(d2 <= 1e-24 * scale, torch.full_like(d2, torch.inf), d2)
+    nn = d2.min(1).values
+    nn = nn[torch.isfinite(nn)]
+    return float(nn.sqrt().median()) if nn.numel() else 0.0
 
 
 class LeafConditional:
@@ -198,6 +202,7 @@ class LeafConditional:
 
     # ------------------------------------------------------------------ weights
     def log_weights(self, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor,
+                    observed: tuple[torch.Tensor, torch.Tensor] | None = None,
                     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Normalised log weights of the particles and their indices.
 
@@ -207,6 +212,12 @@ class LeafConditional:
             Leaf name -> (B, q) latents (hidden leaves' values are not used here).
         hidden
             (B, L) bool, True where a leaf (:attr:`leaves` order) is hidden in a row.
+        observed
+            ``(Yn, mask)`` (B, D) each: observed standardised data (the model's ``Yn`` units) and where it is
+            observed. With ``weights="features"`` the visible leaves are then compared through the data
+            themselves instead of their decoded latents: ``w_n`` is a kernel of the observed columns'
+            distance to what particle ``n`` decodes to (the particles weighted by the data, as an
+            importance sampler of the training frames would); ``latents`` are then not used here.
 
         Returns
         -------
@@ -218,22 +229,33 @@ class LeafConditional:
         B, hidden = self._check(latents, hidden)
         x0 = latents[self.leaves[0]]
         ll = torch.zeros(B, self.num_particles, dtype=x0.dtype, device=x0.device)
-        for k, leaf in enumerate(self.leaves):
-            vis = ~hidden[:, k]
-            if not vis.any():
-                continue
-            ll = ll - vis.to(ll.dtype)[:, None] * self._visible_sq(leaf, latents[leaf]) / (2 * self._s2[leaf])
+        if observed is not None:
+            if self.weights != "features":
+                raise ValueError("observed data weigh the particles only with weights='features'")
+            Yn, mask = observed
+            if Yn.shape != (B, self.model.num_columns) or mask.shape != Yn.shape:
+                raise ValueError(f"observed must be two ({B}, {self.model.num_columns}) arrays, got "
+                                 f"{tuple(Yn.shape)} and {tuple(mask.shape)}")
+            for k, leaf in enumerate(self.leaves):
+                cols = self.model.leaf_columns(leaf)
+                mf = (mask[:, cols] & ~hidden[:, k:k + 1]).to(ll.dtype)
+                y = Yn[:, cols].to(ll.dtype) * mf
+                F = self._coords[leaf].to(ll.dtype)
+                d2 = ((y * y).sum(1, keepdim=True) - 2 * y @ F.T + mf @ (F * F).T).clamp_min(0)
+                ll = ll - d2 / (2 * self._s2[leaf])
+        else:
+            for k, leaf in enumerate(self.leaves):
+                vis = ~hidden[:, k]
+                if not vis.any():
+                    continue
+                ll = ll - vis.to(ll.dtype)[:, None] * self._visible_sq(leaf, latents[leaf]) / (2 * self._s2[leaf])
         index = None
         if self.neighbours is not None and self.neighbours < self.num_particles:
             top = torch.topk(ll.detach(), self.neighbours, dim=1)
             index = top.indices
             ll = ll.gather(1, index)
-            if self.adaptive:  # ll = -D^2 / (2 bw^2); the K-th nearest's D^2 / bw^2 becomes 1
-                kth = (-2 * top.values[:, -1:]).clamp_min(1e-12)
-                ll = ll / kth
-        elif self.adaptive:
-            kth = (-2 * ll.detach().max(1, keepdim=True).values).clamp_min(1e-12)
-            ll = ll / kth
+            if self.adaptive:  # ll = -D^2 / (2 s^2) becomes -D^2 / (2 bandwidth^2 D_K^2)
+                ll = ll / (-top.values[:, -1:]).clamp_min(1e-12) / (2 * self.bandwidth**2)
         return torch.log_softmax(ll, dim=1), index
 
     def best_particle(self, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor) -> torch.Tensor:
@@ -279,20 +301,62 @@ class LeafConditional:
         return torch.where(any_hidden, out, torch.zeros(B, dtype=out.dtype, device=out.device))
 
     # ------------------------------------------------------------------ a leaf's latent for features
-    def fit_leaf(self, leaf: str, target: torch.Tensor, x0: torch.Tensor, *, max_iter: int = 30) -> torch.Tensor:
-        """The latent (B, q) of ``leaf`` of largest predictive density of ``target`` (B, d_leaf)
-        (standardised columns as the leaf's GP sees them), ``log N(target | mean(x), var(x))``, by L-BFGS
-        from ``x0`` (B, q). The variance keeps ``x`` where the GP has training latents (plain least
-        squares can run off to where the mean reverts to the training mean)."""
-        if leaf not in self.particles:
-            raise ValueError(f"{leaf!r} is not a leaf; leaves: {self.leaves}")
-        model = self.model
-        node = model.node(leaf)
-        post = model.posteriors()[leaf]
-        target = target.to(post.X.dtype).detach()
+    def mean_latents(self, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor, *, max_iter: int = 30,
+                     observed: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """``latents`` with each hidden leaf's latent refitted to the conditional's mean of its decoded
+        training features (the particles' GP means, weighted by :meth:`log_weights`).
+
+        Per hidden leaf and row: ``t = sum_n w_n f_h(X_h[n])`` and the latent minimises
+        ``|f_h(x) - t|^2 / (2 s^2) + |x - xbar|^2 / (2 S^2)`` by L-BFGS from the particle of largest
+        weight, where ``xbar`` and ``S^2`` (per dimension, plus ``h_h^2``) are the weighted mean and variance
+        of the particles' latents and ``s^2`` the weighted mean squared distance of their features to ``t``
+        (per column): a Gaussian summary of the mixture keeps ``x`` among the weighted particles (the leaf's
+        GP mean reverts to the training mean away from them, where a plain least-squares fit can run).
+        Rows without a hidden leaf are unchanged. ``observed``: see :meth:`log_weights`.
+        """
+        B, hidden = self._check(latents, hidden)
+        out = {k: v for k, v in latents.items()}
+        rows = (hidden.any(1)).nonzero()[:, 0]
+        if rows.numel() == 0:
+            return out
+        h = hidden[rows]
+        with torch.no_grad():
+            lat = {leaf: latents[leaf][rows].detach().to(torch.float64) for leaf in self.leaves}
+            obs = None if observed is None else (observed[0][rows], observed[1][rows])
+            logw, index = self.log_weights(lat, h, obs)
+            w = logw.exp()
+            best = logw.argmax(1)
+        for k, leaf in enumerate(self.leaves):
+            sel = h[:, k]
+            if not sel.any():
+                continue
+            F, X = self.training_means(leaf).to(w.dtype), self.particles[leaf].to(w.dtype)
+            ws = w[sel]
+            if index is None:
+                Fi, Xi = F[None].expand(ws.shape[0], -1, -1), X[None].expand(ws.shape[0], -1, -1)
+                x0 = X[best[sel]]
+            else:
+                Fi, Xi = F[index[sel]], X[index[sel]]
+                x0 = X[index[sel].gather(1, best[sel][:, None])[:, 0]]
+            t = (ws[..., None] * Fi).sum(1)
+            s2 = ((ws[..., None] * (Fi - t[:, None]) ** 2).sum(1).mean(1) + 1e-8)[:, None]
+            xbar = (ws[..., None] * Xi).sum(1)
+            S2 = (ws[..., None] * (Xi - xbar[:, None]) ** 2).sum(1) + self.spacing[leaf] ** 2
+            x = self._fit_leaf(leaf, t, s2, xbar, S2, x0, max_iter)
+            new = out[leaf].detach().clone()
+            new[rows[sel]] = x.to(new.dtype)
+            out[leaf] = new
+        return out
+
+    def _fit_leaf(self, leaf: str, t: torch.Tensor, s2: torch.Tensor, xbar: torch.Tensor, S2: torch.Tensor,
+                  x0: torch.Tensor, max_iter: int) -> torch.Tensor:
+        node = self.model.node(leaf)
+        post = self.model.posteriors()[leaf]
 
         def fun(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-            return -node.predictive_log_density(post, x, target[rows])
+            m, _ = node.predict(post, x, with_var=False)
+            return (0.5 * ((m - t[rows]) ** 2).sum(-1) / s2[rows, 0]
+                    + 0.5 * ((x - xbar[rows]) ** 2 / S2[rows]).sum(-1))
 
         x, _, _ = batched_lbfgs(fun, x0.to(post.X.dtype).detach().clone(), max_iter=max_iter, history=10, tol=1e-10)
         return x.detach()

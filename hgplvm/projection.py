@@ -186,7 +186,7 @@ def project(
         :class:`hgplvm.conditional.LeafConditional` given the row's other leaves (the parent's uncertainty
         integrated over with the training frames as samples); ``"conditional_mean"``: the same projection,
         then each hidden leaf's latent is refitted to the conditional's mean of its decoded training
-        features (:meth:`~hgplvm.conditional.LeafConditional.fit_leaf`).
+        features (:meth:`~hgplvm.conditional.LeafConditional.mean_latents`).
     conditional : dict, optional
         Keywords of :class:`~hgplvm.conditional.LeafConditional` (``bandwidth``, ``hidden_bandwidth``,
         ``neighbours``) for the two conditional choices.
@@ -300,7 +300,7 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
     if max_iter > first:
         lat = optimise(lat, Yn, m, max_iter - first)
     if missing == "conditional_mean":
-        lat = _conditional_mean(model, cond, lat, m)
+        lat = _conditional_mean(model, cond, lat, m, Yn)
     with torch.no_grad():
         if free == "root":
             lat = model.decode(lat[root], root=root, with_var=False).latents
@@ -311,28 +311,12 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
 
 
 def _conditional_mean(model: HGPLVM, cond: Any, lat: dict[str, torch.Tensor], m: torch.Tensor,
-                      ) -> dict[str, torch.Tensor]:
+                      Yn: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """``lat`` with every hidden leaf's latent refitted to the conditional's mean of its decoded training
-    features, starting from the particle of largest weight."""
+    features (:meth:`hgplvm.conditional.LeafConditional.mean_latents`); with ``weights="features"`` and the
+    standardised data ``Yn``, the particles are weighted by the observed columns themselves."""
     hid = hidden_leaves(model, m)
-    if not hid.any():
-        return lat
     leaves = list(model.spec.leaves)
-    out = dict(lat)
-    with torch.no_grad():
-        logw, index = cond.log_weights({leaf: lat[leaf] for leaf in leaves}, hid)
-        best = logw.argmax(1) if index is None else index.gather(1, logw.argmax(1)[:, None])[:, 0]
-        w = logw.exp()
-    for k, leaf in enumerate(leaves):
-        rows = hid[:, k].nonzero()[:, 0]
-        if rows.numel() == 0:
-            continue
-        F = cond.training_means(leaf).to(w.dtype)
-        wr = w[rows]
-        target = wr @ F if index is None else (wr[..., None] * F[index[rows]]).sum(1)
-        x0 = cond.particles[leaf][best[rows]]
-        x = cond.fit_leaf(leaf, target, x0)
-        new = out[leaf].clone()
-        new[rows] = x.to(new.dtype)
-        out[leaf] = new
-    return out
+    obs = (Yn, m) if Yn is not None and cond.weights == "features" else None
+    new = cond.mean_latents({leaf: lat[leaf] for leaf in leaves}, hid, observed=obs)
+    return {**lat, **new}
