@@ -224,6 +224,17 @@ def main(argv: list[str] | None = None) -> int:
                             mean, _ = dm.prior.decode_latents(lat, with_var=False)
                         name = f"{mname}:cmean{dict(features='F', data='D').get(wk, '')}@{bw:g}"
                         score(name, leg, mean[:, s:e].numpy())
+                        if wk in ("features", "data"):  # the mixture's predictive mean itself, no refit
+                            k = list(dm.prior.spec.leaves).index(leg)
+                            hid = torch.zeros(Yt.shape[0], len(cond.leaves), dtype=torch.bool)
+                            hid[:, k] = True
+                            with torch.no_grad():
+                                t = cond.expectation(cond.training_means(leg), proj.latents, hid,
+                                                     (Yn, m) if wk == "data" else None)
+                            cols = dm.prior.leaf_columns(leg)
+                            direct = mean.clone()
+                            direct[:, cols] = t * dm.prior.Y_scale[cols] + dm.prior.Y_mean[cols]
+                            score(name.replace("@", "+@"), leg, direct[:, s:e].numpy())
                         seconds[name] = seconds.get(name, 0.0) + seconds[vname] / 1e9 + time.perf_counter() - t1
 
     short = {"back_left_leg": "bL", "front_left_leg": "fL", "back_right_leg": "bR", "front_right_leg": "fR"}

@@ -266,12 +266,13 @@ class LeafConditional:
             return best if index is None else index.gather(1, best[:, None])[:, 0]
 
     def expectation(self, values: torch.Tensor, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor,
-                    ) -> torch.Tensor:
+                    observed: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """``sum_n w_n values[n]`` (B, d) for per-particle ``values`` (N, d), e.g. a hidden leaf's decoded
-        training features: the mixture's mean of them."""
+        training features (:meth:`training_means`): the mixture's predictive mean of them. ``observed``: see
+        :meth:`log_weights`."""
         if values.ndim != 2 or values.shape[0] != self.num_particles:
             raise ValueError(f"values must be ({self.num_particles}, d), got {tuple(values.shape)}")
-        logw, index = self.log_weights(latents, hidden)
+        logw, index = self.log_weights(latents, hidden, observed)
         w = logw.exp().to(values.dtype)
         if index is None:
             return w @ values
@@ -301,6 +302,32 @@ class LeafConditional:
         return torch.where(any_hidden, out, torch.zeros(B, dtype=out.dtype, device=out.device))
 
     # ------------------------------------------------------------------ a leaf's latent for features
+    def predictive_features(self, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor,
+                            observed: tuple[torch.Tensor, torch.Tensor] | None = None,
+                            ) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """The mixture's predictive mean and variance of each hidden leaf's columns (standardised units).
+
+        Returns leaf -> ``(rows (R,), mean (R, d), var (R, d))`` for the rows where the leaf is hidden:
+        ``mean = sum_n w_n f(X[n])``, ``var = sum_n w_n (f(X[n]) - mean)^2 + noise_leaf`` (per column),
+        with ``f`` the leaf's GP mean at its training latents (:meth:`training_means`).
+        """
+        B, hidden = self._check(latents, hidden)
+        with torch.no_grad():
+            logw, index = self.log_weights(latents, hidden, observed)
+            w = logw.exp()
+        out = {}
+        for k, leaf in enumerate(self.leaves):
+            rows = hidden[:, k].nonzero()[:, 0]
+            if rows.numel() == 0:
+                continue
+            F = self.training_means(leaf).to(w.dtype)
+            wr = w[rows]
+            Fi = F[None].expand(rows.numel(), -1, -1) if index is None else F[index[rows]]
+            mean = (wr[..., None] * Fi).sum(1)
+            var = (wr[..., None] * (Fi - mean[:, None]) ** 2).sum(1) + float(self.model.node(leaf).noise.detach())
+            out[leaf] = (rows, mean, var)
+        return out
+
     def mean_latents(self, latents: Mapping[str, torch.Tensor], hidden: torch.Tensor, *, max_iter: int = 30,
                      observed: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
         """``latents`` with each hidden leaf's latent refitted to the conditional's mean of its decoded

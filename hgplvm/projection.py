@@ -125,7 +125,10 @@ def _objective(model: HGPLVM, root: str, lat: dict[str, torch.Tensor], Yn: torch
         hid = hidden_leaves(model, m)
         unobs = {leaf: hid[:, k] for k, leaf in enumerate(model.spec.leaves)}
         total = model.latent_log_prior(lat, root=root, check=False, unobserved=unobs)
-        total = total + cond.log_density({leaf: lat[leaf] for leaf in model.spec.leaves}, hid)
+        rows = hid.any(1).nonzero()[:, 0]
+        if rows.numel():
+            lp = cond.log_density({leaf: lat[leaf][rows] for leaf in model.spec.leaves}, hid[rows])
+            total = total.index_add(0, rows, lp)
         missing = "marginal"
     elif free == "root":
         # children follow their parents' posterior means; only the root prior and the leaves remain
@@ -185,11 +188,13 @@ def project(
         leaf with no observed column leaves its parent's density and gets the particle conditional of
         :class:`hgplvm.conditional.LeafConditional` given the row's other leaves (the parent's uncertainty
         integrated over with the training frames as samples); ``"conditional_mean"``: the same projection,
-        then each hidden leaf's latent is refitted to the conditional's mean of its decoded training
-        features (:meth:`~hgplvm.conditional.LeafConditional.mean_latents`).
+        then each hidden leaf's columns are the conditional's predictive mean (and variance) of its decoded
+        training features, and its latent is refitted to that mean
+        (:meth:`~hgplvm.conditional.LeafConditional.predictive_features`, ``mean_latents``); with
+        ``weights="features"`` the particles are weighted by the observed columns themselves.
     conditional : dict, optional
         Keywords of :class:`~hgplvm.conditional.LeafConditional` (``bandwidth``, ``hidden_bandwidth``,
-        ``neighbours``) for the two conditional choices.
+        ``neighbours``, ``weights``, ``adaptive``) for the two conditional choices.
     init : {"nearest", "encoder"}
         Start from the latents of the nearest training frames (multi-start, default) or from the model's
         encoder (:mod:`hgplvm.encoder`, one start; the model must have a ``"targets"`` encoder).
@@ -307,6 +312,16 @@ def _project_under(model: HGPLVM, root: str, Yn: torch.Tensor, m: torch.Tensor, 
         best_lp = score(lat, Yn, m)
         mean, var = model.decode_latents(lat)
     assert var is not None
+    if missing == "conditional_mean":
+        # a hidden leaf's columns: the mixture's predictive mean and variance (its latent decodes close to it)
+        obs = (Yn, m) if cond.weights == "features" else None
+        pred = cond.predictive_features({leaf: lat[leaf] for leaf in model.spec.leaves}, hidden_leaves(model, m), obs)
+        mean, var = mean.clone(), var.clone()
+        for leaf, (rows, mu, v) in pred.items():
+            cols = model.leaf_columns(leaf)
+            sc = model.Y_scale[cols]
+            mean[rows[:, None], cols[None]] = (mu * sc + model.Y_mean[cols]).to(mean.dtype)
+            var[rows[:, None], cols[None]] = (v * sc**2).to(var.dtype)
     return Projection(lat, mean, var, best_lp, [root] * B)
 
 

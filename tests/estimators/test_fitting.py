@@ -377,3 +377,36 @@ def test_fit_with_missing_mode_keeps_a_hidden_leg_where_its_gp_is_confident(tiny
             _, var = node.predict(post, torch.as_tensor(fit.latents[leg], dtype=torch.float64), include_noise=True)
         v[missing] = float(var.log().mean())
     assert v["mode"] <= v["marginal"] + 1e-9
+
+
+def test_missing_conditional_swaps_the_hidden_leafs_parent_term_for_the_particle_conditional(tiny_model):
+    """``missing="conditional"``: a hidden leaf leaves its parent's term of the tree prior and adds
+    ``-log p(x_leaf | other leaves)`` of :class:`hgplvm.conditional.LeafConditional`; a frame that sees every
+    leaf keeps the tree prior. ``conditional_mean`` fits finite poses; bad options are refused."""
+    prior = tiny_model.prior
+    leg = "back_left_leg"
+    idx = np.array([3, 40])
+    X = _training_joints(tiny_model, idx)
+    W = _hide_leaf(tiny_model, fitting_weights(X, tiny_model.skeleton), leg)
+    W[1] = fitting_weights(X, tiny_model.skeleton)[1]
+    fitter = Fitter(tiny_model, X, W, tiny_model.skeleton, FitOptions(missing="conditional"))
+    dec = TreeDecoder(prior, "all", missing="conditional", conditional={"bandwidth": 2.0})
+    hidden = fitter.hidden_leaves(dec.leaf_columns(), torch.arange(2))
+    z = {k: v[torch.as_tensor(idx)] + 0.05 for k, v in prior.latents.items()}
+    base = TreeDecoder(prior, "all")
+    for d in (dec, base):
+        d.set_reference(z)
+    parent = prior.spec.parents(leg)[0]
+    share = 0.5 * ((z[leg] - base._children(parent, z[parent])[leg]) ** 2).sum(-1) / base._variance(parent, z[parent])
+    want = base.neg_log_prior(z) - share - dec.conditional.log_density({k: z[k] for k in dec.conditional.leaves}, hidden)
+    got = dec.neg_log_prior(z, hidden)
+    assert torch.allclose(got[0], want[0], atol=1e-9)
+    assert torch.allclose(got[1], base.neg_log_prior(z)[1], atol=1e-12)
+    conf = (W > 0).astype(np.float64)
+    fit = fit_to_joints(tiny_model, np.where(conf[..., None] > 0, X, np.nan), conf, missing="conditional_mean",
+                        conditional_weights="features", conditional_neighbours=5, conditional_adaptive=True)
+    assert np.isfinite(fit.joints).all()
+    with pytest.raises(ValueError, match="conditional_weights"):
+        fit_to_joints(tiny_model, X, missing="conditional", conditional_weights="joints")
+    with pytest.raises(ValueError, match="conditional_bandwidth"):
+        fit_to_joints(tiny_model, X, missing="conditional", conditional_bandwidth=0.0)
