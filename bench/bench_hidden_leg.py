@@ -130,7 +130,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cmean-weights", default=None, help="comma-separated LeafConditional weights for NAME:cmean "
                    "(default: --cond-weights); 'features' runs with --cmean-neighbours and adaptive widths")
     p.add_argument("--cmean-neighbours", type=int, default=10)
-    p.add_argument("--no-base", action="store_true", help="skip NAME itself (the default projection)")
+    p.add_argument("--no-base", action="store_true", help="skip NAME itself (the marginal projection)")
+    p.add_argument("--default-projection", action="store_true", help="with --direct: also NAME:default")
+    p.add_argument("--direct", action="store_true",
+                   help="also NAME:direct, the hidden columns that HGPLVM.project's default (missing=None: "
+                        "'conditional_mean' with DEFAULT_CONDITIONAL) returns: the particle conditional's "
+                        "predictive mean with weights from the observed columns, computed without the projection "
+                        "(those columns do not depend on its latents), and NAME:default, project() itself")
     p.add_argument("--json", default=None, help="write the per-leg figures here")
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
@@ -185,7 +191,29 @@ def main(argv: list[str] | None = None) -> int:
             for name in ("knn", "ridge"):
                 score(f"{name}@model_frames", leg, small[name])
         for mname, dm in models.items():
+            if a.direct and len(dm.prior.spec.leaves) > 1:
+                from hgplvm.conditional import LeafConditional
+                from hgplvm.projection import DEFAULT_CONDITIONAL
+
+                t0 = time.perf_counter()
+                cond = LeafConditional(dm.prior, **DEFAULT_CONDITIONAL)
+                k = list(dm.prior.spec.leaves).index(leg)
+                hid = torch.zeros(Yt.shape[0], len(cond.leaves), dtype=torch.bool)
+                hid[:, k] = True
+                mk = torch.as_tensor(~hidden)[None].expand(Yt.shape[0], -1)
+                Yn = torch.where(mk, (torch.as_tensor(Yt) - dm.prior.Y_mean) / dm.prior.Y_scale, torch.zeros(()))
+                lat0 = {leaf: torch.zeros(Yt.shape[0], dm.prior.node(leaf).latent_dim, dtype=torch.float64)
+                        for leaf in cond.leaves}  # not used with observed weights
+                with torch.no_grad():
+                    tmean = cond.expectation(cond.training_means(leg), lat0, hid, (Yn, mk))
+                cols = dm.prior.leaf_columns(leg)
+                Yd = Yt.copy()
+                Yd[:, cols.numpy()] = (tmean * dm.prior.Y_scale[cols] + dm.prior.Y_mean[cols]).numpy()
+                score(f"{mname}:direct", leg, Yd[:, s:e])
+                seconds[f"{mname}:direct"] = seconds.get(f"{mname}:direct", 0.0) + time.perf_counter() - t0
             variants = {} if a.no_base else {mname: (~hidden, "marginal")}
+            if a.direct and a.default_projection:
+                variants[mname + ":default"] = (~hidden, None)
             if a.mode:
                 variants[mname + ":mode"] = (~hidden, "mode")
             if a.conditional and len(dm.prior.spec.leaves) > 1:

@@ -112,6 +112,30 @@ def nearest_training_frames(
 MISSING = ("marginal", "mode", "conditional", "conditional_mean")
 
 
+#: ``project``'s particle conditional (chosen on held-out training clips; bench/RESULTS.md, issue #18): the
+#: particles weighted by the observed columns through a k-nearest-neighbour Gaussian kernel (10 particles,
+#: width half the 10th one's distance)
+DEFAULT_CONDITIONAL: dict[str, Any] = {"bandwidth": 0.5, "neighbours": 10, "weights": "features", "adaptive": True}
+
+
+def _resolve_missing(model: HGPLVM, missing: str | None, conditional: dict[str, Any] | None, free: str,
+                     m: torch.Tensor) -> tuple[str, Any]:
+    """``project``'s ``missing`` (None: its default) and the conditional it needs (or None)."""
+    name = "conditional_mean" if missing is None else missing
+    if not name.startswith("conditional"):
+        if conditional:
+            raise ValueError(f"conditional= is for missing='conditional' or 'conditional_mean', not {name!r}")
+        return name, None
+    usable = free == "all" and len(model.spec.roots) == 1 and len(model.spec.leaves) > 1
+    if missing is None and (not usable or not bool(hidden_leaves(model, m).any())):
+        return "marginal", None
+    if free != "all" or len(model.spec.roots) != 1:
+        raise ValueError(f"missing={name!r} needs free='all' and a model with one root")
+    from .conditional import LeafConditional
+
+    return name, LeafConditional(model, **{**DEFAULT_CONDITIONAL, **(conditional or {})})
+
+
 def hidden_leaves(model: HGPLVM, m: torch.Tensor) -> torch.Tensor:
     """(B, L) bool: the leaves (``model.spec.leaves`` order) with no observed column in each row of ``m``."""
     return torch.stack([~m[:, model.leaf_columns(leaf)].any(1) for leaf in model.spec.leaves], 1)
@@ -157,7 +181,7 @@ def project(
     starts: int = 4,
     max_iter: int = 100,
     free: str = "all",
-    missing: str = "marginal",
+    missing: str | None = None,
     conditional: dict[str, Any] | None = None,
     init: str = "nearest",
     refine: int | None = None,
@@ -179,8 +203,12 @@ def project(
         L-BFGS iterations (each with a strong-Wolfe line search), for all rows and starts at once.
     free : {"all", "root"}
         Optimise every node's latent jointly (default), or only the root's with the children decoded.
-    missing : {"marginal", "mode", "conditional", "conditional_mean"}
-        Unobserved columns are integrated out (``"marginal"``: they add nothing, so a hidden leaf's latent
+    missing : {None, "marginal", "mode", "conditional", "conditional_mean"}
+        None (default): ``"conditional_mean"`` where some row has a wholly hidden leaf and the model can
+        (``free="all"``, one root, two or more leaves), else ``"marginal"`` (a flat model, or nothing
+        hidden: today's projection exactly). Why: on held-out training clips the parent's mean put a
+        hidden dog leg at the training mean leg, the particle conditional near a k-NN regression of it
+        (bench/RESULTS.md, "the particle conditional of a hidden leaf"). Unobserved columns are integrated out (``"marginal"``: they add nothing, so a hidden leaf's latent
         follows its parent's mean, which reverts into the empty centre of the leaf's latent space and decodes
         towards the mean pose), or maximised over as well (``"mode"``: each adds its log predictive variance,
         which keeps a hidden leaf where its GP has training data; see
@@ -194,7 +222,8 @@ def project(
         ``weights="features"`` the particles are weighted by the observed columns themselves.
     conditional : dict, optional
         Keywords of :class:`~hgplvm.conditional.LeafConditional` (``bandwidth``, ``hidden_bandwidth``,
-        ``neighbours``, ``weights``, ``adaptive``) for the two conditional choices.
+        ``neighbours``, ``weights``, ``adaptive``) for the two conditional choices, over
+        :data:`DEFAULT_CONDITIONAL`.
     init : {"nearest", "encoder"}
         Start from the latents of the nearest training frames (multi-start, default) or from the model's
         encoder (:mod:`hgplvm.encoder`, one start; the model must have a ``"targets"`` encoder).
@@ -202,17 +231,8 @@ def project(
         With ``init="encoder"``: L-BFGS iterations from the encoder's latents (default ``max_iter``); 0
         returns the encoder's latents themselves, decoded.
     """
-    if missing not in MISSING:
+    if missing is not None and missing not in MISSING:
         raise ValueError(f"missing must be one of {MISSING}, got {missing!r}")
-    cond = None
-    if missing.startswith("conditional"):
-        if free != "all" or len(model.spec.roots) != 1:
-            raise ValueError(f"missing={missing!r} needs free='all' and a model with one root")
-        from .conditional import LeafConditional
-
-        cond = LeafConditional(model, **(conditional or {}))
-    elif conditional:
-        raise ValueError(f"conditional= is for missing='conditional' or 'conditional_mean', not {missing!r}")
     if init not in ("nearest", "encoder"):
         raise ValueError(f"init must be 'nearest' or 'encoder', got {init!r}")
     if refine is not None and (init != "encoder" or refine < 0):
@@ -232,6 +252,7 @@ def project(
         if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
     Yn, m = _prepare(model, Y_new, mask)
+    missing, cond = _resolve_missing(model, missing, conditional, free, m)
     roots = [model.resolve_root(root)] if root is not None or len(model.spec.roots) == 1 else list(model.spec.roots)
     best: Projection | None = None
     for r in tqdm(roots, desc="project", disable=not progress or len(roots) == 1, leave=False):

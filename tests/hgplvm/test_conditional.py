@@ -144,3 +144,19 @@ def test_bad_input_gets_clear_errors():
         model.project(np.zeros((1, 4)), np.array([True, True, False, False]), missing="conditional", free="root")
     with pytest.raises(ValueError, match="missing must be one of"):
         model.project(np.zeros((1, 4)), missing="hole")
+
+
+def test_the_default_projection_uses_the_conditional_only_for_a_wholly_hidden_leaf():
+    model, _ = _circle_model()
+    t = np.array([0.3, 2.0, 4.1])
+    Y = np.c_[np.cos(t), np.sin(t), np.cos(2 * t), np.sin(2 * t)]
+    mask = np.array([True, True, False, False])
+    kw = {"starts": 2, "max_iter": 10}
+    default = model.project(Y, mask, **kw)
+    cmean = model.project(Y, mask, missing="conditional_mean", **kw)
+    assert torch.equal(default.mean, cmean.mean)
+    assert float((default.mean[:, 2:] - torch.as_tensor(Y[:, 2:])).norm(dim=1).max()) < 0.25
+    full, marg = model.project(Y, **kw), model.project(Y, missing="marginal", **kw)
+    assert torch.equal(full.mean, marg.mean)
+    part = np.array([True, True, True, False])  # no leaf wholly hidden: the marginal projection
+    assert torch.equal(model.project(Y, part, **kw).mean, model.project(Y, part, missing="marginal", **kw).mean)
