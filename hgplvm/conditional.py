@@ -159,9 +159,10 @@ class LeafConditional:
 
         def compute() -> torch.Tensor:
             node, post = model.node(leaf), model.posteriors()[leaf]
+            X = self.particles[leaf]  # the training latents (a sparse node's posterior holds its inducing inputs)
             with torch.no_grad():
-                return torch.cat([node.predict(post, post.X[i:i + 1024], with_var=False)[0]
-                                  for i in range(0, post.X.shape[0], 1024)])
+                return torch.cat([node.predict(post, X[i:i + 1024], with_var=False)[0]
+                                  for i in range(0, X.shape[0], 1024)])
 
         return cached(model, ("training_means", leaf), compute)
 
