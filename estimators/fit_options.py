@@ -36,6 +36,9 @@ class FitOptions:
         :class:`hgplvm.conditional.LeafConditional` given the frame's other leaves, and is moved to its
         particle of largest weight after the pruning) or ``"conditional_mean"`` (the same, and after the
         fit its latent is refitted to the conditional's mean of its decoded training features);
+        The default stays ``"marginal"``: on held-out training clips neither conditional choice moved the
+        protocol's hidden-leg error beyond the seed spread (the body fit, not the hidden leaf, sets it:
+        bench/RESULTS.md, "the particle conditional of a hidden leaf"), at 2-4x the time.
         ``conditional_bandwidth``, ``conditional_hidden_bandwidth`` (0: the same), ``conditional_neighbours``
         (0: every training frame), ``conditional_weights``, ``conditional_adaptive``: the LeafConditional's
         ``bandwidth``, ``hidden_bandwidth``, ``neighbours``, ``weights``, ``adaptive``.
