@@ -32,13 +32,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_hidden_leg import LEGS, Regressors, features  # noqa: E402
+from bench_hidden_leg import LEGS, Regressors, features
 
-from estimators.dog import DogModel, read_motions  # noqa: E402
-from estimators.evaluate import _seed, subsample_clips  # noqa: E402
-from estimators.fitting import fit_to_joints  # noqa: E402
-from estimators.simulate import NoiseModel, point_parts, simulate_network  # noqa: E402
-from skeleton import forward_kinematics  # noqa: E402
+from estimators.dog import DogModel, read_motions
+from estimators.evaluate import _seed, subsample_clips
+from estimators.fitting import fit_to_joints
+from estimators.simulate import NoiseModel, point_parts, simulate_network
+from skeleton import forward_kinematics
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -173,7 +173,7 @@ class LeafConditional:
             raise ValueError(f"hidden must be a (B, {len(self.leaves)}) boolean mask over the leaves {self.leaves}, "
                              f"got {hidden.dtype} of shape {tuple(hidden.shape)}")
         B = hidden.shape[0]
-        for k, leaf in enumerate(self.leaves):
+        for leaf in self.leaves:
             x = latents.get(leaf)
             q = self.particles[leaf].shape[1]
             if x is None:

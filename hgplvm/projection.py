@@ -207,9 +207,9 @@ def project(
         None (default): ``"conditional_mean"`` where some row has a wholly hidden leaf and the model can
         (``free="all"``, one root, two or more leaves), else ``"marginal"`` (a flat model, or nothing
         hidden: today's projection exactly). Why: on held-out training clips the parent's mean put a
-        hidden dog leg at the training mean leg, the particle conditional near a k-NN regression of it
-        (bench/RESULTS.md, "the particle conditional of a hidden leaf"). Unobserved columns are integrated out (``"marginal"``: they add nothing, so a hidden leaf's latent
-        follows its parent's mean, which reverts into the empty centre of the leaf's latent space and decodes
+        hidden dog leg at the training mean leg, the particle conditional's mean near a k-NN regression
+        of it (bench/RESULTS.md, "the particle conditional of a hidden leaf"). Unobserved columns are
+        integrated out (``"marginal"``: they add nothing, so a hidden leaf's latent follows its parent's mean, which reverts into the empty centre of the leaf's latent space and decodes
         towards the mean pose), or maximised over as well (``"mode"``: each adds its log predictive variance,
         which keeps a hidden leaf where its GP has training data; see
         :meth:`hgplvm.LatentNode.predictive_log_density`). ``"conditional"`` (``free="all"``, one root): a
