@@ -29,6 +29,8 @@ def main() -> None:
     ap.add_argument("--step", type=int, default=4)
     ap.add_argument("--iters", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--marginal", action="store_true",
+                    help="also the tree projected with missing='marginal' (project's default before issue #18)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     Y, Yt, _, parts = load_cmu35()
@@ -45,7 +47,8 @@ def main() -> None:
               f"{time.perf_counter() - t:.0f} s ({st[-1].status})", flush=True)
         models[name] = m
     cases = [("full", None)] + [(f"{p} masked", p) for p in LEAF_ORDER]
-    print(f"{'case':<20}" + "".join(f"{n:>18}" for n in [*models, "PCA q=2"]))
+    extra = ["tree, marginal"] if args.marginal else []
+    print(f"{'case':<20}" + "".join(f"{n:>18}" for n in [*models, *extra, "PCA q=2"]))
     for case, part in cases:
         mask = np.ones(D, bool)
         if part:
@@ -54,6 +57,9 @@ def main() -> None:
         row = []
         for m in models.values():
             p = m.project(Yt, None if part is None else mask)
+            row.append(rms(p.mean.numpy(), Yt, cols))
+        if args.marginal:
+            p = models["H-GPLVM tree"].project(Yt, None if part is None else mask, missing="marginal")
             row.append(rms(p.mean.numpy(), Yt, cols))
         row.append(rms(pca_reconstruct(Ytr, Yt, 2, None if part is None else mask), Yt, cols))
         print(f"{case:<20}" + "".join(f"{v:>18.2f}" for v in row), flush=True)
