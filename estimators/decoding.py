@@ -415,7 +415,7 @@ class TreeDecoder(Decoder):
             total = total + 0.5 * r2 / self._variance(n, z[n])
         if self.missing == "mode" and hidden is not None:
             total = total + self._hidden_log_variance(z, hidden)
-        if cond is not None and rows is not None and rows.numel():
+        if cond is not None and hidden is not None and rows is not None and rows.numel():
             lp = cond.log_density({leaf: z[leaf][rows] for leaf in cond.leaves}, hidden[rows])
             total = total.index_add(0, rows, -lp.to(total.dtype))
         return total

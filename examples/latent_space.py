@@ -17,7 +17,7 @@ trains one (same data and tree as ``train_dog.py``). Figures:
 Run::
 
     python examples/latent_space.py
-    CI=1 python examples/latent_space.py --out /tmp/figs
+    CI=1 python examples/latent_space.py --out out/figs
 """
 
 from __future__ import annotations

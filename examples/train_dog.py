@@ -20,7 +20,7 @@ The model is saved to ``out/dog_model.safetensors`` (``--model``) for ``latent_s
 Run::
 
     python examples/train_dog.py                # full: 300 frames, 150 steps (a few minutes)
-    CI=1 python examples/train_dog.py --out /tmp/figs   # cut: 150 frames, 30 steps
+    CI=1 python examples/train_dog.py --out out/figs   # cut: 150 frames, 30 steps
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ with per-joint ellipsoids beside the truth, and every joint's spread).
 Run::
 
     python examples/uncertainty.py
-    CI=1 python examples/uncertainty.py --out /tmp/figs
+    CI=1 python examples/uncertainty.py --out out/figs
 """
 
 from __future__ import annotations

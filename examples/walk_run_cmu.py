@@ -38,7 +38,7 @@ What differs, so the layouts can only be compared up to such details:
 Run::
 
     python examples/walk_run_cmu.py                  # 400 steps
-    CI=1 python examples/walk_run_cmu.py --out /tmp/figs    # 40 steps
+    CI=1 python examples/walk_run_cmu.py --out out/figs    # 40 steps
 
 CMU data: "The data used in this project was obtained from mocap.cs.cmu.edu. The database was created
 with funding from NSF EIA-0196217." demWalkRun1.mat: SheffieldML/hgplvm (BSD-3).
