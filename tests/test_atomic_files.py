@@ -73,3 +73,21 @@ def test_a_failed_write_leaves_the_target_and_no_temporary(tmp_path):
     with pytest.raises(RuntimeError), atomic_write(tmp_path / "sub" / "new.bin") as tmp:
         raise RuntimeError
     assert not (tmp_path / "sub" / "new.bin").exists() and list((tmp_path / "sub").iterdir()) == []
+
+
+def test_the_skeleton_copy_of_the_writer_is_the_same_code() -> None:
+    """``skeleton/_atomic.py`` is a deliberate copy of ``hgplvm/atomic.py`` (the two packages never import
+    each other): everything after the module docstrings must stay identical, so a fix lands in both."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+
+    def code(rel: str) -> list[str]:
+        text = (root / rel).read_text()
+        first = ast.parse(text).body[0]
+        assert isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant), f"{rel}: no module docstring"
+        return text.splitlines()[first.end_lineno:]
+
+    assert code("hgplvm/atomic.py") == code("skeleton/_atomic.py"), (
+        "hgplvm/atomic.py and skeleton/_atomic.py differ below their docstrings: apply the change to both")
