@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -45,7 +46,7 @@ from .robust import irls_weight
 from .simulate import NoiseModel, point_parts, simulate_network
 from .weights import fitting_weights
 
-__all__ = ["DogEncoder", "ENCODER_NAME", "DEFAULT_REFINE", "train_dog_encoder", "dog_encoder", "robust_yaw_align"]
+__all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "DEFAULT_REFINE", "train_dog_encoder", "dog_encoder", "robust_yaw_align"]
 
 #: Name of the dog encoder in a model file.
 ENCODER_NAME = "dog_joints"
@@ -162,24 +163,51 @@ def _simulate_samples(dm: Any, pts: np.ndarray, draws: int, noise: NoiseModel, r
     return np.concatenate(Xs), np.concatenate(Ws), np.concatenate(idx), np.concatenate(Gs)
 
 
+@dataclass(frozen=True)
+class EncoderTrainOptions:
+    """How :func:`train_dog_encoder` trains (the network, the simulated data, the two stages).
+
+    Attributes
+    ----------
+    hidden
+        Hidden layer widths of the MLP.
+    draws
+        Simulated network outputs per pose.
+    steps, batch, lr
+        Stage 1 (latent regression): Adam steps, batch size, learning rate.
+    tune_steps, tune_batch, tune_lr
+        Stage 2 (decoded pose through the GP means and forward kinematics): the same.
+    noise
+        The simulated network (a :data:`~estimators.simulate.NOISE_PRESETS` name or a
+        :class:`~estimators.simulate.NoiseModel`; default the public protocol's).
+    every
+        Every ``every``-th frame of the extra ``motions``.
+    seed
+        Seed of the simulation and of the network's initialisation.
+    """
+
+    hidden: Sequence[int] = (256, 256)
+    draws: int = 8
+    steps: int = 1500
+    tune_steps: int = 1500
+    batch: int = 256
+    tune_batch: int = 128
+    lr: float = 1e-3
+    tune_lr: float = 3e-4
+    noise: NoiseModel | str = "default"
+    every: int = 10
+    seed: int = 0
+
+
 def train_dog_encoder(
     dm: Any,
+    options: EncoderTrainOptions | None = None,
     *,
-    hidden: Sequence[int] = (256, 256),
-    draws: int = 8,
-    steps: int = 1500,
-    tune_steps: int = 1500,
-    batch: int = 256,
-    tune_batch: int = 128,
-    lr: float = 1e-3,
-    tune_lr: float = 3e-4,
-    noise: NoiseModel | str = "default",
     rows: Any = None,
     motions: Sequence[Any] = (),
-    every: int = 10,
-    seed: int = 0,
     attach: bool = True,
     progress: bool = False,
+    **fields: Any,
 ) -> tuple[DogEncoder, dict[str, Any]]:
     """Train the dog encoder of a :class:`~estimators.dog.DogModel` (an H-GPLVM prior).
 
@@ -198,10 +226,9 @@ def train_dog_encoder(
     ----------
     dm
         The trained dog model.
-    hidden
-        Hidden layer widths of the MLP.
-    noise
-        The simulated network (default: the public protocol's).
+    options
+        How to train (:class:`EncoderTrainOptions`); ``**fields`` (its fields as keywords, e.g.
+        ``steps=800``) replace those of ``options``.
     rows
         Training frames (indices into the model's) to use; default all (a validation study leaves out
         the frames of its validation clips).
@@ -212,9 +239,14 @@ def train_dog_encoder(
     -------
     (DogEncoder, record) with ``record["seconds"]`` the training time (simulation included).
     """
-    from .decoding import TreeDecoder
-    from .fit_problem import Body
 
+    bad = sorted(set(fields) - set(EncoderTrainOptions.__dataclass_fields__))
+    if bad:
+        raise TypeError(f"train_dog_encoder() got unexpected keyword arguments {bad}")
+    o = replace(options or EncoderTrainOptions(), **fields)
+    hidden, draws, steps, tune_steps = o.hidden, o.draws, o.steps, o.tune_steps
+    noise, every, seed = o.noise, o.every, o.seed
+    batch, lr = o.batch, o.lr
     prior = dm.prior
     if not hasattr(prior, "nodes"):
         raise ValueError(f"a dog encoder needs an H-GPLVM prior, this model is {dm.kind!r}")
@@ -243,18 +275,7 @@ def train_dog_encoder(
         poses = np.concatenate([poses] + [m.subsample(every).positions(include_end_sites=True) for m in motions])
     X, W, idx, G = _simulate_samples(dm, poses, draws, noise, rng)
     u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
-    U = up_rotation(u)
-    sigma = torch.full((3,), 0.015, dtype=torch.float64)
-    canon, truth = [], []
-    for s in range(0, X.shape[0], 8192):
-        a = torch.as_tensor(np.nan_to_num(X[s:s + 8192]))
-        c, R, t = enc.canonicalise(a, torch.as_tensor(W[s:s + 8192]), u, U, sigma)
-        canon.append(c)
-        truth.append((torch.as_tensor(G[s:s + 8192]) - t[:, None]) @ R)
-    Xc = torch.cat(canon).reshape(X.shape[0], -1).float()
-    Tc = torch.cat(truth).float()
-    vis = torch.as_tensor(W > 0)
-    Mc = vis[..., None].expand(-1, -1, 3).reshape(X.shape[0], -1)
+    Xc, Mc, Tc = _canonical_samples(enc, X, W, G, u)
     sim_seconds = time.perf_counter() - t0
     # stage 1: latents of the model's own frames
     Z = torch.cat([prior.nodes[n].X.detach().float() for n in names], dim=1)[torch.as_tensor(use)]
@@ -269,37 +290,7 @@ def train_dog_encoder(
                         loss_weights=latent_loss_weights(prior, names))
     # stage 2: the decoded pose
     t2 = time.perf_counter()
-    tune_loss = None
-    if tune_steps > 0:
-        dec = TreeDecoder(prior, "all", dtype=torch.float32)
-        body = Body(dm.layout, dm.skeleton, P, torch.float32)
-        uf = u.float()
-        eye = torch.eye(3)
-        ones = torch.ones(tune_batch, P)
-        opt = torch.optim.Adam(net.parameters(), lr=tune_lr)
-        sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, tune_steps) / tune_steps)))
-        net.train()
-        for _ in range(tune_steps):
-            i = torch.as_tensor(rng.integers(0, Xc.shape[0], tune_batch))
-            flat = net.forward_flat(Xc[i], Mc[i])
-            z = dict(zip(names, torch.split(flat, [q for _, q in net.outputs], dim=1), strict=True))
-            q = body.points(dec.features(z))
-            a = Tc[i]
-            _, th, a0 = yaw_align_pairs(a, ones, q, uf)
-            Rr = yaw_rotation(th, uf, eye)
-            q0 = q.mean(1)
-            res = (q - q0[:, None]) @ Rr.transpose(-1, -2) + a0[:, None] - a
-            loss = sum3(res * res).mean() / 0.03**2
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            lv = float(loss.detach())
-            tune_loss = lv if tune_loss is None else 0.98 * tune_loss + 0.02 * lv
-        net.eval()
-        if not all(torch.isfinite(p).all() for p in net.parameters()):
-            raise RuntimeError("dog encoder fine-tuning diverged (non-finite weights); lower tune_lr")
+    tune_loss = _tune_on_poses(dm, net, names, Xc, Mc, Tc, u.float(), o, rng) if tune_steps > 0 else None
     rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds,
                 "tune_seconds": time.perf_counter() - t2, "tune_loss": tune_loss,
                 "tune_rmse_mm": None if tune_loss is None else 30.0 * math.sqrt(tune_loss),
@@ -309,6 +300,66 @@ def train_dog_encoder(
     if attach:
         attach_encoder(prior, net, ENCODER_NAME)
     return enc, rec
+
+
+def _canonical_samples(enc: DogEncoder, X: np.ndarray, W: np.ndarray, G: np.ndarray, u: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The simulated samples canonicalised as the encoder's input: values (S, 3P) and mask (S, 3P), float32,
+    and the true joints in the same canonical frame (S, P, 3)."""
+    U = up_rotation(u)
+    sigma = torch.full((3,), 0.015, dtype=torch.float64)
+    canon, truth = [], []
+    for s in range(0, X.shape[0], 8192):
+        a = torch.as_tensor(np.nan_to_num(X[s:s + 8192]))
+        c, R, t = enc.canonicalise(a, torch.as_tensor(W[s:s + 8192]), u, U, sigma)
+        canon.append(c)
+        truth.append((torch.as_tensor(G[s:s + 8192]) - t[:, None]) @ R)
+    Xc = torch.cat(canon).reshape(X.shape[0], -1).float()
+    vis = torch.as_tensor(W > 0)
+    Mc = vis[..., None].expand(-1, -1, 3).reshape(X.shape[0], -1)
+    return Xc, Mc, torch.cat(truth).float()
+
+
+def _tune_on_poses(dm: Any, net: LatentEncoder, names: Sequence[str], Xc: torch.Tensor, Mc: torch.Tensor,
+                   Tc: torch.Tensor, uf: torch.Tensor, o: EncoderTrainOptions, rng: np.random.Generator
+                   ) -> float | None:
+    """Stage 2 of :func:`train_dog_encoder`: Adam on the decoded pose (GP means, forward kinematics, a
+    closed-form yaw alignment to the true canonical joints); returns the smoothed final loss."""
+    from .decoding import TreeDecoder
+    from .fit_problem import Body
+
+    prior, P = dm.prior, int(Tc.shape[1])
+    tune_steps, tune_batch = o.tune_steps, o.tune_batch
+    tune_loss = None
+    dec = TreeDecoder(prior, "all", dtype=torch.float32)
+    body = Body(dm.layout, dm.skeleton, P, torch.float32)
+    eye = torch.eye(3)
+    ones = torch.ones(tune_batch, P)
+    opt = torch.optim.Adam(net.parameters(), lr=o.tune_lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, tune_steps) / tune_steps)))
+    net.train()
+    for _ in range(tune_steps):
+        i = torch.as_tensor(rng.integers(0, Xc.shape[0], tune_batch))
+        flat = net.forward_flat(Xc[i], Mc[i])
+        z = dict(zip(names, torch.split(flat, [q for _, q in net.outputs], dim=1), strict=True))
+        q = body.points(dec.features(z))
+        a = Tc[i]
+        _, th, a0 = yaw_align_pairs(a, ones, q, uf)
+        Rr = yaw_rotation(th, uf, eye)
+        q0 = q.mean(1)
+        res = (q - q0[:, None]) @ Rr.transpose(-1, -2) + a0[:, None] - a
+        loss = sum3(res * res).mean() / 0.03**2
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        lv = float(loss.detach())
+        tune_loss = lv if tune_loss is None else 0.98 * tune_loss + 0.02 * lv
+    net.eval()
+    if not all(torch.isfinite(p).all() for p in net.parameters()):
+        raise RuntimeError("dog encoder fine-tuning diverged (non-finite weights); lower tune_lr")
+    return tune_loss
 
 
 # ---------------------------------------------------------------------------------------------- fitting
