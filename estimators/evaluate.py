@@ -42,7 +42,7 @@ from skeleton import Motion
 from ._files import atomic_write
 from .dog import DogModel, read_motions
 from .fitting import fit_to_joints
-from .metrics import score_frames
+from .metrics import format_metric_rows, score_frames
 from .simulate import NOISE_PRESETS, NoiseModel, point_parts, simulate_network
 
 __all__ = ["Method", "evaluate", "evaluate_clip", "assemble", "prepare", "warm_up", "default_methods", "format_table",
@@ -383,23 +383,7 @@ def format_table(results: Mapping[str, Any], *, parts: bool = True) -> str:
     and the spread over clips."""
     cols = [("mpjpe", "all"), ("mpjpe_visible", "visible"), ("mpjpe_occluded", "occluded"), ("pa_mpjpe", "PA"),
             ("pck50", "PCK50"), ("pck100", "PCK100"), ("bone_error", "bone"), ("fps", "fps")]
-    head = f"{'method':<13}" + "".join(f"{c[1]:>15}" for c in cols)
-    lines = [head, "-" * len(head)]
-    for name, m in results["methods"].items():
-        row = f"{name:<13}"
-        for k, _ in cols:
-            v = m.get(k)
-            if v is None:
-                row += f"{'-':>15}"
-                continue
-            sd = m.get("spread", {}).get(k, {}).get("std_seeds", 0.0)
-            if k.startswith("pck"):
-                row += f"{100 * v:>9.1f}+-{100 * sd:<4.1f}"
-            elif k == "fps":
-                row += f"{v:>9.1f}+-{sd:<4.0f}"
-            else:
-                row += f"{v:>9.1f}+-{sd:<4.1f}"
-        lines.append(row)
+    lines = format_metric_rows(results["methods"], cols, name_width=13, width=15)
     p = results["protocol"]
     lines.append(f"({p['frames']} frames of {len(p['clips'])} clips, every {p['every']}-th frame, {p['points_per_frame']} "
                  f"points, seeds {p['seeds']}, noise {p['noise']}; mm, PCK in %, mean +- std over seeds; "

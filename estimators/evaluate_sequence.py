@@ -40,7 +40,7 @@ from skeleton import Motion
 
 from .dog import DogModel, read_motions
 from .fitting import fit_to_joints
-from .metrics import score_frames
+from .metrics import format_metric_rows, score_frames
 from .simulate import LEGS, NOISE_PRESETS, point_parts, simulate_network
 
 __all__ = ["SequenceProtocol", "sequence_windows", "simulate_sequence", "acceleration_error", "evaluate_sequence",
@@ -251,22 +251,7 @@ def format_sequence_table(results: Mapping[str, Any]) -> str:
     """A printable table: mean +- std over seeds (mm; PCK in %; acceleration error mm/frame^2)."""
     cols = [("mpjpe", "all"), ("mpjpe_visible", "visible"), ("mpjpe_occluded", "occluded"), ("pa_mpjpe", "PA"),
             ("pck50", "PCK50"), ("accel_error", "accel"), ("fps", "fps")]
-    head = f"{'method':<15}" + "".join(f"{c[1]:>14}" for c in cols)
-    lines = [head, "-" * len(head)]
-    for name, m in results["methods"].items():
-        row = f"{name:<15}"
-        for k, _ in cols:
-            v = m.get(k)
-            sd = m.get("spread", {}).get(k, {}).get("std_seeds", 0.0)
-            if v is None:
-                row += f"{'-':>14}"
-            elif k == "fps":
-                row += f"{v:>14.1f}"
-            elif k.startswith("pck"):
-                row += f"{100 * v:>8.1f}+-{100 * sd:<4.1f}"
-            else:
-                row += f"{v:>8.1f}+-{sd:<4.1f}"
-        lines.append(row)
+    lines = format_metric_rows(results["methods"], cols, name_width=15, width=14, fps_spread=False)
     p = results["protocol"]
     lines.append(f"({p['frames']} frames in {len(p['windows'])} windows of {p['window_seconds']:g} s at "
                  f"{p['fps']:g} fps from {len(p['clips'])} clips; a leg hidden {p['occlusion_min']:g}-"

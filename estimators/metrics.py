@@ -7,14 +7,15 @@ the mask is true.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from skeleton import Skeleton
 
-__all__ = ["joint_errors", "mpjpe", "pa_mpjpe", "procrustes_align", "pck", "bone_length_error", "score_frames"]
+__all__ = ["joint_errors", "mpjpe", "pa_mpjpe", "procrustes_align", "pck", "bone_length_error", "score_frames",
+           "format_metric_rows"]
 
 
 def _arrays(pred: Any, truth: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -150,3 +151,28 @@ def score_frames(pred: Any, truth: Any, *, visible: Any, occluded: Any, parts: S
     pp = np.asarray(parts, dtype=object)
     out["parts"] = {str(k): mean(np.broadcast_to(pp == k, e.shape)) for k in dict.fromkeys(pp.tolist()) if k}
     return out
+
+
+def format_metric_rows(methods: Mapping[str, Mapping[str, Any]], cols: Sequence[tuple[str, str]], *,
+                       name_width: int, width: int, fps_spread: bool = True) -> list[str]:
+    """Header, rule and one row per method of a results table: each metric's mean +- its std over seeds
+    (``m["spread"][key]["std_seeds"]``), PCK in %, ``-`` where a method has no value; ``fps`` with its
+    spread or (``fps_spread=False``) alone. Shared by the per-frame and the sequence protocol's tables."""
+    num = width - 6
+    head = f"{'method':<{name_width}}" + "".join(f"{label:>{width}}" for _, label in cols)
+    lines = [head, "-" * len(head)]
+    for name, m in methods.items():
+        row = f"{name:<{name_width}}"
+        for k, _ in cols:
+            v = m.get(k)
+            sd = m.get("spread", {}).get(k, {}).get("std_seeds", 0.0)
+            if v is None:
+                row += f"{'-':>{width}}"
+            elif k == "fps":
+                row += f"{v:>{num}.1f}+-{sd:<4.0f}" if fps_spread else f"{v:>{width}.1f}"
+            elif k.startswith("pck"):
+                row += f"{100 * v:>{num}.1f}+-{100 * sd:<4.1f}"
+            else:
+                row += f"{v:>{num}.1f}+-{sd:<4.1f}"
+        lines.append(row)
+    return lines
