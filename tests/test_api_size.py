@@ -20,8 +20,6 @@ MAX_LINES = 80
 
 #: Functions still over a limit, with the reason; each entry must still be over (a stale entry fails too).
 EXCEPTIONS: dict[str, str] = {
-    "estimators/explore/app.py:build_app": "the Dash layout and its callbacks share one closure (the app's state)",
-    "hgplvm/optim.py:batched_lbfgs": "one L-BFGS loop over rows with its line search inlined (speed-critical)",
     "estimators/dog_encoder.py:train_dog_encoder": "16 parameters: training options to be grouped (owner: #13)",
 }
 
