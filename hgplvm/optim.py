@@ -107,8 +107,11 @@ class _Objective:
         with torch.enable_grad():
             xv = x.detach().requires_grad_(True)
             f = self.fun(xv, rows)
+            if f.shape != rows.shape:
+                raise ValueError(f"batched_lbfgs: the objective must return one value per row, shape "
+                                 f"{tuple(rows.shape)}, got {tuple(f.shape)}")
             (g,) = torch.autograd.grad(f.sum(), xv)
-        f = f.detach()
+        f = f.detach().to(x.dtype)  # an objective in another dtype than x0 (e.g. float64 of float32 latents)
         bad = ~torch.isfinite(f) | ~torch.isfinite(g).all(-1)
         if bad.any():
             f = torch.where(bad, torch.full_like(f, math.inf), f)

@@ -29,3 +29,19 @@ def test_batched_lbfgs_solves_independent_problems():
     x, f, stats = batched_lbfgs(rosen, torch.full((8, 2), -1.0, dtype=torch.float64), max_iter=300, tol=1e-14)
     assert torch.allclose(x, torch.ones(8, 2, dtype=torch.float64), atol=1e-4)
     assert stats["iterations"] <= 300 and stats["evaluations"] > 0
+
+
+def test_batched_lbfgs_objective_in_another_dtype_and_wrong_shape():
+    """A float64 objective of float32 rows is optimised in float32; one value per row is required."""
+    import pytest
+
+    c = torch.arange(6, dtype=torch.float64).reshape(3, 2)
+
+    def quad64(x, rows):
+        return ((x.double() - c[rows]) ** 2).sum(-1)
+
+    x, f, _ = batched_lbfgs(quad64, torch.zeros(3, 2, dtype=torch.float32), max_iter=50, tol=1e-10)
+    assert x.dtype == torch.float32 and f.dtype == torch.float32
+    assert torch.allclose(x.double(), c, atol=1e-4)
+    with pytest.raises(ValueError, match="one value per row"):
+        batched_lbfgs(lambda x, rows: (x ** 2).sum(), torch.zeros(3, 2, dtype=torch.float64), max_iter=5)
