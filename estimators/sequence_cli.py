@@ -28,7 +28,8 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     """``hgplvm fit --sequence-options``: options of whole-clip fitting with dynamics."""
     p.add_argument("--sequence-options", default=None, help="with --sequence on a model with dynamics: "
-                   "SequenceOptions fields as JSON (the clip's frame rate is --fps)")
+                   "SequenceOptions fields as JSON, e.g. '{\"dynamics_weight\": 1}' to use the learnt dynamics "
+                   "(the clip's frame rate is --fps)")
 
 
 def fit_sequence_options(args: argparse.Namespace, opts: dict) -> None:

@@ -96,8 +96,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    "level camera with image y pointing down: 0,-1,0)")
     f.add_argument("--loss", choices=("squared", "huber", "geman_mcclure"), default=None,
                    help="data term (default huber)")
-    f.add_argument("--sequence", action="store_true", help="frames are consecutive: a whole-clip fit with the "
-                   "model's learnt dynamics (a model trained with --dynamics), else neighbour starts")
+    f.add_argument("--sequence", action="store_true", help="frames are consecutive: on a model trained with --dynamics "
+                   "a whole-clip fit (overlapping windows, velocity and acceleration priors; the learnt dynamics' "
+                   "weight is the --sequence-options field dynamics_weight, 0 by default: chosen on training "
+                   "windows, see bench/RESULTS.md), else per-frame fits from neighbour starts, smoothed")
     f.add_argument("--smoothness", type=float_at_least(0.0), default=0.0,
                    help="temporal smoothness weight (implies --sequence)")
     f.add_argument("--estimate-shape", action="store_true", help="estimate the skeleton with the shape model")
