@@ -18,8 +18,9 @@ import pytest
 pytest.importorskip("dash")
 pytest.importorskip("selenium")
 
-CHROMIUM = os.environ.get("HGPLVM_CHROMIUM", "/usr/bin/chromium")
-DRIVER = os.environ.get("HGPLVM_CHROMEDRIVER", "/usr/bin/chromedriver")
+# the system browser on PATH (Debian's chromium + chromium-driver); the variables override, as in bench_explore
+CHROMIUM = os.environ.get("HGPLVM_CHROMIUM") or shutil.which("chromium") or "chromium"
+DRIVER = os.environ.get("HGPLVM_CHROMEDRIVER") or shutil.which("chromedriver") or "chromedriver"
 FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--window-size=1500,1000")
