@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     from estimators.fit_options import FitOptions
     from estimators.fitting import fit_to_joints
-    from estimators.sequence import fit_sequence
+    from estimators.sequence import SequenceOptions, fit_sequence, sequence_start
     from estimators.simulate import point_parts
 
     variants = json.loads(args.variants)
@@ -83,12 +83,22 @@ def main(argv: list[str] | None = None) -> int:
         sm = [fit_to_joints(model, s.joints, s.confidence, sequence=True, dynamics=False, smoothness=lam)
               for s in sims]
         score(f"per frame + smoothing {lam:g}", [r.joints for r in sm], time.perf_counter() - t0)
+    # per-frame starts by (start, start_refine, init) of the variants' SequenceOptions (stage 1 of the fit)
+    cache: dict = {(SequenceOptions().start, SequenceOptions().start_refine, ()): (starts, pf)}
     for name, v in variants.items():
         opt = FitOptions(sequence=True, sequence_options=v.get("seq", {}), **v.get("fit", {}))
+        so = SequenceOptions.from_mapping(opt.sequence_options)
+        key = (so.start, so.start_refine, so.init)
+        if key not in cache:
+            t0 = time.perf_counter()
+            st = [sequence_start(model, s.joints, s.confidence, options=opt) for s in sims]
+            cache[key] = (st, time.perf_counter() - t0)
+            score(f"{name}: its start", [r.joints for r in st], cache[key][1])
+        vst, vpf = cache[key]
         t0 = time.perf_counter()
-        res = [fit_sequence(model, s.joints, s.confidence, options=opt, start=st) for s, st in zip(sims, starts,
+        res = [fit_sequence(model, s.joints, s.confidence, options=opt, start=st) for s, st in zip(sims, vst,
                                                                                                     strict=True)]
-        score(name, [r.joints for r in res], time.perf_counter() - t0 + pf)
+        score(name, [r.joints for r in res], time.perf_counter() - t0 + vpf)
     out["load_average"] = list(__import__("os").getloadavg())
     if args.json:
         write_json(out, args.json)

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["SequenceOptions", "fit_sequence", "has_dynamics"]
+__all__ = ["SequenceOptions", "fit_sequence", "has_dynamics", "sequence_start"]
 
 _DEBUG = bool(os.environ.get("HGPLVM_SEQUENCE_DEBUG"))
 
@@ -81,6 +81,12 @@ class SequenceOptions:
     smoothness: float = 1.0
     init: tuple[tuple[str, Any], ...] = ()
     dynamics_variance: str = "reference"
+    presmooth: float = 0.0
+    start: str = "starts"
+    start_refine: int = 10
+    history: int = 20
+    coarse: int = 1
+    coarse_iters: int = 50
 
     @classmethod
     def from_mapping(cls, d: Any) -> SequenceOptions:
@@ -104,6 +110,16 @@ class SequenceOptions:
             raise ValueError("smoothness and joint_accel must be >= 0, iters >= 1")
         if out.dynamics_variance not in ("noise", "reference"):
             raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
+        if not (out.presmooth >= 0 and math.isfinite(out.presmooth)):
+            raise ValueError(f"presmooth must be a finite number >= 0, got {out.presmooth}")
+        if out.start not in ("starts", "encoder"):
+            raise ValueError(f"start must be 'starts' (the multi-start) or 'encoder', got {out.start!r}")
+        if isinstance(out.start_refine, bool) or not isinstance(out.start_refine, int) or out.start_refine < 0:
+            raise ValueError(f"start_refine must be an integer >= 0, got {out.start_refine!r}")
+        for name in ("history", "coarse", "coarse_iters"):
+            v = getattr(out, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         if out.window < 3 or not 0 <= out.overlap < out.window:
             raise ValueError(f"window must be >= 3 and 0 <= overlap < window, got {out.window}, {out.overlap}")
         return out
@@ -133,6 +149,25 @@ def _interpolate(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     for c in range(flat.shape[1]):
         flat[:, c] = np.interp(np.arange(out.shape[0]), idx, flat[idx, c])
     return out
+
+
+def sequence_start(model: Any, joints: Any, confidence: Any = None, *, skeleton: Any = None, options: Any = None,
+                   progress: bool = False) -> Any:
+    """Stage (1) of :func:`fit_sequence`, the per-frame fit its windows start from: with
+    ``SequenceOptions.start="starts"`` the multi-start (``sequence=True``: neighbour starts; no smoothing),
+    with ``"encoder"`` the model's dog encoder and ``start_refine`` per-frame iterations
+    (``fit_to_joints(..., init="encoder", refine=start_refine)``); ``SequenceOptions.init`` overrides
+    FitOptions fields of it (e.g. ``{"starts": 2, "hypotheses": 1}``, ``{"encoder_starts": 0}``).
+    Returns its :class:`~estimators.fitting.FitResult`."""
+    from . import fitting as F
+
+    opt = options or F.FitOptions()
+    so = SequenceOptions.from_mapping(opt.sequence_options)
+    init_opt = replace(opt, dynamics=False, smoothness=0.0, sequence=True, **dict(so.init))  # no smoothing yet
+    if so.start == "encoder":
+        return F.fit_to_joints(model, joints, confidence, skeleton=skeleton, options=replace(init_opt, sequence=False),
+                               init="encoder", refine=so.start_refine, progress=progress)
+    return F.fit_to_joints(model, joints, confidence, skeleton=skeleton, options=init_opt, progress=progress)
 
 
 def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: Any = None, options: Any = None,
@@ -172,10 +207,9 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
         raise ValueError(f"no joint is visible (positive weight) in any of the clip's {T} frames: "
                          "nothing to fit, the dynamics need at least some frames with data")
     # (1) per-frame start
-    init_opt = replace(opt, dynamics=False, smoothness=0.0, sequence=True, **dict(so.init))  # no smoothing yet
     t0 = time.perf_counter()
     if start is None:
-        start = F.fit_to_joints(model, X, C, skeleton=sk, options=init_opt, progress=progress)
+        start = sequence_start(model, X, C, skeleton=sk, options=opt, progress=progress)
     elif start.joints.shape != X.shape:
         raise ValueError(f"start has joints of shape {start.joints.shape}, the clip {X.shape}")
     timings = {"per_frame": time.perf_counter() - t0}
@@ -204,8 +238,10 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     t1 = time.perf_counter()
     for a, b in _windows(T, so.window, so.overlap):
         zw = {k: out_z[k][a:b].clone() for k in z_all}
-        z, R, t, fr = _fit_window(fitter, dec, free, zw, out_R[a:b].clone(), out_t[a:b], torch.arange(a, b),
-                                  means, so)
+        Rw, tw = out_R[a:b].clone(), out_t[a:b]
+        if so.coarse > 1 and b - a >= 3 * so.coarse:  # coarse to fine: every coarse-th frame first
+            zw, Rw, tw = _coarse_start(fitter, dec, free, zw, Rw, tw, torch.arange(a, b), means, so)
+        z, R, t, fr = _fit_window(fitter, dec, free, zw, Rw, tw, torch.arange(a, b), means, so)
         # each frame from the window where it is farthest from an edge (the clip's own ends do not count)
         pos = np.arange(a, b)
         m = np.minimum(pos - a if a > 0 else 10**9, (b - 1 - pos) if b < T else 10**9)
@@ -222,14 +258,17 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
 
 
 def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
-                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions):
-    """Joint L-BFGS of one window's latents and transforms; returns (z, R, t, per-frame objective)."""
+                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions, smooth: float | None = None):
+    """Joint L-BFGS of one window's latents and transforms; returns (z, R, t, per-frame objective).
+    ``smooth``: the velocity term's weight (default :func:`_smoothness`)."""
     from .alignment import sum3
     from .fit_problem import StageProblem
     from .robust import rho
 
     dt = 1.0 / so.fps
     n_fr = frames.numel()
+    if so.presmooth > 0 and n_fr >= 3:
+        zw, R0, t0 = _smooth_start(_temporal_precision(fitter, frames, so), zw, R0, t0)
     with torch.no_grad():
         dec.set_reference(zw)
     prob = StageProblem(fitter, dec, frames, R0)
@@ -246,7 +285,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
 
     y, w = fitter.y[frames], fitter.w[frames]
     opt = fitter.opt
-    smooth = opt.smoothness if opt.smoothness > 0 else so.smoothness
+    smooth = _smoothness(fitter, so) if smooth is None else smooth
 
     def per_frame(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict, torch.Tensor, torch.Tensor]:
         """The per-frame objective of estimators.fitting (data + tree prior) and the camera-space points."""
@@ -275,7 +314,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
             total = total + 0.5 * (acc_t * acc_t).sum() / so.accel**2 + 0.5 * (acc_R * acc_R).sum() / so.rot_accel**2
         return total
 
-    lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.iters, max_eval=int(so.iters * 1.5), history_size=20,
+    lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.iters, max_eval=int(so.iters * 1.5), history_size=so.history,
                               line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
 
     def closure() -> torch.Tensor:
@@ -294,6 +333,84 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         xs = x.detach() if math.isfinite(f1) and f1 <= f0 else prob.pack(zw, t0)
         f, _, z, R, t = per_frame(xs)
         return z, R, t, f
+
+
+def _coarse_start(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
+                  frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions,
+                  ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """The start of a window from a fit of every ``k = so.coarse``-th frame (and the last): the same
+    objective at ``fps / k`` (velocity weight ``/ k^2``, the transform's acceleration scales ``* k^2``, so
+    that each term approximates ``1 / k`` of the full window's), ``coarse_iters`` iterations; the frames
+    between are interpolated linearly (latents, translation; rotations entrywise, projected back onto
+    rotations)."""
+    k = so.coarse
+    n = frames.numel()
+    idx = sorted(set(range(0, n, k)) | {n - 1})
+    sel = torch.as_tensor(idx)
+    sc = replace(so, fps=so.fps / k, accel=so.accel * k**2, rot_accel=so.rot_accel * k**2, iters=so.coarse_iters)
+    z, R, t, _ = _fit_window(fitter, dec, free, {n_: v[sel] for n_, v in zw.items()}, R0[sel], t0[sel],
+                             frames[sel], means, sc, smooth=_smoothness(fitter, so) / k**2)
+    known = np.zeros(n, dtype=bool)
+    known[idx] = True
+
+    def spread(v: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        full = np.zeros((n,) + tuple(v.shape[1:]))
+        full[idx] = v.detach().double().numpy()
+        return torch.as_tensor(_interpolate(full, known), dtype=dtype)
+
+    zf = {n_: spread(z[n_], zw[n_].dtype) for n_ in zw}
+    return zf, _nearest_rotations(spread(R, torch.float64)).to(R0.dtype), spread(t, t0.dtype)
+
+
+def _nearest_rotations(M: torch.Tensor) -> torch.Tensor:
+    """The rotations nearest (Frobenius) to matrices ``M`` (n, 3, 3), float64 (SVD, determinant +1)."""
+    U, _, Vh = torch.linalg.svd(M.double())
+    d = torch.linalg.det(U @ Vh)
+    U = torch.cat([U[..., :2], U[..., 2:] * d[:, None, None]], -1)
+    return U @ Vh
+
+
+def _smoothness(fitter: Any, so: SequenceOptions) -> float:
+    """The windows' velocity weight: ``FitOptions.smoothness`` when positive, else ``so.smoothness``."""
+    return fitter.opt.smoothness if fitter.opt.smoothness > 0 else so.smoothness
+
+
+def _temporal_precision(fitter: Any, frames: torch.Tensor, so: SequenceOptions) -> torch.Tensor:
+    """``P`` (n, n) = ``I + c (a1 D1^T D1 + a2 D2^T D2)``, float64, the window's temporal precision relative
+    to the data's (``D1``, ``D2``: first and second differences over the window's n frames; ``c`` =
+    ``SequenceOptions.presmooth``).
+
+    The window's temporal terms act on the fitted points: per coordinate the data term's curvature is
+    ``w / sigma^2`` (``w`` the mean positive weight), the velocity term's ``smoothness / sigma^2 D1^T D1``
+    and the acceleration prior's ``D2^T D2 / (joint_accel dt^2)^2``, hence ``a1 = smoothness / w`` and
+    ``a2 = sigma^2 / (w (joint_accel dt^2)^2)``.
+    """
+    n = frames.numel()
+    w = fitter.w[frames]
+    wbar = float(w[w > 0].mean()) if bool((w > 0).any()) else 1.0
+    s2 = float((fitter.sigma.double() ** 2).mean())
+    smooth = _smoothness(fitter, so)
+    dt = 1.0 / so.fps
+    a1 = smooth / wbar
+    a2 = s2 / (wbar * (so.joint_accel * dt * dt) ** 2) if so.joint_accel > 0 else 0.0
+    eye = torch.eye(n, dtype=torch.float64)
+    D1 = eye[1:] - eye[:-1]
+    D2 = eye[2:] - 2 * eye[1:-1] + eye[:-2]
+    return eye + so.presmooth * (a1 * D1.T @ D1 + a2 * D2.T @ D2)
+
+
+def _smooth_start(P: torch.Tensor, z: dict[str, torch.Tensor], R: torch.Tensor, t: torch.Tensor,
+                  ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """The window's start smoothed over time: every latent coordinate and translation ``x`` (n, ...) becomes
+    ``P^-1 x`` (the temporal prior's MAP with the per-frame fit as the data, coordinate by coordinate);
+    the rotations (n, 3, 3) the same entrywise, projected back onto rotations (SVD, determinant +1)."""
+    L = torch.linalg.cholesky(P)
+
+    def solve(v: torch.Tensor) -> torch.Tensor:
+        flat = v.reshape(v.shape[0], -1).double()
+        return torch.cholesky_solve(flat, L).reshape(v.shape).to(v.dtype)
+
+    return {k: solve(v) for k, v in z.items()}, _nearest_rotations(solve(R)).to(R.dtype), solve(t)
 
 
 class _DynamicsMean:
