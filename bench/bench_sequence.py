@@ -42,6 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", default="raw,hgplvm,hgplvm_smooth,hgplvm_dynamics,flat_dynamics,pca,nn",
                    help="also hgplvm_whole: the whole-clip fit (dynamics weight 0) with --model")
     p.add_argument("--sequence-options", default=None, help="SequenceOptions as JSON")
+    p.add_argument("--whole-variants", default=None, help="more whole-clip rows with --model, JSON "
+                   "{name: SequenceOptions fields} (dynamics weight 0; e.g. today's settings as a baseline)")
     p.add_argument("--fit-options", default=None, help="FitOptions fields as JSON for the test methods (e.g. "
                    "smoothness for hgplvm_dynamics; hgplvm_smooth keeps its chosen smoothness)")
     p.add_argument("--json", default=None)
@@ -49,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
 
     from estimators.dog import DogModel, bvh_files, read_motions
-    from estimators.evaluate import write_json
+    from estimators.evaluate import Method, write_json
     from estimators.evaluate_sequence import (
         SequenceProtocol,
         evaluate_sequence,
@@ -85,6 +87,11 @@ def main(argv: list[str] | None = None) -> int:
     meths = sequence_methods(dyn, names, smoothness=best, flat_dynamics=flat, per_frame_model=base,
                              sequence_options=so,
                              fit_options=json.loads(args.fit_options) if args.fit_options else None)
+    fo = json.loads(args.fit_options) if args.fit_options else {}
+    for name, v in (json.loads(args.whole_variants) if args.whole_variants else {}).items():
+        wso = {"fps": 30.0, **v, "dynamics_weight": 0.0}
+        meths.append(Method(name, base, {**fo, "sequence": True, "sequence_options": wso},
+                            f"H-GPLVM whole clip, sequence options {v}"))
     proto = SequenceProtocol(window_seconds=args.window_seconds, windows_per_clip=args.windows_per_clip)
     test = sorted(bvh_files(args.clips))
     if args.max_clips is not None and args.max_clips < len(test):

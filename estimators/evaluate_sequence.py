@@ -290,6 +290,17 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
             whole = {**so, "dynamics_weight": 0.0}
             out.append(Method("hgplvm_whole", base, {**fo, "sequence": True, "sequence_options": whole},
                               "H-GPLVM (the per-frame model), whole clip without dynamics"))
+        elif n == "hgplvm_whole_encoder":
+            whole = {**so, "dynamics_weight": 0.0, "start": "encoder"}
+            out.append(Method("hgplvm_whole_encoder", base, {**fo, "sequence": True, "sequence_options": whole},
+                              "H-GPLVM whole clip (as hgplvm_whole) from the dog encoder's start"))
+        elif n in ("encoder", "encoder_refine"):
+            from .dog_encoder import DEFAULT_REFINE
+
+            k = 0 if n == "encoder" else DEFAULT_REFINE
+            out.append(Method(n, base, {**fo, "init": "encoder", "refine": k},
+                              "the dog encoder alone, per frame" if k == 0 else
+                              f"per frame from the dog encoder's start, {k} iterations"))
         elif n == "flat_dynamics":
             if flat_dynamics is None:
                 raise ValueError("flat_dynamics needs a trained flat GPLVM with dynamics (--flat-model)")
@@ -303,7 +314,7 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
             out.append(Method("nn", lib, {**fo, "free": "none"}, f"nearest of {lib.prior.num_frames} training poses"))
         else:
             raise ValueError(f"unknown method {n!r}; choose from raw, hgplvm, hgplvm_smooth, hgplvm_dynamics, "
-                             "hgplvm_whole, flat_dynamics, pca, nn")
+                             "hgplvm_whole, hgplvm_whole_encoder, encoder, encoder_refine, flat_dynamics, pca, nn")
     return out
 
 

@@ -240,8 +240,10 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
         zw = {k: out_z[k][a:b].clone() for k in z_all}
         Rw, tw = out_R[a:b].clone(), out_t[a:b]
         if so.coarse > 1 and b - a >= 3 * so.coarse:  # coarse to fine: every coarse-th frame first
-            zw, Rw, tw = _coarse_start(fitter, dec, free, zw, Rw, tw, torch.arange(a, b), means, so)
-        z, R, t, fr = _fit_window(fitter, dec, free, zw, Rw, tw, torch.arange(a, b), means, so)
+            zc, Rw, tw = _coarse_start(fitter, dec, free, zw, Rw, tw, torch.arange(a, b), means, so)
+        else:
+            zc = zw
+        z, R, t, fr = _fit_window(fitter, dec, free, zc, Rw, tw, torch.arange(a, b), means, so, reference=zw)
         # each frame from the window where it is farthest from an edge (the clip's own ends do not count)
         pos = np.arange(a, b)
         m = np.minimum(pos - a if a > 0 else 10**9, (b - 1 - pos) if b < T else 10**9)
@@ -258,7 +260,8 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
 
 
 def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
-                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions, smooth: float | None = None):
+                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions, smooth: float | None = None,
+                reference: dict[str, torch.Tensor] | None = None):
     """Joint L-BFGS of one window's latents and transforms; returns (z, R, t, per-frame objective).
     ``smooth``: the velocity term's weight (default :func:`_smoothness`)."""
     from .alignment import sum3
@@ -267,10 +270,11 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
 
     dt = 1.0 / so.fps
     n_fr = frames.numel()
+    ref = zw if reference is None else reference  # the tree prior's variances: at the per-frame fit
     if so.presmooth > 0 and n_fr >= 3:
         zw, R0, t0 = _smooth_start(_temporal_precision(fitter, frames, so), zw, R0, t0)
     with torch.no_grad():
-        dec.set_reference(zw)
+        dec.set_reference(ref)
     prob = StageProblem(fitter, dec, frames, R0)
     rows = torch.arange(n_fr)
     x = prob.pack(zw, t0).detach().requires_grad_(True)
