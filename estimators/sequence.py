@@ -23,7 +23,9 @@ Frames with too few visible joints (per-frame fitting flags and freezes them) ar
 start from a linear interpolation between the neighbouring fitted frames, and the dynamics and the
 transform's smoothness fill them.
 
-Stages: (1) the per-frame fit (``sequence=True``: neighbour starts, no smoothing) as the starting point;
+Stages: (1) the per-frame fit as the starting point (:func:`sequence_start`: ``SequenceOptions.start``
+``"starts"``, the multi-start with neighbour starts and no smoothing, or ``"encoder"``, the model's dog
+encoder with ``start_refine`` per-frame iterations);
 (2) joint L-BFGS over overlapping windows of ``window`` frames (memory ``O(window M)`` whatever the clip's
 length): every window starts from the previous window's result where they overlap, and each frame takes
 the value of the window in which it lies farthest from an edge.
@@ -68,6 +70,9 @@ class SequenceOptions:
     ``FitOptions.smoothness`` term, which overrides it when positive).
     ``dynamics_variance``: the variance of each dynamics step, ``"noise"`` (the learnt step noise) or
     ``"reference"`` (plus the GP's variance at the start; see the module docstring).
+    ``start``: the windows' start, ``"starts"`` (the per-frame multi-start) or ``"encoder"`` (the model's
+    dog encoder, ``fit_to_joints(..., init="encoder", refine=start_refine)``; needs a model file with an
+    encoder). ``history``: the windows' L-BFGS memory.
     """
 
     fps: float = 30.0
@@ -78,15 +83,12 @@ class SequenceOptions:
     window: int = 150
     overlap: int = 30
     iters: int = 100
-    smoothness: float = 1.0
+    smoothness: float = 3.0
     init: tuple[tuple[str, Any], ...] = ()
     dynamics_variance: str = "reference"
-    presmooth: float = 0.0
     start: str = "starts"
     start_refine: int = 10
     history: int = 20
-    coarse: int = 1
-    coarse_iters: int = 50
 
     @classmethod
     def from_mapping(cls, d: Any) -> SequenceOptions:
@@ -110,16 +112,12 @@ class SequenceOptions:
             raise ValueError("smoothness and joint_accel must be >= 0, iters >= 1")
         if out.dynamics_variance not in ("noise", "reference"):
             raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
-        if not (out.presmooth >= 0 and math.isfinite(out.presmooth)):
-            raise ValueError(f"presmooth must be a finite number >= 0, got {out.presmooth}")
         if out.start not in ("starts", "encoder"):
             raise ValueError(f"start must be 'starts' (the multi-start) or 'encoder', got {out.start!r}")
         if isinstance(out.start_refine, bool) or not isinstance(out.start_refine, int) or out.start_refine < 0:
             raise ValueError(f"start_refine must be an integer >= 0, got {out.start_refine!r}")
-        for name in ("history", "coarse", "coarse_iters"):
-            v = getattr(out, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if isinstance(out.history, bool) or not isinstance(out.history, int) or out.history < 1:
+            raise ValueError(f"history must be an integer >= 1, got {out.history!r}")
         if out.window < 3 or not 0 <= out.overlap < out.window:
             raise ValueError(f"window must be >= 3 and 0 <= overlap < window, got {out.window}, {out.overlap}")
         return out
@@ -238,12 +236,8 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     t1 = time.perf_counter()
     for a, b in _windows(T, so.window, so.overlap):
         zw = {k: out_z[k][a:b].clone() for k in z_all}
-        Rw, tw = out_R[a:b].clone(), out_t[a:b]
-        if so.coarse > 1 and b - a >= 3 * so.coarse:  # coarse to fine: every coarse-th frame first
-            zc, Rw, tw = _coarse_start(fitter, dec, free, zw, Rw, tw, torch.arange(a, b), means, so)
-        else:
-            zc = zw
-        z, R, t, fr = _fit_window(fitter, dec, free, zc, Rw, tw, torch.arange(a, b), means, so, reference=zw)
+        z, R, t, fr = _fit_window(fitter, dec, free, zw, out_R[a:b].clone(), out_t[a:b], torch.arange(a, b),
+                                  means, so)
         # each frame from the window where it is farthest from an edge (the clip's own ends do not count)
         pos = np.arange(a, b)
         m = np.minimum(pos - a if a > 0 else 10**9, (b - 1 - pos) if b < T else 10**9)
@@ -260,21 +254,16 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
 
 
 def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
-                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions, smooth: float | None = None,
-                reference: dict[str, torch.Tensor] | None = None):
-    """Joint L-BFGS of one window's latents and transforms; returns (z, R, t, per-frame objective).
-    ``smooth``: the velocity term's weight (default :func:`_smoothness`)."""
+                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions):
+    """Joint L-BFGS of one window's latents and transforms; returns (z, R, t, per-frame objective)."""
     from .alignment import sum3
     from .fit_problem import StageProblem
     from .robust import rho
 
     dt = 1.0 / so.fps
     n_fr = frames.numel()
-    ref = zw if reference is None else reference  # the tree prior's variances: at the per-frame fit
-    if so.presmooth > 0 and n_fr >= 3:
-        zw, R0, t0 = _smooth_start(_temporal_precision(fitter, frames, so), zw, R0, t0)
     with torch.no_grad():
-        dec.set_reference(ref)
+        dec.set_reference(zw)
     prob = StageProblem(fitter, dec, frames, R0)
     rows = torch.arange(n_fr)
     x = prob.pack(zw, t0).detach().requires_grad_(True)
@@ -289,7 +278,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
 
     y, w = fitter.y[frames], fitter.w[frames]
     opt = fitter.opt
-    smooth = _smoothness(fitter, so) if smooth is None else smooth
+    smooth = _smoothness(fitter, so)
 
     def per_frame(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict, torch.Tensor, torch.Tensor]:
         """The per-frame objective of estimators.fitting (data + tree prior) and the camera-space points."""
@@ -339,82 +328,9 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         return z, R, t, f
 
 
-def _coarse_start(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
-                  frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions,
-                  ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """The start of a window from a fit of every ``k = so.coarse``-th frame (and the last): the same
-    objective at ``fps / k`` (velocity weight ``/ k^2``, the transform's acceleration scales ``* k^2``, so
-    that each term approximates ``1 / k`` of the full window's), ``coarse_iters`` iterations; the frames
-    between are interpolated linearly (latents, translation; rotations entrywise, projected back onto
-    rotations)."""
-    k = so.coarse
-    n = frames.numel()
-    idx = sorted(set(range(0, n, k)) | {n - 1})
-    sel = torch.as_tensor(idx)
-    sc = replace(so, fps=so.fps / k, accel=so.accel * k**2, rot_accel=so.rot_accel * k**2, iters=so.coarse_iters)
-    z, R, t, _ = _fit_window(fitter, dec, free, {n_: v[sel] for n_, v in zw.items()}, R0[sel], t0[sel],
-                             frames[sel], means, sc, smooth=_smoothness(fitter, so) / k**2)
-    known = np.zeros(n, dtype=bool)
-    known[idx] = True
-
-    def spread(v: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-        full = np.zeros((n,) + tuple(v.shape[1:]))
-        full[idx] = v.detach().double().numpy()
-        return torch.as_tensor(_interpolate(full, known), dtype=dtype)
-
-    zf = {n_: spread(z[n_], zw[n_].dtype) for n_ in zw}
-    return zf, _nearest_rotations(spread(R, torch.float64)).to(R0.dtype), spread(t, t0.dtype)
-
-
-def _nearest_rotations(M: torch.Tensor) -> torch.Tensor:
-    """The rotations nearest (Frobenius) to matrices ``M`` (n, 3, 3), float64 (SVD, determinant +1)."""
-    U, _, Vh = torch.linalg.svd(M.double())
-    d = torch.linalg.det(U @ Vh)
-    U = torch.cat([U[..., :2], U[..., 2:] * d[:, None, None]], -1)
-    return U @ Vh
-
-
 def _smoothness(fitter: Any, so: SequenceOptions) -> float:
     """The windows' velocity weight: ``FitOptions.smoothness`` when positive, else ``so.smoothness``."""
     return fitter.opt.smoothness if fitter.opt.smoothness > 0 else so.smoothness
-
-
-def _temporal_precision(fitter: Any, frames: torch.Tensor, so: SequenceOptions) -> torch.Tensor:
-    """``P`` (n, n) = ``I + c (a1 D1^T D1 + a2 D2^T D2)``, float64, the window's temporal precision relative
-    to the data's (``D1``, ``D2``: first and second differences over the window's n frames; ``c`` =
-    ``SequenceOptions.presmooth``).
-
-    The window's temporal terms act on the fitted points: per coordinate the data term's curvature is
-    ``w / sigma^2`` (``w`` the mean positive weight), the velocity term's ``smoothness / sigma^2 D1^T D1``
-    and the acceleration prior's ``D2^T D2 / (joint_accel dt^2)^2``, hence ``a1 = smoothness / w`` and
-    ``a2 = sigma^2 / (w (joint_accel dt^2)^2)``.
-    """
-    n = frames.numel()
-    w = fitter.w[frames]
-    wbar = float(w[w > 0].mean()) if bool((w > 0).any()) else 1.0
-    s2 = float((fitter.sigma.double() ** 2).mean())
-    smooth = _smoothness(fitter, so)
-    dt = 1.0 / so.fps
-    a1 = smooth / wbar
-    a2 = s2 / (wbar * (so.joint_accel * dt * dt) ** 2) if so.joint_accel > 0 else 0.0
-    eye = torch.eye(n, dtype=torch.float64)
-    D1 = eye[1:] - eye[:-1]
-    D2 = eye[2:] - 2 * eye[1:-1] + eye[:-2]
-    return eye + so.presmooth * (a1 * D1.T @ D1 + a2 * D2.T @ D2)
-
-
-def _smooth_start(P: torch.Tensor, z: dict[str, torch.Tensor], R: torch.Tensor, t: torch.Tensor,
-                  ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """The window's start smoothed over time: every latent coordinate and translation ``x`` (n, ...) becomes
-    ``P^-1 x`` (the temporal prior's MAP with the per-frame fit as the data, coordinate by coordinate);
-    the rotations (n, 3, 3) the same entrywise, projected back onto rotations (SVD, determinant +1)."""
-    L = torch.linalg.cholesky(P)
-
-    def solve(v: torch.Tensor) -> torch.Tensor:
-        flat = v.reshape(v.shape[0], -1).double()
-        return torch.cholesky_solve(flat, L).reshape(v.shape).to(v.dtype)
-
-    return {k: solve(v) for k, v in z.items()}, _nearest_rotations(solve(R)).to(R.dtype), solve(t)
 
 
 class _DynamicsMean:

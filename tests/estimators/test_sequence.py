@@ -125,10 +125,6 @@ def test_whole_clip_fit_of_a_model_without_dynamics(trots):
                           sequence_options={"fps": 20.0, "iters": 10, "dynamics_weight": 0.0})
     assert whole.timings.get("windows") is not None and not whole.flagged.any()
     assert np.isfinite(whole.joints).all() and whole.joints.shape == truth.shape
-    coarse = fit_to_joints(plain, X, sequence=True, starts=2, hypotheses=2,
-                           sequence_options={"fps": 20.0, "iters": 5, "dynamics_weight": 0.0, "coarse": 2,
-                                             "coarse_iters": 5, "presmooth": 1.0})
-    assert np.isfinite(coarse.joints).all() and coarse.joints.shape == truth.shape
     for so in (None, {"fps": 20.0}):  # without dynamics_weight=0: today's smoothing
         smooth = fit_to_joints(plain, X, sequence=True, starts=2, hypotheses=2, smoothness=1.0, sequence_options=so)
         assert "windows" not in smooth.timings
@@ -138,46 +134,14 @@ def test_whole_clip_fit_of_a_model_without_dynamics(trots):
         fit_sequence(plain, X, options=FitOptions(sequence=True, sequence_options={"dynamics_weight": 1.0}))
 
 
-def test_the_smoothed_start_solves_the_temporal_prior():
-    from estimators.sequence import SequenceOptions, _smooth_start, _temporal_precision
-
-    class _F:  # what the precision reads of a Fitter
-        w = torch.rand(9, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) + 0.5
-        sigma = torch.tensor([0.02, 0.02, 0.04], dtype=torch.float64)
-        opt = FitOptions(smoothness=0.0)
-
-    n = 9
-    so = SequenceOptions.from_mapping({"presmooth": 2.0, "joint_accel": 9.0, "smoothness": 1.5})
-    P = _temporal_precision(_F(), torch.arange(n), so)
-    eye = torch.eye(n, dtype=torch.float64)
-    D1, D2 = eye[1:] - eye[:-1], eye[2:] - 2 * eye[1:-1] + eye[:-2]
-    wbar = float(_F.w.mean())
-    a2 = float((_F.sigma**2).mean()) / (wbar * (9.0 / 30.0**2) ** 2)
-    assert torch.allclose(P, eye + 2.0 * (1.5 / wbar * D1.T @ D1 + a2 * D2.T @ D2))
-    g = torch.Generator().manual_seed(1)
-    z = {"root": torch.randn(n, 2, dtype=torch.float64, generator=g), "still": torch.ones(n, 3, dtype=torch.float64)}
-    yaw = 0.3 * torch.randn(n, dtype=torch.float64, generator=g)
-    R = torch.zeros(n, 3, 3, dtype=torch.float64)
-    R[:, 0, 0], R[:, 0, 2], R[:, 2, 0], R[:, 2, 2], R[:, 1, 1] = yaw.cos(), yaw.sin(), -yaw.sin(), yaw.cos(), 1.0
-    t = torch.randn(n, 3, dtype=torch.float64, generator=g)
-    zs, Rs, ts = _smooth_start(P, z, R, t)
-    assert torch.allclose(P @ zs["root"], z["root"]) and torch.allclose(P @ ts, t)  # P x_s = x exactly
-    assert torch.allclose(zs["still"], z["still"])  # a constant trajectory is already smooth
-    assert (D2 @ zs["root"]).norm() < 0.5 * (D2 @ z["root"]).norm()
-    assert torch.allclose(Rs @ Rs.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(n, 3, 3), atol=1e-12)
-    assert torch.allclose(torch.linalg.det(Rs), torch.ones(n, dtype=torch.float64))
-    assert (D2 @ Rs.reshape(n, 9)).norm() < (D2 @ R.reshape(n, 9)).norm()
-
-
-def test_start_and_presmooth_options_are_checked(trots):
+def test_start_and_history_options_are_checked(trots):
     from estimators.sequence import SequenceOptions
 
-    so = SequenceOptions.from_mapping({"start": "encoder", "start_refine": 0, "presmooth": 1.0})
-    assert so.start == "encoder" and so.start_refine == 0 and so.presmooth == 1.0
-    for bad, match in [({"presmooth": -1.0}, "presmooth"), ({"presmooth": float("nan")}, "presmooth"),
-                       ({"start": "nearest"}, "start must be"), ({"start_refine": -1}, "start_refine"),
-                       ({"start_refine": 2.5}, "start_refine"), ({"coarse": 0}, "coarse"),
-                       ({"coarse_iters": 1.5}, "coarse_iters"), ({"history": True}, "history")]:
+    so = SequenceOptions.from_mapping({"start": "encoder", "start_refine": 0, "history": 5})
+    assert so.start == "encoder" and so.start_refine == 0 and so.history == 5
+    for bad, match in [({"start": "nearest"}, "start must be"), ({"start_refine": -1}, "start_refine"),
+                       ({"start_refine": 2.5}, "start_refine"), ({"history": 0}, "history"),
+                       ({"history": True}, "history")]:
         with pytest.raises(ValueError, match=match):
             SequenceOptions.from_mapping(bad)
     plain = train_dog_model(trots[:1], num_frames=None, max_iter=2, latent_dims=2, seed=0)
@@ -186,7 +150,7 @@ def test_start_and_presmooth_options_are_checked(trots):
         fit_to_joints(plain, X, sequence=True, sequence_options={"dynamics_weight": 0.0, "start": "encoder"})
 
 
-def test_whole_clip_fit_from_the_encoder_start(tiny_model, test_truth, tmp_path):
+def test_whole_clip_fit_from_the_encoder_start(tiny_model, gait_clips, tmp_path):
     """``start="encoder"``: the windows start from the dog encoder's latents (``start_refine`` per-frame
     iterations), and the whole-clip fit from there is smoother than its start."""
     from estimators.dog import DogModel
@@ -199,41 +163,17 @@ def test_whole_clip_fit_from_the_encoder_start(tiny_model, test_truth, tmp_path)
     tiny_model.save(path)
     dm = DogModel.load(path)
     train_dog_encoder(dm, hidden=(32, 32), draws=2, steps=60, batch=64, tune_steps=10, tune_batch=16, seed=0)
-    truth = test_truth[:16]
+    truth = gait_clips[4].positions(include_end_sites=True)[:20]  # a held-out clip at 20 fps
     X = truth + np.random.default_rng(3).normal(scale=0.01, size=truth.shape)
-    so = {"dynamics_weight": 0.0, "start": "encoder", "start_refine": 0, "iters": 15, "presmooth": 3.0}
+    so = {"dynamics_weight": 0.0, "start": "encoder", "start_refine": 0, "iters": 30, "fps": 20.0,
+          "joint_accel": 60.0, "smoothness": 0.3}  # a loose prior: the toy trot's paws accelerate fast
     opt = FitOptions(sequence=True, sequence_options=so)
     start = sequence_start(dm, X, options=opt)
     assert (start.start_index == -1).all()  # the encoder's start in every frame
     whole = fit_sequence(dm, X, options=opt, start=start)
     assert np.isfinite(whole.joints).all() and whole.joints.shape == truth.shape
+    err = lambda r: float(np.linalg.norm(r.joints - truth, axis=-1).mean())  # noqa: E731
     assert acceleration_error(whole.joints, truth) < acceleration_error(start.joints, truth)
+    assert err(whole) < err(start)
     again = fit_to_joints(dm, X, sequence=True, sequence_options={**so, "start_refine": 2})
     assert np.isfinite(again.joints).all() and "windows" in again.timings
-
-
-def test_coarse_start_keeps_the_coarse_fit_and_interpolates_between(monkeypatch):
-    """``coarse=k``: the window starts from a fit of every k-th frame (and the last) at fps / k, the frames
-    between interpolated; rotations stay rotations."""
-    import estimators.sequence as seq
-
-    seen = {}
-
-    def fake_window(fitter, dec, free, zw, R0, t0, frames, means, so, smooth=None):
-        seen.update(frames=frames.tolist(), fps=so.fps, iters=so.iters, smooth=smooth, accel=so.accel)
-        return {k: v + 1.0 for k, v in zw.items()}, R0, t0 + 1.0, torch.zeros(frames.numel())
-
-    class _F:
-        opt = FitOptions(smoothness=0.0)
-
-    monkeypatch.setattr(seq, "_fit_window", fake_window)
-    so = seq.SequenceOptions.from_mapping({"coarse": 3, "coarse_iters": 7, "fps": 30.0, "smoothness": 1.5})
-    n = 10
-    z = {"root": torch.arange(n, dtype=torch.float64)[:, None].repeat(1, 2)}
-    R = torch.eye(3, dtype=torch.float64).expand(n, 3, 3).clone()
-    t = torch.zeros(n, 3, dtype=torch.float64)
-    zf, Rf, tf = seq._coarse_start(_F(), None, "all", z, R, t, torch.arange(20, 20 + n), {}, so)
-    assert seen["frames"] == [20, 23, 26, 29] and seen["fps"] == 10.0 and seen["iters"] == 7
-    assert seen["smooth"] == pytest.approx(1.5 / 9) and seen["accel"] == pytest.approx(so.accel * 9)
-    assert torch.allclose(zf["root"], z["root"] + 1.0)  # linear between the coarse frames: exact here
-    assert torch.allclose(tf, t + 1.0) and torch.allclose(Rf, R)
