@@ -63,7 +63,7 @@ class SequenceOptions:
     ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none), a weak
     prior against the jitter of what the dynamics do not cover (nodes without dynamics, the residual).
     The defaults were chosen on windows of training clips (bench/RESULTS.md, "whole-clip fitting with learnt
-    dynamics"), with ``smoothness=1`` in FitOptions; there the learnt dynamics of the 2000-frame dog model
+    dynamics" and "speed and smoothness of the whole-clip fit"); there the learnt dynamics of the 2000-frame dog model
     made every figure worse, so the default ``dynamics_weight`` is 0 (the dynamics' posterior is still
     built; pass a positive weight to use them).
     ``smoothness``: weight of the joints' velocity term in the windows (the per-frame path's

@@ -6,7 +6,7 @@ consecutive frames follow a learnt velocity field. A MANN test clip the model ne
 a procedural trot when the shared data is missing) gets the simulated keypoint network's noise and
 outliers, and its front-left leg is hidden for one second. Per-frame fitting (``fit_to_joints``) fills the
 hidden leg from the other body parts alone, frame by frame; per-frame fitting with smoothing
-(``sequence=True, dynamics=False, smoothness=1``) and the whole-clip fit (``fit_to_joints(...,
+(``sequence=True, dynamics=False, smoothness=3``, the best on training clips) and the whole-clip fit (``fit_to_joints(...,
 sequence=True)``: the clip's frames jointly, a velocity and an acceleration prior on the points, a slowly
 varying transform, with the settings chosen on training clips) also know how the leg moved before and
 after. The whole-clip fit with the learnt dynamics switched on (``dynamics_weight=1``) is drawn too: on
@@ -113,7 +113,7 @@ def main() -> None:
     C = np.where(np.isnan(X[..., 0]), 0.0, 1.0)
     fits = {
         "per frame": fit_to_joints(model, X, C),
-        "per frame + smoothing": fit_to_joints(model, X, C, sequence=True, dynamics=False, smoothness=1.0),
+        "per frame + smoothing": fit_to_joints(model, X, C, sequence=True, dynamics=False, smoothness=3.0),
         "whole clip": fit_to_joints(model, X, C, sequence=True, sequence_options={"fps": fps}),
         "whole clip, dynamics on": fit_to_joints(model, X, C, sequence=True,
                                                  sequence_options={"fps": fps, "dynamics_weight": 1.0}),
