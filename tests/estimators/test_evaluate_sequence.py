@@ -85,3 +85,14 @@ def test_end_to_end_on_procedural_clips(tiny_model):
     for name in ("hgplvm", "hgplvm_smooth", "nn"):
         assert m[name]["mpjpe"] > 0 and m[name]["fps"] > 0
     assert "accel" in format_sequence_table(res)
+
+
+def test_encoder_methods_of_the_sequence_protocol(tiny_model):
+    meths = {m.name: m for m in sequence_methods(tiny_model, ["encoder", "encoder_refine", "hgplvm_whole_encoder"],
+                                                 sequence_options={"iters": 50})}
+    assert meths["encoder"].options == {"init": "encoder", "refine": 0}
+    assert meths["encoder_refine"].options["init"] == "encoder" and meths["encoder_refine"].options["refine"] > 0
+    so = meths["hgplvm_whole_encoder"].options["sequence_options"]
+    assert so["start"] == "encoder" and so["dynamics_weight"] == 0.0 and so["iters"] == 50 and so["fps"] == 30.0
+    with pytest.raises(ValueError, match="hgplvm_whole_encoder"):
+        sequence_methods(tiny_model, ["encoders"])
