@@ -63,8 +63,8 @@ class SequenceOptions:
     ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none), a weak
     prior against the jitter of what the dynamics do not cover (nodes without dynamics, the residual).
     The defaults were chosen on windows of training clips (bench/RESULTS.md, "whole-clip fitting with learnt
-    dynamics" and "speed and smoothness of the whole-clip fit"); there the learnt dynamics of the 2000-frame dog model
-    made every figure worse, so the default ``dynamics_weight`` is 0 (the dynamics' posterior is still
+    dynamics" and "speed and smoothness of the whole-clip fit"); there the learnt dynamics of the 2000-frame
+    dog model made every figure worse, so the default ``dynamics_weight`` is 0 (the dynamics' posterior is still
     built; pass a positive weight to use them).
     ``smoothness``: weight of the joints' velocity term in the windows (the per-frame path's
     ``FitOptions.smoothness`` term, which overrides it when positive).
@@ -278,7 +278,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
 
     y, w = fitter.y[frames], fitter.w[frames]
     opt = fitter.opt
-    smooth = _smoothness(fitter, so)
+    smooth = opt.smoothness if opt.smoothness > 0 else so.smoothness
 
     def per_frame(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict, torch.Tensor, torch.Tensor]:
         """The per-frame objective of estimators.fitting (data + tree prior) and the camera-space points."""
@@ -307,8 +307,8 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
             total = total + 0.5 * (acc_t * acc_t).sum() / so.accel**2 + 0.5 * (acc_R * acc_R).sum() / so.rot_accel**2
         return total
 
-    lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.iters, max_eval=int(so.iters * 1.5), history_size=so.history,
-                              line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
+    lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.iters, max_eval=int(so.iters * 1.5),
+                              history_size=so.history, line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
 
     def closure() -> torch.Tensor:
         lbfgs.zero_grad()
@@ -326,11 +326,6 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         xs = x.detach() if math.isfinite(f1) and f1 <= f0 else prob.pack(zw, t0)
         f, _, z, R, t = per_frame(xs)
         return z, R, t, f
-
-
-def _smoothness(fitter: Any, so: SequenceOptions) -> float:
-    """The windows' velocity weight: ``FitOptions.smoothness`` when positive, else ``so.smoothness``."""
-    return fitter.opt.smoothness if fitter.opt.smoothness > 0 else so.smoothness
 
 
 class _DynamicsMean:
