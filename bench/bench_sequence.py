@@ -40,7 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--smoothness", default="0.3,1,3", help="candidates for hgplvm_smooth (validation; one value: "
                    "no validation run)")
     p.add_argument("--methods", default="raw,hgplvm,hgplvm_smooth,hgplvm_dynamics,flat_dynamics,pca,nn",
-                   help="also hgplvm_whole: the whole-clip fit (dynamics weight 0) with --model")
+                   help="also hgplvm_whole: the whole-clip fit (dynamics weight 0) with --model; hgplvm_hidden: "
+                   "hgplvm_whole with estimators.temporal_prior.HiddenLeafPrior on --train-clips")
+    p.add_argument("--hidden-prior", default=None, help="HiddenLeafPrior.from_clips keywords as JSON (hgplvm_hidden)")
     p.add_argument("--sequence-options", default=None, help="SequenceOptions as JSON")
     p.add_argument("--fit-options", default=None, help="FitOptions fields as JSON for the test methods (e.g. "
                    "smoothness for hgplvm_dynamics; hgplvm_smooth keeps its chosen smoothness)")
@@ -82,8 +84,14 @@ def main(argv: list[str] | None = None) -> int:
         names.remove("flat_dynamics")
     if args.dynamics_model is None and "hgplvm_dynamics" in names:
         names.remove("hgplvm_dynamics")
+    hp = None
+    if "hgplvm_hidden" in names:  # the temporal conditional of the hidden legs on every training clip
+        from estimators.temporal_prior import HiddenLeafPrior
+
+        hp = HiddenLeafPrior.from_clips(base, read_motions(files), fps=30.0,
+                                        **json.loads(args.hidden_prior or "{}"))
     meths = sequence_methods(dyn, names, smoothness=best, flat_dynamics=flat, per_frame_model=base,
-                             sequence_options=so,
+                             sequence_options=so, hidden_prior=hp,
                              fit_options=json.loads(args.fit_options) if args.fit_options else None)
     proto = SequenceProtocol(window_seconds=args.window_seconds, windows_per_clip=args.windows_per_clip)
     test = sorted(bvh_files(args.clips))

@@ -212,6 +212,9 @@ def evaluate_sequence(methods: Sequence[Any], clips: Sequence[Motion] | str | os
         out[meth.name]["description"] = meth.description
         out[meth.name]["options"] = {k: (v if isinstance(v, (int, float, str, bool, type(None), list, tuple, dict))
                                          else repr(v)) for k, v in meth.options.items()}
+        so_ = out[meth.name]["options"].get("sequence_options")
+        if isinstance(so_, dict) and so_.get("hidden_prior") is not None:  # an object: JSON gets its repr
+            out[meth.name]["options"]["sequence_options"] = {**so_, "hidden_prior": repr(so_["hidden_prior"])}
     return {
         "protocol": {"name": "sequence", **asdict(protocol), "clips": [c.name for c in clips],
                      "windows": [w.name for w in wins], "frames": int(sum(t.shape[0] for t in truths)),
@@ -263,10 +266,11 @@ def format_sequence_table(results: Mapping[str, Any]) -> str:
 # ---------------------------------------------------------------------------------------------- methods
 def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float = 1.0,
                      flat_dynamics: DogModel | None = None, per_frame_model: DogModel | None = None,
-                     fit_options: Mapping[str, Any] | None = None, sequence_options: Mapping[str, Any] | None = None
-                     ) -> list[Any]:
+                     fit_options: Mapping[str, Any] | None = None, sequence_options: Mapping[str, Any] | None = None,
+                     hidden_prior: Any = None) -> list[Any]:
     """The sequence protocol's methods. ``model``: the H-GPLVM with dynamics (``hgplvm_dynamics``);
-    ``per_frame_model``: the model of the per-frame baselines (default ``model``)."""
+    ``per_frame_model``: the model of the per-frame baselines (default ``model``); ``hidden_prior``: the
+    :class:`~estimators.temporal_prior.HiddenLeafPrior` of ``hgplvm_hidden`` (``hgplvm_whole`` with it)."""
     from .baselines import pca_model, pose_library
     from .evaluate import Method
 
@@ -290,6 +294,12 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
             whole = {**so, "dynamics_weight": 0.0}
             out.append(Method("hgplvm_whole", base, {**fo, "sequence": True, "sequence_options": whole},
                               "H-GPLVM (the per-frame model), whole clip without dynamics"))
+        elif n == "hgplvm_hidden":
+            if hidden_prior is None:
+                raise ValueError("hgplvm_hidden needs a hidden_prior (estimators.temporal_prior.HiddenLeafPrior)")
+            whole = {**so, "dynamics_weight": 0.0, "hidden_prior": hidden_prior}
+            out.append(Method("hgplvm_hidden", base, {**fo, "sequence": True, "sequence_options": whole},
+                              f"hgplvm_whole with targets for hidden legs over time ({hidden_prior!r})"))
         elif n == "flat_dynamics":
             if flat_dynamics is None:
                 raise ValueError("flat_dynamics needs a trained flat GPLVM with dynamics (--flat-model)")
@@ -303,7 +313,7 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
             out.append(Method("nn", lib, {**fo, "free": "none"}, f"nearest of {lib.prior.num_frames} training poses"))
         else:
             raise ValueError(f"unknown method {n!r}; choose from raw, hgplvm, hgplvm_smooth, hgplvm_dynamics, "
-                             "hgplvm_whole, flat_dynamics, pca, nn")
+                             "hgplvm_whole, hgplvm_hidden, flat_dynamics, pca, nn")
     return out
 
 

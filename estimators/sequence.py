@@ -68,6 +68,8 @@ class SequenceOptions:
     ``FitOptions.smoothness`` term, which overrides it when positive).
     ``dynamics_variance``: the variance of each dynamics step, ``"noise"`` (the learnt step noise) or
     ``"reference"`` (plus the GP's variance at the start; see the module docstring).
+    ``hidden_prior``: None, or per-frame targets for hidden leaves' features added to the window objective
+    (:class:`estimators.temporal_prior.HiddenLeafPrior`, the temporal conditional of the training clips).
     """
 
     fps: float = 30.0
@@ -81,6 +83,7 @@ class SequenceOptions:
     smoothness: float = 1.0
     init: tuple[tuple[str, Any], ...] = ()
     dynamics_variance: str = "reference"
+    hidden_prior: Any = None
 
     @classmethod
     def from_mapping(cls, d: Any) -> SequenceOptions:
@@ -197,6 +200,8 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     dyn = getattr(prior, "dynamics", None) or {}
     posts = {n: prior.dynamics_posterior(n) for n in dyn}
     means = {n: _DynamicsMean(dyn[n], posts[n], F._DTYPES[opt.gp_dtype]) for n in dyn}
+    hp = so.hidden_prior  # targets for the hidden leaves over time (estimators.temporal_prior)
+    hidden_pen = None if hp is None else hp.penalty_for(model, fitter, dec, z_all)
     out_z = {k: v.clone() for k, v in z_all.items()}
     out_R, out_t = R_all.clone(), t_all.clone()
     out_f = torch.zeros(T, dtype=fitter.dtype)
@@ -205,7 +210,7 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     for a, b in _windows(T, so.window, so.overlap):
         zw = {k: out_z[k][a:b].clone() for k in z_all}
         z, R, t, fr = _fit_window(fitter, dec, free, zw, out_R[a:b].clone(), out_t[a:b], torch.arange(a, b),
-                                  means, so)
+                                  means, so, hidden_pen)
         # each frame from the window where it is farthest from an edge (the clip's own ends do not count)
         pos = np.arange(a, b)
         m = np.minimum(pos - a if a > 0 else 10**9, (b - 1 - pos) if b < T else 10**9)
@@ -215,6 +220,8 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
         for k in out_z:
             out_z[k][a + sel] = z[k][sel].to(fitter.dtype)
         out_R[a + sel], out_t[a + sel], out_f[a + sel] = R[sel], t[sel], fr[sel].to(out_f.dtype)
+    if hp is not None:
+        out_z = hp.replace(model, fitter, dec, out_z)
     timings["windows"] = time.perf_counter() - t1
     fits = FrameFits(Hypotheses(out_z, out_R, out_t, out_f), torch.as_tensor(start.start_index, dtype=torch.int64), dec)
     return F._result(fitter, fits, X, W, np.zeros(T, dtype=bool), torch.arange(T), sk, None,
@@ -222,7 +229,7 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
 
 
 def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
-                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions):
+                frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions, hidden: Any = None):
     """Joint L-BFGS of one window's latents and transforms; returns (z, R, t, per-frame objective)."""
     from .alignment import sum3
     from .fit_problem import StageProblem
@@ -252,9 +259,12 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         """The per-frame objective of estimators.fitting (data + tree prior) and the camera-space points."""
         z, R, t = prob.unpack(v, rows)
         d = prob.decoder.subset(rows)
-        cam = fitter.body.points(d.features(z)) @ R.transpose(-1, -2) + t[:, None, :]
+        feat = d.features(z)
+        cam = fitter.body.points(feat) @ R.transpose(-1, -2) + t[:, None, :]
         res = (cam - y) / fitter.sigma
         data = (w * rho(sum3(res * res), opt.loss, opt.loss_scale)).sum(-1)
+        if hidden is not None:  # SequenceOptions.hidden_prior's targets
+            data = data + hidden(feat, frames)
         return data + opt.prior_weight * d.neg_log_prior(z), cam, z, R, t
 
     def objective(v: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,77 @@
+"""Targets for a hidden leg over time in the whole-clip fit (estimators.temporal_prior and
+SequenceOptions.hidden_prior), on procedural trots."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from estimators.dog import procedural_motions, train_dog_model
+from estimators.fitting import fit_to_joints
+from estimators.simulate import point_parts
+from estimators.temporal_prior import HiddenLeafPrior, clip_feature_sequences
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.set_num_threads(1)
+    clips = procedural_motions(12, duration=1.6, fps=20.0, seed=5)
+    trots = [c for i, c in enumerate(clips) if i % 3 == 1]  # four trots
+    model = train_dog_model(trots[:2], num_frames=None, max_iter=5, latent_dims=2, seed=0)
+    return model, trots
+
+
+def test_targets_come_from_the_clips_and_stay_inside_the_hidden_frames(setup):
+    model, trots = setup
+    seqs = clip_feature_sequences(model.layout, trots[:3], fps=20.0)
+    assert [s.shape[0] for s in seqs] == [c.num_frames for c in trots[:3]]
+    hp = HiddenLeafPrior.from_clips(model, trots[:3], fps=20.0, offsets=(-2, 0, 2), match="features")
+    assert hp.conditional.num_particles == sum(s.shape[0] for s in seqs)
+    assert hp.conditional.num_columns == 2 * seqs[0].shape[1]
+    F = torch.as_tensor(clip_feature_sequences(model.layout, [trots[3]], fps=20.0)[0])
+    leaves = list(model.prior.spec.leaves)
+    hidden = torch.zeros(F.shape[0], len(leaves), dtype=torch.bool)
+    k = leaves.index("front_left_leg")
+    hidden[5:15, k] = True
+    tg = hp.targets(model, F, hidden)
+    assert list(tg) == ["front_left_leg"]
+    rows, cols, mu = tg["front_left_leg"]
+    assert rows.tolist() == list(range(5, 15)) and mu.shape == (10, cols.numel())
+    pen = hp.penalty(tg, F.shape[0], torch.float64, F.shape[1])
+    frames = torch.arange(F.shape[0])
+    at_target = F.clone()
+    at_target[rows[:, None], cols[None, :]] = mu
+    assert torch.allclose(pen(at_target, frames), torch.zeros(F.shape[0], dtype=torch.float64))
+    p = pen(F, frames)
+    assert (p[:5] == 0).all() and (p[15:] == 0).all()
+    with pytest.raises(ValueError, match="hidden must be"):
+        hp.targets(model, F, hidden[:, :3])
+    with pytest.raises(ValueError, match="weight"):
+        HiddenLeafPrior(hp.conditional, weight=0.0)
+    with pytest.raises(ValueError, match="mode"):
+        HiddenLeafPrior(hp.conditional, mode="swap")
+    with pytest.raises(ValueError, match="point_leaves"):
+        HiddenLeafPrior(hp.conditional, match="points").targets(model, F, hidden)
+    pts = HiddenLeafPrior.from_clips(model, trots[:3], fps=20.0, offsets=(-2, 0, 2))
+    with pytest.raises(ValueError, match="columns"):  # a conditional of points, queried with features
+        HiddenLeafPrior(pts.conditional, match="features").targets(model, F, hidden)
+
+
+@pytest.mark.parametrize("mode", ["replace", "penalty"])
+def test_the_whole_clip_fit_pulls_a_hidden_leg_to_its_targets(setup, mode):
+    model, trots = setup
+    truth = trots[3].positions(include_end_sites=True)
+    sk = model.skeleton
+    pp = np.asarray(point_parts(model.layout.parts, sk.names, sk.end_site_parents), dtype=object)
+    X = truth + np.random.default_rng(0).normal(scale=0.01, size=truth.shape)
+    leg = pp == "front_left_leg"
+    X[8:20][:, leg] = np.nan  # the leg hidden for 0.6 s
+    so = {"fps": 20.0, "iters": 20, "dynamics_weight": 0.0}
+    hp = HiddenLeafPrior.from_clips(model, trots[:3], fps=20.0, offsets=(-2, 0, 2), weight=10.0, mode=mode)
+    kw = dict(sequence=True, starts=2, hypotheses=2)
+    plain = fit_to_joints(model, X, **kw, sequence_options=so)
+    pulled = fit_to_joints(model, X, **kw, sequence_options={**so, "hidden_prior": hp})
+    err = lambda r: np.linalg.norm(r.joints[8:20][:, leg] - truth[8:20][:, leg], axis=-1).mean()  # noqa: E731
+    assert np.isfinite(pulled.joints).all()
+    assert err(pulled) < err(plain)
