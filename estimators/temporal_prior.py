@@ -64,7 +64,7 @@ class HiddenLeafPrior:
     match
         ``"points"`` or ``"features"``: what the first columns of the conditional's rows are.
     mode
-        ``"penalty"`` or ``"replace"`` (module docstring).
+        ``"penalty"`` (default) or ``"replace"`` (module docstring).
     weight
         The penalty's weight (> 0; ``mode="penalty"``).
     bridge, target_weight
@@ -73,7 +73,7 @@ class HiddenLeafPrior:
         The leaves that get targets (default: every leaf of the model).
     """
 
-    def __init__(self, conditional: TemporalConditional, *, match: str = "points", mode: str = "replace",
+    def __init__(self, conditional: TemporalConditional, *, match: str = "points", mode: str = "penalty",
                  weight: float = 10.0, bridge: bool = True, target_weight: float = 1.0,
                  leaves: Sequence[str] | None = None) -> None:
         if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight > 0):
@@ -88,9 +88,11 @@ class HiddenLeafPrior:
 
     @classmethod
     def from_clips(cls, model: Any, motions: Sequence[Any], *, fps: float = 30.0, match: str = "points",
-                   offsets: Sequence[int] = (-6, -3, 0, 3, 6), neighbours: int = 10, bandwidth: float = 0.5,
+                   offsets: Sequence[int] = (-12, -6, -3, 0, 3, 6, 12), neighbours: int = 10, bandwidth: float = 0.5,
                    stride: int = 1, **kw: Any) -> HiddenLeafPrior:
-        """The conditional on ``motions`` (training clips, :class:`skeleton.Motion`) in ``model``'s layout."""
+        """The conditional on ``motions`` (training clips, :class:`skeleton.Motion`) in ``model``'s layout.
+        The defaults (with ``mode="penalty"``, ``weight=10``) were chosen on windows of training clips
+        (bench/RESULTS.md, "the hidden leg over time")."""
         if match not in MATCHES:
             raise ValueError(f"match must be one of {MATCHES}, got {match!r}")
         seqs = []
