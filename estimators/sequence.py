@@ -68,8 +68,9 @@ class SequenceOptions:
     ``FitOptions.smoothness`` term, which overrides it when positive).
     ``dynamics_variance``: the variance of each dynamics step, ``"noise"`` (the learnt step noise) or
     ``"reference"`` (plus the GP's variance at the start; see the module docstring).
-    ``hidden_prior``: None, or per-frame targets for hidden leaves' features added to the window objective
-    (:class:`estimators.temporal_prior.HiddenLeafPrior`, the temporal conditional of the training clips).
+    ``hidden_prior``: None, or an :class:`estimators.temporal_prior.HiddenLeafPrior` (the temporal
+    conditional of the training clips): targets for hidden leaves' features, a penalty in the window
+    objective (``mode="penalty"``) or the leaves' columns set to them after the windows (``"replace"``).
     """
 
     fps: float = 30.0

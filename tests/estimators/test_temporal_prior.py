@@ -75,3 +75,15 @@ def test_the_whole_clip_fit_pulls_a_hidden_leg_to_its_targets(setup, mode):
     err = lambda r: np.linalg.norm(r.joints[8:20][:, leg] - truth[8:20][:, leg], axis=-1).mean()  # noqa: E731
     assert np.isfinite(pulled.joints).all()
     assert err(pulled) < err(plain)
+
+
+def test_hgplvm_hidden_method_of_the_sequence_protocol(setup):
+    from estimators.evaluate_sequence import sequence_methods
+
+    model, trots = setup
+    with pytest.raises(ValueError, match="hidden_prior"):
+        sequence_methods(model, ["hgplvm_hidden"])
+    hp = HiddenLeafPrior.from_clips(model, trots[:2], fps=20.0, offsets=(-1, 0, 1))
+    (m,) = sequence_methods(model, ["hgplvm_hidden"], hidden_prior=hp)
+    so = m.options["sequence_options"]
+    assert so["hidden_prior"] is hp and so["dynamics_weight"] == 0.0 and m.options["sequence"]
