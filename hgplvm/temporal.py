@@ -142,9 +142,7 @@ class TemporalConditional:
             ok = (j >= 0) & (j < lengths)
             self._rows.append(torch.as_tensor(np.where(ok, centres + o, 0)))
             self._valid.append(torch.as_tensor(ok))
-        # the particle rows at each offset, gathered once (memory: len(offsets) copies of the centres' rows)
-        self._Po = [self._P[rw] for rw in self._rows]
-        self._P2o = [x * x for x in self._Po]
+        self._P2 = self._P * self._P
 
     # ------------------------------------------------------------------ queries
     def _check_query(self, Y: Any, observed: Any, target: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -191,7 +189,7 @@ class TemporalConditional:
         y = Yq / self.scale
         d2 = torch.zeros(r.numel(), self.num_particles, dtype=torch.float64)
         informed = torch.zeros(r.numel(), dtype=torch.bool)
-        for o, om, P, P2, ok in zip(self.offsets, self.offset_weights, self._Po, self._P2o, self._valid, strict=True):
+        for o, om, prow, ok in zip(self.offsets, self.offset_weights, self._rows, self._valid, strict=True):
             q = r + o
             inside = (q >= 0) & (q < T)
             if not inside.any():
@@ -200,7 +198,10 @@ class TemporalConditional:
             w = (m[qc].to(torch.float64) * cw) * inside[:, None].to(torch.float64) * om  # (R, D)
             informed |= (w > 0).any(1)
             yo = y[qc]
-            term = ((w * yo * yo).sum(1, keepdim=True) - 2 * (w * yo) @ P.T + w @ P2.T).clamp_min(0)
+            # against every frame, then the particles' rows j + o (no copy of the particle rows per offset)
+            cross = ((w * yo) @ self._P.T)[:, prow]
+            norm = (w @ self._P2.T)[:, prow]
+            term = ((w * yo * yo).sum(1, keepdim=True) - 2 * cross + norm).clamp_min(0)
             blocked = inside[:, None] & ~ok[None, :]
             d2 = torch.where(blocked, torch.full_like(d2, math.inf), d2 + term)
         return d2, informed

@@ -132,3 +132,27 @@ def test_bad_input_is_named():
         TemporalConditional(train, neighbours=0)
     with pytest.raises(ValueError, match="bandwidth"):
         TemporalConditional(train, bandwidth=float("nan"))
+
+
+def test_distances_match_a_direct_sum():
+    rng = np.random.default_rng(0)
+    seqs = [rng.normal(size=(n, 3)) for n in (7, 9)]
+    offs = (-2, 0, 1)
+    tc = TemporalConditional(seqs, offsets=offs, offset_weights=(0.5, 1.0, 2.0), scale=np.ones(3))
+    Y = rng.normal(size=(5, 3))
+    m = rng.random((5, 3)) > 0.3
+    d2, _ = tc.distances(Y, m)
+    P = np.concatenate(seqs)
+    frame = np.r_[np.arange(7), np.arange(9)]
+    length = np.r_[np.full(7, 7), np.full(9, 9)]
+    want = np.zeros((5, 16))
+    for t in range(5):
+        for n in range(16):
+            for o, om in zip(offs, (0.5, 1.0, 2.0), strict=True):
+                if not 0 <= t + o < 5:
+                    continue
+                if not 0 <= frame[n] + o < length[n]:
+                    want[t, n] = np.inf
+                    break
+                want[t, n] += om * (m[t + o] * (Y[t + o] - P[n + o]) ** 2).sum()
+    assert np.allclose(d2.numpy(), want)
