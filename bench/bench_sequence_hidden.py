@@ -19,6 +19,13 @@ joints and end sites at the hidden frames (mm), averaged over legs (bench/bench_
 
     V=runs/v1000.safetensors   # hgplvm train on the training clips without 4, 13, 22, 31 (bench/RESULTS.md)
     python bench/bench_sequence_hidden.py features --model $V --holdout 4,13,22,31 --exclude 0,11,33
+
+``fit``: the whole-clip fit (``hgplvm_whole``'s settings) with :class:`estimators.temporal_prior.HiddenLeafPrior`
+on the windows of bench/bench_sequence_variants.py (2 each of training clips 0, 11, 22, 33, seed 100), every
+variant from the same per-frame starts, beside per frame, per frame + smoothing 3 and ``whole`` (no targets);
+particles: the training clips not in ``--exclude`` (which must hold the scored clips)::
+
+    python bench/bench_sequence_hidden.py fit --model $M --variants '{"chosen": {}, "replace": {"mode": "replace"}}'
 """
 
 from __future__ import annotations
