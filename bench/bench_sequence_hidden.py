@@ -41,7 +41,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_hidden_leg import LEGS, Regressors, fk_points, leg_points  # noqa: E402
+from bench_hidden_leg import LEGS, Regressors, fk_points, leg_points
 
 DEFAULT_SETTINGS = {
     "frame": {"offsets": [0]},
@@ -210,7 +210,12 @@ def fit_main(a: argparse.Namespace) -> int:
     import os
 
     from estimators.dog import DogModel, bvh_files, read_motions
-    from estimators.evaluate_sequence import SequenceProtocol, acceleration_error, sequence_windows, simulate_sequence
+    from estimators.evaluate_sequence import (
+        SequenceProtocol,
+        acceleration_error,
+        sequence_windows,
+        simulate_sequence,
+    )
     from estimators.fit_options import FitOptions
     from estimators.fitting import fit_to_joints
     from estimators.sequence import fit_sequence
@@ -256,6 +261,7 @@ def fit_main(a: argparse.Namespace) -> int:
     base = {"fps": 30.0, "dynamics_weight": 0.0}
     variants = {"whole": None, **json.loads(a.variants)}
     whole: list = []
+    whole_secs = 0.0
     for name, kw in variants.items():
         so = dict(base)
         t1 = time.perf_counter()
@@ -271,10 +277,8 @@ def fit_main(a: argparse.Namespace) -> int:
             res.append(fit_sequence(model, s.joints, s.confidence, options=opt,
                                     start=whole[i] if query == "whole" else st))
         if kw is None:
-            whole = res
-        extra = (whole_secs if query == "whole" else 0.0)
-        if kw is None:
-            whole_secs = time.perf_counter() - t0
+            whole, whole_secs = res, time.perf_counter() - t0
+        extra = whole_secs if query == "whole" else 0.0  # the two-round variant pays for the first round
         score(name, [r.joints for r in res], time.perf_counter() - t0 + pf + extra)
         if kw is not None:
             out["results"][name]["build_seconds"] = build

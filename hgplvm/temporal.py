@@ -90,7 +90,7 @@ class TemporalConditional:
                  stride: int = 1, scale: Any = None) -> None:
         if len(sequences) == 0:
             raise ValueError("TemporalConditional needs at least one training sequence")
-        seqs = []
+        seqs: list[torch.Tensor] = []
         for c, s in enumerate(sequences):
             a = torch.as_tensor(np.asarray(s, dtype=np.float64))
             if a.ndim != 2 or a.shape[0] < 1:
@@ -280,15 +280,15 @@ class TemporalConditional:
                 continue
             left = end_residual(a - 1) if a > 0 else None
             right = end_residual(b) if b < T else None
-            if left is None and right is None:
-                continue
             lam = torch.as_tensor((want[sel] - (a - 1)) / (b - (a - 1)), dtype=torch.float64)[:, None]
-            if left is None:
-                c = right.expand(sel.size, -1)
-            elif right is None:
-                c = left.expand(sel.size, -1)
-            else:
+            if left is not None and right is not None:
                 c = (1 - lam) * left + lam * right
+            elif left is not None or right is not None:
+                one = left if left is not None else right
+                assert one is not None
+                c = one.expand(sel.size, -1)
+            else:
+                continue
             corr[torch.as_tensor(sel)] = c
         return corr
 

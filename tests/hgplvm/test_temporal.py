@@ -54,7 +54,7 @@ def test_no_comparison_crosses_a_sequence_boundary():
     assert math.isinf(float(d2[0, last_of_a]))  # its frame + 1 would be B's first frame
     assert torch.isfinite(d2[1]).all()  # the query's own last frame: offset 1 leaves the query, not used
     # every particle whose window fits is finite: exactly those not at a sequence's last frame
-    fits = ~((tc.frame_of == 9))
+    fits = ~(tc.frame_of == 9)
     assert torch.equal(torch.isfinite(d2[0]), fits)
 
 
