@@ -22,6 +22,7 @@ Protocol
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -413,8 +414,23 @@ def format_table(results: Mapping[str, Any], *, parts: bool = True) -> str:
     return "\n".join(lines)
 
 
+def _json_value(o: Any) -> Any:
+    """What :func:`json.dump` cannot write itself: numpy and torch numbers and arrays as numbers and lists,
+    paths as strings, dataclasses as their fields; anything else (an option object such as a prior) as its
+    ``repr``, so that a finished evaluation is never lost to an option JSON cannot hold."""
+    if isinstance(o, (np.generic, np.ndarray)):
+        return o.tolist()
+    if isinstance(o, torch.Tensor):
+        return o.detach().cpu().tolist()
+    if isinstance(o, os.PathLike):
+        return os.fspath(o)
+    if dataclasses.is_dataclass(o) and not isinstance(o, type):
+        return dataclasses.asdict(o)
+    return repr(o)
+
+
 def write_json(results: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
-    """Write results as JSON atomically."""
+    """Write results as JSON atomically (see :func:`_json_value` for values JSON has no type for)."""
     with atomic_write(path) as tmp, open(tmp, "w") as fh:
-        json.dump(results, fh, indent=2, default=float)
+        json.dump(results, fh, indent=2, default=_json_value)
         fh.write("\n")

@@ -182,3 +182,27 @@ def test_fit_on_real_mann_frames_beats_raw_input():
     e_fit = np.linalg.norm(fit.joints - sim.truth, axis=-1)[vis].mean()
     e_raw = np.linalg.norm(np.nan_to_num(sim.joints) - sim.truth, axis=-1)[vis].mean()
     assert e_fit < e_raw, (e_fit, e_raw)
+
+
+def test_write_json_keeps_results_with_values_json_has_no_type_for(tmp_path):
+    """numpy/torch values become numbers and lists; an option object (e.g. a prior) its repr, not a crash."""
+    from dataclasses import dataclass
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    @dataclass
+    class Opt:
+        k: int = 3
+
+    class Prior:
+        def __repr__(self):
+            return "Prior(weight=10)"
+
+    res = {"a": np.float32(1.5), "b": np.arange(3), "c": torch.tensor([1.0, 2.0]), "d": Path("x/y.json"),
+           "e": Opt(), "f": Prior(), "g": np.int64(7)}
+    write_json(res, tmp_path / "r.json")
+    back = json.loads((tmp_path / "r.json").read_text())
+    assert back == {"a": 1.5, "b": [0, 1, 2], "c": [1.0, 2.0], "d": "x/y.json", "e": {"k": 3},
+                    "f": "Prior(weight=10)", "g": 7}
