@@ -43,13 +43,19 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=800)
     ap.add_argument("--tune-steps", type=int, default=800)
     ap.add_argument("--draws", type=int, default=6)
+    ap.add_argument("--heads", type=int, default=1, help="latent hypotheses per frame (min-over-K training)")
+    ap.add_argument("--fit-targets", action="store_true", help="stage 1 also on the fitted latents of the clips' poses")
+    ap.add_argument("--tune-lr", type=float, default=3e-4)
+    ap.add_argument("--tune-batch", type=int, default=128)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--load", default=None, help="a model file with a trained encoder: skip training")
     ap.add_argument("--every", type=int, default=20, help="extra poses: every k-th frame of the other training clips")
     ap.add_argument("--refine", default="0,5,10", help="K or KsP items (see the module docstring)")
     ap.add_argument("--no-starts", action="store_true", help="skip the multi-start reference")
     ap.add_argument("--save", default=None, help="write the model with the encoder here")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    dm = DogModel.load(args.model)
+    dm = DogModel.load(args.load or args.model)
     files = bvh_files(args.train)
     val_names = [files[i].stem for i in VALIDATION]
     clips = sorted(dm.info.get("clips", []))
@@ -60,12 +66,15 @@ def main() -> None:
     print(f"validation clips {val_names}; encoder trained on {len(rows) if rows is not None else '?'} of "
           f"{seq.size} model frames + every {args.every}th frame of {len(others)} other training clips; "
           f"load {os.getloadavg()[0]:.1f}", flush=True)
-    _, rec = train_dog_encoder(dm, hidden=tuple(int(h) for h in args.hidden.split(",")), steps=args.steps,
-                               tune_steps=args.tune_steps, draws=args.draws, rows=rows, motions=others,
-                               every=args.every, seed=0)
-    print(f"encoder: {rec['seconds']:.0f} s ({rec['samples']} samples of {rec['poses']} poses; stage 1 loss "
-          f"{rec['loss']:.2f}, decoded-pose RMSE {rec['tune_rmse_mm']:.1f} mm); load {os.getloadavg()[0]:.1f}",
-          flush=True)
+    if args.load is None:
+        _, rec = train_dog_encoder(dm, hidden=tuple(int(h) for h in args.hidden.split(",")), steps=args.steps,
+                                   tune_steps=args.tune_steps, draws=args.draws, rows=rows, motions=others,
+                                   every=args.every, seed=0, heads=args.heads, fit_targets=args.fit_targets,
+                                   lr=args.lr, tune_lr=args.tune_lr, tune_batch=args.tune_batch)
+        rmse = rec["tune_rmse_mm"]
+        print(f"encoder: {rec['seconds']:.0f} s (fits {rec['fit_seconds']:.0f} s; {rec['samples']} samples of "
+              f"{rec['poses']} poses; stage 1 loss {rec['loss']:.2f}, decoded-pose RMSE "
+              f"{'-' if rmse is None else f'{rmse:.1f}'} mm); load {os.getloadavg()[0]:.1f}", flush=True)
     if args.save:
         dm.save(args.save)
     sk = dm.skeleton

@@ -106,16 +106,30 @@ class DogEncoder:
         canon = (a - t[:, None]) @ R  # R^T (a - t), row vectors
         return canon, R, t
 
+    @property
+    def heads(self) -> int:
+        """Hypotheses per frame (K latent sets; the fit keeps the one its data term prefers)."""
+        return self.net.heads
+
     def latents(self, canon: torch.Tensor, visible: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every node's latent (B, q) from canonical points (B, P, 3) and visibility (B, P) bool."""
+        """Every node's latent (B, q) from canonical points (B, P, 3) and visibility (B, P) bool (the first
+        head; :meth:`latent_heads` gives all)."""
+        return {k: v[:, 0] for k, v in self.latent_heads(canon, visible).items()}
+
+    def latent_heads(self, canon: torch.Tensor, visible: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Every head's latents (B, K, q) from canonical points (B, P, 3) and visibility (B, P) bool."""
         B, P = visible.shape
+        if canon.shape != (B, P, 3):
+            raise ValueError(f"canonical points must be (B, P, 3) = {(B, P, 3)}, got {tuple(canon.shape)}")
         if P < self.num_points:
             canon = torch.cat([canon, canon.new_zeros(B, self.num_points - P, 3)], 1)
             visible = torch.cat([visible, visible.new_zeros(B, self.num_points - P)], 1)
         x = canon.reshape(B, -1)
         m = visible[..., None].expand(B, self.num_points, 3).reshape(B, -1)
         with torch.no_grad():
-            return {k: v.to(canon.dtype) for k, v in self.net(x, m).items()}
+            flat = self.net.forward_heads(x, m).to(canon.dtype)
+        return dict(zip([n for n, _ in self.net.outputs], torch.split(flat, [q for _, q in self.net.outputs], -1),
+                        strict=True))
 
 
 def dog_encoder(model: Any) -> DogEncoder | None:
@@ -184,6 +198,13 @@ class EncoderTrainOptions:
         Every ``every``-th frame of the extra ``motions``.
     seed
         Seed of the simulation and of the network's initialisation.
+    heads
+        K latent hypotheses per frame (min-over-K losses in both stages; the fit keeps the head whose
+        decoded pose its robust data term prefers).
+    fit_targets
+        Stage 1 also regresses the latents of the extra ``motions`` poses: the multi-start fit of each
+        clean pose (all points visible, :func:`~estimators.fitting.fit_to_joints`'s default); otherwise
+        stage 1 sees the model's own frames only.
     """
 
     hidden: Sequence[int] = (256, 256)
@@ -197,6 +218,8 @@ class EncoderTrainOptions:
     noise: NoiseModel | str = "default"
     every: int = 10
     seed: int = 0
+    heads: int = 1
+    fit_targets: bool = False
 
 
 def train_dog_encoder(
@@ -268,7 +291,7 @@ def train_dog_encoder(
     names = list(prior.nodes)
     net = LatentEncoder(3 * P, [(n, prior.nodes[n].latent_dim) for n in names], hidden, kind=_KIND,
                         extra={"num_points": P, "template": np.round(template.numpy(), 6).tolist(),
-                               "noise": noise.to_dict(), "draws": draws})
+                               "noise": noise.to_dict(), "draws": draws}, heads=o.heads)
     enc = DogEncoder(net)
     poses = pts.numpy()[use]
     if motions:
@@ -277,9 +300,14 @@ def train_dog_encoder(
     u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
     Xc, Mc, Tc = _canonical_samples(enc, X, W, G, u)
     sim_seconds = time.perf_counter() - t0
-    # stage 1: latents of the model's own frames
+    # stage 1: latents of the model's own frames (and, with fit_targets, the fitted latents of the others)
     Z = torch.cat([prior.nodes[n].X.detach().float() for n in names], dim=1)[torch.as_tensor(use)]
-    own = torch.as_tensor(np.flatnonzero(idx < use.size))
+    fit_seconds = 0.0
+    if o.fit_targets and poses.shape[0] > use.size:
+        t1 = time.perf_counter()
+        Z = torch.cat([Z, _fitted_latents(dm, poses[use.size:], names)])
+        fit_seconds = time.perf_counter() - t1
+    own = torch.as_tensor(np.flatnonzero(idx < Z.shape[0]))
     Zs = Z[torch.as_tensor(idx[own.numpy()])]
 
     def sample(g: np.random.Generator, b: int):
@@ -290,13 +318,23 @@ def train_dog_encoder(
                         loss_weights=latent_loss_weights(prior, names))
     # stage 2: the decoded pose
     t2 = time.perf_counter()
-    tune_loss = _tune_on_poses(dm, net, names, Xc, Mc, Tc, u.float(), o, rng) if tune_steps > 0 else None
-    rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds,
+    tune_loss = None
+    if tune_steps > 0:
+        def tune_sample(g: np.random.Generator, b: int):
+            i = torch.as_tensor(g.integers(0, Xc.shape[0], b))
+            return Xc[i], Mc[i], Tc[i]
+
+        tune = train_encoder(net, tune_sample, steps=tune_steps, batch=o.tune_batch, lr=o.tune_lr, seed=seed,
+                             rng=rng, normalise=False, loss=pose_loss(dm, names, int(Tc.shape[1]), u.float()),
+                             progress=progress, desc="decoded pose")
+        tune_loss = tune["loss"]
+    rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "fit_seconds": fit_seconds,
                 "tune_seconds": time.perf_counter() - t2, "tune_loss": tune_loss,
                 "tune_rmse_mm": None if tune_loss is None else 30.0 * math.sqrt(tune_loss),
                 "samples": int(X.shape[0]), "poses": int(poses.shape[0]), "hidden": list(hidden), "draws": draws,
-                "tune_steps": tune_steps})
-    net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses")}
+                "tune_steps": tune_steps, "heads": o.heads, "fit_targets": o.fit_targets})
+    net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses", "heads",
+                                                 "fit_targets")}
     if attach:
         attach_encoder(prior, net, ENCODER_NAME)
     return enc, rec
@@ -320,46 +358,42 @@ def _canonical_samples(enc: DogEncoder, X: np.ndarray, W: np.ndarray, G: np.ndar
     return Xc, Mc, torch.cat(truth).float()
 
 
-def _tune_on_poses(dm: Any, net: LatentEncoder, names: Sequence[str], Xc: torch.Tensor, Mc: torch.Tensor,
-                   Tc: torch.Tensor, uf: torch.Tensor, o: EncoderTrainOptions, rng: np.random.Generator
-                   ) -> float | None:
-    """Stage 2 of :func:`train_dog_encoder`: Adam on the decoded pose (GP means, forward kinematics, a
-    closed-form yaw alignment to the true canonical joints); returns the smoothed final loss."""
+def _fitted_latents(dm: Any, poses: np.ndarray, names: Sequence[str], chunk: int = 512) -> torch.Tensor:
+    """Latents (N, sum q) of the multi-start fit (the fit's defaults) of clean poses (N, P, 3), every point
+    visible: stage-1 targets for poses that are not the model's frames."""
+    from .fitting import fit_to_joints
+
+    out = []
+    for s in range(0, poses.shape[0], chunk):
+        res = fit_to_joints(dm, poses[s:s + chunk])
+        out.append(torch.cat([torch.as_tensor(res.latents[n]).float() for n in names], dim=1))
+    return torch.cat(out)
+
+
+def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor) -> Any:
+    """Stage 2's loss of :func:`train_dog_encoder` (a :func:`hgplvm.encoder.train_encoder` hook): every
+    head's latents go through the GP means and forward kinematics (float32), each decoded pose is aligned
+    to the true canonical joints (B, P, 3) in closed form (yaw about ``uf`` and translation) and the loss
+    is the mean squared joint error in units of 30 mm, the smallest over the heads."""
     from .decoding import TreeDecoder
     from .fit_problem import Body
 
-    prior, P = dm.prior, int(Tc.shape[1])
-    tune_steps, tune_batch = o.tune_steps, o.tune_batch
-    tune_loss = None
-    dec = TreeDecoder(prior, "all", dtype=torch.float32)
-    body = Body(dm.layout, dm.skeleton, P, torch.float32)
+    dec = TreeDecoder(dm.prior, "all", dtype=torch.float32)
+    body = Body(dm.layout, dm.skeleton, num_points, torch.float32)
     eye = torch.eye(3)
-    ones = torch.ones(tune_batch, P)
-    opt = torch.optim.Adam(net.parameters(), lr=o.tune_lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, tune_steps) / tune_steps)))
-    net.train()
-    for _ in range(tune_steps):
-        i = torch.as_tensor(rng.integers(0, Xc.shape[0], tune_batch))
-        flat = net.forward_flat(Xc[i], Mc[i])
+
+    def loss(net: LatentEncoder, x: torch.Tensor, m: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+        B, K = x.shape[0], net.heads
+        flat = net.forward_heads(x, m).reshape(B * K, -1)
         z = dict(zip(names, torch.split(flat, [q for _, q in net.outputs], dim=1), strict=True))
         q = body.points(dec.features(z))
-        a = Tc[i]
-        _, th, a0 = yaw_align_pairs(a, ones, q, uf)
+        a = truth.repeat_interleave(K, 0) if K > 1 else truth
+        _, th, a0 = yaw_align_pairs(a, torch.ones(B * K, num_points), q, uf)
         Rr = yaw_rotation(th, uf, eye)
-        q0 = q.mean(1)
-        res = (q - q0[:, None]) @ Rr.transpose(-1, -2) + a0[:, None] - a
-        loss = sum3(res * res).mean() / 0.03**2
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        lv = float(loss.detach())
-        tune_loss = lv if tune_loss is None else 0.98 * tune_loss + 0.02 * lv
-    net.eval()
-    if not all(torch.isfinite(p).all() for p in net.parameters()):
-        raise RuntimeError("dog encoder fine-tuning diverged (non-finite weights); lower tune_lr")
-    return tune_loss
+        res = (q - q.mean(1)[:, None]) @ Rr.transpose(-1, -2) + a0[:, None] - a
+        return sum3(res * res).mean(1).reshape(B, K).min(1).values.mean() / 0.03**2
+
+    return loss
 
 
 # ---------------------------------------------------------------------------------------------- fitting
@@ -370,6 +404,24 @@ def _unseen_leaves(fitter: Any, frames: torch.Tensor) -> dict[str, torch.Tensor]
     pp = point_parts(layout.parts, sk.names, sk.end_site_parents)[:P]
     seen = fitter.w[frames] > 0
     return {leaf: ~seen[:, torch.as_tensor(pp == leaf)].any(1) for leaf in layout.parts}
+
+
+def _best_head(fitter: Any, decoder: Any, heads: dict[str, torch.Tensor], a: torch.Tensor, w: torch.Tensor
+               ) -> dict[str, torch.Tensor]:
+    """The latents (B, q) of the head (of K, latents (B, K, q)) whose decoded pose fits the frame best: the
+    robust data term after the closed-form re-alignment (the multi-start's choice among its candidates)."""
+    z = {k: v.to(fitter.dtype) for k, v in heads.items()}
+    B, K = next(iter(z.values())).shape[:2]
+    if K == 1:
+        return {k: v[:, 0] for k, v in z.items()}
+    flat = {k: v.reshape(B * K, -1) for k, v in z.items()}
+    if "residual" in decoder.dims:
+        flat["residual"] = torch.zeros(B * K, decoder.num_columns, dtype=fitter.dtype)
+    with torch.no_grad():
+        q = fitter.body.points(decoder.features({k: flat[k] for k in decoder.dims})) @ fitter.U.T
+        _, _, data = fitter._realign(a, w, q, torch.arange(B * K).reshape(B, K))
+    best = data.argmin(1)
+    return {k: v[torch.arange(B), best] for k, v in z.items()}
 
 
 def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor, refine: int, progress: bool,
@@ -390,7 +442,7 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
     a, w = fitter.y[frames], fitter.w[frames]
     canon, _, _ = enc.canonicalise(a.double(), w.double(), fitter.u.double(), fitter.U.double(),
                                    fitter.sigma.double(), opt.loss, opt.loss_scale)
-    z = {k: v.to(fitter.dtype) for k, v in enc.latents(canon, w > 0).items()}
+    z = _best_head(fitter, decoder, enc.latent_heads(canon, w > 0), a, w)
     if "residual" in decoder.dims:
         z["residual"] = torch.zeros(B, decoder.num_columns, dtype=fitter.dtype)
     z = {k: z[k] for k in decoder.dims}
@@ -461,7 +513,7 @@ def train_encoder_into(dm: Any, motions: Sequence[Any] = (), *, every: int = 10,
                        **options: Any) -> dict[str, Any]:
     """Train the dog encoder of ``dm`` (attached, so that ``dm.save`` stores it) and note it in ``dm.info``."""
     _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, **options)
-    dm.info["encoder"] = {k: rec[k] for k in ("seconds", "samples", "poses", "hidden", "draws", "steps",
-                                              "tune_steps")}
+    dm.info["encoder"] = {k: rec[k] for k in ("seconds", "fit_seconds", "samples", "poses", "hidden", "draws",
+                                              "steps", "tune_steps", "heads", "fit_targets")}
     dm.info["encoder"]["torch_threads"] = torch.get_num_threads()
     return rec

@@ -25,6 +25,11 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--steps", type=int, default=1500, help="Adam steps on the latents of the model's frames")
     p.add_argument("--tune-steps", type=int, default=1500, help="Adam steps on the decoded pose")
     p.add_argument("--draws", type=int, default=8, help="simulated inputs per training pose")
+    p.add_argument("--heads", type=int, default=1,
+                   help="latent hypotheses per frame, trained min-over-K; the fit keeps the best (default 1)")
+    p.add_argument("--fit-targets", action="store_true",
+                   help="stage 1 also regresses the multi-start fit's latents of the --clips poses")
+    p.add_argument("--tune-lr", type=float, default=3e-4, help="learning rate on the decoded pose (default 3e-4)")
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
@@ -49,9 +54,10 @@ def _cmd_train_encoder(args: Any) -> int:
     dm = DogModel.load(args.model)
     motions = read_motions(args.clips, progress=args.progress) if args.clips else []
     rec = train_encoder_into(dm, motions, every=args.every, progress=args.progress, hidden=hidden,
-                             steps=args.steps, tune_steps=args.tune_steps, draws=args.draws, seed=args.seed)
+                             steps=args.steps, tune_steps=args.tune_steps, draws=args.draws, seed=args.seed,
+                             heads=args.heads, fit_targets=args.fit_targets, tune_lr=args.tune_lr)
     out = args.out or args.model
     dm.save(out)
     print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "
-          f"{args.steps} + {args.tune_steps} steps); saved {out}")
+          f"{args.steps} + {args.tune_steps} steps, {args.heads} head(s)); saved {out}")
     return 0

@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from .model import HGPLVM
 
 __all__ = [
-    "LatentEncoder", "train_encoder", "train_target_encoder", "attach_encoder", "get_encoder",
+    "LatentEncoder", "train_encoder", "latent_loss", "train_target_encoder", "attach_encoder", "get_encoder",
     "encoder_names", "HEADER_KEY", "TARGETS",
 ]
 
@@ -63,6 +63,9 @@ class LatentEncoder(torch.nn.Module):
         e.g. canonicalised 3D joints), checked by users of the encoder.
     extra : dict
         JSON-able data its user needs beside the weights (saved in the file's header; keep it small).
+    heads : int
+        K >= 1 hypotheses per row (a multi-hypothesis head: K sets of latents, trained with a min-over-K
+        loss; :meth:`forward_heads`). :meth:`forward` and :meth:`forward_flat` give the first head.
     """
 
     # buffers, registered in __init__: the input and output standardisation
@@ -72,10 +75,13 @@ class LatentEncoder(torch.nn.Module):
     out_scale: torch.Tensor
 
     def __init__(self, num_inputs: int, outputs: Sequence[tuple[str, int]], hidden: Sequence[int] = (256, 256),
-                 *, kind: str = TARGETS, extra: Mapping[str, Any] | None = None) -> None:
+                 *, kind: str = TARGETS, extra: Mapping[str, Any] | None = None, heads: int = 1) -> None:
         super().__init__()
         if num_inputs < 1 or not outputs:
             raise ValueError(f"an encoder needs inputs and outputs, got {num_inputs} inputs, outputs {list(outputs)}")
+        if int(heads) < 1:
+            raise ValueError(f"an encoder needs heads >= 1, got {heads}")
+        self.heads = int(heads)
         self.num_inputs = int(num_inputs)
         self.outputs = [(str(n), int(q)) for n, q in outputs]
         self.hidden = [int(h) for h in hidden]
@@ -87,7 +93,7 @@ class LatentEncoder(torch.nn.Module):
         for h in self.hidden:
             layers += [torch.nn.Linear(width, h), torch.nn.SiLU()]
             width = h
-        layers.append(torch.nn.Linear(width, nout))
+        layers.append(torch.nn.Linear(width, self.heads * nout))
         self.net = torch.nn.Sequential(*layers)
         self.register_buffer("in_mean", torch.zeros(self.num_inputs))
         self.register_buffer("in_scale", torch.ones(self.num_inputs))
@@ -100,15 +106,19 @@ class LatentEncoder(torch.nn.Module):
 
     def config(self) -> dict[str, Any]:
         """JSON-able description (everything but the tensors)."""
-        return {"version": _VERSION, "num_inputs": self.num_inputs, "outputs": [list(o) for o in self.outputs],
-                "hidden": self.hidden, "kind": self.kind, "extra": self.extra}
+        cfg = {"version": _VERSION, "num_inputs": self.num_inputs, "outputs": [list(o) for o in self.outputs],
+               "hidden": self.hidden, "kind": self.kind, "extra": self.extra}
+        if self.heads > 1:  # files of one head stay as they were
+            cfg["heads"] = self.heads
+        return cfg
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> LatentEncoder:
         if cfg.get("version") != _VERSION:
             raise ValueError(f"encoder config version {cfg.get('version')!r}; this library reads {_VERSION}")
         return cls(int(cfg["num_inputs"]), [(str(n), int(q)) for n, q in cfg["outputs"]],
-                   [int(h) for h in cfg["hidden"]], kind=str(cfg["kind"]), extra=dict(cfg.get("extra", {})))
+                   [int(h) for h in cfg["hidden"]], kind=str(cfg["kind"]), extra=dict(cfg.get("extra", {})),
+                   heads=int(cfg.get("heads", 1)))
 
     def _check(self, x: torch.Tensor, mask: torch.Tensor) -> None:
         if x.ndim != 2 or x.shape[1] != self.num_inputs:
@@ -117,13 +127,17 @@ class LatentEncoder(torch.nn.Module):
             raise ValueError(f"encoder mask must be boolean of shape {tuple(x.shape)}, got {mask.dtype} "
                              f"{tuple(mask.shape)}")
 
-    def forward_flat(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """All latents concatenated ``(B, sum q)``; unobserved values are ignored (may be NaN)."""
+    def forward_heads(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Every head's latents concatenated ``(B, K, sum q)``; unobserved values are ignored (may be NaN)."""
         self._check(x, mask)
         p = self.in_mean
         xs = torch.where(mask, (x.to(p.dtype) - p) / self.in_scale, torch.zeros((), dtype=p.dtype))
-        out = self.net(torch.cat([xs, mask.to(p.dtype)], dim=1))
+        out = self.net(torch.cat([xs, mask.to(p.dtype)], dim=1)).reshape(x.shape[0], self.heads, -1)
         return out * self.out_scale + self.out_mean
+
+    def forward_flat(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The first head's latents concatenated ``(B, sum q)``; unobserved values are ignored (may be NaN)."""
+        return self.forward_heads(x, mask)[:, 0]
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:  # type: ignore[override]
         """Latents ``{name: (B, q)}`` of rows ``x`` (B, F) with ``mask`` (B, F) bool (True = observed)."""
@@ -144,8 +158,25 @@ class LatentEncoder(torch.nn.Module):
         self.out_scale.copy_(z.std(0).clamp_min(1e-6).to(self.out_scale.dtype))
 
 
-#: sampler(generator, batch size) -> (values (B, F), mask (B, F) bool, target latents (B, sum q))
+#: sampler(generator, batch size) -> (values (B, F), mask (B, F) bool, targets (B, ...): by default the
+#: target latents (B, sum q); with a ``loss`` hook whatever the hook compares with)
 Sampler = Callable[[np.random.Generator, int], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+#: loss(encoder, values (B, F), mask (B, F), targets (B, ...)) -> scalar training loss
+Loss = Callable[["LatentEncoder", torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def latent_loss(weights: torch.Tensor | None = None) -> Loss:
+    """The default loss of :func:`train_encoder`: weighted squared latent error ``sum_k w_k (z_k - zhat_k)^2``
+    averaged over rows; with several heads the smallest over the heads (min-over-K: each row trains the
+    head nearest to its target)."""
+
+    def loss(encoder: LatentEncoder, x: torch.Tensor, m: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        pred = encoder.forward_heads(x, m)
+        err = pred - z.to(pred.dtype)[:, None]
+        w = torch.ones(pred.shape[-1], dtype=pred.dtype) if weights is None else weights.to(pred.dtype)
+        return (err * err * w).sum(-1).min(1).values.mean()
+
+    return loss
 
 
 def train_encoder(
@@ -157,43 +188,57 @@ def train_encoder(
     lr: float = 3e-3,
     weight_decay: float = 0.0,
     loss_weights: torch.Tensor | None = None,
+    loss: Loss | None = None,
+    normalise: bool = True,
+    rng: np.random.Generator | None = None,
     seed: int = 0,
     progress: bool = False,
+    desc: str = "encoder",
     validate: Callable[[LatentEncoder], float] | None = None,
     validate_every: int = 0,
 ) -> dict[str, Any]:
-    """Fit ``encoder`` by Adam on fresh samples each step (cosine-decayed learning rate).
+    """Fit ``encoder`` by Adam on fresh samples each step (cosine-decayed learning rate, loss smoothed by an
+    exponential moving average for the record).
 
-    The loss is the weighted squared error of the latents, ``mean(sum_k w_k (z_k - zhat_k)^2)``, with
-    ``loss_weights`` (sum q,) (default 1; e.g. inverse squared lengthscales, so that an error counts by how
-    much it moves the decoded output). The normalisation comes from a first batch of 4096 samples.
+    The loss is ``loss(encoder, x, mask, targets)`` of a sampled batch; default :func:`latent_loss`, the
+    weighted squared error of the latents with ``loss_weights`` (sum q,) (default 1; e.g. inverse squared
+    lengthscales, so that an error counts by how much it moves the decoded output; ``loss_weights`` only
+    applies to the default). With ``normalise`` the input and output standardisation comes from a first
+    batch of 4096 samples (the sampler's targets must then be latents); ``normalise=False`` keeps the
+    encoder's (a second stage). ``rng`` draws the batches (default a generator seeded by ``seed``).
     Returns a record: ``seconds``, ``steps``, the final training loss and, with ``validate``, its history.
     """
     if steps < 1 or batch < 1:
         raise ValueError(f"steps and batch must be >= 1, got {steps}, {batch}")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed) if rng is None else rng
     torch.manual_seed(seed)
     t0 = time.perf_counter()
-    x, m, z = sample(rng, max(batch, 4096))
-    encoder.set_normalisation(x, m, z)
-    w = (torch.ones(encoder.num_outputs) if loss_weights is None else loss_weights.reshape(-1)).float()
-    if w.shape[0] != encoder.num_outputs:
-        raise ValueError(f"loss_weights must have {encoder.num_outputs} entries, got {w.shape[0]}")
+    if normalise:
+        x, m, z = sample(rng, max(batch, 4096))
+        if z.ndim != 2 or z.shape[1] != encoder.num_outputs:
+            raise ValueError(f"normalise=True needs target latents (B, {encoder.num_outputs}), the sampler gave "
+                             f"{tuple(z.shape)}")
+        encoder.set_normalisation(x, m, z)
+    if loss is None:
+        w = (torch.ones(encoder.num_outputs) if loss_weights is None else loss_weights.reshape(-1)).float()
+        if w.shape[0] != encoder.num_outputs:
+            raise ValueError(f"loss_weights must have {encoder.num_outputs} entries, got {w.shape[0]}")
+        loss = latent_loss(w)
     opt = torch.optim.AdamW(encoder.parameters(), lr=lr, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
     history: list[tuple[int, float]] = []
     ema = None
     encoder.train()
-    for step in tqdm(range(steps), desc="encoder", disable=not progress, leave=False):
+    for step in tqdm(range(steps), desc=desc, disable=not progress, leave=False):
         x, m, z = sample(rng, batch)
-        pred = encoder.forward_flat(x, m)
-        err = pred - z.to(pred.dtype)
-        loss = (err * err * w).sum(1).mean()
+        value = loss(encoder, x, m, z)
+        if value.ndim != 0:
+            raise ValueError(f"the encoder's loss must be a scalar, got shape {tuple(value.shape)}")
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        value.backward()
         opt.step()
         sched.step()
-        lv = float(loss.detach())
+        lv = float(value.detach())
         ema = lv if ema is None else 0.98 * ema + 0.02 * lv
         if validate is not None and validate_every and (step + 1) % validate_every == 0:
             encoder.eval()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from estimators.cli import main
 from estimators.dog import DogModel
@@ -119,3 +120,43 @@ def test_cli_adds_an_encoder_and_fit_uses_it(tiny_model, sim, tmp_path, capsys):
         assert (f["start_index"] == -1).all()  # the encoder's start, not a training frame's
     assert main(["train-encoder", str(tmp_path / "none.safetensors")]) == 2
     assert "no model file" in capsys.readouterr().err
+
+
+def test_multi_head_encoder_keeps_the_head_the_data_term_prefers(tiny_model, sim, tmp_path):
+    from estimators.dog_encoder import _best_head
+    from estimators.fit_options import FitOptions
+    from estimators.fit_problem import Fitter
+    from estimators.fitting import _stages
+    from estimators.weights import fitting_weights
+
+    path = tmp_path / "h.safetensors"
+    tiny_model.save(path)
+    dm = DogModel.load(path)
+    enc, rec = train_dog_encoder(dm, hidden=(32,), draws=2, steps=100, batch=64, tune_steps=10, tune_batch=16,
+                                 heads=3, seed=0)
+    assert enc.heads == 3 and rec["heads"] == 3
+    dm.save(path)
+    back = dog_encoder(DogModel.load(path))
+    assert back is not None and back.heads == 3
+    res = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=0)
+    assert np.isfinite(res.joints).all() and res.joints.shape == sim.joints.shape
+    # the head kept is the one of lowest robust data term among the three
+    X = sim.joints
+    W = fitting_weights(X, dm.skeleton, sim.confidence)
+    fitter = Fitter(dm, X, W, dm.skeleton, FitOptions())
+    dec = _stages(dm, FitOptions())[-1].decoder
+    a, w = fitter.y, fitter.w
+    canon, _, _ = enc.canonicalise(a.double(), w.double(), fitter.u.double(), fitter.U.double(), fitter.sigma.double())
+    heads = enc.latent_heads(canon, w > 0)
+    best = _best_head(fitter, dec, heads, a, w)
+    T = X.shape[0]
+    data = []
+    for k in range(3):
+        zk = {n: v[:, k].to(fitter.dtype) for n, v in heads.items()}
+        if "residual" in dec.dims:
+            zk["residual"] = torch.zeros(T, dec.num_columns, dtype=fitter.dtype)
+        q = fitter.body.points(dec.features(zk)) @ fitter.U.T
+        data.append(fitter._realign(a, w, q, torch.arange(T)[:, None])[2][:, 0])
+    pick = torch.stack(data, 1).argmin(1)
+    for n, v in best.items():
+        assert torch.equal(v, heads[n][torch.arange(T), pick].to(v.dtype))

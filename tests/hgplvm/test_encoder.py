@@ -133,3 +133,60 @@ def test_corrupt_encoder_tensors_are_a_model_file_error(toy_encoded, tmp_path):
     save_file(tensors, str(path), metadata=meta)
     with pytest.raises(ModelFileError, match="encoder 'targets'"):
         HGPLVM.load(path)
+
+
+def test_heads_shapes_round_trip_and_errors(tmp_path):
+    enc = LatentEncoder(5, [("a", 2), ("b", 3)], hidden=(8,), heads=3)
+    x, m = torch.randn(4, 5), torch.ones(4, 5, dtype=torch.bool)
+    h = enc.forward_heads(x, m)
+    assert h.shape == (4, 3, 5)
+    assert torch.equal(enc.forward_flat(x, m), h[:, 0])  # forward / forward_flat: the first head
+    assert enc(x, m)["b"].shape == (4, 3)
+    back = LatentEncoder.from_config(json.loads(json.dumps(enc.config())))
+    back.load_state_dict(enc.state_dict())
+    assert back.heads == 3 and torch.equal(back.forward_heads(x, m), h)
+    one = LatentEncoder(5, [("a", 2)], hidden=(8,))
+    assert "heads" not in one.config() and LatentEncoder.from_config(one.config()).heads == 1  # old files
+    with pytest.raises(ValueError, match="heads >= 1"):
+        LatentEncoder(5, [("a", 2)], heads=0)
+
+
+def test_min_over_heads_loss_is_the_nearest_heads_error():
+    from hgplvm.encoder import latent_loss
+
+    enc = LatentEncoder(2, [("a", 1), ("b", 1)], hidden=(8,), heads=2)
+    x, m = torch.randn(3, 2), torch.ones(3, 2, dtype=torch.bool)
+    with torch.no_grad():
+        pred = enc.forward_heads(x, m)  # (3, 2, 2)
+    z = pred[:, 1] + torch.tensor([0.1, -0.2])  # near the second head
+    w = torch.tensor([1.0, 4.0])
+    err = ((pred - z[:, None]) ** 2 * w).sum(-1)  # (3, heads)
+    got = latent_loss(w)(enc, x, m, z)
+    assert torch.allclose(got, err.min(1).values.mean())
+    assert torch.allclose(got, torch.tensor(0.1**2 + 4 * 0.2**2)) or (err[:, 0] < err[:, 1]).any()
+
+
+def test_train_encoder_uses_a_loss_hook_and_keeps_the_normalisation():
+    from hgplvm.encoder import train_encoder
+
+    enc = LatentEncoder(3, [("a", 2)], hidden=(16,))
+    with torch.no_grad():
+        enc.out_mean.fill_(5.0)
+    calls = []
+
+    def sample(rng, b):  # targets are not latents: (B, 1), what the hook compares with
+        x = torch.as_tensor(rng.standard_normal((b, 3)), dtype=torch.float32)
+        return x, torch.ones(b, 3, dtype=torch.bool), x.sum(1, keepdim=True)
+
+    def hook(e, x, m, t):
+        calls.append(x.shape[0])
+        return ((e.forward_flat(x, m).sum(1, keepdim=True) - t) ** 2).mean()
+
+    before = hook(enc, *sample(np.random.default_rng(1), 512)).item()
+    rec = train_encoder(enc, sample, steps=300, batch=32, lr=1e-2, loss=hook, normalise=False, seed=0)
+    assert calls[1:] == [32] * 300 and rec["loss"] < 0.2 * before
+    assert torch.all(enc.out_mean == 5.0)  # normalise=False keeps the encoder's standardisation
+    with pytest.raises(ValueError, match="target latents"):  # normalisation needs latent targets
+        train_encoder(enc, sample, steps=1, batch=4)
+    with pytest.raises(ValueError, match="scalar"):
+        train_encoder(enc, sample, steps=1, batch=4, normalise=False, loss=lambda e, x, m, t: e.forward_flat(x, m))
