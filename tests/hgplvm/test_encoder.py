@@ -163,7 +163,8 @@ def test_min_over_heads_loss_is_the_nearest_heads_error():
     err = ((pred - z[:, None]) ** 2 * w).sum(-1)  # (3, heads)
     got = latent_loss(w)(enc, x, m, z)
     assert torch.allclose(got, err.min(1).values.mean())
-    assert torch.allclose(got, torch.tensor(0.1**2 + 4 * 0.2**2)) or (err[:, 0] < err[:, 1]).any()
+    assert got <= 0.1**2 + 4 * 0.2**2 + 1e-6  # at most the second head's error
+    assert torch.allclose(latent_loss(w)(enc, x, m, pred[:, 0]), torch.zeros(()))  # exactly a head: no loss
 
 
 def test_train_encoder_uses_a_loss_hook_and_keeps_the_normalisation():
