@@ -332,7 +332,8 @@ def train_dog_encoder(
                 "tune_seconds": time.perf_counter() - t2, "tune_loss": tune_loss,
                 "tune_rmse_mm": None if tune_loss is None else 30.0 * math.sqrt(tune_loss),
                 "samples": int(X.shape[0]), "poses": int(poses.shape[0]), "hidden": list(hidden), "draws": draws,
-                "tune_steps": tune_steps, "heads": o.heads, "fit_targets": o.fit_targets})
+                "tune_steps": tune_steps, "heads": o.heads, "fit_targets": o.fit_targets,
+                "stage1_samples": int(own.numel())})
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses", "heads",
                                                  "fit_targets")}
     if attach:

@@ -112,8 +112,8 @@ def test_cli_adds_an_encoder_and_fit_uses_it(tiny_model, sim, tmp_path, capsys):
     joints = tmp_path / "j.npz"
     np.savez(joints, joints=sim.joints[:4], confidence=sim.confidence[:4])
     assert main(["train-encoder", str(path), "--hidden", "16", "--steps", "20", "--tune-steps", "2", "--draws", "1",
-                 "--no-progress"]) == 0
-    assert dog_encoder(DogModel.load(path)) is not None
+                 "--heads", "2", "--no-progress"]) == 0
+    assert dog_encoder(DogModel.load(path)).heads == 2
     assert main(["fit", "--model", str(path), "--joints", str(joints), "--out", str(tmp_path / "f.npz"),
                  "--refine", "0"]) == 0
     with np.load(tmp_path / "f.npz") as f:
@@ -160,3 +160,23 @@ def test_multi_head_encoder_keeps_the_head_the_data_term_prefers(tiny_model, sim
     pick = torch.stack(data, 1).argmin(1)
     for n, v in best.items():
         assert torch.equal(v, heads[n][torch.arange(T), pick].to(v.dtype))
+
+
+def test_fit_targets_give_stage_one_the_extra_poses(tiny_model, gait_clips, tmp_path):
+    from estimators.dog_encoder import _fitted_latents
+
+    kw = dict(hidden=(16,), draws=1, steps=5, batch=16, tune_steps=0, seed=0, attach=False, every=8)
+    extra = gait_clips[4:5]
+    n_extra = extra[0].subsample(8).num_frames
+    _, plain = train_dog_encoder(tiny_model, motions=extra, **kw)
+    _, fitted = train_dog_encoder(tiny_model, motions=extra, fit_targets=True, **kw)
+    N = tiny_model.prior.num_frames
+    assert plain["stage1_samples"] == N and plain["samples"] == N + n_extra
+    assert fitted["stage1_samples"] == N + n_extra and fitted["fit_seconds"] > 0
+    # the targets are the multi-start fit's latents of the clean poses
+    poses = extra[0].subsample(8).positions(include_end_sites=True)[:3]
+    names = list(tiny_model.prior.nodes)
+    Z = _fitted_latents(tiny_model, poses, names)
+    res = fit_to_joints(tiny_model, poses)
+    assert Z.shape == (3, sum(tiny_model.prior.nodes[n].latent_dim for n in names))
+    np.testing.assert_allclose(Z.numpy(), np.concatenate([res.latents[n] for n in names], 1), rtol=1e-5, atol=1e-6)
