@@ -14,9 +14,12 @@ Training (:func:`train_dog_encoder`): training poses (the model's own training f
 are known, and optionally every k-th frame of the training clips) go through the public protocol's
 simulated network (:func:`estimators.simulate.simulate_network`: random yaw and translation, 20/20/40 mm
 noise, 5 % outliers, one leg missing in 30 % of frames) several times and are canonicalised like a test
-frame; the MLP first regresses the latents of the model's frames, then is trained on the decoded pose
-(GP means and forward kinematics, closed-form aligned to the true joints) of all poses. No test clip is
-involved.
+frame; the MLP first regresses the latents of the model's frames (with ``fit_targets`` also the multi-start
+fit's latents of every clean extra pose), then is trained on the decoded pose (GP means and forward
+kinematics, closed-form aligned to the true joints) of all poses, through
+:func:`hgplvm.encoder.train_encoder`'s loss hook (:func:`pose_loss`). With ``heads = K > 1`` the network
+gives K latent hypotheses per frame, trained min-over-K, and the fit keeps the one whose decoded pose has
+the lowest robust data term. No test clip is involved.
 
 The network is stored in the model file as the encoder ``"dog_joints"`` (:mod:`hgplvm.encoder`), with the
 template and the number of points in its JSON config.
@@ -46,7 +49,8 @@ from .robust import irls_weight
 from .simulate import NoiseModel, point_parts, simulate_network
 from .weights import fitting_weights
 
-__all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "DEFAULT_REFINE", "train_dog_encoder", "dog_encoder", "robust_yaw_align"]
+__all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "DEFAULT_REFINE", "train_dog_encoder", "dog_encoder",
+           "robust_yaw_align", "pose_loss"]
 
 #: Name of the dog encoder in a model file.
 ENCODER_NAME = "dog_joints"
