@@ -70,9 +70,10 @@ def main() -> None:
     seq = dm.prior.sequences.numpy()
     rows = np.flatnonzero(~np.isin(seq, held)) if clips else None
     others = [read_motions(f)[0] for i, f in enumerate(files) if i not in VALIDATION]
-    print(f"validation clips {val_names}; encoder trained on {len(rows) if rows is not None else '?'} of "
-          f"{seq.size} model frames + every {args.every}th frame of {len(others)} other training clips; "
-          f"load {os.getloadavg()[0]:.1f}", flush=True)
+    what = (f"the encoder of {args.load}" if args.load else
+            f"encoder trained on {len(rows) if rows is not None else '?'} of {seq.size} model frames + every "
+            f"{args.every}th frame of {len(others)} other training clips")
+    print(f"validation clips {val_names}; {what}; load {os.getloadavg()[0]:.1f}", flush=True)
     if args.load is None:
         _, rec = train_dog_encoder(dm, hidden=tuple(int(h) for h in args.hidden.split(",")), steps=args.steps,
                                    tune_steps=args.tune_steps, draws=args.draws, rows=rows, motions=others,
