@@ -123,7 +123,7 @@ def _check_option_numbers(opt: FitOptions) -> None:
     """Counts are integers in range, and every number is finite (NaN passes ``x < 0`` checks)."""
     for name, low in (("starts", 1), ("candidates", 1), ("hypotheses", 1), ("history", 1), ("chunk", 1),
                       ("min_visible", 1), ("prune_iter", 0), ("coarse_iter", 0), ("fine_iter", 0),
-                      ("smooth_iter", 0), ("shape_rounds", 0), ("encoder_starts", 0)):
+                      ("smooth_iter", 0), ("shape_rounds", 0), ("encoder_starts", 0), ("adaptive_iter", 0)):
         v = getattr(opt, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
             raise ValueError(f"fit option {name} must be an integer >= {low}, got {v!r}")
@@ -132,7 +132,7 @@ def _check_option_numbers(opt: FitOptions) -> None:
         raise ValueError(f"fit option sigma must be a positive finite number (or three), got {opt.sigma!r}")
     for name, low, strict in (("loss_scale", 0, True), ("prior_weight", 0, False), ("smoothness", 0, False),
                               ("temperature", 0, True), ("variance_floor", 0, False), ("tol", 0, False),
-                              ("residual", 0, True), ("w2_scale", 0, False)):
+                              ("residual", 0, True), ("w2_scale", 0, False), ("adaptive_sigma", 0, False)):
         v = getattr(opt, name)
         if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not np.isfinite(v) or (
                 v <= low if strict else v < low):

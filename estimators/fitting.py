@@ -47,6 +47,7 @@ get the pose and transform of the nearest fitted frame (``FitResult.flagged``).
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import time
@@ -322,6 +323,11 @@ def _fit_frames(fitter: Fitter, stages: list[Stage], frames: torch.Tensor, init:
         state = run.hypotheses.where(torch.isfinite(run.hypotheses.objective), start)
         _add_timing(timings, stage.name, time.perf_counter() - t1, run.evaluations / max(1, B))
     final = stages[-1].decoder
+    if opt.adaptive_sigma > 0 and opt.adaptive_iter > 0 and opt.free != "none":
+        t1 = time.perf_counter()
+        state, evals = _adaptive_stage(fitter, final, state, rows, H, progress)
+        if evals:
+            _add_timing(timings, "adaptive", time.perf_counter() - t1, evals / max(1, B))
     cols = final.leaf_columns()
     if cols is not None:  # hidden leaves as the prior sets them after the fit (no data term depends on them)
         state = replace(state, latents=final.fill_hidden(state.latents, fitter.hidden_leaves(cols, rows)))
@@ -331,6 +337,42 @@ def _fit_frames(fitter: Fitter, stages: list[Stage], frames: torch.Tensor, init:
     combined = _combine(fitter, final, state, pool, frames) if H > 1 else None
     chosen = replace(state.take(sel), objective=fs.gather(1, best[:, None])[:, 0])
     return FrameFits(chosen, pool[sel], final, combined)
+
+
+#: median of the distance |e| of a 3D isotropic Gaussian e with unit per-axis deviation (chi, 3 dof)
+CHI3_MEDIAN = 1.5382
+
+
+def data_sigma(fitter: Fitter, dec: Decoder, state: Hypotheses, rows: torch.Tensor, H: int) -> torch.Tensor:
+    """``sigma'`` (3,) of ``FitOptions.adaptive_sigma``: the fitter's sigma scaled by ``clip(adaptive_sigma *
+    s / mean(sigma), 0.1, 1)``, ``s`` the robust per-axis scale (median distance / :data:`CHI3_MEDIAN`) of the
+    residuals of each frame's best hypothesis (``state``: ``B * H`` rows, frame-major) at its points of
+    positive weight."""
+    B = len(state) // H
+    best = torch.arange(B) * H + state.finite_objective().reshape(B, H).argmin(1)
+    hyp, frames = state.take(best), rows[best]
+    with torch.no_grad():
+        pts = fitter.body.points(dec.features(hyp.latents)) @ hyp.rotation.transpose(-1, -2) + hyp.translation[:, None]
+        r = (pts - fitter.y[frames]).norm(dim=-1)[fitter.w[frames] > 0]
+    s = float(r.median()) / CHI3_MEDIAN if r.numel() else math.inf
+    factor = min(1.0, max(0.1, fitter.opt.adaptive_sigma * s / float(fitter.sigma.mean())))
+    return fitter.sigma * factor
+
+
+def _adaptive_stage(fitter: Fitter, dec: Decoder, state: Hypotheses, rows: torch.Tensor, H: int,
+                    progress: bool) -> tuple[Hypotheses, int]:
+    """``adaptive_iter`` more iterations of the last stage from every hypothesis with :func:`data_sigma`'s
+    noise scale where it is below the fitter's (else ``state`` unchanged). Returns the hypotheses and the
+    objective evaluations."""
+    sig = data_sigma(fitter, dec, state, rows, H)
+    if bool((sig >= fitter.sigma).all()):
+        return state, 0
+    tight = copy.copy(fitter)
+    tight.sigma = sig
+    if isinstance(dec, PoolDecoder):
+        raise AssertionError("internal error: the adaptive stage needs latents")
+    run = tight.run_stage(dec, state, rows, fitter.opt.adaptive_iter, "adaptive", progress)
+    return run.hypotheses.where(torch.isfinite(run.hypotheses.objective), state), run.evaluations
 
 
 def _combine(fitter: Fitter, dec: Decoder, state: Hypotheses, pool: torch.Tensor, frames: torch.Tensor,

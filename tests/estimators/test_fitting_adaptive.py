@@ -1,0 +1,94 @@
+"""FitOptions.adaptive_sigma: the noise scale estimated from the first pass's residuals, a tighter second
+pass on clean input, a no-op on noisy input, clear errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from estimators.decoding import TreeDecoder
+from estimators.fit_problem import Fitter
+from estimators.fit_state import Hypotheses
+from estimators.fitting import CHI3_MEDIAN, FitOptions, data_sigma, fit_to_joints
+from estimators.simulate import NoiseModel, point_parts, simulate_network
+
+CLEAN_ONE_LEG = NoiseModel(sigma_xy=0.0, sigma_z=0.0, outlier_rate=0.0, occlusion_rate=1.0)
+
+
+def _sim(model, truth, noise, seed=2):
+    sk = model.skeleton
+    pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)
+    return simulate_network(truth, pp, noise, seed=seed)
+
+
+def test_data_sigma_is_the_robust_residual_scale_clipped_to_sigma(tiny_model):
+    """``sigma' = sigma * clip(k * s / sigma, 0.1, 1)`` with ``s`` the median residual distance / 1.538 of
+    each frame's best hypothesis, over its points of positive weight only."""
+    sk = tiny_model.skeleton
+    P = sk.num_joints + sk.num_end_sites
+    dec = TreeDecoder(tiny_model.prior, "all")
+    idx = torch.tensor([5, 30])
+    z = {k: v[idx] for k, v in tiny_model.prior.latents.items()}
+    with torch.no_grad():
+        from estimators.fit_problem import Body
+
+        pts = Body(tiny_model.layout, sk, P, torch.float64).points(dec.features(z)).numpy()
+    rng = np.random.default_rng(0)
+    offs = rng.normal(size=pts.shape)
+    offs /= np.linalg.norm(offs, axis=-1, keepdims=True)
+    dist = rng.uniform(0.0, 0.02, size=pts.shape[:2])  # residual distances, metres
+    X = pts + offs * dist[..., None]
+    W = np.ones(X.shape[:2])
+    W[:, :3] = 0.0  # unweighted points: not counted
+    X[:, :3] += 5.0
+    H = 2
+    rows = torch.tensor([0, 0, 1, 1])
+    worse = {k: v.repeat_interleave(H, 0).clone() for k, v in z.items()}
+    for k in worse:
+        worse[k][1::2] += 0.5  # the second hypothesis of each frame is elsewhere (and worse)
+    state = Hypotheses(worse, torch.eye(3, dtype=torch.float64).expand(4, 3, 3), torch.zeros(4, 3, dtype=torch.float64),
+                       torch.tensor([1.0, 2.0, 1.0, 2.0], dtype=torch.float64))
+    s = np.median(dist[:, 3:]) / CHI3_MEDIAN  # (torch takes the lower middle of an even count)
+    for k, sigma in ((1.0, 0.015), (0.5, (0.01, 0.01, 0.02)), (100.0, 0.015), (1e-6, 0.015)):
+        opt = FitOptions(sigma=sigma, adaptive_sigma=k)
+        fitter = Fitter(tiny_model, X, W, sk, opt)
+        got = data_sigma(fitter, dec, state, rows, H).numpy()
+        sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (3,))
+        factor = min(1.0, max(0.1, k * s / sig.mean()))
+        assert np.allclose(got, sig * factor, rtol=2e-2), (k, sigma, got, sig * factor)
+
+
+def test_adaptive_sigma_tightens_the_fit_of_clean_input(tiny_model, test_truth):
+    """Clean joints with a leg missing in every frame: the second pass (a smaller sigma, more iterations)
+    fits the visible points closer than the default fit; it is timed as its own stage."""
+    sim = _sim(tiny_model, test_truth[::3], CLEAN_ONE_LEG)
+    vis = ~sim.occluded
+    base = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2)
+    tight = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2, adaptive_sigma=0.6, adaptive_iter=20)
+    e0 = np.linalg.norm(base.joints - sim.truth, axis=-1)[vis].mean()
+    e1 = np.linalg.norm(tight.joints - sim.truth, axis=-1)[vis].mean()
+    assert e1 < 0.9 * e0, (e0, e1)
+    assert "adaptive" in tight.timings and "adaptive" not in base.timings
+    assert np.isfinite(tight.joints).all() and np.isfinite(tight.objective).all()
+
+
+def test_adaptive_sigma_is_a_no_op_on_noisy_input_and_with_no_iterations(tiny_model, test_truth):
+    """Where ``k * s >= sigma`` (noise of 20-40 mm, k = 1 against sigma = 15 mm) or ``adaptive_iter = 0`` the
+    fit is exactly the default one."""
+    sim = _sim(tiny_model, test_truth[::4], "default")
+    base = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2)
+    for kw in ({"adaptive_sigma": 1.0}, {"adaptive_sigma": 0.6, "adaptive_iter": 0}):
+        other = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2, **kw)
+        assert np.array_equal(other.joints, base.joints), kw
+        assert "adaptive" not in other.timings
+
+
+@pytest.mark.parametrize("kw, match", [({"adaptive_sigma": -0.1}, "adaptive_sigma"),
+                                       ({"adaptive_sigma": float("nan")}, "adaptive_sigma"),
+                                       ({"adaptive_iter": -1}, "adaptive_iter"),
+                                       ({"adaptive_iter": 2.5}, "adaptive_iter")])
+def test_bad_adaptive_options_are_clear_errors(tiny_model, kw, match):
+    X = np.zeros((1, tiny_model.skeleton.num_joints, 3))
+    with pytest.raises(ValueError, match=match):
+        fit_to_joints(tiny_model, X, **kw)
