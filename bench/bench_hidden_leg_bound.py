@@ -45,9 +45,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_hidden_leg import LEGS, Regressors, features, fk_points
 
+from estimators.alignment import kabsch, weighted_centroid, yaw_align, yaw_align_pairs, yaw_rotation
 from estimators.dog import DogModel, read_motions
 from estimators.evaluate import _seed, subsample_clips
-from estimators.alignment import kabsch, weighted_centroid, yaw_align, yaw_align_pairs, yaw_rotation
 from estimators.fitting import fit_to_joints
 from estimators.simulate import NoiseModel, point_parts, simulate_network
 from skeleton import forward_kinematics

@@ -28,13 +28,17 @@ class FitOptions:
         weight 0.25 at 30 mm); ``loss_scale`` 4 puts the robust threshold at 60 mm. ``loss``: ``"squared"``, ``"huber"`` or
         ``"geman_mcclure"`` with threshold ``loss_scale`` (in sigmas). ``prior_weight`` multiplies
         ``-log p(z)``. ``w2_rule`` / ``w2_scale``: see :mod:`estimators.weights`.
-        ``adaptive_sigma`` (0: off) / ``adaptive_iter``: the noise scale estimated from the data: after the
+        ``adaptive_sigma`` (0: off; default 0.8) / ``adaptive_iter``: the noise scale estimated from the data: after the
         stages, the robust per-axis scale ``s`` of the best hypotheses' residuals at the points of positive
         weight (their median distance / 1.538, a 3D Gaussian's ratio) gives ``sigma' = sigma * clip(
         adaptive_sigma * s / mean(sigma), 0.1, 1)``; where that is below ``sigma`` the last stage runs
         ``adaptive_iter`` more iterations from every hypothesis with ``sigma'`` (clean input: the prior
         weighs less and the body fits tighter; noisy input, ``adaptive_sigma * s >= sigma``: unchanged).
-        The reported objective is then the one with ``sigma'``.
+        The reported objective is then the one with ``sigma'``. One estimate per call: the frames of a call
+        share it (a noise level of the network), so they are no longer independent problems where it acts.
+        Chosen on held-out training clips (bench/RESULTS.md, "the visible body under a hidden leg"): with the
+        simulated network's noise ``0.8 s`` is above sigma (a no-op); on clean joints ``sigma'`` is a
+        few mm and both the visible points and a hidden leg come out closer.
         ``prior_variance`` / ``variance_floor``: the tree prior's variances (:class:`~estimators.decoding.TreeDecoder`).
         ``missing``: ``"marginal"`` or ``"mode"``, how a leaf that no weighted point depends on enters the
         tree prior of the all-latent stage (``"mode"`` adds its GP's log predictive variance: joint MAP
@@ -102,7 +106,7 @@ class FitOptions:
     conditional_weights: str = "latents"
     conditional_adaptive: bool = False
     residual: float = 4.0
-    adaptive_sigma: float = 0.0
+    adaptive_sigma: float = 0.8
     adaptive_iter: int = 30
     min_visible: int = 6
     sequence: bool = False

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from estimators.decoding import TreeDecoder
-from estimators.fit_problem import Fitter
+from estimators.fit_problem import Body, Fitter
 from estimators.fit_state import Hypotheses
 from estimators.fitting import CHI3_MEDIAN, FitOptions, data_sigma, fit_to_joints
 from estimators.simulate import NoiseModel, point_parts, simulate_network
@@ -31,8 +31,6 @@ def test_data_sigma_is_the_robust_residual_scale_clipped_to_sigma(tiny_model):
     idx = torch.tensor([5, 30])
     z = {k: v[idx] for k, v in tiny_model.prior.latents.items()}
     with torch.no_grad():
-        from estimators.fit_problem import Body
-
         pts = Body(tiny_model.layout, sk, P, torch.float64).points(dec.features(z)).numpy()
     rng = np.random.default_rng(0)
     offs = rng.normal(size=pts.shape)
@@ -61,10 +59,10 @@ def test_data_sigma_is_the_robust_residual_scale_clipped_to_sigma(tiny_model):
 
 def test_adaptive_sigma_tightens_the_fit_of_clean_input(tiny_model, test_truth):
     """Clean joints with a leg missing in every frame: the second pass (a smaller sigma, more iterations)
-    fits the visible points closer than the default fit; it is timed as its own stage."""
+    fits the visible points closer than the fit without it; it is timed as its own stage."""
     sim = _sim(tiny_model, test_truth[::3], CLEAN_ONE_LEG)
     vis = ~sim.occluded
-    base = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2)
+    base = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2, adaptive_sigma=0.0)
     tight = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2, adaptive_sigma=0.6, adaptive_iter=20)
     e0 = np.linalg.norm(base.joints - sim.truth, axis=-1)[vis].mean()
     e1 = np.linalg.norm(tight.joints - sim.truth, axis=-1)[vis].mean()
@@ -75,10 +73,11 @@ def test_adaptive_sigma_tightens_the_fit_of_clean_input(tiny_model, test_truth):
 
 def test_adaptive_sigma_is_a_no_op_on_noisy_input_and_with_no_iterations(tiny_model, test_truth):
     """Where ``k * s >= sigma`` (noise of 20-40 mm, k = 1 against sigma = 15 mm) or ``adaptive_iter = 0`` the
-    fit is exactly the default one."""
+    fit is exactly the one without it (``adaptive_sigma=0``)."""
     sim = _sim(tiny_model, test_truth[::4], "default")
-    base = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2)
-    for kw in ({"adaptive_sigma": 1.0}, {"adaptive_sigma": 0.6, "adaptive_iter": 0}):
+    base = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2, adaptive_sigma=0.0)
+    assert FitOptions().adaptive_sigma > 0  # the default acts where the data say so
+    for kw in ({}, {"adaptive_sigma": 1.0}, {"adaptive_sigma": 0.6, "adaptive_iter": 0}):
         other = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2, **kw)
         assert np.array_equal(other.joints, base.joints), kw
         assert "adaptive" not in other.timings
