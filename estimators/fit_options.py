@@ -34,7 +34,8 @@ class FitOptions:
         adaptive_sigma * s / mean(sigma), 0.1, 1)``; where that is below ``sigma`` the last stage runs
         ``adaptive_iter`` more iterations from every hypothesis with ``sigma'`` (clean input: the prior
         weighs less and the body fits tighter; noisy input, ``adaptive_sigma * s >= sigma``: unchanged).
-        The reported objective is then the one with ``sigma'``. One estimate per call: the frames of a call
+        The reported objective is then the one with ``sigma'``. A ``sigma`` set at the input's own noise
+        level is tightened by up to ``adaptive_sigma`` (``0.8 s < sigma``); 0 keeps it as given. One estimate per call: the frames of a call
         share it (a noise level of the network), so they are no longer independent problems where it acts.
         Chosen on held-out training clips (bench/RESULTS.md, "the visible body under a hidden leg"): with the
         simulated network's noise ``0.8 s`` is above sigma (a no-op); on clean joints ``sigma'`` is a

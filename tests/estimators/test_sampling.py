@@ -342,7 +342,8 @@ def test_pose_log_prob_matches_the_fit_objective(dog) -> None:
     model, truth, parts = dog
     X, C = _observe(truth, parts, "back_right_leg", seed=1)
     sig = (0.02, 0.02, 0.04)
-    fit = fit_to_joints(model, X, C, free="root", loss="squared", sigma=sig)
+    # adaptive_sigma=0: the objective with this sigma (the adaptive pass reports it with its own, smaller one)
+    fit = fit_to_joints(model, X, C, free="root", loss="squared", sigma=sig, adaptive_sigma=0.0)
     W = fitting_weights(X, fit.skeleton, C)
     post = PosePosterior(model, X, W, fit.latents, fit.rotation, fit.translation, sigma=sig, free="root")
     th = post.start()
