@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from estimators.cli import main
 from estimators.dog import DogModel
@@ -111,11 +112,71 @@ def test_cli_adds_an_encoder_and_fit_uses_it(tiny_model, sim, tmp_path, capsys):
     joints = tmp_path / "j.npz"
     np.savez(joints, joints=sim.joints[:4], confidence=sim.confidence[:4])
     assert main(["train-encoder", str(path), "--hidden", "16", "--steps", "20", "--tune-steps", "2", "--draws", "1",
-                 "--no-progress"]) == 0
-    assert dog_encoder(DogModel.load(path)) is not None
+                 "--heads", "2", "--no-progress"]) == 0
+    assert dog_encoder(DogModel.load(path)).heads == 2
     assert main(["fit", "--model", str(path), "--joints", str(joints), "--out", str(tmp_path / "f.npz"),
                  "--refine", "0"]) == 0
     with np.load(tmp_path / "f.npz") as f:
         assert (f["start_index"] == -1).all()  # the encoder's start, not a training frame's
     assert main(["train-encoder", str(tmp_path / "none.safetensors")]) == 2
     assert "no model file" in capsys.readouterr().err
+
+
+def test_multi_head_encoder_keeps_the_head_the_data_term_prefers(tiny_model, sim, tmp_path):
+    from estimators.dog_encoder import _best_head
+    from estimators.fit_options import FitOptions
+    from estimators.fit_problem import Fitter
+    from estimators.fitting import _stages
+    from estimators.weights import fitting_weights
+
+    path = tmp_path / "h.safetensors"
+    tiny_model.save(path)
+    dm = DogModel.load(path)
+    enc, rec = train_dog_encoder(dm, hidden=(32,), draws=2, steps=100, batch=64, tune_steps=10, tune_batch=16,
+                                 heads=3, seed=0)
+    assert enc.heads == 3 and rec["heads"] == 3
+    dm.save(path)
+    back = dog_encoder(DogModel.load(path))
+    assert back is not None and back.heads == 3
+    res = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=0)
+    assert np.isfinite(res.joints).all() and res.joints.shape == sim.joints.shape
+    # the head kept is the one of lowest robust data term among the three
+    X = sim.joints
+    W = fitting_weights(X, dm.skeleton, sim.confidence)
+    fitter = Fitter(dm, X, W, dm.skeleton, FitOptions())
+    dec = _stages(dm, FitOptions())[-1].decoder
+    a, w = fitter.y, fitter.w
+    canon, _, _ = enc.canonicalise(a.double(), w.double(), fitter.u.double(), fitter.U.double(), fitter.sigma.double())
+    heads = enc.latent_heads(canon, w > 0)
+    best = _best_head(fitter, dec, heads, a, w)
+    T = X.shape[0]
+    data = []
+    for k in range(3):
+        zk = {n: v[:, k].to(fitter.dtype) for n, v in heads.items()}
+        if "residual" in dec.dims:
+            zk["residual"] = torch.zeros(T, dec.num_columns, dtype=fitter.dtype)
+        q = fitter.body.points(dec.features(zk)) @ fitter.U.T
+        data.append(fitter._realign(a, w, q, torch.arange(T)[:, None])[2][:, 0])
+    pick = torch.stack(data, 1).argmin(1)
+    for n, v in best.items():
+        assert torch.equal(v, heads[n][torch.arange(T), pick].to(v.dtype))
+
+
+def test_fit_targets_give_stage_one_the_extra_poses(tiny_model, gait_clips, tmp_path):
+    from estimators.dog_encoder import _fitted_latents
+
+    kw = dict(hidden=(16,), draws=1, steps=5, batch=16, tune_steps=0, seed=0, attach=False, every=8)
+    extra = gait_clips[4:5]
+    n_extra = extra[0].subsample(8).num_frames
+    _, plain = train_dog_encoder(tiny_model, motions=extra, **kw)
+    _, fitted = train_dog_encoder(tiny_model, motions=extra, fit_targets=True, **kw)
+    N = tiny_model.prior.num_frames
+    assert plain["stage1_samples"] == N and plain["samples"] == N + n_extra
+    assert fitted["stage1_samples"] == N + n_extra and fitted["fit_seconds"] > 0
+    # the targets are the multi-start fit's latents of the clean poses
+    poses = extra[0].subsample(8).positions(include_end_sites=True)[:3]
+    names = list(tiny_model.prior.nodes)
+    Z = _fitted_latents(tiny_model, poses, names)
+    res = fit_to_joints(tiny_model, poses)
+    assert Z.shape == (3, sum(tiny_model.prior.nodes[n].latent_dim for n in names))
+    np.testing.assert_allclose(Z.numpy(), np.concatenate([res.latents[n] for n in names], 1), rtol=1e-5, atol=1e-6)
