@@ -67,7 +67,9 @@ class SequenceOptions:
     dog model made every figure worse, so the default ``dynamics_weight`` is 0 (the dynamics' posterior is still
     built; pass a positive weight to use them).
     ``smoothness``: weight of the joints' velocity term in the windows (the per-frame path's
-    ``FitOptions.smoothness`` term, which overrides it when positive).
+    ``FitOptions.smoothness`` term, which overrides it when positive). 1 and 3 tie on the training windows
+    (3: acceleration error 8.3 against 9.1 mm/frame^2, hidden leg 0.3 mm worse, visible 0.1 better); 1 stays
+    the default because the hidden-leaf targets (``hidden_prior``) were chosen with it.
     ``dynamics_variance``: the variance of each dynamics step, ``"noise"`` (the learnt step noise) or
     ``"reference"`` (plus the GP's variance at the start; see the module docstring).
     ``start``: the windows' start, ``"starts"`` (the per-frame multi-start) or ``"encoder"`` (the model's
@@ -86,7 +88,7 @@ class SequenceOptions:
     window: int = 150
     overlap: int = 30
     iters: int = 100
-    smoothness: float = 3.0
+    smoothness: float = 1.0
     init: tuple[tuple[str, Any], ...] = ()
     dynamics_variance: str = "reference"
     start: str = "starts"
