@@ -209,21 +209,25 @@ class EncoderTrainOptions:
         Stage 1 also regresses the latents of the extra ``motions`` poses: the multi-start fit of each
         clean pose (all points visible, :func:`~estimators.fitting.fit_to_joints`'s default); otherwise
         stage 1 sees the model's own frames only.
+
+    The defaults are the recipe chosen on the validation split of the training clips (E4 of bench/RESULTS.md,
+    "the dog encoder", session 5: 37.05 mm alone against 38.83 for the earlier 256-256 / 1500 + 1500 steps;
+    about 10 minutes of one core with every 10th frame of the 34 training clips).
     """
 
-    hidden: Sequence[int] = (256, 256)
+    hidden: Sequence[int] = (512, 512, 512)
     draws: int = 8
-    steps: int = 1500
-    tune_steps: int = 1500
+    steps: int = 3000
+    tune_steps: int = 8000
     batch: int = 256
     tune_batch: int = 128
     lr: float = 1e-3
-    tune_lr: float = 3e-4
+    tune_lr: float = 1e-3
     noise: NoiseModel | str = "default"
     every: int = 10
     seed: int = 0
     heads: int = 1
-    fit_targets: bool = False
+    fit_targets: bool = True
 
 
 def train_dog_encoder(

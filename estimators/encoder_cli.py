@@ -5,6 +5,7 @@ A plugin of :mod:`estimators.cli` (registered in its ``PLUGINS``); it imports no
 
 from __future__ import annotations
 
+import argparse
 from typing import Any
 
 __all__ = ["add_encoder_command"]
@@ -21,15 +22,16 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--out", default=None, help="write here (default: replace MODEL, atomically)")
     p.add_argument("--clips", nargs="*", default=[], help="training BVH clips or folders for more poses")
     p.add_argument("--every", type=int, default=10, help="every k-th frame of --clips (default 10)")
-    p.add_argument("--hidden", default="256,256", help="hidden layer widths (default 256,256)")
-    p.add_argument("--steps", type=int, default=1500, help="Adam steps on the latents of the model's frames")
-    p.add_argument("--tune-steps", type=int, default=1500, help="Adam steps on the decoded pose")
+    p.add_argument("--hidden", default="512,512,512", help="hidden layer widths (default 512,512,512)")
+    p.add_argument("--steps", type=int, default=3000,
+                   help="Adam steps on the latents of the model's frames (default 3000)")
+    p.add_argument("--tune-steps", type=int, default=8000, help="Adam steps on the decoded pose (default 8000)")
     p.add_argument("--draws", type=int, default=8, help="simulated inputs per training pose")
     p.add_argument("--heads", type=int, default=1,
                    help="latent hypotheses per frame, trained min-over-K; the fit keeps the best (default 1)")
-    p.add_argument("--fit-targets", action="store_true",
-                   help="stage 1 also regresses the multi-start fit's latents of the --clips poses")
-    p.add_argument("--tune-lr", type=float, default=3e-4, help="learning rate on the decoded pose (default 3e-4)")
+    p.add_argument("--fit-targets", action=argparse.BooleanOptionalAction, default=True,
+                   help="stage 1 also regresses the multi-start fit's latents of the --clips poses (default on)")
+    p.add_argument("--tune-lr", type=float, default=1e-3, help="learning rate on the decoded pose (default 1e-3)")
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")

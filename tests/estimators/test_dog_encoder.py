@@ -168,8 +168,8 @@ def test_fit_targets_give_stage_one_the_extra_poses(tiny_model, gait_clips, tmp_
     kw = dict(hidden=(16,), draws=1, steps=5, batch=16, tune_steps=0, seed=0, attach=False, every=8)
     extra = gait_clips[4:5]
     n_extra = extra[0].subsample(8).num_frames
-    _, plain = train_dog_encoder(tiny_model, motions=extra, **kw)
-    _, fitted = train_dog_encoder(tiny_model, motions=extra, fit_targets=True, **kw)
+    _, plain = train_dog_encoder(tiny_model, motions=extra, fit_targets=False, **kw)
+    _, fitted = train_dog_encoder(tiny_model, motions=extra, **kw)  # fit_targets: on by default
     N = tiny_model.prior.num_frames
     assert plain["stage1_samples"] == N and plain["samples"] == N + n_extra
     assert fitted["stage1_samples"] == N + n_extra and fitted["fit_seconds"] > 0
