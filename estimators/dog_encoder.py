@@ -40,6 +40,7 @@ from hgplvm.encoder import (
     LatentEncoder,
     attach_encoder,
     get_encoder,
+    latent_loss,
     latent_loss_weights,
     train_encoder,
 )
@@ -281,12 +282,7 @@ def train_dog_encoder(
     prior = dm.prior
     if not hasattr(prior, "nodes"):
         raise ValueError(f"a dog encoder needs an H-GPLVM prior, this model is {dm.kind!r}")
-    if isinstance(noise, str):
-        from .simulate import NOISE_PRESETS
-
-        if noise not in NOISE_PRESETS:
-            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(NOISE_PRESETS)}")
-        noise = NOISE_PRESETS[noise]
+    noise = _noise_model(noise)
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
@@ -309,12 +305,7 @@ def train_dog_encoder(
     Xc, Mc, Tc = _canonical_samples(enc, X, W, G, u)
     sim_seconds = time.perf_counter() - t0
     # stage 1: latents of the model's own frames (and, with fit_targets, the fitted latents of the others)
-    Z = torch.cat([prior.nodes[n].X.detach().float() for n in names], dim=1)[torch.as_tensor(use)]
-    fit_seconds = 0.0
-    if o.fit_targets and poses.shape[0] > use.size:
-        t1 = time.perf_counter()
-        Z = torch.cat([Z, _fitted_latents(dm, poses[use.size:], names)])
-        fit_seconds = time.perf_counter() - t1
+    Z, fit_seconds = _stage_one_targets(dm, names, use, poses, o.fit_targets)
     own = torch.as_tensor(np.flatnonzero(idx < Z.shape[0]))
     Zs = Z[torch.as_tensor(idx[own.numpy()])]
 
@@ -323,7 +314,7 @@ def train_dog_encoder(
         return Xc[own[i]], Mc[own[i]], Zs[i]
 
     rec = train_encoder(net, sample, steps=steps, batch=batch, lr=lr, seed=seed, progress=progress,
-                        loss_weights=latent_loss_weights(prior, names))
+                        loss=latent_loss(latent_loss_weights(prior, names)))
     # stage 2: the decoded pose
     t2 = time.perf_counter()
     tune_loss = None
@@ -332,8 +323,8 @@ def train_dog_encoder(
             i = torch.as_tensor(g.integers(0, Xc.shape[0], b))
             return Xc[i], Mc[i], Tc[i]
 
-        tune = train_encoder(net, tune_sample, steps=tune_steps, batch=o.tune_batch, lr=o.tune_lr, seed=seed,
-                             rng=rng, normalise=False, loss=pose_loss(dm, names, int(Tc.shape[1]), u.float()),
+        tune = train_encoder(net, tune_sample, steps=tune_steps, batch=o.tune_batch, lr=o.tune_lr, seed=rng,
+                             normalise=False, loss=pose_loss(dm, names, int(Tc.shape[1]), u.float()),
                              progress=progress, desc="decoded pose")
         tune_loss = tune["loss"]
     rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "fit_seconds": fit_seconds,
@@ -347,6 +338,29 @@ def train_dog_encoder(
     if attach:
         attach_encoder(prior, net, ENCODER_NAME)
     return enc, rec
+
+
+def _noise_model(noise: NoiseModel | str) -> NoiseModel:
+    """``EncoderTrainOptions.noise`` as a :class:`~estimators.simulate.NoiseModel` (a preset's name or one)."""
+    if isinstance(noise, str):
+        from .simulate import NOISE_PRESETS
+
+        if noise not in NOISE_PRESETS:
+            raise ValueError(f"unknown noise setting {noise!r}; choose from {list(NOISE_PRESETS)}")
+        return NOISE_PRESETS[noise]
+    return noise
+
+
+def _stage_one_targets(dm: Any, names: list[str], use: np.ndarray, poses: np.ndarray,
+                       fit_targets: bool) -> tuple[torch.Tensor, float]:
+    """Stage 1's target latents (the model's frames ``use``, then with ``fit_targets`` the multi-start fit's
+    latents of the extra ``poses[use.size:]``) and the seconds the fits took."""
+    Z = torch.cat([dm.prior.nodes[n].X.detach().float() for n in names], dim=1)[torch.as_tensor(use)]
+    if not fit_targets or poses.shape[0] <= use.size:
+        return Z, 0.0
+    t1 = time.perf_counter()
+    Z = torch.cat([Z, _fitted_latents(dm, poses[use.size:], names)])
+    return Z, time.perf_counter() - t1
 
 
 def _canonical_samples(enc: DogEncoder, X: np.ndarray, W: np.ndarray, G: np.ndarray, u: torch.Tensor

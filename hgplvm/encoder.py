@@ -173,7 +173,9 @@ def latent_loss(weights: torch.Tensor | None = None) -> Loss:
     def loss(encoder: LatentEncoder, x: torch.Tensor, m: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         pred = encoder.forward_heads(x, m)
         err = pred - z.to(pred.dtype)[:, None]
-        w = torch.ones(pred.shape[-1], dtype=pred.dtype) if weights is None else weights.to(pred.dtype)
+        w = torch.ones(pred.shape[-1], dtype=pred.dtype) if weights is None else weights.reshape(-1).to(pred.dtype)
+        if w.shape[0] != pred.shape[-1]:
+            raise ValueError(f"latent_loss: {w.shape[0]} weights for an encoder of {pred.shape[-1]} latents")
         return (err * err * w).sum(-1).min(1).values.mean()
 
     return loss
@@ -187,31 +189,33 @@ def train_encoder(
     batch: int = 256,
     lr: float = 3e-3,
     weight_decay: float = 0.0,
-    loss_weights: torch.Tensor | None = None,
     loss: Loss | None = None,
     normalise: bool = True,
-    rng: np.random.Generator | None = None,
-    seed: int = 0,
+    seed: int | np.random.Generator = 0,
     progress: bool = False,
     desc: str = "encoder",
-    validate: Callable[[LatentEncoder], float] | None = None,
-    validate_every: int = 0,
+    validate: tuple[Callable[[LatentEncoder], float], int] | None = None,
 ) -> dict[str, Any]:
     """Fit ``encoder`` by Adam on fresh samples each step (cosine-decayed learning rate, loss smoothed by an
     exponential moving average for the record).
 
-    The loss is ``loss(encoder, x, mask, targets)`` of a sampled batch; default :func:`latent_loss`, the
-    weighted squared error of the latents with ``loss_weights`` (sum q,) (default 1; e.g. inverse squared
-    lengthscales, so that an error counts by how much it moves the decoded output; ``loss_weights`` only
-    applies to the default). With ``normalise`` the input and output standardisation comes from a first
-    batch of 4096 samples (the sampler's targets must then be latents); ``normalise=False`` keeps the
-    encoder's (a second stage). ``rng`` draws the batches (default a generator seeded by ``seed``).
-    Returns a record: ``seconds``, ``steps``, the final training loss and, with ``validate``, its history.
+    The loss is ``loss(encoder, x, mask, targets)`` of a sampled batch; default :func:`latent_loss` with unit
+    weights (``latent_loss(latent_loss_weights(model, names))`` weighs an error by how much it moves the
+    decoded output). With ``normalise`` the input and output standardisation comes from a first batch of
+    4096 samples (the sampler's targets must then be latents); ``normalise=False`` keeps the encoder's (a
+    second stage). ``seed``: an int (a generator seeded by it draws the batches, and it seeds torch) or a
+    generator to draw from (a second stage continuing the first's stream). ``validate``: ``(function,
+    every)``, ``function(encoder)`` recorded every ``every`` steps. Returns a record: ``seconds``, ``steps``,
+    the final training loss and, with ``validate``, its history.
     """
     if steps < 1 or batch < 1:
         raise ValueError(f"steps and batch must be >= 1, got {steps}, {batch}")
-    rng = np.random.default_rng(seed) if rng is None else rng
-    torch.manual_seed(seed)
+    if isinstance(seed, np.random.Generator):
+        rng = seed
+        torch.manual_seed(int(rng.integers(2**31)))
+    else:
+        rng = np.random.default_rng(seed)
+        torch.manual_seed(seed)
     t0 = time.perf_counter()
     if normalise:
         x, m, z = sample(rng, max(batch, 4096))
@@ -220,10 +224,10 @@ def train_encoder(
                              f"{tuple(z.shape)}")
         encoder.set_normalisation(x, m, z)
     if loss is None:
-        w = (torch.ones(encoder.num_outputs) if loss_weights is None else loss_weights.reshape(-1)).float()
-        if w.shape[0] != encoder.num_outputs:
-            raise ValueError(f"loss_weights must have {encoder.num_outputs} entries, got {w.shape[0]}")
-        loss = latent_loss(w)
+        loss = latent_loss()
+    check, every = validate if validate is not None else (None, 0)
+    if validate is not None and (not callable(check) or int(every) < 1):
+        raise ValueError(f"validate must be (function, every >= 1), got {validate!r}")
     opt = torch.optim.AdamW(encoder.parameters(), lr=lr, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
     history: list[tuple[int, float]] = []
@@ -240,9 +244,9 @@ def train_encoder(
         sched.step()
         lv = float(value.detach())
         ema = lv if ema is None else 0.98 * ema + 0.02 * lv
-        if validate is not None and validate_every and (step + 1) % validate_every == 0:
+        if check is not None and (step + 1) % every == 0:
             encoder.eval()
-            history.append((step + 1, float(validate(encoder))))
+            history.append((step + 1, float(check(encoder))))
             encoder.train()
     encoder.eval()
     if not all(torch.isfinite(p).all() for p in encoder.parameters()):
@@ -368,7 +372,7 @@ def train_target_encoder(
         return x, leaf_masks(model, rng, b, drop), Z[idx]
 
     rec = train_encoder(enc, sample, steps=steps, batch=batch, lr=lr, seed=seed, progress=progress,
-                        loss_weights=latent_loss_weights(model, names))
+                        loss=latent_loss(latent_loss_weights(model, names)))
     if attach:
         attach_encoder(model, enc, TARGETS)
     return enc, rec

@@ -191,3 +191,25 @@ def test_train_encoder_uses_a_loss_hook_and_keeps_the_normalisation():
         train_encoder(enc, sample, steps=1, batch=4)
     with pytest.raises(ValueError, match="scalar"):
         train_encoder(enc, sample, steps=1, batch=4, normalise=False, loss=lambda e, x, m, t: e.forward_flat(x, m))
+
+
+def test_train_encoder_validate_seed_generator_and_weight_errors():
+    """``validate=(function, every)`` records a history; a generator as ``seed`` draws the batches from it;
+    bad validate tuples and latent weights of the wrong length are clear errors."""
+    from hgplvm.encoder import LatentEncoder, latent_loss, train_encoder
+
+    enc = LatentEncoder(3, [("a", 2)], (8,))
+
+    def sample(rng, b):
+        x = torch.as_tensor(rng.standard_normal((b, 3)), dtype=torch.float32)
+        return x, torch.ones(b, 3, dtype=torch.bool), x[:, :2]
+
+    rec = train_encoder(enc, sample, steps=6, batch=8, validate=(lambda e: 1.0, 2))
+    assert [s for s, _ in rec["validation"]] == [2, 4, 6]
+    g = np.random.default_rng(3)
+    train_encoder(enc, sample, steps=2, batch=8, seed=g, normalise=False)
+    assert g.bit_generator.state != np.random.default_rng(3).bit_generator.state  # drew from the caller's stream
+    with pytest.raises(ValueError, match="validate must be"):
+        train_encoder(enc, sample, steps=1, batch=4, validate=(lambda e: 1.0, 0))
+    with pytest.raises(ValueError, match="3 weights for an encoder of 2 latents"):
+        train_encoder(enc, sample, steps=1, batch=4, loss=latent_loss(torch.ones(3)))
