@@ -7,7 +7,7 @@ import argparse
 import json
 from typing import Any
 
-__all__ = ["add_evaluate_arguments", "add_fit_arguments", "fit_sequence_options", "dynamics_arg"]
+__all__ = ["add_evaluate_arguments", "add_fit_arguments", "fit_sequence_options", "add_hidden_prior", "dynamics_arg"]
 
 
 def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,6 +30,11 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sequence-options", default=None, help="with --sequence on a model with dynamics: "
                    "SequenceOptions fields as JSON, e.g. '{\"dynamics_weight\": 1}' to use the learnt dynamics "
                    "(the clip's frame rate is --fps)")
+    p.add_argument("--hidden-prior-clips", nargs="+", default=None, metavar="BVH",
+                   help="training clips (BVH files or folders; never the clip being fitted) for the temporal "
+                        "conditional of a hidden leg: the whole-clip fit (learnt dynamics off unless "
+                        "--sequence-options gives dynamics_weight) with targets for a leg while it is hidden "
+                        "(estimators.temporal_prior.HiddenLeafPrior, its defaults; one clip only; implies --sequence)")
 
 
 def fit_sequence_options(args: argparse.Namespace, opts: dict) -> None:
@@ -39,8 +44,27 @@ def fit_sequence_options(args: argparse.Namespace, opts: dict) -> None:
     if not opts.get("sequence"):
         return
     so = json.loads(args.sequence_options) if getattr(args, "sequence_options", None) else {}
-    so.setdefault("fps", args.fps)
+    if getattr(args, "fps", None) is not None:  # else the joints file's (hgplvm fit), else SequenceOptions' 30
+        so.setdefault("fps", args.fps)
     opts.setdefault("sequence_options", so)
+
+
+def add_hidden_prior(args: argparse.Namespace, model: Any, opts: dict, fps: float) -> None:
+    """``hgplvm fit --hidden-prior-clips``: the :class:`~estimators.temporal_prior.HiddenLeafPrior` of those
+    clips at the fitted clip's frame rate ``fps`` into ``opts["sequence_options"]`` (dynamics weight 0
+    unless given)."""
+    if not getattr(args, "hidden_prior_clips", None):
+        return
+    from .dog import read_motions
+    from .temporal_prior import HiddenLeafPrior
+
+    motions = read_motions(args.hidden_prior_clips, progress=getattr(args, "progress", False))
+    if not motions:
+        raise ValueError(f"--hidden-prior-clips: no BVH clips in {args.hidden_prior_clips}")
+    so = dict(opts.get("sequence_options") or {})
+    so.setdefault("dynamics_weight", 0.0)
+    so["hidden_prior"] = HiddenLeafPrior.from_clips(model, motions, fps=fps)
+    opts["sequence"], opts["sequence_options"] = True, so
 
 
 def dynamics_arg(text: str) -> Any:

@@ -45,11 +45,15 @@ def run(args: argparse.Namespace) -> int:
         opts["sequence"] = True
     if args.estimate_shape:
         opts["estimate_shape"] = True
+    if args.hidden_prior_clips:
+        opts["sequence"] = True
     set_threads(args.threads)
-    from ..sequence_cli import fit_sequence_options
+    from ..sequence_cli import add_hidden_prior, fit_sequence_options
 
     fit_sequence_options(args, opts)
     if args.inputs or args.out_dir or args.scheduler:  # many clips (estimators.batch)
+        if args.hidden_prior_clips:
+            raise CLIError("--hidden-prior-clips fits one clip (--joints FILE --out FIT.npz), not many")
         from ..batch import fit_command
 
         return fit_command(args, opts)
@@ -58,6 +62,9 @@ def run(args: argparse.Namespace) -> int:
     model = DogModel.load(args.model)
     points, num_joints = _model_points(model)
     jf = read_joints(args.joints, points, num_joints)
+    if opts.get("sequence") and isinstance(opts.get("sequence_options"), dict) and jf.fps:
+        opts["sequence_options"].setdefault("fps", jf.fps)  # --fps, else the joints file's frame rate
+    add_hidden_prior(args, model, opts, args.fps or jf.fps or 30.0)
     from ..dog_encoder import dog_encoder
 
     init = args.init if args.init != "auto" else ("encoder" if dog_encoder(model) is not None else "starts")

@@ -87,3 +87,41 @@ def test_hgplvm_hidden_method_of_the_sequence_protocol(setup):
     (m,) = sequence_methods(model, ["hgplvm_hidden"], hidden_prior=hp)
     so = m.options["sequence_options"]
     assert so["hidden_prior"] is hp and so["dynamics_weight"] == 0.0 and m.options["sequence"]
+
+
+def test_hgplvm_fit_hidden_prior_clips(setup, tmp_path, capsys):
+    """``hgplvm fit --hidden-prior-clips DIR``: the whole-clip fit with the temporal targets of those clips;
+    clear errors for a folder without clips and for the many-clips path."""
+    from estimators.cli import main
+    from skeleton import write_bvh
+
+    model, trots = setup
+    mf = tmp_path / "m.safetensors"
+    model.save(mf)
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    for i, c in enumerate(trots[:2]):
+        write_bvh(clips / f"t{i}.bvh", c)
+    X = trots[3].positions(include_end_sites=True) + np.random.default_rng(1).normal(scale=0.01, size=(1, 1, 3))
+    sk = model.skeleton
+    pp = np.asarray(point_parts(model.layout.parts, sk.names, sk.end_site_parents), dtype=object)
+    X[8:20][:, pp == "front_left_leg"] = np.nan
+    jf = tmp_path / "j.npz"
+    np.savez(jf, joints=X, fps=20.0)
+    out = tmp_path / "fit.npz"
+    args = ["fit", "--model", str(mf), "--joints", str(jf), "--out", str(out), "--threads", "1", "--no-progress",
+            "--sequence-options", '{"iters": 5}', "--options", '{"starts": 2, "hypotheses": 2}']
+    assert main(args + ["--hidden-prior-clips", str(clips)]) == 0
+    assert out.exists() and np.isfinite(np.load(out)["joints"]).all()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    out.unlink()
+    assert main(args + ["--hidden-prior-clips", str(empty)]) == 2
+    assert not out.exists()
+    assert main(["fit", "--model", str(mf), str(jf), "--out-dir", str(tmp_path / "d"), "--hidden-prior-clips",
+                 str(clips)]) == 2
+    assert "one clip" in capsys.readouterr().err
+    # the whole-clip fit from the command line with no frame rate anywhere (was a TypeError: fps None)
+    np.savez(jf, joints=X)
+    assert main(["fit", "--model", str(mf), "--joints", str(jf), "--out", str(out), "--threads", "1", "--no-progress",
+                 "--sequence", "--sequence-options", '{"iters": 3, "dynamics_weight": 0}']) == 0
