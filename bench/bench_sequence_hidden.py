@@ -42,6 +42,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_hidden_leg import LEGS, Regressors, fk_points, leg_points
+from bench_sequence_variants import training_windows, window_scores
 
 DEFAULT_SETTINGS = {
     "frame": {"offsets": [0]},
@@ -210,16 +211,9 @@ def fit_main(a: argparse.Namespace) -> int:
     import os
 
     from estimators.dog import DogModel, bvh_files, read_motions
-    from estimators.evaluate_sequence import (
-        SequenceProtocol,
-        acceleration_error,
-        sequence_windows,
-        simulate_sequence,
-    )
     from estimators.fit_options import FitOptions
     from estimators.fitting import fit_to_joints
     from estimators.sequence import fit_sequence
-    from estimators.simulate import point_parts
     from estimators.temporal_prior import HiddenLeafPrior
 
     model = DogModel.load(a.model)
@@ -229,27 +223,16 @@ def fit_main(a: argparse.Namespace) -> int:
     if not set(val) <= excl:
         raise SystemExit(f"the scored clips {val} must be in --exclude (never particles)")
     motions = read_motions(files)
-    proto = SequenceProtocol(window_seconds=4.0, windows_per_clip=2)
-    wins = sequence_windows([motions[i] for i in val], proto)[:a.windows]
-    sk = model.skeleton
-    pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)
-    truths = [w.positions(include_end_sites=True) for w in wins]
-    sims = [simulate_sequence(t, pp, proto, seed=np.random.default_rng(np.random.SeedSequence([a.seed, i, 7])))
-            for i, t in enumerate(truths)]
+    wins, truths, sims = training_windows(model, [motions[i] for i in val], a.windows, a.seed)
     parts = [m for i, m in enumerate(motions) if i not in excl]
     print(f"{len(wins)} windows of clips {val}; particles from {len(parts)} clips", flush=True)
     fit_to_joints(model, truths[0][:8])  # warm-up
     out: dict = {"windows": [w.name for w in wins], "results": {}, "variants": json.loads(a.variants)}
 
     def score(name: str, preds: list, secs: float) -> None:
-        occ = np.concatenate([s.occluded for s in sims])
-        e = 1000 * np.linalg.norm(np.concatenate(preds) - np.concatenate([s.truth for s in sims]), axis=-1)
-        acc = float(np.mean([acceleration_error(q, s.truth) for q, s in zip(preds, sims, strict=True)]))
-        r = {"all": float(e.mean()), "visible": float(e[~occ].mean()), "occluded": float(e[occ].mean()),
-             "accel": acc, "fps": sum(len(q) for q in preds) / secs}
-        out["results"][name] = r
+        r = out["results"][name] = window_scores(sims, preds, secs)
         print(f"{name:<28} all {r['all']:6.1f} visible {r['visible']:6.1f} occluded {r['occluded']:6.1f} "
-              f"accel {acc:6.1f} fps {r['fps']:6.1f}", flush=True)
+              f"accel {r['accel']:6.1f} fps {r['fps']:6.1f}", flush=True)
 
     t0 = time.perf_counter()
     starts = [fit_to_joints(model, s.joints, s.confidence, sequence=True, dynamics=False) for s in sims]

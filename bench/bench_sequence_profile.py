@@ -16,10 +16,14 @@ import cProfile
 import json
 import os
 import pstats
+import sys
 import time
+from pathlib import Path
 
-import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_sequence_variants import training_windows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,22 +38,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from estimators.dog import DogModel, bvh_files, read_motions
     from estimators.dog_encoder import dog_encoder
-    from estimators.evaluate_sequence import SequenceProtocol, sequence_windows, simulate_sequence
     from estimators.fit_options import FitOptions
     from estimators.fitting import fit_to_joints
     from estimators.sequence import fit_sequence
-    from estimators.simulate import point_parts
 
     model = DogModel.load(args.model)
     files = sorted(bvh_files(args.clips))
     val_files = [files[round(i * (len(files) - 1) / 3)] for i in range(4)]
-    proto = SequenceProtocol(window_seconds=4.0, windows_per_clip=2)
-    wins = sequence_windows(read_motions(val_files), proto)[:args.windows]
-    sk = model.skeleton
-    pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)
-    truths = [w.positions(include_end_sites=True) for w in wins]
-    sims = [simulate_sequence(t, pp, proto, seed=np.random.default_rng(np.random.SeedSequence([100, i, 7])))
-            for i, t in enumerate(truths)]
+    wins, truths, sims = training_windows(model, read_motions(val_files), args.windows, 100)
     n = sum(len(s.joints) for s in sims)
     opt = FitOptions(sequence=True, sequence_options={"dynamics_weight": 0.0, **json.loads(args.seq)})
     fit_sequence(model, truths[0][:12], options=opt)  # warm-up (imports, caches)

@@ -22,6 +22,34 @@ import numpy as np
 import torch
 
 
+def training_windows(model, motions, windows: int, seed: int):
+    """The 4 s windows (2 per clip) of ``motions`` and the sequence protocol's simulated input of each:
+    (windows, truths (T, P, 3) each, simulations). The seeds: ``[seed, window, 7]``."""
+    from estimators.evaluate_sequence import SequenceProtocol, sequence_windows, simulate_sequence
+    from estimators.simulate import point_parts
+
+    proto = SequenceProtocol(window_seconds=4.0, windows_per_clip=2)
+    wins = sequence_windows(list(motions), proto)[:windows]
+    sk = model.skeleton
+    pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)
+    truths = [w.positions(include_end_sites=True) for w in wins]
+    sims = [simulate_sequence(t, pp, proto, seed=np.random.default_rng(np.random.SeedSequence([seed, i, 7])))
+            for i, t in enumerate(truths)]
+    return wins, truths, sims
+
+
+def window_scores(sims, preds: list, secs: float) -> dict:
+    """MPJPE all / visible / occluded (mm), acceleration error (mm/frame^2) and frames/s of ``preds`` (one
+    (T, P, 3) array per simulation of ``sims``) fitted in ``secs``."""
+    from estimators.evaluate_sequence import acceleration_error
+
+    occ = np.concatenate([s.occluded for s in sims])
+    e = 1000 * np.linalg.norm(np.concatenate(preds) - np.concatenate([s.truth for s in sims]), axis=-1)
+    acc = float(np.mean([acceleration_error(q, s.truth) for q, s in zip(preds, sims, strict=True)]))
+    return {"all": float(e.mean()), "visible": float(e[~occ].mean()), "occluded": float(e[occ].mean()),
+            "accel": acc, "fps": sum(len(q) for q in preds) / secs}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", required=True, help="H-GPLVM trained with --dynamics")
@@ -37,41 +65,22 @@ def main(argv: list[str] | None = None) -> int:
 
     from estimators.dog import DogModel, bvh_files, read_motions
     from estimators.evaluate import write_json
-    from estimators.evaluate_sequence import (
-        SequenceProtocol,
-        acceleration_error,
-        sequence_windows,
-        simulate_sequence,
-    )
     from estimators.fit_options import FitOptions
     from estimators.fitting import fit_to_joints
     from estimators.sequence import SequenceOptions, fit_sequence, sequence_start
-    from estimators.simulate import point_parts
 
     variants = json.loads(args.variants)
     model = DogModel.load(args.model)
     files = sorted(bvh_files(args.clips))
     val_files = [files[round(i * (len(files) - 1) / 3)] for i in range(4)]
-    proto = SequenceProtocol(window_seconds=4.0, windows_per_clip=2)
-    wins = sequence_windows(read_motions(val_files), proto)[:args.windows]
-    sk = model.skeleton
-    pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)
-    truths = [w.positions(include_end_sites=True) for w in wins]
-    sims = [simulate_sequence(t, pp, proto, seed=np.random.default_rng(np.random.SeedSequence([args.seed, i, 7])))
-            for i, t in enumerate(truths)]
+    wins, truths, sims = training_windows(model, read_motions(val_files), args.windows, args.seed)
     fit_to_joints(model, truths[0][:8])  # warm-up
     out: dict = {"windows": [w.name for w in wins], "model": args.model, "results": {}}
 
     def score(name: str, preds: list, secs: float) -> None:
-        occ = np.concatenate([s.occluded for s in sims])
-        e = 1000 * np.linalg.norm(np.concatenate(preds) - np.concatenate([s.truth for s in sims]), axis=-1)
-        acc = float(np.mean([acceleration_error(q, s.truth) for q, s in zip(preds, sims, strict=True)]))
-        n = sum(len(q) for q in preds)
-        r = {"all": float(e.mean()), "visible": float(e[~occ].mean()), "occluded": float(e[occ].mean()),
-             "accel": acc, "fps": n / secs}
-        out["results"][name] = r
+        r = out["results"][name] = window_scores(sims, preds, secs)
         print(f"{name:<32} all {r['all']:6.1f} visible {r['visible']:6.1f} occluded {r['occluded']:6.1f} "
-              f"accel {acc:6.1f} fps {r['fps']:6.1f}", flush=True)
+              f"accel {r['accel']:6.1f} fps {r['fps']:6.1f}", flush=True)
 
     t0 = time.perf_counter()
     starts = [fit_to_joints(model, s.joints, s.confidence, sequence=True, dynamics=False) for s in sims]
