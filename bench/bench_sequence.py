@@ -21,8 +21,12 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _record import portable
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     res = evaluate_sequence(meths, read_motions(test), protocol=proto, seeds=[int(s) for s in args.seeds.split(",")])
     res["validation"] = {"clips": [os.path.basename(f) for f in val_files], "smoothness_mpjpe": val_scores,
                          "chosen_smoothness": best}
-    res["command"] = "python bench/bench_sequence.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    res["command"] = portable("python bench/bench_sequence.py " + " ".join(sys.argv[1:] if argv is None else argv))
     res["seconds"] = time.perf_counter() - t0
     for name, m in (("per-frame model", base), ("dynamics model", dyn), ("flat dynamics model", flat)):
         if m is not None:

@@ -41,8 +41,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _record import portable
 from bench_hidden_leg import LEGS, Regressors, fk_points, leg_points
 from bench_sequence_variants import training_windows, window_scores
+
+from estimators.evaluate import write_json
 
 DEFAULT_SETTINGS = {
     "frame": {"offsets": [0]},
@@ -200,8 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     print("(mm: mean over the leg's joints and end sites at its hidden frames; s: seconds, all legs)")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps({"args": vars(a), "mm": results, "seconds": seconds,
-                                            "windows": len(wins), "settings": settings}, indent=1))
+        write_json(portable({"args": vars(a), "mm": results, "seconds": seconds, "windows": len(wins),
+                             "settings": settings}), a.json)
     return 0
 
 
@@ -268,7 +271,7 @@ def fit_main(a: argparse.Namespace) -> int:
     out["load_average"] = list(os.getloadavg())
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(out, indent=1))
+        write_json(portable(out), a.json)
     return 0
 
 

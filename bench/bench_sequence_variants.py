@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 import torch
+from _record import portable
 
 
 def training_windows(model, motions, windows: int, seed: int):
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     val_files = [files[round(i * (len(files) - 1) / 3)] for i in range(4)]
     wins, truths, sims = training_windows(model, read_motions(val_files), args.windows, args.seed)
     fit_to_joints(model, truths[0][:8])  # warm-up
-    out: dict = {"windows": [w.name for w in wins], "model": args.model, "results": {}}
+    out: dict = {"windows": [w.name for w in wins], "model": portable(args.model), "results": {}}
 
     def score(name: str, preds: list, secs: float) -> None:
         r = out["results"][name] = window_scores(sims, preds, secs)
