@@ -116,6 +116,8 @@ def _check_options(opt: FitOptions) -> None:
                          f"{opt.conditional_neighbours}")
     if opt.conditional_weights not in ("latents", "features"):
         raise ValueError(f"conditional_weights must be 'latents' or 'features', got {opt.conditional_weights!r}")
+    if not isinstance(opt.adaptive_axes, (bool, np.bool_)):
+        raise ValueError(f"fit option adaptive_axes must be True or False, got {opt.adaptive_axes!r}")
     _check_option_numbers(opt)
 
 
@@ -123,7 +125,8 @@ def _check_option_numbers(opt: FitOptions) -> None:
     """Counts are integers in range, and every number is finite (NaN passes ``x < 0`` checks)."""
     for name, low in (("starts", 1), ("candidates", 1), ("hypotheses", 1), ("history", 1), ("chunk", 1),
                       ("min_visible", 1), ("prune_iter", 0), ("coarse_iter", 0), ("fine_iter", 0),
-                      ("smooth_iter", 0), ("shape_rounds", 0), ("encoder_starts", 0), ("adaptive_iter", 0)):
+                      ("smooth_iter", 0), ("shape_rounds", 0), ("encoder_starts", 0), ("adaptive_iter", 0),
+                      ("adaptive_axes_iter", 0)):
         v = getattr(opt, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
             raise ValueError(f"fit option {name} must be an integer >= {low}, got {v!r}")

@@ -109,6 +109,8 @@ class FitOptions:
     residual: float = 4.0
     adaptive_sigma: float = 0.8
     adaptive_iter: int = 30
+    adaptive_axes: bool = True
+    adaptive_axes_iter: int = 10
     min_visible: int = 6
     sequence: bool = False
     smoothness: float = 0.0
