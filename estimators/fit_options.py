@@ -22,7 +22,8 @@ class FitOptions:
         ``free``: ``"all"`` every node's latent with the tree as prior / ``"root"`` the root latent only
         (flat GPLVM and PCA: their one latent) / ``"none"`` the best training pose (nearest neighbour).
         ``rotation``: ``"yaw"`` about ``up`` (camera-space up axis; a level camera) or ``"full"``.
-        ``sigma``: the data term's noise scale (m; scalar or per camera axis). The default 0.015 m is
+        ``sigma``: the data term's noise scale (m; scalar or per camera axis x, y, z; a tuple of three
+        positive numbers weighs each axis of a residual by its own inverse variance). The default 0.015 m is
         below the simulated network's noise (20-40 mm): weighing the data four times more than a
         30 mm scale against the prior measured better on held-out training clips (equivalently: prior
         weight 0.25 at 30 mm); ``loss_scale`` 4 puts the robust threshold at 60 mm. ``loss``: ``"squared"``, ``"huber"`` or
@@ -38,8 +39,22 @@ class FitOptions:
         level is tightened by up to ``adaptive_sigma`` (``0.8 s < sigma``); 0 keeps it as given. One estimate per call: the frames of a call
         share it (a noise level of the network), so they are no longer independent problems where it acts.
         Chosen on held-out training clips (bench/RESULTS.md, "the visible body under a hidden leg"): with the
-        simulated network's noise ``0.8 s`` is above sigma (a no-op); on clean joints ``sigma'`` is a
+        simulated network's noise ``0.8 s`` is above sigma (no tightening); on clean joints ``sigma'`` is a
         few mm and both the visible points and a hidden leg come out closer.
+        ``adaptive_axes`` (default True) / ``adaptive_axes_iter`` (10): ``sigma'`` also takes the per-camera-axis
+        ratio of those residuals (``s_a / mean(s_a)``, ``s_a`` their median ``|r_a|`` / 0.6745), at the same
+        level: a depth camera's (and the simulated network's) keypoints are worse along the depth axis, and
+        inverse-variance weighting per axis is the data's own noise model. Where the level is not tightened
+        (noisy input) the pass runs ``adaptive_axes_iter`` iterations, and only if the estimated ratio differs
+        from ``sigma``'s by more than 1.2x (``fitting.AXES_TOLERANCE``; isotropic noise: no pass). The robust
+        threshold ``loss_scale`` is in units of the per-axis sigma (a Mahalanobis radius), so it stretches
+        with the axis. Why the default (held-out training clips, bench/RESULTS.md "Per-axis noise"): on the
+        protocol's noise it lowers the all and visible errors, about half of that from the ratio itself (the
+        same iterations with an isotropic sigma gain half as much), and leaves the hidden leg as it was; a
+        longer pass (``adaptive_iter``'s 30) makes a hidden leg worse (it follows the noise on the pelvis's
+        few points), and a fixed per-axis ``sigma`` in the main stage moved nothing beyond the seed spread.
+        Clean input is unchanged (its pass is the level's). The cost: ``adaptive_axes_iter`` iterations of the
+        last stage per call where it acts.
         ``prior_variance`` / ``variance_floor``: the tree prior's variances (:class:`~estimators.decoding.TreeDecoder`).
         ``missing``: ``"marginal"`` or ``"mode"``, how a leaf that no weighted point depends on enters the
         tree prior of the all-latent stage (``"mode"`` adds its GP's log predictive variance: joint MAP
