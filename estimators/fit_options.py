@@ -29,7 +29,7 @@ class FitOptions:
         weight 0.25 at 30 mm); ``loss_scale`` 4 puts the robust threshold at 60 mm. ``loss``: ``"squared"``, ``"huber"`` or
         ``"geman_mcclure"`` with threshold ``loss_scale`` (in sigmas). ``prior_weight`` multiplies
         ``-log p(z)``. ``w2_rule`` / ``w2_scale``: see :mod:`estimators.weights`.
-        ``adaptive_sigma`` (0: off; default 0.8) / ``adaptive_iter``: the noise scale estimated from the data: after the
+        ``adaptive_sigma`` (0: off, the per-axis pass too; default 0.8) / ``adaptive_iter``: the noise scale estimated from the data: after the
         stages, the robust per-axis scale ``s`` of the best hypotheses' residuals at the points of positive
         weight (their median distance / 1.538, a 3D Gaussian's ratio) gives ``sigma' = sigma * clip(
         adaptive_sigma * s / mean(sigma), 0.1, 1)``; where that is below ``sigma`` the last stage runs
