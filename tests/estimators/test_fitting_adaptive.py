@@ -9,9 +9,10 @@ import pytest
 import torch
 
 from estimators.decoding import TreeDecoder
+from estimators.fit_adaptive import AXES_TOLERANCE, CHI3_MEDIAN, adaptive_iterations, data_sigma
 from estimators.fit_problem import Body, Fitter
 from estimators.fit_state import Hypotheses
-from estimators.fitting import AXES_TOLERANCE, CHI3_MEDIAN, FitOptions, adaptive_iterations, data_sigma, fit_to_joints
+from estimators.fitting import FitOptions, fit_to_joints
 from estimators.simulate import NoiseModel, point_parts, simulate_network
 
 CLEAN_ONE_LEG = NoiseModel(sigma_xy=0.0, sigma_z=0.0, outlier_rate=0.0, occlusion_rate=1.0)
