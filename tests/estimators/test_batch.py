@@ -21,7 +21,9 @@ from estimators.simulate import point_parts, simulate_network
 from tests.conftest import require_data
 
 # cheap fits: the tests are about the batch machinery, not accuracy
-OPTS = {"starts": 1, "candidates": 4, "hypotheses": 1, "fine_iter": 4}
+# adaptive_axes off: its per-axis noise estimate is one per fit_to_joints call (FitOptions), so a call over
+# every clip (evaluate's batched fit) would be another problem than one call per clip
+OPTS = {"starts": 1, "candidates": 4, "hypotheses": 1, "fine_iter": 4, "adaptive_axes": False}
 
 
 @pytest.fixture(scope="module")
