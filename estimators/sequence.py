@@ -75,6 +75,9 @@ class SequenceOptions:
     ``start``: the windows' start, ``"starts"`` (the per-frame multi-start) or ``"encoder"`` (the model's
     dog encoder, ``fit_to_joints(..., init="encoder", refine=start_refine)``; needs a model file with an
     encoder). ``history``: the windows' L-BFGS memory.
+    ``solver``: the windows' optimiser, ``"lbfgs"`` (``iters`` iterations of torch's L-BFGS) or ``"lm"``
+    (Levenberg-Marquardt on the Gauss-Newton normal equations, block-banded over time,
+    :mod:`estimators.sequence_lm`; ``iters`` linearisations at most; no dynamics term).
     ``hidden_prior``: None, or an :class:`estimators.temporal_prior.HiddenLeafPrior` (the temporal
     conditional of the training clips): targets for hidden leaves' features, a penalty in the window
     objective (``mode="penalty"``) or the leaves' columns set to them after the windows (``"replace"``).
@@ -95,6 +98,7 @@ class SequenceOptions:
     start_refine: int = 10
     history: int = 20
     hidden_prior: Any = None
+    solver: str = "lbfgs"
 
     @classmethod
     def from_mapping(cls, d: Any) -> SequenceOptions:
@@ -124,6 +128,10 @@ class SequenceOptions:
             raise ValueError(f"start_refine must be an integer >= 0, got {out.start_refine!r}")
         if isinstance(out.history, bool) or not isinstance(out.history, int) or out.history < 1:
             raise ValueError(f"history must be an integer >= 1, got {out.history!r}")
+        if out.solver not in ("lbfgs", "lm"):
+            raise ValueError(f"solver must be 'lbfgs' or 'lm', got {out.solver!r}")
+        if out.solver == "lm" and out.dynamics_weight > 0:
+            raise ValueError("solver='lm' has no dynamics term: use dynamics_weight=0 or solver='lbfgs'")
         if out.window < 3 or not 0 <= out.overlap < out.window:
             raise ValueError(f"window must be >= 3 and 0 <= overlap < window, got {out.window}, {out.overlap}")
         return out
@@ -290,9 +298,8 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     opt = fitter.opt
     smooth = opt.smoothness if opt.smoothness > 0 else so.smoothness
 
-    def per_frame(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict, torch.Tensor, torch.Tensor]:
+    def per_frame_zrt(z: dict, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The per-frame objective of estimators.fitting (data + tree prior) and the camera-space points."""
-        z, R, t = prob.unpack(v, rows)
         d = prob.decoder.subset(rows)
         feat = d.features(z)
         cam = fitter.body.points(feat) @ R.transpose(-1, -2) + t[:, None, :]
@@ -300,10 +307,14 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         data = (w * rho(sum3(res * res), opt.loss, opt.loss_scale)).sum(-1)
         if hidden is not None:  # SequenceOptions.hidden_prior's targets
             data = data + hidden(feat, frames)
-        return data + opt.prior_weight * d.neg_log_prior(z), cam, z, R, t
+        return data + opt.prior_weight * d.neg_log_prior(z), cam
 
-    def objective(v: torch.Tensor) -> torch.Tensor:
-        f, cam, z, R, t = per_frame(v)
+    def per_frame(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict, torch.Tensor, torch.Tensor]:
+        z, R, t = prob.unpack(v, rows)
+        return (*per_frame_zrt(z, R, t), z, R, t)
+
+    def objective_zrt(z: dict, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        f, cam = per_frame_zrt(z, R, t)
         total = f.sum()
         if n_fr >= 2 and smooth > 0:  # the per-frame path's smoothing term
             vel = (cam[1:] - cam[:-1]) / fitter.sigma
@@ -319,6 +330,18 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
             acc_R = R[2:] - 2 * R[1:-1] + R[:-2]
             total = total + 0.5 * (acc_t * acc_t).sum() / so.accel**2 + 0.5 * (acc_R * acc_R).sum() / so.rot_accel**2
         return total
+
+    def objective(v: torch.Tensor) -> torch.Tensor:
+        return objective_zrt(*prob.unpack(v, rows))
+
+    if so.solver == "lm":
+        from .sequence_lm import WindowTerms, lm_window
+
+        terms = WindowTerms(prob, frames, smooth, so.joint_accel, so.accel, so.rot_accel, dt, hidden)
+        with torch.no_grad():
+            z, R, t = prob.unpack(x.detach(), rows)
+            z, R, t = lm_window(terms, objective_zrt, z, R, t, iters=so.iters)
+            return z, R, t, per_frame_zrt(z, R, t)[0]
 
     lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.iters, max_eval=int(so.iters * 1.5),
                               history_size=so.history, line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)

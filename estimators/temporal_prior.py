@@ -214,7 +214,10 @@ class HiddenLeafPrior:
 
     def penalty(self, targets: dict[str, Any], T: int, dtype: torch.dtype, num_features: int):
         """A function ``(features (B, D), frames (B,)) -> (B,)`` of the penalty for ``targets``
-        (:meth:`targets`) of a clip of ``T`` frames; ``num_features`` = D (the conditional's last columns)."""
+        (:meth:`targets`) of a clip of ``T`` frames; ``num_features`` = D (the conditional's last columns).
+        Its attribute ``residuals(features, frames)`` gives the penalty as ``0.5 |r|^2`` per row: the
+        columns (n,), the residuals ``r`` (B, n) and ``dr / dfeatures[:, columns]`` (B, n) (the
+        Gauss-Newton solver's, :mod:`estimators.sequence_lm`)."""
         scale = self.conditional.scale[-num_features:].to(dtype)
         parts = []
         for rows, cols, mu in targets.values():
@@ -232,4 +235,13 @@ class HiddenLeafPrior:
                 total = total + w * on[frames].to(f.dtype) * (r * r).sum(-1)
             return total
 
+        def residuals(f: torch.Tensor, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            cols = [p[0] for p in parts]
+            if not cols:
+                return torch.zeros(0, dtype=torch.int64), f.new_zeros(f.shape[0], 0), f.new_zeros(f.shape[0], 0)
+            sc = [(self.weight * on[frames].to(f.dtype))[:, None].sqrt() * inv.to(f.dtype) for _, _, on, inv in parts]
+            r = [s_ * (f[:, c] - full[frames].to(f.dtype)) for s_, (c, full, _, _) in zip(sc, parts, strict=True)]
+            return torch.cat(cols), torch.cat(r, 1), torch.cat(sc, 1)
+
+        fn.residuals = residuals  # type: ignore[attr-defined]
         return fn

@@ -1,0 +1,527 @@
+"""A Levenberg-Marquardt solver for one window of the whole-clip fit (``SequenceOptions(solver="lm")``).
+
+The window objective of :mod:`estimators.sequence` is a sum of squares up to the robust loss's weights (IRLS)
+and the tree prior's fixed variances: per frame the data residuals ``sqrt(W_j w_irls) (c_j - y_j) / sigma``
+(``c`` the camera-space points), the tree prior's residuals (root latent, every child's latent minus its
+parent's GP mean over the parent's fixed predictive standard deviation, the feature residual over its
+prior standard deviation) and the hidden-leaf penalty's; over time the velocity and acceleration of the
+points and the second differences of the translation and rotation. Those couple frames ``k`` and
+``k +- 1, k +- 2`` only, so the Gauss-Newton normal equations ``H d = -g`` are block-banded (blocks of
+the ``n`` variables of a frame, two blocks either side of the diagonal): a damped step costs one banded
+Cholesky (:func:`scipy.linalg.cholesky_banded`) of ``T n`` unknowns with ``3 n - 1`` super-diagonals.
+
+The Jacobians of a frame's quantities with respect to its own variables are analytic: the RBF GP means'
+(:class:`estimators.decoding.GPMean`'s factors), forward kinematics' (a point moves with joint ``j``'s local
+rotation by ``G_parent dR_j G_j^T (p - p_j)``; ``dR_j`` from the feature layout by forward-mode AD over
+the columns of a joint, all joints at once), the yaw's and the translation's. The model is generic: any
+tree H-GPLVM (``free="all"`` or ``"root"``) and any skeleton and feature layout.
+
+Honest LM: a step is taken only when the true window objective (the one L-BFGS minimises, given by the
+caller) decreases; the damping follows the ratio of actual to predicted decrease (Nielsen's rule); the IRLS
+weights are recomputed at every linearisation; the solver stops after ``iters`` linearisations or when the
+relative decrease falls below ``tol``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from skeleton import forward_kinematics
+from skeleton.rotations import axis_angle_to_matrix
+
+from .robust import irls_weight
+
+__all__ = ["WindowTerms", "block_banded_solve", "linearise", "lm_window"]
+
+
+@dataclass
+class WindowTerms:
+    """The terms of one window's objective (what :func:`estimators.sequence._fit_window` builds).
+
+    ``prob``: the window's :class:`~estimators.fit_problem.StageProblem` (packing, units); ``frames`` (T,)
+    the window's frames in the fitter's clip; ``smooth``: the velocity weight; ``joint_accel`` (m / s^2, 0:
+    none), ``accel`` (m / frame^2), ``rot_accel`` (per frame^2): the temporal scales; ``dt`` (s) the frame
+    step; ``hidden``: the hidden-leaf penalty (:meth:`estimators.temporal_prior.HiddenLeafPrior.penalty`'s
+    function, with its ``residuals``) or None.
+    """
+
+    prob: Any
+    frames: torch.Tensor
+    smooth: float
+    joint_accel: float
+    accel: float
+    rot_accel: float
+    dt: float
+    hidden: Any = None
+
+
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) cross-product matrices of (..., 3) vectors."""
+    z = torch.zeros_like(v[..., 0])
+    return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1), torch.stack([v[..., 2], z, -v[..., 0]], -1),
+                        torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def _gp_mean_jacobian(mean: Any, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean (B, d) and its Jacobian (B, d, q) of an RBF :class:`~estimators.decoding.GPMean` at ``x`` (B, q):
+    ``dm / dx_j = ((K * Xs_j) A - xs_j m) / l_j``."""
+    if not getattr(mean, "fast", False):
+        raise ValueError("solver='lm' needs RBF kernels on every node of the tree (the analytic GP mean Jacobian)")
+    xs = x.to(mean.dtype) * mean.inv_ls
+    q = xs.shape[1]
+    xa = torch.cat([xs, -0.5 * (xs * xs).sum(-1, keepdim=True), torch.ones_like(xs[:, :1])], 1)
+    K = torch.mm(xa, mean.Xa2T).exp2_()  # (B, n)
+    m = K @ mean.A
+    KX = K[:, None, :] * mean.XaT[None, :q, :]  # (B, q, n)
+    Jt = (KX @ mean.A - xs[:, :, None] * m[:, None, :]) * mean.inv_ls[None, :, None]  # (B, q, d)
+    return m.to(x.dtype), Jt.transpose(1, 2).to(x.dtype)
+
+
+class _Kinematics:
+    """Points (B, P, 3) of feature rows and their Jacobian (B, P, 3, D) (see the module docstring)."""
+
+    def __init__(self, fitter: Any) -> None:
+        body = fitter.body
+        self.body, self.layout, self.sk = body, body.layout, body.sk
+        D = self.layout.num_columns
+        self.P = fitter.w.shape[1]
+        names = list(self.sk.names)
+        cols = [(names.index(n), a, b) for n, (a, b) in self.layout.joint_columns.items()]
+        width = max((b - a for _, a, b in cols), default=0)
+        J = self.sk.num_joints
+        self.col = torch.full((J, width), -1, dtype=torch.int64)  # (J, K) feature column of joint j's k-th value
+        for j, a, b in cols:
+            self.col[j, :b - a] = torch.arange(a, b)
+        self.tangents = torch.zeros(width, D, dtype=fitter.dtype)
+        for k in range(width):
+            c = self.col[:, k]
+            self.tangents[k, c[c >= 0]] = 1.0
+        dep = fitter.column_points()  # (D, P): the points each column moves
+        self.mask = torch.zeros(J, width, self.P, dtype=fitter.dtype)
+        ok = self.col >= 0
+        self.mask[ok] = dep[self.col[ok]].to(fitter.dtype)
+        self.parents = torch.as_tensor(np.asarray(self.sk.parents), dtype=torch.int64)
+        self.h = int(self.layout.height_column)
+        self.D = D
+
+    def __call__(self, F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B, J = F.shape[0], self.sk.num_joints
+        fn = self.layout.from_features
+        dRs = []
+        for k in range(self.tangents.shape[0]):  # every joint's k-th column at once (joints do not interact)
+            (R, root), (dR, _) = torch.func.jvp(fn, (F,), (self.tangents[k].expand(B, -1).to(F.dtype),))
+            dRs.append(dR)
+        body = self.body
+        pts, G = forward_kinematics(self.sk, R, root, offsets=body.offsets, include_end_sites=body.sites,
+                                    end_site_offsets=body.site_offsets if body.sites else None,
+                                    return_global_rotations=True)
+        pts = pts[:, :self.P]
+        eye = torch.eye(3, dtype=F.dtype).expand(B, 1, 3, 3)
+        Gp = torch.cat([eye, G], 1)[:, self.parents.clamp_min(-1) + 1]  # (B, J, 3, 3); the root's parent: I
+        dR = torch.stack(dRs, 2)  # (B, J, K, 3, 3)
+        M = Gp[:, :, None] @ dR @ G[:, :, None].transpose(-1, -2)  # (B, J, K, 3, 3)
+        diff = pts[:, None] - pts[:, :J][:, :, None]  # (B, J, P, 3): p - p_j
+        dp = torch.einsum("bjkxy,bjpy->bjkpx", M, diff) * self.mask[None, :, :, :, None].to(F.dtype)
+        out = F.new_zeros(B, self.D, self.P, 3)
+        ok = self.col >= 0
+        out[:, self.col[ok]] = dp[:, ok]
+        if self.h >= 0:  # the root's height moves every point along the layout's up axis
+            t = torch.zeros(B, self.D, dtype=F.dtype)
+            t[:, self.h] = 1.0
+            _, (_, droot) = torch.func.jvp(fn, (F,), (t,))
+            out[:, self.h] = droot[:, None, :]
+        return pts, out.permute(0, 2, 3, 1)  # (B, P, 3), (B, P, 3, D)
+
+
+@dataclass
+class Linearisation:
+    """Gauss-Newton blocks of a window in the reduced variables of every frame (its latents, a basis ``V``
+    of the feature residual's directions that the points and the hidden-leaf penalty see, its rotation and
+    translation): ``H0`` (T, m, m) diagonal blocks, ``H1`` (T-1, m, m) blocks ``(k, k+1)``, ``H2`` (T-2, m,
+    m) blocks ``(k, k+2)``, the gradient ``g`` (T, m); in the residual's other directions the objective is
+    its isotropic prior alone (curvature ``h_null``, gradient ``g_null`` (T, D)), solved in closed form;
+    ``f`` the model's objective at the linearisation point (IRLS-weighted sum of squares)."""
+
+    H0: torch.Tensor
+    H1: torch.Tensor
+    H2: torch.Tensor
+    g: torch.Tensor
+    f: float
+    nlat: int
+    V: torch.Tensor | None = None
+    g_null: torch.Tensor | None = None
+    h_null: float = 0.0
+
+    def step(self, lam: float) -> tuple[torch.Tensor, float]:
+        """The damped step (T, n) in the full variables of :class:`~estimators.fit_problem.StageProblem` and
+        the decrease the Gauss-Newton model predicts for it (``(H + lam I) d = -g``)."""
+        diag = torch.diagonal(self.H0, dim1=1, dim2=2)
+        H0 = self.H0 + torch.diag_embed(torch.full_like(diag, lam) + 1e-9 * diag)
+        d = block_banded_solve(H0, self.H1, self.H2, -self.g)
+        pred = _model_decrease(self, d)
+        if self.V is None:
+            return d, pred
+        r = self.V.shape[2]
+        gam = -self.g_null / (self.h_null + lam)
+        pred += float(-(self.g_null * gam).sum() - 0.5 * self.h_null * (gam * gam).sum())
+        e = (self.V @ d[:, self.nlat:self.nlat + r, None])[..., 0] + gam
+        return torch.cat([d[:, :self.nlat], e, d[:, self.nlat + r:]], 1), pred
+
+
+def _temporal_weights(T: int, a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Banded precision over time per channel of ``sum a (c_{k+1} - c_k)^2 + b (c_{k+1} - 2 c_k + c_{k-1})^2``
+    (twice the objective's halves): diagonal (T, C), first (T-1, C) and second (T-2, C) off-diagonals."""
+    C = a.shape[0]
+    q0 = a.new_zeros(T, C)
+    q1 = a.new_zeros(max(T - 1, 0), C)
+    q2 = a.new_zeros(max(T - 2, 0), C)
+    if T >= 2:
+        q0[:-1] += a
+        q0[1:] += a
+        q1 -= a
+    if T >= 3:
+        for s, c in enumerate((1.0, -2.0, 1.0)):
+            q0[s:T - 2 + s] += c * c * b
+        q1[:-1] += -2.0 * b
+        q1[1:] += -2.0 * b
+        q2 += b
+    return q0, q1, q2
+
+
+def _band_apply(q: tuple[torch.Tensor, ...], c: torch.Tensor) -> torch.Tensor:
+    """``Q c`` for the banded per-channel precision ``q`` (:func:`_temporal_weights`) and ``c`` (T, C)."""
+    q0, q1, q2 = q
+    out = q0 * c
+    if c.shape[0] >= 2:
+        out[:-1] += q1 * c[1:]
+        out[1:] += q1 * c[:-1]
+    if c.shape[0] >= 3:
+        out[:-2] += q2 * c[2:]
+        out[2:] += q2 * c[:-2]
+    return out
+
+
+def linearise(terms: WindowTerms, z: dict[str, torch.Tensor], R: torch.Tensor, t: torch.Tensor) -> Linearisation:
+    """The Gauss-Newton blocks of the window at latents ``z``, rotations ``R`` (T, 3, 3), translations ``t``
+    (T, 3), in the optimiser's units of ``terms.prob`` with the rotation increment at zero."""
+    prob = terms.prob
+    fitter, dec, opt = prob.f, prob.decoder, prob.f.opt
+    dtype = fitter.dtype
+    T = t.shape[0]
+    nlat = sum(q for k, q in prob.dims.items() if k != "residual")  # the nodes' latents come first
+    if "residual" in prob.dims and list(prob.dims)[-1] != "residual":
+        raise RuntimeError("internal error: the feature residual must be the last latent group")
+    offs, o = {}, 0
+    for k, q in prob.dims.items():
+        offs[k] = o
+        o += q
+    # latents of every node and their Jacobians (T, q, nlat) in optimiser units
+    lat = dec.all_latents(z)
+    dlat = {}
+    for k in prob.dims:
+        if k != "residual":
+            J = torch.zeros(T, prob.dims[k], nlat, dtype=dtype)
+            J[:, range(prob.dims[k]), range(offs[k], offs[k] + prob.dims[k])] = prob.zs[k].to(dtype)
+            dlat[k] = J
+    means, Jm = {}, {}
+    spec = dec.model.spec
+    for n in dec.order:  # top-down: a node's Jacobian before its children's
+        if n in spec.leaves or not spec[n].children:
+            continue
+        m, Jn = _gp_mean_jacobian(dec.means[n], lat[n].to(dtype))
+        means[n], Jm[n] = m, Jn
+        s = 0
+        for c in spec[n].children:
+            qc = dec.model.node(c).latent_dim
+            if c not in dlat:  # not free: follows its parent's mean
+                dlat[c] = Jn[:, s:s + qc] @ dlat[n]
+            s += qc
+    # features: their Jacobian in the latents (T, D, nlat); the residual's is diagonal
+    scale = dec._scale.to(dtype)
+    D = dec.num_columns
+    dFl = torch.zeros(T, D, nlat, dtype=dtype)
+    for leaf in spec.leaves:
+        cols = dec.model.leaf_columns(leaf)
+        _, Jl = _gp_mean_jacobian(dec.means[leaf], lat[leaf].to(dtype))
+        dFl[:, cols] += (scale[cols][None, :, None] * Jl) @ dlat[leaf]
+    has_e = "residual" in prob.dims
+    de = scale * prob.zs["residual"].to(dtype) if has_e else None  # (D,) d features / d residual variable
+    with torch.no_grad():
+        F = dec.features(z).to(dtype)
+    pts, dP = terms_kin(terms)(F)  # (T, P, 3), (T, P, 3, D)
+    P = pts.shape[1]
+    cam = pts @ R.transpose(-1, -2) + t[:, None, :]
+    RdP = torch.einsum("txy,tpyd->tpxd", R, dP).reshape(T, 3 * P, D)
+    hid = None
+    if terms.hidden is not None:
+        hc, rh, sh = terms.hidden.residuals(F, terms.frames)  # (nh,), (T, nh), (T, nh)
+        hid = (hc, rh, sh) if hc.numel() else None
+    # the residual's directions that matter: an orthonormal basis V (T, D, r) of what the points and the
+    # hidden-leaf penalty see; elsewhere its prior alone (isotropic in the optimiser's units)
+    V = None
+    if has_e:
+        dres = prob.zs["residual"].to(dtype) / dec._res_var.to(dtype).sqrt()
+        C = RdP * de
+        rows = C if hid is None else torch.cat([C, torch.zeros(T, hid[0].numel(), D, dtype=dtype)], 1)
+        if hid is not None:
+            rows[:, 3 * P + torch.arange(hid[0].numel()), hid[0]] = hid[2] * de[hid[0]]
+        if rows.shape[1] < D and torch.allclose(dres, dres[0].expand_as(dres)):
+            V = torch.linalg.qr(rows.transpose(1, 2)).Q  # (T, D, r)
+            Ce = C @ V
+        else:
+            Ce = C
+        r = Ce.shape[2]
+    else:
+        r = 0
+    m = nlat + r + prob.nrot + 3
+    r0 = nlat + r
+    dcam = torch.zeros(T, 3 * P, m, dtype=dtype)
+    dcam[:, :, :nlat] = RdP @ dFl
+    if has_e:
+        dcam[:, :, nlat:r0] = Ce
+    dcam = dcam.reshape(T, P, 3, m)
+    u = fitter.u.to(dtype)
+    axes = u[None] if prob.nrot == 1 else torch.eye(3, dtype=dtype)
+    rel = cam - t[:, None, :]
+    for k in range(prob.nrot):  # rotation increment about axes[k], at zero: d c = r_scale axes[k] x (c - t)
+        dcam[..., r0 + k] = fitter.r_scale * torch.cross(axes[k].expand_as(rel), rel, dim=-1)
+    for a in range(3):
+        dcam[:, :, a, r0 + prob.nrot + a] = fitter.t_scale
+    # channels with a temporal (and the data's diagonal) weight: points (3P), rotation (9), translation (3)
+    dRm = torch.zeros(T, 9, m, dtype=dtype)
+    for k in range(prob.nrot):
+        dRm[:, :, r0 + k] = (fitter.r_scale * _skew(axes[k]) @ R).reshape(T, 9)
+    dT = torch.zeros(T, 3, m, dtype=dtype)
+    dT[:, range(3), range(r0 + prob.nrot, r0 + prob.nrot + 3)] = fitter.t_scale
+    Gm = torch.cat([dcam.reshape(T, 3 * P, m), dRm, dT], 1)  # (T, C, m)
+    ch = torch.cat([cam.reshape(T, 3 * P), R.reshape(T, 9), t], 1)  # (T, C)
+    sig2 = (fitter.sigma.to(dtype) ** 2).repeat(P)  # (3P,) per point and axis
+    C_ = ch.shape[1]
+    a_ = torch.zeros(C_, dtype=dtype)
+    b_ = torch.zeros(C_, dtype=dtype)
+    a_[:3 * P] = terms.smooth / sig2
+    if terms.joint_accel > 0:
+        b_[:3 * P] = 1.0 / (terms.joint_accel * terms.dt**2) ** 2
+    b_[3 * P:3 * P + 9] = 1.0 / terms.rot_accel**2
+    b_[3 * P + 9:] = 1.0 / terms.accel**2
+    q = _temporal_weights(T, a_, b_)
+    grad_ch = _band_apply(q, ch)
+    f_model = 0.5 * float((ch * grad_ch).sum())
+    # data: IRLS weights at this point
+    y, w = fitter.y[terms.frames].to(dtype), fitter.w[terms.frames].to(dtype)
+    res = (cam - y) / fitter.sigma.to(dtype)
+    s = (res * res).sum(-1)
+    wi = w * irls_weight(s, opt.loss, opt.loss_scale)  # (T, P)
+    wd = (wi[..., None] / fitter.sigma.to(dtype) ** 2).reshape(T, 3 * P)
+    q0 = q[0].clone()
+    q0[:, :3 * P] += wd
+    grad_ch[:, :3 * P] += wd * (cam - y).reshape(T, 3 * P)
+    f_model += 0.5 * float((wi * s).sum())
+    H0 = Gm.transpose(1, 2) @ (q0[..., None] * Gm)
+    H1 = Gm[:-1].transpose(1, 2) @ (q[1][..., None] * Gm[1:])
+    H2 = Gm[:-2].transpose(1, 2) @ (q[2][..., None] * Gm[2:])
+    g = (Gm.transpose(1, 2) @ grad_ch[..., None])[..., 0]
+    # the tree prior's residuals (latent slots) and the feature residual's (diagonal)
+    pw = opt.prior_weight
+    rp, Jp = [], []
+    root = dec.root
+    if spec.root_prior != "none":
+        rp.append(lat[root])
+        Jp.append(dlat[root])
+    if dec.free == "all":
+        for n in dec.internal:
+            sd = dec._variance(n, z[n]).to(dtype).sqrt()[:, None]
+            s0 = 0
+            for c in spec[n].children:
+                qc = dec.model.node(c).latent_dim
+                rp.append((lat[c] - means[n][:, s0:s0 + qc]) / sd)
+                Jp.append((dlat[c] - Jm[n][:, s0:s0 + qc] @ dlat[n]) / sd[..., None])
+                s0 += qc
+    if rp:
+        r_p, J_p = torch.cat(rp, 1), torch.cat(Jp, 1)
+        H0[:, :nlat, :nlat] += pw * J_p.transpose(1, 2) @ J_p
+        g[:, :nlat] += pw * (J_p.transpose(1, 2) @ r_p[..., None])[..., 0]
+        f_model += 0.5 * pw * float((r_p * r_p).sum())
+    g_null, h_null = None, 0.0
+    if has_e:
+        e = z["residual"].to(dtype) / dec._res_var.to(dtype).sqrt()
+        ge = pw * dres * e  # (T, D)
+        f_model += 0.5 * pw * float((e * e).sum())
+        if V is None:
+            idx = nlat + torch.arange(D)
+            H0[:, idx, idx] += pw * dres**2
+            g[:, idx] += ge
+        else:
+            h_null = pw * float(dres[0]) ** 2
+            H0[:, nlat:r0, nlat:r0] += h_null * torch.eye(r, dtype=dtype)
+            gr = (V.transpose(1, 2) @ ge[..., None])[..., 0]
+            g[:, nlat:r0] += gr
+            g_null = ge - (V @ gr[..., None])[..., 0]
+    if hid is not None:
+        hc, rh, sh = hid
+        Jh = torch.zeros(T, hc.numel(), m, dtype=dtype)
+        Jh[:, :, :nlat] = sh[..., None] * dFl[:, hc]
+        if has_e:
+            if V is None:
+                Jh[:, torch.arange(hc.numel()), nlat + hc] = sh * de[hc]
+            else:
+                Jh[:, :, nlat:r0] = (sh * de[hc])[..., None] * V[:, hc]
+        H0 += Jh.transpose(1, 2) @ Jh
+        g += (Jh.transpose(1, 2) @ rh[..., None])[..., 0]
+        f_model += 0.5 * float((rh * rh).sum())
+    return Linearisation(H0, H1, H2, g, f_model, nlat, V, g_null, h_null)
+
+
+def terms_kin(terms: WindowTerms) -> _Kinematics:
+    """The window's forward-kinematics Jacobian (built once per fitter)."""
+    f = terms.prob.f
+    kin = getattr(f, "_lm_kinematics", None)
+    if kin is None:
+        kin = f._lm_kinematics = _Kinematics(f)
+    return kin
+
+
+def block_banded_solve(H0: torch.Tensor, H1: torch.Tensor, H2: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """Solve ``H x = rhs`` for the symmetric positive definite block-pentadiagonal ``H`` with diagonal blocks
+    ``H0`` (T, n, n), blocks ``(k, k+1)`` ``H1`` (T-1, n, n) and ``(k, k+2)`` ``H2`` (T-2, n, n); ``rhs``
+    (T, n). A block Cholesky ``H = L L^T`` (``L`` block lower-banded, two blocks below the diagonal), one
+    frame at a time: ``O(T n^3)``.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        ``H`` is not positive definite (the frame whose block failed).
+    """
+    T = rhs.shape[0]
+    Ld, L1, L2 = [], [None] * T, [None] * T  # L1[k] = L_{k,k-1}, L2[k] = L_{k,k-2}
+
+    def rsolve(Lkk: torch.Tensor, X: torch.Tensor) -> torch.Tensor:  # X L^-T
+        return torch.linalg.solve_triangular(Lkk.mT, X, upper=True, left=False)
+
+    for k in range(T):
+        S = H0[k].clone()
+        if k >= 2:
+            L2[k] = rsolve(Ld[k - 2], H2[k - 2].mT)
+            S -= L2[k] @ L2[k].mT
+        if k >= 1:
+            B = H1[k - 1].mT.clone()
+            if k >= 2:
+                B -= L2[k] @ L1[k - 1].mT
+            L1[k] = rsolve(Ld[k - 1], B)
+            S -= L1[k] @ L1[k].mT
+        Lkk, info = torch.linalg.cholesky_ex(S)
+        if int(info) != 0:
+            raise np.linalg.LinAlgError(f"the block-banded matrix is not positive definite (frame {k})")
+        Ld.append(Lkk)
+    y = []
+    for k in range(T):
+        b = rhs[k].clone()
+        if k >= 1:
+            b -= L1[k] @ y[k - 1]
+        if k >= 2:
+            b -= L2[k] @ y[k - 2]
+        y.append(torch.linalg.solve_triangular(Ld[k], b[:, None], upper=False)[:, 0])
+    x: list = [None] * T
+    for k in reversed(range(T)):
+        b = y[k].clone()
+        if k + 1 < T:
+            b -= L1[k + 1].mT @ x[k + 1]
+        if k + 2 < T:
+            b -= L2[k + 2].mT @ x[k + 2]
+        x[k] = torch.linalg.solve_triangular(Ld[k].mT, b[:, None], upper=True)[:, 0]
+    return torch.stack(x)
+
+
+def _apply(prob: Any, z: dict[str, torch.Tensor], R: torch.Tensor, t: torch.Tensor, d: torch.Tensor):
+    """Latents, rotations, translations after the step ``d`` (T, n) in the optimiser's units."""
+    f = prob.f
+    out, o = {}, 0
+    for k, q in prob.dims.items():
+        out[k] = z[k] + d[:, o:o + q] * prob.zs[k].to(d.dtype)
+        o += q
+    w = d[:, o:o + prob.nrot] * f.r_scale
+    dR = axis_angle_to_matrix(w * f.u.to(d.dtype) if prob.nrot == 1 else w)
+    return out, dR @ R, t + d[:, o + prob.nrot:o + prob.nrot + 3] * f.t_scale
+
+
+def _model_decrease(lin: Linearisation, d: torch.Tensor) -> float:
+    """``-(g.d + d.H d / 2)``: the decrease the Gauss-Newton model predicts for the step ``d``."""
+    Hd = (lin.H0 @ d[..., None])[..., 0]
+    if d.shape[0] >= 2:
+        Hd[:-1] += (lin.H1 @ d[1:, :, None])[..., 0]
+        Hd[1:] += (lin.H1.transpose(1, 2) @ d[:-1, :, None])[..., 0]
+    if d.shape[0] >= 3:
+        Hd[:-2] += (lin.H2 @ d[2:, :, None])[..., 0]
+        Hd[2:] += (lin.H2.transpose(1, 2) @ d[:-2, :, None])[..., 0]
+    return float(-(lin.g * d).sum() - 0.5 * (d * Hd).sum())
+
+
+def lm_window(terms: WindowTerms, objective: Callable[..., torch.Tensor], z: dict[str, torch.Tensor],
+              R: torch.Tensor, t: torch.Tensor, *, iters: int = 10, tol: float = 1e-6, damping: float = 1e-3,
+              stats: dict | None = None) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """Levenberg-Marquardt on one window (module docstring).
+
+    Parameters
+    ----------
+    terms
+        The window's terms.
+    objective
+        ``objective(z, R, t) -> scalar``: the true window objective (the arbiter of every step).
+    z, R, t
+        Start: latents ``{group: (T, q)}``, rotations (T, 3, 3), translations (T, 3).
+    iters
+        Linearisations at most (each followed by up to 10 damped tries).
+    tol
+        Stop when an accepted step lowers the objective by less than ``tol`` times its value.
+    damping
+        Initial damping relative to the mean diagonal of the Gauss-Newton matrix.
+    stats
+        Filled with ``objective`` (its values after each accepted step), ``rejected`` (steps that would not
+        have lowered it) and ``linearisations``.
+
+    Returns
+    -------
+    The latents, rotations and translations of the last accepted step.
+    """
+    st = stats if stats is not None else {}
+    st.update(objective=[], rejected=0, linearisations=0)
+    with torch.no_grad():
+        f = float(objective(z, R, t))
+    st["objective"].append(f)
+    lam, nu = None, 2.0
+    for _ in range(iters):
+        with torch.no_grad():
+            lin = linearise(terms, z, R, t)
+        st["linearisations"] += 1
+        if lam is None:
+            lam = damping * float(torch.diagonal(lin.H0, dim1=1, dim2=2).mean())
+        accepted = False
+        for _ in range(10):
+            try:
+                d, pred = lin.step(lam)
+            except np.linalg.LinAlgError:
+                lam, nu = lam * nu, nu * 2
+                continue
+            z1, R1, t1 = _apply(terms.prob, z, R, t, d)
+            with torch.no_grad():
+                f1 = float(objective(z1, R1, t1))
+            if math.isfinite(f1) and f1 < f:
+                rho = (f - f1) / max(pred, 1e-300)
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                done = (f - f1) < tol * abs(f)
+                z, R, t, f = z1, R1, t1, f1
+                st["objective"].append(f)
+                accepted = True
+                break
+            st["rejected"] += 1
+            lam, nu = lam * nu, nu * 2
+        if not accepted or done:
+            break
+    return z, R, t
