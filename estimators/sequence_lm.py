@@ -106,7 +106,7 @@ class _Kinematics:
         self.mask = torch.zeros(J, width, self.P, dtype=fitter.dtype)
         ok = self.col >= 0
         self.mask[ok] = dep[self.col[ok]].to(fitter.dtype)
-        self.parents = torch.as_tensor(np.asarray(self.sk.parents), dtype=torch.int64)
+        self.parents = torch.tensor(np.array(self.sk.parents), dtype=torch.int64)
         self.h = int(self.layout.height_column)
         self.D = D
 
