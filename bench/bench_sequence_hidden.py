@@ -78,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--train-clips", default="../shared/data/mann-dog/train")
     g.add_argument("--exclude", default="0,4,11,13,22,31,33", help="training clips kept out of the particle set "
                    "(the scored windows' clips among them)")
-    g.add_argument("--variants", default='{"prior": {}}', help="JSON name -> HiddenLeafPrior.from_clips keywords")
+    g.add_argument("--variants", default='{"prior": {}}', help="JSON name -> HiddenLeafPrior.from_clips keywords "
+                   "(and \"seq\": SequenceOptions fields of the variant, e.g. {\"solver\": \"lm\"})")
     g.add_argument("--windows", type=int, default=8)
     g.add_argument("--seed", type=int, default=100)
     g.add_argument("--json", default=None)
@@ -253,6 +254,7 @@ def fit_main(a: argparse.Namespace) -> int:
         t1 = time.perf_counter()
         kw = None if kw is None else dict(kw)
         query = None if kw is None else kw.pop("query", "start")  # "whole": start from "whole" (2 rounds)
+        so.update({} if kw is None else kw.pop("seq", {}))  # SequenceOptions fields of the variant
         if kw is not None:
             so["hidden_prior"] = HiddenLeafPrior.from_clips(model, parts, **kw)
         build = time.perf_counter() - t1

@@ -136,7 +136,39 @@ class _Kinematics:
             t[:, self.h] = 1.0
             _, (_, droot) = torch.func.jvp(fn, (F,), (t,))
             out[:, self.h] = droot[:, None, :]
+        A = dR @ R[:, :, None].transpose(-1, -2)  # skew: dR_jk R_j^T = [w_jk]x
+        self.omega = 0.5 * torch.stack([A[..., 2, 1] - A[..., 1, 2], A[..., 0, 2] - A[..., 2, 0],
+                                        A[..., 1, 0] - A[..., 0, 1]], -1)  # (B, J, K, 3)
         return pts, out.permute(0, 2, 3, 1)  # (B, P, 3), (B, P, 3, D)
+
+    def residual_basis(self, de: torch.Tensor, full: torch.Tensor) -> torch.Tensor:
+        """An orthonormal basis (B, D, r) of the feature residual's directions that move a point, after a
+        call: per joint the span of its columns' rotation rates ``w_jk de_jk`` (3 of a 6D rotation's 6),
+        the height column, every column of no joint; all directions of the joints with a column in ``full``
+        (D,) bool (those the hidden-leaf penalty sees). ``de`` (D,): d features / d residual variable."""
+        om = self.omega
+        B, J, K, _ = om.shape
+        ok = self.col >= 0
+        cols_all = torch.zeros(self.D, dtype=torch.bool)
+        cols_all[self.col[ok]] = True
+        blocks, total = [], 0
+        for j in range(J):
+            c = self.col[j][self.col[j] >= 0]
+            if c.numel() == 0:
+                continue
+            if bool(full[c].any()) or c.numel() <= 3:
+                Q = torch.eye(c.numel(), dtype=om.dtype).expand(B, -1, -1)
+            else:
+                W = om[:, j, :c.numel()] * de[c].to(om.dtype)[None, :, None]  # (B, w, 3)
+                Q = torch.linalg.qr(W).Q  # (B, w, 3)
+            blocks.append((c, Q, total))
+            total += Q.shape[2]
+        rest = (~cols_all).nonzero()[:, 0]  # the height and any column of no joint: its own axis
+        V = om.new_zeros(B, self.D, total + rest.numel())
+        for c, Q, o in blocks:
+            V[:, c, o:o + Q.shape[2]] = Q
+        V[:, rest, total + torch.arange(rest.numel())] = 1.0
+        return V
 
 
 @dataclass
@@ -268,11 +300,11 @@ def linearise(terms: WindowTerms, z: dict[str, torch.Tensor], R: torch.Tensor, t
     if has_e:
         dres = prob.zs["residual"].to(dtype) / dec._res_var.to(dtype).sqrt()
         C = RdP * de
-        rows = C if hid is None else torch.cat([C, torch.zeros(T, hid[0].numel(), D, dtype=dtype)], 1)
+        full = torch.zeros(D, dtype=torch.bool)
         if hid is not None:
-            rows[:, 3 * P + torch.arange(hid[0].numel()), hid[0]] = hid[2] * de[hid[0]]
-        if rows.shape[1] < D and torch.allclose(dres, dres[0].expand_as(dres)):
-            V = torch.linalg.qr(rows.transpose(1, 2)).Q  # (T, D, r)
+            full[hid[0]] = True
+        if torch.allclose(dres, dres[0].expand_as(dres)):
+            V = terms_kin(terms).residual_basis(de, full)  # (T, D, r)
             Ce = C @ V
         else:
             Ce = C
