@@ -273,7 +273,8 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
 
 def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
                 frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions, hidden: Any = None):
-    """Joint L-BFGS of one window's latents and transforms; returns (z, R, t, per-frame objective)."""
+    """Joint L-BFGS (or ``SequenceOptions.solver="lm"``: :func:`estimators.sequence_lm.lm_window`) of one
+    window's latents and transforms; returns (z, R, t, per-frame objective)."""
     from .alignment import sum3
     from .fit_problem import StageProblem
     from .robust import rho
@@ -285,14 +286,8 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     prob = StageProblem(fitter, dec, frames, R0)
     rows = torch.arange(n_fr)
     x = prob.pack(zw, t0).detach().requires_grad_(True)
-    ref_var = {}
     with torch.no_grad():
-        lat0 = dec.all_latents(zw)
-        for n, mf in means.items() if so.dynamics_weight > 0 else ():  # weight 0: no dynamics term at all
-            if n_fr > mf.order and so.dynamics_variance == "reference":
-                _, ref_var[n] = mf.dyn.predict(mf.post, _inputs(lat0[n].to(mf.post.Z.dtype), mf.order, dt)[0])
-            elif n_fr > mf.order:
-                ref_var[n] = torch.zeros(n_fr - mf.order, dtype=fitter.dtype)
+        ref_var = _reference_variances(means, dec.all_latents(zw), so, fitter.dtype)
 
     y, w = fitter.y[frames], fitter.w[frames]
     opt = fitter.opt
@@ -362,6 +357,20 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         xs = x.detach() if math.isfinite(f1) and f1 <= f0 else prob.pack(zw, t0)
         f, _, z, R, t = per_frame(xs)
         return z, R, t, f
+
+
+def _reference_variances(means: dict[str, _DynamicsMean], lat0: dict[str, torch.Tensor], so: SequenceOptions,
+                         dtype: torch.dtype) -> dict[str, torch.Tensor]:
+    """Each dynamics node's step variance held fixed in a window (``SequenceOptions.dynamics_variance``) at
+    the window's start latents ``lat0``; none for ``dynamics_weight=0`` (no dynamics term at all)."""
+    ref_var, dt = {}, 1.0 / so.fps
+    for n, mf in means.items() if so.dynamics_weight > 0 else ():
+        n_fr = lat0[n].shape[0]
+        if n_fr > mf.order and so.dynamics_variance == "reference":
+            _, ref_var[n] = mf.dyn.predict(mf.post, _inputs(lat0[n].to(mf.post.Z.dtype), mf.order, dt)[0])
+        elif n_fr > mf.order:
+            ref_var[n] = torch.zeros(n_fr - mf.order, dtype=dtype)
+    return ref_var
 
 
 class _DynamicsMean:

@@ -7,8 +7,12 @@ parent's GP mean over the parent's fixed predictive standard deviation, the feat
 prior standard deviation) and the hidden-leaf penalty's; over time the velocity and acceleration of the
 points and the second differences of the translation and rotation. Those couple frames ``k`` and
 ``k +- 1, k +- 2`` only, so the Gauss-Newton normal equations ``H d = -g`` are block-banded (blocks of
-the ``n`` variables of a frame, two blocks either side of the diagonal): a damped step costs one banded
-Cholesky (:func:`scipy.linalg.cholesky_banded`) of ``T n`` unknowns with ``3 n - 1`` super-diagonals.
+the variables of a frame, two blocks either side of the diagonal): a damped step costs one block Cholesky
+(:func:`block_banded_solve`), ``O(T m^3)``. The feature residual (a value per feature column) enters the
+points only through each joint's rotation rate (3 directions of a 6D rotation's 6 columns) and the height;
+in its other directions the objective is its isotropic prior alone (unless the hidden-leaf penalty sees
+them), solved in closed form, so a frame's block has ``m`` = latents + 3 per joint + 1 + 4 variables
+instead of latents + columns + 4.
 
 The Jacobians of a frame's quantities with respect to its own variables are analytic: the RBF GP means'
 (:class:`estimators.decoding.GPMean`'s factors), forward kinematics' (a point moves with joint ``j``'s local
@@ -196,7 +200,7 @@ class Linearisation:
         diag = torch.diagonal(self.H0, dim1=1, dim2=2)
         H0 = self.H0 + torch.diag_embed(torch.full_like(diag, lam) + 1e-9 * diag)
         d = block_banded_solve(H0, self.H1, self.H2, -self.g)
-        pred = _model_decrease(self, d)
+        pred = 0.5 * float(lam * (d * d).sum() - (self.g * d).sum())  # -(g.d + d.H d / 2) at (H + lam) d = -g
         if self.V is None:
             return d, pred
         r = self.V.shape[2]
@@ -239,32 +243,24 @@ def _band_apply(q: tuple[torch.Tensor, ...], c: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def linearise(terms: WindowTerms, z: dict[str, torch.Tensor], R: torch.Tensor, t: torch.Tensor) -> Linearisation:
-    """The Gauss-Newton blocks of the window at latents ``z``, rotations ``R`` (T, 3, 3), translations ``t``
-    (T, 3), in the optimiser's units of ``terms.prob`` with the rotation increment at zero."""
+def _latents(terms: WindowTerms, z: dict[str, torch.Tensor], nlat: int):
+    """Every node's latent (T, q), its Jacobian (T, q, nlat) in the optimiser's units, and each internal
+    node's GP mean of its children (T, sum q) with its Jacobian (T, sum q, q)."""
     prob = terms.prob
-    fitter, dec, opt = prob.f, prob.decoder, prob.f.opt
-    dtype = fitter.dtype
-    T = t.shape[0]
-    nlat = sum(q for k, q in prob.dims.items() if k != "residual")  # the nodes' latents come first
-    if "residual" in prob.dims and list(prob.dims)[-1] != "residual":
-        raise RuntimeError("internal error: the feature residual must be the last latent group")
-    offs, o = {}, 0
-    for k, q in prob.dims.items():
-        offs[k] = o
-        o += q
-    # latents of every node and their Jacobians (T, q, nlat) in optimiser units
+    dec, dtype = prob.decoder, prob.f.dtype
+    T = next(iter(z.values())).shape[0]
     lat = dec.all_latents(z)
-    dlat = {}
-    for k in prob.dims:
+    dlat, o = {}, 0
+    for k, q in prob.dims.items():
         if k != "residual":
-            J = torch.zeros(T, prob.dims[k], nlat, dtype=dtype)
-            J[:, range(prob.dims[k]), range(offs[k], offs[k] + prob.dims[k])] = prob.zs[k].to(dtype)
+            J = torch.zeros(T, q, nlat, dtype=dtype)
+            J[:, range(q), range(o, o + q)] = prob.zs[k].to(dtype)
             dlat[k] = J
+        o += q
     means, Jm = {}, {}
     spec = dec.model.spec
     for n in dec.order:  # top-down: a node's Jacobian before its children's
-        if n in spec.leaves or not spec[n].children:
+        if not spec[n].children:
             continue
         m, Jn = _gp_mean_jacobian(dec.means[n], lat[n].to(dtype))
         means[n], Jm[n] = m, Jn
@@ -274,98 +270,19 @@ def linearise(terms: WindowTerms, z: dict[str, torch.Tensor], R: torch.Tensor, t
             if c not in dlat:  # not free: follows its parent's mean
                 dlat[c] = Jn[:, s:s + qc] @ dlat[n]
             s += qc
-    # features: their Jacobian in the latents (T, D, nlat); the residual's is diagonal
-    scale = dec._scale.to(dtype)
-    D = dec.num_columns
-    dFl = torch.zeros(T, D, nlat, dtype=dtype)
-    for leaf in spec.leaves:
-        cols = dec.model.leaf_columns(leaf)
-        _, Jl = _gp_mean_jacobian(dec.means[leaf], lat[leaf].to(dtype))
-        dFl[:, cols] += (scale[cols][None, :, None] * Jl) @ dlat[leaf]
-    has_e = "residual" in prob.dims
-    de = scale * prob.zs["residual"].to(dtype) if has_e else None  # (D,) d features / d residual variable
-    with torch.no_grad():
-        F = dec.features(z).to(dtype)
-    pts, dP = terms_kin(terms)(F)  # (T, P, 3), (T, P, 3, D)
-    P = pts.shape[1]
-    cam = pts @ R.transpose(-1, -2) + t[:, None, :]
-    RdP = torch.einsum("txy,tpyd->tpxd", R, dP).reshape(T, 3 * P, D)
-    hid = None
-    if terms.hidden is not None:
-        hc, rh, sh = terms.hidden.residuals(F, terms.frames)  # (nh,), (T, nh), (T, nh)
-        hid = (hc, rh, sh) if hc.numel() else None
-    # the residual's directions that matter: an orthonormal basis V (T, D, r) of what the points and the
-    # hidden-leaf penalty see; elsewhere its prior alone (isotropic in the optimiser's units)
-    V = None
-    if has_e:
-        dres = prob.zs["residual"].to(dtype) / dec._res_var.to(dtype).sqrt()
-        C = RdP * de
-        full = torch.zeros(D, dtype=torch.bool)
-        if hid is not None:
-            full[hid[0]] = True
-        if torch.allclose(dres, dres[0].expand_as(dres)):
-            V = terms_kin(terms).residual_basis(de, full)  # (T, D, r)
-            Ce = C @ V
-        else:
-            Ce = C
-        r = Ce.shape[2]
-    else:
-        r = 0
-    m = nlat + r + prob.nrot + 3
-    r0 = nlat + r
-    dcam = torch.zeros(T, 3 * P, m, dtype=dtype)
-    dcam[:, :, :nlat] = RdP @ dFl
-    if has_e:
-        dcam[:, :, nlat:r0] = Ce
-    dcam = dcam.reshape(T, P, 3, m)
-    u = fitter.u.to(dtype)
-    axes = u[None] if prob.nrot == 1 else torch.eye(3, dtype=dtype)
-    rel = cam - t[:, None, :]
-    for k in range(prob.nrot):  # rotation increment about axes[k], at zero: d c = r_scale axes[k] x (c - t)
-        dcam[..., r0 + k] = fitter.r_scale * torch.cross(axes[k].expand_as(rel), rel, dim=-1)
-    for a in range(3):
-        dcam[:, :, a, r0 + prob.nrot + a] = fitter.t_scale
-    # channels with a temporal (and the data's diagonal) weight: points (3P), rotation (9), translation (3)
-    dRm = torch.zeros(T, 9, m, dtype=dtype)
-    for k in range(prob.nrot):
-        dRm[:, :, r0 + k] = (fitter.r_scale * _skew(axes[k]) @ R).reshape(T, 9)
-    dT = torch.zeros(T, 3, m, dtype=dtype)
-    dT[:, range(3), range(r0 + prob.nrot, r0 + prob.nrot + 3)] = fitter.t_scale
-    Gm = torch.cat([dcam.reshape(T, 3 * P, m), dRm, dT], 1)  # (T, C, m)
-    ch = torch.cat([cam.reshape(T, 3 * P), R.reshape(T, 9), t], 1)  # (T, C)
-    sig2 = (fitter.sigma.to(dtype) ** 2).repeat(P)  # (3P,) per point and axis
-    C_ = ch.shape[1]
-    a_ = torch.zeros(C_, dtype=dtype)
-    b_ = torch.zeros(C_, dtype=dtype)
-    a_[:3 * P] = terms.smooth / sig2
-    if terms.joint_accel > 0:
-        b_[:3 * P] = 1.0 / (terms.joint_accel * terms.dt**2) ** 2
-    b_[3 * P:3 * P + 9] = 1.0 / terms.rot_accel**2
-    b_[3 * P + 9:] = 1.0 / terms.accel**2
-    q = _temporal_weights(T, a_, b_)
-    grad_ch = _band_apply(q, ch)
-    f_model = 0.5 * float((ch * grad_ch).sum())
-    # data: IRLS weights at this point
-    y, w = fitter.y[terms.frames].to(dtype), fitter.w[terms.frames].to(dtype)
-    res = (cam - y) / fitter.sigma.to(dtype)
-    s = (res * res).sum(-1)
-    wi = w * irls_weight(s, opt.loss, opt.loss_scale)  # (T, P)
-    wd = (wi[..., None] / fitter.sigma.to(dtype) ** 2).reshape(T, 3 * P)
-    q0 = q[0].clone()
-    q0[:, :3 * P] += wd
-    grad_ch[:, :3 * P] += wd * (cam - y).reshape(T, 3 * P)
-    f_model += 0.5 * float((wi * s).sum())
-    H0 = Gm.transpose(1, 2) @ (q0[..., None] * Gm)
-    H1 = Gm[:-1].transpose(1, 2) @ (q[1][..., None] * Gm[1:])
-    H2 = Gm[:-2].transpose(1, 2) @ (q[2][..., None] * Gm[2:])
-    g = (Gm.transpose(1, 2) @ grad_ch[..., None])[..., 0]
-    # the tree prior's residuals (latent slots) and the feature residual's (diagonal)
-    pw = opt.prior_weight
+    return lat, dlat, means, Jm
+
+
+def _prior_residuals(terms: WindowTerms, z: dict, lat: dict, dlat: dict, means: dict, Jm: dict):
+    """The tree prior's residuals (T, k) and their Jacobian (T, k, nlat) (``0.5 |r|^2`` per frame, before
+    ``prior_weight``): the root's latent, every child's latent minus its parent's mean over the parent's
+    fixed predictive standard deviation (``free="all"``); None when there are none."""
+    dec = terms.prob.decoder
+    spec, dtype = dec.model.spec, terms.prob.f.dtype
     rp, Jp = [], []
-    root = dec.root
     if spec.root_prior != "none":
-        rp.append(lat[root])
-        Jp.append(dlat[root])
+        rp.append(lat[dec.root])
+        Jp.append(dlat[dec.root])
     if dec.free == "all":
         for n in dec.internal:
             sd = dec._variance(n, z[n]).to(dtype).sqrt()[:, None]
@@ -375,13 +292,127 @@ def linearise(terms: WindowTerms, z: dict[str, torch.Tensor], R: torch.Tensor, t
                 rp.append((lat[c] - means[n][:, s0:s0 + qc]) / sd)
                 Jp.append((dlat[c] - Jm[n][:, s0:s0 + qc] @ dlat[n]) / sd[..., None])
                 s0 += qc
-    if rp:
-        r_p, J_p = torch.cat(rp, 1), torch.cat(Jp, 1)
+    return (torch.cat(rp, 1), torch.cat(Jp, 1)) if rp else None
+
+
+def _channel_jacobian(terms: WindowTerms, cam: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                      dcam_x: torch.Tensor, r0: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The channels with a temporal weight, points (3P), rotation (9), translation (3): values (T, C) and
+    Jacobian (T, C, m); ``dcam_x`` (T, 3P, m) the points' Jacobian in the latents and the residual's basis,
+    ``r0`` the first transform column (the rotation increment about the up axis, or 3 axes, at zero)."""
+    prob, f = terms.prob, terms.prob.f
+    T, P, _ = cam.shape
+    m, dtype = dcam_x.shape[2], cam.dtype
+    dcam = dcam_x.reshape(T, P, 3, m)
+    axes = f.u.to(dtype)[None] if prob.nrot == 1 else torch.eye(3, dtype=dtype)
+    rel = cam - t[:, None, :]
+    dRm = torch.zeros(T, 9, m, dtype=dtype)
+    for k in range(prob.nrot):  # d c = r_scale axes[k] x (c - t), d R = r_scale [axes[k]]x R
+        dcam[..., r0 + k] = f.r_scale * torch.cross(axes[k].expand_as(rel), rel, dim=-1)
+        dRm[:, :, r0 + k] = (f.r_scale * _skew(axes[k]) @ R).reshape(T, 9)
+    dT = torch.zeros(T, 3, m, dtype=dtype)
+    for a in range(3):
+        dcam[:, :, a, r0 + prob.nrot + a] = f.t_scale
+        dT[:, a, r0 + prob.nrot + a] = f.t_scale
+    return torch.cat([cam.reshape(T, 3 * P), R.reshape(T, 9), t], 1), torch.cat([dcam.reshape(T, 3 * P, m), dRm, dT], 1)
+
+
+def _channel_weights(terms: WindowTerms, T: int, P: int) -> tuple[torch.Tensor, ...]:
+    """The banded temporal precision of the channels (:func:`_channel_jacobian`'s), :func:`_temporal_weights`."""
+    f = terms.prob.f
+    dtype = f.dtype
+    C = 3 * P + 12
+    a = torch.zeros(C, dtype=dtype)
+    b = torch.zeros(C, dtype=dtype)
+    a[:3 * P] = terms.smooth / (f.sigma.to(dtype) ** 2).repeat(P)
+    if terms.joint_accel > 0:
+        b[:3 * P] = 1.0 / (terms.joint_accel * terms.dt**2) ** 2
+    b[3 * P:3 * P + 9] = 1.0 / terms.rot_accel**2
+    b[3 * P + 9:] = 1.0 / terms.accel**2
+    return _temporal_weights(T, a, b)
+
+
+def _data_term(terms: WindowTerms, cam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """The data term at the points ``cam`` (T, P, 3) with its IRLS weights there: the weights of the point
+    channels (T, 3P), their gradient (T, 3P) and the weighted sum of squares."""
+    f = terms.prob.f
+    dtype = cam.dtype
+    T, P, _ = cam.shape
+    y, w = f.y[terms.frames].to(dtype), f.w[terms.frames].to(dtype)
+    res = (cam - y) / f.sigma.to(dtype)
+    s = (res * res).sum(-1)
+    wi = w * irls_weight(s, f.opt.loss, f.opt.loss_scale)  # (T, P)
+    wd = (wi[..., None] / f.sigma.to(dtype) ** 2).reshape(T, 3 * P)
+    return wd, wd * (cam - y).reshape(T, 3 * P), 0.5 * float((wi * s).sum())
+
+
+def _normal_blocks(Gm: torch.Tensor, q: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+    """``G^T Q G``'s blocks (diagonal, first and second off-diagonal) for channel Jacobians ``Gm`` (T, C, m)
+    and the banded per-channel precision ``q``; the products in float32 (half the time; the step is only a
+    proposal: the true objective decides), returned in ``Gm``'s dtype."""
+    G = Gm.to(torch.float32)
+    q32 = [x.to(torch.float32)[..., None] for x in q]
+    return ((G.transpose(1, 2) @ (q32[0] * G)).to(Gm.dtype),
+            (G[:-1].transpose(1, 2) @ (q32[1] * G[1:])).to(Gm.dtype),
+            (G[:-2].transpose(1, 2) @ (q32[2] * G[2:])).to(Gm.dtype))
+
+
+def linearise(terms: WindowTerms, z: dict[str, torch.Tensor], R: torch.Tensor, t: torch.Tensor) -> Linearisation:
+    """The Gauss-Newton blocks of the window at latents ``z``, rotations ``R`` (T, 3, 3), translations ``t``
+    (T, 3), in the optimiser's units of ``terms.prob`` with the rotation increment at zero."""
+    prob = terms.prob
+    dec, opt = prob.decoder, prob.f.opt
+    dtype, T, D = prob.f.dtype, t.shape[0], dec.num_columns
+    nlat = sum(q for k, q in prob.dims.items() if k != "residual")  # the nodes' latents come first
+    if "residual" in prob.dims and list(prob.dims)[-1] != "residual":
+        raise RuntimeError("internal error: the feature residual must be the last latent group")
+    lat, dlat, means, Jm = _latents(terms, z, nlat)
+    scale = dec._scale.to(dtype)
+    dFl = torch.zeros(T, D, nlat, dtype=dtype)  # the features' Jacobian in the latents
+    for leaf in dec.model.spec.leaves:
+        cols = dec.model.leaf_columns(leaf)
+        _, Jl = _gp_mean_jacobian(dec.means[leaf], lat[leaf].to(dtype))
+        dFl[:, cols] += (scale[cols][None, :, None] * Jl) @ dlat[leaf]
+    has_e, F, kin = "residual" in prob.dims, dec.features(z).to(dtype), terms_kin(terms)
+    pts, dP = kin(F)  # (T, P, 3), (T, P, 3, D)
+    P = pts.shape[1]
+    cam = pts @ R.transpose(-1, -2) + t[:, None, :]
+    RdP = torch.einsum("txy,tpyd->tpxd", R, dP).reshape(T, 3 * P, D)
+    hid = None if terms.hidden is None else terms.hidden.residuals(F, terms.frames)  # (nh,), (T, nh) x 2
+    hid = hid if hid is not None and hid[0].numel() else None
+    V, r = None, 0
+    if has_e:  # the residual in the basis V of the directions the points (and the hidden penalty) see
+        de = scale * prob.zs["residual"].to(dtype)  # d features / d residual variable
+        dres = prob.zs["residual"].to(dtype) / dec._res_var.to(dtype).sqrt()
+        full = torch.isin(torch.arange(D), hid[0] if hid is not None else torch.zeros(0, dtype=torch.int64))
+        if torch.allclose(dres, dres[0].expand_as(dres)):
+            V = kin.residual_basis(de, full)  # (T, D, r)
+        r = D if V is None else V.shape[2]
+    r0 = nlat + r
+    dcam_x = torch.zeros(T, 3 * P, r0 + prob.nrot + 3, dtype=dtype)
+    dcam_x[:, :, :nlat] = RdP @ dFl
+    if has_e:
+        dcam_x[:, :, nlat:r0] = RdP * de if V is None else (RdP * de) @ V
+    ch, Gm = _channel_jacobian(terms, cam, R, t, dcam_x, r0)
+    q = _channel_weights(terms, T, P)
+    grad_ch = _band_apply(q, ch)
+    f_model = 0.5 * float((ch * grad_ch).sum())
+    wd, gd, f_data = _data_term(terms, cam)
+    q0 = q[0].clone()
+    q0[:, :3 * P] += wd
+    grad_ch[:, :3 * P] += gd
+    f_model += f_data
+    H0, H1, H2 = _normal_blocks(Gm, (q0, q[1], q[2]))
+    g = (Gm.transpose(1, 2) @ grad_ch[..., None])[..., 0]
+    pw = opt.prior_weight
+    pr = _prior_residuals(terms, z, lat, dlat, means, Jm)
+    if pr is not None:
+        r_p, J_p = pr
         H0[:, :nlat, :nlat] += pw * J_p.transpose(1, 2) @ J_p
         g[:, :nlat] += pw * (J_p.transpose(1, 2) @ r_p[..., None])[..., 0]
         f_model += 0.5 * pw * float((r_p * r_p).sum())
     g_null, h_null = None, 0.0
-    if has_e:
+    if has_e:  # the residual's prior
         e = z["residual"].to(dtype) / dec._res_var.to(dtype).sqrt()
         ge = pw * dres * e  # (T, D)
         f_model += 0.5 * pw * float((e * e).sum())
@@ -395,15 +426,13 @@ def linearise(terms: WindowTerms, z: dict[str, torch.Tensor], R: torch.Tensor, t
             gr = (V.transpose(1, 2) @ ge[..., None])[..., 0]
             g[:, nlat:r0] += gr
             g_null = ge - (V @ gr[..., None])[..., 0]
-    if hid is not None:
+    if hid is not None:  # the hidden-leaf penalty: residuals of features
         hc, rh, sh = hid
-        Jh = torch.zeros(T, hc.numel(), m, dtype=dtype)
+        Jh = torch.zeros(T, hc.numel(), Gm.shape[2], dtype=dtype)
         Jh[:, :, :nlat] = sh[..., None] * dFl[:, hc]
         if has_e:
-            if V is None:
-                Jh[:, torch.arange(hc.numel()), nlat + hc] = sh * de[hc]
-            else:
-                Jh[:, :, nlat:r0] = (sh * de[hc])[..., None] * V[:, hc]
+            Jh[:, :, nlat:r0] = torch.diag_embed(sh * de[hc]) @ (torch.eye(D, dtype=dtype)[hc] if V is None
+                                                                   else V[:, hc])
         H0 += Jh.transpose(1, 2) @ Jh
         g += (Jh.transpose(1, 2) @ rh[..., None])[..., 0]
         f_model += 0.5 * float((rh * rh).sum())
@@ -480,18 +509,6 @@ def _apply(prob: Any, z: dict[str, torch.Tensor], R: torch.Tensor, t: torch.Tens
     w = d[:, o:o + prob.nrot] * f.r_scale
     dR = axis_angle_to_matrix(w * f.u.to(d.dtype) if prob.nrot == 1 else w)
     return out, dR @ R, t + d[:, o + prob.nrot:o + prob.nrot + 3] * f.t_scale
-
-
-def _model_decrease(lin: Linearisation, d: torch.Tensor) -> float:
-    """``-(g.d + d.H d / 2)``: the decrease the Gauss-Newton model predicts for the step ``d``."""
-    Hd = (lin.H0 @ d[..., None])[..., 0]
-    if d.shape[0] >= 2:
-        Hd[:-1] += (lin.H1 @ d[1:, :, None])[..., 0]
-        Hd[1:] += (lin.H1.transpose(1, 2) @ d[:-1, :, None])[..., 0]
-    if d.shape[0] >= 3:
-        Hd[:-2] += (lin.H2 @ d[2:, :, None])[..., 0]
-        Hd[2:] += (lin.H2.transpose(1, 2) @ d[:-2, :, None])[..., 0]
-    return float(-(lin.g * d).sum() - 0.5 * (d * Hd).sum())
 
 
 def lm_window(terms: WindowTerms, objective: Callable[..., torch.Tensor], z: dict[str, torch.Tensor],
