@@ -199,7 +199,10 @@ class Linearisation:
         the decrease the Gauss-Newton model predicts for it (``(H + lam I) d = -g``)."""
         diag = torch.diagonal(self.H0, dim1=1, dim2=2)
         H0 = self.H0 + torch.diag_embed(torch.full_like(diag, lam) + 1e-9 * diag)
-        d = block_banded_solve(H0, self.H1, self.H2, -self.g)
+        try:  # the factor in float32 with a refinement step (faster); float64 where float32 fails
+            d = block_banded_solve(H0, self.H1, self.H2, -self.g, torch.float32)
+        except np.linalg.LinAlgError:
+            d = block_banded_solve(H0, self.H1, self.H2, -self.g)
         pred = 0.5 * float(lam * (d * d).sum() - (self.g * d).sum())  # -(g.d + d.H d / 2) at (H + lam) d = -g
         if self.V is None:
             return d, pred
@@ -448,19 +451,45 @@ def terms_kin(terms: WindowTerms) -> _Kinematics:
     return kin
 
 
-def block_banded_solve(H0: torch.Tensor, H1: torch.Tensor, H2: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+def block_banded_solve(H0: torch.Tensor, H1: torch.Tensor, H2: torch.Tensor, rhs: torch.Tensor,
+                       factor_dtype: torch.dtype | None = None) -> torch.Tensor:
     """Solve ``H x = rhs`` for the symmetric positive definite block-pentadiagonal ``H`` with diagonal blocks
     ``H0`` (T, n, n), blocks ``(k, k+1)`` ``H1`` (T-1, n, n) and ``(k, k+2)`` ``H2`` (T-2, n, n); ``rhs``
     (T, n). A block Cholesky ``H = L L^T`` (``L`` block lower-banded, two blocks below the diagonal), one
-    frame at a time: ``O(T n^3)``.
+    frame at a time: ``O(T n^3)``. ``factor_dtype`` (e.g. float32, faster): the factor's dtype, followed by
+    one step of iterative refinement in ``rhs``'s dtype.
 
     Raises
     ------
     numpy.linalg.LinAlgError
-        ``H`` is not positive definite (the frame whose block failed).
+        ``H`` is not positive definite in ``factor_dtype`` (the frame whose block failed).
     """
-    T = rhs.shape[0]
-    Ld, L1, L2 = [], [None] * T, [None] * T  # L1[k] = L_{k,k-1}, L2[k] = L_{k,k-2}
+    fd = factor_dtype or rhs.dtype
+    fac = _block_cholesky(H0.to(fd), H1.to(fd), H2.to(fd))
+    x = _block_substitute(fac, rhs.to(fd)).to(rhs.dtype)
+    if fd != rhs.dtype:
+        x = x + _block_substitute(fac, (rhs - _block_matvec(H0, H1, H2, x)).to(fd)).to(rhs.dtype)
+    return x
+
+
+def _block_matvec(H0: torch.Tensor, H1: torch.Tensor, H2: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``H x`` for the blocks of :func:`block_banded_solve` and ``x`` (T, n)."""
+    out = (H0 @ x[..., None])[..., 0]
+    if x.shape[0] >= 2:
+        out[:-1] += (H1 @ x[1:, :, None])[..., 0]
+        out[1:] += (H1.transpose(1, 2) @ x[:-1, :, None])[..., 0]
+    if x.shape[0] >= 3:
+        out[:-2] += (H2 @ x[2:, :, None])[..., 0]
+        out[2:] += (H2.transpose(1, 2) @ x[:-2, :, None])[..., 0]
+    return out
+
+
+def _block_cholesky(H0: torch.Tensor, H1: torch.Tensor, H2: torch.Tensor) -> tuple[list, list, list]:
+    """The blocks ``L_kk``, ``L_{k,k-1}``, ``L_{k,k-2}`` of :func:`block_banded_solve`'s factor."""
+    T = H0.shape[0]
+    Ld: list = []
+    L1: list = [None] * T
+    L2: list = [None] * T
 
     def rsolve(Lkk: torch.Tensor, X: torch.Tensor) -> torch.Tensor:  # X L^-T
         return torch.linalg.solve_triangular(Lkk.mT, X, upper=True, left=False)
@@ -480,7 +509,14 @@ def block_banded_solve(H0: torch.Tensor, H1: torch.Tensor, H2: torch.Tensor, rhs
         if int(info) != 0:
             raise np.linalg.LinAlgError(f"the block-banded matrix is not positive definite (frame {k})")
         Ld.append(Lkk)
-    y = []
+    return Ld, L1, L2
+
+
+def _block_substitute(fac: tuple[list, list, list], rhs: torch.Tensor) -> torch.Tensor:
+    """``(L L^T)^-1 rhs`` for the factor of :func:`_block_cholesky` and ``rhs`` (T, n)."""
+    Ld, L1, L2 = fac
+    T = rhs.shape[0]
+    y: list = []
     for k in range(T):
         b = rhs[k].clone()
         if k >= 1:

@@ -79,8 +79,11 @@ def test_block_banded_solve_matches_a_dense_solve():
     H1 = torch.stack([blocks[k, k + 1] for k in range(T - 1)])
     H2 = torch.stack([blocks[k, k + 2] for k in range(T - 2)])
     b = torch.randn(T, n, generator=g, dtype=torch.float64)
+    want = torch.linalg.solve(H, b.reshape(-1))
     x = LM.block_banded_solve(H0, H1, H2, b)
-    assert torch.allclose(x.reshape(-1), torch.linalg.solve(H, b.reshape(-1)), atol=1e-10)
+    assert torch.allclose(x.reshape(-1), want, atol=1e-10)
+    x32 = LM.block_banded_solve(H0, H1, H2, b, torch.float32)  # a float32 factor, refined once in float64
+    assert x32.dtype == torch.float64 and torch.allclose(x32.reshape(-1), want, atol=1e-9)
     with pytest.raises(np.linalg.LinAlgError, match="positive definite"):
         LM.block_banded_solve(-H0, H1, H2, b)
 
