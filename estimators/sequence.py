@@ -59,7 +59,7 @@ class SequenceOptions:
     seconds for the dog models). ``dynamics_weight``: multiplies the dynamics' log density. ``accel``:
     scale (m / frame^2) of the translation's second difference; ``rot_accel``: of the rotation's
     (Frobenius, per frame^2). ``window``, ``overlap``: frames per window and shared by consecutive windows.
-    ``iters``: L-BFGS iterations per window. ``init``: FitOptions overrides of the per-frame start.
+    ``iters``: per window, L-BFGS iterations (None: 100) or LM linearisations (None: 10). ``init``: FitOptions overrides of the per-frame start.
     ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none), a weak
     prior against the jitter of what the dynamics do not cover (nodes without dynamics, the residual).
     The defaults were chosen on windows of training clips (bench/RESULTS.md, "whole-clip fitting with learnt
@@ -75,12 +75,11 @@ class SequenceOptions:
     ``start``: the windows' start, ``"starts"`` (the per-frame multi-start) or ``"encoder"`` (the model's
     dog encoder, ``fit_to_joints(..., init="encoder", refine=start_refine)``; needs a model file with an
     encoder). ``history``: the windows' L-BFGS memory.
-    ``solver``: the windows' optimiser, ``"lbfgs"`` (``iters`` iterations of torch's L-BFGS) or ``"lm"``
+    ``solver``: the windows' optimiser, ``"lbfgs"`` (``iters`` iterations of torch's L-BFGS), ``"lm"``
     (Levenberg-Marquardt on the Gauss-Newton normal equations, block-banded over time,
-    :mod:`estimators.sequence_lm`; ``iters`` linearisations at most; no dynamics term).
-    ``hidden_prior``: None, or an :class:`estimators.temporal_prior.HiddenLeafPrior` (the temporal
-    conditional of the training clips): targets for hidden leaves' features, a penalty in the window
-    objective (``mode="penalty"``) or the leaves' columns set to them after the windows (``"replace"``).
+    :mod:`estimators.sequence_lm`; ``iters`` linearisations at most; no dynamics term) or ``"auto"``
+    (default): ``"lm"`` without a dynamics term (``dynamics_weight=0``), else ``"lbfgs"``. LM was chosen on
+    the training windows (bench/RESULTS.md, "a converged window solver").
     """
 
     fps: float = 30.0
@@ -90,7 +89,7 @@ class SequenceOptions:
     joint_accel: float = 9.0
     window: int = 150
     overlap: int = 30
-    iters: int = 100
+    iters: int | None = None
     smoothness: float = 1.0
     init: tuple[tuple[str, Any], ...] = ()
     dynamics_variance: str = "reference"
@@ -98,7 +97,19 @@ class SequenceOptions:
     start_refine: int = 10
     history: int = 20
     hidden_prior: Any = None
-    solver: str = "lbfgs"
+    solver: str = "auto"
+
+    @property
+    def window_iters(self) -> int:
+        """``iters``, or the solver's default (L-BFGS 100, LM 10)."""
+        return self.iters if self.iters is not None else (10 if self.window_solver == "lm" else 100)
+
+    @property
+    def window_solver(self) -> str:
+        """The windows' optimiser, ``"lbfgs"`` or ``"lm"`` (``solver`` with ``"auto"`` resolved)."""
+        if self.solver == "auto":
+            return "lm" if self.dynamics_weight == 0 else "lbfgs"
+        return self.solver
 
     @classmethod
     def from_mapping(cls, d: Any) -> SequenceOptions:
@@ -118,8 +129,8 @@ class SequenceOptions:
             raise ValueError(f"fps must be positive, got {out.fps}")
         if out.dynamics_weight < 0 or not out.accel > 0 or not out.rot_accel > 0:
             raise ValueError("dynamics_weight must be >= 0, accel and rot_accel positive")
-        if out.smoothness < 0 or out.joint_accel < 0 or out.iters < 1:
-            raise ValueError("smoothness and joint_accel must be >= 0, iters >= 1")
+        if out.smoothness < 0 or out.joint_accel < 0 or (out.iters is not None and out.iters < 1):
+            raise ValueError("smoothness and joint_accel must be >= 0, iters >= 1 (or None)")
         if out.dynamics_variance not in ("noise", "reference"):
             raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
         if out.start not in ("starts", "encoder"):
@@ -128,8 +139,8 @@ class SequenceOptions:
             raise ValueError(f"start_refine must be an integer >= 0, got {out.start_refine!r}")
         if isinstance(out.history, bool) or not isinstance(out.history, int) or out.history < 1:
             raise ValueError(f"history must be an integer >= 1, got {out.history!r}")
-        if out.solver not in ("lbfgs", "lm"):
-            raise ValueError(f"solver must be 'lbfgs' or 'lm', got {out.solver!r}")
+        if out.solver not in ("auto", "lbfgs", "lm"):
+            raise ValueError(f"solver must be 'auto', 'lbfgs' or 'lm', got {out.solver!r}")
         if out.solver == "lm" and out.dynamics_weight > 0:
             raise ValueError("solver='lm' has no dynamics term: use dynamics_weight=0 or solver='lbfgs'")
         if out.window < 3 or not 0 <= out.overlap < out.window:
@@ -329,16 +340,16 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     def objective(v: torch.Tensor) -> torch.Tensor:
         return objective_zrt(*prob.unpack(v, rows))
 
-    if so.solver == "lm":
+    if so.window_solver == "lm":
         from .sequence_lm import WindowTerms, lm_window
 
         terms = WindowTerms(prob, frames, smooth, so.joint_accel, so.accel, so.rot_accel, dt, hidden)
         with torch.no_grad():
             z, R, t = prob.unpack(x.detach(), rows)
-            z, R, t = lm_window(terms, objective_zrt, z, R, t, iters=so.iters)
+            z, R, t = lm_window(terms, objective_zrt, z, R, t, iters=so.window_iters)
             return z, R, t, per_frame_zrt(z, R, t)[0]
 
-    lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.iters, max_eval=int(so.iters * 1.5),
+    lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.window_iters, max_eval=int(so.window_iters * 1.5),
                               history_size=so.history, line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
 
     def closure() -> torch.Tensor:

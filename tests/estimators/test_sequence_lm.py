@@ -112,7 +112,7 @@ def test_lm_reaches_an_objective_no_worse_than_lbfgs(tiny_model, clip, monkeypat
     fit_sequence(tiny_model, clip, options=_options(solver="lm", iters=15), start=start)
     objective = seen["objective"]
     f_lm = seen["stats"]["objective"][-1]
-    res = fit_sequence(tiny_model, clip, options=_options(iters=100), start=start)
+    res = fit_sequence(tiny_model, clip, options=_options(solver="lbfgs", iters=100), start=start)
     dims = seen["terms"].prob.dims
     z = {k: torch.as_tensor(res.latents[k], dtype=torch.float64) for k in dims}
     with torch.no_grad():
@@ -143,7 +143,12 @@ def test_hidden_penalty_residual_form():
 
 def test_solver_options_are_checked():
     assert SequenceOptions.from_mapping({"solver": "lm"}).solver == "lm"
-    assert SequenceOptions().solver == "lbfgs"
+    assert SequenceOptions().window_solver == "lm" and SequenceOptions().window_iters == 10  # "auto"
+    assert SequenceOptions(dynamics_weight=1.0).window_solver == "lbfgs"  # a dynamics term: L-BFGS
+    assert SequenceOptions(solver="lbfgs").window_iters == 100 and SequenceOptions(solver="lm").window_iters == 10
+    assert SequenceOptions(solver="lm", iters=3).window_iters == 3
+    with pytest.raises(ValueError, match="iters"):
+        SequenceOptions.from_mapping({"solver": "lm", "iters": 0})
     with pytest.raises(ValueError, match="solver must be"):
         SequenceOptions.from_mapping({"solver": "newton"})
     with pytest.raises(ValueError, match="no dynamics term"):
