@@ -60,7 +60,8 @@ class SequenceOptions:
     scale (m / frame^2) of the translation's second difference; ``rot_accel``: of the rotation's
     (Frobenius, per frame^2). ``window``, ``overlap``: frames per window and shared by consecutive windows.
     ``iters``: per window, L-BFGS iterations (None: 100) or LM linearisations (None: 10). ``init``: FitOptions overrides of the per-frame start.
-    ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none), a weak
+    ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none; None: the solver's
+    default, :attr:`window_joint_accel`), a weak
     prior against the jitter of what the dynamics do not cover (nodes without dynamics, the residual).
     The defaults were chosen on windows of training clips (bench/RESULTS.md, "whole-clip fitting with learnt
     dynamics" and "speed and smoothness of the whole-clip fit"); there the learnt dynamics of the 2000-frame
@@ -86,7 +87,7 @@ class SequenceOptions:
     dynamics_weight: float = 0.0
     accel: float = 0.05
     rot_accel: float = 0.1
-    joint_accel: float = 9.0
+    joint_accel: float | None = None
     window: int = 150
     overlap: int = 30
     iters: int | None = None
@@ -103,6 +104,12 @@ class SequenceOptions:
     def window_iters(self) -> int:
         """``iters``, or the solver's default (L-BFGS 100, LM 10)."""
         return self.iters if self.iters is not None else (10 if self.window_solver == "lm" else 100)
+
+    @property
+    def window_joint_accel(self) -> float:
+        """``joint_accel``, or the solver's default (L-BFGS 9, LM 6 m/s^2: chosen for each on the training
+        windows)."""
+        return self.joint_accel if self.joint_accel is not None else (6.0 if self.window_solver == "lm" else 9.0)
 
     @property
     def window_solver(self) -> str:
@@ -129,7 +136,8 @@ class SequenceOptions:
             raise ValueError(f"fps must be positive, got {out.fps}")
         if out.dynamics_weight < 0 or not out.accel > 0 or not out.rot_accel > 0:
             raise ValueError("dynamics_weight must be >= 0, accel and rot_accel positive")
-        if out.smoothness < 0 or out.joint_accel < 0 or (out.iters is not None and out.iters < 1):
+        if out.smoothness < 0 or (out.joint_accel is not None and out.joint_accel < 0) or (
+                out.iters is not None and out.iters < 1):
             raise ValueError("smoothness and joint_accel must be >= 0, iters >= 1 (or None)")
         if out.dynamics_variance not in ("noise", "reference"):
             raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
@@ -303,6 +311,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     y, w = fitter.y[frames], fitter.w[frames]
     opt = fitter.opt
     smooth = opt.smoothness if opt.smoothness > 0 else so.smoothness
+    ja = so.window_joint_accel
 
     def per_frame_zrt(z: dict, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The per-frame objective of estimators.fitting (data + tree prior) and the camera-space points."""
@@ -325,9 +334,9 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         if n_fr >= 2 and smooth > 0:  # the per-frame path's smoothing term
             vel = (cam[1:] - cam[:-1]) / fitter.sigma
             total = total + 0.5 * smooth * (vel * vel).sum()
-        if n_fr >= 3 and so.joint_accel > 0:
+        if n_fr >= 3 and ja > 0:
             acc = cam[2:] - 2 * cam[1:-1] + cam[:-2]
-            total = total + 0.5 * (acc * acc).sum() / (so.joint_accel * dt * dt) ** 2
+            total = total + 0.5 * (acc * acc).sum() / (ja * dt * dt) ** 2
         lat = dec.all_latents(z) if free == "root" else z
         for n in ref_var:
             total = total - so.dynamics_weight * _dyn_logp(means[n], lat[n].to(fitter.dtype), dt, ref_var[n])
@@ -343,7 +352,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     if so.window_solver == "lm":
         from .sequence_lm import WindowTerms, lm_window
 
-        terms = WindowTerms(prob, frames, smooth, so.joint_accel, so.accel, so.rot_accel, dt, hidden)
+        terms = WindowTerms(prob, frames, smooth, ja, so.accel, so.rot_accel, dt, hidden)
         with torch.no_grad():
             z, R, t = prob.unpack(x.detach(), rows)
             z, R, t = lm_window(terms, objective_zrt, z, R, t, iters=so.window_iters)

@@ -147,6 +147,8 @@ def test_solver_options_are_checked():
     assert SequenceOptions(dynamics_weight=1.0).window_solver == "lbfgs"  # a dynamics term: L-BFGS
     assert SequenceOptions(solver="lbfgs").window_iters == 100 and SequenceOptions(solver="lm").window_iters == 10
     assert SequenceOptions(solver="lm", iters=3).window_iters == 3
+    assert SequenceOptions().window_joint_accel == 6.0 and SequenceOptions(solver="lbfgs").window_joint_accel == 9.0
+    assert SequenceOptions(joint_accel=0.0).window_joint_accel == 0.0
     with pytest.raises(ValueError, match="iters"):
         SequenceOptions.from_mapping({"solver": "lm", "iters": 0})
     with pytest.raises(ValueError, match="solver must be"):
