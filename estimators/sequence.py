@@ -26,7 +26,9 @@ transform's smoothness fill them.
 Stages: (1) the per-frame fit as the starting point (:func:`sequence_start`: ``SequenceOptions.start``
 ``"starts"``, the multi-start with neighbour starts and no smoothing, or ``"encoder"``, the model's dog
 encoder with ``start_refine`` per-frame iterations);
-(2) joint L-BFGS over overlapping windows of ``window`` frames (memory ``O(window M)`` whatever the clip's
+(2) a joint fit of overlapping windows of ``window`` frames (``SequenceOptions.solver``: Levenberg-Marquardt
+on the block-banded Gauss-Newton equations, :mod:`estimators.sequence_lm`, without a dynamics term; else
+L-BFGS) (memory ``O(window M)`` whatever the clip's
 length): every window starts from the previous window's result where they overlap, and each frame takes
 the value of the window in which it lies farthest from an edge.
 
@@ -59,7 +61,8 @@ class SequenceOptions:
     seconds for the dog models). ``dynamics_weight``: multiplies the dynamics' log density. ``accel``:
     scale (m / frame^2) of the translation's second difference; ``rot_accel``: of the rotation's
     (Frobenius, per frame^2). ``window``, ``overlap``: frames per window and shared by consecutive windows.
-    ``iters``: per window, L-BFGS iterations (None: 100) or LM linearisations (None: 10). ``init``: FitOptions overrides of the per-frame start.
+    ``iters``: per window, L-BFGS iterations (None: 100) or LM linearisations (None: 10).
+    ``init``: FitOptions overrides of the per-frame start.
     ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none; None: the solver's
     default, :attr:`window_joint_accel`), a weak
     prior against the jitter of what the dynamics do not cover (nodes without dynamics, the residual).

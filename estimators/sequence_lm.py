@@ -119,8 +119,9 @@ class _Kinematics:
         fn = self.layout.from_features
         dRs = []
         for k in range(self.tangents.shape[0]):  # every joint's k-th column at once (joints do not interact)
-            (R, root), (dR, _) = torch.func.jvp(fn, (F,), (self.tangents[k].expand(B, -1).to(F.dtype),))
-            dRs.append(dR)
+            res = torch.func.jvp(fn, (F,), (self.tangents[k].expand(B, -1).to(F.dtype),))
+            R, root = res[0]
+            dRs.append(res[1][0])
         body = self.body
         pts, G = forward_kinematics(self.sk, R, root, offsets=body.offsets, include_end_sites=body.sites,
                                     end_site_offsets=body.site_offsets if body.sites else None,
@@ -138,8 +139,8 @@ class _Kinematics:
         if self.h >= 0:  # the root's height moves every point along the layout's up axis
             t = torch.zeros(B, self.D, dtype=F.dtype)
             t[:, self.h] = 1.0
-            _, (_, droot) = torch.func.jvp(fn, (F,), (t,))
-            out[:, self.h] = droot[:, None, :]
+            res = torch.func.jvp(fn, (F,), (t,))
+            out[:, self.h] = res[1][1][:, None, :]
         A = dR @ R[:, :, None].transpose(-1, -2)  # skew: dR_jk R_j^T = [w_jk]x
         self.omega = 0.5 * torch.stack([A[..., 2, 1] - A[..., 1, 2], A[..., 0, 2] - A[..., 2, 0],
                                         A[..., 1, 0] - A[..., 0, 1]], -1)  # (B, J, K, 3)
@@ -204,7 +205,7 @@ class Linearisation:
         except np.linalg.LinAlgError:
             d = block_banded_solve(H0, self.H1, self.H2, -self.g)
         pred = 0.5 * float(lam * (d * d).sum() - (self.g * d).sum())  # -(g.d + d.H d / 2) at (H + lam) d = -g
-        if self.V is None:
+        if self.V is None or self.g_null is None:
             return d, pred
         r = self.V.shape[2]
         gam = -self.g_null / (self.h_null + lam)
