@@ -82,7 +82,8 @@ class SequenceOptions:
     ``solver``: the windows' optimiser, ``"lbfgs"`` (``iters`` iterations of torch's L-BFGS), ``"lm"``
     (Levenberg-Marquardt on the Gauss-Newton normal equations, block-banded over time,
     :mod:`estimators.sequence_lm`; ``iters`` linearisations at most; no dynamics term) or ``"auto"``
-    (default): ``"lm"`` without a dynamics term (``dynamics_weight=0``), else ``"lbfgs"``. LM was chosen on
+    (default): ``"lm"`` without a dynamics term (``dynamics_weight=0``) on a tree H-GPLVM with RBF kernels
+    (:func:`estimators.sequence_lm.lm_supported`), else ``"lbfgs"``. LM was chosen on
     the training windows (bench/RESULTS.md, "a converged window solver").
     """
 
@@ -300,7 +301,10 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     from .alignment import sum3
     from .fit_problem import StageProblem
     from .robust import rho
+    from .sequence_lm import lm_supported
 
+    if so.solver == "auto" and not lm_supported(dec):  # e.g. PCA, or a kernel without the analytic Jacobian
+        so = replace(so, solver="lbfgs")
     dt = 1.0 / so.fps
     n_fr = frames.numel()
     with torch.no_grad():

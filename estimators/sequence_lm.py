@@ -41,7 +41,7 @@ from skeleton.rotations import axis_angle_to_matrix
 
 from .robust import irls_weight
 
-__all__ = ["WindowTerms", "block_banded_solve", "linearise", "lm_window"]
+__all__ = ["WindowTerms", "block_banded_solve", "linearise", "lm_supported", "lm_window"]
 
 
 @dataclass
@@ -63,6 +63,14 @@ class WindowTerms:
     rot_accel: float
     dt: float
     hidden: Any = None
+
+
+def lm_supported(decoder: Any) -> bool:
+    """Whether the solver handles ``decoder``: a tree H-GPLVM (:class:`~estimators.decoding.TreeDecoder`)
+    whose nodes all have RBF kernels (the analytic GP mean Jacobian)."""
+    from .decoding import TreeDecoder
+
+    return isinstance(decoder, TreeDecoder) and all(getattr(decoder.means[n], "fast", False) for n in decoder.order)
 
 
 def _skew(v: torch.Tensor) -> torch.Tensor:
@@ -575,6 +583,9 @@ def lm_window(terms: WindowTerms, objective: Callable[..., torch.Tensor], z: dic
     -------
     The latents, rotations and translations of the last accepted step.
     """
+    if not lm_supported(terms.prob.decoder):
+        raise ValueError("solver='lm' needs a tree H-GPLVM with RBF kernels on every node "
+                         f"(got a {type(terms.prob.decoder).__name__}); use solver='lbfgs' or 'auto'")
     st = stats if stats is not None else {}
     st.update(objective=[], rejected=0, linearisations=0)
     with torch.no_grad():

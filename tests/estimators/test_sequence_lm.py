@@ -141,6 +141,18 @@ def test_hidden_penalty_residual_form():
     assert torch.allclose(J, want)
 
 
+def test_auto_falls_back_to_lbfgs_where_lm_cannot(tiny_model):
+    from estimators.baselines import PCAPrior
+    from estimators.decoding import make_decoder
+
+    assert LM.lm_supported(make_decoder(tiny_model.prior, "all"))
+    Y = torch.randn(30, tiny_model.prior.num_columns, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    pca = make_decoder(PCAPrior(Y, 3), "latent")
+    assert not LM.lm_supported(pca)
+    with pytest.raises(ValueError, match="tree H-GPLVM"):
+        LM.lm_window(types.SimpleNamespace(prob=types.SimpleNamespace(decoder=pca)), None, {}, None, None)
+
+
 def test_solver_options_are_checked():
     assert SequenceOptions.from_mapping({"solver": "lm"}).solver == "lm"
     assert SequenceOptions().window_solver == "lm" and SequenceOptions().window_iters == 10  # "auto"
