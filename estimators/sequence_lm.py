@@ -391,7 +391,9 @@ def linearise(terms: WindowTerms, z: dict[str, torch.Tensor], R: torch.Tensor, t
     cam = pts @ R.transpose(-1, -2) + t[:, None, :]
     RdP = torch.einsum("txy,tpyd->tpxd", R, dP).reshape(T, 3 * P, D)
     hid = None if terms.hidden is None else terms.hidden.residuals(F, terms.frames)  # (nh,), (T, nh) x 2
-    hid = hid if hid is not None and hid[0].numel() else None
+    if hid is not None:  # the columns with a target in this window (the others add nothing)
+        on = (hid[2] != 0).any(0)
+        hid = (hid[0][on], hid[1][:, on], hid[2][:, on]) if bool(on.any()) else None
     V, r = None, 0
     if has_e:  # the residual in the basis V of the directions the points (and the hidden penalty) see
         de = scale * prob.zs["residual"].to(dtype)  # d features / d residual variable

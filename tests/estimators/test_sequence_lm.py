@@ -16,11 +16,15 @@ from estimators.sequence import SequenceOptions, fit_sequence, sequence_start
 
 
 @pytest.fixture(scope="module")
-def clip(gait_clips):
-    """16 frames of a held-out gait at 20 fps with noise and a leg's points hidden for 6 frames."""
+def clip(gait_clips, tiny_model):
+    """16 frames of a held-out gait at 20 fps with noise and the front left leg hidden for 6 frames."""
+    from estimators.simulate import point_parts
+
+    sk = tiny_model.skeleton
+    leg = np.asarray(point_parts(tiny_model.layout.parts, sk.names, sk.end_site_parents), dtype=object) == "front_left_leg"
     truth = gait_clips[4].positions(include_end_sites=True)[:16]
     X = truth + np.random.default_rng(0).normal(scale=0.01, size=truth.shape)
-    X[5:11, 10:16] = np.nan
+    X[5:11][:, leg] = np.nan
     return X
 
 
@@ -45,9 +49,13 @@ def _options(**seq):
                       sequence_options={"fps": 20.0, "window": 40, "overlap": 8, **seq})
 
 
-def test_gradient_and_kinematics_match_autograd(tiny_model, clip, monkeypatch):
+@pytest.mark.parametrize("hidden", [False, True])
+def test_gradient_and_kinematics_match_autograd(tiny_model, gait_clips, clip, monkeypatch, hidden):
+    from estimators.temporal_prior import HiddenLeafPrior
+
     seen = _spy(monkeypatch)
-    opt = _options(solver="lm", iters=1)
+    hp = HiddenLeafPrior.from_clips(tiny_model, gait_clips[:3], fps=20.0, offsets=(-2, 0, 2)) if hidden else None
+    opt = _options(solver="lm", iters=1, hidden_prior=hp)
     fit_sequence(tiny_model, clip, options=opt)
     terms, objective = seen["terms"], seen["objective"]
     z, R, t = seen["start"]
@@ -60,6 +68,8 @@ def test_gradient_and_kinematics_match_autograd(tiny_model, clip, monkeypatch):
     ge = (lin.V @ lin.g[:, nl:nl + r, None])[..., 0] + lin.g_null
     g = torch.cat([lin.g[:, :nl], ge, lin.g[:, nl + r:]], 1)
     assert torch.allclose(g, d0.grad, rtol=1e-3, atol=1e-4 * float(d0.grad.abs().max()))
+    if hidden:  # the penalty is in the window, and its leg's joints get every direction of the residual
+        assert seen["terms"].hidden is not None and lin.V.shape[2] > 3 * tiny_model.skeleton.num_joints + 1
     # forward kinematics' Jacobian against forward-mode AD of the body's points
     kin = LM.terms_kin(terms)
     F = terms.prob.decoder.features(z)[:3].detach()
