@@ -20,6 +20,10 @@ rotation by ``G_parent dR_j G_j^T (p - p_j)``; ``dR_j`` from the feature layout 
 the columns of a joint, all joints at once), the yaw's and the translation's. The model is generic: any
 tree H-GPLVM (``free="all"`` or ``"root"``) and any skeleton and feature layout.
 
+The window's tree prior (``missing="marginal"``: root, parent-child terms, feature residual) is exactly
+quadratic in these residuals; the Huber loss enters through its IRLS weights and the GP means in their
+float32 products, and the true objective arbitrates every difference.
+
 Honest LM: a step is taken only when the true window objective (the one L-BFGS minimises, given by the
 caller) decreases; the damping follows the ratio of actual to predicted decrease (Nielsen's rule); the IRLS
 weights are recomputed at every linearisation; the solver stops after ``iters`` linearisations or when the
