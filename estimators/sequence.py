@@ -26,7 +26,9 @@ transform's smoothness fill them.
 Stages: (1) the per-frame fit as the starting point (:func:`sequence_start`: ``SequenceOptions.start``
 ``"starts"``, the multi-start with neighbour starts and no smoothing, or ``"encoder"``, the model's dog
 encoder with ``start_refine`` per-frame iterations);
-(2) joint L-BFGS over overlapping windows of ``window`` frames (memory ``O(window M)`` whatever the clip's
+(2) a joint fit of overlapping windows of ``window`` frames (``SequenceOptions.solver``: Levenberg-Marquardt
+on the block-banded Gauss-Newton equations, :mod:`estimators.sequence_lm`, without a dynamics term; else
+L-BFGS) (memory ``O(window M)`` whatever the clip's
 length): every window starts from the previous window's result where they overlap, and each frame takes
 the value of the window in which it lies farthest from an edge.
 
@@ -59,8 +61,10 @@ class SequenceOptions:
     seconds for the dog models). ``dynamics_weight``: multiplies the dynamics' log density. ``accel``:
     scale (m / frame^2) of the translation's second difference; ``rot_accel``: of the rotation's
     (Frobenius, per frame^2). ``window``, ``overlap``: frames per window and shared by consecutive windows.
-    ``iters``: L-BFGS iterations per window. ``init``: FitOptions overrides of the per-frame start.
-    ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none), a weak
+    ``iters``: per window, L-BFGS iterations (None: 100) or LM linearisations (None: 10).
+    ``init``: FitOptions overrides of the per-frame start.
+    ``joint_accel``: scale (m / s^2) of the fitted points' accelerations (0: none; None: the solver's
+    default, :attr:`window_joint_accel`), a weak
     prior against the jitter of what the dynamics do not cover (nodes without dynamics, the residual).
     The defaults were chosen on windows of training clips (bench/RESULTS.md, "whole-clip fitting with learnt
     dynamics" and "speed and smoothness of the whole-clip fit"); there the learnt dynamics of the 2000-frame
@@ -75,19 +79,22 @@ class SequenceOptions:
     ``start``: the windows' start, ``"starts"`` (the per-frame multi-start) or ``"encoder"`` (the model's
     dog encoder, ``fit_to_joints(..., init="encoder", refine=start_refine)``; needs a model file with an
     encoder). ``history``: the windows' L-BFGS memory.
-    ``hidden_prior``: None, or an :class:`estimators.temporal_prior.HiddenLeafPrior` (the temporal
-    conditional of the training clips): targets for hidden leaves' features, a penalty in the window
-    objective (``mode="penalty"``) or the leaves' columns set to them after the windows (``"replace"``).
+    ``solver``: the windows' optimiser, ``"lbfgs"`` (``iters`` iterations of torch's L-BFGS), ``"lm"``
+    (Levenberg-Marquardt on the Gauss-Newton normal equations, block-banded over time,
+    :mod:`estimators.sequence_lm`; ``iters`` linearisations at most; no dynamics term) or ``"auto"``
+    (default): ``"lm"`` without a dynamics term (``dynamics_weight=0``) on a tree H-GPLVM with RBF kernels
+    (:func:`estimators.sequence_lm.lm_supported`), else ``"lbfgs"``. LM was chosen on
+    the training windows (bench/RESULTS.md, "a converged window solver").
     """
 
     fps: float = 30.0
     dynamics_weight: float = 0.0
     accel: float = 0.05
     rot_accel: float = 0.1
-    joint_accel: float = 9.0
+    joint_accel: float | None = None
     window: int = 150
     overlap: int = 30
-    iters: int = 100
+    iters: int | None = None
     smoothness: float = 1.0
     init: tuple[tuple[str, Any], ...] = ()
     dynamics_variance: str = "reference"
@@ -95,6 +102,25 @@ class SequenceOptions:
     start_refine: int = 10
     history: int = 20
     hidden_prior: Any = None
+    solver: str = "auto"
+
+    @property
+    def window_iters(self) -> int:
+        """``iters``, or the solver's default (L-BFGS 100, LM 10)."""
+        return self.iters if self.iters is not None else (10 if self.window_solver == "lm" else 100)
+
+    @property
+    def window_joint_accel(self) -> float:
+        """``joint_accel``, or the solver's default (L-BFGS 9, LM 6 m/s^2: chosen for each on the training
+        windows)."""
+        return self.joint_accel if self.joint_accel is not None else (6.0 if self.window_solver == "lm" else 9.0)
+
+    @property
+    def window_solver(self) -> str:
+        """The windows' optimiser, ``"lbfgs"`` or ``"lm"`` (``solver`` with ``"auto"`` resolved)."""
+        if self.solver == "auto":
+            return "lm" if self.dynamics_weight == 0 else "lbfgs"
+        return self.solver
 
     @classmethod
     def from_mapping(cls, d: Any) -> SequenceOptions:
@@ -114,8 +140,9 @@ class SequenceOptions:
             raise ValueError(f"fps must be positive, got {out.fps}")
         if out.dynamics_weight < 0 or not out.accel > 0 or not out.rot_accel > 0:
             raise ValueError("dynamics_weight must be >= 0, accel and rot_accel positive")
-        if out.smoothness < 0 or out.joint_accel < 0 or out.iters < 1:
-            raise ValueError("smoothness and joint_accel must be >= 0, iters >= 1")
+        if out.smoothness < 0 or (out.joint_accel is not None and out.joint_accel < 0) or (
+                out.iters is not None and out.iters < 1):
+            raise ValueError("smoothness and joint_accel must be >= 0, iters >= 1 (or None)")
         if out.dynamics_variance not in ("noise", "reference"):
             raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
         if out.start not in ("starts", "encoder"):
@@ -124,6 +151,10 @@ class SequenceOptions:
             raise ValueError(f"start_refine must be an integer >= 0, got {out.start_refine!r}")
         if isinstance(out.history, bool) or not isinstance(out.history, int) or out.history < 1:
             raise ValueError(f"history must be an integer >= 1, got {out.history!r}")
+        if out.solver not in ("auto", "lbfgs", "lm"):
+            raise ValueError(f"solver must be 'auto', 'lbfgs' or 'lm', got {out.solver!r}")
+        if out.solver == "lm" and out.dynamics_weight > 0:
+            raise ValueError("solver='lm' has no dynamics term: use dynamics_weight=0 or solver='lbfgs'")
         if out.window < 3 or not 0 <= out.overlap < out.window:
             raise ValueError(f"window must be >= 3 and 0 <= overlap < window, got {out.window}, {out.overlap}")
         return out
@@ -265,11 +296,15 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
 
 def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
                 frames: torch.Tensor, means: dict[str, _DynamicsMean], so: SequenceOptions, hidden: Any = None):
-    """Joint L-BFGS of one window's latents and transforms; returns (z, R, t, per-frame objective)."""
+    """Joint L-BFGS (or ``SequenceOptions.solver="lm"``: :func:`estimators.sequence_lm.lm_window`) of one
+    window's latents and transforms; returns (z, R, t, per-frame objective)."""
     from .alignment import sum3
     from .fit_problem import StageProblem
     from .robust import rho
+    from .sequence_lm import lm_supported
 
+    if so.solver == "auto" and not lm_supported(dec):  # e.g. PCA, or a kernel without the analytic Jacobian
+        so = replace(so, solver="lbfgs")
     dt = 1.0 / so.fps
     n_fr = frames.numel()
     with torch.no_grad():
@@ -277,22 +312,16 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     prob = StageProblem(fitter, dec, frames, R0)
     rows = torch.arange(n_fr)
     x = prob.pack(zw, t0).detach().requires_grad_(True)
-    ref_var = {}
     with torch.no_grad():
-        lat0 = dec.all_latents(zw)
-        for n, mf in means.items() if so.dynamics_weight > 0 else ():  # weight 0: no dynamics term at all
-            if n_fr > mf.order and so.dynamics_variance == "reference":
-                _, ref_var[n] = mf.dyn.predict(mf.post, _inputs(lat0[n].to(mf.post.Z.dtype), mf.order, dt)[0])
-            elif n_fr > mf.order:
-                ref_var[n] = torch.zeros(n_fr - mf.order, dtype=fitter.dtype)
+        ref_var = _reference_variances(means, dec.all_latents(zw), so, fitter.dtype)
 
     y, w = fitter.y[frames], fitter.w[frames]
     opt = fitter.opt
     smooth = opt.smoothness if opt.smoothness > 0 else so.smoothness
+    ja = so.window_joint_accel
 
-    def per_frame(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict, torch.Tensor, torch.Tensor]:
+    def per_frame_zrt(z: dict, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The per-frame objective of estimators.fitting (data + tree prior) and the camera-space points."""
-        z, R, t = prob.unpack(v, rows)
         d = prob.decoder.subset(rows)
         feat = d.features(z)
         cam = fitter.body.points(feat) @ R.transpose(-1, -2) + t[:, None, :]
@@ -300,17 +329,21 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         data = (w * rho(sum3(res * res), opt.loss, opt.loss_scale)).sum(-1)
         if hidden is not None:  # SequenceOptions.hidden_prior's targets
             data = data + hidden(feat, frames)
-        return data + opt.prior_weight * d.neg_log_prior(z), cam, z, R, t
+        return data + opt.prior_weight * d.neg_log_prior(z), cam
 
-    def objective(v: torch.Tensor) -> torch.Tensor:
-        f, cam, z, R, t = per_frame(v)
+    def per_frame(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict, torch.Tensor, torch.Tensor]:
+        z, R, t = prob.unpack(v, rows)
+        return (*per_frame_zrt(z, R, t), z, R, t)
+
+    def objective_zrt(z: dict, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        f, cam = per_frame_zrt(z, R, t)
         total = f.sum()
         if n_fr >= 2 and smooth > 0:  # the per-frame path's smoothing term
             vel = (cam[1:] - cam[:-1]) / fitter.sigma
             total = total + 0.5 * smooth * (vel * vel).sum()
-        if n_fr >= 3 and so.joint_accel > 0:
+        if n_fr >= 3 and ja > 0:
             acc = cam[2:] - 2 * cam[1:-1] + cam[:-2]
-            total = total + 0.5 * (acc * acc).sum() / (so.joint_accel * dt * dt) ** 2
+            total = total + 0.5 * (acc * acc).sum() / (ja * dt * dt) ** 2
         lat = dec.all_latents(z) if free == "root" else z
         for n in ref_var:
             total = total - so.dynamics_weight * _dyn_logp(means[n], lat[n].to(fitter.dtype), dt, ref_var[n])
@@ -320,7 +353,19 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
             total = total + 0.5 * (acc_t * acc_t).sum() / so.accel**2 + 0.5 * (acc_R * acc_R).sum() / so.rot_accel**2
         return total
 
-    lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.iters, max_eval=int(so.iters * 1.5),
+    def objective(v: torch.Tensor) -> torch.Tensor:
+        return objective_zrt(*prob.unpack(v, rows))
+
+    if so.window_solver == "lm":
+        from .sequence_lm import WindowTerms, lm_window
+
+        terms = WindowTerms(prob, frames, smooth, ja, so.accel, so.rot_accel, dt, hidden)
+        with torch.no_grad():
+            z, R, t = prob.unpack(x.detach(), rows)
+            z, R, t = lm_window(terms, objective_zrt, z, R, t, iters=so.window_iters)
+            return z, R, t, per_frame_zrt(z, R, t)[0]
+
+    lbfgs = torch.optim.LBFGS([x], lr=1.0, max_iter=so.window_iters, max_eval=int(so.window_iters * 1.5),
                               history_size=so.history, line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
 
     def closure() -> torch.Tensor:
@@ -339,6 +384,20 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         xs = x.detach() if math.isfinite(f1) and f1 <= f0 else prob.pack(zw, t0)
         f, _, z, R, t = per_frame(xs)
         return z, R, t, f
+
+
+def _reference_variances(means: dict[str, _DynamicsMean], lat0: dict[str, torch.Tensor], so: SequenceOptions,
+                         dtype: torch.dtype) -> dict[str, torch.Tensor]:
+    """Each dynamics node's step variance held fixed in a window (``SequenceOptions.dynamics_variance``) at
+    the window's start latents ``lat0``; none for ``dynamics_weight=0`` (no dynamics term at all)."""
+    ref_var, dt = {}, 1.0 / so.fps
+    for n, mf in means.items() if so.dynamics_weight > 0 else ():
+        n_fr = lat0[n].shape[0]
+        if n_fr > mf.order and so.dynamics_variance == "reference":
+            _, ref_var[n] = mf.dyn.predict(mf.post, _inputs(lat0[n].to(mf.post.Z.dtype), mf.order, dt)[0])
+        elif n_fr > mf.order:
+            ref_var[n] = torch.zeros(n_fr - mf.order, dtype=dtype)
+    return ref_var
 
 
 class _DynamicsMean:
