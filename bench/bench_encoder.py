@@ -8,7 +8,8 @@ folder, the fitting section's split) with the multi-start default and with the e
 Test clips are never read.
 
 Run: ``python bench/bench_encoder.py --model MODEL [--hidden 256,256] [--steps 800] [--tune-steps 800]
-[--draws 6] [--every 20] [--heads K] [--fit-targets] [--refine 0,5,10,10s1] [--save OUT]`` (``KsP``: the
+[--draws 6] [--every 20] [--heads K] [--fit-targets] [--online [--tune-every K] [--mirror]] [--weight-decay W]
+[--start FILE] [--refine 0,5,10,10s1] [--save OUT]`` (``KsP``: the
 encoder's start and the multi-start's ``P`` best, ``K`` iterations, hypotheses combined: fit option
 ``encoder_starts=P``). ``--load FILE`` skips the training (FILE's encoder, trained without the validation
 clips); ``--diagnose`` then prints where the encoder's error comes from: MPJPE and PA-MPJPE (pose) and the
@@ -33,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from estimators.dog import DogModel, bvh_files, read_motions  # noqa: E402
-from estimators.dog_encoder import train_dog_encoder  # noqa: E402
+from estimators.dog_encoder import dog_encoder, train_dog_encoder  # noqa: E402
 from estimators.fitting import fit_to_joints  # noqa: E402
 from estimators.metrics import score_frames  # noqa: E402
 from estimators.simulate import point_parts, simulate_network  # noqa: E402
@@ -54,6 +55,12 @@ def main() -> None:
     ap.add_argument("--tune-lr", type=float, default=3e-4)
     ap.add_argument("--tune-batch", type=int, default=128)
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--online", action="store_true", help="stage 2 simulated afresh per batch")
+    ap.add_argument("--tune-every", type=int, default=None, help="with --online: stage 2's pool, every k-th frame")
+    ap.add_argument("--mirror", action="store_true", help="with --online: half of stage 2's poses mirrored")
+    ap.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay of stage 2")
+    ap.add_argument("--start", default=None, help="a model file whose encoder (trained without the validation "
+                    "clips) stage 2 continues: stage 1 skipped")
     ap.add_argument("--load", default=None, help="a model file with a trained encoder: skip training")
     ap.add_argument("--every", type=int, default=20, help="extra poses: every k-th frame of the other training clips")
     ap.add_argument("--refine", default="0,5,10", help="K or KsP items (see the module docstring)")
@@ -78,10 +85,15 @@ def main() -> None:
         _, rec = train_dog_encoder(dm, hidden=tuple(int(h) for h in args.hidden.split(",")), steps=args.steps,
                                    tune_steps=args.tune_steps, draws=args.draws, rows=rows, motions=others,
                                    every=args.every, seed=0, heads=args.heads, fit_targets=args.fit_targets,
-                                   lr=args.lr, tune_lr=args.tune_lr, tune_batch=args.tune_batch)
+                                   lr=args.lr, tune_lr=args.tune_lr, tune_batch=args.tune_batch,
+                                   online=args.online, tune_every=args.tune_every, mirror=args.mirror,
+                                   weight_decay=args.weight_decay,
+                                   start=dog_encoder(DogModel.load(args.start)) if args.start else None)
         rmse = rec["tune_rmse_mm"]
-        print(f"encoder: {rec['seconds']:.0f} s (fits {rec['fit_seconds']:.0f} s; {rec['samples']} samples of "
-              f"{rec['poses']} poses; stage 1 loss {rec['loss']:.2f}, decoded-pose RMSE "
+        s1 = "-" if rec["loss"] is None else f"{rec['loss']:.2f}"
+        print(f"encoder: {rec['seconds']:.0f} s (stage 2 {rec['tune_seconds']:.0f} s on {rec['tune_poses']} poses, "
+              f"online {rec['online']}, mirror {rec['mirror']}; fits {rec['fit_seconds']:.0f} s; {rec['samples']} samples of "
+              f"{rec['poses']} poses; stage 1 loss {s1}, decoded-pose RMSE "
               f"{'-' if rmse is None else f'{rmse:.1f}'} mm); load {os.getloadavg()[0]:.1f}", flush=True)
     if args.save:
         dm.save(args.save)

@@ -27,6 +27,7 @@ template and the number of points in its JSON config.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Sequence
@@ -51,7 +52,7 @@ from .simulate import NoiseModel, point_parts, simulate_network
 from .weights import fitting_weights
 
 __all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "DEFAULT_REFINE", "train_dog_encoder", "dog_encoder",
-           "robust_yaw_align", "pose_loss"]
+           "robust_yaw_align", "pose_loss", "online_samples", "mirror_pairs", "mirror_points"]
 
 #: Name of the dog encoder in a model file.
 ENCODER_NAME = "dog_joints"
@@ -164,7 +165,7 @@ def _simulate_samples(dm: Any, pts: np.ndarray, draws: int, noise: NoiseModel, r
     sk = dm.skeleton
     pp = point_parts(dm.layout.parts, sk.names, sk.end_site_parents)
     N = pts.shape[0]
-    Xs, Ws, idx, Gs = [], [], [], []
+    Xs, Cs, idx, Gs = [], [], [], []
     for _ in range(draws):
         order = rng.permutation(N)
         for s in range(0, N, group):
@@ -177,9 +178,10 @@ def _simulate_samples(dm: Any, pts: np.ndarray, draws: int, noise: NoiseModel, r
             C[drop, sk.num_joints:] = 0.0
             Xs.append(X)
             Gs.append(sim.truth)
-            Ws.append(fitting_weights(X, sk, C))
+            Cs.append(C)
             idx.append(sel)
-    return np.concatenate(Xs), np.concatenate(Ws), np.concatenate(idx), np.concatenate(Gs)
+    X = np.concatenate(Xs)
+    return X, fitting_weights(X, sk, np.concatenate(Cs)), np.concatenate(idx), np.concatenate(Gs)  # row-wise
 
 
 @dataclass(frozen=True)
@@ -210,6 +212,17 @@ class EncoderTrainOptions:
         Stage 1 also regresses the latents of the extra ``motions`` poses: the multi-start fit of each
         clean pose (all points visible, :func:`~estimators.fitting.fit_to_joints`'s default); otherwise
         stage 1 sees the model's own frames only.
+    online
+        Stage 2 simulates every batch afresh (the same simulated network, a new draw each time: no sample
+        is seen twice) from its pose pool, instead of the ``draws`` simulations made once.
+    tune_every
+        With ``online``, stage 2's pose pool is the model's frames and every ``tune_every``-th frame of
+        the extra ``motions`` (stage 2 needs no latent targets); default ``every``.
+    mirror
+        With ``online``, half of stage 2's poses are mirrored left-right (:func:`mirror_points`: a
+        vertical plane, left and right points swapped) before the simulation.
+    weight_decay
+        AdamW's decoupled weight decay in stage 2.
 
     The defaults are the recipe chosen on the validation split of the training clips (E4 of bench/RESULTS.md,
     "the dog encoder", session 5: 37.05 mm alone against 38.83 for the earlier 256-256 / 1500 + 1500 steps;
@@ -229,6 +242,24 @@ class EncoderTrainOptions:
     seed: int = 0
     heads: int = 1
     fit_targets: bool = True
+    online: bool = False
+    tune_every: int | None = None
+    mirror: bool = False
+    weight_decay: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("draws", "steps", "batch", "tune_batch", "every", "heads"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"EncoderTrainOptions.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.tune_steps < 0:
+            raise ValueError(f"EncoderTrainOptions.tune_steps must be >= 0, got {self.tune_steps!r}")
+        if self.tune_every is not None and int(self.tune_every) < 1:
+            raise ValueError(f"EncoderTrainOptions.tune_every must be >= 1 or None, got {self.tune_every!r}")
+        if (self.mirror or self.tune_every is not None) and not self.online:
+            raise ValueError("EncoderTrainOptions: mirror and tune_every need online=True (the stage-2 pool is "
+                             "simulated per batch)")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"EncoderTrainOptions.weight_decay must be finite and >= 0, got {self.weight_decay!r}")
 
 
 def train_dog_encoder(
@@ -239,6 +270,7 @@ def train_dog_encoder(
     motions: Sequence[Any] = (),
     attach: bool = True,
     progress: bool = False,
+    start: DogEncoder | None = None,
     **fields: Any,
 ) -> tuple[DogEncoder, dict[str, Any]]:
     """Train the dog encoder of a :class:`~estimators.dog.DogModel` (an H-GPLVM prior).
@@ -266,6 +298,9 @@ def train_dog_encoder(
         the frames of its validation clips).
     attach
         Keep it on the model (``dm.prior``) under :data:`ENCODER_NAME`, so that ``dm.save`` stores it.
+    start
+        A trained encoder of this model to continue from (a copy): stage 1 is skipped and stage 2 trains
+        it (a study varying stage 2 over one stage 1).
 
     Returns
     -------
@@ -276,16 +311,13 @@ def train_dog_encoder(
     if bad:
         raise TypeError(f"train_dog_encoder() got unexpected keyword arguments {bad}")
     o = replace(options or EncoderTrainOptions(), **fields)
-    hidden, draws, steps, tune_steps = o.hidden, o.draws, o.steps, o.tune_steps
-    noise, every, seed = o.noise, o.every, o.seed
-    batch, lr = o.batch, o.lr
     prior = dm.prior
     if not hasattr(prior, "nodes"):
         raise ValueError(f"a dog encoder needs an H-GPLVM prior, this model is {dm.kind!r}")
-    noise = _noise_model(noise)
+    noise = _noise_model(o.noise)
     t0 = time.perf_counter()
-    rng = np.random.default_rng(seed)
-    torch.manual_seed(seed)
+    rng = np.random.default_rng(o.seed)
+    torch.manual_seed(o.seed)
     pts = _training_points(dm)  # (N, P, 3)
     P = pts.shape[1]
     template = (pts - pts.mean(1, keepdim=True)).mean(0)  # (P, 3) mean pose, centred
@@ -293,51 +325,133 @@ def train_dog_encoder(
     if use.size == 0 or use.min() < 0 or use.max() >= pts.shape[0]:
         raise ValueError(f"rows must be indices of the model's {pts.shape[0]} training frames")
     names = list(prior.nodes)
-    net = LatentEncoder(3 * P, [(n, prior.nodes[n].latent_dim) for n in names], hidden, kind=_KIND,
-                        extra={"num_points": P, "template": np.round(template.numpy(), 6).tolist(),
-                               "noise": noise.to_dict(), "draws": draws}, heads=o.heads)
+    if start is not None:
+        if start.net.kind != _KIND or start.num_points != P or start.net.outputs != [
+                (n, prior.nodes[n].latent_dim) for n in names]:
+            raise ValueError("start: the encoder does not fit this model (its points or latents differ)")
+        net = copy.deepcopy(start.net)
+    else:
+        net = LatentEncoder(3 * P, [(n, prior.nodes[n].latent_dim) for n in names], o.hidden, kind=_KIND,
+                            extra={"num_points": P, "template": np.round(template.numpy(), 6).tolist(),
+                                   "noise": noise.to_dict(), "draws": o.draws}, heads=o.heads)
     enc = DogEncoder(net)
-    poses = pts.numpy()[use]
+    own_poses = pts.numpy()[use]
+    poses = own_poses
     if motions:
-        poses = np.concatenate([poses] + [m.subsample(every).positions(include_end_sites=True) for m in motions])
-    X, W, idx, G = _simulate_samples(dm, poses, draws, noise, rng)
+        poses = np.concatenate([poses] + [m.subsample(o.every).positions(include_end_sites=True) for m in motions])
+    X, W, idx, G = _simulate_samples(dm, poses, o.draws, noise, rng)
     u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
     Xc, Mc, Tc = _canonical_samples(enc, X, W, G, u)
     sim_seconds = time.perf_counter() - t0
     # stage 1: latents of the model's own frames (and, with fit_targets, the fitted latents of the others)
-    Z, fit_seconds = _stage_one_targets(dm, names, use, poses, o.fit_targets)
-    own = torch.as_tensor(np.flatnonzero(idx < Z.shape[0]))
-    Zs = Z[torch.as_tensor(idx[own.numpy()])]
+    fit_seconds = 0.0
+    own = torch.as_tensor(np.flatnonzero(idx < (use.size if start is not None or not o.fit_targets
+                                                 else poses.shape[0])))
+    rec: dict[str, Any] = {"loss": None, "steps": 0}
+    if start is None:
+        Z, fit_seconds = _stage_one_targets(dm, names, use, poses, o.fit_targets)
+        Zs = Z[torch.as_tensor(idx[own.numpy()])]
 
-    def sample(g: np.random.Generator, b: int):
-        i = torch.as_tensor(g.integers(0, own.numel(), b))
-        return Xc[own[i]], Mc[own[i]], Zs[i]
+        def sample(g: np.random.Generator, b: int):
+            i = torch.as_tensor(g.integers(0, own.numel(), b))
+            return Xc[own[i]], Mc[own[i]], Zs[i]
 
-    rec = train_encoder(net, sample, steps=steps, batch=batch, lr=lr, seed=seed, progress=progress,
-                        loss=latent_loss(latent_loss_weights(prior, names)))
+        rec = train_encoder(net, sample, steps=o.steps, batch=o.batch, lr=o.lr, seed=o.seed, progress=progress,
+                            loss=latent_loss(latent_loss_weights(prior, names)))
     # stage 2: the decoded pose
     t2 = time.perf_counter()
-    tune_loss = None
-    if tune_steps > 0:
-        def tune_sample(g: np.random.Generator, b: int):
-            i = torch.as_tensor(g.integers(0, Xc.shape[0], b))
-            return Xc[i], Mc[i], Tc[i]
-
-        tune = train_encoder(net, tune_sample, steps=tune_steps, batch=o.tune_batch, lr=o.tune_lr, seed=rng,
-                             normalise=False, loss=pose_loss(dm, names, int(Tc.shape[1]), u.float()),
-                             progress=progress, desc="decoded pose")
-        tune_loss = tune["loss"]
+    pool = None
+    if o.online:
+        k = o.tune_every or o.every
+        pool = np.concatenate([own_poses] + [m.subsample(k).positions(include_end_sites=True) for m in motions])
+    tune_loss = _stage_two(dm, enc, o, names, (Xc, Mc, Tc), pool, noise, rng, progress)
     rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "fit_seconds": fit_seconds,
                 "tune_seconds": time.perf_counter() - t2, "tune_loss": tune_loss,
                 "tune_rmse_mm": None if tune_loss is None else 30.0 * math.sqrt(tune_loss),
-                "samples": int(X.shape[0]), "poses": int(poses.shape[0]), "hidden": list(hidden), "draws": draws,
-                "tune_steps": tune_steps, "heads": o.heads, "fit_targets": o.fit_targets,
-                "stage1_samples": int(own.numel())})
+                "samples": int(X.shape[0]), "poses": int(poses.shape[0]), "hidden": list(net.hidden),
+                "draws": o.draws, "tune_steps": o.tune_steps, "heads": net.heads, "fit_targets": o.fit_targets,
+                "stage1_samples": int(own.numel()), "online": o.online, "mirror": o.mirror,
+                "tune_poses": int(Tc.shape[0] if pool is None else pool.shape[0]),
+                "steps": 0 if start is not None else o.steps})
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses", "heads",
-                                                 "fit_targets")}
+                                                 "fit_targets", "online", "mirror", "tune_poses")}
     if attach:
         attach_encoder(prior, net, ENCODER_NAME)
     return enc, rec
+
+
+def _stage_two(dm: Any, enc: DogEncoder, o: EncoderTrainOptions, names: list[str],
+               drawn: tuple[torch.Tensor, torch.Tensor, torch.Tensor], pool: np.ndarray | None,
+               noise: NoiseModel, rng: np.random.Generator, progress: bool) -> float | None:
+    """Stage 2 of :func:`train_dog_encoder` (the decoded pose): on the pre-drawn samples ``drawn`` (canonical
+    values, mask, truth), or with ``pool`` (poses (N, P, 3), world) simulated afresh per batch
+    (:func:`online_samples`). Returns the final smoothed loss (None without steps)."""
+    if o.tune_steps <= 0:
+        return None
+    Xc, Mc, Tc = drawn
+    u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    if pool is None:
+        def tune_sample(g: np.random.Generator, b: int):
+            i = torch.as_tensor(g.integers(0, Xc.shape[0], b))
+            return Xc[i], Mc[i], Tc[i]
+    else:
+        sk = dm.skeleton
+        pairs = mirror_pairs(sk.names, sk.end_site_parents) if o.mirror else None
+
+        def tune_sample(g: np.random.Generator, b: int):
+            return online_samples(dm, enc, pool[g.integers(0, pool.shape[0], b)], noise, g, pairs)
+
+    tune = train_encoder(enc.net, tune_sample, steps=o.tune_steps, batch=o.tune_batch, lr=o.tune_lr, seed=rng,
+                         normalise=False, loss=pose_loss(dm, names, int(Tc.shape[1]), u.float()),
+                         weight_decay=o.weight_decay, progress=progress, desc="decoded pose")
+    return tune["loss"]
+
+
+def online_samples(dm: Any, enc: DogEncoder, poses: np.ndarray, noise: NoiseModel | str, rng: np.random.Generator,
+                   mirror: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One fresh batch of stage-2 samples: poses (B, P, 3) (world, metres) through the simulated network
+    (one draw each, as :func:`train_dog_encoder`'s pre-drawn samples) and canonicalised. With ``mirror`` (the
+    permutation of :func:`mirror_pairs`) a random half is mirrored first (:func:`mirror_points`). Returns the
+    encoder's values (B, 3P) and mask (B, 3P) (float32, bool) and the true joints in the canonical frame
+    (B, P, 3)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (enc.num_points, 3):
+        raise ValueError(f"poses must be (B, {enc.num_points}, 3), got {poses.shape}")
+    if mirror is not None:
+        flip = rng.random(poses.shape[0]) < 0.5
+        poses = poses.copy()
+        poses[flip] = mirror_points(poses[flip], mirror)
+    X, W, _, G = _simulate_samples(dm, poses, 1, _noise_model(noise), rng)
+    return _canonical_samples(enc, X, W, G, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+
+
+def mirror_pairs(names: Sequence[str], end_site_parents: Sequence[int] | np.ndarray) -> np.ndarray:
+    """The left-right permutation (P,) of the points (joints, then end sites): each ``Left*`` joint and its
+    ``Right*`` namesake swap, an end site goes with its parent's mirror; the others stay. ValueError if a
+    side's joint has no namesake."""
+    names = list(names)
+    perm = []
+    for n in names:
+        other = n.replace("Left", "Right", 1) if n.startswith("Left") else (
+            n.replace("Right", "Left", 1) if n.startswith("Right") else n)
+        if other not in names:
+            raise ValueError(f"mirror: joint {n!r} has no mirror joint {other!r}")
+        perm.append(names.index(other))
+    esp = [int(j) for j in end_site_parents]
+    for j in esp:
+        mj = perm[j]
+        if mj not in esp:
+            raise ValueError(f"mirror: the end site of {names[j]!r} has no mirror on {names[mj]!r}")
+        perm.append(len(names) + esp.index(mj))
+    return np.asarray(perm, dtype=np.int64)
+
+
+def mirror_points(points: np.ndarray, perm: np.ndarray) -> np.ndarray:
+    """Poses (B, P, 3) (world, Y up) mirrored in the vertical plane x = 0 with left and right points swapped
+    (``perm`` from :func:`mirror_pairs`): a mirrored dog of the same bone lengths (a symmetric skeleton)."""
+    out = np.asarray(points, dtype=np.float64)[:, perm].copy()
+    out[..., 0] *= -1.0
+    return out
 
 
 def _noise_model(noise: NoiseModel | str) -> NoiseModel:

@@ -180,3 +180,72 @@ def test_fit_targets_give_stage_one_the_extra_poses(tiny_model, gait_clips, tmp_
     res = fit_to_joints(tiny_model, poses)
     assert Z.shape == (3, sum(tiny_model.prior.nodes[n].latent_dim for n in names))
     np.testing.assert_allclose(Z.numpy(), np.concatenate([res.latents[n] for n in names], 1), rtol=1e-5, atol=1e-6)
+
+
+def test_online_samples_are_fresh_draws_with_the_protocols_masks(encoded, test_truth):
+    from estimators.dog_encoder import online_samples
+
+    _, dm, enc, _ = encoded
+    poses = np.concatenate([test_truth, test_truth])
+    B = poses.shape[0]
+    g = np.random.default_rng(0)
+    x1, m1, t1 = online_samples(dm, enc, poses, "default", g)
+    x2, m2, t2 = online_samples(dm, enc, poses, "default", g)
+    assert x1.shape == m1.shape == (B, 81) and t1.shape == (B, 27, 3)
+    assert x1.dtype == torch.float32 and m1.dtype == torch.bool
+    # the mask is per point (its three coordinates together); some legs are hidden, most points seen
+    pts = m1.reshape(B, 27, 3)
+    assert (pts == pts[..., :1]).all() and 0.7 < float(m1.float().mean()) < 1.0 and not m1.all()
+    assert not torch.equal(x1, x2)  # a new draw per call
+    # the canonical truth is the clean pose rigidly moved: its bone lengths are the pose's
+    d = lambda p: np.linalg.norm(p[:, 1:21] - p[:, dm.skeleton.parents[1:21]], axis=-1)  # noqa: E731
+    np.testing.assert_allclose(d(t1.double().numpy()), d(poses), atol=1e-4)
+    # visible canonical values are near the truth (noise ~20-40 mm; outliers rare); hidden ones finite
+    err = (x1.reshape(B, 27, 3) - t1).norm(dim=-1)[pts[..., 0]]
+    assert float(err.median()) < 0.08
+    assert torch.isfinite(x1).all()
+    with pytest.raises(ValueError, match="poses must be"):
+        online_samples(dm, enc, poses[:, :21], "default", g)
+
+
+def test_mirror_swaps_left_and_right_and_keeps_the_bones(encoded, test_truth):
+    from estimators.dog_encoder import mirror_pairs, mirror_points
+
+    _, dm, _, _ = encoded
+    sk = dm.skeleton
+    perm = mirror_pairs(sk.names, sk.end_site_parents)
+    names = list(sk.names)
+    assert sorted(perm.tolist()) == list(range(27)) and (perm[perm] == np.arange(27)).all()
+    assert names[perm[names.index("LeftArm")]] == "RightArm" and perm[names.index("Head")] == names.index("Head")
+    esp = list(sk.end_site_parents)  # the left hand's end site goes to the right hand's
+    assert perm[21 + esp.index(names.index("LeftHand"))] == 21 + esp.index(names.index("RightHand"))
+    P = test_truth[:10]
+    Q = mirror_points(P, perm)
+    parents = np.concatenate([[-1], sk.parents[1:], sk.end_site_parents])
+    bl = lambda p: np.linalg.norm(p[:, 1:] - p[:, parents[1:]], axis=-1)  # noqa: E731
+    np.testing.assert_allclose(bl(Q), bl(P)[:, perm[1:] - 1], atol=1e-12)  # each bone is its mirror's
+    np.testing.assert_allclose(bl(Q), bl(P), atol=2e-5)  # and the MANN dog is symmetric to 0.02 mm
+    np.testing.assert_allclose(mirror_points(Q, perm), P, atol=1e-12)
+    # the mirrored right arm is the left arm's reflection
+    la, ra = names.index("LeftArm"), names.index("RightArm")
+    np.testing.assert_allclose(Q[:, ra], P[:, la] * np.array([-1.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match="no mirror joint"):
+        mirror_pairs(["Hips", "LeftArm"], [])
+
+
+def test_online_stage_two_from_a_trained_start_and_the_options_errors(encoded, gait_clips):
+    from estimators.dog_encoder import EncoderTrainOptions
+
+    _, dm, enc, _ = encoded
+    kw = dict(draws=1, tune_steps=3, tune_batch=8, seed=0, attach=False)
+    enc2, rec = train_dog_encoder(dm, motions=gait_clips[4:5], start=enc, online=True, tune_every=3, mirror=True,
+                                  weight_decay=1e-4, **kw)
+    assert rec["online"] and rec["mirror"] and rec["steps"] == 0 and rec["loss"] is None
+    assert rec["tune_poses"] == dm.prior.num_frames + gait_clips[4].subsample(3).num_frames
+    assert enc2.net is not enc.net and enc2.net.config()["hidden"] == enc.net.config()["hidden"]
+    moved = any(not torch.equal(a, b) for a, b in zip(enc2.net.parameters(), enc.net.parameters()))
+    assert moved
+    for bad, match in [(dict(mirror=True), "online"), (dict(online=True, tune_every=0), "tune_every"),
+                       (dict(weight_decay=-1.0), "weight_decay"), (dict(draws=0), "draws")]:
+        with pytest.raises(ValueError, match=match):
+            EncoderTrainOptions(**bad)
