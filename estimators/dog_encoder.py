@@ -596,7 +596,7 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
     pool = torch.full((B,), -1, dtype=torch.int64)
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
     if refine <= 0:
-        return FrameFits(Hypotheses(z, R, t, state.finite_objective()), pool, decoder, None)
+        return FrameFits(Hypotheses(z, R, t, state.finite_objective()), pool, decoder, None, features=F)
     H = 1 + P
     if P:
         t2 = time.perf_counter()

@@ -85,10 +85,12 @@ class FrameFits:
 
     ``best``: each frame's best hypothesis (B rows); ``start_index``: its start's training frame (B,);
     ``decoder``: the last stage's decoder (it decodes ``best``'s latents); ``combined``: the combination of
-    the frame's hypotheses (None with one hypothesis, or after sequence smoothing).
+    the frame's hypotheses (None with one hypothesis, or after sequence smoothing); ``features``: the
+    decoder's features of ``best``'s latents where the path already decoded them (else None: decoded again).
     """
 
     best: Hypotheses
     start_index: torch.Tensor
     decoder: Decoder
     combined: CombinedPose | None = None
+    features: torch.Tensor | None = None

@@ -480,7 +480,7 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
     with torch.no_grad():
         if isinstance(dec, PoolDecoder):
             dec.set_rows(fits.start_index)
-        Y = dec.features(best.latents)
+        Y = dec.features(best.latents) if fits.features is None else fits.features
         Rl, root = fitter.body.pose(Y)
         map_cam = fitter.body.points_of_pose(Rl, root) @ R.transpose(-1, -2) + t[:, None]
         Rl = torch.cat([(R @ Rl[:, 0])[:, None], Rl[:, 1:]], dim=1)
