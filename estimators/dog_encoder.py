@@ -651,6 +651,7 @@ def train_encoder_into(dm: Any, motions: Sequence[Any] = (), *, every: int = 10,
     """Train the dog encoder of ``dm`` (attached, so that ``dm.save`` stores it) and note it in ``dm.info``."""
     _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, **options)
     dm.info["encoder"] = {k: rec[k] for k in ("seconds", "fit_seconds", "samples", "poses", "hidden", "draws",
-                                              "steps", "tune_steps", "heads", "fit_targets")}
+                                              "steps", "tune_steps", "heads", "fit_targets", "online", "mirror",
+                                              "tune_poses")}
     dm.info["encoder"]["torch_threads"] = torch.get_num_threads()
     return rec

@@ -32,6 +32,14 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--fit-targets", action=argparse.BooleanOptionalAction, default=True,
                    help="stage 1 also regresses the multi-start fit's latents of the --clips poses (default on)")
     p.add_argument("--tune-lr", type=float, default=1e-3, help="learning rate on the decoded pose (default 1e-3)")
+    p.add_argument("--tune-batch", type=int, default=128, help="batch size on the decoded pose (default 128)")
+    p.add_argument("--online", action=argparse.BooleanOptionalAction, default=False,
+                   help="the decoded-pose stage simulates every batch afresh from its pose pool")
+    p.add_argument("--tune-every", type=int, default=None,
+                   help="with --online: the decoded-pose stage's pool, every k-th frame of --clips (default --every)")
+    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=False,
+                   help="with --online: half of the decoded-pose stage's poses mirrored left-right")
+    p.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay on the decoded pose")
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
@@ -57,7 +65,9 @@ def _cmd_train_encoder(args: Any) -> int:
     motions = read_motions(args.clips, progress=args.progress) if args.clips else []
     rec = train_encoder_into(dm, motions, every=args.every, progress=args.progress, hidden=hidden,
                              steps=args.steps, tune_steps=args.tune_steps, draws=args.draws, seed=args.seed,
-                             heads=args.heads, fit_targets=args.fit_targets, tune_lr=args.tune_lr)
+                             heads=args.heads, fit_targets=args.fit_targets, tune_lr=args.tune_lr,
+                             tune_batch=args.tune_batch, online=args.online, tune_every=args.tune_every,
+                             mirror=args.mirror, weight_decay=args.weight_decay)
     out = args.out or args.model
     dm.save(out)
     print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "

@@ -112,8 +112,11 @@ def test_cli_adds_an_encoder_and_fit_uses_it(tiny_model, sim, tmp_path, capsys):
     joints = tmp_path / "j.npz"
     np.savez(joints, joints=sim.joints[:4], confidence=sim.confidence[:4])
     assert main(["train-encoder", str(path), "--hidden", "16", "--steps", "20", "--tune-steps", "2", "--draws", "1",
-                 "--heads", "2", "--no-progress"]) == 0
-    assert dog_encoder(DogModel.load(path)).heads == 2
+                 "--heads", "2", "--online", "--mirror", "--tune-every", "3", "--weight-decay", "1e-4",
+                 "--no-progress"]) == 0
+    back = DogModel.load(path)
+    assert dog_encoder(back).heads == 2
+    assert back.info["encoder"]["online"] and back.info["encoder"]["mirror"]
     assert main(["fit", "--model", str(path), "--joints", str(joints), "--out", str(tmp_path / "f.npz"),
                  "--refine", "0"]) == 0
     with np.load(tmp_path / "f.npz") as f:
