@@ -209,22 +209,24 @@ def _encoder_option(model: Any, init: Any, refine: int | None) -> tuple[Any, Fit
 
 
 # ---------------------------------------------------------------------------------------------- stages
-def _stages(model: DogModel, opt: FitOptions) -> list[Stage]:
+def _stages(model: DogModel, opt: FitOptions, last_only: bool = False) -> list[Stage]:
     """The optimisation stages.
 
     ``free="all"`` with a tree: an optional root-only stage of ``coarse_iter`` iterations, then the
     all-latent stage of ``fine_iter``. Otherwise (root latent, flat GPLVM, PCA coefficients, or the rigid
-    transform alone) one stage of ``coarse_iter + fine_iter`` iterations.
+    transform alone) one stage of ``coarse_iter + fine_iter`` iterations. ``last_only``: only the last
+    stage is built (the encoder path's; its root decoder is then never made).
     """
     dt = _DTYPES[opt.gp_dtype]
     if opt.free == "none":
         return [Stage("rigid", make_decoder(model.prior, "none"), opt.coarse_iter + opt.fine_iter)]
     fine = opt.free == "all" and model.kind == "hgplvm" and opt.fine_iter > 0
-    root = make_decoder(model.prior, "root", prior_variance=opt.prior_variance, dtype=dt)
     if not fine:
+        root = make_decoder(model.prior, "root", prior_variance=opt.prior_variance, dtype=dt)
         return [Stage("coarse", root, opt.coarse_iter + opt.fine_iter)]
     stages: list[Stage] = []
-    if opt.coarse_iter > 0:
+    if opt.coarse_iter > 0 and not last_only:
+        root = make_decoder(model.prior, "root", prior_variance=opt.prior_variance, dtype=dt)
         stages.append(Stage("coarse", root, opt.coarse_iter))
     stages.append(Stage("fine", make_decoder(model.prior, "all", prior_variance=opt.prior_variance, dtype=dt,
                                              variance_floor=opt.variance_floor, residual=opt.residual,
@@ -608,7 +610,7 @@ def fit_to_joints(
     fitter = Fitter(model, X, W, sk, opt)
     frames = torch.as_tensor(np.flatnonzero(~flagged))
     timings: dict[str, float] = {}
-    stages = _stages(model, opt)
+    stages = _stages(model, opt, last_only=encoder is not None)
     if encoder is not None:
         from .dog_encoder import encoder_fit
 
