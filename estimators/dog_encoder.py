@@ -588,10 +588,10 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
     rows = torch.arange(B)
     with torch.no_grad():
         F = decoder.features(z)
-        q = fitter.body.points(F) @ fitter.U.T
-        R, t, _ = fitter._realign(a, w, q, rows[:, None])
+        pts = fitter.body.points(F)
+        R, t, _ = fitter._realign(a, w, pts @ fitter.U.T, rows[:, None])
         R, t = R[:, 0] @ fitter.U, t[:, 0]
-        f = StageProblem(fitter, decoder, frames, R).objective(z, R, t, rows, features=F)
+        f = StageProblem(fitter, decoder, frames, R).objective(z, R, t, rows, features=F, points=pts)
     state = Hypotheses(z, R, t, f)
     pool = torch.full((B,), -1, dtype=torch.int64)
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0

@@ -132,11 +132,12 @@ class StageProblem:
         return self.objective(z, R, t, rows)
 
     def objective(self, z: Mapping[str, torch.Tensor], R: torch.Tensor, t: torch.Tensor, rows: torch.Tensor,
-                  features: torch.Tensor | None = None) -> torch.Tensor:
+                  features: torch.Tensor | None = None, points: torch.Tensor | None = None) -> torch.Tensor:
         """``(M,)`` the objective of latents ``z``, rotations ``R`` (M, 3, 3) and translations ``t`` (M, 3) of
-        rows ``rows`` (M,); ``features``: ``decoder.features(z)`` when the caller has it."""
+        rows ``rows`` (M,); ``features``: ``decoder.features(z)`` when the caller has it; ``points``: and
+        ``body.points(features)`` (M, P, 3), model frame."""
         dec = self.decoder.subset(rows)
-        pts = self.f.body.points(dec.features(z) if features is None else features)
+        pts = points if points is not None else self.f.body.points(dec.features(z) if features is None else features)
         cam = pts @ R.transpose(-1, -2) + t[:, None, :]
         d = self.data_rows[rows]
         res = (cam - self.f.y[d]) / self.f.sigma
