@@ -325,15 +325,7 @@ def train_dog_encoder(
     if use.size == 0 or use.min() < 0 or use.max() >= pts.shape[0]:
         raise ValueError(f"rows must be indices of the model's {pts.shape[0]} training frames")
     names = list(prior.nodes)
-    if start is not None:
-        if start.net.kind != _KIND or start.num_points != P or start.net.outputs != [
-                (n, prior.nodes[n].latent_dim) for n in names]:
-            raise ValueError("start: the encoder does not fit this model (its points or latents differ)")
-        net = copy.deepcopy(start.net)
-    else:
-        net = LatentEncoder(3 * P, [(n, prior.nodes[n].latent_dim) for n in names], o.hidden, kind=_KIND,
-                            extra={"num_points": P, "template": np.round(template.numpy(), 6).tolist(),
-                                   "noise": noise.to_dict(), "draws": o.draws}, heads=o.heads)
+    net = _initial_net(prior, names, template, o, noise, start)
     enc = DogEncoder(net)
     own_poses = pts.numpy()[use]
     poses = own_poses
@@ -378,6 +370,21 @@ def train_dog_encoder(
     if attach:
         attach_encoder(prior, net, ENCODER_NAME)
     return enc, rec
+
+
+def _initial_net(prior: Any, names: list[str], template: torch.Tensor, o: EncoderTrainOptions, noise: NoiseModel,
+                 start: DogEncoder | None) -> LatentEncoder:
+    """A new network for :func:`train_dog_encoder` (template (P, 3): the mean pose), or a copy of ``start``'s
+    after checking that it reads this model's points and predicts its latents."""
+    P = template.shape[0]
+    outputs = [(n, prior.nodes[n].latent_dim) for n in names]
+    if start is None:
+        return LatentEncoder(3 * P, outputs, o.hidden, kind=_KIND,
+                             extra={"num_points": P, "template": np.round(template.numpy(), 6).tolist(),
+                                    "noise": noise.to_dict(), "draws": o.draws}, heads=o.heads)
+    if start.net.kind != _KIND or start.num_points != P or start.net.outputs != outputs:
+        raise ValueError("start: the encoder does not fit this model (its points or latents differ)")
+    return copy.deepcopy(start.net)
 
 
 def _stage_two(dm: Any, enc: DogEncoder, o: EncoderTrainOptions, names: list[str],
