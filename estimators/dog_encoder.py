@@ -319,7 +319,6 @@ def train_dog_encoder(
     rng = np.random.default_rng(o.seed)
     torch.manual_seed(o.seed)
     pts = _training_points(dm)  # (N, P, 3)
-    P = pts.shape[1]
     template = (pts - pts.mean(1, keepdim=True)).mean(0)  # (P, 3) mean pose, centred
     use = np.arange(pts.shape[0]) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
     if use.size == 0 or use.min() < 0 or use.max() >= pts.shape[0]:

@@ -246,7 +246,7 @@ def test_online_stage_two_from_a_trained_start_and_the_options_errors(encoded, g
     assert rec["online"] and rec["mirror"] and rec["steps"] == 0 and rec["loss"] is None
     assert rec["tune_poses"] == dm.prior.num_frames + gait_clips[4].subsample(3).num_frames
     assert enc2.net is not enc.net and enc2.net.config()["hidden"] == enc.net.config()["hidden"]
-    moved = any(not torch.equal(a, b) for a, b in zip(enc2.net.parameters(), enc.net.parameters()))
+    moved = any(not torch.equal(a, b) for a, b in zip(enc2.net.parameters(), enc.net.parameters(), strict=True))
     assert moved
     for bad, match in [(dict(mirror=True), "online"), (dict(online=True, tune_every=0), "tune_every"),
                        (dict(weight_decay=-1.0), "weight_decay"), (dict(draws=0), "draws")]:
