@@ -17,7 +17,9 @@ the optimiser in float32 as well); ``--configs`` picks, ``--option k=v`` adds
 options to all. The model file's size and, with an encoder, the encoder's training time are printed.
 
 Timings are wall-clock on a machine shared with other jobs: the load average before and after each run is
-printed; run it when the machine is quiet for comparable figures. One torch thread by default (``--threads``).
+printed; run it when the machine is quiet for comparable figures. ``cpu fps``: frames per second of this
+process's CPU time (best repeat), less sensitive to other jobs than wall time (with one thread it is what a
+quiet core would give, up to shared caches). One torch thread by default (``--threads``).
 
 Run: ``python bench/bench_fitting.py --model MODEL [--clips ../shared/data/mann-dog/test] [--repeats 3]``
 """
@@ -125,23 +127,24 @@ def main() -> None:
     fit_to_joints(model, X[:4], C[:4], **extra)  # warm-up: pool poses, caches
     if enc_info is not None:
         fit_to_joints(model, X[:4], C[:4], init="encoder", refine=2, **extra)
-    print(f"{'config':<9}{'best fps':>10}{'median':>9}{'start s':>10}{'fit s':>8}{'evals/frame':>13}"
+    print(f"{'config':<9}{'best fps':>10}{'median':>9}{'cpu fps':>9}{'start s':>10}{'fit s':>8}{'evals/frame':>13}"
           f"{'all':>7}{'vis':>7}{'occ':>7}   load avg before/after")
     for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
         opts = {**config(name), **extra}
-        fps, res = [], None
+        fps, cpu_fps, res = [], [], None
         load0 = os.getloadavg()[0]
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = fit_to_joints(model, X, C, **opts)
             fps.append(X.shape[0] / (time.perf_counter() - t0))
+            cpu_fps.append(X.shape[0] / max(time.process_time() - c0, 1e-9))
         load1 = os.getloadavg()[0]
         assert res is not None
         sc = score_frames(res.joints, G, visible=~O, occluded=O, parts=pp, skeleton=sk)
         fit_s = sum(v for k, v in res.timings.items() if not k.endswith("_row_evals") and k not in ("starts", "encoder"))
         start_s = res.timings.get("starts", 0.0) + res.timings.get("encoder", 0.0)
         evals = sum(v for k, v in res.timings.items() if k.endswith("_row_evals"))
-        print(f"{name:<9}{max(fps):>10.1f}{float(np.median(fps)):>9.1f}{start_s:>10.2f}"
+        print(f"{name:<9}{max(fps):>10.1f}{float(np.median(fps)):>9.1f}{max(cpu_fps):>9.1f}{start_s:>10.2f}"
               f"{fit_s:>8.2f}{evals:>13.1f}{sc['mpjpe']:>7.1f}{sc['mpjpe_visible']:>7.1f}"
               f"{sc['mpjpe_occluded']:>7.1f}   {load0:.1f} / {load1:.1f}", flush=True)
 
