@@ -56,7 +56,7 @@ def main() -> None:
     ap.add_argument("--tune-batch", type=int, default=128)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--online", action="store_true", help="stage 2 simulated afresh per batch")
-    ap.add_argument("--tune-every", type=int, default=None, help="with --online: stage 2's pool, every k-th frame")
+    ap.add_argument("--tune-every", type=int, default=1, help="with --online: stage 2's pool, every k-th frame")
     ap.add_argument("--mirror", action="store_true", help="with --online: half of stage 2's poses mirrored")
     ap.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay of stage 2")
     ap.add_argument("--start", default=None, help="a model file whose encoder (trained without the validation "

@@ -17,7 +17,9 @@ noise, 5 % outliers, one leg missing in 30 % of frames) several times and are ca
 frame; the MLP first regresses the latents of the model's frames (with ``fit_targets`` also the multi-start
 fit's latents of every clean extra pose), then is trained on the decoded pose (GP means and forward
 kinematics, closed-form aligned to the true joints) of all poses, through
-:func:`hgplvm.encoder.train_encoder`'s loss hook (:func:`pose_loss`). With ``heads = K > 1`` the network
+:func:`hgplvm.encoder.train_encoder`'s loss hook (:func:`pose_loss`); by default (``online``) stage 2
+draws every batch afresh (:func:`online_samples`) from every frame of the training clips, since it needs
+no latent targets, optionally with left-right mirrored poses (:func:`mirror_points`). With ``heads = K > 1`` the network
 gives K latent hypotheses per frame, trained min-over-K, and the fit keeps the one whose decoded pose has
 the lowest robust data term. No test clip is involved.
 
@@ -214,10 +216,12 @@ class EncoderTrainOptions:
         stage 1 sees the model's own frames only.
     online
         Stage 2 simulates every batch afresh (the same simulated network, a new draw each time: no sample
-        is seen twice) from its pose pool, instead of the ``draws`` simulations made once.
+        is seen twice) from its pose pool, instead of training on the ``draws`` simulations made once
+        (``online=False``: the session-5 recipe; stage 1 always uses those).
     tune_every
         With ``online``, stage 2's pose pool is the model's frames and every ``tune_every``-th frame of
-        the extra ``motions`` (stage 2 needs no latent targets); default ``every``.
+        the extra ``motions`` (stage 2 needs no latent targets: default 1, every frame); without
+        ``online`` unused (stage 2 then trains on stage 1's every ``every``-th frame).
     mirror
         With ``online``, half of stage 2's poses are mirrored left-right (:func:`mirror_points`: a
         vertical plane, left and right points swapped) before the simulation.
@@ -242,8 +246,8 @@ class EncoderTrainOptions:
     seed: int = 0
     heads: int = 1
     fit_targets: bool = True
-    online: bool = False
-    tune_every: int | None = None
+    online: bool = True
+    tune_every: int = 1
     mirror: bool = False
     weight_decay: float = 0.0
 
@@ -253,11 +257,10 @@ class EncoderTrainOptions:
                 raise ValueError(f"EncoderTrainOptions.{name} must be >= 1, got {getattr(self, name)!r}")
         if self.tune_steps < 0:
             raise ValueError(f"EncoderTrainOptions.tune_steps must be >= 0, got {self.tune_steps!r}")
-        if self.tune_every is not None and int(self.tune_every) < 1:
-            raise ValueError(f"EncoderTrainOptions.tune_every must be >= 1 or None, got {self.tune_every!r}")
-        if (self.mirror or self.tune_every is not None) and not self.online:
-            raise ValueError("EncoderTrainOptions: mirror and tune_every need online=True (the stage-2 pool is "
-                             "simulated per batch)")
+        if int(self.tune_every) < 1:
+            raise ValueError(f"EncoderTrainOptions.tune_every must be >= 1, got {self.tune_every!r}")
+        if self.mirror and not self.online:
+            raise ValueError("EncoderTrainOptions: mirror needs online=True (the stage-2 pool is simulated per batch)")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"EncoderTrainOptions.weight_decay must be finite and >= 0, got {self.weight_decay!r}")
 
@@ -282,7 +285,8 @@ def train_dog_encoder(
     2. ``tune_steps`` steps on the decoded pose: the predicted latents go through the GP means and forward
        kinematics, the pose is aligned to the true canonical joints in closed form (yaw and translation)
        and the loss is the mean squared joint error. This stage also uses the poses of ``motions``
-       (every ``every``-th frame; training clips only), whose latents are unknown: the inverse map from
+       (every ``every``-th frame, or with ``online`` every ``tune_every``-th simulated afresh per batch;
+       training clips only), whose latents are unknown: the inverse map from
        poses to latents is not smooth where the GPLVM folded its latent space, and a decoded-pose loss
        lets the network pick any latent that decodes to the pose.
 
@@ -353,8 +357,8 @@ def train_dog_encoder(
     t2 = time.perf_counter()
     pool = None
     if o.online:
-        k = o.tune_every or o.every
-        pool = np.concatenate([own_poses] + [m.subsample(k).positions(include_end_sites=True) for m in motions])
+        pool = np.concatenate([own_poses] + [m.subsample(o.tune_every).positions(include_end_sites=True)
+                                             for m in motions])
     tune_loss = _stage_two(dm, enc, o, names, (Xc, Mc, Tc), pool, noise, rng, progress)
     rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "fit_seconds": fit_seconds,
                 "tune_seconds": time.perf_counter() - t2, "tune_loss": tune_loss,

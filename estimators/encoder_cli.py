@@ -33,10 +33,11 @@ def add_encoder_command(subparsers: Any) -> Any:
                    help="stage 1 also regresses the multi-start fit's latents of the --clips poses (default on)")
     p.add_argument("--tune-lr", type=float, default=1e-3, help="learning rate on the decoded pose (default 1e-3)")
     p.add_argument("--tune-batch", type=int, default=128, help="batch size on the decoded pose (default 128)")
-    p.add_argument("--online", action=argparse.BooleanOptionalAction, default=False,
-                   help="the decoded-pose stage simulates every batch afresh from its pose pool")
-    p.add_argument("--tune-every", type=int, default=None,
-                   help="with --online: the decoded-pose stage's pool, every k-th frame of --clips (default --every)")
+    p.add_argument("--online", action=argparse.BooleanOptionalAction, default=True,
+                   help="the decoded-pose stage simulates every batch afresh from its pose pool (default on; "
+                        "--no-online: the pre-drawn samples of the first stage)")
+    p.add_argument("--tune-every", type=int, default=1,
+                   help="with --online: the decoded-pose stage's pool, every k-th frame of --clips (default 1)")
     p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=False,
                    help="with --online: half of the decoded-pose stage's poses mirrored left-right")
     p.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay on the decoded pose")

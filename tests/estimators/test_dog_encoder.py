@@ -248,7 +248,7 @@ def test_online_stage_two_from_a_trained_start_and_the_options_errors(encoded, g
     assert enc2.net is not enc.net and enc2.net.config()["hidden"] == enc.net.config()["hidden"]
     moved = any(not torch.equal(a, b) for a, b in zip(enc2.net.parameters(), enc.net.parameters(), strict=True))
     assert moved
-    for bad, match in [(dict(mirror=True), "online"), (dict(online=True, tune_every=0), "tune_every"),
+    for bad, match in [(dict(online=False, mirror=True), "online"), (dict(tune_every=0), "tune_every"),
                        (dict(weight_decay=-1.0), "weight_decay"), (dict(draws=0), "draws")]:
         with pytest.raises(ValueError, match=match):
             EncoderTrainOptions(**bad)
