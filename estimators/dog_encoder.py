@@ -228,15 +228,15 @@ class EncoderTrainOptions:
     weight_decay
         AdamW's decoupled weight decay in stage 2.
 
-    The defaults are the recipe chosen on the validation split of the training clips (E4 of bench/RESULTS.md,
-    "the dog encoder", session 5: 37.05 mm alone against 38.83 for the earlier 256-256 / 1500 + 1500 steps;
-    about 10 minutes of one core with every 10th frame of the 34 training clips).
+    The defaults are the recipe chosen on the validation split of the training clips (bench/RESULTS.md, "the
+    dog encoder": session 5's E4 network and stage 1, session 6's stage 2 online on every frame for 16000
+    steps; about 25 minutes of one core with the 34 training clips).
     """
 
     hidden: Sequence[int] = (512, 512, 512)
     draws: int = 8
     steps: int = 3000
-    tune_steps: int = 8000
+    tune_steps: int = 16000
     batch: int = 256
     tune_batch: int = 128
     lr: float = 1e-3

@@ -25,7 +25,7 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--hidden", default="512,512,512", help="hidden layer widths (default 512,512,512)")
     p.add_argument("--steps", type=int, default=3000,
                    help="Adam steps on the latents of the model's frames (default 3000)")
-    p.add_argument("--tune-steps", type=int, default=8000, help="Adam steps on the decoded pose (default 8000)")
+    p.add_argument("--tune-steps", type=int, default=16000, help="Adam steps on the decoded pose (default 16000)")
     p.add_argument("--draws", type=int, default=8, help="simulated inputs per training pose")
     p.add_argument("--heads", type=int, default=1,
                    help="latent hypotheses per frame, trained min-over-K; the fit keeps the best (default 1)")
