@@ -19,7 +19,8 @@ options to all. The model file's size and, with an encoder, the encoder's traini
 Timings are wall-clock on a machine shared with other jobs: the load average before and after each run is
 printed; run it when the machine is quiet for comparable figures. ``cpu fps``: frames per second of this
 process's CPU time (best repeat), less sensitive to other jobs than wall time (with one thread it is what a
-quiet core would give, up to shared caches). One torch thread by default (``--threads``).
+quiet core would give, up to shared caches). ``--profile``: then each config's fit under cProfile, the CPU
+time of its parts (the encoder's MLP, the GP means, FK, ...). One torch thread by default (``--threads``).
 
 Run: ``python bench/bench_fitting.py --model MODEL [--clips ../shared/data/mann-dog/test] [--repeats 3]``
 """
@@ -87,6 +88,8 @@ def main() -> None:
     ap.add_argument("--configs", default="default,float64,single,fast")
     ap.add_argument("--option", action="append", default=[], help="k=v fit option for every config")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--profile", action="store_true",
+                    help="after the timings, the CPU time of each part of every config's fit (cProfile, repeats fits)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     extra = {}
@@ -147,6 +150,49 @@ def main() -> None:
         print(f"{name:<9}{max(fps):>10.1f}{float(np.median(fps)):>9.1f}{max(cpu_fps):>9.1f}{start_s:>10.2f}"
               f"{fit_s:>8.2f}{evals:>13.1f}{sc['mpjpe']:>7.1f}{sc['mpjpe_visible']:>7.1f}"
               f"{sc['mpjpe_occluded']:>7.1f}   {load0:.1f} / {load1:.1f}", flush=True)
+    if args.profile:
+        for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
+            profile(model, X, C, {**config(name), **extra}, name, args.repeats)
+
+
+#: (what, file suffix, function) of the fit's parts that :func:`profile` reports (cumulative CPU time)
+PARTS = [
+    ("the whole fit (fit_to_joints)", "estimators/fitting.py", "fit_to_joints"),
+    ("encoder MLP (LatentEncoder.forward_heads)", "hgplvm/encoder.py", "forward_heads"),
+    ("canonicalisation (DogEncoder.canonicalise)", "estimators/dog_encoder.py", "canonicalise"),
+    ("GP means of the tree (TreeDecoder.features)", "estimators/decoding.py", "features"),
+    ("nearest training frame (the reference)", "estimators/decoding.py", "nearest_training"),
+    ("objective (data term + prior)", "estimators/fit_problem.py", "objective"),
+    ("closed-form re-alignment (Fitter._realign)", "estimators/fit_problem.py", "_realign"),
+    ("forward kinematics (Body.points_of_pose)", "estimators/fit_problem.py", "points_of_pose"),
+    ("decoders' construction (_stages)", "estimators/fitting.py", "_stages"),
+    ("start search (Fitter.select_starts)", "estimators/fit_problem.py", "select_starts"),
+    ("L-BFGS stages (Fitter.run_stage)", "estimators/fit_problem.py", "run_stage"),
+    ("input weights (fitting_weights)", "estimators/weights.py", "fitting_weights"),
+    ("the result (_result)", "estimators/fitting.py", "_result"),
+]
+
+
+def profile(model, X, C, opts: dict, name: str, repeats: int) -> None:
+    """Print the CPU time (cProfile with the process clock; its overhead inflates Python-heavy parts) of
+    each of :data:`PARTS` per fit of all frames, and its share of the whole fit."""
+    import cProfile
+    import pstats
+
+    pr = cProfile.Profile(time.process_time)
+    pr.enable()
+    for _ in range(repeats):
+        fit_to_joints(model, X, C, **opts)
+    pr.disable()
+    stats = pstats.Stats(pr).stats  # type: ignore[attr-defined]
+    cum = {}
+    for what, suffix, fn in PARTS:
+        cum[what] = sum(v[3] for k, v in stats.items() if k[2] == fn and k[0].endswith(suffix)) / repeats
+    total = cum[PARTS[0][0]]
+    print(f"profile of {name} ({X.shape[0]} frames, {repeats} fits; CPU ms per fit, share of the fit):")
+    for what, _, _ in PARTS:
+        if cum[what] > 0:
+            print(f"  {what:<46}{1000 * cum[what]:9.2f} ms {100 * cum[what] / max(total, 1e-12):6.1f} %")
 
 
 if __name__ == "__main__":
