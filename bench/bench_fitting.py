@@ -17,7 +17,10 @@ the optimiser in float32 as well); ``--configs`` picks, ``--option k=v`` adds
 options to all. The model file's size and, with an encoder, the encoder's training time are printed.
 
 Timings are wall-clock on a machine shared with other jobs: the load average before and after each run is
-printed; run it when the machine is quiet for comparable figures. One torch thread by default (``--threads``).
+printed; run it when the machine is quiet for comparable figures. ``cpu fps``: frames per second of this
+process's CPU time (best repeat), less sensitive to other jobs than wall time (with one thread it is what a
+quiet core would give, up to shared caches). ``--profile``: then each config's fit under cProfile, the CPU
+time of its parts (the encoder's MLP, the GP means, FK, ...). One torch thread by default (``--threads``).
 
 Run: ``python bench/bench_fitting.py --model MODEL [--clips ../shared/data/mann-dog/test] [--repeats 3]``
 """
@@ -85,6 +88,8 @@ def main() -> None:
     ap.add_argument("--configs", default="default,float64,single,fast")
     ap.add_argument("--option", action="append", default=[], help="k=v fit option for every config")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--profile", action="store_true",
+                    help="after the timings, the CPU time of each part of every config's fit (cProfile, repeats fits)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     extra = {}
@@ -125,25 +130,69 @@ def main() -> None:
     fit_to_joints(model, X[:4], C[:4], **extra)  # warm-up: pool poses, caches
     if enc_info is not None:
         fit_to_joints(model, X[:4], C[:4], init="encoder", refine=2, **extra)
-    print(f"{'config':<9}{'best fps':>10}{'median':>9}{'start s':>10}{'fit s':>8}{'evals/frame':>13}"
+    print(f"{'config':<9}{'best fps':>10}{'median':>9}{'cpu fps':>9}{'start s':>10}{'fit s':>8}{'evals/frame':>13}"
           f"{'all':>7}{'vis':>7}{'occ':>7}   load avg before/after")
     for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
         opts = {**config(name), **extra}
-        fps, res = [], None
+        fps, cpu_fps, res = [], [], None
         load0 = os.getloadavg()[0]
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = fit_to_joints(model, X, C, **opts)
             fps.append(X.shape[0] / (time.perf_counter() - t0))
+            cpu_fps.append(X.shape[0] / max(time.process_time() - c0, 1e-9))
         load1 = os.getloadavg()[0]
         assert res is not None
         sc = score_frames(res.joints, G, visible=~O, occluded=O, parts=pp, skeleton=sk)
         fit_s = sum(v for k, v in res.timings.items() if not k.endswith("_row_evals") and k not in ("starts", "encoder"))
         start_s = res.timings.get("starts", 0.0) + res.timings.get("encoder", 0.0)
         evals = sum(v for k, v in res.timings.items() if k.endswith("_row_evals"))
-        print(f"{name:<9}{max(fps):>10.1f}{float(np.median(fps)):>9.1f}{start_s:>10.2f}"
+        print(f"{name:<9}{max(fps):>10.1f}{float(np.median(fps)):>9.1f}{max(cpu_fps):>9.1f}{start_s:>10.2f}"
               f"{fit_s:>8.2f}{evals:>13.1f}{sc['mpjpe']:>7.1f}{sc['mpjpe_visible']:>7.1f}"
               f"{sc['mpjpe_occluded']:>7.1f}   {load0:.1f} / {load1:.1f}", flush=True)
+    if args.profile:
+        for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
+            profile(model, X, C, {**config(name), **extra}, name, args.repeats)
+
+
+#: (what, file suffix, function) of the fit's parts that :func:`profile` reports (cumulative CPU time)
+PARTS = [
+    ("the whole fit (fit_to_joints)", "estimators/fitting.py", "fit_to_joints"),
+    ("encoder MLP (LatentEncoder.forward_heads)", "hgplvm/encoder.py", "forward_heads"),
+    ("canonicalisation (DogEncoder.canonicalise)", "estimators/dog_encoder.py", "canonicalise"),
+    ("GP means of the tree (TreeDecoder.features)", "estimators/decoding.py", "features"),
+    ("nearest training frame (the reference)", "estimators/decoding.py", "nearest_training"),
+    ("objective (data term + prior)", "estimators/fit_problem.py", "objective"),
+    ("closed-form re-alignment (Fitter._realign)", "estimators/fit_problem.py", "_realign"),
+    ("forward kinematics (Body.points_of_pose)", "estimators/fit_problem.py", "points_of_pose"),
+    ("decoders' construction (_stages)", "estimators/fitting.py", "_stages"),
+    ("start search (Fitter.select_starts)", "estimators/fit_problem.py", "select_starts"),
+    ("L-BFGS stages (Fitter.run_stage)", "estimators/fit_problem.py", "run_stage"),
+    ("input weights (fitting_weights)", "estimators/weights.py", "fitting_weights"),
+    ("the result (_result)", "estimators/fitting.py", "_result"),
+]
+
+
+def profile(model, X, C, opts: dict, name: str, repeats: int) -> None:
+    """Print the CPU time (cProfile with the process clock; its overhead inflates Python-heavy parts) of
+    each of :data:`PARTS` per fit of all frames, and its share of the whole fit."""
+    import cProfile
+    import pstats
+
+    pr = cProfile.Profile(time.process_time)
+    pr.enable()
+    for _ in range(repeats):
+        fit_to_joints(model, X, C, **opts)
+    pr.disable()
+    stats = pstats.Stats(pr).stats  # type: ignore[attr-defined]
+    cum = {}
+    for what, suffix, fn in PARTS:
+        cum[what] = sum(v[3] for k, v in stats.items() if k[2] == fn and k[0].endswith(suffix)) / repeats
+    total = cum[PARTS[0][0]]
+    print(f"profile of {name} ({X.shape[0]} frames, {repeats} fits; CPU ms per fit, share of the fit):")
+    for what, _, _ in PARTS:
+        if cum[what] > 0:
+            print(f"  {what:<46}{1000 * cum[what]:9.2f} ms {100 * cum[what] / max(total, 1e-12):6.1f} %")
 
 
 if __name__ == "__main__":
