@@ -15,9 +15,9 @@ from .fit_state import Hypotheses
 
 __all__ = ["AXES_TOLERANCE", "CHI3_MEDIAN", "NORMAL_MAD", "adaptive_iterations", "adaptive_stage", "data_sigma"]
 
-#: median of the distance |e| of a 3D isotropic Gaussian e with unit per-axis deviation (chi, 3 dof)
+#: median of the distance ``|e|`` of a 3D isotropic Gaussian ``e`` with unit per-axis deviation (chi, 3 dof)
 CHI3_MEDIAN = 1.5382
-#: median of |e| for a 1D Gaussian e of unit deviation (the normal's MAD)
+#: median of ``|e|`` for a 1D Gaussian ``e`` of unit deviation (the normal's MAD)
 NORMAL_MAD = 0.67449
 #: ``FitOptions.adaptive_axes``: the per-axis pass runs (at an untightened level) only where the estimated
 #: ratio of the axes' scales differs from ``sigma``'s by more than this factor (max / min of the ratios)
