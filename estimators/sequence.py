@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["SequenceOptions", "fit_sequence", "has_dynamics", "sequence_start"]
+__all__ = ["SequenceOptions", "fit_sequence", "has_dynamics", "sequence_start", "unseen_factors"]
 
 _DEBUG = bool(os.environ.get("HGPLVM_SEQUENCE_DEBUG"))
 
@@ -85,6 +85,9 @@ class SequenceOptions:
     (default): ``"lm"`` without a dynamics term (``dynamics_weight=0``) on a tree H-GPLVM with RBF kernels
     (:func:`estimators.sequence_lm.lm_supported`), else ``"lbfgs"``. LM was chosen on
     the training windows (bench/RESULTS.md, "a converged window solver").
+    ``hidden_temporal``: a factor in [0, 1] on the points' velocity and acceleration terms where the point
+    has no data (weight 0) in every frame the term involves (k, k+1; k-1..k+1), e.g. a hidden leg, which
+    the temporal terms would otherwise pull towards slow motion (1: the same weight as seen points).
     """
 
     fps: float = 30.0
@@ -103,6 +106,7 @@ class SequenceOptions:
     history: int = 20
     hidden_prior: Any = None
     solver: str = "auto"
+    hidden_temporal: float = 1.0
 
     @property
     def window_iters(self) -> int:
@@ -155,6 +159,8 @@ class SequenceOptions:
             raise ValueError(f"solver must be 'auto', 'lbfgs' or 'lm', got {out.solver!r}")
         if out.solver == "lm" and out.dynamics_weight > 0:
             raise ValueError("solver='lm' has no dynamics term: use dynamics_weight=0 or solver='lbfgs'")
+        if not 0 <= out.hidden_temporal <= 1:
+            raise ValueError(f"hidden_temporal must be in [0, 1], got {out.hidden_temporal!r}")
         if out.window < 3 or not 0 <= out.overlap < out.window:
             raise ValueError(f"window must be >= 3 and 0 <= overlap < window, got {out.window}, {out.overlap}")
         return out
@@ -319,6 +325,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     opt = fitter.opt
     smooth = opt.smoothness if opt.smoothness > 0 else so.smoothness
     ja = so.window_joint_accel
+    vf, af = unseen_factors(w, so.hidden_temporal)
 
     def per_frame_zrt(z: dict, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The per-frame objective of estimators.fitting (data + tree prior) and the camera-space points."""
@@ -340,10 +347,10 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         total = f.sum()
         if n_fr >= 2 and smooth > 0:  # the per-frame path's smoothing term
             vel = (cam[1:] - cam[:-1]) / fitter.sigma
-            total = total + 0.5 * smooth * (vel * vel).sum()
+            total = total + 0.5 * smooth * (sum3(vel * vel) * (1.0 if vf is None else vf)).sum()
         if n_fr >= 3 and ja > 0:
             acc = cam[2:] - 2 * cam[1:-1] + cam[:-2]
-            total = total + 0.5 * (acc * acc).sum() / (ja * dt * dt) ** 2
+            total = total + 0.5 * (sum3(acc * acc) * (1.0 if af is None else af)).sum() / (ja * dt * dt) ** 2
         lat = dec.all_latents(z) if free == "root" else z
         for n in ref_var:
             total = total - so.dynamics_weight * _dyn_logp(means[n], lat[n].to(fitter.dtype), dt, ref_var[n])
@@ -359,7 +366,7 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
     if so.window_solver == "lm":
         from .sequence_lm import WindowTerms, lm_window
 
-        terms = WindowTerms(prob, frames, smooth, ja, so.accel, so.rot_accel, dt, hidden)
+        terms = WindowTerms(prob, frames, smooth, ja, so.accel, so.rot_accel, dt, hidden, vf, af)
         with torch.no_grad():
             z, R, t = prob.unpack(x.detach(), rows)
             z, R, t = lm_window(terms, objective_zrt, z, R, t, iters=so.window_iters)
@@ -384,6 +391,19 @@ def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R
         xs = x.detach() if math.isfinite(f1) and f1 <= f0 else prob.pack(zw, t0)
         f, _, z, R, t = per_frame(xs)
         return z, R, t, f
+
+
+def unseen_factors(w: torch.Tensor, factor: float) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Per-term factors of the points' temporal terms (``SequenceOptions.hidden_temporal``): for weights
+    ``w`` (T, P), the velocity terms' (T-1, P) and the acceleration terms' (T-2, P), ``factor`` where the
+    point's weight is 0 in every frame of the term, else 1; (None, None) for ``factor == 1``."""
+    if factor == 1:
+        return None, None
+    off = w == 0
+    one = torch.ones((), dtype=w.dtype)
+    vel = torch.where(off[1:] & off[:-1], factor * one, one)
+    acc = torch.where(off[2:] & off[1:-1] & off[:-2], factor * one, one)
+    return vel, acc
 
 
 def _reference_variances(means: dict[str, _DynamicsMean], lat0: dict[str, torch.Tensor], so: SequenceOptions,

@@ -56,7 +56,9 @@ class WindowTerms:
     the window's frames in the fitter's clip; ``smooth``: the velocity weight; ``joint_accel`` (m / s^2, 0:
     none), ``accel`` (m / frame^2), ``rot_accel`` (per frame^2): the temporal scales; ``dt`` (s) the frame
     step; ``hidden``: the hidden-leaf penalty (:meth:`estimators.temporal_prior.HiddenLeafPrior.penalty`'s
-    function, with its ``residuals``) or None.
+    function, with its ``residuals``) or None; ``vel_factor`` (T-1, P), ``acc_factor`` (T-2, P): per-term
+    factors of the points' velocity and acceleration terms (:func:`estimators.sequence.unseen_factors`)
+    or None (all 1).
     """
 
     prob: Any
@@ -67,6 +69,8 @@ class WindowTerms:
     rot_accel: float
     dt: float
     hidden: Any = None
+    vel_factor: torch.Tensor | None = None
+    acc_factor: torch.Tensor | None = None
 
 
 def lm_supported(decoder: Any) -> bool:
@@ -228,8 +232,9 @@ class Linearisation:
 
 def _temporal_weights(T: int, a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Banded precision over time per channel of ``sum a (c_{k+1} - c_k)^2 + b (c_{k+1} - 2 c_k + c_{k-1})^2``
-    (twice the objective's halves): diagonal (T, C), first (T-1, C) and second (T-2, C) off-diagonals."""
-    C = a.shape[0]
+    (twice the objective's halves; ``a`` (C,) or per term (T-1, C), ``b`` (C,) or (T-2, C)): diagonal
+    (T, C), first (T-1, C) and second (T-2, C) off-diagonals."""
+    C = a.shape[-1]
     q0 = a.new_zeros(T, C)
     q1 = a.new_zeros(max(T - 1, 0), C)
     q2 = a.new_zeros(max(T - 2, 0), C)
@@ -345,6 +350,12 @@ def _channel_weights(terms: WindowTerms, T: int, P: int) -> tuple[torch.Tensor, 
         b[:3 * P] = 1.0 / (terms.joint_accel * terms.dt**2) ** 2
     b[3 * P:3 * P + 9] = 1.0 / terms.rot_accel**2
     b[3 * P + 9:] = 1.0 / terms.accel**2
+    if terms.vel_factor is not None:  # per term (T-1, C), (T-2, C): the points' factors where they are unseen
+        a = a.expand(max(T - 1, 0), C).clone()
+        a[:, :3 * P] *= terms.vel_factor.to(dtype).repeat_interleave(3, dim=1)
+    if terms.acc_factor is not None:
+        b = b.expand(max(T - 2, 0), C).clone()
+        b[:, :3 * P] *= terms.acc_factor.to(dtype).repeat_interleave(3, dim=1)
     return _temporal_weights(T, a, b)
 
 

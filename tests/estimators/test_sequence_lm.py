@@ -49,13 +49,13 @@ def _options(**seq):
                       sequence_options={"fps": 20.0, "window": 40, "overlap": 8, **seq})
 
 
-@pytest.mark.parametrize("hidden", [False, True])
-def test_gradient_and_kinematics_match_autograd(tiny_model, gait_clips, clip, monkeypatch, hidden):
+@pytest.mark.parametrize(("hidden", "unseen"), [(False, 1.0), (True, 1.0), (False, 0.3)])
+def test_gradient_and_kinematics_match_autograd(tiny_model, gait_clips, clip, monkeypatch, hidden, unseen):
     from estimators.temporal_prior import HiddenLeafPrior
 
     seen = _spy(monkeypatch)
     hp = HiddenLeafPrior.from_clips(tiny_model, gait_clips[:3], fps=20.0, offsets=(-2, 0, 2)) if hidden else None
-    opt = _options(solver="lm", iters=1, hidden_prior=hp)
+    opt = _options(solver="lm", iters=1, hidden_prior=hp, hidden_temporal=unseen)
     fit_sequence(tiny_model, clip, options=opt)
     terms, objective = seen["terms"], seen["objective"]
     z, R, t = seen["start"]
@@ -68,6 +68,9 @@ def test_gradient_and_kinematics_match_autograd(tiny_model, gait_clips, clip, mo
     ge = (lin.V @ lin.g[:, nl:nl + r, None])[..., 0] + lin.g_null
     g = torch.cat([lin.g[:, :nl], ge, lin.g[:, nl + r:]], 1)
     assert torch.allclose(g, d0.grad, rtol=1e-3, atol=1e-4 * float(d0.grad.abs().max()))
+    if unseen < 1:  # the hidden leg's temporal terms are weighted down, the others not
+        vf, af = seen["terms"].vel_factor, seen["terms"].acc_factor
+        assert (vf == unseen).any() and (vf == 1).any() and (af == unseen).any() and (af == 1).any()
     if hidden:  # the penalty is in the window, and its leg's joints get every direction of the residual
         assert seen["terms"].hidden is not None and lin.V.shape[2] > 3 * tiny_model.skeleton.num_joints + 1
     # forward kinematics' Jacobian against forward-mode AD of the body's points
@@ -177,3 +180,15 @@ def test_solver_options_are_checked():
         SequenceOptions.from_mapping({"solver": "newton"})
     with pytest.raises(ValueError, match="no dynamics term"):
         SequenceOptions.from_mapping({"solver": "lm", "dynamics_weight": 1.0})
+    with pytest.raises(ValueError, match="hidden_temporal"):
+        SequenceOptions.from_mapping({"hidden_temporal": 1.5})
+
+
+def test_unseen_factors_cover_only_terms_without_data():
+    from estimators.sequence import unseen_factors
+
+    w = torch.ones(6, 2, dtype=torch.float64)
+    w[1:4, 0] = 0.0  # point 0 unseen in frames 1..3
+    vel, acc = unseen_factors(w, 0.1)
+    assert vel[:, 0].tolist() == [1.0, 0.1, 0.1, 1.0, 1.0] and acc[:, 0].tolist() == [1.0, 0.1, 1.0, 1.0]
+    assert (vel[:, 1] == 1).all() and (acc[:, 1] == 1).all() and unseen_factors(w, 1.0) == (None, None)
