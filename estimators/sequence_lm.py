@@ -7,7 +7,7 @@ parent's GP mean over the parent's fixed predictive standard deviation, the feat
 prior standard deviation) and the hidden-leaf penalty's; over time the velocity and acceleration of the
 points and the second differences of the translation and rotation. Those couple frames ``k`` and
 ``k +- 1, k +- 2`` only, so the Gauss-Newton normal equations ``H d = -g`` are block-banded (blocks of
-the variables of a frame, two blocks either side of the diagonal): a damped step costs one block Cholesky
+the variables of a frame, two blocks either side of the diagonal): a damped step costs one band Cholesky
 (:func:`block_banded_solve`), ``O(T m^3)``. The feature residual (a value per feature column) enters the
 points only through each joint's rotation rate (3 directions of a 6D rotation's 6 columns) and the height;
 in its other directions the objective is its isotropic prior alone (unless the hidden-leaf penalty sees
@@ -481,20 +481,24 @@ def block_banded_solve(H0: torch.Tensor, H1: torch.Tensor, H2: torch.Tensor, rhs
                        factor_dtype: torch.dtype | None = None) -> torch.Tensor:
     """Solve ``H x = rhs`` for the symmetric positive definite block-pentadiagonal ``H`` with diagonal blocks
     ``H0`` (T, n, n), blocks ``(k, k+1)`` ``H1`` (T-1, n, n) and ``(k, k+2)`` ``H2`` (T-2, n, n); ``rhs``
-    (T, n). A block Cholesky ``H = L L^T`` (``L`` block lower-banded, two blocks below the diagonal), one
-    frame at a time: ``O(T n^3)``. ``factor_dtype`` (e.g. float32, faster): the factor's dtype, followed by
-    one step of iterative refinement in ``rhs``'s dtype.
+    (T, n). ``H`` is a band matrix of half-bandwidth ``3n - 1``: LAPACK's band Cholesky (``?pbtrf``, one
+    call, ``O(T n^3)``) and its substitution (``?pbtrs``). ``factor_dtype`` (e.g. float32, faster): the
+    factor's dtype, followed by one step of iterative refinement in ``rhs``'s dtype.
 
     Raises
     ------
     numpy.linalg.LinAlgError
-        ``H`` is not positive definite in ``factor_dtype`` (the frame whose block failed).
+        ``H`` is not positive definite in ``factor_dtype``.
     """
+    from hgplvm.linalg import _lapack  # scipy's LAPACK, its BLAS held to torch's thread count
+
     fd = factor_dtype or rhs.dtype
-    fac = _block_cholesky(H0.to(fd), H1.to(fd), H2.to(fd))
-    x = _block_substitute(fac, rhs.to(fd)).to(rhs.dtype)
-    if fd != rhs.dtype:
-        x = x + _block_substitute(fac, (rhs - _block_matvec(H0, H1, H2, x)).to(fd)).to(rhs.dtype)
+    lapack, limit = _lapack()
+    with limit:
+        fac = _band_cholesky(lapack, H0.to(fd), H1.to(fd), H2.to(fd))
+        x = _band_substitute(lapack, fac, rhs.to(fd)).to(rhs.dtype)
+        if fd != rhs.dtype:
+            x = x + _band_substitute(lapack, fac, (rhs - _block_matvec(H0, H1, H2, x)).to(fd)).to(rhs.dtype)
     return x
 
 
@@ -510,55 +514,32 @@ def _block_matvec(H0: torch.Tensor, H1: torch.Tensor, H2: torch.Tensor, x: torch
     return out
 
 
-def _block_cholesky(H0: torch.Tensor, H1: torch.Tensor, H2: torch.Tensor) -> tuple[list, list, list]:
-    """The blocks ``L_kk``, ``L_{k,k-1}``, ``L_{k,k-2}`` of :func:`block_banded_solve`'s factor."""
-    T = H0.shape[0]
-    Ld: list = []
-    L1: list = [None] * T
-    L2: list = [None] * T
-
-    def rsolve(Lkk: torch.Tensor, X: torch.Tensor) -> torch.Tensor:  # X L^-T
-        return torch.linalg.solve_triangular(Lkk.mT, X, upper=True, left=False)
-
-    for k in range(T):
-        S = H0[k].clone()
-        if k >= 2:
-            L2[k] = rsolve(Ld[k - 2], H2[k - 2].mT)
-            S -= L2[k] @ L2[k].mT
-        if k >= 1:
-            B = H1[k - 1].mT.clone()
-            if k >= 2:
-                B -= L2[k] @ L1[k - 1].mT
-            L1[k] = rsolve(Ld[k - 1], B)
-            S -= L1[k] @ L1[k].mT
-        Lkk, info = torch.linalg.cholesky_ex(S)
-        if int(info) != 0:
-            raise np.linalg.LinAlgError(f"the block-banded matrix is not positive definite (frame {k})")
-        Ld.append(Lkk)
-    return Ld, L1, L2
+def _band_cholesky(lapack: Any, H0: torch.Tensor, H1: torch.Tensor, H2: torch.Tensor) -> tuple[np.ndarray, int, int]:
+    """The lower band Cholesky factor (LAPACK storage ``ab[i - j, j] = L[i, j]``) of :func:`block_banded_solve`'s
+    matrix, with ``T`` and ``n``."""
+    T, n = H0.shape[0], H0.shape[1]
+    # block column c below the diagonal: [H0[c]; H1[c]^T; H2[c]^T; 0] (4n, n); column j = c n + i of the band
+    # is that strip's rows i .. i + 3n - 1 of its column i: a strided view, one copy
+    S = torch.zeros(T, 4 * n, n, dtype=H0.dtype)
+    S[:, :n] = H0
+    S[:T - 1, n:2 * n] = H1.mT
+    S[:T - 2, 2 * n:3 * n] = H2.mT
+    band = S.as_strided((3 * n, T, n), (n, 4 * n * n, n + 1)).reshape(3 * n, T * n).numpy()
+    pbtrf = lapack.spbtrf if H0.dtype == torch.float32 else lapack.dpbtrf
+    c, info = pbtrf(band, lower=1, overwrite_ab=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"the block-banded matrix is not positive definite (frame {(info - 1) // n})")
+    return c, T, n
 
 
-def _block_substitute(fac: tuple[list, list, list], rhs: torch.Tensor) -> torch.Tensor:
-    """``(L L^T)^-1 rhs`` for the factor of :func:`_block_cholesky` and ``rhs`` (T, n)."""
-    Ld, L1, L2 = fac
-    T = rhs.shape[0]
-    y: list = []
-    for k in range(T):
-        b = rhs[k].clone()
-        if k >= 1:
-            b -= L1[k] @ y[k - 1]
-        if k >= 2:
-            b -= L2[k] @ y[k - 2]
-        y.append(torch.linalg.solve_triangular(Ld[k], b[:, None], upper=False)[:, 0])
-    x: list = [None] * T
-    for k in reversed(range(T)):
-        b = y[k].clone()
-        if k + 1 < T:
-            b -= L1[k + 1].mT @ x[k + 1]
-        if k + 2 < T:
-            b -= L2[k + 2].mT @ x[k + 2]
-        x[k] = torch.linalg.solve_triangular(Ld[k].mT, b[:, None], upper=True)[:, 0]
-    return torch.stack(x)
+def _band_substitute(lapack: Any, fac: tuple[np.ndarray, int, int], rhs: torch.Tensor) -> torch.Tensor:
+    """``(L L^T)^-1 rhs`` for the factor of :func:`_band_cholesky` and ``rhs`` (T, n)."""
+    c, T, n = fac
+    pbtrs = lapack.spbtrs if c.dtype == np.float32 else lapack.dpbtrs
+    x, info = pbtrs(c, rhs.reshape(-1).numpy(), lower=1)
+    if info != 0:
+        raise RuntimeError(f"internal error: ?pbtrs failed with info {info}")
+    return torch.from_numpy(np.ascontiguousarray(x)).reshape(T, n)
 
 
 def _apply(prob: Any, z: dict[str, torch.Tensor], R: torch.Tensor, t: torch.Tensor, d: torch.Tensor):
