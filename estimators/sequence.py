@@ -87,7 +87,9 @@ class SequenceOptions:
     the training windows (bench/RESULTS.md, "a converged window solver").
     ``hidden_temporal``: a factor in [0, 1] on the points' velocity and acceleration terms where the point
     has no data (weight 0) in every frame the term involves (k, k+1; k-1..k+1), e.g. a hidden leg, which
-    the temporal terms would otherwise pull towards slow motion (1: the same weight as seen points).
+    the temporal terms would otherwise pull towards slow motion (1: the same weight as seen points). 0.3
+    was chosen on the training windows, with and without the hidden-leaf targets (bench/RESULTS.md,
+    "temporal weights for unseen points").
     """
 
     fps: float = 30.0
@@ -106,7 +108,7 @@ class SequenceOptions:
     history: int = 20
     hidden_prior: Any = None
     solver: str = "auto"
-    hidden_temporal: float = 1.0
+    hidden_temporal: float = 0.3
 
     @property
     def window_iters(self) -> int:

@@ -49,7 +49,7 @@ def _options(**seq):
                       sequence_options={"fps": 20.0, "window": 40, "overlap": 8, **seq})
 
 
-@pytest.mark.parametrize(("hidden", "unseen"), [(False, 1.0), (True, 1.0), (False, 0.3)])
+@pytest.mark.parametrize(("hidden", "unseen"), [(False, 1.0), (True, 0.3), (False, 0.1)])
 def test_gradient_and_kinematics_match_autograd(tiny_model, gait_clips, clip, monkeypatch, hidden, unseen):
     from estimators.temporal_prior import HiddenLeafPrior
 
