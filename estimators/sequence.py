@@ -147,8 +147,9 @@ class SequenceOptions:
         if out.dynamics_weight < 0 or not out.accel > 0 or not out.rot_accel > 0:
             raise ValueError("dynamics_weight must be >= 0, accel and rot_accel positive")
         if out.smoothness < 0 or (out.joint_accel is not None and out.joint_accel < 0) or (
-                out.iters is not None and out.iters < 1):
-            raise ValueError("smoothness and joint_accel must be >= 0, iters >= 1 (or None)")
+                out.iters is not None and out.iters < 1) or not 0 <= out.hidden_temporal <= 1:
+            raise ValueError("smoothness and joint_accel must be >= 0, hidden_temporal in [0, 1], iters >= 1 (or None); "
+                             f"got {out.smoothness}, {out.joint_accel}, {out.hidden_temporal}, {out.iters}")
         if out.dynamics_variance not in ("noise", "reference"):
             raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
         if out.start not in ("starts", "encoder"):
@@ -161,8 +162,6 @@ class SequenceOptions:
             raise ValueError(f"solver must be 'auto', 'lbfgs' or 'lm', got {out.solver!r}")
         if out.solver == "lm" and out.dynamics_weight > 0:
             raise ValueError("solver='lm' has no dynamics term: use dynamics_weight=0 or solver='lbfgs'")
-        if not 0 <= out.hidden_temporal <= 1:
-            raise ValueError(f"hidden_temporal must be in [0, 1], got {out.hidden_temporal!r}")
         if out.window < 3 or not 0 <= out.overlap < out.window:
             raise ValueError(f"window must be >= 3 and 0 <= overlap < window, got {out.window}, {out.overlap}")
         return out
