@@ -41,20 +41,23 @@ class FitOptions:
         Chosen on held-out training clips (bench/RESULTS.md, "the visible body under a hidden leg"): with the
         simulated network's noise ``0.8 s`` is above sigma (no tightening); on clean joints ``sigma'`` is a
         few mm and both the visible points and a hidden leg come out closer.
-        ``adaptive_axes`` (default True) / ``adaptive_axes_iter`` (10): ``sigma'`` also takes the per-camera-axis
+        ``adaptive_axes`` (default False, opt-in) / ``adaptive_axes_iter`` (10): ``sigma'`` also takes the per-camera-axis
         ratio of those residuals (``s_a / mean(s_a)``, ``s_a`` their median ``|r_a|`` / 0.6745), at the same
         level: a depth camera's (and the simulated network's) keypoints are worse along the depth axis, and
         inverse-variance weighting per axis is the data's own noise model. Where the level is not tightened
         (noisy input) the pass runs ``adaptive_axes_iter`` iterations, and only if the estimated ratio differs
         from ``sigma``'s by more than 1.2x (``fitting.AXES_TOLERANCE``; isotropic noise: no pass). The robust
         threshold ``loss_scale`` is in units of the per-axis sigma (a Mahalanobis radius), so it stretches
-        with the axis. Why the default (held-out training clips, bench/RESULTS.md "Per-axis noise"): on the
+        with the axis. What it does (held-out training clips, bench/RESULTS.md "Per-axis noise"): on the
         protocol's noise it lowers the all and visible errors, about half of that from the ratio itself (the
         same iterations with an isotropic sigma gain half as much), and leaves the hidden leg as it was; a
         longer pass (``adaptive_iter``'s 30) makes a hidden leg worse (it follows the noise on the pelvis's
         few points), and a fixed per-axis ``sigma`` in the main stage moved nothing beyond the seed spread.
-        Clean input is unchanged (its pass is the level's). The cost: ``adaptive_axes_iter`` iterations of the
-        last stage per call where it acts.
+        Clean input is unchanged (its pass is the level's). Why it is not the default: its cost, measured on a
+        quiet core (bench/RESULTS.md "Quiet-core figures at the end of session 6"): the default multi-start
+        runs 2.3x slower with it (95 against 46 objective evaluations per frame, 73 against 166 frames/s) for
+        1.0 / 1.1 mm on all / visible joints and none on a hidden leg (+0.4 mm over 3 test seeds), and as the
+        whole-clip fit's start it made the hidden leg 2.6 mm worse on training windows.
         ``prior_variance`` / ``variance_floor``: the tree prior's variances (:class:`~estimators.decoding.TreeDecoder`).
         ``missing``: ``"marginal"`` or ``"mode"``, how a leaf that no weighted point depends on enters the
         tree prior of the all-latent stage (``"mode"`` adds its GP's log predictive variance: joint MAP
@@ -124,7 +127,7 @@ class FitOptions:
     residual: float = 4.0
     adaptive_sigma: float = 0.8
     adaptive_iter: int = 30
-    adaptive_axes: bool = True
+    adaptive_axes: bool = False
     adaptive_axes_iter: int = 10
     min_visible: int = 6
     sequence: bool = False

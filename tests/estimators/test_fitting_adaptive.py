@@ -81,7 +81,8 @@ def test_data_sigma_recovers_a_known_anisotropic_noise_per_camera_axis(tiny_mode
     W = np.ones(X.shape[:2])
     state, rows = _one_hypothesis(z, len(idx)), torch.arange(len(idx))
     for k in (100.0, 0.5):  # the level untightened / tightened
-        axes = data_sigma(Fitter(tiny_model, X, W, sk, FitOptions(adaptive_sigma=k)), dec, state, rows, 1).numpy()
+        axes = data_sigma(Fitter(tiny_model, X, W, sk, FitOptions(adaptive_sigma=k, adaptive_axes=True)), dec, state, rows,
+                          1).numpy()
         scalar = data_sigma(Fitter(tiny_model, X, W, sk, FitOptions(adaptive_sigma=k, adaptive_axes=False)),
                             dec, state, rows, 1).numpy()
         assert np.allclose(axes.mean(), scalar.mean(), rtol=1e-9)
@@ -89,7 +90,7 @@ def test_data_sigma_recovers_a_known_anisotropic_noise_per_camera_axis(tiny_mode
         assert np.allclose(scalar, scalar[0])  # sigma 0.015 on every axis, scaled
     # isotropic residuals: the estimated ratio is within the tolerance, so no per-axis pass
     Xi = pts + np.random.default_rng(2).normal(size=pts.shape) * 0.02
-    f = Fitter(tiny_model, Xi, W, sk, FitOptions(adaptive_sigma=100.0))
+    f = Fitter(tiny_model, Xi, W, sk, FitOptions(adaptive_sigma=100.0, adaptive_axes=True))
     sig = data_sigma(f, dec, state, rows, 1)
     assert float(sig.max() / sig.min()) < AXES_TOLERANCE
     assert adaptive_iterations(f.opt, f.sigma, sig) == 0
@@ -98,7 +99,7 @@ def test_data_sigma_recovers_a_known_anisotropic_noise_per_camera_axis(tiny_mode
 def test_adaptive_iterations_per_case():
     """A lower level: ``adaptive_iter``; the same level, another axis ratio: ``adaptive_axes_iter`` (only
     with ``adaptive_axes``); the same ratio within the tolerance, or a higher level: none."""
-    opt = FitOptions(adaptive_iter=30, adaptive_axes_iter=7)
+    opt = FitOptions(adaptive_iter=30, adaptive_axes=True, adaptive_axes_iter=7)
     s = torch.tensor([0.015, 0.015, 0.015], dtype=torch.float64)
     aniso = torch.tensor([0.012, 0.012, 0.021], dtype=torch.float64)  # mean 0.015
     assert adaptive_iterations(opt, s, 0.5 * s) == 30
@@ -137,11 +138,12 @@ def test_adaptive_sigma_is_a_no_op_on_noisy_input_and_with_no_iterations(tiny_mo
         assert "adaptive" not in other.timings
 
 
-def test_default_runs_the_per_axis_pass_on_the_protocols_anisotropic_noise(tiny_model, test_truth):
-    """The protocol's noise (20, 20, 40 mm): the default fit runs the per-axis pass (timed as "adaptive"),
-    unlike the scalar estimate, and gives finite joints and objectives."""
+def test_per_axis_pass_runs_on_the_protocols_anisotropic_noise(tiny_model, test_truth):
+    """The protocol's noise (20, 20, 40 mm): ``adaptive_axes`` (opt-in) runs the per-axis pass (timed as
+    "adaptive"), unlike the scalar estimate of the default, and gives finite joints and objectives."""
     sim = _sim(tiny_model, test_truth[::4], "default")
-    fit = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2)
+    assert not FitOptions().adaptive_axes
+    fit = fit_to_joints(tiny_model, sim.joints, sim.confidence, hypotheses=2, adaptive_axes=True)
     assert "adaptive" in fit.timings
     assert np.isfinite(fit.joints).all() and np.isfinite(fit.objective).all()
 
