@@ -50,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sequence-options", default=None, help="SequenceOptions as JSON")
     p.add_argument("--whole-variants", default=None, help="more whole-clip rows with --model, JSON "
                    "{name: SequenceOptions fields} (dynamics weight 0; e.g. today's settings as a baseline; "
-                   "\"hidden_prior\": true: with hgplvm_hidden's targets)")
+                   "\"hidden_prior\": true: with hgplvm_hidden's targets; a dict: HiddenLeafPrior keywords on "
+                   "hgplvm_hidden's particles, e.g. {\"weight\": 10})")
     p.add_argument("--fit-options", default=None, help="FitOptions fields as JSON for the test methods (e.g. "
                    "smoothness for hgplvm_dynamics; hgplvm_smooth keeps its chosen smoothness)")
     p.add_argument("--json", default=None)
@@ -103,10 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     fo = json.loads(args.fit_options) if args.fit_options else {}
     for name, v in (json.loads(args.whole_variants) if args.whole_variants else {}).items():
         wso = {"fps": 30.0, **v, "dynamics_weight": 0.0}
-        if wso.get("hidden_prior") is True:  # the hidden-leaf targets of hgplvm_hidden
+        hv = wso.get("hidden_prior")
+        if hv is True or isinstance(hv, dict):  # hgplvm_hidden's targets (a dict: other keywords, its particles)
             if hp is None:
-                raise SystemExit(f'--whole-variants {name}: "hidden_prior": true needs hgplvm_hidden in --methods')
-            wso["hidden_prior"] = hp
+                raise SystemExit(f'--whole-variants {name}: "hidden_prior" needs hgplvm_hidden in --methods')
+            wso["hidden_prior"] = hp if hv is True else HiddenLeafPrior(hp.conditional, match=hp.match, **hv)
         meths.append(Method(name, base, {**fo, "sequence": True, "sequence_options": wso},
                             f"H-GPLVM whole clip, sequence options {v}"))
     proto = SequenceProtocol(window_seconds=args.window_seconds, windows_per_clip=args.windows_per_clip)

@@ -67,7 +67,12 @@ def run(args: argparse.Namespace) -> int:
     add_hidden_prior(args, model, opts, args.fps or jf.fps or 30.0)
     from ..dog_encoder import dog_encoder
 
-    init = args.init if args.init != "auto" else ("encoder" if dog_encoder(model) is not None else "starts")
+    if opts.get("sequence"):
+        init = "starts"  # a clip: the per-frame start of the sequence path; --init encoder is the window's start
+        if args.init == "encoder":
+            _encoder_start(model, opts, args.refine)
+    else:
+        init = args.init if args.init != "auto" else ("encoder" if dog_encoder(model) is not None else "starts")
     extra = {"refine": args.refine} if init == "encoder" and args.refine is not None else {}
     res = fit_to_joints(model, jf.joints, jf.confidence, progress=args.progress, init=init, **extra, **opts)
     res.save_npz(args.out)
@@ -79,6 +84,21 @@ def run(args: argparse.Namespace) -> int:
         res.write_bvh(args.bvh, fps=fps)
         print(f"wrote {args.bvh} (camera space, {fps:g} fps, {where})")
     return 0
+
+
+def _encoder_start(model: Any, opts: dict, refine: int | None) -> None:
+    """``--init encoder`` with ``--sequence``: the whole-clip fit from the encoder's start
+    (``SequenceOptions.start``, ``start_refine`` = ``--refine``); the per-frame smoothing has no such start."""
+    from ..fitting import _no_dynamics_asked
+    from ..sequence import has_dynamics
+
+    so = opts.setdefault("sequence_options", {})
+    if not (has_dynamics(model) or _no_dynamics_asked(so)):
+        raise CLIError("--init encoder with --sequence needs the whole-clip fit: a model trained with --dynamics, "
+                       "or --sequence-options '{\"dynamics_weight\": 0}'")
+    so.setdefault("start", "encoder")
+    if refine is not None:
+        so.setdefault("start_refine", refine)
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -112,7 +132,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     f.add_argument("--estimate-shape", action="store_true", help="estimate the skeleton with the shape model")
     f.add_argument("--options", type=json_object, default=None, help="FitOptions fields as a JSON object")
     f.add_argument("--init", choices=("auto", "encoder", "starts"), default="auto",
-                   help="start from the model's dog encoder or the multi-start (auto: the encoder when the file has one)")
+                   help="start from the model's dog encoder or the multi-start (auto: the encoder when the file has "
+                        "one; with --sequence the multi-start, and 'encoder' starts the whole-clip fit from it)")
     f.add_argument("--refine", type=int_at_least(0), default=None,
                    help="L-BFGS iterations after the encoder (0: the encoder alone)")
     from ..sequence_cli import add_fit_arguments

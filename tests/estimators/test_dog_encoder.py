@@ -121,6 +121,20 @@ def test_cli_adds_an_encoder_and_fit_uses_it(tiny_model, sim, tmp_path, capsys):
                  "--refine", "0"]) == 0
     with np.load(tmp_path / "f.npz") as f:
         assert (f["start_index"] == -1).all()  # the encoder's start, not a training frame's
+    # a clip (--sequence) on a model with an encoder: the multi-start by default (this was an error), the
+    # encoder's start of the whole-clip fit with --init encoder, which needs the whole-clip path
+    fit = ["fit", "--model", str(path), "--joints", str(joints), "--out", str(tmp_path / "s.npz"), "--sequence",
+           "--no-progress"]
+    whole = ["--sequence-options", '{"dynamics_weight": 0, "iters": 2}']
+    assert main(fit + whole) == 0
+    with np.load(tmp_path / "s.npz") as f:
+        assert (f["start_index"] >= 0).all() and np.isfinite(f["joints"]).all()
+    assert main(fit + whole + ["--init", "encoder", "--refine", "0"]) == 0  # the encoder alone as the start
+    with np.load(tmp_path / "s.npz") as f:
+        assert (f["start_index"] == -1).all() and np.isfinite(f["joints"]).all()
+    capsys.readouterr()
+    assert main(fit + ["--init", "encoder"]) == 2
+    assert "needs the whole-clip fit" in capsys.readouterr().err
     assert main(["train-encoder", str(tmp_path / "none.safetensors")]) == 2
     assert "no model file" in capsys.readouterr().err
 
