@@ -80,7 +80,9 @@ def main(argv: list[str] | None = None) -> int:
                    "(the scored windows' clips among them)")
     g.add_argument("--variants", default='{"prior": {}}', help="JSON name -> HiddenLeafPrior.from_clips keywords "
                    "(and \"seq\": SequenceOptions fields of the variant, e.g. {\"solver\": \"lm\"})")
-    g.add_argument("--windows", type=int, default=8)
+    g.add_argument("--windows", type=int, default=8, help="at most 2 per scored clip")
+    g.add_argument("--scored", default=None, help="the scored training clips (indices into the sorted list; "
+                   "default 0, 11, 22, 33: bench_sequence_variants.py's); they must be in --exclude")
     g.add_argument("--seed", type=int, default=100)
     g.add_argument("--json", default=None)
     a = p.parse_args(argv)
@@ -222,7 +224,8 @@ def fit_main(a: argparse.Namespace) -> int:
 
     model = DogModel.load(a.model)
     files = sorted(bvh_files(a.train_clips))
-    val = [round(i * (len(files) - 1) / 3) for i in range(4)]
+    val = ([int(i) for i in a.scored.split(",") if i.strip()] if a.scored
+           else [round(i * (len(files) - 1) / 3) for i in range(4)])
     excl = {int(i) for i in a.exclude.split(",") if i.strip()}
     if not set(val) <= excl:
         raise SystemExit(f"the scored clips {val} must be in --exclude (never particles)")

@@ -66,9 +66,9 @@ class HiddenLeafPrior:
     mode
         ``"penalty"`` (default) or ``"replace"`` (module docstring).
     weight
-        The penalty's weight (> 0; ``mode="penalty"``). 1 was chosen on the training windows with the
-        Levenberg-Marquardt windows (0.3-10 measured; 10, session 5's choice under L-BFGS, is 1.6 mm worse
-        there; bench/RESULTS.md, "the hidden-leaf targets' weight, session 7").
+        The penalty's weight (> 0; ``mode="penalty"``). 10 (session 5's choice) holds on windows of held-out
+        training clips (a model trained without them: 8 clips, 16 windows, 2 seeds; 1 / 3 / 10 / 30 measured);
+        windows of clips the model was trained on favour 1, a biased choice (bench/RESULTS.md, "session 7").
     bridge, target_weight
         :meth:`TemporalConditional.predict`'s.
     leaves
@@ -76,7 +76,7 @@ class HiddenLeafPrior:
     """
 
     def __init__(self, conditional: TemporalConditional, *, match: str = "points", mode: str = "penalty",
-                 weight: float = 1.0, bridge: bool = True, target_weight: float = 1.0,
+                 weight: float = 10.0, bridge: bool = True, target_weight: float = 1.0,
                  leaves: Sequence[str] | None = None) -> None:
         if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight > 0):
             raise ValueError(f"weight must be a positive number, got {weight!r}")
@@ -93,8 +93,8 @@ class HiddenLeafPrior:
                    offsets: Sequence[int] = (-12, -6, -3, 0, 3, 6, 12), neighbours: int = 10, bandwidth: float = 0.5,
                    stride: int = 1, **kw: Any) -> HiddenLeafPrior:
         """The conditional on ``motions`` (training clips, :class:`skeleton.Motion`) in ``model``'s layout.
-        The defaults (with ``mode="penalty"``, ``weight=1``) were chosen on windows of training clips
-        (bench/RESULTS.md, "the hidden leg over time"; the weight in session 7)."""
+        The defaults (with ``mode="penalty"``, ``weight=10``) were chosen on windows of training clips
+        (bench/RESULTS.md, "the hidden leg over time"; the weight rechecked on held-out clips in session 7)."""
         if match not in MATCHES:
             raise ValueError(f"match must be one of {MATCHES}, got {match!r}")
         seqs = []
