@@ -26,6 +26,8 @@ variant from the same per-frame starts, beside per frame, per frame + smoothing 
 particles: the training clips not in ``--exclude`` (which must hold the scored clips)::
 
     python bench/bench_sequence_hidden.py fit --model $M --variants '{"chosen": {}, "replace": {"mode": "replace"}}'
+
+A variant ``{"blend": [name, ...]}`` scores the mean of earlier variants' fitted joints (no new fit).
 """
 
 from __future__ import annotations
@@ -252,7 +254,16 @@ def fit_main(a: argparse.Namespace) -> int:
     variants = {"whole": None, **json.loads(a.variants)}
     whole: list = []
     whole_secs = 0.0
+    fitted: dict = {}  # name -> (joints of each window, seconds): for "blend" variants
     for name, kw in variants.items():
+        if kw is not None and "blend" in kw:  # the mean of earlier variants' joints (a post-hoc analysis)
+            parts_ = kw["blend"]
+            missing = [n for n in parts_ if n not in fitted]
+            if missing:
+                raise SystemExit(f"variant {name}: blend of {missing}, which are not earlier variants")
+            preds = [np.mean([fitted[n][0][i] for n in parts_], axis=0) for i in range(len(sims))]
+            score(name, preds, sum(fitted[n][1] for n in parts_) + pf)
+            continue
         so = dict(base)
         t1 = time.perf_counter()
         kw = None if kw is None else dict(kw)
@@ -271,6 +282,7 @@ def fit_main(a: argparse.Namespace) -> int:
             whole, whole_secs = res, time.perf_counter() - t0
         extra = whole_secs if query == "whole" else 0.0  # the two-round variant pays for the first round
         score(name, [r.joints for r in res], time.perf_counter() - t0 + pf + extra)
+        fitted[name] = ([r.joints for r in res], time.perf_counter() - t0 + extra)
         if kw is not None:
             out["results"][name]["build_seconds"] = build
     out["load_average"] = list(os.getloadavg())
