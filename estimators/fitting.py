@@ -512,14 +512,6 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
 
 
 # ---------------------------------------------------------------------------------------------- driver
-def _no_dynamics_asked(sequence_options: Any) -> bool:
-    """Whether ``sequence_options`` ask for the whole-clip fit without dynamics (``dynamics_weight`` 0 given)."""
-    try:
-        return sequence_options is not None and float(dict(sequence_options).get("dynamics_weight", 1.0)) == 0.0
-    except (TypeError, ValueError):
-        return False
-
-
 def fit_to_joints(
     model: DogModel | str | os.PathLike[str],
     joints: Any,
@@ -581,9 +573,9 @@ def fit_to_joints(
     encoder, init, refine = _encoder_option(model, init, refine)
     opt = _resolve_options(options, overrides)
     if opt.sequence and opt.dynamics:
-        from .sequence import fit_sequence, has_dynamics
+        from .sequence import fit_sequence, whole_clip_fit
 
-        if has_dynamics(model) or (model.kind in ("hgplvm", "flat") and _no_dynamics_asked(opt.sequence_options)):
+        if whole_clip_fit(model, opt.sequence_options):
             return fit_sequence(model, joints, confidence, skeleton=skeleton, options=opt, progress=progress)
     sk_base = _check_skeleton(model.skeleton, skeleton)
     sk = sk_base

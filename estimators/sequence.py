@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["SequenceOptions", "fit_sequence", "has_dynamics", "sequence_start", "unseen_factors"]
+__all__ = ["SequenceOptions", "fit_sequence", "has_dynamics", "sequence_start", "unseen_factors", "whole_clip_fit"]
 
 _DEBUG = bool(os.environ.get("HGPLVM_SEQUENCE_DEBUG"))
 
@@ -171,6 +171,19 @@ def has_dynamics(model: Any) -> bool:
     """Whether a :class:`~estimators.dog.DogModel`'s prior is an H-GPLVM with learnt dynamics."""
     dyn = getattr(getattr(model, "prior", None), "dynamics", None)
     return dyn is not None and len(dyn) > 0
+
+
+def whole_clip_fit(model: Any, sequence_options: Any) -> bool:
+    """Whether ``fit_to_joints(model, ..., sequence=True, sequence_options=...)`` fits the clip jointly
+    (:func:`fit_sequence`): a model with learnt dynamics, or a tree / flat H-GPLVM with ``dynamics_weight``
+    0 given; else it fits per frame and smooths."""
+    if has_dynamics(model):
+        return True
+    try:
+        no_dyn = sequence_options is not None and float(dict(sequence_options).get("dynamics_weight", 1.0)) == 0.0
+    except (TypeError, ValueError):
+        return False
+    return no_dyn and getattr(model, "kind", None) in ("hgplvm", "flat")
 
 
 def _windows(T: int, window: int, overlap: int) -> list[tuple[int, int]]:

@@ -89,11 +89,10 @@ def run(args: argparse.Namespace) -> int:
 def _encoder_start(model: Any, opts: dict, refine: int | None) -> None:
     """``--init encoder`` with ``--sequence``: the whole-clip fit from the encoder's start
     (``SequenceOptions.start``, ``start_refine`` = ``--refine``); the per-frame smoothing has no such start."""
-    from ..fitting import _no_dynamics_asked
-    from ..sequence import has_dynamics
+    from ..sequence import whole_clip_fit
 
     so = opts.setdefault("sequence_options", {})
-    if not (has_dynamics(model) or _no_dynamics_asked(so)):
+    if not whole_clip_fit(model, so):
         raise CLIError("--init encoder with --sequence needs the whole-clip fit: a model trained with --dynamics, "
                        "or --sequence-options '{\"dynamics_weight\": 0}'")
     so.setdefault("start", "encoder")
