@@ -15,6 +15,10 @@ mixture's mean to them). The conditional gives the hidden leaf's feature mean at
   frames' standard deviation of the column); the targets come from the start (the per-frame fit);
 - ``mode="replace"``: after the windows, the hidden leaf's feature columns are set to the targets computed
   from the whole-clip fit itself, through the decoder's feature residual (``FitOptions.residual > 0``).
+
+``replace_fraction`` generalises the second step: after the windows (either mode), the hidden columns move
+that fraction of the way to the targets computed from the fit (1 for ``"replace"``, 0 for ``"penalty"``
+unless given); ``mode="penalty", replace_fraction=0.5`` is the penalty fit followed by a half step.
 """
 
 from __future__ import annotations
@@ -69,6 +73,9 @@ class HiddenLeafPrior:
         The penalty's weight (> 0; ``mode="penalty"``). 10 (session 5's choice) holds on windows of held-out
         training clips (a model trained without them: 8 clips, 16 windows, 2 seeds; 1 / 3 / 10 / 30 measured);
         windows of clips the model was trained on favour 1, a biased choice (bench/RESULTS.md, "session 7").
+    replace_fraction
+        In [0, 1]: how far the hidden columns move to the targets after the windows (module docstring);
+        None: 1 for ``mode="replace"``, 0 for ``mode="penalty"``.
     bridge, target_weight
         :meth:`TemporalConditional.predict`'s.
     leaves
@@ -77,9 +84,12 @@ class HiddenLeafPrior:
 
     def __init__(self, conditional: TemporalConditional, *, match: str = "points", mode: str = "penalty",
                  weight: float = 10.0, bridge: bool = True, target_weight: float = 1.0,
-                 leaves: Sequence[str] | None = None) -> None:
+                 leaves: Sequence[str] | None = None, replace_fraction: float | None = None) -> None:
         if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight > 0):
             raise ValueError(f"weight must be a positive number, got {weight!r}")
+        if replace_fraction is not None and not (isinstance(replace_fraction, (int, float))
+                                                 and 0.0 <= replace_fraction <= 1.0):
+            raise ValueError(f"replace_fraction must be a number in [0, 1] or None, got {replace_fraction!r}")
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if match not in MATCHES:
@@ -87,6 +97,8 @@ class HiddenLeafPrior:
         self.conditional, self.weight, self.mode, self.match = conditional, float(weight), mode, match
         self.bridge, self.target_weight = bool(bridge), float(target_weight)
         self.leaves = None if leaves is None else tuple(leaves)
+        self.replace_fraction = float(replace_fraction if replace_fraction is not None
+                                      else (1.0 if mode == "replace" else 0.0))
 
     @classmethod
     def from_clips(cls, model: Any, motions: Sequence[Any], *, fps: float = 30.0, match: str = "points",
@@ -109,7 +121,7 @@ class HiddenLeafPrior:
     def __repr__(self) -> str:
         c = self.conditional
         return (f"HiddenLeafPrior(match={self.match!r}, mode={self.mode!r}, weight={self.weight:g}, "
-                f"bridge={self.bridge}, offsets={c.offsets}, particles={c.num_particles}, "
+                f"replace_fraction={self.replace_fraction:g}, bridge={self.bridge}, offsets={c.offsets}, particles={c.num_particles}, "
                 f"neighbours={c.neighbours}, bandwidth={c.bandwidth:g})")
 
     # ------------------------------------------------------------------ targets
@@ -197,19 +209,19 @@ class HiddenLeafPrior:
         return self.penalty(tg, F.shape[0], fitter.dtype, F.shape[1])
 
     def replace(self, model: Any, fitter: Any, dec: Any, z: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """``mode="replace"``: latents ``z`` (the whole clip's fit) whose feature residual moves every hidden
-        leaf's columns onto the targets computed from that fit; ``z`` unchanged for ``mode="penalty"``."""
-        if self.mode != "replace":
+        """Latents ``z`` (the whole clip's fit) whose feature residual moves every hidden leaf's columns
+        ``replace_fraction`` of the way to the targets computed from that fit (``z`` itself when it is 0)."""
+        if self.replace_fraction == 0.0:
             return z
         if "residual" not in z:
-            raise ValueError("HiddenLeafPrior(mode='replace') needs the decoder's feature residual "
-                             "(FitOptions.residual > 0 with free='all')")
+            raise ValueError(f"HiddenLeafPrior(mode={self.mode!r}, replace_fraction={self.replace_fraction:g}) "
+                             "needs the decoder's feature residual (FitOptions.residual > 0 with free='all')")
         F, tg = self._targets_of_fit(model, fitter, dec, z)
         out = dict(z)
         res = z["residual"].clone()
         scale = model.prior.Y_scale.to(res.dtype)
         for rows, cols, mu in tg.values():
-            delta = (mu.to(res.dtype) - F[rows][:, cols].to(res.dtype)) / scale[cols]
+            delta = self.replace_fraction * (mu.to(res.dtype) - F[rows][:, cols].to(res.dtype)) / scale[cols]
             res[rows[:, None], cols[None, :]] += delta
         out["residual"] = res
         return out

@@ -125,3 +125,33 @@ def test_hgplvm_fit_hidden_prior_clips(setup, tmp_path, capsys):
     np.savez(jf, joints=X)
     assert main(["fit", "--model", str(mf), "--joints", str(jf), "--out", str(out), "--threads", "1", "--no-progress",
                  "--sequence", "--sequence-options", '{"iters": 3, "dynamics_weight": 0}']) == 0
+
+
+def test_replace_fraction_moves_the_hidden_columns_part_of_the_way(setup):
+    """``replace_fraction`` after the penalty's windows: the hidden leg's fitted feature columns move that
+    fraction of the way to the targets (the windows are the same fit), nothing else moves."""
+    model, trots = setup
+    truth = trots[3].positions(include_end_sites=True)
+    sk = model.skeleton
+    pp = np.asarray(point_parts(model.layout.parts, sk.names, sk.end_site_parents), dtype=object)
+    X = truth + np.random.default_rng(2).normal(scale=0.01, size=truth.shape)
+    X[8:20][:, pp == "front_left_leg"] = np.nan
+    so = {"fps": 20.0, "iters": 10, "dynamics_weight": 0.0}
+    conditional = HiddenLeafPrior.from_clips(model, trots[:3], fps=20.0, offsets=(-2, 0, 2)).conditional
+    feats = {}
+    for frac in (0.0, 0.5, 1.0):
+        hp = HiddenLeafPrior(conditional, weight=10.0, replace_fraction=frac)
+        r = fit_to_joints(model, X, sequence=True, starts=2, hypotheses=2,
+                          sequence_options={**so, "hidden_prior": hp})
+        feats[frac] = r.features
+    cols = np.asarray(model.prior.leaf_columns("front_left_leg"))
+    moved = feats[1.0] - feats[0.0]
+    assert np.abs(moved[8:20][:, cols]).max() > 1e-4  # the targets differ from the penalty's fit
+    np.testing.assert_allclose(feats[0.5], feats[0.0] + 0.5 * moved, atol=1e-8)
+    others = np.setdiff1d(np.arange(feats[0.0].shape[1]), cols)
+    np.testing.assert_allclose(feats[1.0][:, others], feats[0.0][:, others], atol=1e-10)
+    assert HiddenLeafPrior(conditional, mode="replace").replace_fraction == 1.0
+    assert HiddenLeafPrior(conditional).replace_fraction == 0.0
+    for bad in (-0.1, 1.5, float("nan"), "half"):
+        with pytest.raises(ValueError, match="replace_fraction"):
+            HiddenLeafPrior(conditional, replace_fraction=bad)
