@@ -17,8 +17,14 @@ mixture's mean to them). The conditional gives the hidden leaf's feature mean at
   from the whole-clip fit itself, through the decoder's feature residual (``FitOptions.residual > 0``).
 
 ``replace_fraction`` generalises the second step: after the windows (either mode), the hidden columns move
-that fraction of the way to the targets computed from the fit (1 for ``"replace"``, 0 for ``"penalty"``
-unless given); ``mode="penalty", replace_fraction=0.5`` is the penalty fit followed by a half step.
+that fraction of the way to the targets computed from the fit. By default 1 for ``"replace"`` and **0.5 for
+``"penalty"``**: the penalty's fit followed by a half step to the targets recomputed from it. Chosen on
+windows of held-out training clips (session 8; bench/RESULTS.md "Session 8"): on the 16 windows of the
+8 clips a model was trained without, hidden leg (seeds 100 / 101) 34.7 / 37.5 mm with the penalty alone,
+33.4 / 36.4 at 0.3, **32.9 / 36.3 at 0.5**, 32.8 / 36.8 at 0.7, 33.5 / 38.6 at 1; all and visible within
+0.2 mm, acceleration +0.1 mm/frame^2. The two estimates (the penalty's compromise and the conditional's
+targets from the fitted body) err in partly different directions; the mean of two separate fits (penalty;
+replace) was 32.0 / 36.1 at twice the cost.
 """
 
 from __future__ import annotations
@@ -75,7 +81,7 @@ class HiddenLeafPrior:
         windows of clips the model was trained on favour 1, a biased choice (bench/RESULTS.md, "session 7").
     replace_fraction
         In [0, 1]: how far the hidden columns move to the targets after the windows (module docstring);
-        None: 1 for ``mode="replace"``, 0 for ``mode="penalty"``.
+        None: 1 for ``mode="replace"``, 0.5 for ``mode="penalty"`` (0: the penalty alone, before session 8).
     bridge, target_weight
         :meth:`TemporalConditional.predict`'s.
     leaves
@@ -98,7 +104,7 @@ class HiddenLeafPrior:
         self.bridge, self.target_weight = bool(bridge), float(target_weight)
         self.leaves = None if leaves is None else tuple(leaves)
         self.replace_fraction = float(replace_fraction if replace_fraction is not None
-                                      else (1.0 if mode == "replace" else 0.0))
+                                      else (1.0 if mode == "replace" else 0.5))
 
     @classmethod
     def from_clips(cls, model: Any, motions: Sequence[Any], *, fps: float = 30.0, match: str = "points",

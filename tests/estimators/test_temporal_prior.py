@@ -151,7 +151,7 @@ def test_replace_fraction_moves_the_hidden_columns_part_of_the_way(setup):
     others = np.setdiff1d(np.arange(feats[0.0].shape[1]), cols)
     np.testing.assert_allclose(feats[1.0][:, others], feats[0.0][:, others], atol=1e-10)
     assert HiddenLeafPrior(conditional, mode="replace").replace_fraction == 1.0
-    assert HiddenLeafPrior(conditional).replace_fraction == 0.0
+    assert HiddenLeafPrior(conditional).replace_fraction == 0.5
     for bad in (-0.1, 1.5, float("nan"), "half"):
         with pytest.raises(ValueError, match="replace_fraction"):
             HiddenLeafPrior(conditional, replace_fraction=bad)
