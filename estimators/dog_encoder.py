@@ -227,6 +227,13 @@ class EncoderTrainOptions:
         vertical plane, left and right points swapped) before the simulation.
     weight_decay
         AdamW's decoupled weight decay in stage 2.
+    residual
+        The network also predicts the feature residual (the decoder's ``"residual"`` group, ``D`` values in
+        standardised units, :class:`~estimators.decoding.TreeDecoder`'s ``residual``): the decoded pose is
+        the GP means plus it, so the encoder's pose can leave the mean manifold as the refined fit's can.
+        Its outputs start at zero and are trained in stage 2 only (stage 1 has no residual targets), scaled
+        by each leaf GP's noise standard deviation. The fit starts from it where its decoder has a residual
+        (``FitOptions.residual > 0``, the default) and drops it otherwise.
 
     The defaults are the recipe chosen on the validation split of the training clips (bench/RESULTS.md, "the
     dog encoder": session 5's E4 network and stage 1, session 6's stage 2 online on every frame for 16000
@@ -250,6 +257,7 @@ class EncoderTrainOptions:
     tune_every: int = 1
     mirror: bool = False
     weight_decay: float = 0.0
+    residual: bool = False
 
     def __post_init__(self) -> None:
         for name in ("draws", "steps", "batch", "tune_batch", "every", "heads"):
@@ -345,6 +353,10 @@ def train_dog_encoder(
     rec: dict[str, Any] = {"loss": None, "steps": 0}
     if start is None:
         Z, fit_seconds = _stage_one_targets(dm, names, use, poses, o.fit_targets)
+        weights = latent_loss_weights(prior, names)
+        if o.residual:  # no residual targets in stage 1: zeros at zero weight (the head starts in stage 2)
+            Z = torch.cat([Z, Z.new_zeros(Z.shape[0], prior.num_columns)], 1)
+            weights = torch.cat([weights, weights.new_zeros(prior.num_columns)])
         Zs = Z[torch.as_tensor(idx[own.numpy()])]
 
         def sample(g: np.random.Generator, b: int):
@@ -352,14 +364,16 @@ def train_dog_encoder(
             return Xc[own[i]], Mc[own[i]], Zs[i]
 
         rec = train_encoder(net, sample, steps=o.steps, batch=o.batch, lr=o.lr, seed=o.seed, progress=progress,
-                            loss=latent_loss(latent_loss_weights(prior, names)))
+                            loss=latent_loss(weights))
+        if o.residual:
+            _start_residual_head(net, prior)
     # stage 2: the decoded pose
     t2 = time.perf_counter()
     pool = None
     if o.online:
         pool = np.concatenate([own_poses] + [m.subsample(o.tune_every).positions(include_end_sites=True)
                                              for m in motions])
-    tune_loss = _stage_two(dm, enc, o, names, (Xc, Mc, Tc), pool, noise, rng, progress)
+    tune_loss = _stage_two(dm, enc, o, [n for n, _ in net.outputs], (Xc, Mc, Tc), pool, noise, rng, progress)
     rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "fit_seconds": fit_seconds,
                 "tune_seconds": time.perf_counter() - t2, "tune_loss": tune_loss,
                 "tune_rmse_mm": None if tune_loss is None else 30.0 * math.sqrt(tune_loss),
@@ -367,9 +381,9 @@ def train_dog_encoder(
                 "draws": o.draws, "tune_steps": o.tune_steps, "heads": net.heads, "fit_targets": o.fit_targets,
                 "stage1_samples": int(own.numel()), "online": o.online, "mirror": o.mirror,
                 "tune_poses": int(Tc.shape[0] if pool is None else pool.shape[0]),
-                "steps": 0 if start is not None else o.steps})
+                "steps": 0 if start is not None else o.steps, "residual": o.residual})
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses", "heads",
-                                                 "fit_targets", "online", "mirror", "tune_poses")}
+                                                 "fit_targets", "online", "mirror", "tune_poses", "residual")}
     if attach:
         attach_encoder(prior, net, ENCODER_NAME)
     return enc, rec
@@ -380,14 +394,35 @@ def _initial_net(prior: Any, names: list[str], template: torch.Tensor, o: Encode
     """A new network for :func:`train_dog_encoder` (template (P, 3): the mean pose), or a copy of ``start``'s
     after checking that it reads this model's points and predicts its latents."""
     P = template.shape[0]
-    outputs = [(n, prior.nodes[n].latent_dim) for n in names]
+    outputs = [(n, prior.nodes[n].latent_dim) for n in names] + ([("residual", prior.num_columns)] if o.residual
+                                                                  else [])
     if start is None:
         return LatentEncoder(3 * P, outputs, o.hidden, kind=_KIND,
                              extra={"num_points": P, "template": np.round(template.numpy(), 6).tolist(),
                                     "noise": noise.to_dict(), "draws": o.draws}, heads=o.heads)
     if start.net.kind != _KIND or start.num_points != P or start.net.outputs != outputs:
-        raise ValueError("start: the encoder does not fit this model (its points or latents differ)")
+        raise ValueError("start: the encoder does not fit this model (its points or latents differ, or one "
+                         "predicts the feature residual and the other does not)")
     return copy.deepcopy(start.net)
+
+
+@torch.no_grad()
+def _start_residual_head(net: LatentEncoder, prior: Any) -> None:
+    """Zero the residual outputs of ``net`` (every head) and scale them by each column's leaf noise std."""
+    names = [n for n, _ in net.outputs]
+    k = names.index("residual")
+    a = sum(q for _, q in net.outputs[:k])
+    D = net.outputs[k][1]
+    nout = net.num_outputs
+    sd = torch.empty(D, dtype=net.out_scale.dtype)
+    for leaf in prior.spec.leaves:
+        sd[prior.leaf_columns(leaf)] = float(prior.node(leaf).noise.detach().sqrt())
+    net.out_mean[a:a + D] = 0.0
+    net.out_scale[a:a + D] = sd
+    last = net.net[-1]
+    for h in range(net.heads):
+        last.weight[h * nout + a:h * nout + a + D] = 0.0
+        last.bias[h * nout + a:h * nout + a + D] = 0.0
 
 
 def _stage_two(dm: Any, enc: DogEncoder, o: EncoderTrainOptions, names: list[str],
@@ -521,11 +556,12 @@ def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor) 
     """Stage 2's loss of :func:`train_dog_encoder` (a :func:`hgplvm.encoder.train_encoder` hook): every
     head's latents go through the GP means and forward kinematics (float32), each decoded pose is aligned
     to the true canonical joints (B, P, 3) in closed form (yaw about ``uf`` and translation) and the loss
-    is the mean squared joint error in units of 30 mm, the smallest over the heads."""
+    is the mean squared joint error in units of 30 mm, the smallest over the heads. ``names``: the network's
+    output groups in order (the nodes, then ``"residual"`` when it predicts the feature residual)."""
     from .decoding import TreeDecoder
     from .fit_problem import Body
 
-    dec = TreeDecoder(dm.prior, "all", dtype=torch.float32)
+    dec = TreeDecoder(dm.prior, "all", dtype=torch.float32, residual=1.0 if "residual" in names else 0.0)
     body = Body(dm.layout, dm.skeleton, num_points, torch.float32)
     eye = torch.eye(3)
 
@@ -562,7 +598,7 @@ def _best_head(fitter: Any, decoder: Any, heads: dict[str, torch.Tensor], a: tor
     if K == 1:
         return {k: v[:, 0] for k, v in z.items()}
     flat = {k: v.reshape(B * K, -1) for k, v in z.items()}
-    if "residual" in decoder.dims:
+    if "residual" in decoder.dims and "residual" not in flat:
         flat["residual"] = torch.zeros(B * K, decoder.num_columns, dtype=fitter.dtype)
     with torch.no_grad():
         q = fitter.body.points(decoder.features({k: flat[k] for k in decoder.dims})) @ fitter.U.T
@@ -590,7 +626,8 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
     canon, _, _ = enc.canonicalise(a.double(), w.double(), fitter.u.double(), fitter.U.double(),
                                    fitter.sigma.double(), opt.loss, opt.loss_scale)
     z = _best_head(fitter, decoder, enc.latent_heads(canon, w > 0), a, w)
-    if "residual" in decoder.dims:
+    enc_residual = "residual" in z
+    if "residual" in decoder.dims and "residual" not in z:
         z["residual"] = torch.zeros(B, decoder.num_columns, dtype=fitter.dtype)
     z = {k: z[k] for k in decoder.dims}
     ref = decoder.nearest_training(z) if hasattr(decoder, "nearest_training") else None
@@ -634,6 +671,14 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
         unseen = {k: v.repeat_interleave(H) & own for k, v in _unseen_leaves(fitter, frames).items()}
         lat = {k: torch.where(unseen[k][:, None], state.latents[k], v) if k in unseen else v
                for k, v in new.latents.items()}
+        if enc_residual and "residual" in lat:  # and the encoder's residual in the unseen leaves' columns
+            res = lat["residual"].clone()
+            for leaf, rows in unseen.items():
+                if leaf not in decoder.model.spec.leaves:
+                    continue
+                cols = decoder.model.leaf_columns(leaf)
+                res[rows.nonzero()[:, 0][:, None], cols[None, :]] = state.latents["residual"][rows][:, cols]
+            lat["residual"] = res
         with torch.no_grad():
             p2 = StageProblem(fitter, decoder, data_rows, new.rotation)
             f2 = p2(p2.pack(lat, new.translation), torch.arange(B * H))
@@ -662,6 +707,6 @@ def train_encoder_into(dm: Any, motions: Sequence[Any] = (), *, every: int = 10,
     _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, **options)
     dm.info["encoder"] = {k: rec[k] for k in ("seconds", "fit_seconds", "samples", "poses", "hidden", "draws",
                                               "steps", "tune_steps", "heads", "fit_targets", "online", "mirror",
-                                              "tune_poses")}
+                                              "tune_poses", "residual")}
     dm.info["encoder"]["torch_threads"] = torch.get_num_threads()
     return rec

@@ -266,3 +266,33 @@ def test_online_stage_two_from_a_trained_start_and_the_options_errors(encoded, g
                        (dict(weight_decay=-1.0), "weight_decay"), (dict(draws=0), "draws")]:
         with pytest.raises(ValueError, match=match):
             EncoderTrainOptions(**bad)
+
+
+def test_residual_head_predicts_the_pose_off_the_mean_manifold(tiny_model, sim, tmp_path):
+    """``residual=True``: the network also predicts the decoder's feature residual, trained in stage 2 from a
+    zero start; the fit decodes GP means + residual (dropped where the decoder has none); saved and loaded."""
+    path = tmp_path / "r.safetensors"
+    tiny_model.save(path)
+    dm = DogModel.load(path)
+    kw = dict(hidden=(32,), draws=2, steps=100, batch=64, tune_steps=40, tune_batch=16, seed=0)
+    enc, rec = train_dog_encoder(dm, residual=True, **kw)
+    D = dm.prior.num_columns
+    assert enc.net.outputs[-1] == ("residual", D) and rec["residual"] is True
+    canon = torch.zeros(3, enc.num_points, 3, dtype=torch.float64)
+    heads = enc.latent_heads(canon + torch.as_tensor(enc.template), torch.ones(3, enc.num_points, dtype=torch.bool))
+    assert heads["residual"].shape == (3, 1, D) and heads["residual"].abs().max() > 0  # stage 2 moved it
+    dm.save(path)
+    back = DogModel.load(path)
+    with_res = fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=0)
+    from estimators.decoding import TreeDecoder
+
+    dec = TreeDecoder(back.prior, "all")  # the GP means alone, at the encoder's latents
+    with torch.no_grad():
+        means = dec.features({n: torch.as_tensor(with_res.latents[n], dtype=torch.float64) for n in dec.dims})
+    assert np.abs(with_res.features - means.numpy()).max() > 1e-6  # the residual moved the decoded features
+    assert np.isfinite(with_res.joints).all()
+    refined = fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=3)
+    assert np.isfinite(refined.joints).all()
+    with pytest.raises(ValueError, match="residual"):  # a start without the head does not fit a run with it
+        plain, _ = train_dog_encoder(dm, attach=False, **kw)
+        train_dog_encoder(dm, start=plain, residual=True, attach=False, **kw)
