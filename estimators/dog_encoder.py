@@ -420,6 +420,7 @@ def _start_residual_head(net: LatentEncoder, prior: Any) -> None:
     net.out_mean[a:a + D] = 0.0
     net.out_scale[a:a + D] = sd
     last = net.net[-1]
+    assert isinstance(last, torch.nn.Linear)
     for h in range(net.heads):
         last.weight[h * nout + a:h * nout + a + D] = 0.0
         last.bias[h * nout + a:h * nout + a + D] = 0.0
