@@ -628,6 +628,14 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
                                    fitter.sigma.double(), opt.loss, opt.loss_scale)
     z = _best_head(fitter, decoder, enc.latent_heads(canon, w > 0), a, w)
     enc_residual = "residual" in z
+    if enc_residual and refine > 0 and opt.encoder_residual != "all":  # the refinement's start (FitOptions)
+        res = z["residual"].clone()
+        keep = torch.zeros(res.shape, dtype=torch.bool)
+        if opt.encoder_residual == "unseen":
+            for leaf, rows in _unseen_leaves(fitter, frames).items():
+                if leaf in decoder.model.spec.leaves:
+                    keep[rows.nonzero()[:, 0][:, None], decoder.model.leaf_columns(leaf)[None, :]] = True
+        z["residual"] = torch.where(keep, res, torch.zeros((), dtype=res.dtype))
     if "residual" in decoder.dims and "residual" not in z:
         z["residual"] = torch.zeros(B, decoder.num_columns, dtype=fitter.dtype)
     z = {k: z[k] for k in decoder.dims}

@@ -108,6 +108,8 @@ def _check_options(opt: FitOptions) -> None:
         raise ValueError(f"temperature must be positive, got {opt.temperature}")
     if opt.min_visible < 1:
         raise ValueError(f"min_visible must be >= 1, got {opt.min_visible}")
+    if opt.encoder_residual not in ("all", "unseen", "none"):
+        raise ValueError(f"fit option encoder_residual must be 'all', 'unseen' or 'none', got {opt.encoder_residual!r}")
     if opt.missing not in MISSING:
         raise ValueError(f"missing must be one of {MISSING}, got {opt.missing!r}")
     if not opt.conditional_bandwidth > 0 or opt.conditional_hidden_bandwidth < 0 or opt.conditional_neighbours < 0:

@@ -291,8 +291,15 @@ def test_residual_head_predicts_the_pose_off_the_mean_manifold(tiny_model, sim, 
         means = dec.features({n: torch.as_tensor(with_res.latents[n], dtype=torch.float64) for n in dec.dims})
     assert np.abs(with_res.features - means.numpy()).max() > 1e-6  # the residual moved the decoded features
     assert np.isfinite(with_res.joints).all()
-    refined = fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=3)
-    assert np.isfinite(refined.joints).all()
+    refined = {m: fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=3, encoder_residual=m,
+                              encoder_starts=0)
+               for m in ("all", "unseen", "none")}
+    assert all(np.isfinite(r.joints).all() for r in refined.values())
+    assert np.abs(refined["all"].features - refined["none"].features).max() > 1e-6  # the start matters
+    alone = fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=0, encoder_residual="none")
+    np.testing.assert_allclose(alone.features, with_res.features, atol=1e-12)  # refine=0: always all of it
+    with pytest.raises(ValueError, match="encoder_residual"):
+        fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=3, encoder_residual="some")
     with pytest.raises(ValueError, match="residual"):  # a start without the head does not fit a run with it
         plain, _ = train_dog_encoder(dm, attach=False, **kw)
         train_dog_encoder(dm, start=plain, residual=True, attach=False, **kw)
