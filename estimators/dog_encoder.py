@@ -234,6 +234,10 @@ class EncoderTrainOptions:
         Its outputs start at zero and are trained in stage 2 only (stage 1 has no residual targets), scaled
         by each leaf GP's noise standard deviation. The fit starts from it where its decoder has a residual
         (``FitOptions.residual > 0``, the default) and drops it otherwise.
+    residual_prior
+        With ``residual``: the weight of the fit's own residual prior in stage 2's loss (:func:`pose_loss`;
+        1 = the fit's balance of data and residual prior). Without it the predicted residual is larger than
+        the fit's prior allows and a refinement from it first shrinks it, worsening the pose.
 
     The defaults are the recipe chosen on the validation split of the training clips (bench/RESULTS.md, "the
     dog encoder": session 5's E4 network and stage 1, session 6's stage 2 online on every frame for 16000
@@ -258,6 +262,7 @@ class EncoderTrainOptions:
     mirror: bool = False
     weight_decay: float = 0.0
     residual: bool = False
+    residual_prior: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("draws", "steps", "batch", "tune_batch", "every", "heads"):
@@ -269,6 +274,8 @@ class EncoderTrainOptions:
             raise ValueError(f"EncoderTrainOptions.tune_every must be >= 1, got {self.tune_every!r}")
         if self.mirror and not self.online:
             raise ValueError("EncoderTrainOptions: mirror needs online=True (the stage-2 pool is simulated per batch)")
+        if not (math.isfinite(self.residual_prior) and self.residual_prior >= 0):
+            raise ValueError(f"EncoderTrainOptions.residual_prior must be finite and >= 0, got {self.residual_prior!r}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"EncoderTrainOptions.weight_decay must be finite and >= 0, got {self.weight_decay!r}")
 
@@ -381,7 +388,8 @@ def train_dog_encoder(
                 "draws": o.draws, "tune_steps": o.tune_steps, "heads": net.heads, "fit_targets": o.fit_targets,
                 "stage1_samples": int(own.numel()), "online": o.online, "mirror": o.mirror,
                 "tune_poses": int(Tc.shape[0] if pool is None else pool.shape[0]),
-                "steps": 0 if start is not None else o.steps, "residual": o.residual})
+                "steps": 0 if start is not None else o.steps, "residual": o.residual,
+                "residual_prior": o.residual_prior})
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses", "heads",
                                                  "fit_targets", "online", "mirror", "tune_poses", "residual")}
     if attach:
@@ -448,7 +456,7 @@ def _stage_two(dm: Any, enc: DogEncoder, o: EncoderTrainOptions, names: list[str
             return online_samples(dm, enc, pool[g.integers(0, pool.shape[0], b)], noise, g, pairs)
 
     tune = train_encoder(enc.net, tune_sample, steps=o.tune_steps, batch=o.tune_batch, lr=o.tune_lr, seed=rng,
-                         normalise=False, loss=pose_loss(dm, names, int(Tc.shape[1]), u.float()),
+                         normalise=False, loss=pose_loss(dm, names, int(Tc.shape[1]), u.float(), o.residual_prior),
                          weight_decay=o.weight_decay, progress=progress, desc="decoded pose")
     return tune["loss"]
 
@@ -553,18 +561,30 @@ def _fitted_latents(dm: Any, poses: np.ndarray, names: Sequence[str], chunk: int
     return torch.cat(out)
 
 
-def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor) -> Any:
+def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor, residual_prior: float = 0.0) -> Any:
     """Stage 2's loss of :func:`train_dog_encoder` (a :func:`hgplvm.encoder.train_encoder` hook): every
     head's latents go through the GP means and forward kinematics (float32), each decoded pose is aligned
     to the true canonical joints (B, P, 3) in closed form (yaw about ``uf`` and translation) and the loss
     is the mean squared joint error in units of 30 mm, the smallest over the heads. ``names``: the network's
-    output groups in order (the nodes, then ``"residual"`` when it predicts the feature residual)."""
+    output groups in order (the nodes, then ``"residual"`` when it predicts the feature residual).
+    ``residual_prior`` > 0 adds that multiple of the fit's residual prior (``FitOptions``' defaults: ``e_d ~
+    N(0, residual^2 noise_d)``, weighed against a data term of ``num_points`` points at ``sigma``, in this
+    loss's units), so that the predicted pose is one the refinement's objective does not pull away from."""
     from .decoding import TreeDecoder
+    from .fit_options import FitOptions
     from .fit_problem import Body
 
     dec = TreeDecoder(dm.prior, "all", dtype=torch.float32, residual=1.0 if "residual" in names else 0.0)
     body = Body(dm.layout, dm.skeleton, num_points, torch.float32)
     eye = torch.eye(3)
+    pen = None
+    if residual_prior > 0 and "residual" in names:
+        fo = FitOptions()
+        sig = float(np.mean(np.asarray(fo.sigma, dtype=np.float64)))
+        # 0.5 sum_d e_d^2 / (r^2 noise_d) in units of the loss: the data term 0.5 P mean|r|^2 / sigma^2 is
+        # P / (2 sigma^2) * 0.03^2 times the loss
+        inv = 1.0 / (dec._res_var.float() * fo.residual**2)
+        pen = (residual_prior * 2.0 * sig**2 / (num_points * 0.03**2) * 0.5, inv)
 
     def loss(net: LatentEncoder, x: torch.Tensor, m: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
         B, K = x.shape[0], net.heads
@@ -575,7 +595,10 @@ def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor) 
         _, th, a0 = yaw_align_pairs(a, torch.ones(B * K, num_points), q, uf)
         Rr = yaw_rotation(th, uf, eye)
         res = (q - q.mean(1)[:, None]) @ Rr.transpose(-1, -2) + a0[:, None] - a
-        return sum3(res * res).mean(1).reshape(B, K).min(1).values.mean() / 0.03**2
+        per = sum3(res * res).mean(1) / 0.03**2
+        if pen is not None:
+            per = per + pen[0] * (z["residual"] ** 2 * pen[1]).sum(-1)
+        return per.reshape(B, K).min(1).values.mean()
 
     return loss
 

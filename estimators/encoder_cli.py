@@ -43,6 +43,8 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay on the decoded pose")
     p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=False,
                    help="also predict the decoder's feature residual (the pose off the GP means' manifold)")
+    p.add_argument("--residual-prior", type=float, default=0.0,
+                   help="with --residual: weight of the fit's residual prior in stage 2 (1: the fit's balance)")
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
@@ -70,7 +72,8 @@ def _cmd_train_encoder(args: Any) -> int:
                              steps=args.steps, tune_steps=args.tune_steps, draws=args.draws, seed=args.seed,
                              heads=args.heads, fit_targets=args.fit_targets, tune_lr=args.tune_lr,
                              tune_batch=args.tune_batch, online=args.online, tune_every=args.tune_every,
-                             mirror=args.mirror, weight_decay=args.weight_decay, residual=args.residual)
+                             mirror=args.mirror, weight_decay=args.weight_decay, residual=args.residual,
+                             residual_prior=args.residual_prior)
     out = args.out or args.model
     dm.save(out)
     print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -300,6 +302,10 @@ def test_residual_head_predicts_the_pose_off_the_mean_manifold(tiny_model, sim, 
     np.testing.assert_allclose(alone.features, with_res.features, atol=1e-12)  # refine=0: always all of it
     with pytest.raises(ValueError, match="encoder_residual"):
         fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=3, encoder_residual="some")
+    _, rec_p = train_dog_encoder(dm, residual=True, residual_prior=1.0, attach=False, **kw)
+    assert rec_p["residual_prior"] == 1.0 and math.isfinite(rec_p["tune_loss"])
+    with pytest.raises(ValueError, match="residual_prior"):
+        train_dog_encoder(dm, residual=True, residual_prior=-1.0, attach=False, **kw)
     with pytest.raises(ValueError, match="residual"):  # a start without the head does not fit a run with it
         plain, _ = train_dog_encoder(dm, attach=False, **kw)
         train_dog_encoder(dm, start=plain, residual=True, attach=False, **kw)
