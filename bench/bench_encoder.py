@@ -59,6 +59,9 @@ def main() -> None:
     ap.add_argument("--tune-every", type=int, default=1, help="with --online: stage 2's pool, every k-th frame")
     ap.add_argument("--mirror", action="store_true", help="with --online: half of stage 2's poses mirrored")
     ap.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay of stage 2")
+    ap.add_argument("--residual-prior", type=float, default=-1.0,
+                    help="the feature-residual head with this weight of the fit's residual prior (>= 0; "
+                         "default -1: no head, the recipe of the runs recorded before session 8)")
     ap.add_argument("--start", default=None, help="a model file whose encoder (trained without the validation "
                     "clips) stage 2 continues: stage 1 skipped")
     ap.add_argument("--load", default=None, help="a model file with a trained encoder: skip training")
@@ -87,7 +90,8 @@ def main() -> None:
                                    every=args.every, seed=0, heads=args.heads, fit_targets=args.fit_targets,
                                    lr=args.lr, tune_lr=args.tune_lr, tune_batch=args.tune_batch,
                                    online=args.online, tune_every=args.tune_every, mirror=args.mirror,
-                                   weight_decay=args.weight_decay,
+                                   weight_decay=args.weight_decay, residual=args.residual_prior >= 0,
+                                   residual_prior=max(args.residual_prior, 0.0),
                                    start=dog_encoder(DogModel.load(args.start)) if args.start else None)
         rmse = rec["tune_rmse_mm"]
         s1 = "-" if rec["loss"] is None else f"{rec['loss']:.2f}"

@@ -236,12 +236,18 @@ class EncoderTrainOptions:
         (``FitOptions.residual > 0``, the default) and drops it otherwise.
     residual_prior
         With ``residual``: the weight of the fit's own residual prior in stage 2's loss (:func:`pose_loss`;
-        1 = the fit's balance of data and residual prior). Without it the predicted residual is larger than
-        the fit's prior allows and a refinement from it first shrinks it, worsening the pose.
+        1 = the fit's balance of data and residual prior). Without it (0) the predicted residual is larger
+        than the fit's prior allows and a refinement from it first shrinks it, worsening the pose.
+
+    ``residual=True, residual_prior=1`` are the defaults since session 8, chosen on the 8 training clips a
+    model was trained without (bench/RESULTS.md "estimators: the dog encoder", session 8; all / visible /
+    hidden leg, mm, seed 0): the encoder alone 49.3 / 48.1 / 71.2 without the head, 34.8 / 33.4 / 59.8 with
+    it at prior 0, 40.2 / 39.0 / 63.2 at prior 1; refined (10 iterations beside 2 multi-start starts, the
+    fit's default with an encoder) 31.8 / 30.3 / 58.1, 32.1 / 30.6 / 58.4 and **31.1 / 29.7 / 57.6**.
 
     The defaults are the recipe chosen on the validation split of the training clips (bench/RESULTS.md, "the
     dog encoder": session 5's E4 network and stage 1, session 6's stage 2 online on every frame for 16000
-    steps; about 25 minutes of one core with the 34 training clips).
+    steps, session 8's residual head; about 13-25 minutes of one core with the 34 training clips).
     """
 
     hidden: Sequence[int] = (512, 512, 512)
@@ -261,8 +267,8 @@ class EncoderTrainOptions:
     tune_every: int = 1
     mirror: bool = False
     weight_decay: float = 0.0
-    residual: bool = False
-    residual_prior: float = 0.0
+    residual: bool = True
+    residual_prior: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("draws", "steps", "batch", "tune_batch", "every", "heads"):

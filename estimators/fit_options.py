@@ -82,10 +82,13 @@ class FitOptions:
         hypotheses (0: the encoder's start alone; at most ``starts`` are used). ``encoder_residual``: for an
         encoder that predicts the feature residual (``hgplvm train-encoder --residual``), where the
         refinement (``refine > 0``) starts from it: ``"all"`` columns, only the ``"unseen"`` leaves' (the
-        rest start at 0, as the multi-start's; the default), or ``"none"``; the encoder alone (``refine=0``)
-        always uses all of it. Chosen on the 8 held-out training clips of bench/RESULTS.md "Session 8"
-        (encoder 10 + 2 starts: all / occluded 34.0 / 58.6 mm from ``"all"``, 32.1 / 58.4 ``"unseen"``, 32.0 /
-        59.7 ``"none"``).
+        rest start at 0, as the multi-start's), or ``"none"``; the encoder alone (``refine=0``) always uses
+        all of it. ``"all"`` (the default) suits the default encoder (trained with the fit's residual prior,
+        ``EncoderTrainOptions.residual_prior=1``); ``"unseen"`` one trained without it (``residual_prior=0``),
+        whose residual the refinement would first shrink. Measured on the 8 held-out training clips of
+        bench/RESULTS.md ("estimators: the dog encoder", session 8; 10 iterations + 2 starts, all / hidden
+        leg, mm): prior 1: 31.1 / 57.6 from ``"all"``, 31.5 / 57.9 ``"unseen"``; prior 0: 34.0 / 58.6
+        ``"all"``, 32.1 / 58.4 ``"unseen"``, 32.0 / 59.7 ``"none"``.
     Optimiser
         ``coarse_iter``: root-only iterations before the all-latent stage (0: start the all-latent stage
         from the training latents of every node); ``fine_iter``: iterations of the main stage;
@@ -116,7 +119,7 @@ class FitOptions:
     hypotheses: int = 4
     combine: str = "mean"
     encoder_starts: int = 2
-    encoder_residual: str = "unseen"
+    encoder_residual: str = "all"
     temperature: float = 1.0
     coarse_iter: int = 0
     fine_iter: int = 10

@@ -172,7 +172,7 @@ def test_multi_head_encoder_keeps_the_head_the_data_term_prefers(tiny_model, sim
     data = []
     for k in range(3):
         zk = {n: v[:, k].to(fitter.dtype) for n, v in heads.items()}
-        if "residual" in dec.dims:
+        if "residual" in dec.dims and "residual" not in zk:  # an encoder without the residual head
             zk["residual"] = torch.zeros(T, dec.num_columns, dtype=fitter.dtype)
         q = fitter.body.points(dec.features(zk)) @ fitter.U.T
         data.append(fitter._realign(a, w, q, torch.arange(T)[:, None])[2][:, 0])
@@ -302,10 +302,10 @@ def test_residual_head_predicts_the_pose_off_the_mean_manifold(tiny_model, sim, 
     np.testing.assert_allclose(alone.features, with_res.features, atol=1e-12)  # refine=0: always all of it
     with pytest.raises(ValueError, match="encoder_residual"):
         fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=3, encoder_residual="some")
-    _, rec_p = train_dog_encoder(dm, residual=True, residual_prior=1.0, attach=False, **kw)
-    assert rec_p["residual_prior"] == 1.0 and math.isfinite(rec_p["tune_loss"])
+    _, rec_p = train_dog_encoder(dm, residual=True, residual_prior=0.0, attach=False, **kw)
+    assert rec_p["residual_prior"] == 0.0 and rec["residual_prior"] == 1.0 and math.isfinite(rec_p["tune_loss"])
     with pytest.raises(ValueError, match="residual_prior"):
         train_dog_encoder(dm, residual=True, residual_prior=-1.0, attach=False, **kw)
     with pytest.raises(ValueError, match="residual"):  # a start without the head does not fit a run with it
-        plain, _ = train_dog_encoder(dm, attach=False, **kw)
+        plain, _ = train_dog_encoder(dm, residual=False, attach=False, **kw)
         train_dog_encoder(dm, start=plain, residual=True, attach=False, **kw)
