@@ -46,7 +46,7 @@ from .fitting import fit_to_joints
 from .metrics import format_metric_rows, score_frames
 from .simulate import NOISE_PRESETS, NoiseModel, point_parts, simulate_network
 
-__all__ = ["Method", "evaluate", "evaluate_clip", "assemble", "prepare", "warm_up", "default_methods", "format_table",
+__all__ = ["METHODS", "Method", "evaluate", "evaluate_clip", "assemble", "prepare", "warm_up", "default_methods", "format_table",
            "write_json", "METRICS", "subsample_clips"]
 
 #: Scalar metrics reported per method (mm; PCK as fractions; fps in frames/s).
@@ -61,6 +61,10 @@ class Method:
     model: DogModel | None
     options: dict[str, Any] = field(default_factory=dict)
     description: str = ""
+
+
+#: Every method :func:`default_methods` builds (its default ``names`` are the first seven).
+METHODS = ("raw", "hgplvm", "hgplvm_root", "flat", "flat_total", "pca", "nn", "encoder", "encoder_refine")
 
 
 def subsample_clips(clips: Sequence[Motion], every: int = 20) -> list[Motion]:
@@ -130,8 +134,17 @@ def default_methods(model: DogModel, names: Sequence[str] = ("raw", "hgplvm", "h
             lib = nn_library if nn_library is not None else pose_library(model)
             out.append(Method("nn", lib, {**fo, "free": "none"},
                               f"nearest of {lib.prior.num_frames} training poses, rigid alignment"))
+        elif name in ("encoder", "encoder_refine"):
+            from .dog_encoder import DEFAULT_REFINE, dog_encoder
+
+            if dog_encoder(model) is None:
+                raise ValueError(f"method {name!r} needs a model file with a dog encoder (hgplvm train-encoder)")
+            k = 0 if name == "encoder" else DEFAULT_REFINE
+            out.append(Method(name, model, {**fo, "init": "encoder", "refine": k},
+                              "the dog encoder alone" if k == 0 else
+                              f"the dog encoder's start, {k} iterations beside the multi-start's best starts"))
         else:
-            raise ValueError(f"unknown method {name!r}; choose from raw, hgplvm, hgplvm_root, flat, flat_total, pca, nn")
+            raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
     return out
 
 

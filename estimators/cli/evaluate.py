@@ -29,17 +29,15 @@ def run(args: argparse.Namespace) -> int:
         from ..evaluate_sequence import run_cli
 
         return run_cli(args)
-    import inspect
 
     from ..baselines import pose_library
     from ..dog import DogModel, read_motions
-    from ..evaluate import default_methods, evaluate, format_table, write_json
+    from ..evaluate import METHODS, default_methods, evaluate, format_table, write_json
     from ..simulate import NOISE_PRESETS, NoiseModel
 
-    known = inspect.signature(default_methods).parameters["names"].default
-    bad = [m for m in args.methods if m not in known]
+    bad = [m for m in args.methods if m not in METHODS]
     if bad:
-        raise CLIError(f"--methods: unknown method(s) {bad}; known: {', '.join(known)}")
+        raise CLIError(f"--methods: unknown method(s) {bad}; known: {', '.join(METHODS)}")
     noise: Any = args.noise
     if isinstance(noise, str):
         if noise not in NOISE_PRESETS:
@@ -89,7 +87,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     e.add_argument("--every", type=int_at_least(1), default=20, help="test on every k-th frame of each clip")
     e.add_argument("--seeds", type=int_list, default=[0, 1, 2], help="noise seeds, comma-separated")
     e.add_argument("--methods", type=name_list, default=["raw", "hgplvm", "hgplvm_root", "flat", "flat_total",
-                                                          "pca", "nn"], help="methods, comma-separated")
+                                                          "pca", "nn"],
+                   help="methods, comma-separated (also: encoder, encoder_refine for a model with a dog encoder)")
     e.add_argument("--noise", type=noise_arg, default="default", help="setting name (default, clean, heavy_tails, "
                    "two_limbs, tail_and_head) or NoiseModel fields as JSON; the protocol's setting is 'default'")
     e.add_argument("--json", default=None, help="write the results here")

@@ -309,3 +309,18 @@ def test_residual_head_predicts_the_pose_off_the_mean_manifold(tiny_model, sim, 
     with pytest.raises(ValueError, match="residual"):  # a start without the head does not fit a run with it
         plain, _ = train_dog_encoder(dm, residual=False, attach=False, **kw)
         train_dog_encoder(dm, start=plain, residual=True, attach=False, **kw)
+
+
+def test_harness_methods_of_the_encoder(encoded, tiny_model, gait_clips):
+    """``hgplvm evaluate --methods encoder,encoder_refine``: the encoder alone and refined, per frame; a model
+    without an encoder is a clear error."""
+    from estimators.evaluate import METHODS, default_methods, evaluate
+
+    assert {"encoder", "encoder_refine"} <= set(METHODS)
+    with pytest.raises(ValueError, match="needs a model file with a dog encoder"):
+        default_methods(tiny_model, ["encoder"])
+    _, dm, _, _ = encoded
+    meths = default_methods(dm, ["encoder", "encoder_refine"])
+    assert [m.options["refine"] for m in meths] == [0, 10] and all(m.options["init"] == "encoder" for m in meths)
+    res = evaluate(meths[:1], gait_clips[:1], every=10, seeds=(0,))
+    assert np.isfinite(res["methods"]["encoder"]["mpjpe"])
