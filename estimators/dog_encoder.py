@@ -365,11 +365,7 @@ def train_dog_encoder(
                                                  else poses.shape[0])))
     rec: dict[str, Any] = {"loss": None, "steps": 0}
     if start is None:
-        Z, fit_seconds = _stage_one_targets(dm, names, use, poses, o.fit_targets)
-        weights = latent_loss_weights(prior, names)
-        if o.residual:  # no residual targets in stage 1: zeros at zero weight (the head starts in stage 2)
-            Z = torch.cat([Z, Z.new_zeros(Z.shape[0], prior.num_columns)], 1)
-            weights = torch.cat([weights, weights.new_zeros(prior.num_columns)])
+        Z, weights, fit_seconds = _stage_one_targets(dm, names, use, poses, o.fit_targets, o.residual)
         Zs = Z[torch.as_tensor(idx[own.numpy()])]
 
         def sample(g: np.random.Generator, b: int):
@@ -526,15 +522,22 @@ def _noise_model(noise: NoiseModel | str) -> NoiseModel:
 
 
 def _stage_one_targets(dm: Any, names: list[str], use: np.ndarray, poses: np.ndarray,
-                       fit_targets: bool) -> tuple[torch.Tensor, float]:
+                       fit_targets: bool, residual: bool = False) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Stage 1's target latents (the model's frames ``use``, then with ``fit_targets`` the multi-start fit's
-    latents of the extra ``poses[use.size:]``) and the seconds the fits took."""
+    latents of the extra ``poses[use.size:]``), their loss weights and the seconds the fits took. With
+    ``residual`` the residual head's outputs get zero targets at zero weight (it starts in stage 2)."""
     Z = torch.cat([dm.prior.nodes[n].X.detach().float() for n in names], dim=1)[torch.as_tensor(use)]
-    if not fit_targets or poses.shape[0] <= use.size:
-        return Z, 0.0
-    t1 = time.perf_counter()
-    Z = torch.cat([Z, _fitted_latents(dm, poses[use.size:], names)])
-    return Z, time.perf_counter() - t1
+    seconds = 0.0
+    if fit_targets and poses.shape[0] > use.size:
+        t1 = time.perf_counter()
+        Z = torch.cat([Z, _fitted_latents(dm, poses[use.size:], names)])
+        seconds = time.perf_counter() - t1
+    weights = latent_loss_weights(dm.prior, names)
+    if residual:
+        D = dm.prior.num_columns
+        Z = torch.cat([Z, Z.new_zeros(Z.shape[0], D)], 1)
+        weights = torch.cat([weights, weights.new_zeros(D)])
+    return Z, weights, seconds
 
 
 def _canonical_samples(enc: DogEncoder, X: np.ndarray, W: np.ndarray, G: np.ndarray, u: torch.Tensor
@@ -607,135 +610,6 @@ def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor, 
         return per.reshape(B, K).min(1).values.mean()
 
     return loss
-
-
-# ---------------------------------------------------------------------------------------------- fitting
-def _unseen_leaves(fitter: Any, frames: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Per leaf (body part) of the layout, (B,) True where the frame has no point of it with positive weight."""
-    layout, sk = fitter.body.layout, fitter.body.sk
-    P = fitter.w.shape[1]
-    pp = point_parts(layout.parts, sk.names, sk.end_site_parents)[:P]
-    seen = fitter.w[frames] > 0
-    return {leaf: ~seen[:, torch.as_tensor(pp == leaf)].any(1) for leaf in layout.parts}
-
-
-def _best_head(fitter: Any, decoder: Any, heads: dict[str, torch.Tensor], a: torch.Tensor, w: torch.Tensor
-               ) -> dict[str, torch.Tensor]:
-    """The latents (B, q) of the head (of K, latents (B, K, q)) whose decoded pose fits the frame best: the
-    robust data term after the closed-form re-alignment (the multi-start's choice among its candidates)."""
-    z = {k: v.to(fitter.dtype) for k, v in heads.items()}
-    B, K = next(iter(z.values())).shape[:2]
-    if K == 1:
-        return {k: v[:, 0] for k, v in z.items()}
-    flat = {k: v.reshape(B * K, -1) for k, v in z.items()}
-    if "residual" in decoder.dims and "residual" not in flat:
-        flat["residual"] = torch.zeros(B * K, decoder.num_columns, dtype=fitter.dtype)
-    with torch.no_grad():
-        q = fitter.body.points(decoder.features({k: flat[k] for k in decoder.dims})) @ fitter.U.T
-        _, _, data = fitter._realign(a, w, q, torch.arange(B * K).reshape(B, K))
-    best = data.argmin(1)
-    return {k: v[torch.arange(B), best] for k, v in z.items()}
-
-
-def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor, refine: int, progress: bool,
-                timings: dict[str, float], keep_unseen: bool = True) -> Any:
-    """The encoder path of :func:`~estimators.fitting.fit_to_joints`: latents from the encoder, the rigid
-    transform in closed form (the multi-start's robust re-alignment), then ``refine`` iterations of the
-    all-latent stage. With ``encoder_starts = P > 0`` (fit option) the ``P`` best starts of the multi-start's
-    search are refined beside the encoder's and the ``1 + P`` hypotheses of a frame are combined as in the
-    multi-start (``combine``). Returns the :class:`~estimators.fit_state.FrameFits` of the fitted frames
-    (start index -1: the encoder's start)."""
-    from .fit_problem import StageProblem
-    from .fit_state import FrameFits, Hypotheses
-
-    t0 = time.perf_counter()
-    opt = fitter.opt
-    B = frames.numel()
-    P = min(int(opt.encoder_starts), int(opt.starts)) if refine > 0 else 0
-    a, w = fitter.y[frames], fitter.w[frames]
-    canon, _, _ = enc.canonicalise(a.double(), w.double(), fitter.u.double(), fitter.U.double(),
-                                   fitter.sigma.double(), opt.loss, opt.loss_scale)
-    z = _best_head(fitter, decoder, enc.latent_heads(canon, w > 0), a, w)
-    enc_residual = "residual" in z
-    if enc_residual and refine > 0 and opt.encoder_residual != "all":  # the refinement's start (FitOptions)
-        res = z["residual"].clone()
-        keep = torch.zeros(res.shape, dtype=torch.bool)
-        if opt.encoder_residual == "unseen":
-            for leaf, rows in _unseen_leaves(fitter, frames).items():
-                if leaf in decoder.model.spec.leaves:
-                    keep[rows.nonzero()[:, 0][:, None], decoder.model.leaf_columns(leaf)[None, :]] = True
-        z["residual"] = torch.where(keep, res, torch.zeros((), dtype=res.dtype))
-    if "residual" in decoder.dims and "residual" not in z:
-        z["residual"] = torch.zeros(B, decoder.num_columns, dtype=fitter.dtype)
-    z = {k: z[k] for k in decoder.dims}
-    ref = decoder.nearest_training(z) if hasattr(decoder, "nearest_training") else None
-    decoder.set_reference(z, ref)
-    rows = torch.arange(B)
-    with torch.no_grad():
-        F = decoder.features(z)
-        pts = fitter.body.points(F)
-        R, t, _ = fitter._realign(a, w, pts @ fitter.U.T, rows[:, None])
-        R, t = R[:, 0] @ fitter.U, t[:, 0]
-        f = StageProblem(fitter, decoder, frames, R).objective(z, R, t, rows, features=F, points=pts)
-    state = Hypotheses(z, R, t, f)
-    pool = torch.full((B,), -1, dtype=torch.int64)
-    timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
-    if refine <= 0:
-        return FrameFits(Hypotheses(z, R, t, state.finite_objective()), pool, decoder, None, features=F)
-    H = 1 + P
-    if P:
-        t2 = time.perf_counter()
-        pick, Rp, tp = fitter.select_starts(decoder, frames, None)  # sorted best first
-        pick, Rp, tp = pick[:, :P], Rp[:, :P], tp[:, :P]
-        zp = {k: v.to(fitter.dtype) for k, v in decoder.pool_latents(pick.reshape(-1)).items()}
-
-        def rows_of(e: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # frame-major: the encoder's row first
-            return torch.cat([e[:, None], s.reshape(B, P, *e.shape[1:])], 1).reshape(B * H, *e.shape[1:])
-
-        state = Hypotheses({k: rows_of(v, zp[k]) for k, v in z.items()}, rows_of(R, Rp), rows_of(t, tp),
-                           rows_of(f, torch.zeros(B * P, dtype=f.dtype)))
-        if ref is not None:
-            ref = {n: rows_of(v, pick) for n, v in ref.items()}
-        pool = rows_of(pool, pick)
-        timings["starts"] = timings.get("starts", 0.0) + time.perf_counter() - t2
-    t1 = time.perf_counter()
-    data_rows = frames.repeat_interleave(H)
-    run = fitter.run_stage(decoder, state, data_rows, refine, "fine", progress, ref)
-    new = run.hypotheses
-    if keep_unseen:
-        # a leaf without a visible point keeps the encoder's latent: trained on the decoded pose, it is
-        # the network's estimate of the unseen part, where the refinement only pulls it to the prior mode
-        own = torch.arange(B * H) % H == 0  # the encoder's rows
-        unseen = {k: v.repeat_interleave(H) & own for k, v in _unseen_leaves(fitter, frames).items()}
-        lat = {k: torch.where(unseen[k][:, None], state.latents[k], v) if k in unseen else v
-               for k, v in new.latents.items()}
-        if enc_residual and "residual" in lat:  # and the encoder's residual in the unseen leaves' columns
-            res = lat["residual"].clone()
-            for leaf, rows in unseen.items():
-                if leaf not in decoder.model.spec.leaves:
-                    continue
-                cols = decoder.model.leaf_columns(leaf)
-                res[rows.nonzero()[:, 0][:, None], cols[None, :]] = state.latents["residual"][rows][:, cols]
-            lat["residual"] = res
-        with torch.no_grad():
-            p2 = StageProblem(fitter, decoder, data_rows, new.rotation)
-            f2 = p2(p2.pack(lat, new.translation), torch.arange(B * H))
-        new = Hypotheses(lat, new.rotation, new.translation, f2)
-        state = new.where(torch.isfinite(new.objective), state)
-    else:
-        state = new.where(torch.isfinite(new.objective) & (new.objective <= state.objective), state)
-    timings["fine"] = timings.get("fine", 0.0) + time.perf_counter() - t1
-    timings["fine_row_evals"] = timings.get("fine_row_evals", 0.0) + run.evaluations / max(1, B)
-    state = Hypotheses(state.latents, state.rotation, state.translation, state.finite_objective())
-    if H == 1:
-        return FrameFits(state, pool, decoder, None)
-    from .fitting import _combine
-
-    fs = state.objective.reshape(B, H)
-    best = fs.argmin(1)
-    sel = torch.arange(B) * H + best
-    combined = _combine(fitter, decoder, state, pool, frames)
-    return FrameFits(state.take(sel), pool[sel], decoder, combined)
 
 
 # ---------------------------------------------------------------------------------------------- command line

@@ -604,7 +604,7 @@ def fit_to_joints(
     timings: dict[str, float] = {}
     stages = _stages(model, opt, last_only=encoder is not None)
     if encoder is not None:
-        from .dog_encoder import encoder_fit
+        from .encoder_fit import encoder_fit
 
         if opt.free != "all" or opt.estimate_shape or opt.sequence or model.kind != "hgplvm":
             raise ValueError("init='encoder' fits an H-GPLVM with free='all', without estimate_shape or sequence")

@@ -142,7 +142,7 @@ def test_cli_adds_an_encoder_and_fit_uses_it(tiny_model, sim, tmp_path, capsys):
 
 
 def test_multi_head_encoder_keeps_the_head_the_data_term_prefers(tiny_model, sim, tmp_path):
-    from estimators.dog_encoder import _best_head
+    from estimators.encoder_fit import _best_head
     from estimators.fit_options import FitOptions
     from estimators.fit_problem import Fitter
     from estimators.fitting import _stages
