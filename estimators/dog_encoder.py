@@ -239,11 +239,12 @@ class EncoderTrainOptions:
         1 = the fit's balance of data and residual prior). Without it (0) the predicted residual is larger
         than the fit's prior allows and a refinement from it first shrinks it, worsening the pose.
 
-    ``residual=True, residual_prior=1`` are the defaults since session 8, chosen on the 8 training clips a
+    ``residual=True, residual_prior=0.3`` are the defaults since session 8, chosen on the 8 training clips a
     model was trained without (bench/RESULTS.md "estimators: the dog encoder", session 8; all / visible /
     hidden leg, mm, seed 0): the encoder alone 49.3 / 48.1 / 71.2 without the head, 34.8 / 33.4 / 59.8 with
-    it at prior 0, 40.2 / 39.0 / 63.2 at prior 1; refined (10 iterations beside 2 multi-start starts, the
-    fit's default with an encoder) 31.8 / 30.3 / 58.1, 32.1 / 30.6 / 58.4 and **31.1 / 29.7 / 57.6**.
+    it at prior 0, 38.8 / 37.5 / 62.1 at 0.3, 40.2 / 39.0 / 63.2 at 1; refined (10 iterations beside 2
+    multi-start starts, the fit's default with an encoder) 31.8 / 30.3 / 58.1, 32.1 / 30.6 / 58.4,
+    **30.9 / 29.5 / 57.4** and 31.1 / 29.7 / 57.6 (the multi-start: 31.2 / 29.7 / 59.1).
 
     The defaults are the recipe chosen on the validation split of the training clips (bench/RESULTS.md, "the
     dog encoder": session 5's E4 network and stage 1, session 6's stage 2 online on every frame for 16000
@@ -268,7 +269,7 @@ class EncoderTrainOptions:
     mirror: bool = False
     weight_decay: float = 0.0
     residual: bool = True
-    residual_prior: float = 1.0
+    residual_prior: float = 0.3
 
     def __post_init__(self) -> None:
         for name in ("draws", "steps", "batch", "tune_batch", "every", "heads"):

@@ -44,9 +44,9 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=True,
                    help="also predict the decoder's feature residual (the pose off the GP means' manifold; "
                         "default on)")
-    p.add_argument("--residual-prior", type=float, default=1.0,
-                   help="with --residual: weight of the fit's residual prior in stage 2 (default 1: the fit's "
-                        "balance; 0: the best encoder alone on validation, a worse start for refinement)")
+    p.add_argument("--residual-prior", type=float, default=0.3,
+                   help="with --residual: weight of the fit's residual prior in stage 2 (1: the fit's balance; "
+                        "default 0.3; 0: the best encoder alone on validation, a worse start for refinement)")
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")

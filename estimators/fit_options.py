@@ -84,11 +84,12 @@ class FitOptions:
         refinement (``refine > 0``) starts from it: ``"all"`` columns, only the ``"unseen"`` leaves' (the
         rest start at 0, as the multi-start's), or ``"none"``; the encoder alone (``refine=0``) always uses
         all of it. ``"all"`` (the default) suits the default encoder (trained with the fit's residual prior,
-        ``EncoderTrainOptions.residual_prior=1``); ``"unseen"`` one trained without it (``residual_prior=0``),
+        ``EncoderTrainOptions.residual_prior=0.3``); ``"unseen"`` one trained without it (``residual_prior=0``),
         whose residual the refinement would first shrink. Measured on the 8 held-out training clips of
         bench/RESULTS.md ("estimators: the dog encoder", session 8; 10 iterations + 2 starts, all / hidden
-        leg, mm): prior 1: 31.1 / 57.6 from ``"all"``, 31.5 / 57.9 ``"unseen"``; prior 0: 34.0 / 58.6
-        ``"all"``, 32.1 / 58.4 ``"unseen"``, 32.0 / 59.7 ``"none"``.
+        leg, mm): prior 0.3: 30.9 / 57.4 from ``"all"``, 31.7 / 58.0 ``"unseen"``; prior 1: 31.1 / 57.6
+        ``"all"``, 31.5 / 57.9 ``"unseen"``; prior 0: 34.0 / 58.6 ``"all"``, 32.1 / 58.4 ``"unseen"``, 32.0 /
+        59.7 ``"none"``.
     Optimiser
         ``coarse_iter``: root-only iterations before the all-latent stage (0: start the all-latent stage
         from the training latents of every node); ``fine_iter``: iterations of the main stage;

@@ -303,7 +303,7 @@ def test_residual_head_predicts_the_pose_off_the_mean_manifold(tiny_model, sim, 
     with pytest.raises(ValueError, match="encoder_residual"):
         fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=3, encoder_residual="some")
     _, rec_p = train_dog_encoder(dm, residual=True, residual_prior=0.0, attach=False, **kw)
-    assert rec_p["residual_prior"] == 0.0 and rec["residual_prior"] == 1.0 and math.isfinite(rec_p["tune_loss"])
+    assert rec_p["residual_prior"] == 0.0 and rec["residual_prior"] == 0.3 and math.isfinite(rec_p["tune_loss"])
     with pytest.raises(ValueError, match="residual_prior"):
         train_dog_encoder(dm, residual=True, residual_prior=-1.0, attach=False, **kw)
     with pytest.raises(ValueError, match="residual"):  # a start without the head does not fit a run with it

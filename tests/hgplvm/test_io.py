@@ -295,14 +295,20 @@ def test_a_sigint_during_the_save_is_deferred_until_the_new_file_is_complete(tmp
         real(tensors, filename, metadata=metadata)
 
     monkeypatch.setattr(safetensors.torch, "save_file", signalled)
-    handler = signal.getsignal(signal.SIGINT)  # Python's default, or one an earlier test's library installed
-    with pytest.raises(KeyboardInterrupt):
-        trained.save(path)
+    # Python's own handler for this test: an earlier test's library may have left another one in place (the
+    # browser test's Dash app installs a stream-shutdown wrapper), which need not raise KeyboardInterrupt
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    handler = signal.getsignal(signal.SIGINT)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            trained.save(path)
+        assert signal.getsignal(signal.SIGINT) is handler  # the writer put back what it found
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert seen["copies"]
     loaded = HGPLVM.load(path)  # the new file, complete
     assert torch.equal(loaded.nodes["root"].X, trained.nodes["root"].X)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.safetensors"]
-    assert signal.getsignal(signal.SIGINT) is handler  # the writer put back what it found
 
 
 def test_a_killed_writers_temporary_file_is_removed_by_the_next_save(tmp_path, trained):
