@@ -73,6 +73,10 @@ def run(args: argparse.Namespace) -> int:
             _encoder_start(model, opts, args.refine)
     else:
         init = args.init if args.init != "auto" else ("encoder" if dog_encoder(model) is not None else "starts")
+    if args.refine is not None and init != "encoder" and not (opts.get("sequence") and args.init == "encoder"):
+        raise CLIError("--refine counts iterations after the dog encoder's start: it needs --init encoder (or "
+                       "--init auto on a model file with an encoder)" + (" and, with --sequence, the whole-clip fit"
+                                                                          if opts.get("sequence") else ""))
     extra = {"refine": args.refine} if init == "encoder" and args.refine is not None else {}
     res = fit_to_joints(model, jf.joints, jf.confidence, progress=args.progress, init=init, **extra, **opts)
     res.save_npz(args.out)

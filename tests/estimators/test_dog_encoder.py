@@ -139,6 +139,12 @@ def test_cli_adds_an_encoder_and_fit_uses_it(tiny_model, sim, tmp_path, capsys):
     assert "needs the whole-clip fit" in capsys.readouterr().err
     assert main(["train-encoder", str(tmp_path / "none.safetensors")]) == 2
     assert "no model file" in capsys.readouterr().err
+    # --refine without the encoder's start was silently ignored; now a clear error
+    assert main(fit + whole + ["--refine", "3"]) == 2
+    assert "--refine counts iterations after the dog encoder's start" in capsys.readouterr().err
+    assert main(["fit", "--model", str(path), "--joints", str(joints), "--out", str(tmp_path / "g.npz"),
+                 "--init", "starts", "--refine", "3"]) == 2
+    assert "needs --init encoder" in capsys.readouterr().err
 
 
 def test_multi_head_encoder_keeps_the_head_the_data_term_prefers(tiny_model, sim, tmp_path):
