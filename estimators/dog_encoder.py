@@ -584,17 +584,17 @@ def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor, 
     from .fit_options import FitOptions
     from .fit_problem import Body
 
-    dec = TreeDecoder(dm.prior, "all", dtype=torch.float32, residual=1.0 if "residual" in names else 0.0)
+    fo = FitOptions()
+    dec = TreeDecoder(dm.prior, "all", dtype=torch.float32, residual=fo.residual if "residual" in names else 0.0)
     body = Body(dm.layout, dm.skeleton, num_points, torch.float32)
     eye = torch.eye(3)
     pen = None
     if residual_prior > 0 and "residual" in names:
-        fo = FitOptions()
+        # the fit's data term 0.5 sum_p |r_p|^2 / sigma^2 is P 0.03^2 / (2 sigma^2) times this loss, so its
+        # residual prior 0.5 sum_d e_d^2 / var_d is sigma^2 / (P 0.03^2) sum_d e_d^2 / var_d in this loss's units
         sig = float(np.mean(np.asarray(fo.sigma, dtype=np.float64)))
-        # 0.5 sum_d e_d^2 / (r^2 noise_d) in units of the loss: the data term 0.5 P mean|r|^2 / sigma^2 is
-        # P / (2 sigma^2) * 0.03^2 times the loss
-        inv = 1.0 / (dec._res_var.float() * fo.residual**2)
-        pen = (residual_prior * 2.0 * sig**2 / (num_points * 0.03**2) * 0.5, inv)
+        inv_var = dec.latent_scales()["residual"].float().pow(-2)
+        pen = (residual_prior * sig**2 / (num_points * 0.03**2), inv_var)
 
     def loss(net: LatentEncoder, x: torch.Tensor, m: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
         B, K = x.shape[0], net.heads

@@ -43,17 +43,18 @@ def _best_head(fitter: Any, decoder: Any, heads: dict[str, torch.Tensor], a: tor
     return {k: v[torch.arange(B), best] for k, v in z.items()}
 
 
-def _unseen_columns(fitter: Any, decoder: Any, frames: torch.Tensor) -> torch.Tensor:
-    """(B, D) True at the feature columns of the leaves that have no visible point in the frame."""
-    mask = torch.zeros(frames.numel(), decoder.num_columns, dtype=torch.bool)
-    for leaf, rows in _unseen_leaves(fitter, frames).items():
+def _unseen_columns(decoder: Any, unseen: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(B, D) True at the feature columns of the leaves that have no visible point in the frame (``unseen``:
+    :func:`_unseen_leaves`)."""
+    mask = torch.zeros(next(iter(unseen.values())).numel(), decoder.num_columns, dtype=torch.bool)
+    for leaf, rows in unseen.items():
         if leaf in decoder.model.spec.leaves:
             mask[rows.nonzero()[:, 0][:, None], decoder.model.leaf_columns(leaf)[None, :]] = True
     return mask
 
 
-def _keep_unseen(fitter: Any, decoder: Any, frames: torch.Tensor, H: int, start: Any, new: Any,
-                 residual: bool) -> Any:
+def _keep_unseen(fitter: Any, decoder: Any, frames: torch.Tensor, unseen_leaves: dict[str, torch.Tensor], H: int,
+                 start: Any, new: Any, residual: bool) -> Any:
     """The refined hypotheses ``new`` (``H`` per frame, the encoder's first) with the encoder's start
     ``start`` kept for every leaf without a visible point: its latent and, with the ``residual`` head, its
     feature columns. Trained on the decoded pose, the encoder's is the network's estimate of the unseen part,
@@ -63,11 +64,11 @@ def _keep_unseen(fitter: Any, decoder: Any, frames: torch.Tensor, H: int, start:
 
     B = frames.numel()
     own = torch.arange(B * H) % H == 0  # the encoder's rows
-    unseen = {k: v.repeat_interleave(H) & own for k, v in _unseen_leaves(fitter, frames).items()}
+    unseen = {k: v.repeat_interleave(H) & own for k, v in unseen_leaves.items()}
     lat = {k: torch.where(unseen[k][:, None], start.latents[k], v) if k in unseen else v
            for k, v in new.latents.items()}
     if residual and "residual" in lat:
-        cols = _unseen_columns(fitter, decoder, frames).repeat_interleave(H, 0) & own[:, None]
+        cols = _unseen_columns(decoder, unseen_leaves).repeat_interleave(H, 0) & own[:, None]
         lat["residual"] = torch.where(cols, start.latents["residual"], lat["residual"])
     data_rows = frames.repeat_interleave(H)
     with torch.no_grad():
@@ -96,8 +97,9 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
                                    fitter.sigma.double(), opt.loss, opt.loss_scale)
     z = _best_head(fitter, decoder, enc.latent_heads(canon, w > 0), a, w)
     enc_residual = "residual" in z
+    unseen = _unseen_leaves(fitter, frames) if refine > 0 else {}  # the refinement's (not the encoder alone's)
     if enc_residual and refine > 0 and opt.encoder_residual != "all":  # the refinement's start (FitOptions)
-        keep = (_unseen_columns(fitter, decoder, frames) if opt.encoder_residual == "unseen"
+        keep = (_unseen_columns(decoder, unseen) if opt.encoder_residual == "unseen"
                 else torch.zeros(z["residual"].shape, dtype=torch.bool))
         z["residual"] = torch.where(keep, z["residual"], torch.zeros((), dtype=z["residual"].dtype))
     if "residual" in decoder.dims and "residual" not in z:
@@ -138,7 +140,7 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
     run = fitter.run_stage(decoder, state, data_rows, refine, "fine", progress, ref)
     new = run.hypotheses
     if keep_unseen:
-        new = _keep_unseen(fitter, decoder, frames, H, state, new, enc_residual)
+        new = _keep_unseen(fitter, decoder, frames, unseen, H, state, new, enc_residual)
         state = new.where(torch.isfinite(new.objective), state)
     else:
         state = new.where(torch.isfinite(new.objective) & (new.objective <= state.objective), state)

@@ -84,8 +84,7 @@ def test_frames(clips: Sequence[Motion], every: int = 20) -> list[Motion]:
 test_frames.__test__ = False  # type: ignore[attr-defined]  # not a pytest test
 
 
-def default_methods(model: DogModel, names: Sequence[str] = ("raw", "hgplvm", "hgplvm_root", "flat", "flat_total",
-                                                              "pca", "nn"),
+def default_methods(model: DogModel, names: Sequence[str] = METHODS[:7],
                     *, flat: DogModel | None = None, flat_total: DogModel | None = None, pca_dim: int | None = None,
                     nn_library: DogModel | None = None, fit_options: Mapping[str, Any] | None = None,
                     baseline_iter: int = 300, baseline_dir: str | os.PathLike[str] | None = None,

@@ -73,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
             _encoder_start(model, opts, args.refine)
     else:
         init = args.init if args.init != "auto" else ("encoder" if dog_encoder(model) is not None else "starts")
-    if args.refine is not None and init != "encoder" and not (opts.get("sequence") and args.init == "encoder"):
+    from_encoder = args.init == "encoder" if opts.get("sequence") else init == "encoder"
+    if args.refine is not None and not from_encoder:
         raise CLIError("--refine counts iterations after the dog encoder's start: it needs --init encoder (or "
                        "--init auto on a model file with an encoder)" + (" and, with --sequence, the whole-clip fit"
                                                                           if opts.get("sequence") else ""))
