@@ -51,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--whole-variants", default=None, help="more whole-clip rows with --model, JSON "
                    "{name: SequenceOptions fields} (dynamics weight 0; e.g. today's settings as a baseline; "
                    "\"hidden_prior\": true: with hgplvm_hidden's targets; a dict: HiddenLeafPrior keywords on "
-                   "hgplvm_hidden's particles, e.g. {\"weight\": 10})")
+                   "hgplvm_hidden's particles, e.g. {\"weight\": 10}; \"window_targets\": a dict of "
+                   "estimators.window_encoder.WindowEncoderTargets keywords: the window encoder's targets)")
     p.add_argument("--fit-options", default=None, help="FitOptions fields as JSON for the test methods (e.g. "
                    "smoothness for hgplvm_dynamics; hgplvm_smooth keeps its chosen smoothness)")
     p.add_argument("--json", default=None)
@@ -104,6 +105,11 @@ def main(argv: list[str] | None = None) -> int:
     fo = json.loads(args.fit_options) if args.fit_options else {}
     for name, v in (json.loads(args.whole_variants) if args.whole_variants else {}).items():
         wso = {"fps": 30.0, **v, "dynamics_weight": 0.0}
+        wt = wso.pop("window_targets", None)  # WindowEncoderTargets keywords: the window encoder's targets
+        if wt is not None:
+            from estimators.window_encoder import WindowEncoderTargets
+
+            wso["hidden_prior"] = WindowEncoderTargets(**wt)
         hv = wso.get("hidden_prior")
         if hv is True or isinstance(hv, dict):  # hgplvm_hidden's targets (a dict: other keywords, its particles)
             if hp is None:

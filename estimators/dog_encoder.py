@@ -114,6 +114,14 @@ class DogEncoder:
         canon = (a - t[:, None]) @ R  # R^T (a - t), row vectors
         return canon, R, t
 
+    def clip_heads(self, a: torch.Tensor, w: torch.Tensor, frames: torch.Tensor, u: torch.Tensor, U: torch.Tensor,
+                   sigma: torch.Tensor, loss: str = "huber", c: float = 4.0) -> dict[str, torch.Tensor]:
+        """Every head's outputs (B, K, q) at ``frames`` of points ``a`` (T, P, 3) with weights ``w`` (T, P),
+        each frame on its own (the interface :class:`~estimators.window_encoder.WindowEncoder` shares)."""
+        a, w = a[frames].double(), w[frames].double()
+        canon, _, _ = self.canonicalise(a, w, u.double(), U.double(), sigma.double(), loss, c)
+        return self.latent_heads(canon, w > 0)
+
     @property
     def heads(self) -> int:
         """Hypotheses per frame (K latent sets; the fit keeps the one its data term prefers)."""
@@ -238,6 +246,10 @@ class EncoderTrainOptions:
         With ``residual``: the weight of the fit's own residual prior in stage 2's loss (:func:`pose_loss`;
         1 = the fit's balance of data and residual prior). Without it (0) the predicted residual is larger
         than the fit's prior allows and a refinement from it first shrinks it, worsening the pose.
+    pose_metric
+        Stage 2's per-point error: ``"squared"`` (the mean squared joint error) or ``"distance"`` (the mean
+        joint distance, the MPJPE itself: the conditional median rather than the mean where the pose is
+        ambiguous, e.g. a hidden leg).
 
     ``residual=True, residual_prior=0.3`` are the defaults since session 8, chosen on the 8 training clips a
     model was trained without (bench/RESULTS.md "estimators: the dog encoder", session 8; all / visible /
@@ -270,6 +282,7 @@ class EncoderTrainOptions:
     weight_decay: float = 0.0
     residual: bool = True
     residual_prior: float = 0.3
+    pose_metric: str = "squared"
 
     def __post_init__(self) -> None:
         for name in ("draws", "steps", "batch", "tune_batch", "every", "heads"):
@@ -281,6 +294,8 @@ class EncoderTrainOptions:
             raise ValueError(f"EncoderTrainOptions.tune_every must be >= 1, got {self.tune_every!r}")
         if self.mirror and not self.online:
             raise ValueError("EncoderTrainOptions: mirror needs online=True (the stage-2 pool is simulated per batch)")
+        if self.pose_metric not in POSE_METRICS:
+            raise ValueError(f"EncoderTrainOptions.pose_metric must be one of {POSE_METRICS}, got {self.pose_metric!r}")
         if not (math.isfinite(self.residual_prior) and self.residual_prior >= 0):
             raise ValueError(f"EncoderTrainOptions.residual_prior must be finite and >= 0, got {self.residual_prior!r}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
@@ -386,13 +401,14 @@ def train_dog_encoder(
     tune_loss = _stage_two(dm, enc, o, [n for n, _ in net.outputs], (Xc, Mc, Tc), pool, noise, rng, progress)
     rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "fit_seconds": fit_seconds,
                 "tune_seconds": time.perf_counter() - t2, "tune_loss": tune_loss,
-                "tune_rmse_mm": None if tune_loss is None else 30.0 * math.sqrt(tune_loss),
+                "tune_rmse_mm": None if tune_loss is None or o.pose_metric != "squared" else 30.0 * math.sqrt(tune_loss),
+                "tune_mpjpe_mm": None if tune_loss is None or o.pose_metric != "distance" else 30.0 * tune_loss,
                 "samples": int(X.shape[0]), "poses": int(poses.shape[0]), "hidden": list(net.hidden),
                 "draws": o.draws, "tune_steps": o.tune_steps, "heads": net.heads, "fit_targets": o.fit_targets,
                 "stage1_samples": int(own.numel()), "online": o.online, "mirror": o.mirror,
                 "tune_poses": int(Tc.shape[0] if pool is None else pool.shape[0]),
                 "steps": 0 if start is not None else o.steps, "residual": o.residual,
-                "residual_prior": o.residual_prior})
+                "residual_prior": o.residual_prior, "pose_metric": o.pose_metric})
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses", "heads",
                                                  "fit_targets", "online", "mirror", "tune_poses", "residual")}
     if attach:
@@ -459,7 +475,8 @@ def _stage_two(dm: Any, enc: DogEncoder, o: EncoderTrainOptions, names: list[str
             return online_samples(dm, enc, pool[g.integers(0, pool.shape[0], b)], noise, g, pairs)
 
     tune = train_encoder(enc.net, tune_sample, steps=o.tune_steps, batch=o.tune_batch, lr=o.tune_lr, seed=rng,
-                         normalise=False, loss=pose_loss(dm, names, int(Tc.shape[1]), u.float(), o.residual_prior),
+                         normalise=False, loss=pose_loss(dm, names, int(Tc.shape[1]), u.float(), o.residual_prior,
+                                       o.pose_metric),
                          weight_decay=o.weight_decay, progress=progress, desc="decoded pose")
     return tune["loss"]
 
@@ -571,7 +588,11 @@ def _fitted_latents(dm: Any, poses: np.ndarray, names: Sequence[str], chunk: int
     return torch.cat(out)
 
 
-def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor, residual_prior: float = 0.0) -> Any:
+POSE_METRICS = ("squared", "distance")
+
+
+def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor, residual_prior: float = 0.0,
+              metric: str = "squared") -> Any:
     """Stage 2's loss of :func:`train_dog_encoder` (a :func:`hgplvm.encoder.train_encoder` hook): every
     head's latents go through the GP means and forward kinematics (float32), each decoded pose is aligned
     to the true canonical joints (B, P, 3) in closed form (yaw about ``uf`` and translation) and the loss
@@ -605,7 +626,10 @@ def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor, 
         _, th, a0 = yaw_align_pairs(a, torch.ones(B * K, num_points), q, uf)
         Rr = yaw_rotation(th, uf, eye)
         res = (q - q.mean(1)[:, None]) @ Rr.transpose(-1, -2) + a0[:, None] - a
-        per = sum3(res * res).mean(1) / 0.03**2
+        d2 = sum3(res * res)
+        # "squared": the mean squared joint error in units of (30 mm)^2; "distance": the mean joint distance
+        # (the MPJPE) in units of 30 mm
+        per = d2.mean(1) / 0.03**2 if metric == "squared" else (d2 + 1e-12).sqrt().mean(1) / 0.03
         if pen is not None:
             per = per + pen[0] * (z["residual"] ** 2 * pen[1]).sum(-1)
         return per.reshape(B, K).min(1).values.mean()
@@ -620,6 +644,6 @@ def train_encoder_into(dm: Any, motions: Sequence[Any] = (), *, every: int = 10,
     _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, **options)
     dm.info["encoder"] = {k: rec[k] for k in ("seconds", "fit_seconds", "samples", "poses", "hidden", "draws",
                                               "steps", "tune_steps", "heads", "fit_targets", "online", "mirror",
-                                              "tune_poses", "residual")}
+                                              "tune_poses", "residual", "residual_prior", "pose_metric")}
     dm.info["encoder"]["torch_threads"] = torch.get_num_threads()
     return rec

@@ -47,6 +47,15 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--residual-prior", type=float, default=0.3,
                    help="with --residual: weight of the fit's residual prior in stage 2 (1: the fit's balance; "
                         "default 0.3; 0: the best encoder alone on validation, a worse start for refinement)")
+    p.add_argument("--pose-metric", choices=("squared", "distance"), default="squared",
+                   help="stage 2's per-point error: the mean squared joint error (default) or the mean joint "
+                        "distance (the MPJPE)")
+    p.add_argument("--window", action="store_true",
+                   help="train the window encoder (estimators.window_encoder: the frames around each one, for "
+                        "whole clips) from the model's per-frame encoder instead; needs --clips")
+    p.add_argument("--window-steps", type=int, default=8000, help="with --window: Adam steps (default 8000)")
+    p.add_argument("--window-draws", type=int, default=8,
+                   help="with --window: simulated passes over every clip (default 8)")
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
@@ -70,12 +79,27 @@ def _cmd_train_encoder(args: Any) -> int:
         raise ValueError(f"--hidden must be integers a,b,..., got {args.hidden!r}") from None
     dm = DogModel.load(args.model)
     motions = read_motions(args.clips, progress=args.progress) if args.clips else []
+    if args.window:
+        from .window_encoder import train_window_encoder
+
+        if not motions:
+            raise ValueError("--window needs training clips (--clips)")
+        _, rec = train_window_encoder(dm, motions, steps=args.window_steps, draws=args.window_draws,
+                                      residual_prior=args.residual_prior, pose_metric=args.pose_metric,
+                                      seed=args.seed, progress=args.progress)
+        dm.info["window_encoder"] = {k: rec[k] for k in ("seconds", "frames", "draws", "steps", "offsets", "fps",
+                                                         "residual_prior", "pose_metric", "clips")}
+        out = args.out or args.model
+        dm.save(out)
+        print(f"trained the window encoder in {rec['seconds']:.1f} s ({rec['frames']} simulated frames, "
+              f"{args.window_steps} steps); saved {out}")
+        return 0
     rec = train_encoder_into(dm, motions, every=args.every, progress=args.progress, hidden=hidden,
                              steps=args.steps, tune_steps=args.tune_steps, draws=args.draws, seed=args.seed,
                              heads=args.heads, fit_targets=args.fit_targets, tune_lr=args.tune_lr,
                              tune_batch=args.tune_batch, online=args.online, tune_every=args.tune_every,
                              mirror=args.mirror, weight_decay=args.weight_decay, residual=args.residual,
-                             residual_prior=args.residual_prior)
+                             residual_prior=args.residual_prior, pose_metric=args.pose_metric)
     out = args.out or args.model
     dm.save(out)
     print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "

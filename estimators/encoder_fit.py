@@ -12,6 +12,7 @@ import torch
 
 from .dog_encoder import DogEncoder
 from .simulate import point_parts
+from .window_encoder import WindowEncoder
 
 __all__ = ["encoder_fit"]
 
@@ -77,7 +78,7 @@ def _keep_unseen(fitter: Any, decoder: Any, frames: torch.Tensor, unseen_leaves:
     return Hypotheses(lat, new.rotation, new.translation, f2)
 
 
-def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor, refine: int, progress: bool,
+def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder | WindowEncoder, frames: torch.Tensor, refine: int, progress: bool,
                 timings: dict[str, float], keep_unseen: bool = True) -> Any:
     """The encoder path of :func:`~estimators.fitting.fit_to_joints`: latents from the encoder, the rigid
     transform in closed form (the multi-start's robust re-alignment), then ``refine`` iterations of the
@@ -93,9 +94,8 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder, frames: torch.Tensor
     B = frames.numel()
     P = min(int(opt.encoder_starts), int(opt.starts)) if refine > 0 else 0
     a, w = fitter.y[frames], fitter.w[frames]
-    canon, _, _ = enc.canonicalise(a.double(), w.double(), fitter.u.double(), fitter.U.double(),
-                                   fitter.sigma.double(), opt.loss, opt.loss_scale)
-    z = _best_head(fitter, decoder, enc.latent_heads(canon, w > 0), a, w)
+    heads = enc.clip_heads(fitter.y, fitter.w, frames, fitter.u, fitter.U, fitter.sigma, opt.loss, opt.loss_scale)
+    z = _best_head(fitter, decoder, heads, a, w)
     enc_residual = "residual" in z
     unseen = _unseen_leaves(fitter, frames) if refine > 0 else {}  # the refinement's (not the encoder alone's)
     if enc_residual and refine > 0 and opt.encoder_residual != "all":  # the refinement's start (FitOptions)

@@ -294,17 +294,8 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
             whole = {**so, "dynamics_weight": 0.0}
             out.append(Method("hgplvm_whole", base, {**fo, "sequence": True, "sequence_options": whole},
                               "H-GPLVM (the per-frame model), whole clip without dynamics"))
-        elif n == "hgplvm_whole_encoder":
-            whole = {**so, "dynamics_weight": 0.0, "start": "encoder"}
-            out.append(Method("hgplvm_whole_encoder", base, {**fo, "sequence": True, "sequence_options": whole},
-                              "H-GPLVM whole clip (as hgplvm_whole) from the dog encoder's start"))
-        elif n in ("encoder", "encoder_refine"):
-            from .dog_encoder import DEFAULT_REFINE
-
-            k = 0 if n == "encoder" else DEFAULT_REFINE
-            out.append(Method(n, base, {**fo, "init": "encoder", "refine": k},
-                              "the dog encoder alone, per frame" if k == 0 else
-                              f"per frame from the dog encoder's start, {k} iterations"))
+        elif (em := _encoder_method(n, base, fo, so)) is not None:
+            out.append(em)
         elif n == "hgplvm_hidden":
             if hidden_prior is None:
                 raise ValueError("hgplvm_hidden needs a hidden_prior (estimators.temporal_prior.HiddenLeafPrior)")
@@ -324,9 +315,37 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
             out.append(Method("nn", lib, {**fo, "free": "none"}, f"nearest of {lib.prior.num_frames} training poses"))
         else:
             raise ValueError(f"unknown method {n!r}; choose from raw, hgplvm, hgplvm_smooth, hgplvm_dynamics, "
-                             "hgplvm_whole, hgplvm_whole_encoder, hgplvm_hidden, encoder, encoder_refine, flat_dynamics, "
-                             "pca, nn")
+                             "hgplvm_whole, hgplvm_whole_encoder, hgplvm_hidden, encoder, encoder_refine, window_encoder, "
+                             "hgplvm_window, flat_dynamics, pca, nn")
     return out
+
+
+def _encoder_method(n: str, base: DogModel, fo: dict[str, Any], so: dict[str, Any]) -> Any:
+    """The sequence protocol's methods from the model's encoders (None for another name)."""
+    from .evaluate import Method
+
+    if n == "hgplvm_whole_encoder":
+        whole = {**so, "dynamics_weight": 0.0, "start": "encoder"}
+        return Method("hgplvm_whole_encoder", base, {**fo, "sequence": True, "sequence_options": whole},
+                      "H-GPLVM whole clip (as hgplvm_whole) from the dog encoder's start")
+    if n in ("encoder", "encoder_refine"):
+        from .dog_encoder import DEFAULT_REFINE
+
+        k = 0 if n == "encoder" else DEFAULT_REFINE
+        return Method(n, base, {**fo, "init": "encoder", "refine": k},
+                      "the dog encoder alone, per frame" if k == 0 else
+                      f"per frame from the dog encoder's start, {k} iterations")
+    if n == "window_encoder":
+        return Method(n, base, {**fo, "init": "window_encoder", "refine": 0},
+                      "the window encoder alone (the frames around each one)")
+    if n == "hgplvm_window":
+        from .window_encoder import WindowEncoderTargets
+
+        whole = {**so, "dynamics_weight": 0.0, "start": "window_encoder", "start_refine": 0,
+                 "hidden_prior": WindowEncoderTargets()}
+        return Method(n, base, {**fo, "sequence": True, "sequence_options": whole},
+                      "H-GPLVM whole clip from the window encoder's start, its hidden legs as targets")
+    return None
 
 
 # ---------------------------------------------------------------------------------------------- command line

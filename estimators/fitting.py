@@ -189,15 +189,19 @@ class FitResult:
 def _encoder_option(model: Any, init: Any, refine: int | None) -> tuple[Any, FitResult | None, int | None]:
     """(dog encoder or None, the streaming init or None, refine iterations) of fit_to_joints' arguments."""
     if isinstance(init, str):
-        if init not in ("encoder", "starts"):
-            raise ValueError(f"init must be a FitResult, 'encoder' or 'starts', got {init!r}")
-        if init == "encoder":
+        if init not in ("encoder", "window_encoder", "starts"):
+            raise ValueError(f"init must be a FitResult, 'encoder', 'window_encoder' or 'starts', got {init!r}")
+        if init in ("encoder", "window_encoder"):
             from .dog_encoder import DEFAULT_REFINE, dog_encoder
+            from .window_encoder import window_encoder
 
-            enc = dog_encoder(model)
-            if enc is None:
+            enc = dog_encoder(model) if init == "encoder" else window_encoder(model)
+            if enc is None and init == "encoder":
                 raise ValueError("init='encoder' needs a model file with a dog encoder: add one with "
                                  "`hgplvm train-encoder MODEL` (or train with `hgplvm train --encoder`)")
+            if enc is None:
+                raise ValueError("init='window_encoder' needs a model file with a window encoder: add one with "
+                                 "`hgplvm train-encoder MODEL --window --clips CLIPS`")
             refine = DEFAULT_REFINE if refine is None else int(refine)
             if refine < 0:
                 raise ValueError(f"refine must be >= 0, got {refine}")
@@ -543,9 +547,12 @@ def fit_to_joints(
         A previous result: every frame also starts from its last frame (streaming warm start).
         ``"encoder"``: a start per frame from the model's dog encoder (:mod:`estimators.dog_encoder`)
         beside the multi-start's ``encoder_starts`` best (fit option, default 2; 0: the encoder's alone),
-        ``refine`` iterations each, the hypotheses combined; ``"starts"`` or None: the multi-start.
+        ``refine`` iterations each, the hypotheses combined; ``"window_encoder"``: the same from the
+        model's window encoder (:mod:`estimators.window_encoder`), which reads the frames around each
+        one: the rows must be consecutive frames of one clip at the encoder's frame rate (30 fps);
+        ``"starts"`` or None: the multi-start.
     refine
-        With ``init="encoder"``: L-BFGS iterations of the all-latent stage from the encoder's start
+        With ``init="encoder"`` or ``"window_encoder"``: L-BFGS iterations of the all-latent stage from the encoder's start
         (default :data:`estimators.dog_encoder.DEFAULT_REFINE`); 0: the encoder's latents, decoded and
         aligned in closed form, are the answer.
     options
@@ -577,6 +584,12 @@ def fit_to_joints(
 
         if whole_clip_fit(model, opt.sequence_options):
             return fit_sequence(model, joints, confidence, skeleton=skeleton, options=opt, progress=progress)
+        so_given = dict(opt.sequence_options or {}) if not hasattr(opt.sequence_options, "hidden_prior") else {}
+        whole_only = sorted(k for k in ("hidden_prior", "start") if so_given.get(k) not in (None, "starts"))
+        if whole_only:  # they would be ignored by the per-frame fit with smoothing
+            raise ValueError(f"sequence_options {whole_only} belong to the whole-clip fit, which this model "
+                             "(no learnt dynamics) runs only with dynamics_weight=0 in sequence_options; without "
+                             "it sequence=True fits per frame and smooths")
     sk_base = _check_skeleton(model.skeleton, skeleton)
     sk = sk_base
     X, C = _check_input(joints, confidence, sk)

@@ -76,9 +76,10 @@ class SequenceOptions:
     the default because the hidden-leaf targets (``hidden_prior``) were chosen with it.
     ``dynamics_variance``: the variance of each dynamics step, ``"noise"`` (the learnt step noise) or
     ``"reference"`` (plus the GP's variance at the start; see the module docstring).
-    ``start``: the windows' start, ``"starts"`` (the per-frame multi-start) or ``"encoder"`` (the model's
+    ``start``: the windows' start, ``"starts"`` (the per-frame multi-start), ``"encoder"`` (the model's
     dog encoder, ``fit_to_joints(..., init="encoder", refine=start_refine)``; needs a model file with an
-    encoder). ``history``: the windows' L-BFGS memory.
+    encoder) or ``"window_encoder"`` (its window encoder, :mod:`estimators.window_encoder`, which reads the
+    frames around each one; its frame rate must be ``fps``). ``history``: the windows' L-BFGS memory.
     ``solver``: the windows' optimiser, ``"lbfgs"`` (``iters`` iterations of torch's L-BFGS), ``"lm"``
     (Levenberg-Marquardt on the Gauss-Newton normal equations, block-banded over time,
     :mod:`estimators.sequence_lm`; ``iters`` linearisations at most; no dynamics term) or ``"auto"``
@@ -152,8 +153,8 @@ class SequenceOptions:
                              f"got {out.smoothness}, {out.joint_accel}, {out.hidden_temporal}, {out.iters}")
         if out.dynamics_variance not in ("noise", "reference"):
             raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
-        if out.start not in ("starts", "encoder"):
-            raise ValueError(f"start must be 'starts' (the multi-start) or 'encoder', got {out.start!r}")
+        if out.start not in ("starts", "encoder", "window_encoder"):
+            raise ValueError(f"start must be 'starts' (the multi-start), 'encoder' or 'window_encoder', got {out.start!r}")
         if isinstance(out.start_refine, bool) or not isinstance(out.start_refine, int) or out.start_refine < 0:
             raise ValueError(f"start_refine must be an integer >= 0, got {out.start_refine!r}")
         if isinstance(out.history, bool) or not isinstance(out.history, int) or out.history < 1:
@@ -219,9 +220,16 @@ def sequence_start(model: Any, joints: Any, confidence: Any = None, *, skeleton:
     opt = options or F.FitOptions()
     so = SequenceOptions.from_mapping(opt.sequence_options)
     init_opt = replace(opt, dynamics=False, smoothness=0.0, sequence=True, **dict(so.init))  # no smoothing yet
-    if so.start == "encoder":
+    if so.start in ("encoder", "window_encoder"):
+        if so.start == "window_encoder":
+            from .window_encoder import window_encoder
+
+            enc = window_encoder(model)
+            if enc is not None and abs(enc.fps - so.fps) > 1e-3 * so.fps:
+                raise ValueError(f"the window encoder reads frames at {enc.fps:g} fps, the clip is at {so.fps:g} "
+                                 "(SequenceOptions.fps): resample the clip or use start='encoder'")
         return F.fit_to_joints(model, joints, confidence, skeleton=skeleton, options=replace(init_opt, sequence=False),
-                               init="encoder", refine=so.start_refine, progress=progress)
+                               init=so.start, refine=so.start_refine, progress=progress)
     return F.fit_to_joints(model, joints, confidence, skeleton=skeleton, options=init_opt, progress=progress)
 
 

@@ -39,7 +39,7 @@ import torch
 from hgplvm.temporal import TemporalConditional
 from skeleton import forward_kinematics
 
-__all__ = ["HiddenLeafPrior", "clip_feature_sequences"]
+__all__ = ["HiddenLeafPrior", "clip_feature_sequences", "feature_penalty"]
 
 MODES = ("penalty", "replace")
 MATCHES = ("points", "features")
@@ -238,30 +238,40 @@ class HiddenLeafPrior:
         Its attribute ``residuals(features, frames)`` gives the penalty as ``0.5 |r|^2`` per row: the
         columns (n,), the residuals ``r`` (B, n) and ``dr / dfeatures[:, columns]`` (B, n) (the
         Gauss-Newton solver's, :mod:`estimators.sequence_lm`)."""
-        scale = self.conditional.scale[-num_features:].to(dtype)
-        parts = []
-        for rows, cols, mu in targets.values():
-            full = torch.zeros(T, cols.numel(), dtype=dtype)
-            on = torch.zeros(T, dtype=dtype)
-            full[rows] = mu.to(dtype)
-            on[rows] = 1.0
-            parts.append((cols, full, on, 1.0 / scale[cols]))
-        w = 0.5 * self.weight
+        return feature_penalty(targets, T, dtype, self.conditional.scale[-num_features:], self.weight)
 
-        def fn(f: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
-            total = torch.zeros(f.shape[0], dtype=f.dtype)
-            for cols, full, on, inv in parts:
-                r = (f[:, cols] - full[frames].to(f.dtype)) * inv.to(f.dtype)
-                total = total + w * on[frames].to(f.dtype) * (r * r).sum(-1)
-            return total
 
-        def residuals(f: torch.Tensor, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            cols = [p[0] for p in parts]
-            if not cols:
-                return torch.zeros(0, dtype=torch.int64), f.new_zeros(f.shape[0], 0), f.new_zeros(f.shape[0], 0)
-            sc = [(self.weight * on[frames].to(f.dtype))[:, None].sqrt() * inv.to(f.dtype) for _, _, on, inv in parts]
-            r = [s_ * (f[:, c] - full[frames].to(f.dtype)) for s_, (c, full, _, _) in zip(sc, parts, strict=True)]
-            return torch.cat(cols), torch.cat(r, 1), torch.cat(sc, 1)
+def feature_penalty(targets: dict[str, Any], T: int, dtype: torch.dtype, scale: torch.Tensor, weight: float):
+    """``(features (B, D), frames (B,)) -> (B,)``: ``0.5 * weight * sum_d ((f_d - mu_d) / scale_d)^2`` over
+    each target's columns at its frames (``targets``: leaf -> (frames, columns, means), as
+    :meth:`HiddenLeafPrior.targets`; ``scale`` (D,) the columns' scales). Its attribute
+    ``residuals(features, frames)`` gives the penalty as ``0.5 |r|^2`` per row: the columns (n,), the
+    residuals ``r`` (B, n) and ``dr / dfeatures[:, columns]`` (B, n) (the Gauss-Newton solver's,
+    :mod:`estimators.sequence_lm`)."""
+    scale = torch.as_tensor(scale).to(dtype)
+    parts = []
+    for rows, cols, mu in targets.values():
+        full = torch.zeros(T, cols.numel(), dtype=dtype)
+        on = torch.zeros(T, dtype=dtype)
+        full[rows] = mu.to(dtype)
+        on[rows] = 1.0
+        parts.append((cols, full, on, 1.0 / scale[cols]))
+    w = 0.5 * weight
 
-        fn.residuals = residuals  # type: ignore[attr-defined]
-        return fn
+    def fn(f: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        total = torch.zeros(f.shape[0], dtype=f.dtype)
+        for cols, full, on, inv in parts:
+            r = (f[:, cols] - full[frames].to(f.dtype)) * inv.to(f.dtype)
+            total = total + w * on[frames].to(f.dtype) * (r * r).sum(-1)
+        return total
+
+    def residuals(f: torch.Tensor, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        cols = [p[0] for p in parts]
+        if not cols:
+            return torch.zeros(0, dtype=torch.int64), f.new_zeros(f.shape[0], 0), f.new_zeros(f.shape[0], 0)
+        sc = [(weight * on[frames].to(f.dtype))[:, None].sqrt() * inv.to(f.dtype) for _, _, on, inv in parts]
+        r = [s_ * (f[:, c] - full[frames].to(f.dtype)) for s_, (c, full, _, _) in zip(sc, parts, strict=True)]
+        return torch.cat(cols), torch.cat(r, 1), torch.cat(sc, 1)
+
+    fn.residuals = residuals  # type: ignore[attr-defined]
+    return fn

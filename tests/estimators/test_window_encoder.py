@@ -1,0 +1,157 @@
+"""The window encoder (estimators.window_encoder): the frames around each one -> its latents; its start and
+targets in the whole-clip fit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from estimators.alignment import up_rotation
+from estimators.dog import DogModel
+from estimators.dog_encoder import dog_encoder, train_dog_encoder
+from estimators.evaluate_sequence import SequenceProtocol, simulate_sequence
+from estimators.fitting import fit_to_joints
+from estimators.simulate import point_parts
+from estimators.window_encoder import (
+    WindowEncoder,
+    WindowEncoderTargets,
+    WindowTrainOptions,
+    _widened,
+    train_window_encoder,
+    window_encoder,
+)
+
+FPS = 20.0  # the procedural gait clips' frame rate
+U_AXIS = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+
+
+@pytest.fixture(scope="module")
+def windowed(tiny_model, gait_clips, tmp_path_factory):
+    """A copy of the tiny model with a small per-frame encoder and a window encoder, saved and loaded back."""
+    path = tmp_path_factory.mktemp("win") / "win.safetensors"
+    tiny_model.save(path)
+    dm = DogModel.load(path)
+    train_dog_encoder(dm, hidden=(64, 64), draws=2, steps=200, batch=64, tune_steps=20, tune_batch=32, seed=0)
+    enc, rec = train_window_encoder(dm, gait_clips[:4], fps=FPS, offsets=(-4, -2, 0, 2, 4), draws=2, steps=40,
+                                    batch=32)
+    dm.save(path)
+    return path, DogModel.load(path), enc, rec
+
+
+@pytest.fixture(scope="module")
+def clip_sim(tiny_model, gait_clips):
+    """A held-out gait clip through the sequence protocol at its own 20 fps (a leg hidden for 0.3-1.5 s)."""
+    sk = tiny_model.skeleton
+    pp = point_parts(tiny_model.layout.parts, sk.names, sk.end_site_parents)
+    truth = gait_clips[4].positions(include_end_sites=True)
+    return simulate_sequence(truth, pp, SequenceProtocol(fps=FPS, occlusion_fraction=0.5), seed=3)
+
+
+def _frame_inputs(T: int, P: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    a = torch.randn(T, P, 3, generator=g, dtype=torch.float64) * 0.2
+    a[..., 1] += 0.5
+    w = (torch.rand(T, P, generator=g) > 0.2).double()
+    return a * w[..., None], w
+
+
+def test_widened_network_is_the_per_frame_encoder(windowed):
+    """Before training, the window network reads the centre frame with the per-frame encoder's weights and
+    ignores the others: its outputs are the per-frame encoder's."""
+    _, dm, _, _ = windowed
+    frame = dog_encoder(dm)
+    we = WindowEncoder(_widened(frame, (-3, 0, 1, 5), FPS))
+    a, w = _frame_inputs(12, frame.num_points)
+    U, sigma = up_rotation(U_AXIS), torch.full((3,), 0.015, dtype=torch.float64)
+    frames = torch.arange(12)
+    hw = we.clip_heads(a, w, frames, U_AXIS, U, sigma)
+    hf = frame.clip_heads(a, w, frames, U_AXIS, U, sigma)
+    assert set(hw) == set(hf)
+    for k in hf:
+        np.testing.assert_allclose(hw[k].numpy(), hf[k].numpy(), atol=1e-4, rtol=1e-4)
+
+
+def test_windows_are_in_the_centre_frames_canonical_frame_and_mask_what_is_absent(windowed):
+    _, dm, enc, _ = windowed
+    P = enc.num_points
+    a, w = _frame_inputs(10, P, seed=1)
+    vis = w > 0
+    g = torch.Generator().manual_seed(2)
+    R = torch.linalg.qr(torch.randn(10, 3, 3, generator=g, dtype=torch.float64))[0]
+    t = torch.randn(10, 3, generator=g, dtype=torch.float64)
+    seg = torch.tensor([0] * 6 + [1] * 4)
+    frames = torch.tensor([0, 5, 6, 9])
+    x, m = enc.windows(a, vis, R, t, frames, seg)
+    O = enc.offsets.numel()
+    x, m = x.reshape(4, O, P, 3), m.reshape(4, O, P, 3)[..., 0]
+    for b, i in enumerate(frames.tolist()):
+        for k, o in enumerate(enc.offsets.tolist()):
+            j = i + o
+            inside = 0 <= j < 10 and seg[j] == seg[i]
+            if not inside:
+                assert not m[b, k].any() and (x[b, k] == 0).all()
+                continue
+            np.testing.assert_array_equal(m[b, k].numpy(), vis[j].numpy())
+            want = (a[j] - t[i]) @ R[i]
+            np.testing.assert_allclose(x[b, k][vis[j]].numpy(), want[vis[j]].numpy(), atol=1e-12)
+            assert (x[b, k][~vis[j]] == 0).all()
+
+
+def test_window_encoder_is_saved_beside_the_per_frame_one_and_fits_a_clip(windowed, clip_sim):
+    path, dm, enc, rec = windowed
+    assert rec["frames"] > 0 and rec["seconds"] > 0 and rec["offsets"] == [-4, -2, 0, 2, 4]
+    back = DogModel.load(path)
+    assert dog_encoder(back) is not None
+    w2 = window_encoder(back)
+    assert w2 is not None and w2.net.config() == enc.net.config() and w2.fps == FPS
+    X, C = clip_sim.joints, clip_sim.confidence
+    r0 = fit_to_joints(dm, X, C, init="window_encoder", refine=0)
+    rb = fit_to_joints(back, X, C, init="window_encoder", refine=0)
+    np.testing.assert_allclose(r0.joints, rb.joints, atol=1e-9)
+    assert r0.joints.shape == clip_sim.truth.shape and np.isfinite(r0.joints).all()
+    r3 = fit_to_joints(dm, X, C, init="window_encoder", refine=3, encoder_starts=0)
+    assert r3.objective.mean() < r0.objective.mean()
+    # the window encoder's start differs from the per-frame encoder's: it reads the neighbours
+    rf = fit_to_joints(dm, X, C, init="encoder", refine=0)
+    assert not np.allclose(rf.joints, r0.joints)
+
+
+def test_whole_clip_fit_from_the_window_encoder_with_its_targets(windowed, clip_sim):
+    """With ``replace_fraction=1`` the hidden leaves' features end exactly at the window encoder's targets;
+    the seen leaves are fitted as without targets."""
+    _, dm, _, _ = windowed
+    X, C = clip_sim.joints, clip_sim.confidence
+    assert clip_sim.occluded.any()
+    wt = WindowEncoderTargets(weight=10.0, replace_fraction=1.0)
+    so = {"fps": FPS, "dynamics_weight": 0.0, "start": "window_encoder", "start_refine": 0, "iters": 2,
+          "hidden_prior": wt}
+    r = fit_to_joints(dm, X, C, sequence=True, sequence_options=so)
+    assert r.joints.shape == clip_sim.truth.shape and np.isfinite(r.joints).all()
+    tg = wt._cache[1] if wt._cache is not None else {}
+    assert tg, "the clip hides a leg: there must be targets"
+    feats = torch.as_tensor(r.features)
+    for rows, cols, mu in tg.values():
+        np.testing.assert_allclose(feats[rows][:, cols].numpy(), mu.numpy(), atol=1e-6)
+    half = fit_to_joints(dm, X, C, sequence=True, sequence_options={**so, "hidden_prior": WindowEncoderTargets()})
+    assert np.isfinite(half.joints).all() and not np.allclose(half.joints, r.joints)
+
+
+def test_window_encoder_errors(tiny_model, windowed, clip_sim, gait_clips):
+    X, C = clip_sim.joints, clip_sim.confidence
+    with pytest.raises(ValueError, match="window encoder"):
+        fit_to_joints(tiny_model, X, C, init="window_encoder", refine=0)
+    _, dm, _, _ = windowed
+    with pytest.raises(ValueError, match="20 fps, the clip is at 30"):
+        fit_to_joints(dm, X, C, sequence=True, sequence_options={"fps": 30.0, "dynamics_weight": 0.0,
+                                                                 "start": "window_encoder"})
+    with pytest.raises(ValueError, match="belong to the whole-clip fit"):  # not silently smoothed per frame
+        fit_to_joints(dm, X, C, sequence=True, sequence_options={"fps": FPS, "start": "window_encoder"})
+    with pytest.raises(ValueError, match="contain 0"):
+        WindowTrainOptions(offsets=(-2, 2))
+    with pytest.raises(ValueError, match="per-frame dog encoder"):
+        train_window_encoder(tiny_model, gait_clips[:1], fps=FPS, steps=1)
+    with pytest.raises(ValueError, match="cannot be resampled"):
+        train_window_encoder(dm, gait_clips[:1], fps=30.0, steps=1, attach=False)
+    with pytest.raises(ValueError, match="weight"):
+        WindowEncoderTargets(weight=0)
