@@ -56,6 +56,11 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--window-steps", type=int, default=8000, help="with --window: Adam steps (default 8000)")
     p.add_argument("--window-draws", type=int, default=8,
                    help="with --window: simulated passes over every clip (default 8)")
+    p.add_argument("--completion", action="store_true",
+                   help="train the completion network (estimators.completion: every point of a frame from the "
+                        "frames around it, the whole-clip fit's pseudo-observations of hidden points) instead; "
+                        "needs --clips")
+    p.add_argument("--completion-steps", type=int, default=10000, help="with --completion: Adam steps (default 10000)")
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
@@ -79,6 +84,21 @@ def _cmd_train_encoder(args: Any) -> int:
         raise ValueError(f"--hidden must be integers a,b,..., got {args.hidden!r}") from None
     dm = DogModel.load(args.model)
     motions = read_motions(args.clips, progress=args.progress) if args.clips else []
+    if args.window and args.completion:
+        raise ValueError("--window and --completion: train one at a time")
+    if args.completion:
+        from .completion import train_completion
+
+        if not motions:
+            raise ValueError("--completion needs training clips (--clips)")
+        _, rec = train_completion(dm, motions, steps=args.completion_steps, seed=args.seed, progress=args.progress)
+        dm.info["completion"] = {k: rec[k] for k in ("seconds", "frames", "draws", "steps", "offsets", "fps", "clips",
+                                                     "hidden", "train_mpjpe_mm")}
+        out = args.out or args.model
+        dm.save(out)
+        print(f"trained the completion network in {rec['seconds']:.1f} s ({rec['frames']} simulated frames, "
+              f"{args.completion_steps} steps, training MPJPE {rec['train_mpjpe_mm']:.1f} mm); saved {out}")
+        return 0
     if args.window:
         from .window_encoder import train_window_encoder
 

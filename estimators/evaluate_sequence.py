@@ -316,7 +316,7 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
         else:
             raise ValueError(f"unknown method {n!r}; choose from raw, hgplvm, hgplvm_smooth, hgplvm_dynamics, "
                              "hgplvm_whole, hgplvm_whole_encoder, hgplvm_hidden, encoder, encoder_refine, window_encoder, "
-                             "hgplvm_window, flat_dynamics, pca, nn")
+                             "hgplvm_window, hgplvm_complete, flat_dynamics, pca, nn")
     return out
 
 
@@ -345,6 +345,13 @@ def _encoder_method(n: str, base: DogModel, fo: dict[str, Any], so: dict[str, An
                  "hidden_prior": WindowEncoderTargets()}
         return Method(n, base, {**fo, "sequence": True, "sequence_options": whole},
                       "H-GPLVM whole clip from the window encoder's start, its hidden legs as targets")
+    if n == "hgplvm_complete":
+        from .completion import DEFAULT_CONFIDENCE
+
+        whole = {**so, "dynamics_weight": 0.0, "completion": DEFAULT_CONFIDENCE}
+        return Method(n, base, {**fo, "sequence": True, "sequence_options": whole},
+                      f"H-GPLVM whole clip, missing points from the completion network (confidence "
+                      f"{DEFAULT_CONFIDENCE:g})")
     return None
 
 

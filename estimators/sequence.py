@@ -86,6 +86,10 @@ class SequenceOptions:
     (default): ``"lm"`` without a dynamics term (``dynamics_weight=0``) on a tree H-GPLVM with RBF kernels
     (:func:`estimators.sequence_lm.lm_supported`), else ``"lbfgs"``. LM was chosen on
     the training windows (bench/RESULTS.md, "a converged window solver").
+    ``completion``: the confidence (0: off, the default) given to the model's completion network's
+    predictions of every missing point (:mod:`estimators.completion`: a network that reads the frames
+    within +-1 s of a frame), which the fit then treats as observations; a leg so filled is no longer
+    hidden, so ``hidden_prior`` and ``hidden_temporal`` no longer apply to it.
     ``hidden_temporal``: a factor in [0, 1] on the points' velocity and acceleration terms where the point
     has no data (weight 0) in every frame the term involves (k, k+1; k-1..k+1), e.g. a hidden leg, which
     the temporal terms would otherwise pull towards slow motion (1: the same weight as seen points). 0.3
@@ -110,6 +114,7 @@ class SequenceOptions:
     hidden_prior: Any = None
     solver: str = "auto"
     hidden_temporal: float = 0.3
+    completion: float = 0.0
 
     @property
     def window_iters(self) -> int:
@@ -143,6 +148,12 @@ class SequenceOptions:
         if "init" in d and isinstance(d["init"], dict):
             d["init"] = tuple(sorted(d["init"].items()))
         out = cls(**d)
+        out._check_values()
+        out._check_choices()
+        return out
+
+    def _check_values(self) -> None:
+        out = self
         if not (out.fps > 0 and math.isfinite(out.fps)):
             raise ValueError(f"fps must be positive, got {out.fps}")
         if out.dynamics_weight < 0 or not out.accel > 0 or not out.rot_accel > 0:
@@ -153,6 +164,11 @@ class SequenceOptions:
                              f"got {out.smoothness}, {out.joint_accel}, {out.hidden_temporal}, {out.iters}")
         if out.dynamics_variance not in ("noise", "reference"):
             raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
+        if not (isinstance(out.completion, (int, float)) and math.isfinite(out.completion) and out.completion >= 0):
+            raise ValueError(f"completion must be a confidence >= 0 (0: off), got {out.completion!r}")
+
+    def _check_choices(self) -> None:
+        out = self
         if out.start not in ("starts", "encoder", "window_encoder"):
             raise ValueError(f"start must be 'starts' (the multi-start), 'encoder' or 'window_encoder', got {out.start!r}")
         if isinstance(out.start_refine, bool) or not isinstance(out.start_refine, int) or out.start_refine < 0:
@@ -165,7 +181,6 @@ class SequenceOptions:
             raise ValueError("solver='lm' has no dynamics term: use dynamics_weight=0 or solver='lbfgs'")
         if out.window < 3 or not 0 <= out.overlap < out.window:
             raise ValueError(f"window must be >= 3 and 0 <= overlap < window, got {out.window}, {out.overlap}")
-        return out
 
 
 def has_dynamics(model: Any) -> bool:
@@ -266,6 +281,12 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     X, C = F._check_input(joints, confidence, sk)
     T = X.shape[0]
     W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
+    filled = 0
+    if so.completion > 0 and (W > 0).any():  # the completion network's points where the clip has none
+        from .completion import complete_clip
+
+        X, C, filled = complete_clip(model, X, C, so.completion, opt, so.fps)
+        W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
     if not (W > 0).any():
         raise ValueError(f"no joint is visible (positive weight) in any of the clip's {T} frames: "
                          "nothing to fit, the dynamics need at least some frames with data")
@@ -275,7 +296,7 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
         start = sequence_start(model, X, C, skeleton=sk, options=opt, progress=progress)
     elif start.joints.shape != X.shape:
         raise ValueError(f"start has joints of shape {start.joints.shape}, the clip {X.shape}")
-    timings = {"per_frame": time.perf_counter() - t0}
+    timings = {"per_frame": time.perf_counter() - t0, "completed_points": float(filled)}
     known = ~start.flagged
     # (2) joint windows
     prior = model.prior

@@ -41,7 +41,7 @@ from .simulate import point_parts
 from .weights import fitting_weights
 
 __all__ = ["WindowEncoder", "WindowTrainOptions", "WINDOW_ENCODER_NAME", "DEFAULT_OFFSETS", "window_encoder",
-           "train_window_encoder", "WindowEncoderTargets"]
+           "train_window_encoder", "WindowEncoderTargets", "window_inputs"]
 
 #: Name of the window encoder in a model file.
 WINDOW_ENCODER_NAME = "dog_window"
@@ -85,25 +85,8 @@ class WindowEncoder:
 
     def windows(self, a: torch.Tensor, visible: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                 frames: torch.Tensor, segment: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The network's inputs (B, O * P * 3) and mask of ``frames`` (B,) of a clip: points ``a`` (T, P, 3)
-        (any value where not ``visible`` (T, P)), each frame's alignment ``R``, ``t``; ``segment`` (T,) ids:
-        a neighbour in another segment (a training chunk) is absent, as is one outside the clip."""
-        T, P = visible.shape
-        O = self.offsets.numel()
-        j = frames[:, None] + self.offsets[None]
-        present = (j >= 0) & (j < T)
-        jc = j.clamp(0, T - 1)
-        if segment is not None:
-            present &= segment[jc] == segment[frames][:, None]
-        Ri, ti = R[frames].to(a.dtype), t[frames].to(a.dtype)
-        x = torch.einsum("bopk,bkj->bopj", a[jc] - ti[:, None, None], Ri)
-        vis = visible[jc] & present[..., None]
-        if P < self.num_points:
-            x = torch.cat([x, x.new_zeros(x.shape[0], O, self.num_points - P, 3)], 2)
-            vis = torch.cat([vis, vis.new_zeros(vis.shape[0], O, self.num_points - P)], 2)
-        x = torch.where(vis[..., None], x, torch.zeros((), dtype=x.dtype))
-        B = frames.numel()
-        return x.reshape(B, -1), vis[..., None].expand(B, O, self.num_points, 3).reshape(B, -1)
+        """The network's inputs and mask of ``frames`` (:func:`window_inputs` with this encoder's offsets)."""
+        return window_inputs(self.offsets, self.num_points, a, visible, R, t, frames, segment)
 
     def clip_heads(self, a: torch.Tensor, w: torch.Tensor, frames: torch.Tensor, u: torch.Tensor, U: torch.Tensor,
                    sigma: torch.Tensor, loss: str = "huber", c: float = 4.0) -> dict[str, torch.Tensor]:
@@ -115,6 +98,32 @@ class WindowEncoder:
             flat = self.net.forward_heads(x.float(), m).to(a.dtype)
         return dict(zip([n for n, _ in self.net.outputs], torch.split(flat, [q for _, q in self.net.outputs], -1),
                         strict=True))
+
+
+def window_inputs(offsets: torch.Tensor, num_points: int, a: torch.Tensor, visible: torch.Tensor, R: torch.Tensor,
+                  t: torch.Tensor, frames: torch.Tensor, segment: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """A window network's inputs (B, O * N * 3) and mask of ``frames`` (B,) of a clip: points ``a`` (T, P, 3)
+    (any value where not ``visible`` (T, P); P <= N = ``num_points``, the rest absent), each frame's alignment
+    ``R``, ``t`` (template -> camera); the frames at ``offsets`` (O,) around each, expressed in its canonical
+    frame (``R^T (a - t)``). ``segment`` (T,) ids: a neighbour in another segment (a training chunk) is
+    absent, as is one outside the clip."""
+    T, P = visible.shape
+    O = offsets.numel()
+    j = frames[:, None] + offsets[None]
+    present = (j >= 0) & (j < T)
+    jc = j.clamp(0, T - 1)
+    if segment is not None:
+        present &= segment[jc] == segment[frames][:, None]
+    Ri, ti = R[frames].to(a.dtype), t[frames].to(a.dtype)
+    x = torch.einsum("bopk,bkj->bopj", a[jc] - ti[:, None, None], Ri)
+    vis = visible[jc] & present[..., None]
+    if P < num_points:
+        x = torch.cat([x, x.new_zeros(x.shape[0], O, num_points - P, 3)], 2)
+        vis = torch.cat([vis, vis.new_zeros(vis.shape[0], O, num_points - P)], 2)
+    x = torch.where(vis[..., None], x, torch.zeros((), dtype=x.dtype))
+    B = frames.numel()
+    return x.reshape(B, -1), vis[..., None].expand(B, O, num_points, 3).reshape(B, -1)
 
 
 def window_encoder(model: Any) -> WindowEncoder | None:
@@ -222,8 +231,11 @@ class _Chunks:
         self.R, self.t = torch.cat(Rs).float(), torch.cat(ts).float()
 
 
-def _simulate_chunks(dm: Any, motions: Sequence[Any], o: WindowTrainOptions, rng: np.random.Generator
+def _simulate_chunks(dm: Any, motions: Sequence[Any], o: Any, rng: np.random.Generator
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``o.draws`` passes of the sequence protocol's simulation over every clip at ``o.fps`` in 4 s chunks
+    at random phases (``o.drop_sites`` of the chunks without end sites): joints (N, P, 3) with NaN,
+    fitting weights (N, P), truth (N, P, 3) and chunk ids (N,)."""
     from .evaluate_sequence import SequenceProtocol, simulate_sequence
 
     sk = dm.skeleton

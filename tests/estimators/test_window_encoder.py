@@ -155,3 +155,66 @@ def test_window_encoder_errors(tiny_model, windowed, clip_sim, gait_clips):
         train_window_encoder(dm, gait_clips[:1], fps=30.0, steps=1, attach=False)
     with pytest.raises(ValueError, match="weight"):
         WindowEncoderTargets(weight=0)
+
+
+# ---------------------------------------------------------------------------------------------- completion
+@pytest.fixture(scope="module")
+def completed(tiny_model, gait_clips, tmp_path_factory):
+    """A copy of the tiny model with a small completion network, saved and loaded back."""
+    from estimators.completion import train_completion
+
+    path = tmp_path_factory.mktemp("comp") / "comp.safetensors"
+    tiny_model.save(path)
+    dm = DogModel.load(path)
+    comp, rec = train_completion(dm, gait_clips[:4], fps=FPS, offsets=(-4, -2, 0, 2, 4), hidden=(64, 64), draws=2,
+                                 steps=150, batch=64)
+    dm.save(path)
+    return path, DogModel.load(path), comp, rec
+
+
+def test_completion_is_saved_and_fills_only_the_missing_points(completed, clip_sim):
+    from estimators.completion import complete_clip, completion
+    from estimators.fit_options import FitOptions
+
+    path, dm, comp, rec = completed
+    assert rec["frames"] > 0 and rec["train_mpjpe_mm"] > 0
+    c2 = completion(DogModel.load(path))
+    assert c2 is not None and c2.net.config() == comp.net.config()
+    X, C = clip_sim.joints, clip_sim.confidence
+    X2, C2, n = complete_clip(dm, X, C, 0.3, FitOptions(), FPS)
+    miss = ~np.isfinite(X).all(-1)
+    assert n == int(miss.sum()) > 0 and np.isfinite(X2).all()
+    np.testing.assert_array_equal(X2[~miss], X[~miss])
+    np.testing.assert_array_equal(C2[~miss], C[~miss])
+    assert (C2[miss] == 0.3).all()
+    # trained on the gait clips' poses: the filled points are nearer the truth than the model's mean pose
+    # placed at the frame (the untrained network's answer)
+    w = torch.as_tensor(np.where(miss, 0.0, C))
+    R, t = comp.alignments(torch.as_tensor(np.nan_to_num(X)), w, U_AXIS, up_rotation(U_AXIS),
+                           torch.full((3,), 0.015, dtype=torch.float64))
+    base = (comp.template[:X.shape[1]] @ R.transpose(1, 2) + t[:, None]).numpy()
+    err = np.linalg.norm(X2[miss] - clip_sim.truth[miss], axis=-1).mean()
+    assert err < 0.8 * np.linalg.norm(base[miss] - clip_sim.truth[miss], axis=-1).mean()
+    # a frame with fewer than 3 visible points is left missing (no alignment to complete it from)
+    Xd, Cd = X.copy(), C.copy()
+    Xd[5, 2:] = np.nan
+    Cd[5, 2:] = 0.0
+    X3, _, _ = complete_clip(dm, Xd, Cd, 0.3, FitOptions(), FPS)
+    assert np.isnan(X3[5, 2:]).all() and np.isfinite(X3[6]).all()
+
+
+def test_whole_clip_fit_with_completion(completed, clip_sim, tiny_model):
+    _, dm, _, _ = completed
+    X, C = clip_sim.joints, clip_sim.confidence
+    so = {"fps": FPS, "dynamics_weight": 0.0, "iters": 2}
+    plain = fit_to_joints(dm, X, C, sequence=True, sequence_options=so)
+    comp = fit_to_joints(dm, X, C, sequence=True, sequence_options={**so, "completion": 0.3})
+    assert np.isfinite(comp.joints).all() and comp.timings["completed_points"] > 0
+    assert plain.timings["completed_points"] == 0 and not np.allclose(plain.joints, comp.joints)
+    with pytest.raises(ValueError, match="completion network"):
+        fit_to_joints(tiny_model, X, C, sequence=True, sequence_options={**so, "completion": 0.3})
+    with pytest.raises(ValueError, match="completion must be"):
+        fit_to_joints(dm, X, C, sequence=True, sequence_options={**so, "completion": -1.0})
+    with pytest.raises(ValueError, match="20 fps, the clip is at 30"):
+        fit_to_joints(dm, X, C, sequence=True, sequence_options={**so, "fps": 30.0, "completion": 0.3})
+

@@ -1,0 +1,248 @@
+"""Temporal completion of hidden joints: a network that reads a clip's noisy joints in the frames around a
+frame and predicts every point of that frame, the pseudo-observations of the whole-clip fit's hidden points.
+
+Why (bench/RESULTS.md, "session 9"): on windows of training clips a model was trained without, a plain MLP
+from the frames within +-1 s of a frame to its points fills a hidden leg better (32.4 mm) than the tree's
+whole-clip fit with the temporal particle conditional's targets (35.5 mm), and 200 times faster, but its
+output is a jittery point cloud (acceleration error 19.7 against 7.1 mm/frame^2) with no skeleton; the
+window encoder that predicts the tree's latents instead (:mod:`estimators.window_encoder`) loses most of the
+gain through the GP means. So the network completes the *data*: ``SequenceOptions(completion=c)`` fills
+every missing point of a clip with the network's prediction at confidence ``c``, and the whole-clip fit
+(forward kinematics of the dog's skeleton, the tree's prior, the temporal terms) fits those as it fits the
+seen points, with ``c`` times their weight.
+
+The network (a :class:`hgplvm.encoder.LatentEncoder` of kind ``"dog_points_window"``, stored in the model
+file as the encoder ``"dog_completion"``): the inputs are :func:`estimators.window_encoder.window_inputs`
+(the frames at ``offsets`` around the frame, in its canonical frame: the robust closed-form yaw and
+translation of the model's mean pose to the frame's visible points); the output is every point of the frame
+in that canonical frame, mapped back to the camera. Trained (:func:`train_completion`) on the training clips
+through the sequence protocol's simulation (4 s chunks at random phases, ``draws`` passes; noise, outliers,
+a leg hidden for 0.3-1.5 s about 30 % of the time) by the mean point distance (the MPJPE). No GP, no test
+clip.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from hgplvm.encoder import LatentEncoder, attach_encoder, get_encoder, train_encoder
+
+from .dog_encoder import robust_yaw_align
+from .window_encoder import DEFAULT_OFFSETS, _simulate_chunks, window_inputs
+
+__all__ = ["Completion", "CompletionOptions", "COMPLETION_NAME", "DEFAULT_CONFIDENCE", "completion", "train_completion",
+           "complete_clip"]
+
+#: Name of the completion network in a model file.
+COMPLETION_NAME = "dog_completion"
+_KIND = "dog_points_window"
+#: ``SequenceOptions.completion`` of the harness's ``hgplvm_complete`` (bench/RESULTS.md "session 9").
+DEFAULT_CONFIDENCE = 0.3
+#: Fewest visible points of a frame for its canonical alignment (fewer: the frame is not completed).
+MIN_VISIBLE = 3
+
+
+@dataclass(frozen=True)
+class CompletionOptions:
+    """How :func:`train_completion` trains (the defaults: bench/bench_sequence_direct.py's network, fixed
+    before any run and not tuned).
+
+    Attributes
+    ----------
+    offsets, fps
+        The frames (at ``fps``) read around the predicted one; must contain 0.
+    hidden
+        Hidden layer widths (SiLU).
+    draws
+        Passes of the simulation over every training clip.
+    steps, batch, lr
+        Adam steps, batch size, learning rate (cosine decay).
+    drop_sites
+        The fraction of chunks without their end sites.
+    seed
+        Seed of the simulation, the initialisation and the sampling.
+    """
+
+    offsets: Sequence[int] = DEFAULT_OFFSETS
+    fps: float = 30.0
+    hidden: Sequence[int] = (512, 512, 512)
+    draws: int = 4
+    steps: int = 10000
+    batch: int = 256
+    lr: float = 1e-3
+    drop_sites: float = 0.1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        offs = [int(o) for o in self.offsets]
+        if 0 not in offs or len(set(offs)) != len(offs):
+            raise ValueError(f"CompletionOptions.offsets must be distinct and contain 0, got {list(self.offsets)}")
+        for name in ("draws", "steps", "batch"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"CompletionOptions.{name} must be >= 1, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.fps) and self.fps > 0 and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError("CompletionOptions: fps and lr must be positive")
+        if not 0 <= self.drop_sites <= 1:
+            raise ValueError(f"CompletionOptions.drop_sites must be in [0, 1], got {self.drop_sites!r}")
+
+
+class Completion:
+    """A trained completion network bound to its model (module docstring)."""
+
+    def __init__(self, net: LatentEncoder) -> None:
+        if net.kind != _KIND:
+            raise ValueError(f"not a dog completion network (kind {net.kind!r})")
+        self.net = net
+        self.num_points = int(net.extra["num_points"])
+        self.template = torch.tensor(net.extra["template"], dtype=torch.float64)
+        self.offsets = torch.tensor([int(o) for o in net.extra["offsets"]], dtype=torch.int64)
+        self.fps = float(net.extra["fps"])
+
+    def alignments(self, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor, sigma: torch.Tensor,
+                   loss: str = "huber", c: float = 4.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each frame's template -> camera rotation (T, 3, 3) and translation (T, 3)."""
+        T, P = w.shape
+        if P > self.num_points:
+            raise ValueError(f"the completion network reads {self.num_points} points, got {P}")
+        Tq = self.template[:P].to(a.dtype) @ U.T
+        R, t = robust_yaw_align(a, w, Tq.expand(T, P, 3), u, sigma, loss, c)
+        return R @ U, t
+
+    def predict(self, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor, sigma: torch.Tensor,
+                loss: str = "huber", c: float = 4.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every point (T, P, 3) (camera space, float64) of a clip ``a`` (T, P, 3; any value where ``w`` is 0)
+        with weights ``w`` (T, P), and (T,) True where the frame could be completed (at least
+        :data:`MIN_VISIBLE` visible points and a finite prediction)."""
+        a, w = a.double(), w.double()
+        T, P = w.shape
+        vis = w > 0
+        R, t = self.alignments(a, w, u.double(), U.double(), sigma.double(), loss, c)
+        ok = vis.sum(1) >= MIN_VISIBLE
+        R = torch.where(ok[:, None, None], R, torch.eye(3, dtype=R.dtype))
+        t = torch.where(ok[:, None], torch.nan_to_num(t), torch.zeros((), dtype=t.dtype))
+        x, m = window_inputs(self.offsets, self.num_points, a, vis & ok[:, None], R, t, torch.arange(T))
+        with torch.no_grad():
+            canon = self.net.forward_flat(x.float(), m).double().reshape(T, self.num_points, 3)[:, :P]
+        cam = canon @ R.transpose(1, 2) + t[:, None]
+        ok &= torch.isfinite(cam).all(-1).all(-1)
+        return cam, ok
+
+
+def completion(model: Any) -> Completion | None:
+    """The completion network of a :class:`~estimators.dog.DogModel` (or its prior), or None."""
+    prior = getattr(model, "prior", model)
+    net = get_encoder(prior, COMPLETION_NAME) if hasattr(prior, "nodes") else None
+    return None if net is None else Completion(net)
+
+
+def _template(dm: Any) -> torch.Tensor:
+    from .dog_encoder import _training_points
+
+    pts = _training_points(dm)
+    return (pts - pts.mean(1, keepdim=True)).mean(0)
+
+
+def train_completion(dm: Any, motions: Sequence[Any], options: CompletionOptions | None = None, *,
+                     attach: bool = True, progress: bool = False, **fields: Any) -> tuple[Completion, dict[str, Any]]:
+    """Train the completion network of ``dm`` on the training clips ``motions`` (module docstring);
+    ``**fields`` replace those of ``options``. Returns (Completion, record), ``record["seconds"]`` the
+    training time (simulation included)."""
+    bad = sorted(set(fields) - set(CompletionOptions.__dataclass_fields__))
+    if bad:
+        raise TypeError(f"train_completion() got unexpected keyword arguments {bad}")
+    o = replace(options or CompletionOptions(), **fields)
+    if not motions:
+        raise ValueError("train_completion needs training clips (motions)")
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(o.seed)
+    torch.manual_seed(o.seed)
+    template = _template(dm)
+    P = int(template.shape[0])
+    O = len(o.offsets)
+    net = LatentEncoder(O * 3 * P, [("points", 3 * P)], o.hidden, kind=_KIND,
+                        extra={"num_points": P, "template": np.round(template.numpy(), 6).tolist(),
+                               "offsets": [int(v) for v in o.offsets], "fps": float(o.fps)})
+    comp = Completion(net)
+    X, W, G, S = _simulate_chunks(dm, motions, o, rng)
+    from .alignment import up_rotation
+
+    u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    U, sigma = up_rotation(u), torch.full((3,), 0.015, dtype=torch.float64)
+    Rs, ts = [], []
+    for s in range(0, X.shape[0], 8192):
+        R, t = comp.alignments(torch.as_tensor(np.nan_to_num(X[s:s + 8192])), torch.as_tensor(W[s:s + 8192]),
+                               u, U, sigma)
+        Rs.append(R.float())
+        ts.append(t.float())
+    Xt, vis = torch.as_tensor(np.nan_to_num(X)).float(), torch.as_tensor(W > 0)
+    Gt, seg = torch.as_tensor(G).float(), torch.as_tensor(S)
+    Ra, ta = torch.cat(Rs), torch.cat(ts)
+    N = vis.shape[0]
+    offsets = comp.offsets
+
+    def sample(g: np.random.Generator, b: int):
+        idx = torch.as_tensor(g.integers(0, N, b))
+        x, m = window_inputs(offsets, P, Xt, vis, Ra, ta, idx, seg)
+        return x, m, (Gt[idx] - ta[idx][:, None]) @ Ra[idx]
+
+    with torch.no_grad():  # inputs standardised on a first batch; outputs start at the template
+        x, m, _ = sample(np.random.default_rng(o.seed + 1), 4096)
+        net.set_normalisation(x, m, template.reshape(1, -1).float().expand(2, -1))
+        net.out_mean.copy_(template.reshape(-1).float())
+        net.out_scale.fill_(0.1)
+        last = net.net[-1]
+        assert isinstance(last, torch.nn.Linear)
+        last.weight.zero_()
+        last.bias.zero_()
+
+    def loss(enc: LatentEncoder, x: torch.Tensor, m: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+        return (enc.forward_flat(x, m).reshape(truth.shape) - truth).norm(dim=-1).mean()
+
+    sim_seconds = time.perf_counter() - t0
+    rec = train_encoder(net, sample, steps=o.steps, batch=o.batch, lr=o.lr, seed=rng, normalise=False, loss=loss,
+                        progress=progress, desc="completion")
+    rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "frames": int(N),
+                "draws": o.draws, "offsets": [int(v) for v in o.offsets], "fps": o.fps, "clips": len(motions),
+                "hidden": [int(h) for h in o.hidden], "train_mpjpe_mm": 1000.0 * float(rec["loss"])})
+    net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "frames", "draws", "train_mpjpe_mm")}
+    if attach:
+        attach_encoder(dm.prior, net, COMPLETION_NAME)
+    return comp, rec
+
+
+def complete_clip(model: Any, X: np.ndarray, C: np.ndarray, confidence: float, opt: Any, fps: float
+                  ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The clip's joints ``X`` (T, P, 3; NaN = missing) and confidences ``C`` (T, P) with every missing point
+    of a completable frame replaced by the model's completion network's prediction at ``confidence``
+    (``SequenceOptions.completion``); ``opt``: the fit's :class:`~estimators.fit_options.FitOptions` (its up
+    axis, sigma and robust loss align the frames). Returns (X', C', points filled)."""
+    from .alignment import up_rotation
+
+    comp = completion(model)
+    if comp is None:
+        raise ValueError("SequenceOptions.completion > 0 needs a model file with a completion network: add one "
+                         "with `hgplvm train-encoder MODEL --completion --clips TRAIN`")
+    if abs(comp.fps - fps) > 1e-3 * fps:
+        raise ValueError(f"the completion network reads frames at {comp.fps:g} fps, the clip is at {fps:g} "
+                         "(SequenceOptions.fps): resample the clip")
+    miss = ~np.isfinite(X).all(-1) | ~(C > 0)
+    if not miss.any():
+        return X, C, 0
+    u = torch.as_tensor(np.asarray(opt.up, dtype=np.float64))
+    u = u / u.norm()
+    sig = torch.as_tensor(np.broadcast_to(np.asarray(opt.sigma, dtype=np.float64), (3,)).copy())
+    a = torch.as_tensor(np.nan_to_num(X))
+    w = torch.as_tensor(np.where(miss, 0.0, C))
+    pred, ok = comp.predict(a, w, u, up_rotation(u), sig, opt.loss, opt.loss_scale)
+    fill = miss & ok.numpy()[:, None]
+    X2, C2 = X.copy(), C.copy()
+    X2[fill] = pred.numpy()[fill]
+    C2[fill] = float(confidence)
+    return X2, C2, int(fill.sum())
