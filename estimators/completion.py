@@ -217,11 +217,11 @@ def train_completion(dm: Any, motions: Sequence[Any], options: CompletionOptions
     return comp, rec
 
 
-def complete_clip(model: Any, X: np.ndarray, C: np.ndarray, confidence: float, opt: Any, fps: float
+def complete_clip(model: Any, X: np.ndarray, C: np.ndarray | None, confidence: float, opt: Any, fps: float
                   ) -> tuple[np.ndarray, np.ndarray, int]:
     """The clip's joints ``X`` (T, P, 3; NaN = missing) and confidences ``C`` (T, P) with every missing point
     of a completable frame replaced by the model's completion network's prediction at ``confidence``
-    (``SequenceOptions.completion``); ``opt``: the fit's :class:`~estimators.fit_options.FitOptions` (its up
+    (``SequenceOptions.completion``; ``C`` None: all 1); ``opt``: the fit's :class:`~estimators.fit_options.FitOptions` (its up
     axis, sigma and robust loss align the frames). Returns (X', C', points filled)."""
     from .alignment import up_rotation
 
@@ -232,6 +232,7 @@ def complete_clip(model: Any, X: np.ndarray, C: np.ndarray, confidence: float, o
     if abs(comp.fps - fps) > 1e-3 * fps:
         raise ValueError(f"the completion network reads frames at {comp.fps:g} fps, the clip is at {fps:g} "
                          "(SequenceOptions.fps): resample the clip")
+    C = np.ones(X.shape[:2]) if C is None else np.asarray(C, dtype=np.float64)
     miss = ~np.isfinite(X).all(-1) | ~(C > 0)
     if not miss.any():
         return X, C, 0
