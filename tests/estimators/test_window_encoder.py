@@ -211,6 +211,8 @@ def test_whole_clip_fit_with_completion(completed, clip_sim, tiny_model):
     comp = fit_to_joints(dm, X, C, sequence=True, sequence_options={**so, "completion": 0.3})
     assert np.isfinite(comp.joints).all() and comp.timings["completed_points"] > 0
     assert plain.timings["completed_points"] == 0 and not np.allclose(plain.joints, comp.joints)
+    no_conf = fit_to_joints(dm, X, sequence=True, sequence_options={**so, "completion": 0.3})  # NaN = missing
+    assert no_conf.timings["completed_points"] == comp.timings["completed_points"]
     with pytest.raises(ValueError, match="completion network"):
         fit_to_joints(tiny_model, X, C, sequence=True, sequence_options={**so, "completion": 0.3})
     with pytest.raises(ValueError, match="completion must be"):
