@@ -35,6 +35,11 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
                         "conditional of a hidden leg: the whole-clip fit (learnt dynamics off unless "
                         "--sequence-options gives dynamics_weight) with targets for a leg while it is hidden "
                         "(estimators.temporal_prior.HiddenLeafPrior, its defaults; one clip only; implies --sequence)")
+    p.add_argument("--completion", nargs="?", type=float, const=0.3, default=None, metavar="C",
+                   help="fill the clip's missing points with the model's completion network (estimators.completion, "
+                        "`hgplvm train-encoder MODEL --completion`) at confidence C (default 0.3), then the "
+                        "whole-clip fit (learnt dynamics off unless --sequence-options gives dynamics_weight; "
+                        "implies --sequence)")
 
 
 def fit_sequence_options(args: argparse.Namespace, opts: dict) -> None:
@@ -44,6 +49,12 @@ def fit_sequence_options(args: argparse.Namespace, opts: dict) -> None:
     if not opts.get("sequence"):
         return
     so = json.loads(args.sequence_options) if getattr(args, "sequence_options", None) else {}
+    c = getattr(args, "completion", None)
+    if c is not None:
+        if not c > 0:
+            raise ValueError(f"--completion must be a confidence > 0, got {c}")
+        so.setdefault("completion", c)
+        so.setdefault("dynamics_weight", 0.0)
     if getattr(args, "fps", None) is not None:  # else the joints file's (hgplvm fit), else SequenceOptions' 30
         so.setdefault("fps", args.fps)
     opts.setdefault("sequence_options", so)

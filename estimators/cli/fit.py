@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         opts["sequence"] = True
     if args.estimate_shape:
         opts["estimate_shape"] = True
-    if args.hidden_prior_clips:
+    if args.hidden_prior_clips or args.completion is not None:
         opts["sequence"] = True
     set_threads(args.threads)
     from ..sequence_cli import add_hidden_prior, fit_sequence_options

@@ -220,3 +220,17 @@ def test_whole_clip_fit_with_completion(completed, clip_sim, tiny_model):
     with pytest.raises(ValueError, match="20 fps, the clip is at 30"):
         fit_to_joints(dm, X, C, sequence=True, sequence_options={**so, "fps": 30.0, "completion": 0.3})
 
+
+
+def test_cli_fit_with_completion(completed, clip_sim, tmp_path, capsys):
+    from estimators.cli import main
+
+    path, _, _, _ = completed
+    npz = tmp_path / "kp.npz"
+    np.savez(npz, joints=clip_sim.joints, confidence=clip_sim.confidence)
+    out = tmp_path / "fit.npz"
+    assert main(["fit", "--model", str(path), "--joints", str(npz), "--out", str(out), "--completion", "--fps", "20",
+                 "--sequence-options", '{"iters": 2}', "--threads", "1"]) == 0
+    assert "fitted" in capsys.readouterr().out
+    with np.load(out) as f:
+        assert np.isfinite(f["joints"]).all() and f["joints"].shape == clip_sim.truth.shape
