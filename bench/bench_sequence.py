@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
                              fit_options=json.loads(args.fit_options) if args.fit_options else None)
     fo = json.loads(args.fit_options) if args.fit_options else {}
     for name, v in (json.loads(args.whole_variants) if args.whole_variants else {}).items():
-        wso = {"fps": 30.0, **v, "dynamics_weight": 0.0}
+        wso = {"fps": 30.0, "completion": 0.0, **v, "dynamics_weight": 0.0}  # completion only when asked
         wt = wso.pop("window_targets", None)  # WindowEncoderTargets keywords: the window encoder's targets
         if wt is not None:
             from estimators.window_encoder import WindowEncoderTargets

@@ -38,7 +38,7 @@ from .dog_encoder import robust_yaw_align
 from .window_encoder import DEFAULT_OFFSETS, _simulate_chunks, window_inputs
 
 __all__ = ["Completion", "CompletionOptions", "COMPLETION_NAME", "DEFAULT_CONFIDENCE", "completion", "train_completion",
-           "complete_clip"]
+           "complete_clip", "completion_confidence"]
 
 #: Name of the completion network in a model file.
 COMPLETION_NAME = "dog_completion"
@@ -215,6 +215,16 @@ def train_completion(dm: Any, motions: Sequence[Any], options: CompletionOptions
     if attach:
         attach_encoder(dm.prior, net, COMPLETION_NAME)
     return comp, rec
+
+
+def completion_confidence(model: Any, requested: float | None, fps: float) -> float:
+    """The confidence of the completed points for ``SequenceOptions.completion = requested``: itself when
+    given, else :data:`DEFAULT_CONFIDENCE` when ``model`` has a completion network of frame rate ``fps`` and
+    0 otherwise."""
+    if requested is not None:
+        return float(requested)
+    comp = completion(model)
+    return DEFAULT_CONFIDENCE if comp is not None and abs(comp.fps - fps) <= 1e-3 * fps else 0.0
 
 
 def complete_clip(model: Any, X: np.ndarray, C: np.ndarray | None, confidence: float, opt: Any, fps: float

@@ -275,7 +275,8 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
     from .evaluate import Method
 
     fo = dict(fit_options or {})
-    so = {"fps": 30.0, **dict(sequence_options or {})}
+    # the baselines' whole-clip fits never complete missing points (hgplvm_complete does), whatever the file has
+    so = {"fps": 30.0, "completion": 0.0, **dict(sequence_options or {})}
     base = per_frame_model or model
     out = []
     for n in names:

@@ -585,7 +585,7 @@ def fit_to_joints(
         if whole_clip_fit(model, opt.sequence_options):
             return fit_sequence(model, joints, confidence, skeleton=skeleton, options=opt, progress=progress)
         so_given = dict(opt.sequence_options or {}) if not hasattr(opt.sequence_options, "hidden_prior") else {}
-        whole_only = sorted(k for k in ("hidden_prior", "start") if so_given.get(k) not in (None, "starts"))
+        whole_only = sorted(k for k in ("hidden_prior", "start", "completion") if so_given.get(k) not in (None, "starts", 0))
         if whole_only:  # they would be ignored by the per-frame fit with smoothing
             raise ValueError(f"sequence_options {whole_only} belong to the whole-clip fit, which this model "
                              "(no learnt dynamics) runs only with dynamics_weight=0 in sequence_options; without "

@@ -86,10 +86,12 @@ class SequenceOptions:
     (default): ``"lm"`` without a dynamics term (``dynamics_weight=0``) on a tree H-GPLVM with RBF kernels
     (:func:`estimators.sequence_lm.lm_supported`), else ``"lbfgs"``. LM was chosen on
     the training windows (bench/RESULTS.md, "a converged window solver").
-    ``completion``: the confidence (0: off, the default) given to the model's completion network's
-    predictions of every missing point (:mod:`estimators.completion`: a network that reads the frames
-    within +-1 s of a frame), which the fit then treats as observations; a leg so filled is no longer
-    hidden, so ``hidden_prior`` and ``hidden_temporal`` no longer apply to it.
+    ``completion``: the confidence given to the model's completion network's predictions of every missing
+    point (:mod:`estimators.completion`: a network that reads the frames within +-1 s of a frame), which
+    the fit then treats as observations; 0: off; None (default): the chosen confidence
+    (:data:`estimators.completion.DEFAULT_CONFIDENCE`) when the model file has a completion network of
+    the clip's frame rate, else off. A leg so filled is no longer hidden, so ``hidden_prior`` and
+    ``hidden_temporal`` no longer apply to it.
     ``hidden_temporal``: a factor in [0, 1] on the points' velocity and acceleration terms where the point
     has no data (weight 0) in every frame the term involves (k, k+1; k-1..k+1), e.g. a hidden leg, which
     the temporal terms would otherwise pull towards slow motion (1: the same weight as seen points). 0.3
@@ -114,7 +116,7 @@ class SequenceOptions:
     hidden_prior: Any = None
     solver: str = "auto"
     hidden_temporal: float = 0.3
-    completion: float = 0.0
+    completion: float | None = None
 
     @property
     def window_iters(self) -> int:
@@ -164,8 +166,10 @@ class SequenceOptions:
                              f"got {out.smoothness}, {out.joint_accel}, {out.hidden_temporal}, {out.iters}")
         if out.dynamics_variance not in ("noise", "reference"):
             raise ValueError(f"dynamics_variance must be 'noise' or 'reference', got {out.dynamics_variance!r}")
-        if not (isinstance(out.completion, (int, float)) and math.isfinite(out.completion) and out.completion >= 0):
-            raise ValueError(f"completion must be a confidence >= 0 (0: off), got {out.completion!r}")
+        c = out.completion
+        if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c >= 0):
+            raise ValueError(f"completion must be a confidence >= 0 (0: off) or None (the model's network "
+                             f"when it has one), got {c!r}")
 
     def _check_choices(self) -> None:
         out = self
@@ -282,10 +286,11 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     T = X.shape[0]
     W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
     filled = 0
-    if so.completion > 0 and (W > 0).any():  # the completion network's points where the clip has none
-        from .completion import complete_clip
+    from .completion import complete_clip, completion_confidence
 
-        X, C, filled = complete_clip(model, X, C, so.completion, opt, so.fps)
+    conf = completion_confidence(model, so.completion, so.fps)
+    if conf > 0 and (W > 0).any():  # the completion network's points where the clip has none
+        X, C, filled = complete_clip(model, X, C, conf, opt, so.fps)
         W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
     if not (W > 0).any():
         raise ValueError(f"no joint is visible (positive weight) in any of the clip's {T} frames: "

@@ -21,7 +21,8 @@ Figures:
 * ``fit_video.gif`` -- the clip: truth (black) and the whole-clip fit (blue).
 
 ``--model``: a model bundle trained with ``hgplvm train ... --dynamics ...`` (used when it has dynamics),
-else a small one is trained here. Run::
+else a small one is trained here. ``--completion-model``: a model file with a completion network
+(:mod:`estimators.completion`), whose whole-clip fit with the hidden points completed is drawn too. Run::
 
     python examples/fit_video.py
     CI=1 python examples/fit_video.py --out out/figs
@@ -89,6 +90,10 @@ def main() -> None:
     def extra(p):
         p.add_argument("--model", default=str(ROOT / "out" / "dog_dynamics.safetensors"),
                        help="model bundle trained with --dynamics (trained here when missing or without)")
+        p.add_argument("--completion-model", default=None,
+                       help="a model file with a completion network (`hgplvm train-encoder MODEL --completion "
+                            "--clips ../shared/data/mann-dog/train`): adds its whole-clip fit with the hidden "
+                            "points completed (30 fps only)")
 
     args = parse_args(__doc__.splitlines()[0], extra=extra)
     fps = 15.0 if args.quick else 30.0
@@ -118,6 +123,14 @@ def main() -> None:
         "whole clip, dynamics on": fit_to_joints(model, X, C, sequence=True,
                                                  sequence_options={"fps": fps, "dynamics_weight": 1.0}),
     }
+    if args.completion_model and fps == 30.0:
+        from estimators.completion import DEFAULT_CONFIDENCE
+
+        fits["whole clip + completion"] = fit_to_joints(
+            DogModel.load(args.completion_model), X, C, sequence=True,
+            sequence_options={"fps": fps, "dynamics_weight": 0.0, "completion": DEFAULT_CONFIDENCE})
+    elif args.completion_model:
+        print("--completion-model: the completion network reads 30 fps clips; not with --quick")
     whole = fits["whole clip"]
     err = {name: np.linalg.norm(r.joints - sim.truth, axis=-1) for name, r in fits.items()}
     occ = np.zeros_like(C, dtype=bool)
@@ -126,7 +139,8 @@ def main() -> None:
         print(f"{name}: hidden leg {1000 * e[occ].mean():.1f} mm, visible points {1000 * e[~occ].mean():.1f} mm, "
               f"{fits[name].frames_per_second:.1f} frames/s")
     styles = {"per frame": ("--", "tab:red"), "per frame + smoothing": (":", "tab:green"),
-              "whole clip": ("-", "tab:blue"), "whole clip, dynamics on": ("-.", "tab:purple")}
+              "whole clip": ("-", "tab:blue"), "whole clip, dynamics on": ("-.", "tab:purple"),
+              "whole clip + completion": ("-", "tab:cyan")}
 
     # 1. the hidden paw's trajectory: the end site below the front-left leg's last joint
     paw = int(np.flatnonzero(leg)[-1])

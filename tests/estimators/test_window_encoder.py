@@ -207,10 +207,17 @@ def test_whole_clip_fit_with_completion(completed, clip_sim, tiny_model):
     _, dm, _, _ = completed
     X, C = clip_sim.joints, clip_sim.confidence
     so = {"fps": FPS, "dynamics_weight": 0.0, "iters": 2}
-    plain = fit_to_joints(dm, X, C, sequence=True, sequence_options=so)
+    plain = fit_to_joints(dm, X, C, sequence=True, sequence_options={**so, "completion": 0.0})
     comp = fit_to_joints(dm, X, C, sequence=True, sequence_options={**so, "completion": 0.3})
     assert np.isfinite(comp.joints).all() and comp.timings["completed_points"] > 0
     assert plain.timings["completed_points"] == 0 and not np.allclose(plain.joints, comp.joints)
+    # by default (completion None) a model file with a completion network of the clip's frame rate uses it
+    auto = fit_to_joints(dm, X, C, sequence=True, sequence_options=so)
+    assert auto.timings["completed_points"] == comp.timings["completed_points"]
+    none = fit_to_joints(tiny_model, X, C, sequence=True, sequence_options=so)  # no network: off
+    assert none.timings["completed_points"] == 0
+    with pytest.raises(ValueError, match="belong to the whole-clip fit"):  # not ignored by the smoothing path
+        fit_to_joints(dm, X, C, sequence=True, sequence_options={"fps": FPS, "completion": 0.3})
     no_conf = fit_to_joints(dm, X, sequence=True, sequence_options={**so, "completion": 0.3})  # NaN = missing
     assert no_conf.timings["completed_points"] == comp.timings["completed_points"]
     with pytest.raises(ValueError, match="completion network"):
