@@ -116,10 +116,10 @@ class Completion:
         return R @ U, t
 
     def predict(self, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor, sigma: torch.Tensor,
-                loss: str = "huber", c: float = 4.0) -> tuple[torch.Tensor, torch.Tensor]:
+                loss: str = "huber", c: float = 4.0, chunk: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
         """Every point (T, P, 3) (camera space, float64) of a clip ``a`` (T, P, 3; any value where ``w`` is 0)
         with weights ``w`` (T, P), and (T,) True where the frame could be completed (at least
-        :data:`MIN_VISIBLE` visible points and a finite prediction)."""
+        :data:`MIN_VISIBLE` visible points and a finite prediction); ``chunk`` frames at a time."""
         a, w = a.double(), w.double()
         T, P = w.shape
         vis = w > 0
@@ -127,9 +127,13 @@ class Completion:
         ok = vis.sum(1) >= MIN_VISIBLE
         R = torch.where(ok[:, None, None], R, torch.eye(3, dtype=R.dtype))
         t = torch.where(ok[:, None], torch.nan_to_num(t), torch.zeros((), dtype=t.dtype))
-        x, m = window_inputs(self.offsets, self.num_points, a, vis & ok[:, None], R, t, torch.arange(T))
-        with torch.no_grad():
-            canon = self.net.forward_flat(x.float(), m).double().reshape(T, self.num_points, 3)[:, :P]
+        parts = []
+        for s in range(0, T, chunk):  # memory bounded for long clips
+            x, m = window_inputs(self.offsets, self.num_points, a, vis & ok[:, None], R, t,
+                                 torch.arange(s, min(T, s + chunk)))
+            with torch.no_grad():
+                parts.append(self.net.forward_flat(x.float(), m).double())
+        canon = torch.cat(parts).reshape(T, self.num_points, 3)[:, :P]
         cam = canon @ R.transpose(1, 2) + t[:, None]
         ok &= torch.isfinite(cam).all(-1).all(-1)
         return cam, ok

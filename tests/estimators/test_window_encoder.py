@@ -193,6 +193,11 @@ def test_completion_is_saved_and_fills_only_the_missing_points(completed, clip_s
     R, t = comp.alignments(torch.as_tensor(np.nan_to_num(X)), w, U_AXIS, up_rotation(U_AXIS),
                            torch.full((3,), 0.015, dtype=torch.float64))
     base = (comp.template[:X.shape[1]] @ R.transpose(1, 2) + t[:, None]).numpy()
+    args = (torch.as_tensor(np.nan_to_num(X)), w, U_AXIS, up_rotation(U_AXIS), torch.full((3,), 0.015, dtype=torch.float64))
+    p1, ok1 = comp.predict(*args)
+    p2, ok2 = comp.predict(*args, chunk=7)  # a long clip in pieces: the same points
+    np.testing.assert_allclose(p1.numpy(), p2.numpy(), atol=1e-6)
+    assert torch.equal(ok1, ok2)
     err = np.linalg.norm(X2[miss] - clip_sim.truth[miss], axis=-1).mean()
     assert err < 0.8 * np.linalg.norm(base[miss] - clip_sim.truth[miss], axis=-1).mean()
     # a frame with fewer than 3 visible points is left missing (no alignment to complete it from)
