@@ -61,6 +61,8 @@ def add_encoder_command(subparsers: Any) -> Any:
                         "frames around it, the whole-clip fit's pseudo-observations of hidden points) instead; "
                         "needs --clips")
     p.add_argument("--completion-steps", type=int, default=10000, help="with --completion: Adam steps (default 10000)")
+    p.add_argument("--completion-draws", type=int, default=4,
+                   help="with --completion: simulated passes over every clip (default 4)")
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
@@ -91,7 +93,8 @@ def _cmd_train_encoder(args: Any) -> int:
 
         if not motions:
             raise ValueError("--completion needs training clips (--clips)")
-        _, rec = train_completion(dm, motions, steps=args.completion_steps, seed=args.seed, progress=args.progress)
+        _, rec = train_completion(dm, motions, steps=args.completion_steps, draws=args.completion_draws, seed=args.seed,
+                                  progress=args.progress)
         dm.info["completion"] = {k: rec[k] for k in ("seconds", "frames", "draws", "steps", "offsets", "fps", "clips",
                                                      "hidden", "train_mpjpe_mm")}
         out = args.out or args.model
