@@ -1,15 +1,16 @@
 """Temporal completion of hidden joints: a network that reads a clip's noisy joints in the frames around a
 frame and predicts every point of that frame, the pseudo-observations of the whole-clip fit's hidden points.
 
-Why (bench/RESULTS.md, "session 9"): on windows of training clips a model was trained without, a plain MLP
-from the frames within +-1 s of a frame to its points fills a hidden leg better (32.4 mm) than the tree's
-whole-clip fit with the temporal particle conditional's targets (35.5 mm), and 200 times faster, but its
+Why (bench/RESULTS.md, #12 "session 9"): on windows of the training clips a model was trained without, a
+plain MLP from the frames within +-1 s of a frame to its points fills a hidden leg better (32.4 mm) than the
+tree's whole-clip fit with the temporal particle conditional's targets (35.5 mm), and far faster, but its
 output is a jittery point cloud (acceleration error 19.7 against 7.1 mm/frame^2) with no skeleton; the
-window encoder that predicts the tree's latents instead (:mod:`estimators.window_encoder`) loses most of the
-gain through the GP means. So the network completes the *data*: ``SequenceOptions(completion=c)`` fills
-every missing point of a clip with the network's prediction at confidence ``c``, and the whole-clip fit
-(forward kinematics of the dog's skeleton, the tree's prior, the temporal terms) fits those as it fits the
-seen points, with ``c`` times their weight.
+window encoder that predicts the tree's latents instead (:mod:`estimators.window_encoder`) loses the gain
+through the GP means (37.8 mm). So the network completes the *data*: ``SequenceOptions(completion=c)``
+fills every missing point of a clip with the network's prediction at confidence ``c`` (by default
+:data:`DEFAULT_CONFIDENCE` when the model file has a network), and the whole-clip fit (forward kinematics of
+the dog's skeleton, the tree's prior, the temporal terms) fits those as it fits the seen points, with ``c``
+times their weight: 29.3 mm on the same windows, better than either alone.
 
 The network (a :class:`hgplvm.encoder.LatentEncoder` of kind ``"dog_points_window"``, stored in the model
 file as the encoder ``"dog_completion"``): the inputs are :func:`estimators.window_encoder.window_inputs`
@@ -43,8 +44,10 @@ __all__ = ["Completion", "CompletionOptions", "COMPLETION_NAME", "DEFAULT_CONFID
 #: Name of the completion network in a model file.
 COMPLETION_NAME = "dog_completion"
 _KIND = "dog_points_window"
-#: ``SequenceOptions.completion`` of the harness's ``hgplvm_complete`` (bench/RESULTS.md "session 9").
-DEFAULT_CONFIDENCE = 0.3
+#: The completed points' confidence (``SequenceOptions.completion=None``, the harness's ``hgplvm_complete``),
+#: chosen on windows of the 8 training clips a model was trained without (bench/RESULTS.md, #12 "session 9";
+#: hidden leg, 3 seeds): 35.1 / 31.8 / 29.6 / **29.3** / 29.9 mm at 0.1 / 0.3 / 1 / 3 / 10.
+DEFAULT_CONFIDENCE = 3.0
 #: Fewest visible points of a frame for its canonical alignment (fewer: the frame is not completed).
 MIN_VISIBLE = 3
 

@@ -35,9 +35,9 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
                         "conditional of a hidden leg: the whole-clip fit (learnt dynamics off unless "
                         "--sequence-options gives dynamics_weight) with targets for a leg while it is hidden "
                         "(estimators.temporal_prior.HiddenLeafPrior, its defaults; one clip only; implies --sequence)")
-    p.add_argument("--completion", nargs="?", type=float, const=0.3, default=None, metavar="C",
+    p.add_argument("--completion", nargs="?", type=float, const=3.0, default=None, metavar="C",
                    help="fill the clip's missing points with the model's completion network (estimators.completion, "
-                        "`hgplvm train-encoder MODEL --completion`) at confidence C (default 0.3), then the "
+                        "`hgplvm train-encoder MODEL --completion`) at confidence C (default 3), then the "
                         "whole-clip fit (learnt dynamics off unless --sequence-options gives dynamics_weight; "
                         "implies --sequence)")
 
