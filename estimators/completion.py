@@ -54,8 +54,9 @@ MIN_VISIBLE = 3
 
 @dataclass(frozen=True)
 class CompletionOptions:
-    """How :func:`train_completion` trains (the defaults: bench/bench_sequence_direct.py's network, fixed
-    before any run and not tuned).
+    """How :func:`train_completion` trains: bench/bench_sequence_direct.py's network (fixed before any run),
+    with 20000 steps and 8 passes (chosen on the held-out windows over 10000 and 4, which gave 29.3 mm on the
+    hidden leg against 27.7: bench/RESULTS.md, #12 "session 9"; ~17 minutes of a core on the 34 clips).
 
     Attributes
     ----------
@@ -76,8 +77,8 @@ class CompletionOptions:
     offsets: Sequence[int] = DEFAULT_OFFSETS
     fps: float = 30.0
     hidden: Sequence[int] = (512, 512, 512)
-    draws: int = 4
-    steps: int = 10000
+    draws: int = 8
+    steps: int = 20000
     batch: int = 256
     lr: float = 1e-3
     drop_sites: float = 0.1

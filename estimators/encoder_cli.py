@@ -60,9 +60,9 @@ def add_encoder_command(subparsers: Any) -> Any:
                    help="train the completion network (estimators.completion: every point of a frame from the "
                         "frames around it, the whole-clip fit's pseudo-observations of hidden points) instead; "
                         "needs --clips")
-    p.add_argument("--completion-steps", type=int, default=10000, help="with --completion: Adam steps (default 10000)")
-    p.add_argument("--completion-draws", type=int, default=4,
-                   help="with --completion: simulated passes over every clip (default 4)")
+    p.add_argument("--completion-steps", type=int, default=20000, help="with --completion: Adam steps (default 20000)")
+    p.add_argument("--completion-draws", type=int, default=8,
+                   help="with --completion: simulated passes over every clip (default 8)")
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
