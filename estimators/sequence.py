@@ -285,13 +285,7 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     X, C = F._check_input(joints, confidence, sk)
     T = X.shape[0]
     W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
-    filled = 0
-    from .completion import complete_clip, completion_confidence
-
-    conf = completion_confidence(model, so.completion, so.fps)
-    if conf > 0 and (W > 0).any():  # the completion network's points where the clip has none
-        X, C, filled = complete_clip(model, X, C, conf, opt, so.fps)
-        W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
+    X, C, W, filled = _completed(model, X, C, W, sk, opt, so)  # the completion network's points for missing ones
     if not (W > 0).any():
         raise ValueError(f"no joint is visible (positive weight) in any of the clip's {T} frames: "
                          "nothing to fit, the dynamics need at least some frames with data")
@@ -346,6 +340,20 @@ def fit_sequence(model: Any, joints: Any, confidence: Any = None, *, skeleton: A
     fits = FrameFits(Hypotheses(out_z, out_R, out_t, out_f), torch.as_tensor(start.start_index, dtype=torch.int64), dec)
     return F._result(fitter, fits, X, W, np.zeros(T, dtype=bool), torch.arange(T), sk, None,
                      time.perf_counter() - t_start, timings)
+
+
+def _completed(model: Any, X: np.ndarray, C: Any, W: np.ndarray, sk: Any, opt: Any, so: SequenceOptions
+               ) -> tuple[np.ndarray, Any, np.ndarray, int]:
+    """``SequenceOptions.completion``: the clip's joints, confidences and weights with the missing points
+    filled by the model's completion network (:func:`estimators.completion.complete_clip`), and their count."""
+    from .completion import complete_clip, completion_confidence
+    from .weights import fitting_weights
+
+    conf = completion_confidence(model, so.completion, so.fps)
+    if not (conf > 0 and (W > 0).any()):
+        return X, C, W, 0
+    X, C, filled = complete_clip(model, X, C, conf, opt, so.fps)
+    return X, C, fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale), filled
 
 
 def _fit_window(fitter: Any, dec: Any, free: str, zw: dict[str, torch.Tensor], R0: torch.Tensor, t0: torch.Tensor,
