@@ -56,6 +56,23 @@ def _clips(folder: str) -> list:
     return read_motions([str(f) for f in fs])
 
 
+def split_clips(train_folder: str, clips_folder: str | None, holdout: str) -> tuple[list, list, list]:
+    """(every training clip, the scored clips, the training clips used): ``--clips`` scores those and trains
+    on every training clip; ``--holdout`` (sorted indices) scores those training clips and trains on the rest."""
+    train_all = _clips(train_folder)
+    hold = [int(s) for s in holdout.split(",") if s.strip()]
+    if any(not 0 <= i < len(train_all) for i in hold):
+        raise SystemExit(f"--holdout indices must be in [0, {len(train_all)})")
+    if clips_folder:
+        if hold:
+            raise SystemExit("--clips and --holdout: pick one")
+        return train_all, _clips(clips_folder), train_all
+    if not hold:
+        raise SystemExit("give --clips or --holdout")
+    return (train_all, [c for i, c in enumerate(train_all) if i in hold],
+            [c for i, c in enumerate(train_all) if i not in hold])
+
+
 class Canon:
     """The encoder's canonicalisation with the mean training pose as the template."""
 
@@ -176,19 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     noise = with_overrides(NOISE_PRESETS["default"], **json.loads(a.noise))
     torch.manual_seed(0)
-    train_all = _clips(a.train_clips)
-    hold = [int(s) for s in a.holdout.split(",") if s.strip()]
-    if any(not 0 <= i < len(train_all) for i in hold):
-        raise SystemExit(f"--holdout indices must be in [0, {len(train_all)})")
-    if a.clips:
-        if hold:
-            raise SystemExit("--clips and --holdout: pick one")
-        scored, train_clips = _clips(a.clips), train_all
-    else:
-        if not hold:
-            raise SystemExit("give --clips or --holdout")
-        scored = [c for i, c in enumerate(train_all) if i in hold]
-        train_clips = [c for i, c in enumerate(train_all) if i not in hold]
+    train_all, scored, train_clips = split_clips(a.train_clips, a.clips, a.holdout)
     sk = train_all[0].skeleton
     pp = point_parts(DogModel.load(a.model).layout.parts, sk.names, sk.end_site_parents)
     pts = np.concatenate([c.subsample(a.train_every).positions(include_end_sites=True) for c in train_clips])

@@ -34,7 +34,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_hidden_leg_noisy import Canon, _clips
+from bench_hidden_leg_noisy import Canon, split_clips
 
 from estimators.dog import DogModel
 from estimators.evaluate import write_json
@@ -162,19 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     protocol = SequenceProtocol(windows_per_clip=a.windows_per_clip)
-    train_all = _clips(a.train_clips)
-    hold = [int(s) for s in a.holdout.split(",") if s.strip()]
-    if any(not 0 <= i < len(train_all) for i in hold):
-        raise SystemExit(f"--holdout indices must be in [0, {len(train_all)})")
-    if a.clips:
-        if hold:
-            raise SystemExit("--clips and --holdout: pick one")
-        scored, train_clips = _clips(a.clips), train_all
-    else:
-        if not hold:
-            raise SystemExit("give --clips or --holdout")
-        scored = [c for i, c in enumerate(train_all) if i in hold]
-        train_clips = [c for i, c in enumerate(train_all) if i not in hold]
+    train_all, scored, train_clips = split_clips(a.train_clips, a.clips, a.holdout)
     sk = train_all[0].skeleton
     pp = point_parts(DogModel.load(a.model).layout.parts, sk.names, sk.end_site_parents)
     pts = np.concatenate([c.subsample(2).positions(include_end_sites=True) for c in train_clips])

@@ -35,8 +35,8 @@ import torch
 
 from hgplvm.encoder import LatentEncoder, attach_encoder, get_encoder, train_encoder
 
-from .dog_encoder import robust_yaw_align
-from .window_encoder import DEFAULT_OFFSETS, _simulate_chunks, window_inputs
+from .dog_encoder import template_alignments
+from .window_encoder import DEFAULT_OFFSETS, _Chunks, _simulate_chunks, window_inputs
 
 __all__ = ["Completion", "CompletionOptions", "COMPLETION_NAME", "DEFAULT_CONFIDENCE", "completion", "train_completion",
            "complete_clip", "completion_confidence"]
@@ -111,13 +111,9 @@ class Completion:
 
     def alignments(self, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor, sigma: torch.Tensor,
                    loss: str = "huber", c: float = 4.0) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each frame's template -> camera rotation (T, 3, 3) and translation (T, 3)."""
-        T, P = w.shape
-        if P > self.num_points:
-            raise ValueError(f"the completion network reads {self.num_points} points, got {P}")
-        Tq = self.template[:P].to(a.dtype) @ U.T
-        R, t = robust_yaw_align(a, w, Tq.expand(T, P, 3), u, sigma, loss, c)
-        return R @ U, t
+        """Each frame's template -> camera rotation (T, 3, 3) and translation (T, 3)
+        (:func:`~estimators.dog_encoder.template_alignments`)."""
+        return template_alignments(self.template, a, w, u, U, sigma, loss, c)
 
     def predict(self, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor, sigma: torch.Tensor,
                 loss: str = "huber", c: float = 4.0, chunk: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
@@ -178,27 +174,11 @@ def train_completion(dm: Any, motions: Sequence[Any], options: CompletionOptions
                         extra={"num_points": P, "template": np.round(template.numpy(), 6).tolist(),
                                "offsets": [int(v) for v in o.offsets], "fps": float(o.fps)})
     comp = Completion(net)
-    X, W, G, S = _simulate_chunks(dm, motions, o, rng)
-    from .alignment import up_rotation
-
-    u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
-    U, sigma = up_rotation(u), torch.full((3,), 0.015, dtype=torch.float64)
-    Rs, ts = [], []
-    for s in range(0, X.shape[0], 8192):
-        R, t = comp.alignments(torch.as_tensor(np.nan_to_num(X[s:s + 8192])), torch.as_tensor(W[s:s + 8192]),
-                               u, U, sigma)
-        Rs.append(R.float())
-        ts.append(t.float())
-    Xt, vis = torch.as_tensor(np.nan_to_num(X)).float(), torch.as_tensor(W > 0)
-    Gt, seg = torch.as_tensor(G).float(), torch.as_tensor(S)
-    Ra, ta = torch.cat(Rs), torch.cat(ts)
-    N = vis.shape[0]
-    offsets = comp.offsets
+    data = _Chunks(comp.template, *_simulate_chunks(dm, motions, o, rng))
+    N = data.vis.shape[0]
 
     def sample(g: np.random.Generator, b: int):
-        idx = torch.as_tensor(g.integers(0, N, b))
-        x, m = window_inputs(offsets, P, Xt, vis, Ra, ta, idx, seg)
-        return x, m, (Gt[idx] - ta[idx][:, None]) @ Ra[idx]
+        return data.sample(comp.offsets, P, torch.as_tensor(g.integers(0, N, b)))
 
     with torch.no_grad():  # inputs standardised on a first batch; outputs start at the template
         x, m, _ = sample(np.random.default_rng(o.seed + 1), 4096)

@@ -54,7 +54,7 @@ from .simulate import NoiseModel, point_parts, simulate_network
 from .weights import fitting_weights
 
 __all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "DEFAULT_REFINE", "train_dog_encoder", "dog_encoder",
-           "robust_yaw_align", "pose_loss", "online_samples", "mirror_pairs", "mirror_points"]
+           "robust_yaw_align", "template_alignments", "pose_loss", "online_samples", "mirror_pairs", "mirror_points"]
 
 #: Name of the dog encoder in a model file.
 ENCODER_NAME = "dog_joints"
@@ -84,6 +84,21 @@ def robust_yaw_align(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch
     return R, t
 
 
+def template_alignments(template: torch.Tensor, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor,
+                        sigma: torch.Tensor, loss: str = "huber", c: float = 4.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each frame's template -> camera rotation (B, 3, 3) and translation (B, 3): the template (N, 3) (model
+    frame; its first P points) aligned in yaw about ``u`` and translation to the frames' points ``a`` (B, P, 3)
+    with weights ``w`` (B, P) by :func:`robust_yaw_align` (``U``: the model frame -> the up-axis frame). The
+    canonicalisation of every encoder that reads joints (:class:`DogEncoder`, the window encoder, the
+    completion network)."""
+    B, P = w.shape
+    if P > template.shape[0]:
+        raise ValueError(f"the encoder reads {template.shape[0]} points, got {P}")
+    Tq = template[:P].to(a.dtype) @ U.T
+    R, t = robust_yaw_align(a, w, Tq.expand(B, P, 3), u, sigma, loss, c)
+    return R @ U, t
+
+
 class DogEncoder:
     """A trained dog encoder bound to its model (see the module docstring).
 
@@ -105,12 +120,7 @@ class DogEncoder:
         """Frames a (B, P, 3) (0 where missing) with weights w (B, P) -> canonical points (B, P, 3) in the
         template's (model) frame, and the template's rotation (B, 3, 3) and translation (B, 3) model ->
         camera. P may be the skeleton's joints only; the end sites are then missing."""
-        B, P = w.shape
-        if P > self.num_points:
-            raise ValueError(f"the encoder reads {self.num_points} points, got {P}")
-        Tq = self.template[:P].to(a.dtype) @ U.T
-        R, t = robust_yaw_align(a, w, Tq.expand(B, P, 3), u, sigma, loss, c)
-        R = R @ U
+        R, t = template_alignments(self.template, a, w, u, U, sigma, loss, c)
         canon = (a - t[:, None]) @ R  # R^T (a - t), row vectors
         return canon, R, t
 

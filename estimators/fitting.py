@@ -580,12 +580,13 @@ def fit_to_joints(
     encoder, init, refine = _encoder_option(model, init, refine)
     opt = _resolve_options(options, overrides)
     if opt.sequence and opt.dynamics:
-        from .sequence import fit_sequence, whole_clip_fit
+        from .sequence import SequenceOptions, fit_sequence, whole_clip_fit
 
         if whole_clip_fit(model, opt.sequence_options):
             return fit_sequence(model, joints, confidence, skeleton=skeleton, options=opt, progress=progress)
-        so_given = dict(opt.sequence_options or {}) if not hasattr(opt.sequence_options, "hidden_prior") else {}
-        whole_only = sorted(k for k in ("hidden_prior", "start", "completion") if so_given.get(k) not in (None, "starts", 0))
+        so = SequenceOptions.from_mapping(opt.sequence_options)
+        whole_only = [k for k, given in (("completion", bool(so.completion)), ("hidden_prior", so.hidden_prior is not None),
+                                         ("start", so.start != "starts")) if given]
         if whole_only:  # they would be ignored by the per-frame fit with smoothing
             raise ValueError(f"sequence_options {whole_only} belong to the whole-clip fit, which this model "
                              "(no learnt dynamics) runs only with dynamics_weight=0 in sequence_options; without "

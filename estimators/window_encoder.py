@@ -36,7 +36,7 @@ import torch
 
 from hgplvm.encoder import LatentEncoder, attach_encoder, get_encoder, train_encoder
 
-from .dog_encoder import POSE_METRICS, DogEncoder, dog_encoder, pose_loss, robust_yaw_align
+from .dog_encoder import POSE_METRICS, DogEncoder, dog_encoder, pose_loss, template_alignments
 from .simulate import point_parts
 from .weights import fitting_weights
 
@@ -74,14 +74,9 @@ class WindowEncoder:
 
     def alignments(self, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor, sigma: torch.Tensor,
                    loss: str = "huber", c: float = 4.0) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each frame's template -> camera rotation (T, 3, 3) and translation (T, 3) (the per-frame encoder's
-        :meth:`~estimators.dog_encoder.DogEncoder.canonicalise`)."""
-        T, P = w.shape
-        if P > self.num_points:
-            raise ValueError(f"the window encoder reads {self.num_points} points, got {P}")
-        Tq = self.template[:P].to(a.dtype) @ U.T
-        R, t = robust_yaw_align(a, w, Tq.expand(T, P, 3), u, sigma, loss, c)
-        return R @ U, t
+        """Each frame's template -> camera rotation (T, 3, 3) and translation (T, 3)
+        (:func:`~estimators.dog_encoder.template_alignments`, as the per-frame encoder's)."""
+        return template_alignments(self.template, a, w, u, U, sigma, loss, c)
 
     def windows(self, a: torch.Tensor, visible: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                 frames: torch.Tensor, segment: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -210,18 +205,19 @@ def _widened(frame: DogEncoder, offsets: Sequence[int], fps: float) -> LatentEnc
 
 
 class _Chunks:
-    """Simulated chunks of the training clips: points (N, P, 3) (0 where missing), visibility (N, P), truth,
-    chunk ids (N,) and each frame's alignment (R, t)."""
+    """Simulated chunks of the training clips (:func:`_simulate_chunks`'s joints ``X``, weights ``W``, truth
+    ``G``, chunk ids ``seg``) as a window network's training data: points (N, P, 3) (0 where missing),
+    visibility (N, P), truth, chunk ids and each frame's alignment (R, t) of ``template``."""
 
-    def __init__(self, enc: WindowEncoder, X: np.ndarray, W: np.ndarray, G: np.ndarray, seg: np.ndarray) -> None:
+    def __init__(self, template: torch.Tensor, X: np.ndarray, W: np.ndarray, G: np.ndarray, seg: np.ndarray) -> None:
         from .alignment import up_rotation
 
         u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
         U, sigma = up_rotation(u), torch.full((3,), 0.015, dtype=torch.float64)
         Rs, ts = [], []
         for s in range(0, X.shape[0], 8192):
-            R, t = enc.alignments(torch.as_tensor(np.nan_to_num(X[s:s + 8192])), torch.as_tensor(W[s:s + 8192]),
-                                  u, U, sigma)
+            R, t = template_alignments(template, torch.as_tensor(np.nan_to_num(X[s:s + 8192])),
+                                       torch.as_tensor(W[s:s + 8192]), u, U, sigma)
             Rs.append(R)
             ts.append(t)
         self.X = torch.as_tensor(np.nan_to_num(X)).float()
@@ -229,6 +225,12 @@ class _Chunks:
         self.G = torch.as_tensor(G).float()
         self.seg = torch.as_tensor(seg)
         self.R, self.t = torch.cat(Rs).float(), torch.cat(ts).float()
+
+    def sample(self, offsets: torch.Tensor, num_points: int, idx: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The window inputs and mask (:func:`window_inputs`) of frames ``idx`` and their canonical truth."""
+        x, m = window_inputs(offsets, num_points, self.X, self.vis, self.R, self.t, idx, self.seg)
+        return x, m, (self.G[idx] - self.t[idx][:, None]) @ self.R[idx]
 
 
 def _simulate_chunks(dm: Any, motions: Sequence[Any], o: Any, rng: np.random.Generator
@@ -290,16 +292,13 @@ def train_window_encoder(dm: Any, motions: Sequence[Any], options: WindowTrainOp
     net = _widened(frame, o.offsets, o.fps)
     enc = WindowEncoder(net)
     X, W, G, S = _simulate_chunks(dm, motions, o, rng)
-    data = _Chunks(enc, X, W, G, S)
+    data = _Chunks(enc.template, X, W, G, S)
     sim_seconds = time.perf_counter() - t0
     N, P = data.vis.shape
     names = [n for n, _ in net.outputs]
 
     def sample(g: np.random.Generator, b: int):
-        idx = torch.as_tensor(g.integers(0, N, b))
-        x, m = enc.windows(data.X, data.vis, data.R, data.t, idx, data.seg)
-        truth = (data.G[idx] - data.t[idx][:, None]) @ data.R[idx]
-        return x, m, truth
+        return data.sample(enc.offsets, enc.num_points, torch.as_tensor(g.integers(0, N, b)))
 
     u = torch.tensor([0.0, 1.0, 0.0])
     rec = train_encoder(net, sample, steps=o.steps, batch=o.batch, lr=o.lr, seed=rng, normalise=False,
