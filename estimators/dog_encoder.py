@@ -42,6 +42,7 @@ import torch
 from hgplvm.encoder import (
     LatentEncoder,
     attach_encoder,
+    detach_encoder,
     get_encoder,
     latent_loss,
     latent_loss_weights,
@@ -53,11 +54,16 @@ from .robust import irls_weight
 from .simulate import NoiseModel, point_parts, simulate_network
 from .weights import fitting_weights
 
-__all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "DEFAULT_REFINE", "train_dog_encoder", "dog_encoder",
+__all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "member_name", "DEFAULT_REFINE", "train_dog_encoder", "dog_encoder",
            "robust_yaw_align", "template_alignments", "pose_loss", "online_samples", "mirror_pairs", "mirror_points"]
 
-#: Name of the dog encoder in a model file.
+#: Name of the dog encoder in a model file; further members of an ensemble are ``dog_joints_1``, ...
 ENCODER_NAME = "dog_joints"
+
+
+def member_name(k: int) -> str:
+    """The model-file name of the ``k``-th member of the dog encoder's ensemble (0: :data:`ENCODER_NAME`)."""
+    return ENCODER_NAME if k == 0 else f"{ENCODER_NAME}_{k}"
 _KIND = "dog_joints_canonical"
 #: Refinement iterations of ``fit_to_joints(init="encoder")`` by default. With the fit option
 #: ``encoder_starts`` (default 2: the encoder's start and the multi-start's two best) it was the setting
@@ -106,14 +112,21 @@ class DogEncoder:
     ----------
     net
         The :class:`~hgplvm.encoder.LatentEncoder` (kind ``"dog_joints_canonical"``).
+    members
+        Further networks of an ensemble (the same inputs and outputs, trained alike from other seeds:
+        ``hgplvm train-encoder --add-member``); the fit averages the members' decoded features
+        (:func:`estimators.encoder_fit.encoder_fit`).
     """
 
-    def __init__(self, net: LatentEncoder) -> None:
+    def __init__(self, net: LatentEncoder, members: Sequence[LatentEncoder] = ()) -> None:
         if net.kind != _KIND:
             raise ValueError(f"not a dog-joints encoder (kind {net.kind!r})")
         self.net = net
         self.num_points = int(net.extra["num_points"])
         self.template = torch.tensor(net.extra["template"], dtype=torch.float64)  # (P, 3), model frame
+        for k, m in enumerate(members, 1):
+            _check_member(net, m, member_name(k))
+        self.members = list(members)
 
     def canonicalise(self, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor, sigma: torch.Tensor,
                      loss: str = "huber", c: float = 4.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -142,8 +155,19 @@ class DogEncoder:
         head; :meth:`latent_heads` gives all)."""
         return {k: v[:, 0] for k, v in self.latent_heads(canon, visible).items()}
 
-    def latent_heads(self, canon: torch.Tensor, visible: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every head's latents (B, K, q) from canonical points (B, P, 3) and visibility (B, P) bool."""
+    def member_clip_heads(self, a: torch.Tensor, w: torch.Tensor, frames: torch.Tensor, u: torch.Tensor,
+                          U: torch.Tensor, sigma: torch.Tensor, loss: str = "huber", c: float = 4.0
+                          ) -> list[dict[str, torch.Tensor]]:
+        """:meth:`clip_heads` of every network of the ensemble, the first's first (one canonicalisation)."""
+        a, w = a[frames].double(), w[frames].double()
+        canon, _, _ = self.canonicalise(a, w, u.double(), U.double(), sigma.double(), loss, c)
+        return [self.latent_heads(canon, w > 0, net) for net in [self.net, *self.members]]
+
+    def latent_heads(self, canon: torch.Tensor, visible: torch.Tensor, net: LatentEncoder | None = None
+                     ) -> dict[str, torch.Tensor]:
+        """Every head's latents (B, K, q) from canonical points (B, P, 3) and visibility (B, P) bool (``net``:
+        a member of the ensemble; default the first)."""
+        net = self.net if net is None else net
         B, P = visible.shape
         if canon.shape != (B, P, 3):
             raise ValueError(f"canonical points must be (B, P, 3) = {(B, P, 3)}, got {tuple(canon.shape)}")
@@ -153,16 +177,47 @@ class DogEncoder:
         x = canon.reshape(B, -1)
         m = visible[..., None].expand(B, self.num_points, 3).reshape(B, -1)
         with torch.no_grad():
-            flat = self.net.forward_heads(x, m).to(canon.dtype)
-        return dict(zip([n for n, _ in self.net.outputs], torch.split(flat, [q for _, q in self.net.outputs], -1),
+            flat = net.forward_heads(x, m).to(canon.dtype)
+        return dict(zip([n for n, _ in net.outputs], torch.split(flat, [q for _, q in net.outputs], -1),
                         strict=True))
 
 
+def _check_member(first: LatentEncoder, other: LatentEncoder, name: str) -> None:
+    if (other.kind != first.kind or other.outputs != first.outputs or other.num_inputs != first.num_inputs
+            or other.extra.get("template") != first.extra.get("template")):
+        raise ValueError(f"encoder {name!r} is not a member of the dog encoder's ensemble: its kind, points, "
+                         "template or outputs differ from the first member's")
+
+
 def dog_encoder(model: Any) -> DogEncoder | None:
-    """The dog encoder of a :class:`~estimators.dog.DogModel` (or its prior), or None."""
+    """The dog encoder of a :class:`~estimators.dog.DogModel` (or its prior), or None; with the members of
+    its ensemble (``dog_joints_1``, ... in the file) when it has more than one."""
     prior = getattr(model, "prior", model)
     net = get_encoder(prior, ENCODER_NAME) if hasattr(prior, "nodes") else None
-    return None if net is None else DogEncoder(net)
+    if net is None:
+        return None
+    members: list[LatentEncoder] = []
+    while (m := get_encoder(prior, member_name(len(members) + 1))) is not None:
+        members.append(m)
+    return DogEncoder(net, members)
+
+
+def _attach_member(prior: Any, net: LatentEncoder, add: bool) -> int:
+    """Keep ``net`` on ``prior``: as the next member of the existing ensemble (``add``), or as the dog encoder
+    itself, dropping the members of the one it replaces. Returns its index in the ensemble."""
+    if not add:
+        attach_encoder(prior, net, ENCODER_NAME)
+        k = 1
+        while detach_encoder(prior, member_name(k)) is not None:
+            k += 1
+        return 0
+    enc = dog_encoder(prior)
+    if enc is None:
+        raise ValueError("add_member: the model has no dog encoder to add a member to (train one first)")
+    k = 1 + len(enc.members)
+    _check_member(enc.net, net, member_name(k))
+    attach_encoder(prior, net, member_name(k))
+    return k
 
 
 def _training_points(dm: Any) -> torch.Tensor:
@@ -319,6 +374,7 @@ def train_dog_encoder(
     rows: Any = None,
     motions: Sequence[Any] = (),
     attach: bool = True,
+    add_member: bool = False,
     progress: bool = False,
     start: DogEncoder | None = None,
     **fields: Any,
@@ -348,7 +404,11 @@ def train_dog_encoder(
         Training frames (indices into the model's) to use; default all (a validation study leaves out
         the frames of its validation clips).
     attach
-        Keep it on the model (``dm.prior``) under :data:`ENCODER_NAME`, so that ``dm.save`` stores it.
+        Keep it on the model (``dm.prior``) under :data:`ENCODER_NAME`, so that ``dm.save`` stores it (an
+        ensemble's other members are dropped).
+    add_member
+        With ``attach``: keep it as one more member of the model's existing encoder's ensemble instead
+        (train it from another ``seed``); the fit averages the members' decoded features.
     start
         A trained encoder of this model to continue from (a copy): stage 1 is skipped and stage 2 trains
         it (a study varying stage 2 over one stage 1).
@@ -422,7 +482,7 @@ def train_dog_encoder(
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses", "heads",
                                                  "fit_targets", "online", "mirror", "tune_poses", "residual")}
     if attach:
-        attach_encoder(prior, net, ENCODER_NAME)
+        rec["member"] = _attach_member(prior, net, add_member)
     return enc, rec
 
 
@@ -649,11 +709,17 @@ def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor, 
 
 # ---------------------------------------------------------------------------------------------- command line
 def train_encoder_into(dm: Any, motions: Sequence[Any] = (), *, every: int = 10, progress: bool = False,
-                       **options: Any) -> dict[str, Any]:
-    """Train the dog encoder of ``dm`` (attached, so that ``dm.save`` stores it) and note it in ``dm.info``."""
-    _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, **options)
-    dm.info["encoder"] = {k: rec[k] for k in ("seconds", "fit_seconds", "samples", "poses", "hidden", "draws",
-                                              "steps", "tune_steps", "heads", "fit_targets", "online", "mirror",
-                                              "tune_poses", "residual", "residual_prior", "pose_metric")}
-    dm.info["encoder"]["torch_threads"] = torch.get_num_threads()
+                       add_member: bool = False, **options: Any) -> dict[str, Any]:
+    """Train the dog encoder of ``dm`` (attached, so that ``dm.save`` stores it; with ``add_member`` one more
+    member of its ensemble) and note it in ``dm.info`` (a member under ``info["encoder"]["members"]``)."""
+    _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, add_member=add_member, **options)
+    info = {k: rec[k] for k in ("seconds", "fit_seconds", "samples", "poses", "hidden", "draws", "steps",
+                                "tune_steps", "heads", "fit_targets", "online", "mirror", "tune_poses", "residual",
+                                "residual_prior", "pose_metric")}
+    info["torch_threads"] = torch.get_num_threads()
+    if add_member:
+        info["seed"] = int(options.get("seed", 0))
+        dm.info.setdefault("encoder", {}).setdefault("members", []).append(info)
+    else:
+        dm.info["encoder"] = info
     return rec

@@ -63,6 +63,9 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--completion-steps", type=int, default=20000, help="with --completion: Adam steps (default 20000)")
     p.add_argument("--completion-draws", type=int, default=8,
                    help="with --completion: simulated passes over every clip (default 8)")
+    p.add_argument("--add-member", action="store_true",
+                   help="add the new network to the model's existing dog encoder as one more member of its "
+                        "ensemble (give another --seed); the fit averages the members' decoded features")
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
@@ -88,6 +91,8 @@ def _cmd_train_encoder(args: Any) -> int:
     motions = read_motions(args.clips, progress=args.progress) if args.clips else []
     if args.window and args.completion:
         raise ValueError("--window and --completion: train one at a time")
+    if args.add_member and (args.window or args.completion):
+        raise ValueError("--add-member adds a per-frame dog encoder, not a --window or --completion network")
     if args.completion:
         from .completion import train_completion
 
@@ -122,9 +127,12 @@ def _cmd_train_encoder(args: Any) -> int:
                              heads=args.heads, fit_targets=args.fit_targets, tune_lr=args.tune_lr,
                              tune_batch=args.tune_batch, online=args.online, tune_every=args.tune_every,
                              mirror=args.mirror, weight_decay=args.weight_decay, residual=args.residual,
-                             residual_prior=args.residual_prior, pose_metric=args.pose_metric)
+                             residual_prior=args.residual_prior, pose_metric=args.pose_metric,
+                             add_member=args.add_member)
     out = args.out or args.model
     dm.save(out)
+    if args.add_member:
+        print(f"added member {rec['member']} to the dog encoder's ensemble ({rec['member'] + 1} networks)")
     print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "
           f"{args.steps} + {args.tune_steps} steps, {args.heads} head(s)); saved {out}")
     return 0

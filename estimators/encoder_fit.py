@@ -44,6 +44,26 @@ def _best_head(fitter: Any, decoder: Any, heads: dict[str, torch.Tensor], a: tor
     return {k: v[torch.arange(B), best] for k, v in z.items()}
 
 
+def _ensemble(fitter: Any, decoder: Any, zs: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """The members' outputs ``zs`` (each {group: (B, q)}) as one: the first member's latents with the feature
+    residual that makes the decoded features the members' mean (standardised units). A decoder without a
+    residual (``FitOptions.residual=0``) cannot hold the mean: the first member's outputs alone."""
+    first = zs[0]
+    if "residual" not in decoder.dims:
+        return first
+    B = next(iter(first.values())).shape[0]
+
+    def full(z: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return {k: z[k].to(fitter.dtype) if k in z else torch.zeros(B, decoder.num_columns, dtype=fitter.dtype)
+                for k in decoder.dims}
+
+    with torch.no_grad():
+        F = torch.stack([decoder.features(full(z)) for z in zs])  # (members, B, D)
+        out = full(first)
+        out["residual"] = out["residual"] + (F.mean(0) - F[0]) / decoder._scale.to(F.dtype)
+    return {k: v for k, v in out.items() if k in first or k == "residual"}
+
+
 def _unseen_columns(decoder: Any, unseen: dict[str, torch.Tensor]) -> torch.Tensor:
     """(B, D) True at the feature columns of the leaves that have no visible point in the frame (``unseen``:
     :func:`_unseen_leaves`)."""
@@ -94,8 +114,13 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder | WindowEncoder, fram
     B = frames.numel()
     P = min(int(opt.encoder_starts), int(opt.starts)) if refine > 0 else 0
     a, w = fitter.y[frames], fitter.w[frames]
-    heads = enc.clip_heads(fitter.y, fitter.w, frames, fitter.u, fitter.U, fitter.sigma, opt.loss, opt.loss_scale)
-    z = _best_head(fitter, decoder, heads, a, w)
+    if isinstance(enc, DogEncoder) and enc.members:
+        every = enc.member_clip_heads(fitter.y, fitter.w, frames, fitter.u, fitter.U, fitter.sigma, opt.loss,
+                                      opt.loss_scale)
+        z = _ensemble(fitter, decoder, [_best_head(fitter, decoder, h, a, w) for h in every])
+    else:
+        heads = enc.clip_heads(fitter.y, fitter.w, frames, fitter.u, fitter.U, fitter.sigma, opt.loss, opt.loss_scale)
+        z = _best_head(fitter, decoder, heads, a, w)
     enc_residual = "residual" in z
     unseen = _unseen_leaves(fitter, frames) if refine > 0 else {}  # the refinement's (not the encoder alone's)
     if enc_residual and refine > 0 and opt.encoder_residual != "all":  # the refinement's start (FitOptions)

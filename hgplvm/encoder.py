@@ -35,7 +35,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LatentEncoder", "train_encoder", "latent_loss", "train_target_encoder", "attach_encoder", "get_encoder",
-    "encoder_names", "HEADER_KEY", "TARGETS",
+    "detach_encoder", "encoder_names", "HEADER_KEY", "TARGETS",
 ]
 
 #: Header key of the encoders' configs in a model file.
@@ -275,6 +275,12 @@ def attach_encoder(model: HGPLVM, encoder: LatentEncoder, name: str = TARGETS) -
 def get_encoder(model: HGPLVM, name: str = TARGETS) -> LatentEncoder | None:
     """The encoder named ``name`` on ``model``, or None."""
     return _ENCODERS.get(model, {}).get(name)
+
+
+def detach_encoder(model: HGPLVM, name: str) -> LatentEncoder | None:
+    """Remove the encoder named ``name`` from ``model`` (e.g. a member of an ensemble whose first member was
+    replaced); returns it, or None when there was none."""
+    return _ENCODERS.get(model, {}).pop(name, None)
 
 
 def encoder_names(model: HGPLVM) -> list[str]:

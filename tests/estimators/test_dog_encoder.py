@@ -330,3 +330,45 @@ def test_harness_methods_of_the_encoder(encoded, tiny_model, gait_clips):
     assert [m.options["refine"] for m in meths] == [0, 10] and all(m.options["init"] == "encoder" for m in meths)
     res = evaluate(meths[:1], gait_clips[:1], every=10, seeds=(0,))
     assert np.isfinite(res["methods"]["encoder"]["mpjpe"])
+
+
+def test_ensemble_members_average_their_decoded_features(tiny_model, sim, tmp_path, capsys):
+    """``add_member``: more networks of the dog encoder (other seeds), saved in the file; the fit decodes the
+    members' mean features (the first member's latents, the residual that makes up the difference)."""
+    from estimators.decoding import TreeDecoder
+    from estimators.dog_encoder import member_name
+    from hgplvm.encoder import get_encoder
+
+    path = tmp_path / "e.safetensors"
+    tiny_model.save(path)
+    kw = dict(hidden=(32,), draws=2, steps=60, batch=64, tune_steps=10, tune_batch=16)
+    dm = DogModel.load(path)
+    with pytest.raises(ValueError, match="no dog encoder to add a member to"):
+        train_dog_encoder(dm, add_member=True, seed=1, **kw)
+    train_dog_encoder(dm, seed=0, **kw)
+    one = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=0)
+    dm2 = DogModel.load(path)
+    train_dog_encoder(dm2, seed=1, **kw)
+    two_alone = fit_to_joints(dm2, sim.joints, sim.confidence, init="encoder", refine=0)
+    _, rec = train_dog_encoder(dm, add_member=True, seed=1, **kw)
+    assert rec["member"] == 1 and get_encoder(dm.prior, member_name(1)) is not None
+    dm.save(path)
+    back = DogModel.load(path)
+    enc = dog_encoder(back)
+    assert enc is not None and len(enc.members) == 1
+    both = fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=0)
+    # the seed-1 member trained alone and as a member from the same seed are the same network
+    np.testing.assert_allclose(both.features, 0.5 * (one.features + two_alone.features), atol=1e-6)
+    dec = TreeDecoder(back.prior, "all")  # the first member's latents are kept
+    assert all(np.allclose(both.latents[n], one.latents[n]) for n in dec.dims)
+    refined = fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=2)
+    assert np.isfinite(refined.joints).all()
+    train_dog_encoder(back, seed=2, **kw)  # a new first member drops the old ensemble
+    assert dog_encoder(back).members == []
+    back.save(path)
+    # the command line adds a member and says so
+    assert main(["train-encoder", str(path), "--hidden", "32", "--steps", "30", "--tune-steps", "0",
+                 "--add-member", "--seed", "3", "--no-progress"]) == 0
+    assert "added member 1" in capsys.readouterr().out
+    assert len(dog_encoder(DogModel.load(path)).members) == 1
+    assert DogModel.load(path).info["encoder"]["members"][0]["seed"] == 3
