@@ -709,17 +709,29 @@ def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor, 
 
 # ---------------------------------------------------------------------------------------------- command line
 def train_encoder_into(dm: Any, motions: Sequence[Any] = (), *, every: int = 10, progress: bool = False,
-                       add_member: bool = False, **options: Any) -> dict[str, Any]:
-    """Train the dog encoder of ``dm`` (attached, so that ``dm.save`` stores it; with ``add_member`` one more
-    member of its ensemble) and note it in ``dm.info`` (a member under ``info["encoder"]["members"]``)."""
-    _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, add_member=add_member, **options)
-    info = {k: rec[k] for k in ("seconds", "fit_seconds", "samples", "poses", "hidden", "draws", "steps",
-                                "tune_steps", "heads", "fit_targets", "online", "mirror", "tune_poses", "residual",
-                                "residual_prior", "pose_metric")}
-    info["torch_threads"] = torch.get_num_threads()
-    if add_member:
-        info["seed"] = int(options.get("seed", 0))
-        dm.info.setdefault("encoder", {}).setdefault("members", []).append(info)
-    else:
-        dm.info["encoder"] = info
+                       add_member: bool = False, members: int = 1, **options: Any) -> dict[str, Any]:
+    """Train the dog encoder of ``dm`` (attached, so that ``dm.save`` stores it) and note it in ``dm.info``:
+    ``members`` networks of an ensemble, from seeds ``seed``, ``seed + 1``, ... (the first replaces any
+    encoder of ``dm``; with ``add_member`` all are added to its existing ensemble, noted under
+    ``info["encoder"]["members"]``). Returns the last network's record, with ``seconds`` summed."""
+    if int(members) < 1:
+        raise ValueError(f"members must be >= 1, got {members}")
+    seed = int(options.pop("seed", 0))
+    total = 0.0
+    rec: dict[str, Any] = {}
+    for k in range(int(members)):
+        add = add_member or k > 0
+        _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, add_member=add,
+                                   seed=seed + k, **options)
+        total += rec["seconds"]
+        info = {key: rec[key] for key in ("seconds", "fit_seconds", "samples", "poses", "hidden", "draws", "steps",
+                                          "tune_steps", "heads", "fit_targets", "online", "mirror", "tune_poses",
+                                          "residual", "residual_prior", "pose_metric")}
+        info["torch_threads"] = torch.get_num_threads()
+        info["seed"] = seed + k
+        if add:
+            dm.info.setdefault("encoder", {}).setdefault("members", []).append(info)
+        else:
+            dm.info["encoder"] = info
+    rec["seconds"] = total
     return rec

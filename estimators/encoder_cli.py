@@ -63,6 +63,9 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--completion-steps", type=int, default=20000, help="with --completion: Adam steps (default 20000)")
     p.add_argument("--completion-draws", type=int, default=8,
                    help="with --completion: simulated passes over every clip (default 8)")
+    p.add_argument("--members", type=int, default=1,
+                   help="networks of the dog encoder's ensemble, trained from seeds --seed, --seed + 1, ... (the "
+                        "fit averages their decoded features; default 1)")
     p.add_argument("--add-member", action="store_true",
                    help="add the new network to the model's existing dog encoder as one more member of its "
                         "ensemble (give another --seed); the fit averages the members' decoded features")
@@ -128,11 +131,11 @@ def _cmd_train_encoder(args: Any) -> int:
                              tune_batch=args.tune_batch, online=args.online, tune_every=args.tune_every,
                              mirror=args.mirror, weight_decay=args.weight_decay, residual=args.residual,
                              residual_prior=args.residual_prior, pose_metric=args.pose_metric,
-                             add_member=args.add_member)
+                             add_member=args.add_member, members=args.members)
     out = args.out or args.model
     dm.save(out)
-    if args.add_member:
-        print(f"added member {rec['member']} to the dog encoder's ensemble ({rec['member'] + 1} networks)")
+    if args.add_member or args.members > 1:
+        print(f"the dog encoder's ensemble has {rec['member'] + 1} networks")
     print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "
           f"{args.steps} + {args.tune_steps} steps, {args.heads} head(s)); saved {out}")
     return 0

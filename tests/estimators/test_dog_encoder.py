@@ -369,6 +369,11 @@ def test_ensemble_members_average_their_decoded_features(tiny_model, sim, tmp_pa
     # the command line adds a member and says so
     assert main(["train-encoder", str(path), "--hidden", "32", "--steps", "30", "--tune-steps", "0",
                  "--add-member", "--seed", "3", "--no-progress"]) == 0
-    assert "added member 1" in capsys.readouterr().out
+    assert "ensemble has 2 networks" in capsys.readouterr().out
     assert len(dog_encoder(DogModel.load(path)).members) == 1
     assert DogModel.load(path).info["encoder"]["members"][0]["seed"] == 3
+    assert main(["train-encoder", str(path), "--hidden", "32", "--steps", "30", "--tune-steps", "0",
+                 "--members", "3", "--no-progress"]) == 0  # a new ensemble of three, seeds 0, 1, 2
+    assert "ensemble has 3 networks" in capsys.readouterr().out
+    back = DogModel.load(path)
+    assert len(dog_encoder(back).members) == 2 and [m["seed"] for m in back.info["encoder"]["members"]] == [1, 2]
