@@ -54,22 +54,34 @@ from .robust import irls_weight
 from .simulate import NoiseModel, point_parts, simulate_network
 from .weights import fitting_weights
 
-__all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "member_name", "DEFAULT_REFINE", "train_dog_encoder", "dog_encoder",
+__all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "member_name", "DEFAULT_REFINE", "REFINE_ITERATIONS", "DEFAULT_MEMBERS", "train_dog_encoder", "dog_encoder",
            "robust_yaw_align", "template_alignments", "pose_loss", "online_samples", "mirror_pairs", "mirror_points"]
 
 #: Name of the dog encoder in a model file; further members of an ensemble are ``dog_joints_1``, ...
 ENCODER_NAME = "dog_joints"
 
 
+_KIND = "dog_joints_canonical"
+#: Refinement iterations of ``fit_to_joints(init="encoder")`` by default: 0, the encoder alone (since session
+#: 10). On the validation split (the 8 training clips a model was trained without, the protocol's mean over
+#: clips and 3 seeds) the default encoder (residual prior 0, an ensemble of 2) alone is within 0.2 / 0.5 mm of
+#: the multi-start on all / visible joints and 6 mm better on the hidden leg, at 20-40x its speed; 10
+#: iterations beside 2 starts (:data:`REFINE_ITERATIONS`) are no better there (bench/RESULTS.md "estimators:
+#: the dog encoder", session 10).
+DEFAULT_REFINE = 0
+#: Networks of the dog encoder's ensemble that ``hgplvm train-encoder`` (and ``hgplvm train --encoder``) trains:
+#: 2, one on the squared joint error and one on the joint distance (:func:`train_encoder_into`'s ``alternate``).
+#: On the validation split their average is 0.6 / 0.7 mm better on all / visible joints than either alone, and
+#: 0.4 / 0.4 mm better than two squared-error members from two seeds (bench/RESULTS.md, session 10).
+DEFAULT_MEMBERS = 2
+#: The refinement of the harness's ``encoder_refine`` method and of ``hgplvm fit --refine`` users: 10 L-BFGS
+#: iterations of the encoder's start beside the multi-start's ``encoder_starts`` best.
+REFINE_ITERATIONS = 10
+
+
 def member_name(k: int) -> str:
     """The model-file name of the ``k``-th member of the dog encoder's ensemble (0: :data:`ENCODER_NAME`)."""
     return ENCODER_NAME if k == 0 else f"{ENCODER_NAME}_{k}"
-_KIND = "dog_joints_canonical"
-#: Refinement iterations of ``fit_to_joints(init="encoder")`` by default. With the fit option
-#: ``encoder_starts`` (default 2: the encoder's start and the multi-start's two best) it was the setting
-#: within 0.5 mm of the multi-start on the validation split of training clips at three quarters of its
-#: objective evaluations (bench/RESULTS.md "estimators: the dog encoder").
-DEFAULT_REFINE = 10
 
 
 def robust_yaw_align(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Tensor, sigma: torch.Tensor,
@@ -346,7 +358,7 @@ class EncoderTrainOptions:
     mirror: bool = False
     weight_decay: float = 0.0
     residual: bool = True
-    residual_prior: float = 0.3
+    residual_prior: float = 0.0
     pose_metric: str = "squared"
 
     def __post_init__(self) -> None:
@@ -709,20 +721,28 @@ def pose_loss(dm: Any, names: Sequence[str], num_points: int, uf: torch.Tensor, 
 
 # ---------------------------------------------------------------------------------------------- command line
 def train_encoder_into(dm: Any, motions: Sequence[Any] = (), *, every: int = 10, progress: bool = False,
-                       add_member: bool = False, members: int = 1, **options: Any) -> dict[str, Any]:
+                       add_member: bool = False, members: int = DEFAULT_MEMBERS, alternate: bool = True,
+                       **options: Any) -> dict[str, Any]:
     """Train the dog encoder of ``dm`` (attached, so that ``dm.save`` stores it) and note it in ``dm.info``:
     ``members`` networks of an ensemble, from seeds ``seed``, ``seed + 1``, ... (the first replaces any
     encoder of ``dm``; with ``add_member`` all are added to its existing ensemble, noted under
-    ``info["encoder"]["members"]``). Returns the last network's record, with ``seconds`` summed."""
+    ``info["encoder"]["members"]``). With ``alternate`` the members alternate stage 2's ``pose_metric``
+    between ``"squared"`` and ``"distance"`` (starting from the one given): the mean and the median of the
+    pose, whose average was measured better than seeds alone (:data:`DEFAULT_MEMBERS`). Returns the last
+    network's record, with ``seconds`` summed over the members."""
     if int(members) < 1:
         raise ValueError(f"members must be >= 1, got {members}")
     seed = int(options.pop("seed", 0))
+    metric = str(options.pop("pose_metric", "squared"))
+    if metric not in POSE_METRICS:
+        raise ValueError(f"pose_metric must be one of {POSE_METRICS}, got {metric!r}")
     total = 0.0
     rec: dict[str, Any] = {}
     for k in range(int(members)):
         add = add_member or k > 0
+        mk = POSE_METRICS[(POSE_METRICS.index(metric) + k) % len(POSE_METRICS)] if alternate else metric
         _, rec = train_dog_encoder(dm, motions=motions, every=every, progress=progress, add_member=add,
-                                   seed=seed + k, **options)
+                                   seed=seed + k, pose_metric=mk, **options)
         total += rec["seconds"]
         info = {key: rec[key] for key in ("seconds", "fit_seconds", "samples", "poses", "hidden", "draws", "steps",
                                           "tune_steps", "heads", "fit_targets", "online", "mirror", "tune_poses",

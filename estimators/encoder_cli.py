@@ -44,9 +44,10 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=True,
                    help="also predict the decoder's feature residual (the pose off the GP means' manifold; "
                         "default on)")
-    p.add_argument("--residual-prior", type=float, default=0.3,
+    p.add_argument("--residual-prior", type=float, default=None,
                    help="with --residual: weight of the fit's residual prior in stage 2 (1: the fit's balance; "
-                        "default 0.3; 0: the best encoder alone on validation, a worse start for refinement)")
+                        "default 0: the best encoder alone on validation; 0.3: a better start for --refine; "
+                        "with --window default 0.3)")
     p.add_argument("--pose-metric", choices=("squared", "distance"), default="squared",
                    help="stage 2's per-point error: the mean squared joint error (default) or the mean joint "
                         "distance (the MPJPE)")
@@ -63,9 +64,12 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--completion-steps", type=int, default=20000, help="with --completion: Adam steps (default 20000)")
     p.add_argument("--completion-draws", type=int, default=8,
                    help="with --completion: simulated passes over every clip (default 8)")
-    p.add_argument("--members", type=int, default=1,
-                   help="networks of the dog encoder's ensemble, trained from seeds --seed, --seed + 1, ... (the "
-                        "fit averages their decoded features; default 1)")
+    p.add_argument("--members", type=int, default=None,
+                   help="networks of the dog encoder's ensemble, trained from seeds --seed, --seed + 1, ..., "
+                        "alternating the decoded-pose metric (squared, distance, ...); the fit averages their "
+                        "decoded features (default 2; 1 with --add-member)")
+    p.add_argument("--alternate-metrics", action=argparse.BooleanOptionalAction, default=True,
+                   help="the members alternate --pose-metric between squared and distance (default on)")
     p.add_argument("--add-member", action="store_true",
                    help="add the new network to the model's existing dog encoder as one more member of its "
                         "ensemble (give another --seed); the fit averages the members' decoded features")
@@ -80,7 +84,7 @@ def _cmd_train_encoder(args: Any) -> int:
     import torch
 
     from .dog import DogModel, read_motions
-    from .dog_encoder import train_encoder_into
+    from .dog_encoder import DEFAULT_MEMBERS, train_encoder_into
 
     if args.threads is not None:
         if args.threads < 1:
@@ -116,7 +120,8 @@ def _cmd_train_encoder(args: Any) -> int:
         if not motions:
             raise ValueError("--window needs training clips (--clips)")
         _, rec = train_window_encoder(dm, motions, steps=args.window_steps, draws=args.window_draws,
-                                      residual_prior=args.residual_prior, pose_metric=args.pose_metric,
+                                      residual_prior=0.3 if args.residual_prior is None else args.residual_prior,
+                                      pose_metric=args.pose_metric,
                                       seed=args.seed, progress=args.progress)
         dm.info["window_encoder"] = {k: rec[k] for k in ("seconds", "frames", "draws", "steps", "offsets", "fps",
                                                          "residual_prior", "pose_metric", "clips")}
@@ -130,11 +135,14 @@ def _cmd_train_encoder(args: Any) -> int:
                              heads=args.heads, fit_targets=args.fit_targets, tune_lr=args.tune_lr,
                              tune_batch=args.tune_batch, online=args.online, tune_every=args.tune_every,
                              mirror=args.mirror, weight_decay=args.weight_decay, residual=args.residual,
-                             residual_prior=args.residual_prior, pose_metric=args.pose_metric,
-                             add_member=args.add_member, members=args.members)
+                             residual_prior=0.0 if args.residual_prior is None else args.residual_prior,
+                             pose_metric=args.pose_metric, add_member=args.add_member,
+                             members=args.members if args.members is not None else (1 if args.add_member else
+                                                                                    DEFAULT_MEMBERS),
+                             alternate=args.alternate_metrics)
     out = args.out or args.model
     dm.save(out)
-    if args.add_member or args.members > 1:
+    if args.add_member or rec["member"] > 0:
         print(f"the dog encoder's ensemble has {rec['member'] + 1} networks")
     print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "
           f"{args.steps} + {args.tune_steps} steps, {args.heads} head(s)); saved {out}")

@@ -134,11 +134,11 @@ def default_methods(model: DogModel, names: Sequence[str] = METHODS[:7],
             out.append(Method("nn", lib, {**fo, "free": "none"},
                               f"nearest of {lib.prior.num_frames} training poses, rigid alignment"))
         elif name in ("encoder", "encoder_refine"):
-            from .dog_encoder import DEFAULT_REFINE, dog_encoder
+            from .dog_encoder import REFINE_ITERATIONS, dog_encoder
 
             if dog_encoder(model) is None:
                 raise ValueError(f"method {name!r} needs a model file with a dog encoder (hgplvm train-encoder)")
-            k = 0 if name == "encoder" else DEFAULT_REFINE
+            k = 0 if name == "encoder" else REFINE_ITERATIONS
             out.append(Method(name, model, {**fo, "init": "encoder", "refine": k},
                               "the dog encoder alone" if k == 0 else
                               f"the dog encoder's start, {k} iterations beside the multi-start's best starts"))

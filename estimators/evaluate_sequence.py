@@ -330,9 +330,9 @@ def _encoder_method(n: str, base: DogModel, fo: dict[str, Any], so: dict[str, An
         return Method("hgplvm_whole_encoder", base, {**fo, "sequence": True, "sequence_options": whole},
                       "H-GPLVM whole clip (as hgplvm_whole) from the dog encoder's start")
     if n in ("encoder", "encoder_refine"):
-        from .dog_encoder import DEFAULT_REFINE
+        from .dog_encoder import REFINE_ITERATIONS
 
-        k = 0 if n == "encoder" else DEFAULT_REFINE
+        k = 0 if n == "encoder" else REFINE_ITERATIONS
         return Method(n, base, {**fo, "init": "encoder", "refine": k},
                       "the dog encoder alone, per frame" if k == 0 else
                       f"per frame from the dog encoder's start, {k} iterations")

@@ -82,14 +82,14 @@ class FitOptions:
         hypotheses (0: the encoder's start alone; at most ``starts`` are used). ``encoder_residual``: for an
         encoder that predicts the feature residual (``hgplvm train-encoder --residual``), where the
         refinement (``refine > 0``) starts from it: ``"all"`` columns, only the ``"unseen"`` leaves' (the
-        rest start at 0, as the multi-start's), or ``"none"``; the encoder alone (``refine=0``) always uses
-        all of it. ``"all"`` (the default) suits the default encoder (trained with the fit's residual prior,
-        ``EncoderTrainOptions.residual_prior=0.3``); ``"unseen"`` one trained without it (``residual_prior=0``),
-        whose residual the refinement would first shrink. Measured on the 8 held-out training clips of
-        bench/RESULTS.md ("estimators: the dog encoder", session 8; 10 iterations + 2 starts, all / hidden
-        leg, mm): prior 0.3: 30.9 / 57.4 from ``"all"``, 31.7 / 58.0 ``"unseen"``; prior 1: 31.1 / 57.6
-        ``"all"``, 31.5 / 57.9 ``"unseen"``; prior 0: 34.0 / 58.6 ``"all"``, 32.1 / 58.4 ``"unseen"``, 32.0 /
-        59.7 ``"none"``.
+        rest start at 0, as the multi-start's), or ``"none"``; the encoder alone (``refine=0``, the default)
+        always uses all of it. ``"unseen"`` (the default since session 10) suits the default encoder, trained
+        without the fit's residual prior (``EncoderTrainOptions.residual_prior=0``), whose residual the
+        refinement would first shrink; ``"all"`` one trained with it (``residual_prior > 0``). Measured on
+        the 8 held-out training clips of bench/RESULTS.md ("estimators: the dog encoder", sessions 8 and 10;
+        10 iterations + 2 starts; the protocol's mean over clips and 3 seeds, all / visible / hidden leg, mm):
+        the default ensemble 31.4 / 30.2 / 54.2 from ``"unseen"``, 33.9 / 32.7 / 55.3 from ``"all"``; an
+        encoder trained at prior 0.3, from ``"all"``, 30.5 / 29.2 / 53.3.
     Optimiser
         ``coarse_iter``: root-only iterations before the all-latent stage (0: start the all-latent stage
         from the training latents of every node); ``fine_iter``: iterations of the main stage;
@@ -120,7 +120,7 @@ class FitOptions:
     hypotheses: int = 4
     combine: str = "mean"
     encoder_starts: int = 2
-    encoder_residual: str = "all"
+    encoder_residual: str = "unseen"
     temperature: float = 1.0
     coarse_iter: int = 0
     fine_iter: int = 10

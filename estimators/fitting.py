@@ -219,12 +219,15 @@ def _stages(model: DogModel, opt: FitOptions, last_only: bool = False) -> list[S
     ``free="all"`` with a tree: an optional root-only stage of ``coarse_iter`` iterations, then the
     all-latent stage of ``fine_iter``. Otherwise (root latent, flat GPLVM, PCA coefficients, or the rigid
     transform alone) one stage of ``coarse_iter + fine_iter`` iterations. ``last_only``: only the last
-    stage is built (the encoder path's; its root decoder is then never made).
+    stage is built (the encoder path's; its root decoder is then never made; a flat GPLVM then gets the
+    all-latent stage too, for its encoder's feature residual).
     """
     dt = _DTYPES[opt.gp_dtype]
     if opt.free == "none":
         return [Stage("rigid", make_decoder(model.prior, "none"), opt.coarse_iter + opt.fine_iter)]
-    fine = opt.free == "all" and model.kind == "hgplvm" and opt.fine_iter > 0
+    # a flat GPLVM (one node) takes the all-latent stage on the encoder's path only (its feature residual)
+    fine = (opt.free == "all" and (model.kind == "hgplvm" or (last_only and model.kind == "flat"))
+            and opt.fine_iter > 0)
     if not fine:
         root = make_decoder(model.prior, "root", prior_variance=opt.prior_variance, dtype=dt)
         return [Stage("coarse", root, opt.coarse_iter + opt.fine_iter)]
@@ -620,8 +623,9 @@ def fit_to_joints(
     if encoder is not None:
         from .encoder_fit import encoder_fit
 
-        if opt.free != "all" or opt.estimate_shape or opt.sequence or model.kind != "hgplvm":
-            raise ValueError("init='encoder' fits an H-GPLVM with free='all', without estimate_shape or sequence")
+        if opt.free != "all" or opt.estimate_shape or opt.sequence or model.kind not in ("hgplvm", "flat"):
+            raise ValueError("init='encoder' fits an H-GPLVM (or a flat GPLVM) with free='all', without "
+                             "estimate_shape or sequence")
         fits = encoder_fit(fitter, stages[-1].decoder, encoder, frames, int(refine or 0), progress, timings)
         return _result(fitter, fits, X, W, flagged, frames, sk, coeffs, time.perf_counter() - t_start, timings)
     fits = _fit_frames(fitter, stages, frames, init, progress, timings)

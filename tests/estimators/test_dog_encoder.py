@@ -308,8 +308,8 @@ def test_residual_head_predicts_the_pose_off_the_mean_manifold(tiny_model, sim, 
     np.testing.assert_allclose(alone.features, with_res.features, atol=1e-12)  # refine=0: always all of it
     with pytest.raises(ValueError, match="encoder_residual"):
         fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=3, encoder_residual="some")
-    _, rec_p = train_dog_encoder(dm, residual=True, residual_prior=0.0, attach=False, **kw)
-    assert rec_p["residual_prior"] == 0.0 and rec["residual_prior"] == 0.3 and math.isfinite(rec_p["tune_loss"])
+    _, rec_p = train_dog_encoder(dm, residual=True, residual_prior=0.3, attach=False, **kw)
+    assert rec_p["residual_prior"] == 0.3 and rec["residual_prior"] == 0.0 and math.isfinite(rec_p["tune_loss"])
     with pytest.raises(ValueError, match="residual_prior"):
         train_dog_encoder(dm, residual=True, residual_prior=-1.0, attach=False, **kw)
     with pytest.raises(ValueError, match="residual"):  # a start without the head does not fit a run with it
@@ -377,3 +377,6 @@ def test_ensemble_members_average_their_decoded_features(tiny_model, sim, tmp_pa
     assert "ensemble has 3 networks" in capsys.readouterr().out
     back = DogModel.load(path)
     assert len(dog_encoder(back).members) == 2 and [m["seed"] for m in back.info["encoder"]["members"]] == [1, 2]
+    # the members alternate the decoded-pose metric: squared, distance, squared
+    assert back.info["encoder"]["pose_metric"] == "squared"
+    assert [m["pose_metric"] for m in back.info["encoder"]["members"]] == ["distance", "squared"]
