@@ -24,7 +24,10 @@ gives K latent hypotheses per frame, trained min-over-K, and the fit keeps the o
 the lowest robust data term. No test clip is involved.
 
 The network is stored in the model file as the encoder ``"dog_joints"`` (:mod:`hgplvm.encoder`), with the
-template and the number of points in its JSON config.
+template and the number of points in its JSON config; the further members of an ensemble (networks trained
+alike from other seeds, by default one on the squared joint error and one on the joint distance) as
+``"dog_joints_1"``, ...; the fit decodes each member's latents and averages the features. Since session 10 the
+encoder alone (``refine=0``, the ensemble averaged) is the fit's default with an encoder.
 """
 
 from __future__ import annotations
@@ -63,7 +66,8 @@ ENCODER_NAME = "dog_joints"
 
 _KIND = "dog_joints_canonical"
 #: Refinement iterations of ``fit_to_joints(init="encoder")`` by default: 0, the encoder alone (since session
-#: 10). On the validation split (the 8 training clips a model was trained without, the protocol's mean over
+#: 10; an encoder trained with the fit's residual prior, :attr:`DogEncoder.legacy`, keeps
+#: :data:`REFINE_ITERATIONS`). On the validation split (the 8 training clips a model was trained without, the protocol's mean over
 #: clips and 3 seeds) the default encoder (residual prior 0, an ensemble of 2) alone is within 0.2 / 0.5 mm of
 #: the multi-start on all / visible joints and 6 mm better on the hidden leg, at 20-40x its speed; 10
 #: iterations beside 2 starts (:data:`REFINE_ITERATIONS`) are no better there (bench/RESULTS.md "estimators:
@@ -71,7 +75,7 @@ _KIND = "dog_joints_canonical"
 DEFAULT_REFINE = 0
 #: Networks of the dog encoder's ensemble that ``hgplvm train-encoder`` (and ``hgplvm train --encoder``) trains:
 #: 2, one on the squared joint error and one on the joint distance (:func:`train_encoder_into`'s ``alternate``).
-#: On the validation split their average is 0.6 / 0.7 mm better on all / visible joints than either alone, and
+#: On the validation split their average is 0.6 / 0.6 mm better on all / visible joints than either alone, and
 #: 0.4 / 0.4 mm better than two squared-error members from two seeds (bench/RESULTS.md, session 10).
 DEFAULT_MEMBERS = 2
 #: The refinement of the harness's ``encoder_refine`` method and of ``hgplvm fit --refine`` users: 10 L-BFGS
@@ -139,6 +143,16 @@ class DogEncoder:
         for k, m in enumerate(members, 1):
             _check_member(net, m, member_name(k))
         self.members = list(members)
+        #: stage 2's residual prior of the (first) network, None where its file does not say (before session 8)
+        rp = net.extra.get("training", {}).get("residual_prior")
+        self.residual_prior: float | None = None if rp is None else float(rp)
+
+    @property
+    def legacy(self) -> bool:
+        """Trained with the fit's residual prior (or before it was recorded): the refined fit, not the encoder
+        alone, is its best answer (the fit's defaults for it: ``refine`` :data:`REFINE_ITERATIONS`,
+        ``encoder_residual="all"``; bench/RESULTS.md "estimators: the dog encoder", session 10)."""
+        return self.residual_prior is None or self.residual_prior > 0
 
     def canonicalise(self, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor, sigma: torch.Tensor,
                      loss: str = "huber", c: float = 4.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -168,12 +182,14 @@ class DogEncoder:
         return {k: v[:, 0] for k, v in self.latent_heads(canon, visible).items()}
 
     def member_clip_heads(self, a: torch.Tensor, w: torch.Tensor, frames: torch.Tensor, u: torch.Tensor,
-                          U: torch.Tensor, sigma: torch.Tensor, loss: str = "huber", c: float = 4.0
-                          ) -> list[dict[str, torch.Tensor]]:
-        """:meth:`clip_heads` of every network of the ensemble, the first's first (one canonicalisation)."""
+                          U: torch.Tensor, sigma: torch.Tensor, loss: str = "huber", c: float = 4.0,
+                          count: int = 0) -> list[dict[str, torch.Tensor]]:
+        """:meth:`clip_heads` of every network of the ensemble (the first ``count``; 0: all), the first's first
+        (one canonicalisation)."""
         a, w = a[frames].double(), w[frames].double()
         canon, _, _ = self.canonicalise(a, w, u.double(), U.double(), sigma.double(), loss, c)
-        return [self.latent_heads(canon, w > 0, net) for net in [self.net, *self.members]]
+        nets = [self.net, *self.members]
+        return [self.latent_heads(canon, w > 0, net) for net in (nets[:count] if count > 0 else nets)]
 
     def latent_heads(self, canon: torch.Tensor, visible: torch.Tensor, net: LatentEncoder | None = None
                      ) -> dict[str, torch.Tensor]:
@@ -211,7 +227,11 @@ def dog_encoder(model: Any) -> DogEncoder | None:
     members: list[LatentEncoder] = []
     while (m := get_encoder(prior, member_name(len(members) + 1))) is not None:
         members.append(m)
-    return DogEncoder(net, members)
+    enc = DogEncoder(net, members)
+    if enc.residual_prior is None:  # files of sessions 8-9 note it in the model's info only
+        rp = (getattr(model, "info", None) or {}).get("encoder", {}).get("residual_prior")
+        enc.residual_prior = None if rp is None else float(rp)
+    return enc
 
 
 def _attach_member(prior: Any, net: LatentEncoder, add: bool) -> int:
@@ -328,12 +348,13 @@ class EncoderTrainOptions:
         joint distance, the MPJPE itself: the conditional median rather than the mean where the pose is
         ambiguous, e.g. a hidden leg).
 
-    ``residual=True, residual_prior=0.3`` are the defaults since session 8, chosen on the 8 training clips a
-    model was trained without (bench/RESULTS.md "estimators: the dog encoder", session 8; all / visible /
-    hidden leg, mm, seed 0): the encoder alone 49.3 / 48.1 / 71.2 without the head, 34.8 / 33.4 / 59.8 with
-    it at prior 0, 38.8 / 37.5 / 62.1 at 0.3, 40.2 / 39.0 / 63.2 at 1; refined (10 iterations beside 2
-    multi-start starts, the fit's default with an encoder) 31.8 / 30.3 / 58.1, 32.1 / 30.6 / 58.4,
-    **30.9 / 29.5 / 57.4** and 31.1 / 29.7 / 57.6 (the multi-start: 31.2 / 29.7 / 59.1).
+    ``residual=True`` is the default since session 8 and ``residual_prior=0`` since session 10, chosen on the 8
+    training clips a model was trained without. Session 8 chose 0.3 for the refined fit (10 iterations beside 2
+    multi-start starts: 30.9 / 29.5 / 57.4 mm all / visible / hidden leg, pooled over the frames); session 10
+    scored by the protocol's mean over clips and 3 seeds and made the encoder alone the fit's default, for which
+    0 is far better: the encoder alone 31.7 / 30.7 / 50.0 at 0, 34.8 / 33.9 / 52.3 at 0.3, 36.1 / 35.1 / 53.5 at
+    1 (the multi-start: 30.9 / 29.6 / 55.1); an ensemble of a squared-error and a distance member
+    (:data:`DEFAULT_MEMBERS`) 31.1 / 30.1 / 49.2 (bench/RESULTS.md "estimators: the dog encoder", session 10).
 
     The defaults are the recipe chosen on the validation split of the training clips (bench/RESULTS.md, "the
     dog encoder": session 5's E4 network and stage 1, session 6's stage 2 online on every frame for 16000
@@ -492,7 +513,8 @@ def train_dog_encoder(
                 "steps": 0 if start is not None else o.steps, "residual": o.residual,
                 "residual_prior": o.residual_prior, "pose_metric": o.pose_metric})
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses", "heads",
-                                                 "fit_targets", "online", "mirror", "tune_poses", "residual")}
+                                                 "fit_targets", "online", "mirror", "tune_poses", "residual",
+                                                 "residual_prior", "pose_metric")}
     if attach:
         rec["member"] = _attach_member(prior, net, add_member)
     return enc, rec

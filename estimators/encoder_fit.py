@@ -114,17 +114,20 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder | WindowEncoder, fram
     B = frames.numel()
     P = min(int(opt.encoder_starts), int(opt.starts)) if refine > 0 else 0
     a, w = fitter.y[frames], fitter.w[frames]
-    if isinstance(enc, DogEncoder) and enc.members:
+    if isinstance(enc, DogEncoder) and enc.members and opt.encoder_members != 1:
         every = enc.member_clip_heads(fitter.y, fitter.w, frames, fitter.u, fitter.U, fitter.sigma, opt.loss,
-                                      opt.loss_scale)
+                                      opt.loss_scale, opt.encoder_members)
         z = _ensemble(fitter, decoder, [_best_head(fitter, decoder, h, a, w) for h in every])
     else:
         heads = enc.clip_heads(fitter.y, fitter.w, frames, fitter.u, fitter.U, fitter.sigma, opt.loss, opt.loss_scale)
         z = _best_head(fitter, decoder, heads, a, w)
     enc_residual = "residual" in z
     unseen = _unseen_leaves(fitter, frames) if refine > 0 else {}  # the refinement's (not the encoder alone's)
-    if enc_residual and refine > 0 and opt.encoder_residual != "all":  # the refinement's start (FitOptions)
-        keep = (_unseen_columns(decoder, unseen) if opt.encoder_residual == "unseen"
+    mode = opt.encoder_residual
+    if mode == "auto":
+        mode = "all" if isinstance(enc, DogEncoder) and enc.legacy else "unseen"
+    if enc_residual and refine > 0 and mode != "all":  # the refinement's start (FitOptions)
+        keep = (_unseen_columns(decoder, unseen) if mode == "unseen"
                 else torch.zeros(z["residual"].shape, dtype=torch.bool))
         z["residual"] = torch.where(keep, z["residual"], torch.zeros((), dtype=z["residual"].dtype))
     if "residual" in decoder.dims and "residual" not in z:

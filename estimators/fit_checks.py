@@ -89,6 +89,14 @@ def check_skeleton(model_sk: Skeleton, sk: Skeleton | None) -> Skeleton:
     return sk
 
 
+def _check_encoder_options(opt: FitOptions) -> None:
+    if opt.encoder_residual not in ("auto", "all", "unseen", "none"):
+        raise ValueError("fit option encoder_residual must be 'auto', 'all', 'unseen' or 'none', got "
+                         f"{opt.encoder_residual!r}")
+    if isinstance(opt.encoder_members, bool) or not isinstance(opt.encoder_members, int) or opt.encoder_members < 0:
+        raise ValueError(f"fit option encoder_members must be an integer >= 0 (0: all), got {opt.encoder_members!r}")
+
+
 def _check_options(opt: FitOptions) -> None:
     if opt.free not in ("all", "root", "none"):
         raise ValueError(f"free must be 'all', 'root' or 'none', got {opt.free!r}")
@@ -108,8 +116,7 @@ def _check_options(opt: FitOptions) -> None:
         raise ValueError(f"temperature must be positive, got {opt.temperature}")
     if opt.min_visible < 1:
         raise ValueError(f"min_visible must be >= 1, got {opt.min_visible}")
-    if opt.encoder_residual not in ("all", "unseen", "none"):
-        raise ValueError(f"fit option encoder_residual must be 'all', 'unseen' or 'none', got {opt.encoder_residual!r}")
+    _check_encoder_options(opt)
     if opt.missing not in MISSING:
         raise ValueError(f"missing must be one of {MISSING}, got {opt.missing!r}")
     if not opt.conditional_bandwidth > 0 or opt.conditional_hidden_bandwidth < 0 or opt.conditional_neighbours < 0:

@@ -83,13 +83,14 @@ class FitOptions:
         encoder that predicts the feature residual (``hgplvm train-encoder --residual``), where the
         refinement (``refine > 0``) starts from it: ``"all"`` columns, only the ``"unseen"`` leaves' (the
         rest start at 0, as the multi-start's), or ``"none"``; the encoder alone (``refine=0``, the default)
-        always uses all of it. ``"unseen"`` (the default since session 10) suits the default encoder, trained
-        without the fit's residual prior (``EncoderTrainOptions.residual_prior=0``), whose residual the
-        refinement would first shrink; ``"all"`` one trained with it (``residual_prior > 0``). Measured on
+        always uses all of it; ``"auto"`` (the default): ``"unseen"`` for an encoder trained without the
+        fit's residual prior (``EncoderTrainOptions.residual_prior=0``, the default since session 10), whose
+        residual the refinement would first shrink, ``"all"`` for one trained with it (``DogEncoder.legacy``). Measured on
         the 8 held-out training clips of bench/RESULTS.md ("estimators: the dog encoder", sessions 8 and 10;
         10 iterations + 2 starts; the protocol's mean over clips and 3 seeds, all / visible / hidden leg, mm):
         the default ensemble 31.4 / 30.2 / 54.2 from ``"unseen"``, 33.9 / 32.7 / 55.3 from ``"all"``; an
-        encoder trained at prior 0.3, from ``"all"``, 30.5 / 29.2 / 53.3.
+        encoder trained at prior 0.3, from ``"all"``, 30.5 / 29.2 / 53.3. ``encoder_members``: how many of an
+        ensemble's networks the fit averages (0: all; 1: the first alone, about twice as fast for 2).
     Optimiser
         ``coarse_iter``: root-only iterations before the all-latent stage (0: start the all-latent stage
         from the training latents of every node); ``fine_iter``: iterations of the main stage;
@@ -120,7 +121,8 @@ class FitOptions:
     hypotheses: int = 4
     combine: str = "mean"
     encoder_starts: int = 2
-    encoder_residual: str = "unseen"
+    encoder_residual: str = "auto"
+    encoder_members: int = 0
     temperature: float = 1.0
     coarse_iter: int = 0
     fine_iter: int = 10

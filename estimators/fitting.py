@@ -202,7 +202,11 @@ def _encoder_option(model: Any, init: Any, refine: int | None) -> tuple[Any, Fit
             if enc is None:
                 raise ValueError("init='window_encoder' needs a model file with a window encoder: add one with "
                                  "`hgplvm train-encoder MODEL --window --clips CLIPS`")
-            refine = DEFAULT_REFINE if refine is None else int(refine)
+            if refine is None:  # the encoder alone; the refined path for an encoder trained for it
+                from .dog_encoder import REFINE_ITERATIONS, DogEncoder
+
+                refine = REFINE_ITERATIONS if isinstance(enc, DogEncoder) and enc.legacy else DEFAULT_REFINE
+            refine = int(refine)
             if refine < 0:
                 raise ValueError(f"refine must be >= 0, got {refine}")
             return enc, None, refine
@@ -556,8 +560,9 @@ def fit_to_joints(
         ``"starts"`` or None: the multi-start.
     refine
         With ``init="encoder"`` or ``"window_encoder"``: L-BFGS iterations of the all-latent stage from the encoder's start
-        (default :data:`estimators.dog_encoder.DEFAULT_REFINE`); 0: the encoder's latents, decoded and
-        aligned in closed form, are the answer.
+        (default :data:`estimators.dog_encoder.DEFAULT_REFINE`, 0; :data:`~estimators.dog_encoder.REFINE_ITERATIONS`
+        for an encoder trained with the fit's residual prior, ``DogEncoder.legacy``); 0: the encoder's
+        latents, decoded and aligned in closed form, are the answer.
     options
         :class:`FitOptions`; keyword ``overrides`` replace single fields, e.g. ``free="root"``,
         ``loss="squared"``, ``starts=8``, ``rotation="full"``, ``sigma=(0.02, 0.02, 0.04)``.

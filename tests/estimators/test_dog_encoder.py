@@ -363,6 +363,10 @@ def test_ensemble_members_average_their_decoded_features(tiny_model, sim, tmp_pa
     assert all(np.allclose(both.latents[n], one.latents[n]) for n in dec.dims)
     refined = fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=2)
     assert np.isfinite(refined.joints).all()
+    first = fit_to_joints(back, sim.joints, sim.confidence, init="encoder", refine=0, encoder_members=1)
+    np.testing.assert_allclose(first.features, one.features, atol=1e-9)  # the first member alone
+    with pytest.raises(ValueError, match="encoder_members"):
+        fit_to_joints(back, sim.joints, sim.confidence, init="encoder", encoder_members=-1)
     train_dog_encoder(back, seed=2, **kw)  # a new first member drops the old ensemble
     assert dog_encoder(back).members == []
     back.save(path)
@@ -380,3 +384,25 @@ def test_ensemble_members_average_their_decoded_features(tiny_model, sim, tmp_pa
     # the members alternate the decoded-pose metric: squared, distance, squared
     assert back.info["encoder"]["pose_metric"] == "squared"
     assert [m["pose_metric"] for m in back.info["encoder"]["members"]] == ["distance", "squared"]
+
+
+def test_default_refinement_follows_how_the_encoder_was_trained(tiny_model, sim, tmp_path):
+    """The encoder alone by default (trained at residual prior 0, the default); 10 iterations beside the best
+    starts for one trained with the fit's residual prior (files of sessions 8-9), ``"all"`` of its residual."""
+    from estimators.dog_encoder import REFINE_ITERATIONS
+
+    kw = dict(hidden=(32,), draws=2, steps=60, batch=64, tune_steps=10, tune_batch=16, seed=0)
+    path = tmp_path / "d.safetensors"
+    tiny_model.save(path)
+    new = DogModel.load(path)
+    train_dog_encoder(new, **kw)
+    assert dog_encoder(new).legacy is False
+    np.testing.assert_allclose(fit_to_joints(new, sim.joints, sim.confidence, init="encoder").features,
+                               fit_to_joints(new, sim.joints, sim.confidence, init="encoder", refine=0).features)
+    old = DogModel.load(path)
+    train_dog_encoder(old, residual_prior=0.3, **kw)
+    assert dog_encoder(old).legacy is True
+    np.testing.assert_allclose(
+        fit_to_joints(old, sim.joints, sim.confidence, init="encoder").features,
+        fit_to_joints(old, sim.joints, sim.confidence, init="encoder", refine=REFINE_ITERATIONS,
+                      encoder_residual="all").features)
