@@ -147,7 +147,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="save to --out every k iterations (0: only at the end)")
     t.add_argument("--seed", type=int, default=0, help="random seed (initialisation, procedural gaits)")
     t.add_argument("--encoder", action="store_true",
-                   help="also train the dog encoder (fast fitting; see `hgplvm train-encoder`)")
+                   help="also train the dog encoder (fast fitting: 2 networks, about 35 min of one core on the 34 "
+                        "training clips; see `hgplvm train-encoder`)")
     from ..sample_cli import add_model_error_training_options
 
     add_model_error_training_options(t, int_at_least)
