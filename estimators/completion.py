@@ -147,7 +147,7 @@ def completion(model: Any) -> Completion | None:
 
 
 def _template(dm: Any) -> torch.Tensor:
-    from .dog_encoder import _training_points
+    from .encoder_samples import _training_points
 
     pts = _training_points(dm)
     return (pts - pts.mean(1, keepdim=True)).mean(0)
