@@ -406,3 +406,24 @@ def test_default_refinement_follows_how_the_encoder_was_trained(tiny_model, sim,
         fit_to_joints(old, sim.joints, sim.confidence, init="encoder").features,
         fit_to_joints(old, sim.joints, sim.confidence, init="encoder", refine=REFINE_ITERATIONS,
                       encoder_residual="all").features)
+
+
+def test_a_flat_gplvm_takes_an_encoder_too(tiny_model, sim):
+    """The flat baselines can be given the same encoder (#18's comparison): its one node in the all-latent
+    stage, so that the encoder's feature residual is decoded."""
+    from estimators.baselines import flat_model
+
+    flat = flat_model(tiny_model, 2, max_iter=5)
+    train_dog_encoder(flat, hidden=(32,), draws=2, steps=60, batch=64, tune_steps=10, tune_batch=16, seed=0)
+    res = fit_to_joints(flat, sim.joints, sim.confidence, init="encoder")
+    assert np.isfinite(res.joints).all() and res.joints.shape == sim.joints.shape
+    from estimators.decoding import TreeDecoder
+
+    dec = TreeDecoder(flat.prior, "all")  # the GP mean alone at the encoder's latent
+    with torch.no_grad():
+        means = dec.features({n: torch.as_tensor(res.latents[n], dtype=torch.float64) for n in dec.dims})
+    assert np.abs(res.features - means.numpy()).max() > 1e-6  # the residual is decoded
+    refined = fit_to_joints(flat, sim.joints, sim.confidence, init="encoder", refine=2)
+    assert np.isfinite(refined.joints).all()
+    plain = fit_to_joints(flat, sim.joints[:3], sim.confidence[:3])  # the multi-start of a flat model: unchanged
+    assert np.isfinite(plain.joints).all()
