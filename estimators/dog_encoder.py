@@ -317,13 +317,16 @@ class EncoderTrainOptions:
         joint distance, the MPJPE itself: the conditional median rather than the mean where the pose is
         ambiguous, e.g. a hidden leg).
 
+    Notes
+    -----
     ``residual=True`` is the default since session 8 and ``residual_prior=0`` since session 10, chosen on the 8
     training clips a model was trained without. Session 8 chose 0.3 for the refined fit (10 iterations beside 2
     multi-start starts: 30.9 / 29.5 / 57.4 mm all / visible / hidden leg, pooled over the frames); session 10
     scored by the protocol's mean over clips and 3 seeds and made the encoder alone the fit's default, for which
-    0 is far better: the encoder alone 31.7 / 30.7 / 50.0 at 0, 34.8 / 33.9 / 52.3 at 0.3, 36.1 / 35.1 / 53.5 at
-    1 (the multi-start: 30.9 / 29.6 / 55.1); an ensemble of a squared-error and a distance member
-    (:data:`DEFAULT_MEMBERS`) 31.1 / 30.1 / 49.2 (bench/RESULTS.md "estimators: the dog encoder", session 10).
+    prior 0 is far better: the encoder alone 31.7 / 30.7 / 50.0 at prior 0, 34.8 / 33.9 / 52.3 at prior 0.3 and
+    36.1 / 35.1 / 53.5 at prior 1, against the multi-start's 30.9 / 29.6 / 55.1; an ensemble of a squared-error
+    and a distance member, as :data:`DEFAULT_MEMBERS` says, 31.1 / 30.1 / 49.2 (bench/RESULTS.md "estimators: the
+    dog encoder", session 10).
 
     The defaults are the recipe chosen on the validation split of the training clips (bench/RESULTS.md, "the
     dog encoder": session 5's E4 network and stage 1, session 6's stage 2 online on every frame for 16000
