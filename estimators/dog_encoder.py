@@ -65,13 +65,12 @@ from .encoder_samples import (
 from .robust import irls_weight
 from .simulate import NoiseModel
 
-__all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "member_name", "DEFAULT_REFINE", "REFINE_ITERATIONS", "DEFAULT_MEMBERS", "train_dog_encoder", "dog_encoder",
-           "robust_yaw_align", "template_alignments", "pose_loss", "online_samples", "mirror_pairs", "mirror_points"]
+__all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "member_name", "DEFAULT_REFINE", "REFINE_ITERATIONS",
+           "DEFAULT_MEMBERS", "train_dog_encoder", "dog_encoder", "robust_yaw_align", "template_alignments", "pose_loss",
+           "online_samples", "mirror_pairs", "mirror_points"]
 
 #: Name of the dog encoder in a model file; further members of an ensemble are ``dog_joints_1``, ...
 ENCODER_NAME = "dog_joints"
-
-
 _KIND = "dog_joints_canonical"
 #: Refinement iterations of ``fit_to_joints(init="encoder")`` by default: 0, the encoder alone (since session
 #: 10; an encoder trained with the fit's residual prior, :attr:`DogEncoder.legacy`, keeps
@@ -140,9 +139,13 @@ class DogEncoder:
         Further networks of an ensemble (the same inputs and outputs, trained alike from other seeds:
         ``hgplvm train-encoder --add-member``); the fit averages the members' decoded features
         (:func:`estimators.encoder_fit.encoder_fit`).
+    residual_prior
+        Stage 2's residual prior of the first network where its own record lacks it (files of sessions 8-9
+        note it in the model's info only); None: unknown.
     """
 
-    def __init__(self, net: LatentEncoder, members: Sequence[LatentEncoder] = ()) -> None:
+    def __init__(self, net: LatentEncoder, members: Sequence[LatentEncoder] = (),
+                 residual_prior: float | None = None) -> None:
         if net.kind != _KIND:
             raise ValueError(f"not a dog-joints encoder (kind {net.kind!r})")
         self.net = net
@@ -151,8 +154,8 @@ class DogEncoder:
         for k, m in enumerate(members, 1):
             _check_member(net, m, member_name(k))
         self.members = list(members)
-        #: stage 2's residual prior of the (first) network, None where its file does not say (before session 8)
-        rp = net.extra.get("training", {}).get("residual_prior")
+        #: stage 2's residual prior of the (first) network, None where nothing says (before session 8)
+        rp = net.extra.get("training", {}).get("residual_prior", residual_prior)
         self.residual_prior: float | None = None if rp is None else float(rp)
 
     @property
@@ -235,11 +238,8 @@ def dog_encoder(model: Any) -> DogEncoder | None:
     members: list[LatentEncoder] = []
     while (m := get_encoder(prior, member_name(len(members) + 1))) is not None:
         members.append(m)
-    enc = DogEncoder(net, members)
-    if enc.residual_prior is None:  # files of sessions 8-9 note it in the model's info only
-        rp = (getattr(model, "info", None) or {}).get("encoder", {}).get("residual_prior")
-        enc.residual_prior = None if rp is None else float(rp)
-    return enc
+    info = (getattr(model, "info", None) or {}).get("encoder", {})  # files of sessions 8-9 note the prior here only
+    return DogEncoder(net, members, info.get("residual_prior"))
 
 
 def _attach_member(prior: Any, net: LatentEncoder, add: bool) -> int:

@@ -98,8 +98,9 @@ def _cmd_train_encoder(args: Any) -> int:
     motions = read_motions(args.clips, progress=args.progress) if args.clips else []
     if args.window and args.completion:
         raise ValueError("--window and --completion: train one at a time")
-    if args.add_member and (args.window or args.completion):
-        raise ValueError("--add-member adds a per-frame dog encoder, not a --window or --completion network")
+    if (args.add_member or args.members is not None) and (args.window or args.completion):
+        raise ValueError("--add-member and --members train per-frame dog encoders, not a --window or --completion "
+                         "network")
     if args.completion:
         from .completion import train_completion
 

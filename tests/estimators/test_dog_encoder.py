@@ -425,5 +425,5 @@ def test_a_flat_gplvm_takes_an_encoder_too(tiny_model, sim):
     assert np.abs(res.features - means.numpy()).max() > 1e-6  # the residual is decoded
     refined = fit_to_joints(flat, sim.joints, sim.confidence, init="encoder", refine=2)
     assert np.isfinite(refined.joints).all()
-    plain = fit_to_joints(flat, sim.joints[:3], sim.confidence[:3])  # the multi-start of a flat model: unchanged
+    plain = fit_to_joints(flat, sim.joints[:3], sim.confidence[:3])  # the multi-start of a flat model still fits
     assert np.isfinite(plain.joints).all()
