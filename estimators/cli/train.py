@@ -58,6 +58,21 @@ def _time_estimate(iters: int) -> Callable[[Any], None]:
     return hook
 
 
+#: What ``hgplvm train`` prints before training when it will also train the dog encoder.
+ENCODER_NOTE = ("after the tree: the dog encoder (2 networks; about 35 min of one core on the 34 training clips, "
+                "bench/RESULTS.md; --no-encoder skips it, `hgplvm train-encoder` adds it later)")
+
+
+def default_encoder(args: argparse.Namespace) -> bool:
+    """Whether ``hgplvm train`` trains the dog encoder: ``--encoder`` / ``--no-encoder`` when given, else
+    the recipe of the dog tree on motion capture (issue #18: the tree with the encoder is the best per-frame
+    fit on the validation split of the training clips), i.e. on for ``--tree dog`` with BVH clips and off
+    for other trees and for the procedural gaits (the quick toy path)."""
+    if args.encoder is not None:
+        return bool(args.encoder)
+    return args.tree == "dog" and bool(args.data)
+
+
 def run(args: argparse.Namespace) -> int:
     check_output(args.out, "--out", inputs=args.data)
     from ..dog import train_dog_model
@@ -90,6 +105,9 @@ def run(args: argparse.Namespace) -> int:
     from ..sample_cli import check_model_error_options
 
     check_model_error_options(args, motions)
+    encoder = default_encoder(args)
+    if encoder:
+        print(ENCODER_NOTE, flush=True)
     t0 = time.perf_counter()
     dm = train_dog_model(motions, tree=tree, latent_dims=args.latent_dims, num_frames=args.frames,
                          every=args.every, run=args.run, max_iter=args.iters, model_options=options, seed=args.seed,
@@ -97,10 +115,21 @@ def run(args: argparse.Namespace) -> int:
                          checkpoint_every=args.checkpoint_every or 25, progress=args.progress,
                          on_start=_time_estimate(args.iters), keep_on_interrupt=True)
     dm.info["source"] = [str(p) for p in args.data] if args.data else f"procedural gaits ({args.gaits} clips)"
-    if args.encoder and dm.info["status"] != "interrupted":  # the dog encoder, from the same clips
+    if encoder and dm.info["status"] != "interrupted":  # the dog encoder, from the same clips
         from ..dog_encoder import train_encoder_into
 
-        train_encoder_into(dm, motions, progress=args.progress)
+        t1 = time.perf_counter()
+        try:
+            train_encoder_into(dm, motions, progress=args.progress)
+        except KeyboardInterrupt:  # the trained tree (and any finished network) is kept
+            dm.save(args.out)
+            enc = dm.info.get("encoder")
+            done = 0 if enc is None else 1 + len(enc.get("members", []))
+            print(f"hgplvm train: interrupted while training the dog encoder; saved the trained tree with {done} "
+                  f"finished encoder network(s) to {args.out} (`hgplvm train-encoder` trains it later)",
+                  file=sys.stderr)
+            return 130
+        print(f"trained the dog encoder in {format_seconds(time.perf_counter() - t1)}", flush=True)
     dm.save(args.out)
     if dm.info["status"] == "interrupted":
         print(f"hgplvm train: interrupted after {dm.info['iterations']} iterations; saved the best state so far "
@@ -146,9 +175,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     t.add_argument("--checkpoint-every", type=int_at_least(0), default=0,
                    help="save to --out every k iterations (0: only at the end)")
     t.add_argument("--seed", type=int, default=0, help="random seed (initialisation, procedural gaits)")
-    t.add_argument("--encoder", action="store_true",
-                   help="also train the dog encoder (fast fitting: 2 networks, about 35 min of one core on the 34 "
-                        "training clips; see `hgplvm train-encoder`)")
+    t.add_argument("--encoder", action=argparse.BooleanOptionalAction, default=None,
+                   help="also train the dog encoder (the fast, default fit: 2 networks, about 35 min of one core on "
+                        "the 34 training clips; see `hgplvm train-encoder`). Default: on for --tree dog with BVH "
+                        "clips, off otherwise (other trees, the procedural gaits)")
     from ..sample_cli import add_model_error_training_options
 
     add_model_error_training_options(t, int_at_least)

@@ -266,6 +266,52 @@ def test_train_prints_an_estimate_and_ctrl_c_saves_the_best_state(gait_clips, tm
     assert dm.info["status"] == "interrupted" and dm.info["iterations"] == 2
 
 
+def test_train_makes_the_encoder_by_default_for_the_dog_tree_on_clips(gait_clips, tmp_path, monkeypatch, capsys):
+    """Issue #18: the dog tree on motion capture trains the encoder too (the winning recipe); other trees,
+    the procedural gaits and --no-encoder do not."""
+    from estimators.cli.train import default_encoder
+
+    p = build_parser()
+    assert default_encoder(p.parse_args(["train", "clips", "--out", "m.safetensors"]))
+    assert not default_encoder(p.parse_args(["train", "clips", "--out", "m.safetensors", "--no-encoder"]))
+    assert not default_encoder(p.parse_args(["train", "clips", "--out", "m.safetensors", "--tree", "flat"]))
+    assert not default_encoder(p.parse_args(["train", "--out", "m.safetensors"]))  # the gaits
+    assert default_encoder(p.parse_args(["train", "--out", "m.safetensors", "--encoder"]))
+    data = tmp_path / "clips"
+    data.mkdir()
+    for m in gait_clips[:3]:
+        write_bvh(data / f"{m.name}.bvh", m)
+    calls = []
+
+    def fake_train(dm, motions, **kw):  # the encoder's training itself: tests/estimators/test_dog_encoder.py
+        calls.append(len(motions))
+        dm.info["encoder"] = {"members": []}
+        return {"seconds": 0.0}
+
+    import estimators.dog_encoder
+
+    monkeypatch.setattr(estimators.dog_encoder, "train_encoder_into", fake_train)
+    out = tmp_path / "m.safetensors"
+    for extra, trained in (([], True), (["--no-encoder"], False)):
+        capsys.readouterr()
+        assert main(["train", str(data), "--out", str(out), "--frames", "30", "--iters", "1", "--latent-dims", "2",
+                     "--no-progress", "--threads", "1", "--model-error-folds", "0", *extra]) == 0
+        printed = capsys.readouterr().out
+        assert ("the dog encoder" in printed) is trained
+        assert ("encoder" in DogModel.load(out).info) is trained
+    assert calls == [3]
+
+    def interrupted(dm, motions, **kw):  # Ctrl-C during the encoder: the trained tree is saved
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(estimators.dog_encoder, "train_encoder_into", interrupted)
+    out.unlink()
+    assert main(["train", str(data), "--out", str(out), "--frames", "30", "--iters", "1", "--latent-dims", "2",
+                 "--no-progress", "--threads", "1", "--model-error-folds", "0"]) == 130
+    assert "interrupted while training the dog encoder; saved the trained tree" in capsys.readouterr().err
+    assert DogModel.load(out).prior.num_frames == 30
+
+
 def test_demo_held_out_clips_are_new_combinations_not_copies():
     """The demo's held-out frames are farther from every training frame (heading-free features) than
     frames of the same gaits under other seeds: no training pose matches them as a whole."""

@@ -120,7 +120,7 @@ def test_cli_train_fit_evaluate_demo(tmp_path, gait_clips, capsys):
     write_bvh(test / "held_out.bvh", gait_clips[5])
     model = tmp_path / "m.safetensors"
     assert main(["train", str(data), "--out", str(model), "--frames", "60", "--iters", "5", "--latent-dims",
-                 "2", "--threads", "1", "--no-progress"]) == 0
+                 "2", "--threads", "1", "--no-progress", "--no-encoder"]) == 0
     dm = DogModel.load(model)
     assert dm.kind == "hgplvm" and dm.prior.num_frames == 60
     assert main(["train", "--tree", "flat", "--latent-dims", "3", "--gaits", "3", "--gait-seconds", "1",
