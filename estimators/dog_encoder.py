@@ -316,6 +316,11 @@ class EncoderTrainOptions:
         Stage 2's per-point error: ``"squared"`` (the mean squared joint error) or ``"distance"`` (the mean
         joint distance, the MPJPE itself: the conditional median rather than the mean where the pose is
         ambiguous, e.g. a hidden leg).
+    clean_fraction
+        With ``online``: the fraction of stage 2's samples simulated without measurement noise and outliers
+        (:func:`~estimators.encoder_samples.exact_points`: the rigid transform and the occlusion kept), so
+        that the encoder also sees exact points where a detector is exact (default 0: the protocol's noise
+        only).
 
     Notes
     -----
@@ -353,6 +358,7 @@ class EncoderTrainOptions:
     residual: bool = True
     residual_prior: float = 0.0
     pose_metric: str = "squared"
+    clean_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("draws", "steps", "batch", "tune_batch", "every", "heads"):
@@ -368,6 +374,10 @@ class EncoderTrainOptions:
             raise ValueError(f"EncoderTrainOptions.pose_metric must be one of {POSE_METRICS}, got {self.pose_metric!r}")
         if not (math.isfinite(self.residual_prior) and self.residual_prior >= 0):
             raise ValueError(f"EncoderTrainOptions.residual_prior must be finite and >= 0, got {self.residual_prior!r}")
+        if not (isinstance(self.clean_fraction, (int, float)) and 0.0 <= self.clean_fraction <= 1.0):
+            raise ValueError(f"EncoderTrainOptions.clean_fraction must be in [0, 1], got {self.clean_fraction!r}")
+        if self.clean_fraction > 0 and not self.online:
+            raise ValueError("EncoderTrainOptions: clean_fraction needs online=True (stage 2 simulated per batch)")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"EncoderTrainOptions.weight_decay must be finite and >= 0, got {self.weight_decay!r}")
 
@@ -483,10 +493,11 @@ def train_dog_encoder(
                 "stage1_samples": int(own.numel()), "online": o.online, "mirror": o.mirror,
                 "tune_poses": int(Tc.shape[0] if pool is None else pool.shape[0]),
                 "steps": 0 if start is not None else o.steps, "residual": o.residual,
-                "residual_prior": o.residual_prior, "pose_metric": o.pose_metric})
+                "residual_prior": o.residual_prior, "pose_metric": o.pose_metric,
+                "clean_fraction": o.clean_fraction})
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses", "heads",
                                                  "fit_targets", "online", "mirror", "tune_poses", "residual",
-                                                 "residual_prior", "pose_metric")}
+                                                 "residual_prior", "pose_metric", "clean_fraction")}
     if attach:
         rec["member"] = _attach_member(prior, net, add_member)
     return enc, rec
@@ -548,7 +559,7 @@ def _stage_two(dm: Any, enc: DogEncoder, o: EncoderTrainOptions, names: list[str
         pairs = mirror_pairs(sk.names, sk.end_site_parents) if o.mirror else None
 
         def tune_sample(g: np.random.Generator, b: int):
-            return online_samples(dm, enc, pool[g.integers(0, pool.shape[0], b)], noise, g, pairs)
+            return online_samples(dm, enc, pool[g.integers(0, pool.shape[0], b)], noise, g, pairs, o.clean_fraction)
 
     tune = train_encoder(enc.net, tune_sample, steps=o.tune_steps, batch=o.tune_batch, lr=o.tune_lr, seed=rng,
                          normalise=False, loss=pose_loss(dm, names, int(Tc.shape[1]), u.float(), o.residual_prior,
@@ -664,7 +675,7 @@ def train_encoder_into(dm: Any, motions: Sequence[Any] = (), *, every: int = 10,
         total += rec["seconds"]
         info = {key: rec[key] for key in ("seconds", "fit_seconds", "samples", "poses", "hidden", "draws", "steps",
                                           "tune_steps", "heads", "fit_targets", "online", "mirror", "tune_poses",
-                                          "residual", "residual_prior", "pose_metric")}
+                                          "residual", "residual_prior", "pose_metric", "clean_fraction")}
         info["torch_threads"] = torch.get_num_threads()
         info["seed"] = seed + k
         if add:

@@ -51,6 +51,9 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--pose-metric", choices=("squared", "distance"), default="squared",
                    help="stage 2's per-point error: the mean squared joint error (default) or the mean joint "
                         "distance (the MPJPE)")
+    p.add_argument("--clean-fraction", type=float, default=0.0,
+                   help="with --online: the fraction of the decoded-pose stage's samples without measurement noise "
+                        "and outliers (exact points where seen; default 0)")
     p.add_argument("--window", action="store_true",
                    help="train the window encoder (estimators.window_encoder: the frames around each one, for "
                         "whole clips) from the model's per-frame encoder instead; needs --clips")
@@ -137,7 +140,8 @@ def _cmd_train_encoder(args: Any) -> int:
                              tune_batch=args.tune_batch, online=args.online, tune_every=args.tune_every,
                              mirror=args.mirror, weight_decay=args.weight_decay, residual=args.residual,
                              residual_prior=0.0 if args.residual_prior is None else args.residual_prior,
-                             pose_metric=args.pose_metric, add_member=args.add_member,
+                             pose_metric=args.pose_metric, clean_fraction=args.clean_fraction,
+                             add_member=args.add_member,
                              members=args.members if args.members is not None else (1 if args.add_member else
                                                                                     DEFAULT_MEMBERS),
                              alternate=args.alternate_metrics)

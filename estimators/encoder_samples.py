@@ -6,6 +6,7 @@ mirrored left-right (:func:`mirror_points`)."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -18,7 +19,7 @@ from .weights import fitting_weights
 if TYPE_CHECKING:
     from .dog_encoder import DogEncoder
 
-__all__ = ["online_samples", "mirror_pairs", "mirror_points"]
+__all__ = ["online_samples", "exact_points", "mirror_pairs", "mirror_points"]
 
 
 def _training_points(dm: Any) -> torch.Tensor:
@@ -60,13 +61,21 @@ def _simulate_samples(dm: Any, pts: np.ndarray, draws: int, noise: NoiseModel, r
     return X, fitting_weights(X, sk, np.concatenate(Cs)), np.concatenate(idx), np.concatenate(Gs)  # row-wise
 
 
+def exact_points(noise: NoiseModel) -> NoiseModel:
+    """``noise`` without the measurement noise and the outliers (the rigid transform and the occlusion kept):
+    the points a perfect detector gives where it sees."""
+    return replace(noise, sigma_xy=0.0, sigma_z=0.0, outlier_rate=0.0)
+
+
 def online_samples(dm: Any, enc: DogEncoder, poses: np.ndarray, noise: NoiseModel | str, rng: np.random.Generator,
-                   mirror: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                   mirror: np.ndarray | None = None, clean_fraction: float = 0.0
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One fresh batch of stage-2 samples: poses (B, P, 3) (world, metres) through the simulated network
     (one draw each, as :func:`train_dog_encoder`'s pre-drawn samples) and canonicalised. With ``mirror`` (the
-    permutation of :func:`mirror_pairs`) a random half is mirrored first (:func:`mirror_points`). Returns the
-    encoder's values (B, 3P) and mask (B, 3P) (float32, bool) and the true joints in the canonical frame
-    (B, P, 3)."""
+    permutation of :func:`mirror_pairs`) a random half is mirrored first (:func:`mirror_points`). A random
+    ``clean_fraction`` of the poses go through :func:`exact_points` of ``noise`` instead (the batch's first
+    rows). Returns the encoder's values (B, 3P) and mask (B, 3P) (float32, bool) and the true joints in the
+    canonical frame (B, P, 3)."""
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (enc.num_points, 3):
         raise ValueError(f"poses must be (B, {enc.num_points}, 3), got {poses.shape}")
@@ -74,7 +83,14 @@ def online_samples(dm: Any, enc: DogEncoder, poses: np.ndarray, noise: NoiseMode
         flip = rng.random(poses.shape[0]) < 0.5
         poses = poses.copy()
         poses[flip] = mirror_points(poses[flip], mirror)
-    X, W, _, G = _simulate_samples(dm, poses, 1, _noise_model(noise), rng)
+    model = _noise_model(noise)
+    if not 0.0 <= clean_fraction <= 1.0:
+        raise ValueError(f"clean_fraction must be in [0, 1], got {clean_fraction!r}")
+    k = int(rng.binomial(poses.shape[0], clean_fraction)) if clean_fraction > 0 else 0
+    parts = [_simulate_samples(dm, poses[:k], 1, exact_points(model), rng)] if k else []
+    if k < poses.shape[0]:
+        parts.append(_simulate_samples(dm, poses[k:], 1, model, rng))
+    X, W, G = (np.concatenate([p[i] for p in parts]) for i in (0, 1, 3))
     return _canonical_samples(enc, X, W, G, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
 
 

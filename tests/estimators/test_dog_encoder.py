@@ -233,6 +233,31 @@ def test_online_samples_are_fresh_draws_with_the_protocols_masks(encoded, test_t
         online_samples(dm, enc, poses[:, :21], "default", g)
 
 
+def test_clean_fraction_gives_exact_points_where_seen(encoded, test_truth):
+    from estimators.dog_encoder import EncoderTrainOptions, online_samples
+
+    _, dm, enc, _ = encoded
+    poses = np.concatenate([test_truth, test_truth])
+    B = poses.shape[0]
+    g = np.random.default_rng(1)
+
+    def errors(frac):
+        x, m, t = online_samples(dm, enc, poses, "default", g, clean_fraction=frac)
+        pts = m.reshape(B, 27, 3)[..., 0]
+        return (x.reshape(B, 27, 3) - t).norm(dim=-1), pts
+
+    err, seen = errors(1.0)  # exact where seen (float32), the protocol's legs still hidden
+    assert float(err[seen].max()) < 1e-4 and not seen.all()
+    err, seen = errors(0.5)  # about half the frames exact, the others noisy
+    exact = ((err < 1e-4) | ~seen).all(1).float().mean()
+    assert 0.3 < float(exact) < 0.7
+    with pytest.raises(ValueError, match="clean_fraction"):
+        online_samples(dm, enc, poses, "default", g, clean_fraction=1.5)
+    for bad in (dict(clean_fraction=-0.1), dict(clean_fraction=float("nan")), dict(clean_fraction=0.5, online=False)):
+        with pytest.raises(ValueError, match="clean_fraction"):
+            EncoderTrainOptions(**bad)
+
+
 def test_mirror_swaps_left_and_right_and_keeps_the_bones(encoded, test_truth):
     from estimators.dog_encoder import mirror_pairs, mirror_points
 
