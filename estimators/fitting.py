@@ -198,7 +198,7 @@ def _encoder_option(model: Any, init: Any, refine: int | None) -> tuple[Any, Fit
             enc = dog_encoder(model) if init == "encoder" else window_encoder(model)
             if enc is None and init == "encoder":
                 raise ValueError("init='encoder' needs a model file with a dog encoder: add one with "
-                                 "`hgplvm train-encoder MODEL` (or train with `hgplvm train --encoder`)")
+                                 "`hgplvm train-encoder MODEL` (`hgplvm train` on BVH clips trains one unless --no-encoder)")
             if enc is None:
                 raise ValueError("init='window_encoder' needs a model file with a window encoder: add one with "
                                  "`hgplvm train-encoder MODEL --window --clips CLIPS`")

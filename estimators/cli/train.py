@@ -66,11 +66,12 @@ ENCODER_NOTE = ("after the tree: the dog encoder (2 networks; about 35 min of on
 def default_encoder(args: argparse.Namespace) -> bool:
     """Whether ``hgplvm train`` trains the dog encoder: ``--encoder`` / ``--no-encoder`` when given, else
     the recipe of the dog tree on motion capture (issue #18: the tree with the encoder is the best per-frame
-    fit on the validation split of the training clips), i.e. on for ``--tree dog`` with BVH clips and off
-    for other trees and for the procedural gaits (the quick toy path)."""
+    fit on the validation split of the training clips), i.e. on for ``--tree dog`` (and ``--tree flat``, so
+    that a flat baseline is trained the same way) with BVH clips, off for a JSON tree spec and for the
+    procedural gaits (the quick toy path)."""
     if args.encoder is not None:
         return bool(args.encoder)
-    return args.tree == "dog" and bool(args.data)
+    return args.tree in ("dog", "flat") and bool(args.data)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -177,8 +178,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0, help="random seed (initialisation, procedural gaits)")
     t.add_argument("--encoder", action=argparse.BooleanOptionalAction, default=None,
                    help="also train the dog encoder (the fast, default fit: 2 networks, about 35 min of one core on "
-                        "the 34 training clips; see `hgplvm train-encoder`). Default: on for --tree dog with BVH "
-                        "clips, off otherwise (other trees, the procedural gaits)")
+                        "the 34 training clips; see `hgplvm train-encoder`). Default: on for --tree dog or flat "
+                        "with BVH clips, off otherwise (a JSON tree, the procedural gaits)")
     from ..sample_cli import add_model_error_training_options
 
     add_model_error_training_options(t, int_at_least)

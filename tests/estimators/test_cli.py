@@ -267,14 +267,15 @@ def test_train_prints_an_estimate_and_ctrl_c_saves_the_best_state(gait_clips, tm
 
 
 def test_train_makes_the_encoder_by_default_for_the_dog_tree_on_clips(gait_clips, tmp_path, monkeypatch, capsys):
-    """Issue #18: the dog tree on motion capture trains the encoder too (the winning recipe); other trees,
-    the procedural gaits and --no-encoder do not."""
+    """Issue #18: the dog (or flat) tree on motion capture trains the encoder too (the winning recipe); a
+    JSON tree, the procedural gaits and --no-encoder do not."""
     from estimators.cli.train import default_encoder
 
     p = build_parser()
     assert default_encoder(p.parse_args(["train", "clips", "--out", "m.safetensors"]))
     assert not default_encoder(p.parse_args(["train", "clips", "--out", "m.safetensors", "--no-encoder"]))
-    assert not default_encoder(p.parse_args(["train", "clips", "--out", "m.safetensors", "--tree", "flat"]))
+    assert default_encoder(p.parse_args(["train", "clips", "--out", "m.safetensors", "--tree", "flat"]))
+    assert not default_encoder(p.parse_args(["train", "clips", "--out", "m.safetensors", "--tree", '{"nodes": []}']))
     assert not default_encoder(p.parse_args(["train", "--out", "m.safetensors"]))  # the gaits
     assert default_encoder(p.parse_args(["train", "--out", "m.safetensors", "--encoder"]))
     data = tmp_path / "clips"
