@@ -104,6 +104,10 @@ class FitOptions:
         clip jointly with them (:mod:`estimators.sequence`; ``sequence_options``: a mapping of
         :class:`~estimators.sequence.SequenceOptions` fields); False: the smoothing above.
         ``estimate_shape``, ``shape_rounds``: fit the bone lengths with the shape model.
+        ``temporal_filter``: the answer averaged over time, a Gaussian kernel of this standard deviation in
+        frames over the rows (consecutive frames of one clip; :mod:`estimators.temporal_filter`): features,
+        latents, rigid transforms and the combined pose (rotations projected back onto SO(3)); the
+        objective stays the unfiltered fit's. 0: off (the default).
     """
 
     free: str = "all"
@@ -150,6 +154,7 @@ class FitOptions:
     sequence_options: Any = None
     estimate_shape: bool = False
     shape_rounds: int = 2
+    temporal_filter: float = 0.0
     dtype: str = "float64"
     gp_dtype: str = "float32"
     chunk: int = 4096

@@ -503,6 +503,20 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
             Rl, root_cam = fits.combined.local_rotations, fits.combined.root
             cam = fitter.body.points_of_pose(Rl, root_cam)
         lat = dec.all_latents(best.latents)
+        if fitter.opt.temporal_filter > 0 and frames.numel() > 1:  # estimators.temporal_filter
+            from .temporal_filter import filter_over_time as filt
+            from .temporal_filter import project_rotations
+
+            T, s = X.shape[0], float(fitter.opt.temporal_filter)
+            Y, t, lat = filt(Y, frames, T, s), filt(t, frames, T, s), {k: filt(v, frames, T, s) for k, v in lat.items()}
+            R = project_rotations(filt(R, frames, T, s))
+            Rm, root = fitter.body.pose(Y)
+            map_cam = cam = fitter.body.points_of_pose(Rm, root) @ R.transpose(-1, -2) + t[:, None]
+            Rl = torch.cat([(R @ Rm[:, 0])[:, None], Rm[:, 1:]], dim=1)
+            root_cam = (R @ root[..., None])[..., 0] + t
+            if fits.combined is not None:
+                Rl, root_cam = project_rotations(filt(Rl, frames, T, s)), filt(root_cam, frames, T, s)
+                cam = fitter.body.points_of_pose(Rl, root_cam)
     src = _nearest_fitted(frames.numpy(), X.shape[0])
 
     def take(a: torch.Tensor) -> np.ndarray:

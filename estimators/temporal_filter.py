@@ -1,0 +1,56 @@
+"""A fit's answer filtered over time: a Gaussian kernel over the consecutive frames of a clip.
+
+The per-frame fits of a clip (the encoder's above all: one network pass per frame) are independent draws
+around the true motion: the keypoints' noise moves each one a little, in no consistent direction from frame
+to frame. Averaging each frame with its neighbours, weighted by a Gaussian of the frame distance, removes much
+of that jitter at almost no cost (bench/RESULTS.md, "estimators: the dog encoder", session 11).
+:func:`filter_over_time` is the masked kernel (frames without a fit, e.g. flagged ones, do not count) and
+:func:`project_rotations` brings averaged rotation matrices back onto SO(3) (the chordal mean), so that the
+filtered answer is again a valid pose of the skeleton. Used by :func:`estimators.fitting.fit_to_joints` with
+``FitOptions.temporal_filter`` > 0 (its standard deviation, in frames).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["filter_over_time", "project_rotations", "TRUNCATE"]
+
+#: The kernel is cut at this many standard deviations.
+TRUNCATE = 4.0
+
+
+def filter_over_time(values: torch.Tensor, frames: torch.Tensor, num_frames: int, sigma: float) -> torch.Tensor:
+    """``values`` (B, ...) of the frames ``frames`` (B,) (distinct, increasing indices in ``[0, num_frames)``)
+    averaged with a Gaussian kernel of ``sigma`` frames over the frames present: each output row is
+    ``sum_j k(t_i - t_j) v_j / sum_j k(t_i - t_j)`` over the given frames ``j`` within ``TRUNCATE * sigma``.
+    ``sigma`` 0 returns ``values``."""
+    if not (math.isfinite(sigma) and sigma >= 0):
+        raise ValueError(f"sigma must be a finite number >= 0, got {sigma!r}")
+    B = values.shape[0]
+    if frames.shape != (B,):
+        raise ValueError(f"frames must be ({B},), got {tuple(frames.shape)}")
+    if sigma == 0 or B < 2:
+        return values
+    half = max(1, int(math.ceil(TRUNCATE * sigma)))
+    k = torch.exp(-0.5 * (torch.arange(-half, half + 1, dtype=values.dtype) / sigma) ** 2)
+    flat = values.reshape(B, -1)
+    full = values.new_zeros(num_frames, flat.shape[1] + 1)
+    full[frames, :-1] = flat
+    full[frames, -1] = 1.0  # the mask: the denominator
+    out = torch.nn.functional.conv1d(full.T[:, None], k.flip(0)[None, None], padding=half)[:, 0].T
+    out = out[frames]
+    return (out[:, :-1] / out[:, -1:]).reshape(values.shape)
+
+
+def project_rotations(M: torch.Tensor) -> torch.Tensor:
+    """The nearest rotations (..., 3, 3) to the matrices ``M`` (Frobenius norm: ``U V^T`` of the SVD with the
+    sign of the last singular direction fixed so that the determinant is +1)."""
+    U, _, Vh = torch.linalg.svd(M)
+    d = torch.sign(torch.linalg.det(U @ Vh))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    D = torch.ones(*M.shape[:-2], 3, dtype=M.dtype)
+    D[..., 2] = d
+    return (U * D[..., None, :]) @ Vh
