@@ -316,7 +316,8 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
             out.append(Method("nn", lib, {**fo, "free": "none"}, f"nearest of {lib.prior.num_frames} training poses"))
         else:
             raise ValueError(f"unknown method {n!r}; choose from raw, hgplvm, hgplvm_smooth, hgplvm_dynamics, "
-                             "hgplvm_whole, hgplvm_whole_encoder, hgplvm_hidden, encoder, encoder_refine, window_encoder, "
+                             "hgplvm_whole, hgplvm_whole_encoder, hgplvm_hidden, encoder, encoder_refine, encoder_filter, "
+                             "window_encoder, window_encoder_filter, "
                              "hgplvm_window, hgplvm_complete, flat_dynamics, pca, nn")
     return out
 
@@ -339,6 +340,13 @@ def _encoder_method(n: str, base: DogModel, fo: dict[str, Any], so: dict[str, An
     if n == "window_encoder":
         return Method(n, base, {**fo, "init": "window_encoder", "refine": 0},
                       "the window encoder alone (the frames around each one)")
+    if n in ("encoder_filter", "window_encoder_filter"):
+        from .temporal_filter import DEFAULT_SIGMA
+
+        init = n[:-len("_filter")]
+        return Method(n, base, {"temporal_filter": DEFAULT_SIGMA, **fo, "init": init, "refine": 0},
+                      f"the {init.replace('_', ' ')} alone, its answer filtered over time (temporal_filter "
+                      f"{fo.get('temporal_filter', DEFAULT_SIGMA):g} frames)")
     if n == "hgplvm_window":
         from .window_encoder import WindowEncoderTargets
 

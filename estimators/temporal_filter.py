@@ -16,10 +16,14 @@ import math
 
 import torch
 
-__all__ = ["filter_over_time", "project_rotations", "TRUNCATE"]
+__all__ = ["filter_over_time", "project_rotations", "TRUNCATE", "DEFAULT_SIGMA"]
 
 #: The kernel is cut at this many standard deviations.
 TRUNCATE = 4.0
+#: The standard deviation (frames at 30 fps) of the sequence protocol's filtered encoder methods
+#: (``encoder_filter``, ``window_encoder_filter``), chosen on the held-out windows of 8 training clips
+#: (bench/RESULTS.md, "estimators: the dog encoder", session 11).
+DEFAULT_SIGMA = 1.5
 
 
 def filter_over_time(values: torch.Tensor, frames: torch.Tensor, num_frames: int, sigma: float) -> torch.Tensor:
