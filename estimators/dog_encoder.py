@@ -317,10 +317,9 @@ class EncoderTrainOptions:
         joint distance, the MPJPE itself: the conditional median rather than the mean where the pose is
         ambiguous, e.g. a hidden leg).
     clean_fraction
-        With ``online``: the fraction of stage 2's samples simulated without measurement noise and outliers
+        With ``online`` (unused without it): the fraction of stage 2's samples simulated without measurement noise and outliers
         (:func:`~estimators.encoder_samples.exact_points`: the rigid transform and the occlusion kept), so
-        that the encoder also sees exact points where a detector is exact (default 0: the protocol's noise
-        only).
+        that the encoder also sees exact points where a detector is exact (default 0.25, session 11).
 
     Notes
     -----
@@ -331,7 +330,9 @@ class EncoderTrainOptions:
     prior 0 is far better: the encoder alone 31.7 / 30.7 / 50.0 at prior 0, 34.8 / 33.9 / 52.3 at prior 0.3 and
     36.1 / 35.1 / 53.5 at prior 1, against the multi-start's 30.9 / 29.6 / 55.1; an ensemble of a squared-error
     and a distance member, as :data:`DEFAULT_MEMBERS` says, 31.1 / 30.1 / 49.2 (bench/RESULTS.md "estimators: the
-    dog encoder", session 10).
+    dog encoder", session 10). ``clean_fraction=0.25`` since session 11 (the same split, one network, prior 0): the
+    protocol's noise 31.8 / 30.8 / 49.3 against 31.7 / 30.7 / 50.0 without, exact points with a leg hidden in
+    every frame 22.5 / 19.4 / 37.7 against 23.5 / 20.3 / 39.3.
 
     The defaults are the recipe chosen on the validation split of the training clips (bench/RESULTS.md, "the
     dog encoder": session 5's E4 network and stage 1, session 6's stage 2 online on every frame for 16000
@@ -358,7 +359,7 @@ class EncoderTrainOptions:
     residual: bool = True
     residual_prior: float = 0.0
     pose_metric: str = "squared"
-    clean_fraction: float = 0.0
+    clean_fraction: float = 0.25
 
     def __post_init__(self) -> None:
         for name in ("draws", "steps", "batch", "tune_batch", "every", "heads"):
@@ -376,8 +377,6 @@ class EncoderTrainOptions:
             raise ValueError(f"EncoderTrainOptions.residual_prior must be finite and >= 0, got {self.residual_prior!r}")
         if not (isinstance(self.clean_fraction, (int, float)) and 0.0 <= self.clean_fraction <= 1.0):
             raise ValueError(f"EncoderTrainOptions.clean_fraction must be in [0, 1], got {self.clean_fraction!r}")
-        if self.clean_fraction > 0 and not self.online:
-            raise ValueError("EncoderTrainOptions: clean_fraction needs online=True (stage 2 simulated per batch)")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"EncoderTrainOptions.weight_decay must be finite and >= 0, got {self.weight_decay!r}")
 

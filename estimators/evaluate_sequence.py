@@ -317,6 +317,7 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
         else:
             raise ValueError(f"unknown method {n!r}; choose from raw, hgplvm, hgplvm_smooth, hgplvm_dynamics, "
                              "hgplvm_whole, hgplvm_whole_encoder, hgplvm_hidden, encoder, encoder_refine, encoder_filter, "
+                             "encoder_complete_filter, "
                              "window_encoder, window_encoder_filter, "
                              "hgplvm_window, hgplvm_complete, flat_dynamics, pca, nn")
     return out
@@ -340,13 +341,14 @@ def _encoder_method(n: str, base: DogModel, fo: dict[str, Any], so: dict[str, An
     if n == "window_encoder":
         return Method(n, base, {**fo, "init": "window_encoder", "refine": 0},
                       "the window encoder alone (the frames around each one)")
-    if n in ("encoder_filter", "window_encoder_filter"):
+    if n in ("encoder_filter", "window_encoder_filter", "encoder_complete_filter"):
         from .temporal_filter import DEFAULT_SIGMA
 
-        init = n[:-len("_filter")]
-        return Method(n, base, {"temporal_filter": DEFAULT_SIGMA, **fo, "init": init, "refine": 0},
-                      f"the {init.replace('_', ' ')} alone, its answer filtered over time (temporal_filter "
-                      f"{fo.get('temporal_filter', DEFAULT_SIGMA):g} frames)")
+        init = "window_encoder" if n.startswith("window") else "encoder"
+        extra = {"completion": 1.0} if "complete" in n else {}
+        return Method(n, base, {"temporal_filter": DEFAULT_SIGMA, **extra, **fo, "init": init, "refine": 0},
+                      f"the {init.replace('_', ' ')} alone{', missing points from the completion network' if extra else ''}"
+                      f", its answer filtered over time (temporal_filter {fo.get('temporal_filter', DEFAULT_SIGMA):g} frames)")
     if n == "hgplvm_window":
         from .window_encoder import WindowEncoderTargets
 

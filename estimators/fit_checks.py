@@ -145,7 +145,7 @@ def _check_option_numbers(opt: FitOptions) -> None:
     for name, low, strict in (("loss_scale", 0, True), ("prior_weight", 0, False), ("smoothness", 0, False),
                               ("temperature", 0, True), ("variance_floor", 0, False), ("tol", 0, False),
                               ("residual", 0, True), ("w2_scale", 0, False), ("adaptive_sigma", 0, False),
-                              ("temporal_filter", 0, False)):
+                              ("temporal_filter", 0, False), ("completion", 0, False)):
         v = getattr(opt, name)
         if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not np.isfinite(v) or (
                 v <= low if strict else v < low):

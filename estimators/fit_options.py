@@ -107,7 +107,11 @@ class FitOptions:
         ``temporal_filter``: the answer averaged over time, a Gaussian kernel of this standard deviation in
         frames over the rows (consecutive frames of one clip; :mod:`estimators.temporal_filter`): features,
         latents, rigid transforms and the combined pose (rotations projected back onto SO(3)); the
-        objective stays the unfiltered fit's. 0: off (the default).
+        objective stays the unfiltered fit's. 0: off (the default). ``completion``: > 0: the rows are
+        consecutive frames of one clip at the model's completion network's frame rate, and every missing
+        point is first filled by that network (:func:`estimators.completion.complete_clip`) at this
+        confidence; the per-frame paths only (the whole-clip fit has ``SequenceOptions.completion``).
+        With ``init="encoder"`` and ``temporal_filter`` the fast path for footage.
     """
 
     free: str = "all"
@@ -155,6 +159,7 @@ class FitOptions:
     estimate_shape: bool = False
     shape_rounds: int = 2
     temporal_filter: float = 0.0
+    completion: float = 0.0
     dtype: str = "float64"
     gp_dtype: str = "float32"
     chunk: int = 4096

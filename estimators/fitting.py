@@ -616,6 +616,15 @@ def fit_to_joints(
     sk_base = _check_skeleton(model.skeleton, skeleton)
     sk = sk_base
     X, C = _check_input(joints, confidence, sk)
+    if opt.completion > 0:  # the rows are a clip's frames: its missing points from the completion network
+        from .completion import complete_clip, completion
+
+        if opt.sequence:
+            raise ValueError("FitOptions.completion fills the per-frame fit's input; the whole-clip fit (sequence=True) "
+                             "takes sequence_options completion")
+        comp = completion(model)
+        fps = comp.fps if comp is not None else 30.0
+        X, C, filled = complete_clip(model, X, C, opt.completion, opt, fps)
     W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
     visible = (W > 0).sum(-1)
     flagged = visible < opt.min_visible
@@ -637,7 +646,7 @@ def fit_to_joints(
         W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
     fitter = Fitter(model, X, W, sk, opt)
     frames = torch.as_tensor(np.flatnonzero(~flagged))
-    timings: dict[str, float] = {}
+    timings: dict[str, float] = {"completed_points": float(filled)} if opt.completion > 0 else {}
     stages = _stages(model, opt, last_only=encoder is not None)
     if encoder is not None:
         from .encoder_fit import encoder_fit

@@ -253,7 +253,7 @@ def test_clean_fraction_gives_exact_points_where_seen(encoded, test_truth):
     assert 0.3 < float(exact) < 0.7
     with pytest.raises(ValueError, match="clean_fraction"):
         online_samples(dm, enc, poses, "default", g, clean_fraction=1.5)
-    for bad in (dict(clean_fraction=-0.1), dict(clean_fraction=float("nan")), dict(clean_fraction=0.5, online=False)):
+    for bad in (dict(clean_fraction=-0.1), dict(clean_fraction=float("nan")), dict(clean_fraction=1.5)):
         with pytest.raises(ValueError, match="clean_fraction"):
             EncoderTrainOptions(**bad)
 

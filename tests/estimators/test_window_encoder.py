@@ -208,6 +208,22 @@ def test_completion_is_saved_and_fills_only_the_missing_points(completed, clip_s
     assert np.isnan(X3[5, 2:]).all() and np.isfinite(X3[6]).all()
 
 
+def test_per_frame_fit_with_completion_fills_the_input_first(completed, clip_sim, tiny_model):
+    _, dm, _, _ = completed
+    X, C = clip_sim.joints, clip_sim.confidence
+    kw = dict(starts=1, hypotheses=1, fine_iter=2, candidates=4)
+    plain = fit_to_joints(dm, X, C, **kw)
+    comp = fit_to_joints(dm, X, C, completion=1.0, **kw)
+    miss = ~np.isfinite(X).all(-1)
+    assert comp.timings["completed_points"] == miss.sum() > 0 and "completed_points" not in plain.timings
+    assert np.isfinite(comp.joints).all() and not np.allclose(plain.joints, comp.joints)
+    assert (comp.weights[miss] > 0).all()  # the filled points are fitted as seen ones
+    with pytest.raises(ValueError, match="completion network"):
+        fit_to_joints(tiny_model, X, C, completion=1.0, **kw)
+    with pytest.raises(ValueError, match="sequence_options completion"):
+        fit_to_joints(dm, X, C, completion=1.0, sequence=True, dynamics=False, **kw)
+
+
 def test_whole_clip_fit_with_completion(completed, clip_sim, tiny_model):
     _, dm, _, _ = completed
     X, C = clip_sim.joints, clip_sim.confidence
