@@ -149,15 +149,17 @@ def run(args: argparse.Namespace) -> int:
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     """Add ``hgplvm train`` to the subparsers ``sub``."""
     t = add_command(sub, "train", "train a motion prior on BVH clips or the procedural gaits",
-                    epilog="Training time grows with the cube of --frames: the defaults (2000 frames, 300 iterations) "
-                           "take about half an hour on one core; an estimate is printed before training starts. "
-                           "Ctrl-C saves the best state so far to --out.")
+                    epilog="Training time grows with the cube of --frames: the defaults (2000 frames, 105 iterations) "
+                           "take about 15 minutes on one core, and the dog encoder that follows on BVH clips about 35 "
+                           "more; an estimate is printed before training starts. Ctrl-C saves the best state so far "
+                           "to --out.")
     t.add_argument("data", nargs="*", help="BVH files or folders (none: the built-in procedural gaits)")
     t.add_argument("--out", required=True, help="model file to write (.safetensors)")
     t.add_argument("--tree", type=tree_arg, default="dog",
                    help="'dog' (9 nodes), 'flat' (one node) or a JSON tree spec (file or text)")
     t.add_argument("--latent-dims", type=latent_dims_arg, default=3, help="q of every node, or name=q,...")
-    t.add_argument("--iters", type=int_at_least(0), default=300, help="L-BFGS iterations")
+    t.add_argument("--iters", type=int_at_least(0), default=105,
+                   help="L-BFGS iterations (105: the dog models of every figure in bench/RESULTS.md)")
     t.add_argument("--frames", type=int_at_least(1), default=2000, help="training frames spread evenly over the clips")
     t.add_argument("--every", type=int_at_least(1), default=None,
                    help="instead of --frames: every k-th frame of each clip")

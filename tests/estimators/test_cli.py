@@ -39,7 +39,7 @@ def test_every_option_has_help_and_defaults_are_shown(capsys):
         main(["train", "--help"])
     assert e.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert "L-BFGS iterations (default: 300)" in text and "(default: 2000)" in text
+    assert "bench/RESULTS.md) (default: 105)" in text and "(default: 2000)" in text
 
 
 def test_version_and_all_commands_on_a_bad_command(capsys):
