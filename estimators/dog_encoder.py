@@ -492,8 +492,7 @@ def train_dog_encoder(
                 "stage1_samples": int(own.numel()), "online": o.online, "mirror": o.mirror,
                 "tune_poses": int(Tc.shape[0] if pool is None else pool.shape[0]),
                 "steps": 0 if start is not None else o.steps, "residual": o.residual,
-                "residual_prior": o.residual_prior, "pose_metric": o.pose_metric,
-                "clean_fraction": o.clean_fraction})
+                "residual_prior": o.residual_prior, "pose_metric": o.pose_metric, "clean_fraction": o.clean_fraction})
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "tune_steps", "samples", "poses", "heads",
                                                  "fit_targets", "online", "mirror", "tune_poses", "residual",
                                                  "residual_prior", "pose_metric", "clean_fraction")}

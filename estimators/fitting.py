@@ -537,6 +537,20 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
 
 
 # ---------------------------------------------------------------------------------------------- driver
+def _completed_input(model: DogModel, X: np.ndarray, C: np.ndarray, opt: FitOptions) -> tuple[np.ndarray, np.ndarray, int]:
+    """With ``opt.completion`` > 0 the rows are a clip's frames: its missing points from the model's completion
+    network at that confidence (:func:`estimators.completion.complete_clip`); else the input unchanged."""
+    if opt.completion <= 0:
+        return X, C, 0
+    from .completion import complete_clip, completion
+
+    if opt.sequence:
+        raise ValueError("FitOptions.completion fills the per-frame fit's input; the whole-clip fit (sequence=True) "
+                         "takes sequence_options completion")
+    comp = completion(model)
+    return complete_clip(model, X, C, opt.completion, opt, comp.fps if comp is not None else 30.0)
+
+
 def fit_to_joints(
     model: DogModel | str | os.PathLike[str],
     joints: Any,
@@ -616,15 +630,7 @@ def fit_to_joints(
     sk_base = _check_skeleton(model.skeleton, skeleton)
     sk = sk_base
     X, C = _check_input(joints, confidence, sk)
-    if opt.completion > 0:  # the rows are a clip's frames: its missing points from the completion network
-        from .completion import complete_clip, completion
-
-        if opt.sequence:
-            raise ValueError("FitOptions.completion fills the per-frame fit's input; the whole-clip fit (sequence=True) "
-                             "takes sequence_options completion")
-        comp = completion(model)
-        fps = comp.fps if comp is not None else 30.0
-        X, C, filled = complete_clip(model, X, C, opt.completion, opt, fps)
+    X, C, filled = _completed_input(model, X, C, opt)
     W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
     visible = (W > 0).sum(-1)
     flagged = visible < opt.min_visible
