@@ -537,7 +537,8 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
 
 
 # ---------------------------------------------------------------------------------------------- driver
-def _completed_input(model: DogModel, X: np.ndarray, C: np.ndarray, opt: FitOptions) -> tuple[np.ndarray, np.ndarray, int]:
+def _completed_input(model: DogModel, X: np.ndarray, C: np.ndarray | None, opt: FitOptions
+                     ) -> tuple[np.ndarray, np.ndarray | None, int]:
     """With ``opt.completion`` > 0 the rows are a clip's frames: its missing points from the model's completion
     network at that confidence (:func:`estimators.completion.complete_clip`); else the input unchanged."""
     if opt.completion <= 0:
