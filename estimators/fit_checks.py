@@ -135,10 +135,12 @@ def _check_option_numbers(opt: FitOptions) -> None:
     for name, low in (("starts", 1), ("candidates", 1), ("hypotheses", 1), ("history", 1), ("chunk", 1),
                       ("min_visible", 1), ("prune_iter", 0), ("coarse_iter", 0), ("fine_iter", 0),
                       ("smooth_iter", 0), ("shape_rounds", 0), ("encoder_starts", 0), ("adaptive_iter", 0),
-                      ("adaptive_axes_iter", 0)):
+                      ("adaptive_axes_iter", 0), ("input_median", 0)):
         v = getattr(opt, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
             raise ValueError(f"fit option {name} must be an integer >= {low}, got {v!r}")
+    if opt.input_median > 1 and opt.input_median % 2 == 0:
+        raise ValueError(f"fit option input_median must be 0, 1 or an odd number of frames, got {opt.input_median}")
     sig = np.asarray(opt.sigma, dtype=np.float64) if not isinstance(opt.sigma, str) else np.array(np.nan)
     if sig.shape not in ((), (1,), (3,)) or not (np.isfinite(sig).all() and (sig > 0).all()):
         raise ValueError(f"fit option sigma must be a positive finite number (or three), got {opt.sigma!r}")

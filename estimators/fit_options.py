@@ -111,7 +111,9 @@ class FitOptions:
         consecutive frames of one clip at the model's completion network's frame rate, and every missing
         point is first filled by that network (:func:`estimators.completion.complete_clip`) at this
         confidence; the per-frame paths only (the whole-clip fit has ``SequenceOptions.completion``).
-        With ``init="encoder"`` and ``temporal_filter`` the fast path for footage.
+        With ``init="encoder"`` and ``temporal_filter`` the fast path for footage. ``input_median``: an odd
+        number of frames > 1: each input point first replaced by its running median over the frames where it
+        is seen (:func:`estimators.temporal_filter.median_over_time`: single-frame outliers dropped); 0: off.
     """
 
     free: str = "all"
@@ -160,6 +162,7 @@ class FitOptions:
     shape_rounds: int = 2
     temporal_filter: float = 0.0
     completion: float = 0.0
+    input_median: int = 0
     dtype: str = "float64"
     gp_dtype: str = "float32"
     chunk: int = 4096

@@ -539,8 +539,13 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
 # ---------------------------------------------------------------------------------------------- driver
 def _completed_input(model: DogModel, X: np.ndarray, C: np.ndarray | None, opt: FitOptions
                      ) -> tuple[np.ndarray, np.ndarray | None, int]:
-    """With ``opt.completion`` > 0 the rows are a clip's frames: its missing points from the model's completion
-    network at that confidence (:func:`estimators.completion.complete_clip`); else the input unchanged."""
+    """The per-frame fit's input over a clip's frames: with ``opt.input_median`` > 1 each point's running median
+    (:func:`estimators.temporal_filter.median_over_time`), then with ``opt.completion`` > 0 its missing points
+    from the model's completion network at that confidence (:func:`estimators.completion.complete_clip`)."""
+    if opt.input_median > 1:
+        from .temporal_filter import median_over_time
+
+        X = median_over_time(X, opt.input_median)
     if opt.completion <= 0:
         return X, C, 0
     from .completion import complete_clip, completion

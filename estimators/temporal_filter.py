@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
-__all__ = ["filter_over_time", "project_rotations", "TRUNCATE", "DEFAULT_SIGMA"]
+__all__ = ["filter_over_time", "project_rotations", "median_over_time", "TRUNCATE", "DEFAULT_SIGMA"]
 
 #: The kernel is cut at this many standard deviations.
 TRUNCATE = 4.0
@@ -58,3 +59,22 @@ def project_rotations(M: torch.Tensor) -> torch.Tensor:
     D = torch.ones(*M.shape[:-2], 3, dtype=M.dtype)
     D[..., 2] = d
     return (U * D[..., None, :]) @ Vh
+
+
+def median_over_time(X: np.ndarray, window: int) -> np.ndarray:
+    """Each point of a clip's joints ``X`` (T, P, 3; NaN = missing) replaced by the running median, per
+    coordinate, of ``window`` (odd) of the frames where that point is seen (missing points stay missing): a
+    single-frame outlier of the keypoint network is dropped, a steady motion kept. ``window`` 0 or 1 returns
+    ``X``."""
+    from scipy.ndimage import median_filter
+
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 0 or (window > 1 and window % 2 == 0):
+        raise ValueError(f"window must be 0, 1 or an odd number of frames, got {window!r}")
+    if window <= 1:
+        return X
+    out = np.array(X, dtype=np.float64)
+    for p in range(out.shape[1]):
+        seen = np.flatnonzero(np.isfinite(out[:, p]).all(-1))
+        if seen.size > 1:
+            out[seen, p] = median_filter(out[seen, p], size=(int(window), 1), mode="nearest")
+    return out

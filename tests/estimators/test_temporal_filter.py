@@ -73,3 +73,36 @@ def test_fit_with_the_filter_is_a_smoother_valid_pose(tiny_model, gait_clips):
         assert filt.latents[k].shape == v.shape and not np.allclose(filt.latents[k], v)
     with pytest.raises(ValueError, match="temporal_filter"):
         fit_to_joints(tiny_model, sim.joints, sim.confidence, temporal_filter=float("nan"), **kw)
+
+
+def test_the_running_median_drops_a_single_frame_outlier_and_keeps_missing_points():
+    from estimators.temporal_filter import median_over_time
+
+    T = 12
+    X = np.zeros((T, 2, 3))
+    X[:, 0, 0] = 0.01 * np.arange(T)  # a steady motion
+    X[:, 1, 1] = 0.5
+    X[6, 1] = [0.3, 0.9, -0.2]  # an outlier
+    X[3, 0] = np.nan  # missing: stays missing, its neighbours use the frames around it
+    out = median_over_time(X, 3)
+    assert np.isnan(out[3, 0]).all() and np.isfinite(np.delete(out[:, 0], 3, axis=0)).all()
+    np.testing.assert_allclose(out[:, 1], np.broadcast_to([0.0, 0.5, 0.0], (T, 3)))
+    keep = [k for k in range(1, T - 1) if k not in (2, 3, 4)]
+    np.testing.assert_allclose(out[keep, 0], X[keep, 0])
+    assert median_over_time(X, 1) is X
+    for bad in (2, -1, True, 2.5):
+        with pytest.raises(ValueError, match="odd"):
+            median_over_time(X, bad)
+
+
+def test_fit_with_the_input_median(tiny_model, gait_clips):
+    sk = tiny_model.skeleton
+    truth = gait_clips[4].positions(include_end_sites=True)[:16]
+    pp = point_parts(tiny_model.layout.parts, sk.names, sk.end_site_parents)
+    sim = simulate_network(truth, pp, "default", seed=3)
+    kw = dict(starts=1, hypotheses=1, fine_iter=2, candidates=4)
+    raw = fit_to_joints(tiny_model, sim.joints, sim.confidence, **kw)
+    med = fit_to_joints(tiny_model, sim.joints, sim.confidence, input_median=3, **kw)
+    assert np.isfinite(med.joints).all() and not np.allclose(med.joints, raw.joints)
+    with pytest.raises(ValueError, match="input_median"):
+        fit_to_joints(tiny_model, sim.joints, sim.confidence, input_median=4, **kw)
