@@ -342,13 +342,14 @@ def _encoder_method(n: str, base: DogModel, fo: dict[str, Any], so: dict[str, An
         return Method(n, base, {**fo, "init": "window_encoder", "refine": 0},
                       "the window encoder alone (the frames around each one)")
     if n in ("encoder_filter", "window_encoder_filter", "encoder_complete_filter"):
-        from .temporal_filter import DEFAULT_SIGMA
+        from .temporal_filter import DEFAULT_SIGMA, FOOTAGE_OPTIONS
 
         init = "window_encoder" if n.startswith("window") else "encoder"
-        extra = {"completion": 1.0} if "complete" in n else {}
-        return Method(n, base, {"temporal_filter": DEFAULT_SIGMA, **extra, **fo, "init": init, "refine": 0},
-                      f"the {init.replace('_', ' ')} alone{', missing points from the completion network' if extra else ''}"
-                      f", its answer filtered over time (temporal_filter {fo.get('temporal_filter', DEFAULT_SIGMA):g} frames)")
+        opts = {**(FOOTAGE_OPTIONS if "complete" in n else {"temporal_filter": DEFAULT_SIGMA}), **fo}
+        return Method(n, base, {**opts, "init": init, "refine": 0},
+                      f"the {init.replace('_', ' ')} alone"
+                      f"{', missing points from the completion network' if opts.get('completion') else ''}, its answer "
+                      f"filtered over time (temporal_filter {opts['temporal_filter']:g} frames)")
     if n == "hgplvm_window":
         from .window_encoder import WindowEncoderTargets
 

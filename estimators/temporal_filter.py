@@ -17,7 +17,8 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["filter_over_time", "project_rotations", "median_over_time", "TRUNCATE", "DEFAULT_SIGMA"]
+__all__ = ["filter_over_time", "project_rotations", "median_over_time", "TRUNCATE", "DEFAULT_SIGMA",
+           "FOOTAGE_OPTIONS"]
 
 #: The kernel is cut at this many standard deviations.
 TRUNCATE = 4.0
@@ -25,6 +26,11 @@ TRUNCATE = 4.0
 #: (``encoder_filter``, ``window_encoder_filter``), chosen on the held-out windows of 8 training clips
 #: (bench/RESULTS.md, "estimators: the dog encoder", session 11).
 DEFAULT_SIGMA = 1.5
+#: The fast path for footage (the sequence protocol's ``encoder_complete_filter``; ``hgplvm fit --options``): a
+#: running median of 3 frames over the input, the completion network's points for the missing ones, the encoder,
+#: and a filter of 1 frame, chosen on the same windows (21.3 / 20.9 / 28.1 mm against 22.2 / 21.8 / 28.9 without
+#: the median at 1.5 frames; session 11).
+FOOTAGE_OPTIONS = {"input_median": 3, "completion": 1.0, "temporal_filter": 1.0}
 
 
 def filter_over_time(values: torch.Tensor, frames: torch.Tensor, num_frames: int, sigma: float) -> torch.Tensor:

@@ -96,10 +96,12 @@ def test_encoder_methods_of_the_sequence_protocol(tiny_model):
     assert so["start"] == "encoder" and so["dynamics_weight"] == 0.0 and so["iters"] == 50 and so["fps"] == 30.0
     with pytest.raises(ValueError, match="hgplvm_whole_encoder"):
         sequence_methods(tiny_model, ["encoders"])
-    from estimators.temporal_filter import DEFAULT_SIGMA
+    from estimators.temporal_filter import DEFAULT_SIGMA, FOOTAGE_OPTIONS
 
-    f = {m.name: m for m in sequence_methods(tiny_model, ["encoder_filter", "window_encoder_filter"])}
+    f = {m.name: m for m in sequence_methods(tiny_model, ["encoder_filter", "window_encoder_filter",
+                                                          "encoder_complete_filter"])}
     assert f["encoder_filter"].options == {"init": "encoder", "refine": 0, "temporal_filter": DEFAULT_SIGMA}
+    assert f["encoder_complete_filter"].options == {**FOOTAGE_OPTIONS, "init": "encoder", "refine": 0}
     assert f["window_encoder_filter"].options["init"] == "window_encoder"
     wide = sequence_methods(tiny_model, ["encoder_filter"], fit_options={"temporal_filter": 3.0})[0]
     assert wide.options["temporal_filter"] == 3.0 and "3 frames" in wide.description
