@@ -319,7 +319,7 @@ class EncoderTrainOptions:
     clean_fraction
         With ``online`` (unused without it): the fraction of stage 2's samples simulated without measurement noise and outliers
         (:func:`~estimators.encoder_samples.exact_points`: the rigid transform and the occlusion kept), so
-        that the encoder also sees exact points where a detector is exact (default 0.25, session 11).
+        that the encoder also sees exact points where a detector is exact (default 0.5, session 11).
 
     Notes
     -----
@@ -330,9 +330,9 @@ class EncoderTrainOptions:
     prior 0 is far better: the encoder alone 31.7 / 30.7 / 50.0 at prior 0, 34.8 / 33.9 / 52.3 at prior 0.3 and
     36.1 / 35.1 / 53.5 at prior 1, against the multi-start's 30.9 / 29.6 / 55.1; an ensemble of a squared-error
     and a distance member, as :data:`DEFAULT_MEMBERS` says, 31.1 / 30.1 / 49.2 (bench/RESULTS.md "estimators: the
-    dog encoder", session 10). ``clean_fraction=0.25`` since session 11 (the same split, one network, prior 0): the
-    protocol's noise 31.8 / 30.8 / 49.3 against 31.7 / 30.7 / 50.0 without, exact points with a leg hidden in
-    every frame 22.5 / 19.4 / 37.7 against 23.5 / 20.3 / 39.3.
+    dog encoder", session 10). ``clean_fraction=0.5`` since session 11 (the same split, one network, prior 0): the
+    protocol's noise 31.8 / 30.9 / 49.1 (0.25: 31.8 / 30.8 / 49.3; 0: 31.7 / 30.7 / 50.0), exact points with a leg
+    hidden in every frame 21.5 / 18.4 / 37.0 (0.25: 22.5 / 19.4 / 37.7; 0: 23.5 / 20.3 / 39.3).
 
     The defaults are the recipe chosen on the validation split of the training clips (bench/RESULTS.md, "the
     dog encoder": session 5's E4 network and stage 1, session 6's stage 2 online on every frame for 16000
@@ -359,7 +359,7 @@ class EncoderTrainOptions:
     residual: bool = True
     residual_prior: float = 0.0
     pose_metric: str = "squared"
-    clean_fraction: float = 0.25
+    clean_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("draws", "steps", "batch", "tune_batch", "every", "heads"):

@@ -51,9 +51,9 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--pose-metric", choices=("squared", "distance"), default="squared",
                    help="stage 2's per-point error: the mean squared joint error (default) or the mean joint "
                         "distance (the MPJPE)")
-    p.add_argument("--clean-fraction", type=float, default=0.25,
+    p.add_argument("--clean-fraction", type=float, default=0.5,
                    help="with --online: the fraction of the decoded-pose stage's samples without measurement noise "
-                        "and outliers (exact points where seen; default 0.25)")
+                        "and outliers (exact points where seen; default 0.5)")
     p.add_argument("--window", action="store_true",
                    help="train the window encoder (estimators.window_encoder: the frames around each one, for "
                         "whole clips) from the model's per-frame encoder instead; needs --clips")
