@@ -59,7 +59,7 @@ def _time_estimate(iters: int) -> Callable[[Any], None]:
 
 
 #: What ``hgplvm train`` prints before training when it will also train the dog encoder.
-ENCODER_NOTE = ("after the tree: the dog encoder (2 networks; about 35 min of one core on the 34 training clips, "
+ENCODER_NOTE = ("after the tree: the dog encoder (2 networks; about 30 min of one core on the 34 training clips, "
                 "bench/RESULTS.md; --no-encoder skips it, `hgplvm train-encoder` adds it later)")
 
 
@@ -150,7 +150,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     """Add ``hgplvm train`` to the subparsers ``sub``."""
     t = add_command(sub, "train", "train a motion prior on BVH clips or the procedural gaits",
                     epilog="Training time grows with the cube of --frames: the defaults (2000 frames, 105 iterations) "
-                           "take about 15 minutes on one core, and the dog encoder that follows on BVH clips about 35 "
+                           "take about 15 minutes on one core, and the dog encoder that follows on BVH clips about 30 "
                            "more; an estimate is printed before training starts. Ctrl-C saves the best state so far "
                            "to --out.")
     t.add_argument("data", nargs="*", help="BVH files or folders (none: the built-in procedural gaits)")
@@ -179,7 +179,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="save to --out every k iterations (0: only at the end)")
     t.add_argument("--seed", type=int, default=0, help="random seed (initialisation, procedural gaits)")
     t.add_argument("--encoder", action=argparse.BooleanOptionalAction, default=None,
-                   help="also train the dog encoder (the fast, default fit: 2 networks, about 35 min of one core on "
+                   help="also train the dog encoder (the fast, default fit: 2 networks, about 30 min of one core on "
                         "the 34 training clips; see `hgplvm train-encoder`). Default: on for --tree dog or flat "
                         "with BVH clips, off otherwise (a JSON tree, the procedural gaits)")
     from ..sample_cli import add_model_error_training_options
