@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.ndimage import gaussian_filter1d, median_filter
+from scipy.ndimage import gaussian_filter1d
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -41,7 +41,7 @@ from estimators.completion import completion
 from estimators.dog import DogModel
 from estimators.evaluate import Method
 from estimators.fit_options import FitOptions
-from estimators.temporal_filter import filter_over_time
+from estimators.temporal_filter import filter_over_time, median_over_time
 from estimators.weights import fitting_weights
 
 _fit = es.fit_to_joints
@@ -65,15 +65,14 @@ def _network_points(model: DogModel, X: np.ndarray, C: np.ndarray) -> np.ndarray
 
 
 def _filtered_input(X: np.ndarray, sigma: float, median: int) -> np.ndarray:
-    out = np.array(X, dtype=np.float64)
-    for p in range(X.shape[1]):
-        seen = np.flatnonzero(np.isfinite(X[:, p]).all(-1))
-        if seen.size < 2:
-            continue
-        v = X[seen, p]
-        if median > 1:
-            v = median_filter(v, size=(median, 1), mode="nearest")
-        out[seen, p] = filter_over_time(torch.as_tensor(v), torch.as_tensor(seen), X.shape[0], sigma).numpy()
+    """The product's running median (``FitOptions.input_median``), then a Gaussian of ``sigma`` frames over the
+    frames where each point is seen."""
+    out = median_over_time(np.asarray(X, dtype=np.float64), median)
+    for p in range(out.shape[1]):
+        seen = np.flatnonzero(np.isfinite(out[:, p]).all(-1))
+        if seen.size > 1 and sigma > 0:
+            out[seen, p] = filter_over_time(torch.as_tensor(out[seen, p]), torch.as_tensor(seen), out.shape[0],
+                                            sigma).numpy()
     return out
 
 

@@ -625,6 +625,10 @@ def fit_to_joints(
         from .sequence import SequenceOptions, fit_sequence, whole_clip_fit
 
         if whole_clip_fit(model, opt.sequence_options):
+            per_frame = [k for k in ("temporal_filter", "completion", "input_median") if getattr(opt, k) > 0]
+            if per_frame:  # they would be ignored by the whole-clip fit
+                raise ValueError(f"fit options {per_frame} belong to the per-frame fit; the whole-clip fit "
+                                 "(sequence=True) has its own temporal terms and sequence_options completion")
             return fit_sequence(model, joints, confidence, skeleton=skeleton, options=opt, progress=progress)
         so = SequenceOptions.from_mapping(opt.sequence_options)
         whole_only = [k for k, given in (("completion", bool(so.completion)), ("hidden_prior", so.hidden_prior is not None),

@@ -222,6 +222,9 @@ def test_per_frame_fit_with_completion_fills_the_input_first(completed, clip_sim
         fit_to_joints(tiny_model, X, C, completion=1.0, **kw)
     with pytest.raises(ValueError, match="sequence_options completion"):
         fit_to_joints(dm, X, C, completion=1.0, sequence=True, dynamics=False, **kw)
+    for k, v in (("completion", 1.0), ("temporal_filter", 1.0), ("input_median", 3)):  # not ignored by the whole clip
+        with pytest.raises(ValueError, match="belong to the per-frame fit"):
+            fit_to_joints(dm, X, C, sequence=True, sequence_options={"fps": FPS, "dynamics_weight": 0.0}, **{k: v})
 
 
 def test_whole_clip_fit_with_completion(completed, clip_sim, tiny_model):
