@@ -537,6 +537,14 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
 
 
 # ---------------------------------------------------------------------------------------------- driver
+def _check_per_frame_only(opt: FitOptions) -> None:
+    """The whole-clip fit would ignore the per-frame paths' temporal options: an error names them."""
+    per_frame = [k for k in ("temporal_filter", "completion", "input_median") if getattr(opt, k) > 0]
+    if per_frame:
+        raise ValueError(f"fit options {per_frame} belong to the per-frame fit; the whole-clip fit (sequence=True) "
+                         "has its own temporal terms and sequence_options completion")
+
+
 def _completed_input(model: DogModel, X: np.ndarray, C: np.ndarray | None, opt: FitOptions
                      ) -> tuple[np.ndarray, np.ndarray | None, int]:
     """The per-frame fit's input over a clip's frames: with ``opt.input_median`` > 1 each point's running median
@@ -625,10 +633,7 @@ def fit_to_joints(
         from .sequence import SequenceOptions, fit_sequence, whole_clip_fit
 
         if whole_clip_fit(model, opt.sequence_options):
-            per_frame = [k for k in ("temporal_filter", "completion", "input_median") if getattr(opt, k) > 0]
-            if per_frame:  # they would be ignored by the whole-clip fit
-                raise ValueError(f"fit options {per_frame} belong to the per-frame fit; the whole-clip fit "
-                                 "(sequence=True) has its own temporal terms and sequence_options completion")
+            _check_per_frame_only(opt)
             return fit_sequence(model, joints, confidence, skeleton=skeleton, options=opt, progress=progress)
         so = SequenceOptions.from_mapping(opt.sequence_options)
         whole_only = [k for k, given in (("completion", bool(so.completion)), ("hidden_prior", so.hidden_prior is not None),
