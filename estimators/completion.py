@@ -38,11 +38,13 @@ from hgplvm.encoder import LatentEncoder, attach_encoder, get_encoder, train_enc
 from .dog_encoder import template_alignments
 from .window_encoder import DEFAULT_OFFSETS, _Chunks, _simulate_chunks, window_inputs
 
-__all__ = ["Completion", "CompletionOptions", "COMPLETION_NAME", "DEFAULT_CONFIDENCE", "completion", "train_completion",
-           "complete_clip", "completion_confidence"]
+__all__ = ["Completion", "CompletionOptions", "COMPLETION_NAME", "POINTS_NAME", "POINTS_OPTIONS", "DEFAULT_CONFIDENCE",
+           "completion", "points_network", "train_completion", "train_points", "complete_clip", "completion_confidence"]
 
 #: Name of the completion network in a model file.
 COMPLETION_NAME = "dog_completion"
+#: Name of the points network (the same network on raw inputs, for the seen points: :func:`train_points`).
+POINTS_NAME = "dog_points"
 _KIND = "dog_points_window"
 #: The completed points' confidence (``SequenceOptions.completion=None``, the harness's ``hgplvm_complete``),
 #: chosen on windows of the 8 training clips a model was trained without (bench/RESULTS.md, #12 "session 9";
@@ -70,6 +72,11 @@ class CompletionOptions:
         Adam steps, batch size, learning rate (cosine decay).
     drop_sites
         The fraction of chunks without their end sites.
+    standardise
+        True: each input coordinate standardised by its training mean and deviation, the outputs by 0.1 m
+        (the completion network's); False: the canonical coordinates in metres as they are, the outputs in
+        metres (the points network's, :data:`POINTS_OPTIONS`: on the held-out windows of 8 training clips it
+        predicts the *seen* points 2.5 mm better, the hidden ones 3 mm worse; bench/RESULTS.md, session 12).
     seed
         Seed of the simulation, the initialisation and the sampling.
     """
@@ -82,6 +89,7 @@ class CompletionOptions:
     batch: int = 256
     lr: float = 1e-3
     drop_sites: float = 0.1
+    standardise: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -141,8 +149,17 @@ class Completion:
 
 def completion(model: Any) -> Completion | None:
     """The completion network of a :class:`~estimators.dog.DogModel` (or its prior), or None."""
+    return _network(model, COMPLETION_NAME)
+
+
+def points_network(model: Any) -> Completion | None:
+    """The points network of a :class:`~estimators.dog.DogModel` (or its prior), or None."""
+    return _network(model, POINTS_NAME)
+
+
+def _network(model: Any, name: str) -> Completion | None:
     prior = getattr(model, "prior", model)
-    net = get_encoder(prior, COMPLETION_NAME) if hasattr(prior, "nodes") else None
+    net = get_encoder(prior, name) if hasattr(prior, "nodes") else None
     return None if net is None else Completion(net)
 
 
@@ -154,10 +171,11 @@ def _template(dm: Any) -> torch.Tensor:
 
 
 def train_completion(dm: Any, motions: Sequence[Any], options: CompletionOptions | None = None, *,
-                     attach: bool = True, progress: bool = False, **fields: Any) -> tuple[Completion, dict[str, Any]]:
+                     attach: bool = True, progress: bool = False, name: str = COMPLETION_NAME,
+                     **fields: Any) -> tuple[Completion, dict[str, Any]]:
     """Train the completion network of ``dm`` on the training clips ``motions`` (module docstring);
-    ``**fields`` replace those of ``options``. Returns (Completion, record), ``record["seconds"]`` the
-    training time (simulation included)."""
+    ``**fields`` replace those of ``options``; ``name``: the network's name in the model file. Returns
+    (Completion, record), ``record["seconds"]`` the training time (simulation included)."""
     bad = sorted(set(fields) - set(CompletionOptions.__dataclass_fields__))
     if bad:
         raise TypeError(f"train_completion() got unexpected keyword arguments {bad}")
@@ -183,8 +201,11 @@ def train_completion(dm: Any, motions: Sequence[Any], options: CompletionOptions
     with torch.no_grad():  # inputs standardised on a first batch; outputs start at the template
         x, m, _ = sample(np.random.default_rng(o.seed + 1), 4096)
         net.set_normalisation(x, m, template.reshape(1, -1).float().expand(2, -1))
+        if not o.standardise:  # metres in, metres out
+            net.in_mean.zero_()
+            net.in_scale.fill_(1.0)
         net.out_mean.copy_(template.reshape(-1).float())
-        net.out_scale.fill_(0.1)
+        net.out_scale.fill_(0.1 if o.standardise else 1.0)
         last = net.net[-1]
         assert isinstance(last, torch.nn.Linear)
         last.weight.zero_()
@@ -195,14 +216,29 @@ def train_completion(dm: Any, motions: Sequence[Any], options: CompletionOptions
 
     sim_seconds = time.perf_counter() - t0
     rec = train_encoder(net, sample, steps=o.steps, batch=o.batch, lr=o.lr, seed=rng, normalise=False, loss=loss,
-                        progress=progress, desc="completion")
+                        progress=progress, desc=name.removeprefix("dog_"))
     rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "frames": int(N),
                 "draws": o.draws, "offsets": [int(v) for v in o.offsets], "fps": o.fps, "clips": len(motions),
                 "hidden": [int(h) for h in o.hidden], "train_mpjpe_mm": 1000.0 * float(rec["loss"])})
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "frames", "draws", "train_mpjpe_mm")}
+    net.extra["standardise"] = bool(o.standardise)
     if attach:
-        attach_encoder(dm.prior, net, COMPLETION_NAME)
+        attach_encoder(dm.prior, net, name)
     return comp, rec
+
+
+#: How :func:`train_points` trains: the completion network's architecture and simulation on raw inputs, chosen on
+#: the held-out windows of the 8 training clips a model was trained without (bench/RESULTS.md, session 12).
+POINTS_OPTIONS = CompletionOptions(standardise=False, steps=10000, draws=4)
+
+
+def train_points(dm: Any, motions: Sequence[Any], options: CompletionOptions | None = None, *,
+                 attach: bool = True, progress: bool = False, **fields: Any) -> tuple[Completion, dict[str, Any]]:
+    """Train the points network of ``dm`` (:data:`POINTS_NAME`; the targets of ``FitOptions.point_refine``,
+    :mod:`estimators.point_refine`) on the training clips ``motions``: :func:`train_completion` with
+    :data:`POINTS_OPTIONS` (``**fields`` replace them)."""
+    return train_completion(dm, motions, options or POINTS_OPTIONS, attach=attach, progress=progress,
+                            name=POINTS_NAME, **fields)
 
 
 def completion_confidence(model: Any, requested: float | None, fps: float) -> float:
@@ -222,6 +258,7 @@ def complete_clip(model: Any, X: np.ndarray, C: np.ndarray | None, confidence: f
     (``SequenceOptions.completion``; ``C`` None: all 1); ``opt``: the fit's :class:`~estimators.fit_options.FitOptions` (its up
     axis, sigma and robust loss align the frames). Returns (X', C', points filled)."""
     from .alignment import up_rotation
+    from .weights import fitting_weights
 
     comp = completion(model)
     if comp is None:
@@ -238,7 +275,8 @@ def complete_clip(model: Any, X: np.ndarray, C: np.ndarray | None, confidence: f
     u = u / u.norm()
     sig = torch.as_tensor(np.broadcast_to(np.asarray(opt.sigma, dtype=np.float64), (3,)).copy())
     a = torch.as_tensor(np.nan_to_num(X))
-    w = torch.as_tensor(np.where(miss, 0.0, C))
+    # the fitting weights, as in the network's training (_Chunks: its frames' alignments)
+    w = torch.as_tensor(np.where(miss, 0.0, fitting_weights(X, model.skeleton, C)))
     pred, ok = comp.predict(a, w, u, up_rotation(u), sig, opt.loss, opt.loss_scale)
     fill = miss & ok.numpy()[:, None]
     X2, C2 = X.copy(), C.copy()

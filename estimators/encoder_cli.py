@@ -64,9 +64,13 @@ def add_encoder_command(subparsers: Any) -> Any:
                    help="train the completion network (estimators.completion: every point of a frame from the "
                         "frames around it, the whole-clip fit's pseudo-observations of hidden points) instead; "
                         "needs --clips")
-    p.add_argument("--completion-steps", type=int, default=20000, help="with --completion: Adam steps (default 20000)")
-    p.add_argument("--completion-draws", type=int, default=8,
-                   help="with --completion: simulated passes over every clip (default 8)")
+    p.add_argument("--points", action="store_true",
+                   help="train the points network (the completion network on raw inputs: the seen points of a frame "
+                        "from the frames around it, the targets of the fit option point_refine) instead; needs --clips")
+    p.add_argument("--completion-steps", type=int, default=None,
+                   help="with --completion or --points: Adam steps (default 20000; 10000 with --points)")
+    p.add_argument("--completion-draws", type=int, default=None,
+                   help="with --completion or --points: simulated passes over every clip (default 8; 4 with --points)")
     p.add_argument("--members", type=int, default=None,
                    help="networks of the dog encoder's ensemble, trained from seeds --seed, --seed + 1, ..., "
                         "alternating the decoded-pose metric (squared, distance, ...); the fit averages their "
@@ -99,25 +103,13 @@ def _cmd_train_encoder(args: Any) -> int:
         raise ValueError(f"--hidden must be integers a,b,..., got {args.hidden!r}") from None
     dm = DogModel.load(args.model)
     motions = read_motions(args.clips, progress=args.progress) if args.clips else []
-    if args.window and args.completion:
-        raise ValueError("--window and --completion: train one at a time")
-    if (args.add_member or args.members is not None) and (args.window or args.completion):
-        raise ValueError("--add-member and --members train per-frame dog encoders, not a --window or --completion "
-                         "network")
-    if args.completion:
-        from .completion import train_completion
-
-        if not motions:
-            raise ValueError("--completion needs training clips (--clips)")
-        _, rec = train_completion(dm, motions, steps=args.completion_steps, draws=args.completion_draws, seed=args.seed,
-                                  progress=args.progress)
-        dm.info["completion"] = {k: rec[k] for k in ("seconds", "frames", "draws", "steps", "offsets", "fps", "clips",
-                                                     "hidden", "train_mpjpe_mm")}
-        out = args.out or args.model
-        dm.save(out)
-        print(f"trained the completion network in {rec['seconds']:.1f} s ({rec['frames']} simulated frames, "
-              f"{args.completion_steps} steps, training MPJPE {rec['train_mpjpe_mm']:.1f} mm); saved {out}")
-        return 0
+    if sum(map(bool, (args.window, args.completion, args.points))) > 1:
+        raise ValueError("--window, --completion and --points: train one at a time")
+    if (args.add_member or args.members is not None) and (args.window or args.completion or args.points):
+        raise ValueError("--add-member and --members train per-frame dog encoders, not a --window, --completion or "
+                         "--points network")
+    if args.completion or args.points:
+        return _train_points_network(dm, motions, args)
     if args.window:
         from .window_encoder import train_window_encoder
 
@@ -151,4 +143,25 @@ def _cmd_train_encoder(args: Any) -> int:
         print(f"the dog encoder's ensemble has {rec['member'] + 1} networks")
     print(f"trained the dog encoder in {rec['seconds']:.1f} s ({rec['samples']} samples, hidden {list(hidden)}, "
           f"{args.steps} + {args.tune_steps} steps, {args.heads} head(s)); saved {out}")
+    return 0
+
+
+def _train_points_network(dm: Any, motions: list[Any], args: Any) -> int:
+    """``--completion`` / ``--points``: train that network, record it in the file's info and save."""
+    from .completion import POINTS_OPTIONS, CompletionOptions, train_completion, train_points
+
+    what = "points" if args.points else "completion"
+    if not motions:
+        raise ValueError(f"--{what} needs training clips (--clips)")
+    base = POINTS_OPTIONS if args.points else CompletionOptions()
+    steps = base.steps if args.completion_steps is None else args.completion_steps
+    draws = base.draws if args.completion_draws is None else args.completion_draws
+    train = train_points if args.points else train_completion
+    _, rec = train(dm, motions, steps=steps, draws=draws, seed=args.seed, progress=args.progress)
+    dm.info[what] = {k: rec[k] for k in ("seconds", "frames", "draws", "steps", "offsets", "fps", "clips", "hidden",
+                                         "train_mpjpe_mm")}
+    out = args.out or args.model
+    dm.save(out)
+    print(f"trained the {what} network in {rec['seconds']:.1f} s ({rec['frames']} simulated frames, {steps} steps, "
+          f"training MPJPE {rec['train_mpjpe_mm']:.1f} mm); saved {out}")
     return 0

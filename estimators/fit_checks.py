@@ -135,7 +135,8 @@ def _check_option_numbers(opt: FitOptions) -> None:
     for name, low in (("starts", 1), ("candidates", 1), ("hypotheses", 1), ("history", 1), ("chunk", 1),
                       ("min_visible", 1), ("prune_iter", 0), ("coarse_iter", 0), ("fine_iter", 0),
                       ("smooth_iter", 0), ("shape_rounds", 0), ("encoder_starts", 0), ("adaptive_iter", 0),
-                      ("adaptive_axes_iter", 0), ("input_median", 0)):
+                      ("adaptive_axes_iter", 0), ("input_median", 0),
+                      ("point_refine", 0)):
         v = getattr(opt, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
             raise ValueError(f"fit option {name} must be an integer >= {low}, got {v!r}")

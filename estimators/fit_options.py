@@ -114,6 +114,11 @@ class FitOptions:
         With ``init="encoder"`` and ``temporal_filter`` the fast path for footage. ``input_median``: an odd
         number of frames > 1: each input point first replaced by its running median over the frames where it
         is seen (:func:`estimators.temporal_filter.median_over_time`: single-frame outliers dropped); 0: off.
+        ``point_refine``: > 0: the rows are consecutive frames of one clip, the model file has a points network
+        (``hgplvm train-encoder --points``), and the answer's pose is moved by this many Gauss-Newton steps onto
+        that network's predictions of the seen points and the completion network's of the others, filtered by
+        ``temporal_filter`` (:mod:`estimators.point_refine`; ``map_joints``, ``features`` and ``latents`` stay the
+        fit's); the per-frame paths only. 0: off.
     """
 
     free: str = "all"
@@ -163,6 +168,7 @@ class FitOptions:
     temporal_filter: float = 0.0
     completion: float = 0.0
     input_median: int = 0
+    point_refine: int = 0
     dtype: str = "float64"
     gp_dtype: str = "float32"
     chunk: int = 4096

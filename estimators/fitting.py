@@ -68,6 +68,7 @@ from .fit_checks import DTYPES as _DTYPES
 from .fit_checks import check_joints as _check_input
 from .fit_checks import check_skeleton as _check_skeleton
 from .fit_checks import resolve_options as _resolve_options
+from .fit_input import check_per_frame_only, completed_input, point_refined
 from .fit_options import FitOptions
 from .fit_problem import Fitter, StageProblem
 from .fit_state import CombinedPose, FrameFits, Hypotheses, Stage
@@ -537,34 +538,6 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
 
 
 # ---------------------------------------------------------------------------------------------- driver
-def _check_per_frame_only(opt: FitOptions) -> None:
-    """The whole-clip fit would ignore the per-frame paths' temporal options: an error names them."""
-    per_frame = [k for k in ("temporal_filter", "completion", "input_median") if getattr(opt, k) > 0]
-    if per_frame:
-        raise ValueError(f"fit options {per_frame} belong to the per-frame fit; the whole-clip fit (sequence=True) "
-                         "has its own temporal terms and sequence_options completion")
-
-
-def _completed_input(model: DogModel, X: np.ndarray, C: np.ndarray | None, opt: FitOptions
-                     ) -> tuple[np.ndarray, np.ndarray | None, int]:
-    """The per-frame fit's input over a clip's frames: with ``opt.input_median`` > 1 each point's running median
-    (:func:`estimators.temporal_filter.median_over_time`), then with ``opt.completion`` > 0 its missing points
-    from the model's completion network at that confidence (:func:`estimators.completion.complete_clip`)."""
-    if opt.input_median > 1:
-        from .temporal_filter import median_over_time
-
-        X = median_over_time(X, opt.input_median)
-    if opt.completion <= 0:
-        return X, C, 0
-    from .completion import complete_clip, completion
-
-    if opt.sequence:
-        raise ValueError("FitOptions.completion fills the per-frame fit's input; the whole-clip fit (sequence=True) "
-                         "takes sequence_options completion")
-    comp = completion(model)
-    return complete_clip(model, X, C, opt.completion, opt, comp.fps if comp is not None else 30.0)
-
-
 def fit_to_joints(
     model: DogModel | str | os.PathLike[str],
     joints: Any,
@@ -633,7 +606,7 @@ def fit_to_joints(
         from .sequence import SequenceOptions, fit_sequence, whole_clip_fit
 
         if whole_clip_fit(model, opt.sequence_options):
-            _check_per_frame_only(opt)
+            check_per_frame_only(opt)
             return fit_sequence(model, joints, confidence, skeleton=skeleton, options=opt, progress=progress)
         so = SequenceOptions.from_mapping(opt.sequence_options)
         whole_only = [k for k, given in (("completion", bool(so.completion)), ("hidden_prior", so.hidden_prior is not None),
@@ -645,7 +618,7 @@ def fit_to_joints(
     sk_base = _check_skeleton(model.skeleton, skeleton)
     sk = sk_base
     X, C = _check_input(joints, confidence, sk)
-    X, C, filled = _completed_input(model, X, C, opt)
+    X, C, filled, seen = completed_input(model, X, C, opt)  # seen: the input before the completion
     W = fitting_weights(X, sk, C, rule=opt.w2_rule, scale=opt.w2_scale)
     visible = (W > 0).sum(-1)
     flagged = visible < opt.min_visible
@@ -676,8 +649,8 @@ def fit_to_joints(
             raise ValueError("init='encoder' fits an H-GPLVM (or a flat GPLVM) with free='all', without "
                              "estimate_shape or sequence")
         fits = encoder_fit(fitter, stages[-1].decoder, encoder, frames, int(refine or 0), progress, timings)
-        return _result(fitter, fits, X, W, flagged, frames, sk, coeffs, time.perf_counter() - t_start, timings)
-    fits = _fit_frames(fitter, stages, frames, init, progress, timings)
+    else:  # (the shape and the smoothing below are not options of the encoder's fit)
+        fits = _fit_frames(fitter, stages, frames, init, progress, timings)
     if shape_model is not None and coeffs is not None:
         for _ in range(opt.shape_rounds):
             coeffs = _refine_shape(fitter, shape_model, fits, frames, coeffs, sk_base)
@@ -688,4 +661,5 @@ def fit_to_joints(
         t1 = time.perf_counter()
         fits = _smooth(fitter, fits, frames)
         timings["smooth"] = time.perf_counter() - t1
-    return _result(fitter, fits, X, W, flagged, frames, sk, coeffs, time.perf_counter() - t_start, timings)
+    res = _result(fitter, fits, X, W, flagged, frames, sk, coeffs, time.perf_counter() - t_start, timings)
+    return point_refined(model, res, seen, X, opt, t_start)
