@@ -317,7 +317,7 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
         else:
             raise ValueError(f"unknown method {n!r}; choose from raw, hgplvm, hgplvm_smooth, hgplvm_dynamics, "
                              "hgplvm_whole, hgplvm_whole_encoder, hgplvm_hidden, encoder, encoder_refine, encoder_filter, "
-                             "encoder_complete_filter, "
+                             "encoder_complete_filter, encoder_points, "
                              "window_encoder, window_encoder_filter, "
                              "hgplvm_window, hgplvm_complete, flat_dynamics, pca, nn")
     return out
@@ -341,15 +341,18 @@ def _encoder_method(n: str, base: DogModel, fo: dict[str, Any], so: dict[str, An
     if n == "window_encoder":
         return Method(n, base, {**fo, "init": "window_encoder", "refine": 0},
                       "the window encoder alone (the frames around each one)")
-    if n in ("encoder_filter", "window_encoder_filter", "encoder_complete_filter"):
+    if n in ("encoder_filter", "window_encoder_filter", "encoder_complete_filter", "encoder_points"):
         from .temporal_filter import DEFAULT_SIGMA, FOOTAGE_OPTIONS
 
         init = "window_encoder" if n.startswith("window") else "encoder"
-        opts = {**(FOOTAGE_OPTIONS if "complete" in n else {"temporal_filter": DEFAULT_SIGMA}), **fo}
+        opts = (FOOTAGE_OPTIONS if n == "encoder_points" else {"temporal_filter": DEFAULT_SIGMA} if "complete" not in n
+                else {k: v for k, v in FOOTAGE_OPTIONS.items() if k != "point_refine"})  # session 11's footage path
+        opts = {**opts, **fo}
         return Method(n, base, {**opts, "init": init, "refine": 0},
                       f"the {init.replace('_', ' ')} alone"
                       f"{', missing points from the completion network' if opts.get('completion') else ''}, its answer "
-                      f"filtered over time (temporal_filter {opts['temporal_filter']:g} frames)")
+                      f"filtered over time (temporal_filter {opts['temporal_filter']:g} frames)"
+                      f"{', moved onto the points network' if opts.get('point_refine') else ''}")
     if n == "hgplvm_window":
         from .window_encoder import WindowEncoderTargets
 

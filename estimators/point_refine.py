@@ -110,27 +110,29 @@ def refine_to_points(skeleton, local_rotations: torch.Tensor, root: torch.Tensor
     phi = torch.zeros(T, J, 3, dtype=dtype)  # the accumulated increments (the prior's argument)
     x, G = points(Rl, r)
     f = objective(x, phi)
-    reg = torch.full((n,), inv_p2, dtype=dtype)
+    lin = torch.float32  # the normal equations in float32 (faster; the true objective arbitrates every step)
+    reg = torch.full((n,), inv_p2, dtype=lin)
     reg[3 * J:] = 0.0
-    reg = torch.diag(reg)
-    Jac = torch.zeros(T, P, J, 3, 3, dtype=dtype)  # d x_p / d phi_j
-    cols = torch.arange(3 * J, n)
+    # the Jacobian (T, P, 3, J + 1, 3): d x_p / d phi_j (only where p moves with j), then the root's position
+    Jac = torch.zeros(T, P, 3, J + 1, 3, dtype=lin)
+    Jac[:, :, :, J] = torch.eye(3, dtype=lin)
+    Jf = Jac.view(T, 3 * P, n)
+    w3l = w3.to(lin)[..., None]
     for _ in range(iters):
-        # a point moves with joint j's increment by -[x_p - x_j]_x G_j phi_j (only the pairs where it does)
-        Jac[:, pp, pj] = -_skew(x[:, pp] - x[:, pj]) @ G[:, pj]
-        Jf = torch.cat([Jac.permute(0, 1, 3, 2, 4).reshape(T, 3 * P, 3 * J),
-                        torch.eye(3, dtype=dtype).repeat(P, 1).expand(T, -1, -1)], -1)  # then the root's position
-        WJ = w3[..., None] * Jf
-        H = Jf.mT @ WJ + reg
-        g = (WJ.mT @ (x[:, :P] - y).reshape(T, 3 * P, 1))[..., 0]
-        g[:, :3 * J] += inv_p2 * phi.reshape(T, 3 * J)
-        H = H + torch.diag_embed(1e-6 * torch.diagonal(H, dim1=1, dim2=2) + 1e-9)
+        # a point moves with joint j's increment by -[x_p - x_j]_x G_j phi_j
+        Jac[:, pp, :, pj] = (-_skew(x[:, pp] - x[:, pj]) @ G[:, pj]).to(lin).transpose(0, 1)
+        WJ = w3l * Jf
+        H = Jf.mT @ WJ
+        g = (WJ.mT @ (x[:, :P] - y).reshape(T, 3 * P, 1).to(lin))[..., 0]
+        g[:, :3 * J] += inv_p2 * phi.reshape(T, 3 * J).to(lin)
+        dH = H.diagonal(dim1=1, dim2=2)
+        dH.mul_(1.0 + 1e-5).add_(reg + 1e-9)
         L, info = torch.linalg.cholesky_ex(H)
-        d = -torch.cholesky_solve(g[..., None], L)[..., 0]
+        d = -torch.cholesky_solve(g[..., None], L)[..., 0].to(dtype)
         d = torch.where((info == 0)[:, None], d, torch.zeros((), dtype=dtype))
         dphi = d[:, :3 * J].reshape(T, J, 3)
         Rl1 = Rl @ axis_angle_to_matrix(dphi)
-        r1 = r + d[:, cols]
+        r1 = r + d[:, 3 * J:]
         x1, G1 = points(Rl1, r1)
         f1 = objective(x1, phi + dphi)
         ok = (f1 < f) & torch.isfinite(f1)

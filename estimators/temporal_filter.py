@@ -26,11 +26,14 @@ TRUNCATE = 4.0
 #: (``encoder_filter``, ``window_encoder_filter``), chosen on the held-out windows of 8 training clips
 #: (bench/RESULTS.md, "estimators: the dog encoder", session 11).
 DEFAULT_SIGMA = 1.5
-#: The fast path for footage (the sequence protocol's ``encoder_complete_filter``; ``hgplvm fit --options``): a
-#: running median of 3 frames over the input, the completion network's points for the missing ones, the encoder,
-#: and a filter of 1 frame, chosen on the same windows (21.3 / 20.9 / 28.1 mm against 22.2 / 21.8 / 28.9 without
-#: the median at 1.5 frames; session 11).
-FOOTAGE_OPTIONS = {"input_median": 3, "completion": 1.0, "temporal_filter": 1.0}
+#: The fast path for footage (the sequence protocol's ``encoder_points``; ``hgplvm fit --options``): a running
+#: median of 3 frames over the input, the completion network's points for the missing ones, the encoder, a filter
+#: of 1 frame (session 11: 21.3 / 20.9 / 28.1 mm on the held-out windows of 8 training clips against 22.2 / 21.8 /
+#: 28.9 without the median at 1.5 frames; the method ``encoder_complete_filter``), then the pose moved onto the
+#: points network's filtered targets by a Gauss-Newton step (``point_refine``, :mod:`estimators.point_refine`;
+#: session 12: 17.5 / 16.9 / 26.5 on the same windows, 17.4 / 16.8 / 26.5 with 2 steps at ~25 % fewer frames/s,
+#: beside the whole-clip fit's 18.3 / 17.7 / 27.7).
+FOOTAGE_OPTIONS = {"input_median": 3, "completion": 1.0, "temporal_filter": 1.0, "point_refine": 1}
 
 
 def filter_over_time(values: torch.Tensor, frames: torch.Tensor, num_frames: int, sigma: float) -> torch.Tensor:

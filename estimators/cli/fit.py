@@ -35,6 +35,13 @@ def run(args: argparse.Namespace) -> int:
     from ..joints_file import read_joints
 
     opts = checked_fit_options(args.options or {}, "--options")
+    if args.footage:  # the fast path for footage; --options fields override it
+        from ..temporal_filter import FOOTAGE_OPTIONS
+
+        if args.sequence or args.smoothness or args.completion is not None or args.init == "starts":
+            raise CLIError("--footage is the per-frame fast path from the dog encoder: not with --sequence, "
+                           "--smoothness, --completion or --init starts")
+        opts = {**FOOTAGE_OPTIONS, **opts}
     for k in ("free", "rotation", "loss", "up"):
         if getattr(args, k) is not None:
             opts[k] = getattr(args, k)
@@ -140,6 +147,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                         "one; with --sequence the multi-start, and 'encoder' starts the whole-clip fit from it)")
     f.add_argument("--refine", type=int_at_least(0), default=None,
                    help="L-BFGS iterations after the encoder (0: the encoder alone)")
+    f.add_argument("--footage", action="store_true",
+                   help="a clip of footage, fast (1000+ frames/s): the fit options of "
+                        "estimators.temporal_filter.FOOTAGE_OPTIONS (input median, completion, the encoder, a filter "
+                        "over time, the pose moved onto the points network); needs a model file with the dog encoder, "
+                        "a completion and a points network (hgplvm train-encoder --completion / --points)")
     from ..sequence_cli import add_fit_arguments
 
     add_fit_arguments(f)

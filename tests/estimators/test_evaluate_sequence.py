@@ -99,9 +99,12 @@ def test_encoder_methods_of_the_sequence_protocol(tiny_model):
     from estimators.temporal_filter import DEFAULT_SIGMA, FOOTAGE_OPTIONS
 
     f = {m.name: m for m in sequence_methods(tiny_model, ["encoder_filter", "window_encoder_filter",
-                                                          "encoder_complete_filter"])}
+                                                          "encoder_complete_filter", "encoder_points"])}
     assert f["encoder_filter"].options == {"init": "encoder", "refine": 0, "temporal_filter": DEFAULT_SIGMA}
-    assert f["encoder_complete_filter"].options == {**FOOTAGE_OPTIONS, "init": "encoder", "refine": 0}
+    assert f["encoder_points"].options == {**FOOTAGE_OPTIONS, "init": "encoder", "refine": 0}
+    assert FOOTAGE_OPTIONS["point_refine"] > 0 and "points network" in f["encoder_points"].description
+    old = {k: v for k, v in FOOTAGE_OPTIONS.items() if k != "point_refine"}  # session 11's path
+    assert f["encoder_complete_filter"].options == {**old, "init": "encoder", "refine": 0}
     assert f["window_encoder_filter"].options["init"] == "window_encoder"
     wide = sequence_methods(tiny_model, ["encoder_filter"], fit_options={"temporal_filter": 3.0})[0]
     assert wide.options["temporal_filter"] == 3.0 and "3 frames" in wide.description

@@ -160,3 +160,20 @@ def test_cli_trains_the_points_network(with_points, tmp_path, capsys):
     assert "trained the points network" in capsys.readouterr().out
     dm = DogModel.load(out)
     assert points_network(dm) is not None and dm.info["points"]["steps"] == 5
+
+
+def test_cli_fit_footage_is_the_library_fast_path(with_points, clip_sim, tmp_path, capsys):
+    from estimators.cli import main
+    from estimators.temporal_filter import FOOTAGE_OPTIONS
+
+    path, dm, _, _ = with_points
+    npz = tmp_path / "kp.npz"
+    np.savez(npz, joints=clip_sim.joints, confidence=clip_sim.confidence)
+    out = tmp_path / "fit.npz"
+    assert main(["fit", "--model", str(path), "--joints", str(npz), "--out", str(out), "--footage", "--threads", "1"]) == 0
+    assert "fitted" in capsys.readouterr().out
+    lib = fit_to_joints(dm, clip_sim.joints, clip_sim.confidence, init="encoder", refine=0, **FOOTAGE_OPTIONS)
+    with np.load(out) as f:
+        np.testing.assert_allclose(f["joints"], lib.joints, atol=1e-9)
+    assert main(["fit", "--model", str(path), "--joints", str(npz), "--out", str(out), "--footage", "--sequence"]) == 2
+    assert "--footage is the per-frame fast path" in capsys.readouterr().err
