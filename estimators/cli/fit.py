@@ -34,14 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from ..fitting import fit_to_joints
     from ..joints_file import read_joints
 
-    opts = checked_fit_options(args.options or {}, "--options")
-    if args.footage:  # the fast path for footage; --options fields override it
-        from ..temporal_filter import FOOTAGE_OPTIONS
-
-        if args.sequence or args.smoothness or args.completion is not None or args.init == "starts":
-            raise CLIError("--footage is the per-frame fast path from the dog encoder: not with --sequence, "
-                           "--smoothness, --completion or --init starts")
-        opts = {**FOOTAGE_OPTIONS, **opts}
+    opts = _footage(args, checked_fit_options(args.options or {}, "--options"))
     for k in ("free", "rotation", "loss", "up"):
         if getattr(args, k) is not None:
             opts[k] = getattr(args, k)
@@ -96,6 +89,18 @@ def run(args: argparse.Namespace) -> int:
         res.write_bvh(args.bvh, fps=fps)
         print(f"wrote {args.bvh} (camera space, {fps:g} fps, {where})")
     return 0
+
+
+def _footage(args: argparse.Namespace, opts: dict) -> dict:
+    """``--footage``: the fit options of the fast path for footage under ``opts`` (which override them)."""
+    if not args.footage:
+        return opts
+    from ..temporal_filter import FOOTAGE_OPTIONS
+
+    if args.sequence or args.smoothness or args.completion is not None or args.init == "starts":
+        raise CLIError("--footage is the per-frame fast path from the dog encoder: not with --sequence, "
+                       "--smoothness, --completion or --init starts")
+    return {**FOOTAGE_OPTIONS, **opts}
 
 
 def _encoder_start(model: Any, opts: dict, refine: int | None) -> None:
