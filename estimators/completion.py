@@ -124,25 +124,34 @@ class Completion:
         return template_alignments(self.template, a, w, u, U, sigma, loss, c)
 
     def predict(self, a: torch.Tensor, w: torch.Tensor, u: torch.Tensor, U: torch.Tensor, sigma: torch.Tensor,
-                loss: str = "huber", c: float = 4.0, chunk: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
+                loss: str = "huber", c: float = 4.0, chunk: int = 2048, cache: dict | None = None,
+                frames: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Every point (T, P, 3) (camera space, float64) of a clip ``a`` (T, P, 3; any value where ``w`` is 0)
         with weights ``w`` (T, P), and (T,) True where the frame could be completed (at least
-        :data:`MIN_VISIBLE` visible points and a finite prediction); ``chunk`` frames at a time."""
+        :data:`MIN_VISIBLE` visible points and a finite prediction); ``chunk`` frames at a time. ``cache``: a
+        dict that keeps the frames' alignments for another network of the same template on the same input.
+        ``frames`` (T,) bool: predict only these (the others NaN and not ok)."""
         a, w = a.double(), w.double()
         T, P = w.shape
         vis = w > 0
-        R, t = self.alignments(a, w, u.double(), U.double(), sigma.double(), loss, c)
+        hit = cache.get("alignments") if cache is not None else None
+        if hit is not None and torch.equal(hit[0], self.template) and hit[1].shape[0] == T:
+            R, t = hit[1], hit[2]
+        else:
+            R, t = self.alignments(a, w, u.double(), U.double(), sigma.double(), loss, c)
+            if cache is not None:
+                cache["alignments"] = (self.template, R, t)
         ok = vis.sum(1) >= MIN_VISIBLE
         R = torch.where(ok[:, None, None], R, torch.eye(3, dtype=R.dtype))
         t = torch.where(ok[:, None], torch.nan_to_num(t), torch.zeros((), dtype=t.dtype))
-        parts = []
-        for s in range(0, T, chunk):  # memory bounded for long clips
-            x, m = window_inputs(self.offsets, self.num_points, a, vis & ok[:, None], R, t,
-                                 torch.arange(s, min(T, s + chunk)))
+        rows = torch.arange(T) if frames is None else torch.as_tensor(frames, dtype=torch.bool).nonzero()[:, 0]
+        canon = torch.full((T, self.num_points * 3), math.nan, dtype=torch.float64)
+        for s in range(0, rows.numel(), chunk):  # memory bounded for long clips
+            sel = rows[s:s + chunk]
+            x, m = window_inputs(self.offsets, self.num_points, a, vis & ok[:, None], R, t, sel)
             with torch.no_grad():
-                parts.append(self.net.forward_flat(x.float(), m).double())
-        canon = torch.cat(parts).reshape(T, self.num_points, 3)[:, :P]
-        cam = canon @ R.transpose(1, 2) + t[:, None]
+                canon[sel] = self.net.forward_flat(x.float(), m).double()
+        cam = canon.reshape(T, self.num_points, 3)[:, :P] @ R.transpose(1, 2) + t[:, None]
         ok &= torch.isfinite(cam).all(-1).all(-1)
         return cam, ok
 
@@ -251,12 +260,13 @@ def completion_confidence(model: Any, requested: float | None, fps: float) -> fl
     return DEFAULT_CONFIDENCE if comp is not None and abs(comp.fps - fps) <= 1e-3 * fps else 0.0
 
 
-def complete_clip(model: Any, X: np.ndarray, C: np.ndarray | None, confidence: float, opt: Any, fps: float
-                  ) -> tuple[np.ndarray, np.ndarray, int]:
+def complete_clip(model: Any, X: np.ndarray, C: np.ndarray | None, confidence: float, opt: Any, fps: float,
+                  cache: dict | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """The clip's joints ``X`` (T, P, 3; NaN = missing) and confidences ``C`` (T, P) with every missing point
     of a completable frame replaced by the model's completion network's prediction at ``confidence``
     (``SequenceOptions.completion``; ``C`` None: all 1); ``opt``: the fit's :class:`~estimators.fit_options.FitOptions` (its up
-    axis, sigma and robust loss align the frames). Returns (X', C', points filled)."""
+    axis, sigma and robust loss align the frames); ``cache``: as :meth:`Completion.predict`'s. Returns (X', C',
+    points filled)."""
     from .alignment import up_rotation
     from .weights import fitting_weights
 
@@ -277,7 +287,8 @@ def complete_clip(model: Any, X: np.ndarray, C: np.ndarray | None, confidence: f
     a = torch.as_tensor(np.nan_to_num(X))
     # the fitting weights, as in the network's training (_Chunks: its frames' alignments)
     w = torch.as_tensor(np.where(miss, 0.0, fitting_weights(X, model.skeleton, C)))
-    pred, ok = comp.predict(a, w, u, up_rotation(u), sig, opt.loss, opt.loss_scale)
+    pred, ok = comp.predict(a, w, u, up_rotation(u), sig, opt.loss, opt.loss_scale, cache=cache,
+                            frames=torch.as_tensor(miss.any(1)))  # only the frames with a point to fill
     fill = miss & ok.numpy()[:, None]
     X2, C2 = X.copy(), C.copy()
     X2[fill] = pred.numpy()[fill]

@@ -53,8 +53,8 @@ def _skew(v: torch.Tensor) -> torch.Tensor:
 def refine_to_points(skeleton, local_rotations: torch.Tensor, root: torch.Tensor, targets: torch.Tensor,
                      weights: torch.Tensor, *, sigma: float | torch.Tensor = 0.015, prior: float = 0.2,
                      iters: int = 3, offsets: torch.Tensor | None = None,
-                     end_site_offsets: torch.Tensor | None = None, free: torch.Tensor | None = None
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
+                     end_site_offsets: torch.Tensor | None = None, free: torch.Tensor | None = None,
+                     return_points: bool = False) -> tuple[torch.Tensor, ...]:
     """Fit the pose ``(local_rotations (T, J, 3, 3), root (T, 3))`` (the root's rotation in the targets'
     frame) to ``targets`` (T, P, 3) with ``weights`` (T, P) >= 0 (module docstring).
 
@@ -72,6 +72,8 @@ def refine_to_points(skeleton, local_rotations: torch.Tensor, root: torch.Tensor
         Bone lengths (default the skeleton's).
     free
         ``(J,)`` bool: the joints that may rotate (default all).
+    return_points
+        Also return the refined pose's points (T, P, 3).
 
     Returns
     -------
@@ -142,7 +144,7 @@ def refine_to_points(skeleton, local_rotations: torch.Tensor, root: torch.Tensor
         G = torch.where(ok[:, None, None, None], G1, G)
         phi = torch.where(ok[:, None, None], phi + dphi, phi)
         f = torch.where(ok, f1, f)
-    return Rl, r
+    return (Rl, r, x[:, :P]) if return_points else (Rl, r)
 
 
 #: Standard deviation (radians) of a joint's rotation away from the encoder's in ``FitOptions.point_refine``;
@@ -155,14 +157,15 @@ HIDDEN_WEIGHT = 0.3
 TARGET_SIGMA = 0.015
 
 
-def point_targets(model, X: np.ndarray, C: np.ndarray | None, opt, completed: np.ndarray | None = None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+def point_targets(model, X: np.ndarray, C: np.ndarray | None, opt, completed: np.ndarray | None = None,
+                  cache: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The targets (T, P, 3) and weights (T, P) of ``FitOptions.point_refine`` for a clip's input ``X`` (after
     ``input_median``, before ``completion``) with confidences ``C``: the seen points (positive fitting weight)
     from the model's points network at weight 1, the others from its completion network (when the file has
     one) at :data:`HIDDEN_WEIGHT`, each point filtered over the frames by ``opt.temporal_filter``; weight 0
     where a frame has too few seen points for the networks' alignment. ``completed``: the input with the
-    completion network's points already filled in (``FitOptions.completion``), reused for the others."""
+    completion network's points already filled in (``FitOptions.completion``), reused for the others; ``cache``:
+    its alignments of the frames (:meth:`estimators.completion.Completion.predict`), reused too."""
     from .alignment import up_rotation
     from .completion import completion, points_network
     from .temporal_filter import filter_over_time
@@ -179,7 +182,7 @@ def point_targets(model, X: np.ndarray, C: np.ndarray | None, opt, completed: np
     a = torch.as_tensor(np.nan_to_num(X))
     W = torch.as_tensor(fitting_weights(X, model.skeleton, C))
     seen = W > 0
-    y, ok = net.predict(a, W, u, up_rotation(u), sig, opt.loss, opt.loss_scale)
+    y, ok = net.predict(a, W, u, up_rotation(u), sig, opt.loss, opt.loss_scale, cache=cache)
     w = torch.where(seen, torch.ones((), dtype=y.dtype), torch.zeros((), dtype=y.dtype))
     comp = completion(model)
     if completed is not None:  # the completion network's points where it filled them
@@ -198,7 +201,8 @@ def point_targets(model, X: np.ndarray, C: np.ndarray | None, opt, completed: np
     return y, w
 
 
-def refine_fit(model, res, X: np.ndarray, C: np.ndarray | None, opt, completed: np.ndarray | None = None):
+def refine_fit(model, res, X: np.ndarray, C: np.ndarray | None, opt, completed: np.ndarray | None = None,
+               cache: dict | None = None):
     """``FitOptions.point_refine`` on a per-frame :class:`~estimators.fitting.FitResult` ``res`` of the input
     ``X``, ``C`` (after ``input_median``, before ``completion``; ``completed``: after it): its pose (``joints``, ``local_rotations``,
     ``root_translation``) moved onto :func:`point_targets` by ``opt.point_refine`` Gauss-Newton steps of
@@ -206,14 +210,12 @@ def refine_fit(model, res, X: np.ndarray, C: np.ndarray | None, opt, completed: 
     Flagged frames keep their pose."""
     from dataclasses import replace
 
-    y, w = point_targets(model, X, C, opt, completed)
+    y, w = point_targets(model, X, C, opt, completed, cache)
     w[torch.as_tensor(res.flagged)] = 0.0
     sk = res.skeleton
-    Rl, root = refine_to_points(sk, torch.as_tensor(res.local_rotations), torch.as_tensor(res.root_translation),
-                                y, w, sigma=TARGET_SIGMA, prior=POINT_PRIOR, iters=int(opt.point_refine))
-    P = res.joints.shape[1]
-    with torch.no_grad():
-        cam = forward_kinematics(sk, Rl, root, include_end_sites=P > sk.num_joints)[:, :P]
+    Rl, root, cam = refine_to_points(sk, torch.as_tensor(res.local_rotations), torch.as_tensor(res.root_translation),
+                                     y, w, sigma=TARGET_SIGMA, prior=POINT_PRIOR, iters=int(opt.point_refine),
+                                     return_points=True)
     if not torch.isfinite(cam).all():
         raise RuntimeError("internal error: the point refinement produced non-finite joints")
     return replace(res, joints=cam.numpy(), local_rotations=Rl.numpy(), root_translation=root.numpy())

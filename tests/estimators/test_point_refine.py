@@ -177,3 +177,27 @@ def test_cli_fit_footage_is_the_library_fast_path(with_points, clip_sim, tmp_pat
         np.testing.assert_allclose(f["joints"], lib.joints, atol=1e-9)
     assert main(["fit", "--model", str(path), "--joints", str(npz), "--out", str(out), "--footage", "--sequence"]) == 2
     assert "--footage is the per-frame fast path" in capsys.readouterr().err
+
+
+def test_prediction_of_some_frames_and_the_shared_alignments(with_points, clip_sim):
+    from estimators.alignment import up_rotation
+    from estimators.completion import completion, points_network
+
+    _, dm, _, _ = with_points
+    comp, pts = completion(dm), points_network(dm)
+    u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    X, C = clip_sim.joints, clip_sim.confidence
+    w = torch.as_tensor(np.where(np.isfinite(X).all(-1), C, 0.0))
+    args = (torch.as_tensor(np.nan_to_num(X)), w, u, up_rotation(u), torch.full((3,), 0.015, dtype=torch.float64))
+    full, ok = comp.predict(*args)
+    some = torch.zeros(X.shape[0], dtype=torch.bool)
+    some[::3] = True
+    part, okp = comp.predict(*args, frames=some)
+    np.testing.assert_allclose(part[some].numpy(), full[some].numpy(), atol=1e-6)
+    assert torch.isnan(part[~some]).all() and not okp[~some].any() and torch.equal(okp[some], ok[some])
+    cache: dict = {}
+    comp.predict(*args, cache=cache)
+    shared, _ = pts.predict(*args, cache=cache)  # the same template: the alignments are reused
+    alone, _ = pts.predict(*args)
+    assert torch.equal(cache["alignments"][0], pts.template)
+    np.testing.assert_allclose(shared.numpy(), alone.numpy(), atol=1e-9)
