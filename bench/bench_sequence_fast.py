@@ -9,6 +9,7 @@ Every row is scored exactly as ``hgplvm evaluate --protocol sequence`` scores (t
 ``joints_s<S>``           the encoder's joints filtered by a Gaussian of S frames (points, not a valid pose)
 ``complete_s<S>``         missing points from the completion network first (``completion`` 1), then as above
 ``points``                the completion network's points for every point (no skeleton)
+``points_net``            the same from the points network (``hgplvm train-encoder --points``)
 ``all_points_s<S>``       every point replaced by the completion network's, then the encoder, filter S
 ``input_s<S>_m<K>``       the input points filtered over time first (a running median of K frames, then a
                           Gaussian of S frames, each point over the frames it is seen), then ``complete_s1``
@@ -37,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import estimators.evaluate_sequence as es
 from estimators.alignment import up_rotation
-from estimators.completion import completion
+from estimators.completion import completion, points_network
 from estimators.dog import DogModel
 from estimators.evaluate import Method
 from estimators.fit_options import FitOptions
@@ -52,10 +53,10 @@ class _Points:
         self.joints = joints
 
 
-def _network_points(model: DogModel, X: np.ndarray, C: np.ndarray) -> np.ndarray:
-    comp = completion(model)
+def _network_points(model: DogModel, X: np.ndarray, C: np.ndarray, net: str = "completion") -> np.ndarray:
+    comp = completion(model) if net == "completion" else points_network(model)
     if comp is None:
-        raise SystemExit("this row needs a completion network in the model file")
+        raise SystemExit(f"this row needs a {net} network in the model file")
     opt = FitOptions()
     u = torch.tensor(opt.up, dtype=torch.float64)
     W = fitting_weights(X, model.skeleton, C)
@@ -84,7 +85,7 @@ def _probe_fit(model: Any, joints: Any, confidence: Any = None, **kw: Any) -> An
     X = np.asarray(joints, dtype=np.float64)
     C = np.ones(X.shape[:2]) if confidence is None else np.asarray(confidence, dtype=np.float64)
     if probe.get("_points"):
-        return _Points(_network_points(model, X, C))
+        return _Points(_network_points(model, X, C, probe["_points"]))
     if probe.get("_all_points"):
         X, C = _network_points(model, X, C), np.ones(X.shape[:2])
     if "_input" in probe:
@@ -103,8 +104,8 @@ def row(model: DogModel, name: str) -> Method:
         return Method(name, model, {**enc, "_joints_sigma": float(m[1])}, "")
     if m := re.fullmatch(r"complete_s([\d.]+)", name):
         return Method(name, model, {**enc, "completion": 1.0, "temporal_filter": float(m[1])}, "")
-    if name == "points":
-        return Method(name, model, {"_points": True}, "")
+    if name in ("points", "points_net"):
+        return Method(name, model, {"_points": "completion" if name == "points" else "points"}, "")
     if m := re.fullmatch(r"all_points_s([\d.]+)", name):
         return Method(name, model, {**enc, "_all_points": True, "temporal_filter": float(m[1])}, "")
     if m := re.fullmatch(r"input_s([\d.]+)_m(\d+)", name):

@@ -1,0 +1,86 @@
+"""The footage path's point refinement (``FitOptions.point_refine``, :mod:`estimators.point_refine`) on the
+sequence protocol: its settings side by side, scored exactly as ``hgplvm evaluate --protocol sequence``.
+
+A row is ``p<prior>_h<hidden weight>_s<filter>_it<steps>``: :data:`estimators.point_refine.POINT_PRIOR`
+(radians), :data:`~estimators.point_refine.HIDDEN_WEIGHT`, ``temporal_filter`` (frames; the pose's and the
+targets') and ``point_refine`` (Gauss-Newton steps), the rest of :data:`estimators.temporal_filter.FOOTAGE_OPTIONS`
+as it is; ``base`` is the path without the refinement (``encoder_complete_filter``)::
+
+    python bench/bench_point_refine.py --model M --clips CLIPS --rows base,p0.2_h0.3_s1_it1,p0.05_h0.3_s1_it1 \\
+        [--seeds 0,1,2] [--json out.json]
+
+M needs the dog encoder, a completion network and a points network (``hgplvm train-encoder M --completion
+--clips TRAIN``, ``... --points --clips TRAIN``). Choose settings on clips the model was trained without (a
+validation split of the training clips), never on the test clips. One torch thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import estimators.evaluate_sequence as es
+import estimators.point_refine as pr
+from estimators.dog import DogModel
+from estimators.evaluate import Method
+from estimators.temporal_filter import FOOTAGE_OPTIONS
+
+_fit = es.fit_to_joints
+
+
+def _row_fit(model: Any, joints: Any, confidence: Any = None, **kw: Any) -> Any:
+    """``fit_to_joints`` with the row's module constants (keys ``_prior``, ``_hidden``) set around it."""
+    prior, hidden = kw.pop("_prior", pr.POINT_PRIOR), kw.pop("_hidden", pr.HIDDEN_WEIGHT)
+    saved = pr.POINT_PRIOR, pr.HIDDEN_WEIGHT
+    pr.POINT_PRIOR, pr.HIDDEN_WEIGHT = prior, hidden
+    try:
+        return _fit(model, joints, confidence, **kw)
+    finally:
+        pr.POINT_PRIOR, pr.HIDDEN_WEIGHT = saved
+
+
+def row(model: DogModel, name: str) -> Method:
+    base = {**FOOTAGE_OPTIONS, "init": "encoder", "refine": 0}
+    if name == "base":
+        return Method(name, model, {**base, "point_refine": 0}, "")
+    m = re.fullmatch(r"p([\d.]+)_h([\d.]+)_s([\d.]+)_it(\d+)", name)
+    if m is None:
+        raise SystemExit(f"unknown row {name!r} (see the module docstring)")
+    return Method(name, model, {**base, "_prior": float(m[1]), "_hidden": float(m[2]), "temporal_filter": float(m[3]),
+                                "point_refine": int(m[4])}, "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", required=True)
+    p.add_argument("--clips", required=True)
+    p.add_argument("--rows", required=True, help="comma-separated rows (module docstring)")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+    model = DogModel.load(a.model)
+    methods = [row(model, n) for n in a.rows.split(",")]
+    es.fit_to_joints = _row_fit
+    try:
+        res = es.evaluate_sequence(methods, a.clips, seeds=[int(s) for s in a.seeds.split(",")])
+    finally:
+        es.fit_to_joints = _fit
+    print(es.format_sequence_table(res))
+    if a.json:
+        res["command"] = "python bench/bench_point_refine.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        Path(a.json).write_text(json.dumps(res, indent=1))
+        print(f"wrote {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
