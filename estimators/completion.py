@@ -272,8 +272,8 @@ def complete_clip(model: Any, X: np.ndarray, C: np.ndarray | None, confidence: f
 
     comp = completion(model)
     if comp is None:
-        raise ValueError("SequenceOptions.completion > 0 needs a model file with a completion network: add one "
-                         "with `hgplvm train-encoder MODEL --completion --clips TRAIN`")
+        raise ValueError("completion > 0 (FitOptions or SequenceOptions) needs a model file with a completion network: "
+                         "add one with `hgplvm train-encoder MODEL --completion --clips TRAIN`")
     if abs(comp.fps - fps) > 1e-3 * fps:
         raise ValueError(f"the completion network reads frames at {comp.fps:g} fps, the clip is at {fps:g} "
                          "(SequenceOptions.fps): resample the clip")

@@ -5,7 +5,7 @@ encoder regresses the latents from noisy points, and the completion network pred
 from the frames within +-1 s. The latter's points are closer to the truth on the points that are seen
 (bench/RESULTS.md, "estimators: the dog encoder", session 12) but are a point cloud, not a pose. This module
 moves a pose (the encoder's) onto such targets under the skeleton's constraints (bone lengths, the tree of
-joints): per frame, the local rotations ``R_j <- R_j exp([phi_j])`` and the root's position minimise
+joints): per frame, the local rotations ``R_j <- R_j exp([phi_j])`` and the root's position minimise::
 
     0.5 sum_p w_p |(x_p - y_p) / sigma|^2 + 0.5 sum_j |Phi_j|^2 / prior^2
 
