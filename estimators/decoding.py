@@ -133,14 +133,23 @@ class GPMean:
         return v.to(x.dtype)
 
 
-def _gp_means(model: HGPLVM, dtype: torch.dtype) -> dict[str, GPMean]:
-    """Every node's :class:`GPMean` in ``dtype``, built once per model and parameter state and kept beside
-    the model (:func:`estimators._cache.cache_of`): each fit builds its decoders anew."""
+def _model_cache(model: HGPLVM) -> dict[Any, Any]:
+    """What every decoder of ``model`` builds from its parameters (the GP means per dtype, the training latents,
+    the nodes' noise), kept beside the model (:func:`estimators._cache.cache_of`) for its parameter state: each
+    fit builds its decoders anew, a clip's fit ~10 ms, this a fifth of it (bench/RESULTS.md, session 12)."""
     cache = cache_of(model, "gp_means")
     version = model._version()
     if cache.get("version") != version:
         cache.clear()
         cache["version"] = version
+        cache["latents"] = model.latents
+        cache["noise"] = {n: float(node.noise.detach()) for n, node in model.nodes.items()}
+    return cache
+
+
+def _gp_means(model: HGPLVM, dtype: torch.dtype, cache: dict[Any, Any] | None = None) -> dict[str, GPMean]:
+    """Every node's :class:`GPMean` in ``dtype``, built once per model and parameter state (:func:`_model_cache`)."""
+    cache = _model_cache(model) if cache is None else cache
     if dtype not in cache:
         posts = model.posteriors()  # once: its cache check walks every parameter
         cache[dtype] = {n: GPMean(model, n, dtype, posts) for n in model.spec.top_down()}
@@ -278,7 +287,8 @@ class TreeDecoder(Decoder):
         spec = model.spec
         self.order = list(spec.top_down())
         self.internal = [n for n in self.order if not spec[n].is_leaf]
-        self.means = _gp_means(model, dtype)
+        static = _model_cache(model)
+        self.means = _gp_means(model, dtype, static)
         names = [self.root] if free == "root" else self.order
         self.dims = {n: model.node(n).latent_dim for n in names}
         self.num_columns = model.num_columns
@@ -287,7 +297,7 @@ class TreeDecoder(Decoder):
             self.dims["residual"] = self.num_columns
             rv = torch.empty(self.num_columns, dtype=torch.float64)
             for leaf in spec.leaves:
-                rv[model.leaf_columns(leaf)] = float(model.node(leaf).noise.detach())
+                rv[model.leaf_columns(leaf)] = static["noise"][leaf]
             self._res_var = rv * self.residual**2
         cols = torch.cat([model.leaf_columns(leaf) for leaf in spec.leaves])
         self._perm = torch.argsort(cols)
@@ -298,8 +308,8 @@ class TreeDecoder(Decoder):
         self._leaf_order = order if torch.equal(blocks, torch.arange(blocks.numel())) else None
         self._scale = model.Y_scale.detach()
         self._mean = model.Y_mean.detach()
-        self._train = model.latents
-        self._noise = {n: float(model.node(n).noise.detach()) for n in self.internal}
+        self._train = dict(static["latents"])
+        self._noise = {n: static["noise"][n] for n in self.internal}
         self._var: dict[str, torch.Tensor] | None = None  # per internal node (B,)
         self._pool: torch.Tensor | None = None
 

@@ -50,3 +50,21 @@ def test_tree_decoder_concatenates_contiguous_leaves_as_the_gather_does(tiny_mod
     fast = dec.features(z)
     dec._leaf_order = None
     assert torch.equal(dec.features(z), fast)
+
+
+def test_decoders_share_the_models_cache_until_its_parameters_change(tiny_model, tmp_path):
+    from estimators.dog import DogModel
+
+    path = tmp_path / "m.safetensors"
+    tiny_model.save(path)
+    prior = DogModel.load(path).prior  # a copy: its parameters are changed below
+    d1, d2 = TreeDecoder(prior, "all"), TreeDecoder(prior, "all")
+    assert d1.means["legs"] is d2.means["legs"] and d1._train["legs"] is d2._train["legs"]
+    node = prior.node("legs")
+    with torch.no_grad():  # an in-place change of a parameter: new latents, noise and GP means
+        node.Z[0].add_(1.0)
+        node.raw_noise.add_(0.5)
+    d3 = TreeDecoder(prior, "all")
+    assert d3.means["legs"] is not d1.means["legs"]
+    assert torch.allclose(d3._train["legs"], prior.latents["legs"]) and d3._noise["legs"] == float(node.noise)
+    assert d3._noise["legs"] != d1._noise["legs"] and not torch.allclose(d3._train["legs"], d1._train["legs"])
