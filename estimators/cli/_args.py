@@ -7,6 +7,7 @@ import argparse
 import json
 import math
 import os
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -244,7 +245,34 @@ def add_common(p: argparse.ArgumentParser) -> None:
 
 
 def set_threads(n: int | None) -> None:
+    """Set torch's thread count; without ``--threads``, warn when the machine is already busy.
+
+    torch uses every core by default. On a loaded machine its threads compete with the other
+    work, and the small exact solves of this library then run many times slower than on one
+    thread (``hgplvm fit``'s set-up on a 2-core machine at load 2: 128 s against 9.8 s with
+    ``--threads 1``). The warning names the fix rather than changing the count behind the
+    user's back: the thread count changes the last digits of every figure.
+    """
     import torch
 
     if n is not None:
         torch.set_num_threads(n)
+        return
+    note = busy_machine_note(torch.get_num_threads())
+    if note:
+        print(note, file=sys.stderr)
+
+
+def busy_machine_note(threads: int) -> str | None:
+    """A one-line warning when ``threads`` > 1 and the 1-minute load average leaves no core free."""
+    if threads <= 1 or not hasattr(os, "getloadavg"):
+        return None
+    try:
+        load = os.getloadavg()[0]
+    except OSError:   # not available on this system
+        return None
+    cores = max_threads()
+    if load < cores - 0.5:
+        return None
+    return (f"note: the machine is busy (load {load:.1f} on {cores} cores); torch's {threads} threads "
+            "may run many times slower than --threads 1")

@@ -372,3 +372,27 @@ def test_an_interrupted_checkpoint_save_leaves_the_old_model_and_no_temporary(sm
         dm.save(path)
     assert path.read_bytes() == small_model_file.read_bytes()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.safetensors"]
+
+
+def test_a_busy_machine_without_threads_gets_a_note_naming_the_fix(monkeypatch, capsys):
+    from estimators.cli import _args
+
+    cores = _args.max_threads()
+    monkeypatch.setattr(os, "getloadavg", lambda: (cores + 0.2, 0.0, 0.0))
+    note = _args.busy_machine_note(2)
+    assert note is not None and "--threads 1" in note and f"{cores} cores" in note
+    assert _args.busy_machine_note(1) is None           # one thread: nothing to say
+    monkeypatch.setattr(os, "getloadavg", lambda: (max(0.0, cores - 1.0), 0.0, 0.0))
+    assert _args.busy_machine_note(2) is None           # a core is free
+    monkeypatch.setattr(os, "getloadavg", lambda: (cores + 0.2, 0.0, 0.0))
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        _args.set_threads(1)                           # an explicit count: set, no note
+        assert torch.get_num_threads() == 1 and capsys.readouterr().err == ""
+        torch.set_num_threads(2)
+        _args.set_threads(None)                        # the default on a busy machine: the note
+        assert "--threads 1" in capsys.readouterr().err
+    finally:
+        torch.set_num_threads(before)
