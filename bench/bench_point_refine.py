@@ -16,16 +16,14 @@ validation split of the training clips), never on the test clips. One torch thre
 
 from __future__ import annotations
 
-import argparse
-import json
 import re
 import sys
 from pathlib import Path
 from typing import Any
 
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _sequence_rows import run_rows
 
 import estimators.evaluate_sequence as es
 import estimators.point_refine as pr
@@ -59,27 +57,7 @@ def row(model: DogModel, name: str) -> Method:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", required=True)
-    p.add_argument("--clips", required=True)
-    p.add_argument("--rows", required=True, help="comma-separated rows (module docstring)")
-    p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--json", default=None)
-    a = p.parse_args(argv)
-    torch.set_num_threads(1)
-    model = DogModel.load(a.model)
-    methods = [row(model, n) for n in a.rows.split(",")]
-    es.fit_to_joints = _row_fit
-    try:
-        res = es.evaluate_sequence(methods, a.clips, seeds=[int(s) for s in a.seeds.split(",")])
-    finally:
-        es.fit_to_joints = _fit
-    print(es.format_sequence_table(res))
-    if a.json:
-        res["command"] = "python bench/bench_point_refine.py " + " ".join(argv if argv is not None else sys.argv[1:])
-        Path(a.json).write_text(json.dumps(res, indent=1))
-        print(f"wrote {a.json}")
-    return 0
+    return run_rows("bench/bench_point_refine.py", __doc__ or "", row, _row_fit, argv)
 
 
 if __name__ == "__main__":

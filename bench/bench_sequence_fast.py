@@ -23,8 +23,6 @@ M needs a dog encoder, and a completion network for the ``complete``, ``points``
 
 from __future__ import annotations
 
-import argparse
-import json
 import re
 import sys
 from pathlib import Path
@@ -35,6 +33,8 @@ import torch
 from scipy.ndimage import gaussian_filter1d
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _sequence_rows import run_rows
 
 import estimators.evaluate_sequence as es
 from estimators.alignment import up_rotation
@@ -115,27 +115,7 @@ def row(model: DogModel, name: str) -> Method:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", required=True)
-    p.add_argument("--clips", required=True)
-    p.add_argument("--rows", required=True, help="comma-separated rows (module docstring)")
-    p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--json", default=None)
-    a = p.parse_args(argv)
-    torch.set_num_threads(1)
-    model = DogModel.load(a.model)
-    methods = [row(model, n) for n in a.rows.split(",")]
-    es.fit_to_joints = _probe_fit
-    try:
-        res = es.evaluate_sequence(methods, a.clips, seeds=[int(s) for s in a.seeds.split(",")])
-    finally:
-        es.fit_to_joints = _fit
-    print(es.format_sequence_table(res))
-    if a.json:
-        res["command"] = "python bench/bench_sequence_fast.py " + " ".join(argv if argv is not None else sys.argv[1:])
-        Path(a.json).write_text(json.dumps(res, indent=1))
-        print(f"wrote {a.json}")
-    return 0
+    return run_rows("bench/bench_sequence_fast.py", __doc__ or "", row, _probe_fit, argv)
 
 
 if __name__ == "__main__":

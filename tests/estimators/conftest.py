@@ -3,6 +3,8 @@ pinning of every test is tests/conftest.py's."""
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 import torch
@@ -27,3 +29,23 @@ def tiny_model(gait_clips) -> DogModel:
 def test_truth(gait_clips, tiny_model):
     """World joints (T, 27, 3) of the two held-out gait clips, every 2nd frame."""
     return np.concatenate([m.subsample(2).positions(include_end_sites=True) for m in gait_clips[4:]])
+
+
+@pytest.fixture(scope="session")
+def tiny_encoded(tiny_model, tmp_path_factory):
+    """A function ``folder -> (path, model)``: a copy of the tiny model with a small dog encoder (200 + 20 steps,
+    trained once per session) saved in ``folder`` and loaded back, for the modules that add networks to it."""
+    from estimators.dog_encoder import train_dog_encoder
+
+    src = tmp_path_factory.mktemp("encoded") / "encoded.safetensors"
+    tiny_model.save(src)
+    dm = DogModel.load(src)
+    train_dog_encoder(dm, hidden=(64, 64), draws=2, steps=200, batch=64, tune_steps=20, tune_batch=32, seed=0)
+    dm.save(src)
+
+    def copy(folder):
+        path = folder / "model.safetensors"
+        shutil.copyfile(src, path)
+        return path, DogModel.load(path)
+
+    return copy

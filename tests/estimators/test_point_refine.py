@@ -78,15 +78,11 @@ def test_refinement_errors(tiny_model, gait_clips):
 
 
 @pytest.fixture(scope="module")
-def with_points(tiny_model, gait_clips, tmp_path_factory):
+def with_points(tiny_encoded, gait_clips, tmp_path_factory):
     """A copy of the tiny model with a small encoder, completion network and points network, saved, loaded."""
     from estimators.completion import train_completion, train_points
-    from estimators.dog_encoder import train_dog_encoder
 
-    path = tmp_path_factory.mktemp("pts") / "pts.safetensors"
-    tiny_model.save(path)
-    dm = DogModel.load(path)
-    train_dog_encoder(dm, hidden=(64, 64), draws=2, steps=200, batch=64, tune_steps=20, tune_batch=32, seed=0)
+    path, dm = tiny_encoded(tmp_path_factory.mktemp("pts"))
     small = dict(fps=FPS, offsets=(-4, -2, 0, 2, 4), hidden=(64, 64), draws=2, steps=150, batch=64)
     train_completion(dm, gait_clips[:4], **small)
     net, rec = train_points(dm, gait_clips[:4], **small)

@@ -9,7 +9,7 @@ import torch
 
 from estimators.alignment import up_rotation
 from estimators.dog import DogModel
-from estimators.dog_encoder import dog_encoder, train_dog_encoder
+from estimators.dog_encoder import dog_encoder
 from estimators.evaluate_sequence import SequenceProtocol, simulate_sequence
 from estimators.fitting import fit_to_joints
 from estimators.simulate import point_parts
@@ -27,12 +27,9 @@ U_AXIS = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
 
 
 @pytest.fixture(scope="module")
-def windowed(tiny_model, gait_clips, tmp_path_factory):
+def windowed(tiny_encoded, gait_clips, tmp_path_factory):
     """A copy of the tiny model with a small per-frame encoder and a window encoder, saved and loaded back."""
-    path = tmp_path_factory.mktemp("win") / "win.safetensors"
-    tiny_model.save(path)
-    dm = DogModel.load(path)
-    train_dog_encoder(dm, hidden=(64, 64), draws=2, steps=200, batch=64, tune_steps=20, tune_batch=32, seed=0)
+    path, dm = tiny_encoded(tmp_path_factory.mktemp("win"))
     enc, rec = train_window_encoder(dm, gait_clips[:4], fps=FPS, offsets=(-4, -2, 0, 2, 4), draws=2, steps=40,
                                     batch=32)
     dm.save(path)
