@@ -475,7 +475,7 @@ class TreeDecoder(Decoder):
 
     def training_variances(self) -> dict[str, torch.Tensor]:
         """Every internal node's predictive variance (with noise) at its own training latents (n,), computed
-        once per model (``O(n^3)``) and kept beside it (:func:`estimators._cache.cache_of`)."""
+        once per model (``O(n^3)``: the inverse of the node's Cholesky factor) and kept beside it (:func:`estimators._cache.cache_of`)."""
         cache = cache_of(self.model, "training_variances")
         key = tuple(int(p._version) for p in self.model.parameters())
         if cache.get("key") != key:
@@ -483,8 +483,8 @@ class TreeDecoder(Decoder):
             cache["key"] = key
         for n in self.internal:
             if n not in cache:
-                X = self._train[n]
-                cache[n] = torch.cat([self.means[n].variance(X[i:i + 512]) for i in range(0, X.shape[0], 512)])
+                gp = self.means[n]  # the closed form at the training latents (LatentNode.training_variance)
+                cache[n] = gp.node.training_variance(gp.post).to(self._train[n].dtype)
         return {n: cache[n] for n in self.internal}
 
     def nearest_training(self, z: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -17,7 +17,6 @@ lengthscales can trade scale away. The root is pinned by its prior and uses ``X 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, Literal, overload
 
 import gpytorch
@@ -77,15 +76,29 @@ def make_kernel(
     raise ValueError(f"unknown kernel {kind!r}")
 
 
-@dataclass(frozen=True)
 class NodePosterior:
     """Cached quantities of a trained node: ``L`` = chol(K + noise I) (n, n), ``alpha`` = (K + noise I)^-1 T,
-    ``Kinv`` = (K + noise I)^-1 (for predictive variances by one matrix product)."""
+    ``Kinv`` = (K + noise I)^-1 (for predictive variances by one matrix product).
 
-    X: torch.Tensor
-    L: torch.Tensor
-    alpha: torch.Tensor
-    Kinv: torch.Tensor
+    ``Kinv`` is computed from ``L`` on first use unless given: the predictive means need only ``alpha``, and the
+    inverse is half of a 2000-frame model's set-up (nine nodes: ~2 s of ~4.5 s on one core), which the encoder's
+    fit and every decode without variances never use.
+    """
+
+    __slots__ = ("X", "L", "alpha", "_Kinv")
+
+    def __init__(self, X: torch.Tensor, L: torch.Tensor, alpha: torch.Tensor, Kinv: torch.Tensor | None = None):
+        self.X, self.L, self.alpha, self._Kinv = X, L, alpha, Kinv
+
+    @property
+    def Kinv(self) -> torch.Tensor:
+        if self._Kinv is None:
+            with torch.no_grad():
+                self._Kinv = torch.cholesky_inverse(self.L)
+        return self._Kinv
+
+    def __repr__(self) -> str:
+        return f"NodePosterior(n={self.L.shape[-1]}, q={self.X.shape[-1]}, d={self.alpha.shape[-1]})"
 
 
 class LatentNode(gpytorch.Module):
@@ -240,8 +253,7 @@ class LatentNode(gpytorch.Module):
             X = self.X.detach()
             L, _ = cholesky(self.covariance(X), where=f"node {self.name!r}")
             alpha = torch.cholesky_solve(T.detach(), L)
-            Kinv = torch.cholesky_inverse(L)
-        return NodePosterior(X, L, alpha, Kinv)
+        return NodePosterior(X, L, alpha)
 
     @overload
     def predict(self, post: NodePosterior, x: torch.Tensor, *, with_var: Literal[True] = ...,
@@ -274,6 +286,19 @@ class LatentNode(gpytorch.Module):
                 var = var + self.noise.detach()
             var = var.reshape(batch)
         return mean.reshape(*batch, -1), var
+
+    def training_variance(self, post: NodePosterior, *, include_noise: bool = True) -> torch.Tensor:
+        """The predictive variance (n,) at this node's own training latents ``post.X``, as :meth:`predict` gives it,
+        in closed form: with ``K' = K + s I = L L^T``, ``k_i^T K'^-1 k_i = k_ii - s + s^2 (K'^-1)_ii``, so the
+        variance without noise is ``s - s^2 (K'^-1)_ii`` (``s`` read off ``L``, so a Cholesky jitter is included):
+        ``O(n)`` after the inverse instead of an ``(n, n) x (n, n)`` product (~1.5 s at n = 2000 on one core).
+        No gradient. :class:`~hgplvm.sparse.SparseLatentNode` predicts instead (its ``post.X`` are inducing
+        inputs)."""
+        with torch.no_grad():
+            kss = self.kernel(post.X, diag=True)
+            s = (post.L * post.L).sum(-1) - kss
+            var = (s - s * s * torch.diagonal(post.Kinv)).clamp_min(1e-12)
+            return var + self.noise.detach() if include_noise else var
 
     def predictive_log_density(
         self, post: NodePosterior, x: torch.Tensor, t: torch.Tensor, mask: torch.Tensor | None = None,

@@ -230,5 +230,13 @@ class SparseLatentNode(LatentNode):
             A = 0.5 * (A + A.T)
         return NodePosterior(U.detach().clone(), Lm, alpha, A)
 
+    def training_variance(self, post: NodePosterior, *, include_noise: bool = True) -> torch.Tensor:
+        """The predictive variance (n,) at the node's training latents (``post.X`` are the inducing inputs here,
+        so no closed form: :meth:`predict` in batches)."""
+        with torch.no_grad():
+            X = self.X.detach()
+            return torch.cat([self.predict(post, X[i:i + 512], with_var=True, include_noise=include_noise)[1]
+                              for i in range(0, X.shape[0], 512)])
+
     def extra_repr(self) -> str:
         return f"{super().extra_repr()}, inducing={self.num_inducing}, method={self.method!r}"

@@ -318,8 +318,7 @@ class Explorer:
             if type(node) is LatentNode and post.X.shape[0] == post.alpha.shape[0]:
                 T = self.model._targets(name).detach()
                 mean = T - s * post.alpha
-                var = (s - s * s * torch.diagonal(post.Kinv)).clamp_min(1e-12) + s
-                return mean, var
+                return mean, node.training_variance(post)
             X = self.model.nodes[name].X.detach()
             ms, vs = [], []
             for i in range(0, X.shape[0], 256):

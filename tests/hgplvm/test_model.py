@@ -281,3 +281,23 @@ def test_projection_missing_mode_keeps_a_hidden_leaf_where_its_gp_is_sure():
     assert torch.allclose(full_a.mean, full_b.mean)
     with pytest.raises(ValueError, match="missing must be"):
         model.project(Ynew, mask, missing="impute")
+
+
+def test_training_variance_is_the_predictive_variance_at_the_training_latents_and_kinv_is_lazy():
+    m = HGPLVM(toy_tree(), toy_data(50))
+    m.fit(max_iter=6)
+    posts = m.posteriors()
+    assert all(p._Kinv is None for p in posts.values())          # the means never need the inverse
+    m.decode(torch.zeros(3, 2, dtype=torch.float64), with_var=False)
+    assert all(p._Kinv is None for p in posts.values())
+    for name, node in m.nodes.items():
+        post = posts[name]
+        for noise in (True, False):
+            want = node.predict(post, post.X, with_var=True, include_noise=noise)[1]
+            got = node.training_variance(post, include_noise=noise)
+            torch.testing.assert_close(got, want, rtol=1e-8, atol=1e-12)
+        # a Cholesky jitter on the diagonal is read off L: still the variance predict() gives with that L
+        L = torch.linalg.cholesky(node.covariance(post.X.detach()).detach() + 1e-3 * torch.eye(50, dtype=torch.float64))
+        jittered = type(post)(post.X, L, torch.cholesky_solve(m._targets(name).detach(), L))
+        torch.testing.assert_close(node.training_variance(jittered), node.predict(jittered, post.X, include_noise=True)[1],
+                                   rtol=1e-8, atol=1e-12)

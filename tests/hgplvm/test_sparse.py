@@ -275,3 +275,12 @@ def test_kmeans_centres_the_clusters():
     assert float(d.max()) < 0.1
     with pytest.raises(ValueError):
         kmeans(X, 151)
+
+
+def test_training_variance_of_a_sparse_node_is_its_prediction_at_the_training_latents():
+    exact = HGPLVM(toy_tree(), toy_data(40), scaling="none")
+    sp = twin(exact, 12)
+    posts = sp.posteriors()
+    for name, node in sp.nodes.items():
+        want = node.predict(posts[name], node.X.detach(), with_var=True, include_noise=True)[1]
+        torch.testing.assert_close(node.training_variance(posts[name]), want)
