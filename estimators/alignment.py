@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import torch
 
-from skeleton.rotations import axis_angle_to_matrix, rotation_between
+from skeleton.rotations import rotation_between
 
 __all__ = [
     "sum3",
@@ -53,8 +53,17 @@ def up_rotation(up: torch.Tensor) -> torch.Tensor:
 
 
 def yaw_rotation(theta: torch.Tensor, u: torch.Tensor, U: torch.Tensor) -> torch.Tensor:
-    """``(..., 3, 3)``: ``Rot(u, theta) @ U`` for angles ``theta`` (...) about the unit axis ``u`` (3,)."""
-    return axis_angle_to_matrix(theta[..., None] * u) @ U
+    """``(..., 3, 3)``: ``Rot(u, theta) @ U`` for angles ``theta`` (...) about the unit axis ``u`` (3,).
+
+    Rodrigues' formula with the axis fixed, ``u u^T + cos(theta) (I - u u^T) + sin(theta) [u]_x`` (the same
+    matrix as :func:`skeleton.rotations.axis_angle_to_matrix` of ``theta u``, in three batched operations
+    instead of its general path: the alignments call this six times a fit)."""
+    u0, u1, u2 = (float(v) for v in u)
+    P = torch.tensor([[u0 * u0, u0 * u1, u0 * u2], [u1 * u0, u1 * u1, u1 * u2], [u2 * u0, u2 * u1, u2 * u2]],
+                     dtype=theta.dtype, device=theta.device)
+    K = torch.tensor([[0.0, -u2, u1], [u2, 0.0, -u0], [-u1, u0, 0.0]], dtype=theta.dtype, device=theta.device)
+    c, s = torch.cos(theta)[..., None, None], torch.sin(theta)[..., None, None]
+    return (P + c * (torch.eye(3, dtype=theta.dtype, device=theta.device) - P) + s * K) @ U
 
 
 def weighted_centroid(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

@@ -288,6 +288,7 @@ class TreeDecoder(Decoder):
         self.order = list(spec.top_down())
         self.internal = [n for n in self.order if not spec[n].is_leaf]
         static = _model_cache(model)
+        self._static = static  # this parameter state's: what every decoder of the model derives alike
         self.means = _gp_means(model, dtype, static)
         names = [self.root] if free == "root" else self.order
         self.dims = {n: model.node(n).latent_dim for n in names}
@@ -475,12 +476,9 @@ class TreeDecoder(Decoder):
 
     def training_variances(self) -> dict[str, torch.Tensor]:
         """Every internal node's predictive variance (with noise) at its own training latents (n,), computed
-        once per model (``O(n^3)``: the inverse of the node's Cholesky factor) and kept beside it (:func:`estimators._cache.cache_of`)."""
-        cache = cache_of(self.model, "training_variances")
-        key = tuple(int(p._version) for p in self.model.parameters())
-        if cache.get("key") != key:
-            cache.clear()
-            cache["key"] = key
+        once per model and parameter state (``O(n^3)``: the inverse of the node's Cholesky factor) and kept in the
+        model's cache (:func:`_model_cache`)."""
+        cache = self._static.setdefault("training_variances", {})
         for n in self.internal:
             if n not in cache:
                 gp = self.means[n]  # the closed form at the training latents (LatentNode.training_variance)
@@ -493,11 +491,13 @@ class TreeDecoder(Decoder):
         at ``O(n q)`` a point instead of the predictive variance's ``O(n^2)``."""
         out = {}
         for n in self.internal:
-            ls = self.model.node(n).lengthscale.detach().to(z[n].dtype)
-            X = self._train[n].to(z[n].dtype) / ls
-            x = z[n].detach() / ls
-            d = (X * X).sum(-1)[None] - 2 * x @ X.T
-            out[n] = d.argmin(1)
+            key = ("nearest", n, z[n].dtype)
+            if key not in self._static:  # the scaled training latents and their squared norms, once
+                ls = self.model.node(n).lengthscale.detach().to(z[n].dtype)
+                X = self._train[n].to(z[n].dtype) / ls
+                self._static[key] = (1.0 / ls, X.T.contiguous(), (X * X).sum(-1)[None])
+            inv_ls, XT, sq = self._static[key]
+            out[n] = (sq - 2 * (z[n].detach() * inv_ls) @ XT).argmin(1)
         return out
 
     def take_reference(self, idx: torch.Tensor) -> None:
@@ -520,7 +520,10 @@ class TreeDecoder(Decoder):
 
     def latent_scales(self) -> dict[str, torch.Tensor]:
         """Each node's lengthscales, capped at 1 (a unit-variance latent); the residual's prior std."""
-        out = {n: self.model.node(n).lengthscale.detach().clamp(max=1.0) for n in self.dims if n != "residual"}
+        if "latent_scales" not in self._static:
+            self._static["latent_scales"] = {n: self.model.node(n).lengthscale.detach().clamp(max=1.0)
+                                             for n in self.model.nodes}
+        out = {n: self._static["latent_scales"][n] for n in self.dims if n != "residual"}
         if self.residual > 0:
             out["residual"] = self._res_var.sqrt()
         return out

@@ -17,6 +17,7 @@ under the key ``"estimators"``.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -115,23 +116,29 @@ def flat_spec(layout: FeatureLayout, latent_dim: int, *, root_prior: str = "norm
 
 def parts_for_skeleton(sk: Skeleton) -> dict[str, tuple[str, ...]]:
     """The dog part partition of a known dog skeleton (MANN or RGBD-Dog without ears)."""
-    if sk.names == dogs.mann_skeleton().names:
+    if sk.names == _builtin_names("mann"):
         return dict(dogs.MANN_PARTS)
-    if sk.names == dogs.rgbd_dog_skeleton().names:
+    if sk.names == _builtin_names("rgbd"):
         return dogs.rgbd_dog_parts(include_ears=False)
     raise ValueError(
         f"no built-in part partition for a skeleton with joints {list(sk.names)[:5]}...; pass parts=..."
     )
 
 
+@functools.cache
+def _builtin_names(which: str) -> Any:
+    """The joint names of the built-in dog skeletons (built once: every fit call asks)."""
+    return (dogs.mann_skeleton() if which == "mann" else dogs.rgbd_dog_skeleton()).names
+
+
 def w1_for_skeleton(sk: Skeleton, include_end_sites: bool) -> np.ndarray:
     """Per-point weights W1 ``(J,)`` or ``(J + E,)``: the dog definitions, or ones for other skeletons."""
     n = sk.num_joints + (sk.num_end_sites if include_end_sites else 0)
-    if sk.names == dogs.mann_skeleton().names:
+    if sk.names == _builtin_names("mann"):
         w = dogs.mann_w1(include_end_sites=include_end_sites)
         if w.shape[0] == n:
             return w
-    if sk.names == dogs.rgbd_dog_skeleton().names:
+    if sk.names == _builtin_names("rgbd"):
         w = dogs.rgbd_dog_w1()
         if include_end_sites:
             w = np.concatenate([w, np.ones(sk.num_end_sites)])

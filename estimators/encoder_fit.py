@@ -146,7 +146,7 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder | WindowEncoder, fram
     pool = torch.full((B,), -1, dtype=torch.int64)
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
     if refine <= 0:
-        return FrameFits(Hypotheses(z, R, t, state.finite_objective()), pool, decoder, None, features=F)
+        return FrameFits(Hypotheses(z, R, t, state.finite_objective()), pool, decoder, None, features=F, points=pts)
     H = 1 + P
     if P:
         t2 = time.perf_counter()

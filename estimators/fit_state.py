@@ -86,7 +86,9 @@ class FrameFits:
     ``best``: each frame's best hypothesis (B rows); ``start_index``: its start's training frame (B,);
     ``decoder``: the last stage's decoder (it decodes ``best``'s latents); ``combined``: the combination of
     the frame's hypotheses (None with one hypothesis, or after sequence smoothing); ``features``: the
-    decoder's features of ``best``'s latents where the path already decoded them (else None: decoded again).
+    decoder's features of ``best``'s latents where the path already decoded them (else None: decoded again);
+    ``points``: their points in the model frame (B, P, 3), the forward kinematics of ``features``, where the path
+    already has them (else None).
     """
 
     best: Hypotheses
@@ -94,3 +96,4 @@ class FrameFits:
     decoder: Decoder
     combined: CombinedPose | None = None
     features: torch.Tensor | None = None
+    points: torch.Tensor | None = None

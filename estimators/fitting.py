@@ -425,7 +425,7 @@ def _smooth(fitter: Fitter, fits: FrameFits, frames: torch.Tensor) -> FrameFits:
         zz, RR, tt = prob.unpack(x.detach(), rows)
         f = prob(x.detach(), rows)
     best = Hypotheses({k: v.detach() for k, v in zz.items()}, RR, tt, f)
-    return replace(fits, best=best, combined=None)
+    return replace(fits, best=best, combined=None, features=None, points=None)  # decoded anew
 
 
 # ---------------------------------------------------------------------------------------------- shape
@@ -496,7 +496,8 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
             dec.set_rows(fits.start_index)
         Y = dec.features(best.latents) if fits.features is None else fits.features
         Rl, root = fitter.body.pose(Y)
-        map_cam = fitter.body.points_of_pose(Rl, root) @ R.transpose(-1, -2) + t[:, None]
+        pts = fitter.body.points_of_pose(Rl, root) if fits.points is None or fits.features is None else fits.points
+        map_cam = pts @ R.transpose(-1, -2) + t[:, None]
         Rl = torch.cat([(R @ Rl[:, 0])[:, None], Rl[:, 1:]], dim=1)
         root_cam = (R @ root[..., None])[..., 0] + t
         cam = map_cam

@@ -217,6 +217,7 @@ class HGPLVM(gpytorch.Module):
 
     def _apply(self, fn: Any, recurse: bool = True) -> HGPLVM:
         self._cache = None  # posteriors of the old tensors (device or dtype changes)
+        self.__dict__.pop("_param_list", None)  # a conversion may replace the parameters
         return super()._apply(fn, recurse)
 
     def _targets(self, name: str, X: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
@@ -379,7 +380,13 @@ class HGPLVM(gpytorch.Module):
 
     # ------------------------------------------------------------------ posterior cache
     def _version(self) -> tuple[int, ...]:
-        return tuple(p._version for p in self.parameters()) + tuple(id(p) for p in self.parameters())
+        """The parameters' version counters and identities: the key of every cache of derived quantities.
+        The parameter list is read once (the tree is fixed at construction; :meth:`_apply` reads it anew):
+        walking gpytorch's module tree for it took ~1 ms, a tenth of a small fit call."""
+        params = self.__dict__.get("_param_list")
+        if params is None:
+            params = self.__dict__["_param_list"] = tuple(self.parameters())
+        return tuple(p._version for p in params) + tuple(id(p) for p in params)
 
     def posteriors(self) -> dict[str, NodePosterior]:
         """Cholesky factors and weights of every node at the current parameters (cached, no gradients)."""

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from estimators.alignment import kabsch, yaw_align
+from estimators.alignment import kabsch, yaw_align, yaw_rotation
 from estimators.decoding import GPMean, TreeDecoder
 from estimators.dog import DogModel
 from estimators.fit_problem import Fitter, StageProblem
@@ -410,3 +410,15 @@ def test_missing_conditional_swaps_the_hidden_leafs_parent_term_for_the_particle
         fit_to_joints(tiny_model, X, missing="conditional", conditional_weights="joints")
     with pytest.raises(ValueError, match="conditional_bandwidth"):
         fit_to_joints(tiny_model, X, missing="conditional", conditional_bandwidth=0.0)
+
+
+def test_yaw_rotation_is_rodrigues_about_the_axis():
+    from skeleton.rotations import axis_angle_to_matrix
+
+    g = torch.Generator().manual_seed(4)
+    u = torch.randn(3, dtype=torch.float64, generator=g)
+    u = u / u.norm()
+    theta = torch.tensor([[-3.0, -0.4, 0.0], [1e-9, 2.0, 3.1]], dtype=torch.float64)
+    U = axis_angle_to_matrix(torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64))
+    want = axis_angle_to_matrix(theta[..., None] * u) @ U
+    torch.testing.assert_close(yaw_rotation(theta, u, U), want, rtol=0, atol=1e-12)
