@@ -27,6 +27,7 @@ __all__ = [
     "yaw_pool",
     "yaw_align",
     "yaw_align_pairs",
+    "yaw_fit_pairs",
     "kabsch",
     "weighted_centroid",
     "distance_prescreen",
@@ -113,21 +114,41 @@ def yaw_align(a: torch.Tensor, w: torch.Tensor, Q: torch.Tensor, u: torch.Tensor
     return E.clamp_min(0.0), theta, a0
 
 
+def _pair_moments(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Tensor):
+    """Centroids a0, q0 (..., 3), centred points and the yaw alignment's moments of paired poses: with
+    ``M = sum_p w_p ac_p qc_p^T`` (one batched product), ``par = u^T M u``, ``C = tr M - par`` and
+    ``S = sum_ij [u]_x,ij M_ij`` (= ``sum_p w_p ac_p . (u x qc_p)``)."""
+    W = w.sum(-1).clamp_min(1e-12)
+    wt = w.unsqueeze(-2)
+    a0 = (wt @ a).squeeze(-2) / W[..., None]
+    q0 = (wt @ q).squeeze(-2) / W[..., None]
+    ac, qc = a - a0[..., None, :], q - q0[..., None, :]
+    M = (ac * w[..., None]).transpose(-1, -2) @ qc
+    u0, u1, u2 = (float(v) for v in u)
+    Mu = M @ u.to(M.dtype)
+    par = Mu @ u.to(M.dtype)
+    C = M.diagonal(dim1=-2, dim2=-1).sum(-1) - par
+    S = u0 * (M[..., 2, 1] - M[..., 1, 2]) + u1 * (M[..., 0, 2] - M[..., 2, 0]) + u2 * (M[..., 1, 0] - M[..., 0, 1])
+    return a0, q0, ac, qc, par, C, S
+
+
 def yaw_align_pairs(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Closed-form yaw alignment of paired poses: a, q (..., P, 3), w (..., P) -> (E, theta, a0)."""
-    a0 = weighted_centroid(a, w)
-    q0 = weighted_centroid(q, w)
-    ac, qc = a - a0[..., None, :], q - q0[..., None, :]
-    qpar = (qc @ u)[..., None] * u
-    qperp = qc - qpar
-    qx = cross_axis(u, qc)
-    C = (w * sum3(ac * qperp)).sum(-1)
-    S = (w * sum3(ac * qx)).sum(-1)
+    a0, _, ac, qc, par, C, S = _pair_moments(a, w, q, u)
     theta = torch.atan2(S, C)
-    E = (w * (sum3(ac * ac) + sum3(qc * qc))).sum(-1) - 2 * ((w * sum3(ac * qpar)).sum(-1)
-                                                            + torch.sqrt(C * C + S * S))
+    E = (w * (sum3(ac * ac) + sum3(qc * qc))).sum(-1) - 2 * (par + torch.sqrt(C * C + S * S))
     return E.clamp_min(0.0), theta, a0
+
+
+def yaw_fit_pairs(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The weighted least-squares rotation about ``u`` (..., 3, 3) and translation (..., 3) with
+    ``q R^T + t ~ a`` of paired poses a, q (..., P, 3) (weights w (..., P)): :func:`yaw_align_pairs`' angle
+    with the translation of the same centroids."""
+    a0, q0, _, _, _, C, S = _pair_moments(a, w, q, u)
+    R = yaw_rotation(torch.atan2(S, C), u, torch.eye(3, dtype=a.dtype, device=a.device))
+    return R, a0 - (R @ q0[..., None])[..., 0]
 
 
 def kabsch(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

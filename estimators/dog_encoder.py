@@ -52,7 +52,7 @@ from hgplvm.encoder import (
     train_encoder,
 )
 
-from .alignment import sum3, weighted_centroid, yaw_align_pairs, yaw_rotation
+from .alignment import sum3, yaw_align_pairs, yaw_fit_pairs, yaw_rotation
 from .encoder_samples import (
     _canonical_samples,
     _noise_model,
@@ -102,11 +102,8 @@ def robust_yaw_align(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch
     a, q (B, P, 3) (q with up = u), w (B, P) >= 0. Returns R (B, 3, 3), t (B, 3).
     """
     ww = w
-    eye = torch.eye(3, dtype=a.dtype)
     for r in range(rounds):
-        _, th, _ = yaw_align_pairs(a, ww, q, u)
-        R = yaw_rotation(th, u, eye)
-        t = weighted_centroid(a, ww) - (R @ weighted_centroid(q, ww)[..., None])[..., 0]
+        R, t = yaw_fit_pairs(a, ww, q, u)
         if r + 1 < rounds:
             res = (q @ R.transpose(-1, -2) + t[..., None, :] - a) / sigma
             ww = w * irls_weight(sum3(res * res), loss, c)

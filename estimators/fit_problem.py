@@ -29,11 +29,9 @@ from .alignment import (
     kabsch,
     sum3,
     up_rotation,
-    weighted_centroid,
     yaw_align,
-    yaw_align_pairs,
+    yaw_fit_pairs,
     yaw_pool,
-    yaw_rotation,
 )
 from .decoding import Decoder
 from .fit_state import Hypotheses, StageResult
@@ -229,12 +227,9 @@ class Fitter:
         ar = a[:, None].expand(-1, Kc, -1, -1)
         wr = w[:, None].expand(-1, Kc, -1)
         ww = wr.clone()
-        eye = torch.eye(3, dtype=self.dtype)
         for _ in range(3):
             if opt.rotation == "yaw":
-                _, th2, _ = yaw_align_pairs(ar, ww, q, self.u)
-                Rr = yaw_rotation(th2, self.u, eye)
-                t = weighted_centroid(ar, ww) - (Rr @ weighted_centroid(q, ww)[..., None])[..., 0]
+                Rr, t = yaw_fit_pairs(ar, ww, q, self.u)
             else:
                 Rr, t = kabsch(ar.reshape(Bn * Kc, -1, 3), ww.reshape(Bn * Kc, -1), q.reshape(Bn * Kc, -1, 3))
                 Rr, t = Rr.reshape(Bn, Kc, 3, 3), t.reshape(Bn, Kc, 3)

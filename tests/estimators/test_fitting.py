@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from estimators.alignment import kabsch, yaw_align, yaw_rotation
+from estimators.alignment import kabsch, yaw_align, yaw_align_pairs, yaw_fit_pairs, yaw_rotation
 from estimators.decoding import GPMean, TreeDecoder
 from estimators.dog import DogModel
 from estimators.fit_problem import Fitter, StageProblem
@@ -422,3 +422,27 @@ def test_yaw_rotation_is_rodrigues_about_the_axis():
     U = axis_angle_to_matrix(torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64))
     want = axis_angle_to_matrix(theta[..., None] * u) @ U
     torch.testing.assert_close(yaw_rotation(theta, u, U), want, rtol=0, atol=1e-12)
+
+
+def test_yaw_fit_pairs_is_the_weighted_least_squares_yaw_and_translation():
+    g = torch.Generator().manual_seed(5)
+    u = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    q = torch.randn(4, 27, 3, dtype=torch.float64, generator=g)
+    w = torch.rand(4, 27, dtype=torch.float64, generator=g) * (torch.rand(4, 27, generator=g) > 0.3)
+    R_true = yaw_rotation(torch.tensor([0.4, -2.0, 3.0, 1.2], dtype=torch.float64), u, torch.eye(3, dtype=torch.float64))
+    a = q @ R_true.transpose(-1, -2) + torch.tensor([0.1, -0.3, 2.0], dtype=torch.float64)
+    a = a + 0.05 * torch.randn(a.shape, dtype=torch.float64, generator=g)
+
+    def cost(R, t):
+        return (w * ((q @ R.transpose(-1, -2) + t[..., None, :] - a) ** 2).sum(-1)).sum(-1)
+
+    R, t = yaw_fit_pairs(a, w, q, u)
+    E, theta, _ = yaw_align_pairs(a, w, q, u)
+    torch.testing.assert_close(cost(R, t), E)                              # the closed form's residual
+    grid = torch.linspace(-math.pi, math.pi, 2001, dtype=torch.float64)
+    for b in range(4):                                                     # no angle of a fine grid is better
+        Rg = yaw_rotation(grid, u, torch.eye(3, dtype=torch.float64))
+        W = w[b].sum()
+        tg = (w[b] @ a[b]) / W - (Rg @ ((w[b] @ q[b]) / W)[:, None])[..., 0]
+        cg = (w[b] * ((q[b] @ Rg.transpose(-1, -2) + tg[:, None] - a[b]) ** 2).sum(-1)).sum(-1)
+        assert float(cost(R, t)[b]) <= float(cg.min()) + 1e-9
