@@ -3,6 +3,10 @@ sequence-protocol window of the clips (T = 12, 120, 1200: the per-call cost agai
 ``--repeats`` x 30 calls, one torch thread::
 
     python bench/bench_call_cost.py --model M --clips ../shared/data/mann-dog/test [--options '{"encoder_members": 1}']
+
+``--windows T``: instead, the first 1200 frames as consecutive calls of T frames (the sequence protocol's
+windows at T = 120), the best of ``--repeats`` passes in CPU time (one line; for A/B runs of two checkouts
+alternated by ``PYTHONPATH``, as in bench/RESULTS.md "Session 13" of the dog encoder).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clips", required=True)
     p.add_argument("--options", default="{}", help="fit options (JSON) beside init='encoder', refine=0")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--windows", type=int, default=0, help="frames per call over the first 1200 frames (0: off)")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     model = DogModel.load(a.model)
@@ -39,6 +44,18 @@ def main(argv: list[str] | None = None) -> int:
     pp = point_parts(model.layout.parts, sk.names, sk.end_site_parents)
     truth = np.concatenate([w.positions(include_end_sites=True) for w in wins])[:1200]
     x = simulate_sequence(truth, pp, SequenceProtocol(), seed=np.random.default_rng(0))
+    if a.windows > 0:
+        calls = [(x.joints[i:i + a.windows], x.confidence[i:i + a.windows]) for i in range(0, 1200, a.windows)]
+        fit_to_joints(model, *calls[0], init="encoder", refine=0, **opts)  # warm-up
+        best = float("inf")
+        for _ in range(a.repeats):
+            t0 = time.process_time()
+            for J, C in calls:
+                fit_to_joints(model, J, C, init="encoder", refine=0, **opts)
+            best = min(best, (time.process_time() - t0) / len(calls))
+        print(f"{a.windows:5d} frames a call, {len(calls)} calls: {1e3 * best:7.1f} ms/call (CPU), "
+              f"{a.windows / best:7.0f} frames/s")
+        return 0
     for T in (12, 120, 1200):
         J, C = x.joints[:T], x.confidence[:T]
         fit_to_joints(model, J, C, init="encoder", refine=0, **opts)  # warm-up
