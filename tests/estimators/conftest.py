@@ -49,3 +49,15 @@ def tiny_encoded(tiny_model, tmp_path_factory):
         return path, DogModel.load(path)
 
     return copy
+
+
+@pytest.fixture(scope="session")
+def clip_sim(tiny_model, gait_clips):
+    """A held-out gait clip through the sequence protocol at its own 20 fps (a leg hidden for 0.3-1.5 s)."""
+    from estimators.evaluate_sequence import SequenceProtocol, simulate_sequence
+    from estimators.simulate import point_parts
+
+    sk = tiny_model.skeleton
+    pp = point_parts(tiny_model.layout.parts, sk.names, sk.end_site_parents)
+    truth = gait_clips[4].positions(include_end_sites=True)
+    return simulate_sequence(truth, pp, SequenceProtocol(fps=20.0, occlusion_fraction=0.5), seed=3)

@@ -8,10 +8,8 @@ import pytest
 import torch
 
 from estimators.dog import DogModel
-from estimators.evaluate_sequence import SequenceProtocol, simulate_sequence
 from estimators.fitting import fit_to_joints
 from estimators.point_refine import moved_points, refine_to_points
-from estimators.simulate import point_parts
 from skeleton import forward_kinematics
 from skeleton.rotations import axis_angle_to_matrix
 
@@ -88,14 +86,6 @@ def with_points(tiny_encoded, gait_clips, tmp_path_factory):
     net, rec = train_points(dm, gait_clips[:4], **small)
     dm.save(path)
     return path, DogModel.load(path), net, rec
-
-
-@pytest.fixture(scope="module")
-def clip_sim(tiny_model, gait_clips):
-    sk = tiny_model.skeleton
-    pp = point_parts(tiny_model.layout.parts, sk.names, sk.end_site_parents)
-    truth = gait_clips[4].positions(include_end_sites=True)
-    return simulate_sequence(truth, pp, SequenceProtocol(fps=FPS, occlusion_fraction=0.5), seed=3)
 
 
 def test_points_network_is_trained_on_raw_inputs_and_saved_beside_the_completion(with_points):

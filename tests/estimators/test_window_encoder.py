@@ -10,9 +10,7 @@ import torch
 from estimators.alignment import up_rotation
 from estimators.dog import DogModel
 from estimators.dog_encoder import dog_encoder
-from estimators.evaluate_sequence import SequenceProtocol, simulate_sequence
 from estimators.fitting import fit_to_joints
-from estimators.simulate import point_parts
 from estimators.window_encoder import (
     WindowEncoder,
     WindowEncoderTargets,
@@ -34,15 +32,6 @@ def windowed(tiny_encoded, gait_clips, tmp_path_factory):
                                     batch=32)
     dm.save(path)
     return path, DogModel.load(path), enc, rec
-
-
-@pytest.fixture(scope="module")
-def clip_sim(tiny_model, gait_clips):
-    """A held-out gait clip through the sequence protocol at its own 20 fps (a leg hidden for 0.3-1.5 s)."""
-    sk = tiny_model.skeleton
-    pp = point_parts(tiny_model.layout.parts, sk.names, sk.end_site_parents)
-    truth = gait_clips[4].positions(include_end_sites=True)
-    return simulate_sequence(truth, pp, SequenceProtocol(fps=FPS, occlusion_fraction=0.5), seed=3)
 
 
 def _frame_inputs(T: int, P: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
