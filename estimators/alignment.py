@@ -28,6 +28,8 @@ __all__ = [
     "yaw_align",
     "yaw_align_pairs",
     "yaw_fit_pairs",
+    "yaw_fit_products",
+    "pair_products",
     "kabsch",
     "weighted_centroid",
     "distance_prescreen",
@@ -141,14 +143,61 @@ def yaw_align_pairs(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.
     return E.clamp_min(0.0), theta, a0
 
 
+def _yaw_forms(u: torch.Tensor, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """For the unit axis ``u``: ``forms`` (9, 2), the linear maps of a flattened moment ``M`` to the yaw
+    alignment's ``C = tr M - u^T M u`` and ``S = sum_ij [u]_x,ij M_ij``, and Rodrigues' ``u u^T``, ``I - u u^T``
+    and ``[u]_x`` (3, 3), once per axis and dtype."""
+    key = (tuple(float(v) for v in u), dtype, str(device))
+    out = _FORMS.get(key)
+    if out is None:
+        uu = torch.tensor(key[0], dtype=torch.float64)
+        P = torch.outer(uu, uu)
+        u0, u1, u2 = key[0]
+        K = torch.tensor([[0.0, -u2, u1], [u2, 0.0, -u0], [-u1, u0, 0.0]], dtype=torch.float64)
+        forms = torch.stack([(torch.eye(3, dtype=torch.float64) - P).reshape(9), K.reshape(9)], 1)
+        out = tuple(x.to(dtype=dtype, device=device) for x in (forms, P, torch.eye(3, dtype=torch.float64) - P, K))
+        _FORMS[key] = out
+    return out
+
+
+_FORMS: dict[tuple, tuple[torch.Tensor, ...]] = {}
+
+
+def pair_products(a: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """``(..., P, 16)``: per point of paired poses a, q (..., P, 3) the products that :func:`yaw_fit_products`
+    sums with weights: ``vec(a_p q_p^T)`` (9), ``a_p`` (3), ``q_p`` (3) and 1, computed once for the rounds
+    of a robust (IRLS) alignment, where only the weights change."""
+    outer = (a.unsqueeze(-1) * q.unsqueeze(-2)).flatten(-2)
+    return torch.cat([outer, a, q, torch.ones_like(a[..., :1])], -1)
+
+
+def yaw_fit_products(Z: torch.Tensor, w: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`yaw_fit_pairs` from the pairs' :func:`pair_products` ``Z`` (..., P, 16) and weights w (..., P)."""
+    forms, P, IP, K = _yaw_forms(u, Z.dtype, Z.device)
+    S = (w.unsqueeze(-2) @ Z).squeeze(-2)  # (..., 16): sum w a q^T, sum w a, sum w q, W
+    W = S[..., 15:16].clamp_min(1e-12)
+    sa, q0 = S[..., 9:12], S[..., 12:15] / W
+    M = S[..., :9] - (sa.unsqueeze(-1) * q0.unsqueeze(-2)).flatten(-2)  # sum w (a - a0)(q - q0)^T
+    CS = M @ forms  # (..., 2): C, S
+    r = torch.linalg.vector_norm(CS, dim=-1, keepdim=True)
+    cs = torch.where(r > 0, CS / r.clamp_min(1e-300), torch.tensor([1.0, 0.0], dtype=Z.dtype, device=Z.device))
+    R = P + cs[..., 0, None, None] * IP + cs[..., 1, None, None] * K
+    return R, sa / W - (R @ q0.unsqueeze(-1)).squeeze(-1)
+
+
 def yaw_fit_pairs(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Tensor,
                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """The weighted least-squares rotation about ``u`` (..., 3, 3) and translation (..., 3) with
     ``q R^T + t ~ a`` of paired poses a, q (..., P, 3) (weights w (..., P)): :func:`yaw_align_pairs`' angle
-    with the translation of the same centroids."""
-    a0, q0, _, _, _, C, S = _pair_moments(a, w, q, u)
-    R = yaw_rotation(torch.atan2(S, C), u, torch.eye(3, dtype=a.dtype, device=a.device))
-    return R, a0 - (R @ q0[..., None])[..., 0]
+    with the translation of the same centroids.
+
+    All weighted sums come from one batched product with the pairs' :func:`pair_products` (an IRLS loop
+    computes those once: :func:`yaw_fit_products`); the moment ``M = sum_p w_p (a_p - a0)(q_p - q0)^T`` as
+    ``sum_p w_p a_p q_p^T - W a0 q0^T``, ``C`` and ``S`` from it by one (9, 2) product, the rotation's cosine
+    and sine as ``(C, S) / |(C, S)|`` instead of through the angle: the robust alignments' inner step in a
+    dozen tensor operations (~3x faster than through :func:`_pair_moments`; the same rotation to ~1e-15,
+    bench/RESULTS.md "estimators: the dog encoder", session 14)."""
+    return yaw_fit_products(pair_products(a, q), w, u)
 
 
 def kabsch(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -147,6 +147,29 @@ def _model_cache(model: HGPLVM) -> dict[Any, Any]:
     return cache
 
 
+def _tree_layout(model: HGPLVM, static: dict[Any, Any]) -> dict[str, Any]:
+    """What a :class:`TreeDecoder` reads off the tree and its layout (node order, latent dimensions, the leaves'
+    column order, each column's leaf noise), once per model and parameter state (``static``:
+    :func:`_model_cache`): building it took ~0.7 ms of each fit call (bench/RESULTS.md, session 14)."""
+    if "layout" not in static:
+        spec = model.spec
+        order = list(spec.top_down())
+        cols = {leaf: model.leaf_columns(leaf) for leaf in spec.leaves}
+        noise = torch.empty(model.num_columns, dtype=torch.float64)
+        for leaf in spec.leaves:
+            noise[cols[leaf]] = static["noise"][leaf]
+        # leaves whose columns are contiguous blocks (the dog layout's) concatenate in column order: no gather
+        by_first = sorted(spec.leaves, key=lambda leaf: int(cols[leaf][0]) if cols[leaf].numel() else -1)
+        blocks = torch.cat([cols[leaf] for leaf in by_first])
+        static["layout"] = {
+            "order": order, "internal": [n for n in order if not spec[n].is_leaf],
+            "latent_dims": {n: model.node(n).latent_dim for n in order}, "column_noise": noise,
+            "perm": torch.argsort(torch.cat([cols[leaf] for leaf in spec.leaves])),
+            "leaf_order": by_first if torch.equal(blocks, torch.arange(blocks.numel())) else None,
+        }
+    return static["layout"]
+
+
 def _gp_means(model: HGPLVM, dtype: torch.dtype, cache: dict[Any, Any] | None = None) -> dict[str, GPMean]:
     """Every node's :class:`GPMean` in ``dtype``, built once per model and parameter state (:func:`_model_cache`)."""
     cache = _model_cache(model) if cache is None else cache
@@ -284,29 +307,19 @@ class TreeDecoder(Decoder):
         self.model, self.free, self.prior_variance = model, free, prior_variance
         self.variance_floor = float(variance_floor)
         self.root = model.spec.roots[0]
-        spec = model.spec
-        self.order = list(spec.top_down())
-        self.internal = [n for n in self.order if not spec[n].is_leaf]
         static = _model_cache(model)
         self._static = static  # this parameter state's: what every decoder of the model derives alike
+        lay = _tree_layout(model, static)
+        self.order, self.internal = lay["order"], lay["internal"]
         self.means = _gp_means(model, dtype, static)
         names = [self.root] if free == "root" else self.order
-        self.dims = {n: model.node(n).latent_dim for n in names}
+        self.dims = {n: lay["latent_dims"][n] for n in names}
         self.num_columns = model.num_columns
         self.residual = float(residual) if free == "all" else 0.0
         if self.residual > 0:
             self.dims["residual"] = self.num_columns
-            rv = torch.empty(self.num_columns, dtype=torch.float64)
-            for leaf in spec.leaves:
-                rv[model.leaf_columns(leaf)] = static["noise"][leaf]
-            self._res_var = rv * self.residual**2
-        cols = torch.cat([model.leaf_columns(leaf) for leaf in spec.leaves])
-        self._perm = torch.argsort(cols)
-        # leaves whose columns are contiguous blocks (the dog layout's) concatenate in column order: no gather
-        first = {leaf: model.leaf_columns(leaf) for leaf in spec.leaves}
-        order = sorted(spec.leaves, key=lambda leaf: int(first[leaf][0]) if first[leaf].numel() else -1)
-        blocks = torch.cat([first[leaf] for leaf in order])
-        self._leaf_order = order if torch.equal(blocks, torch.arange(blocks.numel())) else None
+            self._res_var = lay["column_noise"] * self.residual**2
+        self._perm, self._leaf_order = lay["perm"], lay["leaf_order"]
         self._scale = model.Y_scale.detach()
         self._mean = model.Y_mean.detach()
         self._train = dict(static["latents"])

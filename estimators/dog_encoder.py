@@ -52,7 +52,7 @@ from hgplvm.encoder import (
     train_encoder,
 )
 
-from .alignment import sum3, yaw_align_pairs, yaw_fit_pairs, yaw_rotation
+from .alignment import pair_products, sum3, yaw_align_pairs, yaw_fit_products, yaw_rotation
 from .encoder_samples import (
     _canonical_samples,
     _noise_model,
@@ -102,8 +102,9 @@ def robust_yaw_align(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch
     a, q (B, P, 3) (q with up = u), w (B, P) >= 0. Returns R (B, 3, 3), t (B, 3).
     """
     ww = w
+    Z = pair_products(a, q)
     for r in range(rounds):
-        R, t = yaw_fit_pairs(a, ww, q, u)
+        R, t = yaw_fit_products(Z, ww, u)
         if r + 1 < rounds:
             res = (q @ R.transpose(-1, -2) + t[..., None, :] - a) / sigma
             ww = w * irls_weight(sum3(res * res), loss, c)

@@ -6,6 +6,7 @@ form, then ``refine`` iterations beside the multi-start's best starts. The encod
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Any
 
 import torch
@@ -98,6 +99,27 @@ def _keep_unseen(fitter: Any, decoder: Any, frames: torch.Tensor, unseen_leaves:
     return Hypotheses(lat, new.rotation, new.translation, f2)
 
 
+def _decoded_start(fitter: Any, decoder: Any, frames: torch.Tensor, z: dict[str, torch.Tensor]) -> tuple:
+    """The encoder's latents ``z`` of ``frames`` decoded: their :class:`~estimators.fit_state.Hypotheses` (the
+    rigid transform by the robust re-alignment, the objective at the nearest training frame's reference), that
+    reference, the features, the pose (local rotations, root) and the points in the model frame."""
+    from .fit_problem import StageProblem
+    from .fit_state import Hypotheses
+
+    a, w = fitter.y[frames], fitter.w[frames]
+    ref = decoder.nearest_training(z) if hasattr(decoder, "nearest_training") else None
+    decoder.set_reference(z, ref)
+    rows = torch.arange(frames.numel())
+    with torch.no_grad():
+        F = decoder.features(z)
+        pose = fitter.body.pose(F)
+        pts = fitter.body.points_of_pose(*pose)
+        R, t, _ = fitter._realign(a, w, pts @ fitter.U.T, rows[:, None])
+        R, t = R[:, 0] @ fitter.U, t[:, 0]
+        f = StageProblem(fitter, decoder, frames, R).objective(z, R, t, rows, features=F, points=pts)
+    return Hypotheses(z, R, t, f), ref, F, pose, pts
+
+
 def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder | WindowEncoder, frames: torch.Tensor, refine: int, progress: bool,
                 timings: dict[str, float], keep_unseen: bool = True) -> Any:
     """The encoder path of :func:`~estimators.fitting.fit_to_joints`: latents from the encoder, the rigid
@@ -106,7 +128,6 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder | WindowEncoder, fram
     search are refined beside the encoder's and the ``1 + P`` hypotheses of a frame are combined as in the
     multi-start (``combine``). Returns the :class:`~estimators.fit_state.FrameFits` of the fitted frames
     (start index -1: the encoder's start)."""
-    from .fit_problem import StageProblem
     from .fit_state import FrameFits, Hypotheses
 
     t0 = time.perf_counter()
@@ -133,20 +154,12 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder | WindowEncoder, fram
     if "residual" in decoder.dims and "residual" not in z:
         z["residual"] = torch.zeros(B, decoder.num_columns, dtype=fitter.dtype)
     z = {k: z[k] for k in decoder.dims}
-    ref = decoder.nearest_training(z) if hasattr(decoder, "nearest_training") else None
-    decoder.set_reference(z, ref)
-    rows = torch.arange(B)
-    with torch.no_grad():
-        F = decoder.features(z)
-        pts = fitter.body.points(F)
-        R, t, _ = fitter._realign(a, w, pts @ fitter.U.T, rows[:, None])
-        R, t = R[:, 0] @ fitter.U, t[:, 0]
-        f = StageProblem(fitter, decoder, frames, R).objective(z, R, t, rows, features=F, points=pts)
-    state = Hypotheses(z, R, t, f)
+    state, ref, F, pose, pts = _decoded_start(fitter, decoder, frames, z)
     pool = torch.full((B,), -1, dtype=torch.int64)
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
     if refine <= 0:
-        return FrameFits(Hypotheses(z, R, t, state.finite_objective()), pool, decoder, None, features=F, points=pts)
+        return FrameFits(replace(state, objective=state.finite_objective()), pool, decoder, None, features=F,
+                         points=pts, pose=pose)
     H = 1 + P
     if P:
         t2 = time.perf_counter()
@@ -157,8 +170,9 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder | WindowEncoder, fram
         def rows_of(e: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # frame-major: the encoder's row first
             return torch.cat([e[:, None], s.reshape(B, P, *e.shape[1:])], 1).reshape(B * H, *e.shape[1:])
 
-        state = Hypotheses({k: rows_of(v, zp[k]) for k, v in z.items()}, rows_of(R, Rp), rows_of(t, tp),
-                           rows_of(f, torch.zeros(B * P, dtype=f.dtype)))
+        f = state.objective
+        state = Hypotheses({k: rows_of(v, zp[k]) for k, v in z.items()}, rows_of(state.rotation, Rp),
+                           rows_of(state.translation, tp), rows_of(f, torch.zeros(B * P, dtype=f.dtype)))
         if ref is not None:
             ref = {n: rows_of(v, pick) for n, v in ref.items()}
         pool = rows_of(pool, pick)

@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from functools import cached_property
+from functools import cached_property, lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,10 +27,11 @@ from ._cache import cache_of
 from .alignment import (
     distance_prescreen,
     kabsch,
+    pair_products,
     sum3,
     up_rotation,
     yaw_align,
-    yaw_fit_pairs,
+    yaw_fit_products,
     yaw_pool,
 )
 from .decoding import Decoder
@@ -42,6 +43,13 @@ if TYPE_CHECKING:
     from .fit_options import FitOptions
 
 __all__ = ["Body", "StageProblem", "Fitter"]
+
+
+@lru_cache(maxsize=16)
+def _up_rotation(u: tuple[float, ...]) -> torch.Tensor:
+    """:func:`~estimators.alignment.up_rotation` of the unit axis ``u`` (float64), once per axis (a fit's fixed
+    cost: ~0.4 ms of a 120-frame encoder fit's ~19, bench/RESULTS.md "estimators: the dog encoder", session 14)."""
+    return up_rotation(torch.tensor(u, dtype=torch.float64))
 
 
 class Body:
@@ -164,7 +172,7 @@ class Fitter:
         if u.shape != (3,) or not float(u.norm()) > 0:
             raise ValueError(f"up must be a non-zero 3-vector, got {opt.up}")
         self.u = (u / u.norm()).to(self.dtype)
-        self.U = up_rotation(self.u.double()).to(self.dtype)
+        self.U = _up_rotation(tuple(float(v) for v in self.u.double())).to(self.dtype).clone()
         self.t_scale = float(sig.mean())
         self.r_scale = 0.1
         self._yaw_pools: dict[tuple, dict[str, torch.Tensor]] = {}
@@ -227,9 +235,10 @@ class Fitter:
         ar = a[:, None].expand(-1, Kc, -1, -1)
         wr = w[:, None].expand(-1, Kc, -1)
         ww = wr.clone()
+        Z = pair_products(ar, q) if opt.rotation == "yaw" else None
         for _ in range(3):
-            if opt.rotation == "yaw":
-                Rr, t = yaw_fit_pairs(ar, ww, q, self.u)
+            if Z is not None:
+                Rr, t = yaw_fit_products(Z, ww, self.u)
             else:
                 Rr, t = kabsch(ar.reshape(Bn * Kc, -1, 3), ww.reshape(Bn * Kc, -1), q.reshape(Bn * Kc, -1, 3))
                 Rr, t = Rr.reshape(Bn, Kc, 3, 3), t.reshape(Bn, Kc, 3)

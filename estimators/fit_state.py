@@ -88,7 +88,8 @@ class FrameFits:
     the frame's hypotheses (None with one hypothesis, or after sequence smoothing); ``features``: the
     decoder's features of ``best``'s latents where the path already decoded them (else None: decoded again);
     ``points``: their points in the model frame (B, P, 3), the forward kinematics of ``features``, where the path
-    already has them (else None).
+    already has them (else None); ``pose``: the local rotations (B, J, 3, 3) and root (B, 3) of ``features``
+    behind ``points`` (else None).
     """
 
     best: Hypotheses
@@ -97,3 +98,4 @@ class FrameFits:
     combined: CombinedPose | None = None
     features: torch.Tensor | None = None
     points: torch.Tensor | None = None
+    pose: tuple[torch.Tensor, torch.Tensor] | None = None

@@ -425,7 +425,7 @@ def _smooth(fitter: Fitter, fits: FrameFits, frames: torch.Tensor) -> FrameFits:
         zz, RR, tt = prob.unpack(x.detach(), rows)
         f = prob(x.detach(), rows)
     best = Hypotheses({k: v.detach() for k, v in zz.items()}, RR, tt, f)
-    return replace(fits, best=best, combined=None, features=None, points=None)  # decoded anew
+    return replace(fits, best=best, combined=None, features=None, points=None, pose=None)  # decoded anew
 
 
 # ---------------------------------------------------------------------------------------------- shape
@@ -495,8 +495,11 @@ def _result(fitter: Fitter, fits: FrameFits, X: np.ndarray, W: np.ndarray, flagg
         if isinstance(dec, PoolDecoder):
             dec.set_rows(fits.start_index)
         Y = dec.features(best.latents) if fits.features is None else fits.features
-        Rl, root = fitter.body.pose(Y)
-        pts = fitter.body.points_of_pose(Rl, root) if fits.points is None or fits.features is None else fits.points
+        if fits.features is not None and fits.points is not None and fits.pose is not None:
+            (Rl, root), pts = fits.pose, fits.points
+        else:
+            Rl, root = fitter.body.pose(Y)
+            pts = fitter.body.points_of_pose(Rl, root)
         map_cam = pts @ R.transpose(-1, -2) + t[:, None]
         Rl = torch.cat([(R @ Rl[:, 0])[:, None], Rl[:, 1:]], dim=1)
         root_cam = (R @ root[..., None])[..., 0] + t

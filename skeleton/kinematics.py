@@ -1,7 +1,8 @@
 """Batched, differentiable forward kinematics.
 
-One Python loop over the joints in topological order; every step is a batched ``(..., 3, 3)`` matmul
-over all leading dimensions at once (frames, walkers, ...). Differentiable with respect to the local
+One Python loop over the depths of the tree; every step is one batched ``(..., n, 3, 3)`` matmul of the
+``n`` joints of that depth over all leading dimensions at once (frames, walkers, ...): the dog skeleton's
+21 joints in 6 steps instead of 20 (bench/RESULTS.md "estimators: the dog encoder", session 14). Differentiable with respect to the local
 rotations, the root translation, the offsets and the joint translations.
 """
 
@@ -17,6 +18,53 @@ if TYPE_CHECKING:
     from .skeleton import Skeleton
 
 __all__ = ["forward_kinematics"]
+
+
+def _level_plan(skeleton: Skeleton, device: Any) -> tuple[torch.Tensor, list[int], list[torch.Tensor | None],
+                                                           torch.Tensor]:
+    """The joints grouped by depth, once per skeleton (its tensor cache): ``order`` (J,) the joints level by
+    level (parents before children), ``sizes`` the joints per level, ``parent_pos[k]`` (n_k,) each level-k
+    joint's parent's position within level k - 1 (None where that is the identity), ``inverse`` (J,) the
+    position of every joint in ``order``."""
+    cache = skeleton._tensor_cache  # type: ignore[attr-defined]
+    key = ("levels", str(device))
+    if key not in cache:
+        parents = [int(p) for p in skeleton.parents]
+        depth = [0] * len(parents)
+        for j in range(1, len(parents)):
+            depth[j] = depth[parents[j]] + 1
+        levels = [[j for j in range(len(parents)) if depth[j] == d] for d in range(max(depth) + 1)]
+        order = [j for lev in levels for j in lev]
+        where = {j: i for lev in levels for i, j in enumerate(lev)}
+        ppos: list[torch.Tensor | None] = [None]
+        for k in range(1, len(levels)):
+            pp = [where[parents[j]] for j in levels[k]]
+            ppos.append(None if pp == list(range(len(levels[k - 1]))) else torch.tensor(pp, device=device))
+        inverse = torch.empty(len(order), dtype=torch.int64)
+        inverse[torch.tensor(order)] = torch.arange(len(order))
+        cache[key] = (torch.tensor(order, device=device), [len(lev) for lev in levels], ppos, inverse.to(device))
+    return cache[key]
+
+
+def _by_level(skeleton: Skeleton, R: torch.Tensor, root: torch.Tensor, off: torch.Tensor, rotations: bool,
+              ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Positions (..., J, 3) and, with ``rotations``, world rotations (..., J, 3, 3) of local rotations ``R``
+    (..., J, 3, 3), root positions (..., 3) and joint offsets ``off`` ((..., )J, 3): one depth of the tree
+    at a time (:func:`_level_plan`)."""
+    order, sizes, parent_pos, inverse = _level_plan(skeleton, R.device)
+    Rl = R.index_select(-3, order).split(sizes, dim=-3)  # one backward node for all joints
+    Tl = off.index_select(-2, order).split(sizes, dim=-2)
+    glob: list[torch.Tensor] = [Rl[0]]
+    pos: list[torch.Tensor] = [root[..., None, :]]
+    for k in range(1, len(sizes)):
+        Gp, Pp = glob[-1], pos[-1]
+        idx = parent_pos[k]
+        if idx is not None:
+            Gp, Pp = Gp.index_select(-3, idx), Pp.index_select(-2, idx)
+        glob.append(Gp @ Rl[k])
+        pos.append(Pp + (Gp @ Tl[k].unsqueeze(-1)).squeeze(-1))
+    P = torch.cat(pos, dim=-2).index_select(-2, inverse)
+    return P, (torch.cat(glob, dim=-3).index_select(-3, inverse) if rotations else None)
 
 
 @overload
@@ -103,18 +151,9 @@ def forward_kinematics(
             raise ValueError(f"joint_translations must have shape (..., {J}, 3), got {tuple(jt.shape)}")
         batch = torch.broadcast_shapes(batch, jt.shape[:-2])
     R = R.expand(batch + (J, 3, 3))
-    parents = skeleton.parents.tolist()
-    Rj = R.unbind(-3)  # one backward node for all joints (indexing each joint zero-fills a full gradient)
-    glob: list[torch.Tensor] = [Rj[0]]
-    pos: list[torch.Tensor] = [root.expand(batch + (3,))]
-    for j in range(1, J):
-        p = parents[j]
-        t = jt[..., j, :] if (jt is not None and mask[j]) else off[..., j, :]
-        Gp = glob[p]
-        glob.append(Gp @ Rj[j])
-        pos.append(pos[p] + (Gp @ t.unsqueeze(-1)).squeeze(-1))
-    P = torch.stack(pos, dim=-2)
-    G = torch.stack(glob, dim=-3) if include_end_sites or return_global_rotations else None
+    if jt is not None:
+        off = torch.where(torch.as_tensor(mask, device=device)[:, None], jt, off)
+    P, G = _by_level(skeleton, R, root.expand(batch + (3,)), off, include_end_sites or return_global_rotations)
     if G is not None and include_end_sites and skeleton.num_end_sites:
         esp = skeleton.as_torch("end_site_parents", torch.int64, device)
         if end_site_offsets is None:
