@@ -508,9 +508,11 @@ class TreeDecoder(Decoder):
             if key not in self._static:  # the scaled training latents and their squared norms, once
                 ls = self.model.node(n).lengthscale.detach().to(z[n].dtype)
                 X = self._train[n].to(z[n].dtype) / ls
-                self._static[key] = (1.0 / ls, X.T.contiguous(), (X * X).sum(-1)[None])
-            inv_ls, XT, sq = self._static[key]
-            out[n] = (sq - 2 * (z[n].detach() * inv_ls) @ XT).argmin(1)
+                self._static[key] = (1.0 / ls, torch.cat([-2 * X.T, (X * X).sum(-1)[None]]).contiguous())
+            inv_ls, A = self._static[key]
+            x = z[n].detach() * inv_ls
+            # |X_j|^2 - 2 x . X_j by one product of [x, 1]; min's first index (argmin's, at 0.6x its time)
+            out[n] = (torch.cat([x, torch.ones_like(x[:, :1])], 1) @ A).min(1).indices
         return out
 
     def take_reference(self, idx: torch.Tensor) -> None:

@@ -99,16 +99,19 @@ def _keep_unseen(fitter: Any, decoder: Any, frames: torch.Tensor, unseen_leaves:
     return Hypotheses(lat, new.rotation, new.translation, f2)
 
 
-def _decoded_start(fitter: Any, decoder: Any, frames: torch.Tensor, z: dict[str, torch.Tensor]) -> tuple:
+def _decoded_start(fitter: Any, decoder: Any, frames: torch.Tensor, z: dict[str, torch.Tensor], objective: bool
+                   ) -> tuple:
     """The encoder's latents ``z`` of ``frames`` decoded: their :class:`~estimators.fit_state.Hypotheses` (the
-    rigid transform by the robust re-alignment, the objective at the nearest training frame's reference), that
-    reference, the features, the pose (local rotations, root) and the points in the model frame."""
+    rigid transform by the robust re-alignment, the objective at the nearest training frame's reference; NaN
+    without ``objective``), that reference, the features, the pose (local rotations, root) and the points in
+    the model frame."""
     from .fit_problem import StageProblem
     from .fit_state import Hypotheses
 
     a, w = fitter.y[frames], fitter.w[frames]
-    ref = decoder.nearest_training(z) if hasattr(decoder, "nearest_training") else None
-    decoder.set_reference(z, ref)
+    ref = decoder.nearest_training(z) if objective and hasattr(decoder, "nearest_training") else None
+    if objective:
+        decoder.set_reference(z, ref)
     rows = torch.arange(frames.numel())
     with torch.no_grad():
         F = decoder.features(z)
@@ -116,7 +119,8 @@ def _decoded_start(fitter: Any, decoder: Any, frames: torch.Tensor, z: dict[str,
         pts = fitter.body.points_of_pose(*pose)
         R, t, _ = fitter._realign(a, w, pts @ fitter.U.T, rows[:, None])
         R, t = R[:, 0] @ fitter.U, t[:, 0]
-        f = StageProblem(fitter, decoder, frames, R).objective(z, R, t, rows, features=F, points=pts)
+        f = (StageProblem(fitter, decoder, frames, R).objective(z, R, t, rows, features=F, points=pts) if objective
+             else torch.full((frames.numel(),), float("nan"), dtype=fitter.dtype))
     return Hypotheses(z, R, t, f), ref, F, pose, pts
 
 
@@ -154,12 +158,13 @@ def encoder_fit(fitter: Any, decoder: Any, enc: DogEncoder | WindowEncoder, fram
     if "residual" in decoder.dims and "residual" not in z:
         z["residual"] = torch.zeros(B, decoder.num_columns, dtype=fitter.dtype)
     z = {k: z[k] for k in decoder.dims}
-    state, ref, F, pose, pts = _decoded_start(fitter, decoder, frames, z)
+    report = bool(opt.report_objective) or refine > 0  # the refinement minimises it
+    state, ref, F, pose, pts = _decoded_start(fitter, decoder, frames, z, report)
     pool = torch.full((B,), -1, dtype=torch.int64)
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
     if refine <= 0:
-        return FrameFits(replace(state, objective=state.finite_objective()), pool, decoder, None, features=F,
-                         points=pts, pose=pose)
+        best = replace(state, objective=state.finite_objective()) if report else state  # NaN: not computed
+        return FrameFits(best, pool, decoder, None, features=F, points=pts, pose=pose)
     H = 1 + P
     if P:
         t2 = time.perf_counter()

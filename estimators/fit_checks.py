@@ -95,6 +95,8 @@ def _check_encoder_options(opt: FitOptions) -> None:
                          f"{opt.encoder_residual!r}")
     if isinstance(opt.encoder_members, bool) or not isinstance(opt.encoder_members, int) or opt.encoder_members < 0:
         raise ValueError(f"fit option encoder_members must be an integer >= 0 (0: all), got {opt.encoder_members!r}")
+    if not isinstance(opt.report_objective, bool):
+        raise ValueError(f"fit option report_objective must be true or false, got {opt.report_objective!r}")
 
 
 def _check_options(opt: FitOptions) -> None:

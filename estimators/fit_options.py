@@ -91,6 +91,12 @@ class FitOptions:
         the default ensemble 31.4 / 30.2 / 54.2 from ``"unseen"``, 33.9 / 32.7 / 55.3 from ``"all"``; an
         encoder trained at prior 0.3, from ``"all"``, 30.5 / 29.2 / 53.3. ``encoder_members``: how many of an
         ensemble's networks the fit averages (0: all; 1: the first alone, about twice as fast for 2).
+        ``report_objective``: False skips the objective where nothing needs it, the encoder alone
+        (``init="encoder"``, ``refine=0``): ``FitResult.objective`` is then NaN for every frame ("not
+        computed"; ``flagged`` still says which frames were not fitted) and the call ~15 % cheaper at 120
+        frames (the tree prior's internal GP means and the nearest training frame of its reference;
+        bench/RESULTS.md "estimators: the dog encoder", session 14); everywhere else the fit minimises the
+        objective and reports it regardless. True (the default): reported.
     Optimiser
         ``coarse_iter``: root-only iterations before the all-latent stage (0: start the all-latent stage
         from the training latents of every node); ``fine_iter``: iterations of the main stage;
@@ -138,6 +144,7 @@ class FitOptions:
     encoder_starts: int = 2
     encoder_residual: str = "auto"
     encoder_members: int = 0
+    report_objective: bool = True
     temperature: float = 1.0
     coarse_iter: int = 0
     fine_iter: int = 10

@@ -66,6 +66,21 @@ def test_encoder_fit_shapes_and_refinement_lowers_the_objective(encoded, sim, te
     assert rj.joints.shape == (T, 21, 3) and np.isfinite(rj.joints).all()
 
 
+def test_report_objective_false_skips_only_the_encoder_alones_objective(encoded, sim):
+    _, dm, _, _ = encoded
+    r0 = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=0)
+    fast = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=0, report_objective=False)
+    for k in ("joints", "map_joints", "features", "rotation", "translation", "local_rotations"):
+        np.testing.assert_array_equal(getattr(fast, k), getattr(r0, k))  # the same answer
+    assert np.isnan(fast.objective).all() and np.isfinite(r0.objective).all()
+    # a refinement minimises the objective: reported regardless
+    r2 = fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=2, encoder_starts=0,
+                       report_objective=False)
+    assert np.isfinite(r2.objective).all()
+    with pytest.raises(ValueError, match="report_objective"):
+        fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=0, report_objective="no")
+
+
 def test_encoder_beside_the_best_multistart_starts_combines_the_hypotheses(encoded, sim):
     _, dm, _, _ = encoded
     T = sim.joints.shape[0]
