@@ -10,7 +10,8 @@ Configurations: ``default`` (FitOptions defaults: 4 starts, 4 hypotheses, 10 all
 products in float32), ``float64`` (the GP products in float64), ``single`` (1 hypothesis), ``fast``
 (2 starts and hypotheses), ``root`` (root latent only), ``nn`` (nearest neighbour: the best training pose
 after the robust rigid alignment); with a model file that has a dog encoder (``hgplvm train-encoder``):
-``encoder`` (the encoder alone: its latents decoded and aligned in closed form), ``encK`` (then K
+``encoder`` (the encoder alone: its latents decoded and aligned in closed form), ``encoder_fast`` (the fast
+setting, ``FAST_OPTIONS``: the first network alone, no reported objective), ``encK`` (then K
 all-latent L-BFGS iterations, one start, one hypothesis), ``encKsP`` (the encoder's start and the
 multi-start's P best starts, K iterations each, the 1 + P hypotheses combined); ``f32`` (poses, FK and
 the optimiser in float32 as well); ``--configs`` picks, ``--option k=v`` adds
@@ -42,6 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from estimators.dog import DogModel, read_motions  # noqa: E402
+from estimators.dog_encoder import FAST_OPTIONS  # noqa: E402
 from estimators.fitting import fit_to_joints  # noqa: E402
 from estimators.metrics import score_frames  # noqa: E402
 from estimators.simulate import point_parts, simulate_network  # noqa: E402
@@ -50,6 +52,7 @@ CONFIGS = {
     "default": {},
     "nn": {"free": "none"},
     "encoder": {"init": "encoder", "refine": 0},
+    "encoder_fast": FAST_OPTIONS,
     "float64": {"gp_dtype": "float64"},
     "single": {"hypotheses": 1},
     "fast": {"starts": 2, "hypotheses": 2},

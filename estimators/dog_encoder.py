@@ -88,6 +88,10 @@ DEFAULT_MEMBERS = 2
 #: The refinement of the harness's ``encoder_refine`` method and of ``hgplvm fit --refine`` users: 10 L-BFGS
 #: iterations of the encoder's start beside the multi-start's ``encoder_starts`` best.
 REFINE_ITERATIONS = 10
+#: The fast setting (``hgplvm fit --fast``, the harnesses' ``encoder_fast``): the encoder alone from the first
+#: network of the ensemble, without the reported objective (``FitResult.objective`` NaN): ~2x the ensemble's
+#: frames/s at 0.3-0.5 mm more error (bench/RESULTS.md "estimators: the dog encoder", sessions 10 and 14).
+FAST_OPTIONS: dict[str, Any] = {"init": "encoder", "refine": 0, "encoder_members": 1, "report_objective": False}
 
 
 def member_name(k: int) -> str:

@@ -64,7 +64,8 @@ class Method:
 
 
 #: Every method :func:`default_methods` builds (its default ``names`` are the first seven).
-METHODS = ("raw", "hgplvm", "hgplvm_root", "flat", "flat_total", "pca", "nn", "encoder", "encoder_refine")
+METHODS = ("raw", "hgplvm", "hgplvm_root", "flat", "flat_total", "pca", "nn", "encoder", "encoder_refine",
+           "encoder_fast")
 
 
 def subsample_clips(clips: Sequence[Motion], every: int = 20) -> list[Motion]:
@@ -133,18 +134,25 @@ def default_methods(model: DogModel, names: Sequence[str] = METHODS[:7],
             lib = nn_library if nn_library is not None else pose_library(model)
             out.append(Method("nn", lib, {**fo, "free": "none"},
                               f"nearest of {lib.prior.num_frames} training poses, rigid alignment"))
-        elif name in ("encoder", "encoder_refine"):
-            from .dog_encoder import REFINE_ITERATIONS, dog_encoder
-
-            if dog_encoder(model) is None:
-                raise ValueError(f"method {name!r} needs a model file with a dog encoder (hgplvm train-encoder)")
-            k = 0 if name == "encoder" else REFINE_ITERATIONS
-            out.append(Method(name, model, {**fo, "init": "encoder", "refine": k},
-                              "the dog encoder alone" if k == 0 else
-                              f"the dog encoder's start, {k} iterations beside the multi-start's best starts"))
+        elif name in ("encoder", "encoder_refine", "encoder_fast"):
+            out.append(_encoder_method(name, model, fo))
         else:
             raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
     return out
+
+
+def _encoder_method(name: str, model: DogModel, fo: dict[str, Any]) -> Method:
+    """The per-frame protocol's methods from the model's dog encoder: alone, refined, the fast setting."""
+    from .dog_encoder import FAST_OPTIONS, REFINE_ITERATIONS, dog_encoder
+
+    if dog_encoder(model) is None:
+        raise ValueError(f"method {name!r} needs a model file with a dog encoder (hgplvm train-encoder)")
+    if name == "encoder_fast":
+        return Method(name, model, {**FAST_OPTIONS, **fo}, "the fast setting: the encoder's first network alone, "
+                      "no reported objective (FAST_OPTIONS)")
+    k = 0 if name == "encoder" else REFINE_ITERATIONS
+    return Method(name, model, {**fo, "init": "encoder", "refine": k}, "the dog encoder alone" if k == 0 else
+                  f"the dog encoder's start, {k} iterations beside the multi-start's best starts")
 
 
 def _seed(seed: int, clip: int) -> np.random.Generator:

@@ -316,7 +316,7 @@ def sequence_methods(model: DogModel, names: Sequence[str], *, smoothness: float
             out.append(Method("nn", lib, {**fo, "free": "none"}, f"nearest of {lib.prior.num_frames} training poses"))
         else:
             raise ValueError(f"unknown method {n!r}; choose from raw, hgplvm, hgplvm_smooth, hgplvm_dynamics, "
-                             "hgplvm_whole, hgplvm_whole_encoder, hgplvm_hidden, encoder, encoder_refine, encoder_filter, "
+                             "hgplvm_whole, hgplvm_whole_encoder, hgplvm_hidden, encoder, encoder_refine, encoder_fast, encoder_filter, "
                              "encoder_complete_filter, encoder_points, "
                              "window_encoder, window_encoder_filter, "
                              "hgplvm_window, hgplvm_complete, flat_dynamics, pca, nn")
@@ -331,6 +331,11 @@ def _encoder_method(n: str, base: DogModel, fo: dict[str, Any], so: dict[str, An
         whole = {**so, "dynamics_weight": 0.0, "start": "encoder"}
         return Method("hgplvm_whole_encoder", base, {**fo, "sequence": True, "sequence_options": whole},
                       "H-GPLVM whole clip (as hgplvm_whole) from the dog encoder's start")
+    if n == "encoder_fast":
+        from .dog_encoder import FAST_OPTIONS
+
+        return Method(n, base, {**FAST_OPTIONS, **fo}, "the fast setting per frame: the encoder's first network "
+                      "alone, no reported objective (FAST_OPTIONS)")
     if n in ("encoder", "encoder_refine"):
         from .dog_encoder import REFINE_ITERATIONS
 

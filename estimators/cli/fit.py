@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from ..fitting import fit_to_joints
     from ..joints_file import read_joints
 
-    opts = _footage(args, checked_fit_options(args.options or {}, "--options"))
+    opts = _fast(args, _footage(args, checked_fit_options(args.options or {}, "--options")))
     for k in ("free", "rotation", "loss", "up"):
         if getattr(args, k) is not None:
             opts[k] = getattr(args, k)
@@ -103,6 +103,20 @@ def _footage(args: argparse.Namespace, opts: dict) -> dict:
     return {**FOOTAGE_OPTIONS, **opts}
 
 
+def _fast(args: argparse.Namespace, opts: dict) -> dict:
+    """``--fast``: the fast setting's fit options (:data:`estimators.dog_encoder.FAST_OPTIONS`) under ``opts``."""
+    if not args.fast:
+        return opts
+    from ..dog_encoder import FAST_OPTIONS
+
+    if args.footage or args.sequence or args.smoothness or args.completion is not None or args.init == "starts" \
+            or args.refine:
+        raise CLIError("--fast is the dog encoder's first network alone, per frame: not with --footage, --sequence, "
+                       "--smoothness, --completion, --init starts or --refine")
+    args.init = "encoder"
+    return {**{k: v for k, v in FAST_OPTIONS.items() if k not in ("init", "refine")}, **opts}
+
+
 def _encoder_start(model: Any, opts: dict, refine: int | None) -> None:
     """``--init encoder`` with ``--sequence``: the whole-clip fit from the encoder's start
     (``SequenceOptions.start``, ``start_refine`` = ``--refine``); the per-frame smoothing has no such start."""
@@ -152,6 +166,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                         "one; with --sequence the multi-start, and 'encoder' starts the whole-clip fit from it)")
     f.add_argument("--refine", type=int_at_least(0), default=None,
                    help="L-BFGS iterations after the encoder (0: the encoder alone)")
+    f.add_argument("--fast", action="store_true",
+                   help="the fastest setting (~6000-8000 frames/s on a core after the set-up, ~0.3 mm behind the "
+                        "default): the dog encoder's first network alone, the reported objective not computed (NaN "
+                        "in the output); estimators.dog_encoder.FAST_OPTIONS")
     f.add_argument("--footage", action="store_true",
                    help="a clip of footage, fast (1000+ frames/s): the fit options of "
                         "estimators.temporal_filter.FOOTAGE_OPTIONS (input median, completion, the encoder, a filter "

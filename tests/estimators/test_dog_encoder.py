@@ -81,6 +81,25 @@ def test_report_objective_false_skips_only_the_encoder_alones_objective(encoded,
         fit_to_joints(dm, sim.joints, sim.confidence, init="encoder", refine=0, report_objective="no")
 
 
+def test_fast_setting_from_the_cli_and_the_harness(encoded, sim, tmp_path, capsys):
+    from estimators.dog_encoder import FAST_OPTIONS
+    from estimators.evaluate import default_methods
+
+    path, dm, _, _ = encoded
+    joints = tmp_path / "j.npz"
+    np.savez(joints, joints=sim.joints, confidence=sim.confidence)
+    out = tmp_path / "fast.npz"
+    assert main(["fit", "--model", str(path), "--joints", str(joints), "--out", str(out), "--fast"]) == 0
+    lib = fit_to_joints(dm, sim.joints, sim.confidence, **FAST_OPTIONS)
+    with np.load(out) as f:
+        np.testing.assert_allclose(f["joints"], lib.joints, atol=1e-12)
+        assert np.isnan(f["objective"]).all()
+    assert main(["fit", "--model", str(path), "--joints", str(joints), "--out", str(out), "--fast", "--refine", "3"]) == 2
+    assert "--fast is the dog encoder's first network alone" in capsys.readouterr().err
+    (m,) = default_methods(dm, ["encoder_fast"])
+    assert m.options["encoder_members"] == 1 and m.options["report_objective"] is False
+
+
 def test_encoder_beside_the_best_multistart_starts_combines_the_hypotheses(encoded, sim):
     _, dm, _, _ = encoded
     T = sim.joints.shape[0]
