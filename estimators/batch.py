@@ -371,7 +371,10 @@ def fit_many(
     scheduler, workers
         ``"serial"``, ``"local"`` (with ``workers`` processes, default one per core) or a scheduler address.
     options
-        Keyword options of :func:`estimators.fitting.fit_to_joints` (JSON-able), the same for every clip.
+        Keyword options of :func:`estimators.fitting.fit_to_joints` (JSON-able), the same for every clip:
+        :class:`~estimators.fitting.FitOptions` fields and ``init`` (a name: ``"encoder"``, ...), ``refine``
+        (``hgplvm fit INPUT... --out-dir`` passes the start that it gives one clip: the dog encoder when the
+        file has one).
     resume
         Skip clips whose done-marker matches their input, the model and ``options``.
     retries
@@ -399,9 +402,11 @@ def fit_many(
     model_sha = _sha256(blob)
     model = _load_payload("model", blob)  # a bad model file fails here, before any cluster starts
     opts = _options_record(options or {})
-    unknown = set(opts) - set(FitOptions.__dataclass_fields__)
+    unknown = set(opts) - set(FitOptions.__dataclass_fields__) - {"init", "refine"}
     if unknown:
         raise ValueError(f"unknown fit options {sorted(unknown)}; see estimators.fitting.FitOptions")
+    if not isinstance(opts.get("init", "starts"), str):
+        raise ValueError(f"options' init must be 'encoder', 'window_encoder' or 'starts' (a name), got {opts['init']!r}")
     if retries < 0:
         raise ValueError(f"retries must be >= 0, got {retries}")
     paths = _expand_inputs(inputs)

@@ -51,20 +51,37 @@ def run(args: argparse.Namespace) -> int:
     from ..sequence_cli import add_hidden_prior, fit_sequence_options
 
     fit_sequence_options(args, opts)
-    if args.inputs or args.out_dir or args.scheduler:  # many clips (estimators.batch)
+    model = DogModel.load(args.model)
+    init, extra = _init(args, model, opts)
+    if args.inputs or args.out_dir or args.scheduler:  # many clips (estimators.batch): the same start as one
         if args.hidden_prior_clips:
             raise CLIError("--hidden-prior-clips fits one clip (--joints FILE --out FIT.npz), not many")
         from ..batch import fit_command
 
-        return fit_command(args, opts)
+        return fit_command(args, {**opts, "init": init, **extra})
     if not (args.joints and args.out):
         raise CLIError("fit needs --joints FILE --out FIT.npz (one clip) or INPUT... --out-dir DIR (many)")
-    model = DogModel.load(args.model)
     points, num_joints = _model_points(model)
     jf = read_joints(args.joints, points, num_joints)
     if opts.get("sequence") and isinstance(opts.get("sequence_options"), dict) and jf.fps:
         opts["sequence_options"].setdefault("fps", jf.fps)  # --fps, else the joints file's frame rate
     add_hidden_prior(args, model, opts, args.fps or jf.fps or 30.0)
+    res = fit_to_joints(model, jf.joints, jf.confidence, progress=args.progress, init=init, **extra, **opts)
+    res.save_npz(args.out)
+    print(f"fitted {res.num_frames} frames in {res.seconds:.2f} s ({res.frames_per_second:.1f} frames/s); "
+          f"{int(res.flagged.sum())} flagged; wrote {args.out}")
+    if args.bvh:
+        fps = args.fps or jf.fps or 30.0
+        where = "--fps" if args.fps else "the joints file" if jf.fps else "default: the joints file gives none"
+        res.write_bvh(args.bvh, fps=fps)
+        print(f"wrote {args.bvh} (camera space, {fps:g} fps, {where})")
+    return 0
+
+
+def _init(args: argparse.Namespace, model: Any, opts: dict) -> tuple[str, dict]:
+    """``fit_to_joints``' ``init`` and (``--refine``) ``refine`` of the command, one clip or many: the dog
+    encoder when the file has one (``--init auto``), the multi-start on a clip (``--sequence``, whose
+    ``--init encoder`` starts the whole-clip fit from the encoder: ``opts`` gets that start)."""
     from ..dog_encoder import dog_encoder
 
     if opts.get("sequence"):
@@ -78,17 +95,7 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError("--refine counts iterations after the dog encoder's start: it needs --init encoder (or "
                        "--init auto on a model file with an encoder)" + (" and, with --sequence, the whole-clip fit"
                                                                           if opts.get("sequence") else ""))
-    extra = {"refine": args.refine} if init == "encoder" and args.refine is not None else {}
-    res = fit_to_joints(model, jf.joints, jf.confidence, progress=args.progress, init=init, **extra, **opts)
-    res.save_npz(args.out)
-    print(f"fitted {res.num_frames} frames in {res.seconds:.2f} s ({res.frames_per_second:.1f} frames/s); "
-          f"{int(res.flagged.sum())} flagged; wrote {args.out}")
-    if args.bvh:
-        fps = args.fps or jf.fps or 30.0
-        where = "--fps" if args.fps else "the joints file" if jf.fps else "default: the joints file gives none"
-        res.write_bvh(args.bvh, fps=fps)
-        print(f"wrote {args.bvh} (camera space, {fps:g} fps, {where})")
-    return 0
+    return init, ({"refine": args.refine} if init == "encoder" and args.refine is not None else {})
 
 
 def _footage(args: argparse.Namespace, opts: dict) -> dict:

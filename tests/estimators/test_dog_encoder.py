@@ -94,6 +94,16 @@ def test_fast_setting_from_the_cli_and_the_harness(encoded, sim, tmp_path, capsy
     with np.load(out) as f:
         np.testing.assert_allclose(f["joints"], lib.joints, atol=1e-12)
         assert np.isnan(f["objective"]).all()
+    # many clips (estimators.batch): the same start as one clip (this used to be the multi-start)
+    many = tmp_path / "many"
+    assert main(["fit", "--model", str(path), str(joints), "--out-dir", str(many), "--scheduler", "serial", "--fast",
+                 "--no-progress"]) == 0
+    with np.load(many / "j.fit.npz") as f:
+        np.testing.assert_allclose(f["joints"], lib.joints, atol=1e-12)
+    assert main(["fit", "--model", str(path), str(joints), "--out-dir", str(many), "--scheduler", "serial",
+                 "--no-resume", "--no-progress"]) == 0
+    with np.load(many / "j.fit.npz") as f:
+        assert (f["start_index"] == -1).all()  # --init auto: the encoder
     assert main(["fit", "--model", str(path), "--joints", str(joints), "--out", str(out), "--fast", "--refine", "3"]) == 2
     assert "--fast is the dog encoder's first network alone" in capsys.readouterr().err
     (m,) = default_methods(dm, ["encoder_fast"])
