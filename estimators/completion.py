@@ -72,6 +72,8 @@ class CompletionOptions:
         Adam steps, batch size, learning rate (cosine decay).
     drop_sites
         The fraction of chunks without their end sites.
+    weight_decay
+        AdamW's decoupled weight decay (0: plain Adam, the default).
     standardise
         True: each input coordinate standardised by its training mean and deviation, the outputs by 0.1 m
         (the completion network's); False: the canonical coordinates in metres as they are, the outputs in
@@ -90,6 +92,7 @@ class CompletionOptions:
     lr: float = 1e-3
     drop_sites: float = 0.1
     standardise: bool = True
+    weight_decay: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -103,6 +106,8 @@ class CompletionOptions:
             raise ValueError("CompletionOptions: fps and lr must be positive")
         if not 0 <= self.drop_sites <= 1:
             raise ValueError(f"CompletionOptions.drop_sites must be in [0, 1], got {self.drop_sites!r}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"CompletionOptions.weight_decay must be finite and >= 0, got {self.weight_decay!r}")
 
 
 class Completion:
@@ -225,11 +230,12 @@ def train_completion(dm: Any, motions: Sequence[Any], options: CompletionOptions
 
     sim_seconds = time.perf_counter() - t0
     rec = train_encoder(net, sample, steps=o.steps, batch=o.batch, lr=o.lr, seed=rng, normalise=False, loss=loss,
-                        progress=progress, desc=name.removeprefix("dog_"))
+                        weight_decay=o.weight_decay, progress=progress, desc=name.removeprefix("dog_"))
     rec.update({"seconds": time.perf_counter() - t0, "simulation_seconds": sim_seconds, "frames": int(N),
                 "draws": o.draws, "offsets": [int(v) for v in o.offsets], "fps": o.fps, "clips": len(motions),
                 "hidden": [int(h) for h in o.hidden], "train_mpjpe_mm": 1000.0 * float(rec["loss"])})
     net.extra["training"] = {k: rec[k] for k in ("seconds", "steps", "frames", "draws", "train_mpjpe_mm")}
+    net.extra["training"]["weight_decay"] = float(o.weight_decay)
     net.extra["standardise"] = bool(o.standardise)
     if attach:
         attach_encoder(dm.prior, net, name)

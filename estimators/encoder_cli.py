@@ -40,7 +40,8 @@ def add_encoder_command(subparsers: Any) -> Any:
                    help="with --online: the decoded-pose stage's pool, every k-th frame of --clips (default 1)")
     p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=False,
                    help="with --online: half of the decoded-pose stage's poses mirrored left-right")
-    p.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay on the decoded pose")
+    p.add_argument("--weight-decay", type=float, default=0.0,
+                   help="AdamW weight decay (the encoder's decoded-pose stage; with --completion / --points their training)")
     p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=True,
                    help="also predict the decoder's feature residual (the pose off the GP means' manifold; "
                         "default on)")
@@ -157,7 +158,8 @@ def _train_points_network(dm: Any, motions: list[Any], args: Any) -> int:
     steps = base.steps if args.completion_steps is None else args.completion_steps
     draws = base.draws if args.completion_draws is None else args.completion_draws
     train = train_points if args.points else train_completion
-    _, rec = train(dm, motions, steps=steps, draws=draws, seed=args.seed, progress=args.progress)
+    _, rec = train(dm, motions, steps=steps, draws=draws, seed=args.seed, weight_decay=args.weight_decay,
+                   progress=args.progress)
     dm.info[what] = {k: rec[k] for k in ("seconds", "frames", "draws", "steps", "offsets", "fps", "clips", "hidden",
                                          "train_mpjpe_mm")}
     out = args.out or args.model

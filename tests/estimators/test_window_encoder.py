@@ -194,6 +194,20 @@ def test_completion_is_saved_and_fills_only_the_missing_points(completed, clip_s
     assert np.isnan(X3[5, 2:]).all() and np.isfinite(X3[6]).all()
 
 
+def test_completion_weight_decay_shrinks_the_weights_and_is_recorded(tiny_model, gait_clips):
+    from estimators.completion import CompletionOptions, train_completion
+
+    kw = dict(fps=FPS, offsets=(-2, 0, 2), hidden=(32,), draws=1, steps=60, batch=32, attach=False)
+    plain, _ = train_completion(tiny_model, gait_clips[:2], **kw)
+    decayed, _ = train_completion(tiny_model, gait_clips[:2], weight_decay=5.0, **kw)
+    norm = [float(sum(p.detach().norm() ** 2 for n, p in c.net.named_parameters() if n.endswith("weight")))
+            for c in (plain, decayed)]
+    assert norm[1] < norm[0]  # the same seed and samples: only the decay differs
+    assert decayed.net.extra["training"]["weight_decay"] == 5.0 and plain.net.extra["training"]["weight_decay"] == 0
+    with pytest.raises(ValueError, match="weight_decay"):
+        CompletionOptions(weight_decay=-1.0)
+
+
 def test_per_frame_fit_with_completion_fills_the_input_first(completed, clip_sim, tiny_model):
     _, dm, _, _ = completed
     X, C = clip_sim.joints, clip_sim.confidence
