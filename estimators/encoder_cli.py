@@ -40,8 +40,9 @@ def add_encoder_command(subparsers: Any) -> Any:
                    help="with --online: the decoded-pose stage's pool, every k-th frame of --clips (default 1)")
     p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=False,
                    help="with --online: half of the decoded-pose stage's poses mirrored left-right")
-    p.add_argument("--weight-decay", type=float, default=0.0,
-                   help="AdamW weight decay (the encoder's decoded-pose stage; with --completion / --points their training)")
+    p.add_argument("--weight-decay", type=float, default=None,
+                   help="AdamW weight decay (the encoder's decoded-pose stage, default 0; with --completion / --points "
+                        "their training, default CompletionOptions' / POINTS_OPTIONS')")
     p.add_argument("--residual", action=argparse.BooleanOptionalAction, default=True,
                    help="also predict the decoder's feature residual (the pose off the GP means' manifold; "
                         "default on)")
@@ -131,7 +132,7 @@ def _cmd_train_encoder(args: Any) -> int:
                              steps=args.steps, tune_steps=args.tune_steps, draws=args.draws, seed=args.seed,
                              heads=args.heads, fit_targets=args.fit_targets, tune_lr=args.tune_lr,
                              tune_batch=args.tune_batch, online=args.online, tune_every=args.tune_every,
-                             mirror=args.mirror, weight_decay=args.weight_decay, residual=args.residual,
+                             mirror=args.mirror, weight_decay=args.weight_decay or 0.0, residual=args.residual,
                              residual_prior=0.0 if args.residual_prior is None else args.residual_prior,
                              pose_metric=args.pose_metric, clean_fraction=args.clean_fraction,
                              add_member=args.add_member,
@@ -158,8 +159,8 @@ def _train_points_network(dm: Any, motions: list[Any], args: Any) -> int:
     steps = base.steps if args.completion_steps is None else args.completion_steps
     draws = base.draws if args.completion_draws is None else args.completion_draws
     train = train_points if args.points else train_completion
-    _, rec = train(dm, motions, steps=steps, draws=draws, seed=args.seed, weight_decay=args.weight_decay,
-                   progress=args.progress)
+    wd = base.weight_decay if args.weight_decay is None else args.weight_decay
+    _, rec = train(dm, motions, steps=steps, draws=draws, seed=args.seed, weight_decay=wd, progress=args.progress)
     dm.info[what] = {k: rec[k] for k in ("seconds", "frames", "draws", "steps", "offsets", "fps", "clips", "hidden",
                                          "train_mpjpe_mm")}
     out = args.out or args.model
