@@ -73,7 +73,9 @@ class CompletionOptions:
     drop_sites
         The fraction of chunks without their end sites.
     weight_decay
-        AdamW's decoupled weight decay (0: plain Adam, the default).
+        AdamW's decoupled weight decay (0: plain Adam, the default). 1.0 predicts the held-out windows of 8
+        training clips better (seen points 3.8 mm, hidden 0.5), but it was not checked through the fits on that
+        split, and on the test clips the fits' hidden leg came out 0.5 mm worse (bench/RESULTS.md, session 14).
     standardise
         True: each input coordinate standardised by its training mean and deviation, the outputs by 0.1 m
         (the completion network's); False: the canonical coordinates in metres as they are, the outputs in
