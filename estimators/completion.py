@@ -43,7 +43,7 @@ __all__ = ["Completion", "CompletionOptions", "COMPLETION_NAME", "POINTS_NAME", 
 
 #: Name of the completion network in a model file.
 COMPLETION_NAME = "dog_completion"
-#: Name of the points network (the same network on raw inputs, for the seen points: :func:`train_points`).
+#: Name of the points network (the same network with weight decay, for the seen points: :func:`train_points`).
 POINTS_NAME = "dog_points"
 _KIND = "dog_points_window"
 #: The completed points' confidence (``SequenceOptions.completion=None``, the harness's ``hgplvm_complete``),
@@ -79,8 +79,9 @@ class CompletionOptions:
     standardise
         True: each input coordinate standardised by its training mean and deviation, the outputs by 0.1 m
         (the completion network's); False: the canonical coordinates in metres as they are, the outputs in
-        metres (the points network's, :data:`POINTS_OPTIONS`: on the held-out windows of 8 training clips it
-        predicts the *seen* points 2.5 mm better, the hidden ones 3 mm worse; bench/RESULTS.md, session 12).
+        metres (session 12's points network: on the held-out windows of 8 training clips it predicts the *seen*
+        points 2.5 mm better, the hidden ones 3 mm worse, bench/RESULTS.md; since session 14 the points network
+        is standardised with weight decay instead, :data:`POINTS_OPTIONS`).
     seed
         Seed of the simulation, the initialisation and the sampling.
     """
@@ -244,9 +245,11 @@ def train_completion(dm: Any, motions: Sequence[Any], options: CompletionOptions
     return comp, rec
 
 
-#: How :func:`train_points` trains: the completion network's architecture and simulation on raw inputs, chosen on
-#: the held-out windows of the 8 training clips a model was trained without (bench/RESULTS.md, session 12).
-POINTS_OPTIONS = CompletionOptions(standardise=False, steps=10000, draws=4)
+#: How :func:`train_points` trains: the completion network's options with AdamW's weight decay 1.0, chosen through the
+#: footage path (``encoder_points``) on the held-out windows of the 8 training clips a model was trained without:
+#: 17.2 / 16.6 / 26.2 mm (all / visible / hidden leg) against 17.5 / 16.9 / 26.3 for session 12's network on raw inputs
+#: (``standardise=False, steps=10000, draws=4``), which a decay makes worse (bench/RESULTS.md, session 14).
+POINTS_OPTIONS = CompletionOptions(weight_decay=1.0)
 
 
 def train_points(dm: Any, motions: Sequence[Any], options: CompletionOptions | None = None, *,

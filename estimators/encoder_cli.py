@@ -67,12 +67,12 @@ def add_encoder_command(subparsers: Any) -> Any:
                         "frames around it, the whole-clip fit's pseudo-observations of hidden points) instead; "
                         "needs --clips")
     p.add_argument("--points", action="store_true",
-                   help="train the points network (the completion network on raw inputs: the seen points of a frame "
+                   help="train the points network (the completion network with weight decay 1.0: the seen points of a frame "
                         "from the frames around it, the targets of the fit option point_refine) instead; needs --clips")
     p.add_argument("--completion-steps", type=int, default=None,
-                   help="with --completion or --points: Adam steps (default 20000; 10000 with --points)")
+                   help="with --completion or --points: Adam steps (default 20000)")
     p.add_argument("--completion-draws", type=int, default=None,
-                   help="with --completion or --points: simulated passes over every clip (default 8; 4 with --points)")
+                   help="with --completion or --points: simulated passes over every clip (default 8)")
     p.add_argument("--members", type=int, default=None,
                    help="networks of the dog encoder's ensemble, trained from seeds --seed, --seed + 1, ..., "
                         "alternating the decoded-pose metric (squared, distance, ...); the fit averages their "

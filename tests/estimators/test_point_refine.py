@@ -88,15 +88,16 @@ def with_points(tiny_encoded, gait_clips, tmp_path_factory):
     return path, DogModel.load(path), net, rec
 
 
-def test_points_network_is_trained_on_raw_inputs_and_saved_beside_the_completion(with_points):
-    from estimators.completion import completion, points_network
+def test_points_network_is_trained_with_weight_decay_and_saved_beside_the_completion(with_points):
+    from estimators.completion import POINTS_OPTIONS, completion, points_network
 
     path, dm, net, rec = with_points
     pn, cn = points_network(dm), completion(dm)
     assert pn is not None and cn is not None and rec["train_mpjpe_mm"] > 0
-    assert torch.equal(pn.net.in_scale, torch.ones_like(pn.net.in_scale)) and float(pn.net.out_scale.max()) == 1.0
-    assert not torch.equal(cn.net.in_scale, torch.ones_like(cn.net.in_scale))
-    assert pn.net.extra["standardise"] is False and cn.net.extra["standardise"] is True
+    assert pn.net.extra["training"]["weight_decay"] == POINTS_OPTIONS.weight_decay > 0
+    assert cn.net.extra["training"]["weight_decay"] == 0.0
+    assert pn.net.extra["standardise"] is True and cn.net.extra["standardise"] is True
+    assert not torch.equal(pn.net.state_dict()["net.0.weight"], cn.net.state_dict()["net.0.weight"])
 
 
 def test_fit_with_point_refine_moves_the_pose_onto_the_networks_points(with_points, clip_sim, tiny_model):
