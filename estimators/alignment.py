@@ -61,12 +61,9 @@ def yaw_rotation(theta: torch.Tensor, u: torch.Tensor, U: torch.Tensor) -> torch
     Rodrigues' formula with the axis fixed, ``u u^T + cos(theta) (I - u u^T) + sin(theta) [u]_x`` (the same
     matrix as :func:`skeleton.rotations.axis_angle_to_matrix` of ``theta u``, in three batched operations
     instead of its general path: the alignments call this six times a fit)."""
-    u0, u1, u2 = (float(v) for v in u)
-    P = torch.tensor([[u0 * u0, u0 * u1, u0 * u2], [u1 * u0, u1 * u1, u1 * u2], [u2 * u0, u2 * u1, u2 * u2]],
-                     dtype=theta.dtype, device=theta.device)
-    K = torch.tensor([[0.0, -u2, u1], [u2, 0.0, -u0], [-u1, u0, 0.0]], dtype=theta.dtype, device=theta.device)
+    _, P, IP, K = _yaw_forms(u, theta.dtype, theta.device)
     c, s = torch.cos(theta)[..., None, None], torch.sin(theta)[..., None, None]
-    return (P + c * (torch.eye(3, dtype=theta.dtype, device=theta.device) - P) + s * K) @ U
+    return (P + c * IP + s * K) @ U
 
 
 def weighted_centroid(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -195,8 +192,9 @@ def yaw_fit_pairs(a: torch.Tensor, w: torch.Tensor, q: torch.Tensor, u: torch.Te
     computes those once: :func:`yaw_fit_products`); the moment ``M = sum_p w_p (a_p - a0)(q_p - q0)^T`` as
     ``sum_p w_p a_p q_p^T - W a0 q0^T``, ``C`` and ``S`` from it by one (9, 2) product, the rotation's cosine
     and sine as ``(C, S) / |(C, S)|`` instead of through the angle: the robust alignments' inner step in a
-    dozen tensor operations (~3x faster than through :func:`_pair_moments`; the same rotation to ~1e-15,
-    bench/RESULTS.md "estimators: the dog encoder", session 14)."""
+    dozen tensor operations (one call 1.45x faster than through :func:`_pair_moments`, three IRLS rounds of the
+    multi-start's 384 x 16 candidates 2.2x; the same rotation to ~1e-15, bench/RESULTS.md "estimators: the dog
+    encoder", session 14)."""
     return yaw_fit_products(pair_products(a, q), w, u)
 
 

@@ -89,7 +89,8 @@ def _init(args: argparse.Namespace, model: Any, opts: dict) -> tuple[str, dict]:
         if args.init == "encoder":
             _encoder_start(model, opts, args.refine)
     else:
-        init = args.init if args.init != "auto" else ("encoder" if dog_encoder(model) is not None else "starts")
+        init = ("encoder" if args.fast else args.init if args.init != "auto"
+                else "encoder" if dog_encoder(model) is not None else "starts")
     from_encoder = args.init == "encoder" if opts.get("sequence") else init == "encoder"
     if args.refine is not None and not from_encoder:
         raise CLIError("--refine counts iterations after the dog encoder's start: it needs --init encoder (or "
@@ -120,7 +121,6 @@ def _fast(args: argparse.Namespace, opts: dict) -> dict:
             or args.refine:
         raise CLIError("--fast is the dog encoder's first network alone, per frame: not with --footage, --sequence, "
                        "--smoothness, --completion, --init starts or --refine")
-    args.init = "encoder"
     return {**{k: v for k, v in FAST_OPTIONS.items() if k not in ("init", "refine")}, **opts}
 
 
@@ -174,8 +174,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     f.add_argument("--refine", type=int_at_least(0), default=None,
                    help="L-BFGS iterations after the encoder (0: the encoder alone)")
     f.add_argument("--fast", action="store_true",
-                   help="the fastest setting (~6000-8000 frames/s on a core after the set-up, ~0.3 mm behind the "
-                        "default): the dog encoder's first network alone, the reported objective not computed (NaN "
+                   help="the fastest setting (~7500 frames/s on a core in 4-s windows, ~11000 on many frames at once, "
+                        "~0.4 mm behind the default): the dog encoder's first network alone, the reported objective not computed (NaN "
                         "in the output); estimators.dog_encoder.FAST_OPTIONS")
     f.add_argument("--footage", action="store_true",
                    help="a clip of footage, fast (1000+ frames/s): the fit options of "
