@@ -368,7 +368,9 @@ def train_target_encoder(
     names = list(model.nodes)
     Yn = model.Yn.detach().float().cpu()
     Z = torch.cat([model.nodes[n].X.detach().float().cpu() for n in names], dim=1)
-    enc = LatentEncoder(model.num_columns, [(n, model.nodes[n].latent_dim) for n in names], hidden)
+    with torch.random.fork_rng(devices=[]):  # the seed covers the network's initial weights too
+        torch.manual_seed(seed)
+        enc = LatentEncoder(model.num_columns, [(n, model.nodes[n].latent_dim) for n in names], hidden)
 
     def sample(rng: np.random.Generator, b: int):
         idx = torch.as_tensor(rng.integers(0, Yn.shape[0], b))

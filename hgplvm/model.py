@@ -220,6 +220,25 @@ class HGPLVM(gpytorch.Module):
         self.__dict__.pop("_param_list", None)  # a conversion may replace the parameters
         return super()._apply(fn, recurse)
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickling (and ``copy.deepcopy``) carries the attached encoders (:mod:`hgplvm.encoder` keeps them
+        beside the model, not in its ``state_dict``): a model shipped to a worker process keeps them."""
+        from .encoder import _ENCODERS
+
+        state = super().__getstate__()
+        state = dict(state if isinstance(state, dict) else self.__dict__)
+        state["_attached_encoders"] = dict(_ENCODERS.get(self, {}))
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        from .encoder import _ENCODERS
+
+        state = dict(state)
+        encoders = state.pop("_attached_encoders", {})
+        super().__setstate__(state)
+        if encoders:
+            _ENCODERS.setdefault(self, {}).update(encoders)
+
     def _targets(self, name: str, X: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
         ns = self.spec[name]
         if ns.is_leaf:

@@ -399,6 +399,12 @@ def test_harness_methods_of_the_encoder(encoded, tiny_model, gait_clips):
     assert [m.options["refine"] for m in meths] == [0, 10] and all(m.options["init"] == "encoder" for m in meths)
     res = evaluate(meths[:1], gait_clips[:1], every=10, seeds=(0,))
     assert np.isfinite(res["methods"]["encoder"]["mpjpe"])
+    # the batch harness ships the methods pickled (`hgplvm evaluate --scheduler serial|local|ADDRESS`): the
+    # encoder travels with the model (it was lost there before session 15: "needs a model file with ...")
+    from estimators.batch import evaluate_many
+
+    many = evaluate_many(meths[:1], gait_clips[:1], scheduler="serial", every=10, seeds=(0,))
+    assert many["methods"]["encoder"]["mpjpe"] == pytest.approx(res["methods"]["encoder"]["mpjpe"], rel=1e-9)
 
 
 def test_ensemble_members_average_their_decoded_features(tiny_model, sim, tmp_path, capsys):
