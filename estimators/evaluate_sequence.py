@@ -402,7 +402,7 @@ def run_cli(args: argparse.Namespace) -> int:
                              flat_dynamics=DogModel.load(args.flat_model) if args.flat_model else None,
                              per_frame_model=DogModel.load(args.per_frame_model) if args.per_frame_model else None,
                              fit_options=as_dict(args.fit_options), sequence_options=as_dict(args.sequence_options))
-    noise = args.noise if isinstance(args.noise, str) and args.noise in NOISE_PRESETS else "default"
+    noise = args.noise  # a preset name: checked by the command line (estimators.cli.evaluate)
     proto = SequenceProtocol(window_seconds=args.window_seconds, windows_per_clip=args.windows_per_clip,
                              dropout_fraction=args.dropout_fraction, noise=noise)
     seeds = [int(s) for s in as_list(args.seeds)]

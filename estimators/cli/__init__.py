@@ -101,6 +101,7 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
     from .. import batch  # INPUT... --out-dir, --scheduler, --workers (imports no dask)
 
     batch.add_arguments(f, e)
+    e.set_defaults(option_defaults=evaluate.option_defaults(e))
     demo.add_parser(sub)
 
     import importlib

@@ -22,9 +22,38 @@ from ._args import (
     set_threads,
 )
 
+#: options of one protocol only (dest names); set with the other they would be ignored, so they are an error
+FRAMES_ONLY = ("every", "flat_total_model", "baseline_dir", "baseline_iter", "pca_dim", "nn_data", "nn_every",
+               "scheduler", "workers", "retries")
+SEQUENCE_ONLY = ("window_seconds", "windows_per_clip", "dropout_fraction", "smoothness", "per_frame_model",
+                 "sequence_options")
+
+
+def _check_protocol_options(args: argparse.Namespace) -> None:
+    """A clear error for an option the chosen ``--protocol`` does not read (it used to be ignored silently,
+    e.g. ``--scheduler local`` or ``--noise '{...}'`` with ``--protocol sequence``)."""
+    protocol = getattr(args, "protocol", "frames")
+    defaults = getattr(args, "option_defaults", {})
+    unused = FRAMES_ONLY if protocol == "sequence" else SEQUENCE_ONLY
+    given = ["--" + d.replace("_", "-") for d in unused if d in defaults and getattr(args, d, None) != defaults[d]]
+    if given:
+        raise CLIError(f"{', '.join(given)}: not used by --protocol {protocol} (see hgplvm evaluate --help)")
+    if protocol == "sequence":
+        from ..simulate import NOISE_PRESETS
+
+        if not isinstance(args.noise, str) or args.noise not in NOISE_PRESETS:
+            raise CLIError(f"--noise: --protocol sequence takes a setting name ({', '.join(NOISE_PRESETS)}), got "
+                           f"{args.noise!r} (NoiseModel fields as JSON are for --protocol frames)")
+
+
+def option_defaults(e: argparse.ArgumentParser) -> dict[str, Any]:
+    """The parser's defaults of the protocol-specific options (kept on the parsed arguments for the check)."""
+    return {d: e.get_default(d) for d in FRAMES_ONLY + SEQUENCE_ONLY}
+
 
 def run(args: argparse.Namespace) -> int:
     check_output(args.json, "--json", inputs=[args.model, args.clips])
+    _check_protocol_options(args)
     if getattr(args, "protocol", "frames") == "sequence":
         from ..evaluate_sequence import run_cli
 

@@ -104,6 +104,23 @@ def test_command_line_options():
     assert a.sequence and a.sequence_options == '{"window": 60}'
 
 
+@pytest.mark.parametrize("extra, named", [
+    (["--protocol", "sequence", "--scheduler", "local"], "--scheduler"),
+    (["--protocol", "sequence", "--every", "5", "--pca-dim", "4"], "--every, --pca-dim"),
+    (["--protocol", "sequence", "--noise", '{"sigma_xy": 0}'], "--noise"),
+    (["--protocol", "sequence", "--noise", "nonsense"], "--noise"),
+    (["--window-seconds", "2"], "--window-seconds"),
+])
+def test_evaluate_rejects_options_the_protocol_does_not_read(extra, named, capsys):
+    """An option of the other protocol is an error naming it, not silently ignored (before: --protocol sequence
+    ran in-process whatever --scheduler said, and with the default noise whatever --noise said)."""
+    from estimators.cli import main
+
+    assert main(["evaluate", "--model", "missing.safetensors", "--clips", ".", *extra]) == 2
+    err = capsys.readouterr().err
+    assert named in err and ("not used by --protocol" in err or "--noise: --protocol sequence takes" in err)
+
+
 def test_sequence_options_are_checked():
     from estimators.sequence import SequenceOptions
 
