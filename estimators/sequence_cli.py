@@ -47,6 +47,9 @@ def fit_sequence_options(args: argparse.Namespace, opts: dict) -> None:
     import json
 
     if not opts.get("sequence"):
+        if getattr(args, "sequence_options", None):  # ignored before: a per-frame fit has no such options
+            raise ValueError("--sequence-options are the whole-clip fit's: they need --sequence (or --smoothness, "
+                             "--completion, --hidden-prior-clips)")
         return
     so = json.loads(args.sequence_options) if getattr(args, "sequence_options", None) else {}
     c = getattr(args, "completion", None)

@@ -121,6 +121,14 @@ def test_evaluate_rejects_options_the_protocol_does_not_read(extra, named, capsy
     assert named in err and ("not used by --protocol" in err or "--noise: --protocol sequence takes" in err)
 
 
+def test_fit_sequence_options_need_the_whole_clip_fit(capsys):
+    from estimators.cli import main
+
+    assert main(["fit", "--model", "missing.safetensors", "--joints", "j.npy", "--out", "o.npz",
+                 "--sequence-options", '{"window": 60}']) == 2
+    assert "--sequence-options are the whole-clip fit's" in capsys.readouterr().err
+
+
 def test_sequence_options_are_checked():
     from estimators.sequence import SequenceOptions
 
