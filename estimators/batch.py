@@ -258,13 +258,21 @@ def _evaluate_task(key: str, frames: Any, clip: int, seed: int, noise: Any, part
 
 
 # ---------------------------------------------------------------------------------------------- inputs
-def read_joints_file(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray | None]:
+def read_joints_file(path: str | os.PathLike[str], model: Any = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Joints ``(T, P, 3)`` and confidences ``(T, P)`` (or None) from an ``.npz`` (``joints``[,
     ``confidence``]) or an ``.npy`` (joints) file; ``ValueError`` naming the file for anything unreadable.
 
     The file's first bytes are checked first (a corrupt file is named as such); the rest is
-    :func:`estimators.joints_file.read_joints`, with the checks of ``hgplvm fit --joints``."""
-    from .joints_file import read_joints
+    :func:`estimators.joints_file.read_joints`, with the checks of ``hgplvm fit --joints``. With ``model`` (a
+    dog model) a file that names its points (``joint_names``) is put in the model's point order, as one clip's
+    ``hgplvm fit --joints`` does."""
+    jf = _read_clip(path, model)
+    return jf.joints, jf.confidence
+
+
+def _read_clip(path: str | os.PathLike[str], model: Any) -> Any:
+    """:func:`read_joints_file`'s :class:`~estimators.joints_file.JointsFile` (with the file's frame rate)."""
+    from .joints_file import model_points, read_joints
 
     p = Path(path)
     if not p.is_file():
@@ -277,8 +285,7 @@ def read_joints_file(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarr
     if not head.startswith(magic):
         what = "a numpy .npy array" if p.suffix == ".npy" else "an .npz (zip) archive"
         raise ValueError(f"{p}: not {what} (the file starts with {head!r}); corrupt or of another format")
-    jf = read_joints(p)
-    return jf.joints, jf.confidence
+    return read_joints(p, *model_points(model)) if model is not None else read_joints(p)
 
 
 def _expand_inputs(inputs: Sequence[str | os.PathLike[str]] | str | os.PathLike[str]) -> list[Path]:
@@ -429,7 +436,7 @@ def fit_many(
     with _session(client, scheduler, workers, threads) as (cl, desc):
         summary["scheduler"] = desc
         rec = _FitRecorder(summary, model_sha, opts, tqdm(total=len(todo), desc="fit", unit="clip",
-                                                          disable=not progress), callback)
+                                                          disable=not progress), callback, model)
         pending: dict[Any, _Clip] = {}
         try:
             if cl is None:
@@ -437,7 +444,7 @@ def fit_many(
                 for c in todo:
                     data = rec.read(c)
                     if data is not None:
-                        rec.record(c, _fit_task(model_sha, data[0], data[1], opts))
+                        rec.record(c, _fit_task(model_sha, *data))
             else:
                 cl.register_plugin(model_plugin(model_sha, "model", blob, threads))
                 _fit_on_cluster(cl, todo, rec, pending, retries)
@@ -463,8 +470,9 @@ class _FitRecorder:
     summary, the progress bar, the caller's callback."""
 
     def __init__(self, summary: dict[str, Any], model_sha: str, opts: Mapping[str, Any], bar: Any,
-                 callback: Callable[[dict[str, Any]], None] | None) -> None:
+                 callback: Callable[[dict[str, Any]], None] | None, model: Any = None) -> None:
         self.summary, self.model_sha, self.opts, self.bar, self.callback = summary, model_sha, opts, bar, callback
+        self.model = model
 
     def record(self, clip: _Clip, res: Mapping[str, Any]) -> None:
         summary = self.summary
@@ -485,13 +493,20 @@ class _FitRecorder:
         if self.callback is not None:
             self.callback(rec)
 
-    def read(self, clip: _Clip) -> tuple[np.ndarray, np.ndarray | None] | None:
-        """The clip's joints and confidences, or None (recorded as failed) for an unreadable file."""
+    def read(self, clip: _Clip) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]] | None:
+        """The clip's joints (in the model's point order where the file names its points), confidences and fit
+        options (a whole-clip fit at the file's frame rate unless the options give one, as one clip's
+        ``hgplvm fit --joints``), or None (recorded as failed) for an unreadable file."""
         try:
-            return read_joints_file(clip.path)
+            jf = _read_clip(clip.path, self.model)
         except ValueError as e:
             self.record(clip, {"error": str(e).removeprefix(f"{clip.path}: ")})
             return None
+        opts = dict(self.opts)
+        so = opts.get("sequence_options")
+        if opts.get("sequence") and isinstance(so, dict) and jf.fps and "fps" not in so:
+            opts["sequence_options"] = {**so, "fps": float(jf.fps)}
+        return jf.joints, jf.confidence, opts
 
 
 def _fit_on_cluster(cl: Any, todo: list[_Clip], rec: _FitRecorder, pending: dict[Any, _Clip], retries: int) -> None:
@@ -511,7 +526,7 @@ def _fit_on_cluster(cl: Any, todo: list[_Clip], rec: _FitRecorder, pending: dict
             data = rec.read(c)
             if data is None:
                 continue
-            fut = cl.submit(_fit_task, rec.model_sha, data[0], data[1], rec.opts, pure=False, retries=retries,
+            fut = cl.submit(_fit_task, rec.model_sha, *data, pure=False, retries=retries,
                             key=f"hgplvm-fit-{c.path.stem}-{uuid.uuid4().hex[:8]}")
             pending[fut] = c
             ac.add(fut)

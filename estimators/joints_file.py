@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["JointsFile", "JointsFileError", "read_joints"]
+__all__ = ["JointsFile", "JointsFileError", "read_joints", "model_points"]
 
 _CONF_SUFFIXES = ("_confidence", "_score", "_likelihood")
 _IGNORED_SUFFIXES = ("_error", "_ncams")
@@ -64,6 +64,16 @@ class JointsFile:
     confidence: np.ndarray | None
     names: tuple[str, ...] | None
     fps: float | None
+
+
+def model_points(model: Any) -> tuple[list[tuple[str, ...]], int]:
+    """The points of a dog model's skeleton (anything with a ``skeleton``: a model, a feature layout) for
+    :func:`read_joints`: each with its accepted names (an end site ``<parent>Site`` or ``<parent>_end``),
+    joints first, and how many of them are joints."""
+    sk = model.skeleton
+    points: list[tuple[str, ...]] = [(n,) for n in sk.names]
+    points += [(e, sk.names[p] + "_end") for e, p in zip(sk.end_site_names, sk.end_site_parents.tolist(), strict=True)]
+    return points, len(sk.names)
 
 
 def read_joints(path: str | os.PathLike[str], point_names: Sequence[str | Sequence[str]] | None = None,

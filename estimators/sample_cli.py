@@ -48,12 +48,14 @@ MODEL_ERROR_MAX_FRAMES = 500
 MODEL_ERROR_MAX_ITERS = 100
 
 
-def read_joints(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray | None]:
+def read_joints(path: str | os.PathLike[str], model: Any = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Joints ``(T, P, 3)`` and confidences ``(T, P)`` (or None) of a joints file (``.npz``, ``.npy``,
-    ``.csv`` or ``.json``; layouts in :mod:`estimators.joints_file`)."""
+    ``.csv`` or ``.json``; layouts in :mod:`estimators.joints_file`); with ``model`` (a dog model), a file
+    that names its points is put in the model's point order, as ``hgplvm fit --joints`` does."""
+    from .joints_file import model_points
     from .joints_file import read_joints as read_joints_file
 
-    jf = read_joints_file(path)
+    jf = read_joints_file(path, *model_points(model)) if model is not None else read_joints_file(path)
     return jf.joints, jf.confidence
 
 
@@ -201,7 +203,7 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     model = DogModel.load(args.model)
-    X, C = read_joints(args.joints)
+    X, C = read_joints(args.joints, model)
     idx = _frames(args.frames, X.shape[0])
     X = X[idx]
     C = None if C is None else C[idx]

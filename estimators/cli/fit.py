@@ -19,20 +19,12 @@ from ._args import (
 )
 
 
-def _model_points(model: Any) -> tuple[list[tuple[str, ...]], int]:
-    """The model's points with their accepted names (end sites: ``<parent>Site`` or ``<parent>_end``)."""
-    sk = model.skeleton
-    points: list[tuple[str, ...]] = [(n,) for n in sk.names]
-    points += [(e, sk.names[p] + "_end") for e, p in zip(sk.end_site_names, sk.end_site_parents.tolist(), strict=True)]
-    return points, len(sk.names)
-
-
 def run(args: argparse.Namespace) -> int:
     check_output(args.out, "--out", inputs=[p for p in (args.model, args.joints) if p])
     check_output(args.bvh, "--bvh", inputs=[p for p in (args.model, args.joints, args.out) if p])
     from ..dog import DogModel
     from ..fitting import fit_to_joints
-    from ..joints_file import read_joints
+    from ..joints_file import model_points, read_joints
 
     opts = _fast(args, _footage(args, checked_fit_options(args.options or {}, "--options")))
     for k in ("free", "rotation", "loss", "up"):
@@ -61,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         return fit_command(args, {**opts, "init": init, **extra})
     if not (args.joints and args.out):
         raise CLIError("fit needs --joints FILE --out FIT.npz (one clip) or INPUT... --out-dir DIR (many)")
-    points, num_joints = _model_points(model)
+    points, num_joints = model_points(model)
     jf = read_joints(args.joints, points, num_joints)
     if opts.get("sequence") and isinstance(opts.get("sequence_options"), dict) and jf.fps:
         opts["sequence_options"].setdefault("fps", jf.fps)  # --fps, else the joints file's frame rate

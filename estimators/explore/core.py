@@ -616,9 +616,11 @@ def fit_source(explorer: Explorer, path: str | Path, joints: str | Path | None =
         raise ValueError(f"{path}: no latent_<node> arrays (keys {keys}); write it with `hgplvm fit --out`")
     observed = None
     if joints is not None:
-        from ..joints_file import read_joints
+        from ..joints_file import model_points, read_joints
 
-        observed = np.asarray(read_joints(joints).joints, dtype=np.float64)
+        # in the skeleton's point order where the file names its points (as `hgplvm fit --joints` reads it)
+        jf = read_joints(joints, *model_points(explorer.layout)) if explorer.layout is not None else read_joints(joints)
+        observed = np.asarray(jf.joints, dtype=np.float64)
         T = next(iter(lat.values())).shape[0]
         if observed.ndim != 3 or observed.shape[0] != T or observed.shape[2] != 3:
             raise ValueError(f"{joints}: observed joints must be ({T}, P, 3) like the fit's frames, got {observed.shape}")

@@ -95,6 +95,24 @@ def test_serial_run_is_the_plain_fit_with_markers_and_summary(serial_dir, inputs
     assert not [p for p in serial_dir.iterdir() if ".tmp" in p.name]
 
 
+def test_named_points_are_put_in_the_models_order(serial_dir, inputs, model_file, tiny_model, tmp_path):
+    """A file that names its points (``joint_names``, as ``hgplvm frontend predict`` writes) in another order
+    is fitted as one clip's ``hgplvm fit --joints`` reads it: in the model's order (many clips used the file's)."""
+    from estimators.joints_file import model_points
+
+    joints, conf = read_joints_file(inputs[1])
+    points, _ = model_points(tiny_model)
+    rev = np.arange(joints.shape[1])[::-1]
+    names = np.array([points[i][0] for i in rev])
+    np.savez(tmp_path / "clip1.npz", joints=joints[:, rev], confidence=conf[:, rev], joint_names=names)
+    back, _ = read_joints_file(tmp_path / "clip1.npz", tiny_model)
+    np.testing.assert_array_equal(back, joints)
+    s = fit_many(model_file, [tmp_path / "clip1.npz"], tmp_path / "out", scheduler="serial", options=OPTS,
+                 progress=False)
+    assert s["counts"]["done"] == 1
+    assert_same_fits(serial_dir, tmp_path / "out", ["clip1"])
+
+
 def test_local_cluster_equals_serial_and_a_poisoned_input_fails_alone(client, model_file, inputs, serial_dir,
                                                                       tmp_path):
     bad = tmp_path / "corrupt.npz"

@@ -423,3 +423,19 @@ def test_student_t_and_cli(dog, tmp_path, capsys) -> None:
     rc = main(["sample", str(mpath), str(jpath), "--out", str(out), "--model-error-folds", str(mpath),
                "--model-error-clips", own])
     assert rc == 2 and "leaves none out" in capsys.readouterr().err
+
+
+def test_sample_reads_named_points_in_the_models_order(dog, tmp_path) -> None:
+    """``hgplvm sample`` reads a joints file as ``hgplvm fit --joints`` does: named points in the model's order."""
+    from estimators.joints_file import model_points
+    from estimators.sample_cli import read_joints
+
+    model, truth, parts = dog
+    X, C = _observe(truth, parts, "head", seed=5)
+    points, _ = model_points(model)
+    rev = np.arange(X.shape[1])[::-1]
+    path = tmp_path / "named.npz"
+    np.savez(path, joints=X[:, rev], confidence=C[:, rev], joint_names=np.array([points[i][0] for i in rev]))
+    back, conf = read_joints(path, model)
+    np.testing.assert_array_equal(back, X)
+    np.testing.assert_array_equal(conf, C)
