@@ -38,6 +38,11 @@ def _check_protocol_options(args: argparse.Namespace) -> None:
     given = ["--" + d.replace("_", "-") for d in unused if d in defaults and getattr(args, d, None) != defaults[d]]
     if given:
         raise CLIError(f"{', '.join(given)}: not used by --protocol {protocol} (see hgplvm evaluate --help)")
+    if protocol != "sequence" and not getattr(args, "scheduler", None):
+        stray = [f"--{d}" for d in ("workers", "retries") if d in defaults and getattr(args, d) != defaults[d]]
+        if stray:
+            raise CLIError(f"{', '.join(stray)}: options of --scheduler (one task per clip and seed); without it the "
+                           "protocol runs in this process")
     if protocol == "sequence":
         from ..simulate import NOISE_PRESETS
 

@@ -26,6 +26,11 @@ def run(args: argparse.Namespace) -> int:
     from ..fitting import fit_to_joints
     from ..joints_file import model_points, read_joints
 
+    many = bool(args.inputs or args.out_dir or args.scheduler)
+    stray = [f for f, given in (("--workers", args.workers is not None), ("--retries", args.retries != 1),
+                                ("--no-resume", not args.resume)) if given and not many]
+    if stray:
+        raise CLIError(f"{', '.join(stray)}: options of many clips (INPUT... --out-dir DIR), not of one clip's fit")
     opts = _fast(args, _footage(args, checked_fit_options(args.options or {}, "--options")))
     for k in ("free", "rotation", "loss", "up"):
         if getattr(args, k) is not None:
@@ -45,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     fit_sequence_options(args, opts)
     model = DogModel.load(args.model)
     init, extra = _init(args, model, opts)
-    if args.inputs or args.out_dir or args.scheduler:  # many clips (estimators.batch): the same start as one
+    if many:  # many clips (estimators.batch): the same start as one
         if args.hidden_prior_clips:
             raise CLIError("--hidden-prior-clips fits one clip (--joints FILE --out FIT.npz), not many")
         from ..batch import fit_command
@@ -88,6 +93,8 @@ def _init(args: argparse.Namespace, model: Any, opts: dict) -> tuple[str, dict]:
         raise CLIError("--refine counts iterations after the dog encoder's start: it needs --init encoder (or "
                        "--init auto on a model file with an encoder)" + (" and, with --sequence, the whole-clip fit"
                                                                           if opts.get("sequence") else ""))
+    if args.fast:  # the fast setting's refine 0, whatever the encoder's default (a legacy one refines 10)
+        return init, {"refine": 0}
     return init, ({"refine": args.refine} if init == "encoder" and args.refine is not None else {})
 
 

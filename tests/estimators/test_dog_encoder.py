@@ -106,6 +106,12 @@ def test_fast_setting_from_the_cli_and_the_harness(encoded, sim, tmp_path, capsy
         assert (f["start_index"] == -1).all()  # --init auto: the encoder
     assert main(["fit", "--model", str(path), "--joints", str(joints), "--out", str(out), "--fast", "--refine", "3"]) == 2
     assert "--fast is the dog encoder's first network alone" in capsys.readouterr().err
+    import argparse
+
+    from estimators.cli.fit import _init
+
+    # refine 0 whatever the encoder's default (a legacy encoder refines 10 by default)
+    assert _init(argparse.Namespace(fast=True, init="auto", refine=None), dm, {}) == ("encoder", {"refine": 0})
     (m,) = default_methods(dm, ["encoder_fast"])
     assert m.options["encoder_members"] == 1 and m.options["report_objective"] is False
 

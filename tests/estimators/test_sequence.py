@@ -110,6 +110,7 @@ def test_command_line_options():
     (["--protocol", "sequence", "--noise", '{"sigma_xy": 0}'], "--noise"),
     (["--protocol", "sequence", "--noise", "nonsense"], "--noise"),
     (["--window-seconds", "2"], "--window-seconds"),
+    (["--workers", "2"], "--workers"),
 ])
 def test_evaluate_rejects_options_the_protocol_does_not_read(extra, named, capsys):
     """An option of the other protocol is an error naming it, not silently ignored (before: --protocol sequence
@@ -118,7 +119,8 @@ def test_evaluate_rejects_options_the_protocol_does_not_read(extra, named, capsy
 
     assert main(["evaluate", "--model", "missing.safetensors", "--clips", ".", *extra]) == 2
     err = capsys.readouterr().err
-    assert named in err and ("not used by --protocol" in err or "--noise: --protocol sequence takes" in err)
+    assert named in err and any(m in err for m in ("not used by --protocol", "--noise: --protocol sequence takes",
+                                                   "options of --scheduler"))
 
 
 def test_fit_sequence_options_need_the_whole_clip_fit(capsys):
@@ -127,6 +129,9 @@ def test_fit_sequence_options_need_the_whole_clip_fit(capsys):
     assert main(["fit", "--model", "missing.safetensors", "--joints", "j.npy", "--out", "o.npz",
                  "--sequence-options", '{"window": 60}']) == 2
     assert "--sequence-options are the whole-clip fit's" in capsys.readouterr().err
+    assert main(["fit", "--model", "missing.safetensors", "--joints", "j.npy", "--out", "o.npz", "--workers", "2",
+                 "--no-resume"]) == 2
+    assert "--workers, --no-resume: options of many clips" in capsys.readouterr().err
 
 
 def test_sequence_options_are_checked():
