@@ -194,12 +194,28 @@ def train_and_store_model_error(args: argparse.Namespace, dm: Any, motions: Sequ
     return 0
 
 
+def _check_model_error_options(args: argparse.Namespace) -> None:
+    """The model-error options that only one way of getting it reads: a clear error instead of ignoring one."""
+    measured = bool(args.model_error_folds or args.model_error_from)
+    if args.model_error_folds and args.model_error_from:
+        raise ValueError("--model-error-folds and --model-error-from are two ways to measure the model error: give one")
+    if args.model_error is not None and measured:
+        raise ValueError("--model-error takes a stored model error; --model-error-folds / --model-error-from measure "
+                         "one: give one of them")
+    if args.model_error_clips and not args.model_error_folds:
+        raise ValueError("--model-error-clips are the fold models' clips: they need --model-error-folds")
+    if args.save_model_error and not measured:
+        raise ValueError("--save-model-error writes a measured model error: it needs --model-error-folds or "
+                         "--model-error-from")
+
+
 def _cmd_sample(args: argparse.Namespace) -> int:
     import torch
 
     from .dog import DogModel
     from .sampling import ModelErrorCovariance, sample_pose_posterior
 
+    _check_model_error_options(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     model = DogModel.load(args.model)
@@ -315,7 +331,9 @@ def add_sample_command(subparsers: argparse._SubParsersAction) -> argparse.Argum
     p.add_argument("--thin-by", type=int, default=1, help="keep every n-th step")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--hdf5", default=None, help="emcee HDF5 backend file (needs h5py: the 'sampling' extra)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    from .cli._args import threads_arg
+
+    p.add_argument("--threads", type=threads_arg, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_sample, sample_func=_cmd_sample)
     return p

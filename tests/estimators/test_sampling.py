@@ -439,3 +439,19 @@ def test_sample_reads_named_points_in_the_models_order(dog, tmp_path) -> None:
     back, conf = read_joints(path, model)
     np.testing.assert_array_equal(back, X)
     np.testing.assert_array_equal(conf, C)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--save-model-error", "me.npz"], "--save-model-error writes a measured model error"),
+    (["--model-error-clips", "c"], "--model-error-clips are the fold models' clips"),
+    (["--model-error", "none", "--model-error-from", "c"], "--model-error takes a stored model error"),
+    (["--model-error-folds", "f", "--model-error-from", "c"], "two ways to measure the model error"),
+])
+def test_sample_options_that_would_be_ignored_are_errors(extra, message, capsys) -> None:
+    from estimators.sample_cli import main
+
+    assert main(["sample", "missing.safetensors", "j.npz", "--out", "s.npz", *extra]) == 2
+    assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # --threads 0 was ignored, -1 a torch error: now the parser's
+        main(["sample", "missing.safetensors", "j.npz", "--out", "s.npz", "--threads", "0"])
+    assert e.value.code == 2 and "--threads" in capsys.readouterr().err
