@@ -10,6 +10,27 @@ from typing import Any
 
 __all__ = ["add_encoder_command"]
 
+#: The per-frame dog encoder's options (dest names): only its training (no --window, --completion, --points) reads them.
+_FRAME_OPTIONS = ("every", "hidden", "steps", "tune_steps", "draws", "heads", "fit_targets", "tune_lr", "tune_batch",
+                  "online", "tune_every", "mirror", "weight_decay", "residual", "residual_prior", "pose_metric",
+                  "clean_fraction", "members", "alternate_metrics", "add_member")
+_NETWORK_OPTIONS = ("completion_steps", "completion_draws", "weight_decay")
+#: mode -> the mode-specific options (dest names) its training reads; every mode also reads MODEL, --out,
+#: --clips, --seed, --threads and --no-progress. An option of another mode given explicitly (not the parser's
+#: default) is an error (it used to be ignored silently, e.g. --hidden or --draws with --window).
+MODE_OPTIONS: dict[str, tuple[str, ...]] = {
+    "frame": _FRAME_OPTIONS,
+    "window": ("window_steps", "window_draws", "residual_prior", "pose_metric"),
+    "completion": _NETWORK_OPTIONS,
+    "points": _NETWORK_OPTIONS,
+}
+#: the per-frame mode's options read only with a flag on: flag -> those options (--no-online: stage 2 trains on
+#: stage 1's pre-drawn samples; --no-residual: no residual head, so no residual prior)
+READ_ONLY_WITH = {"online": ("tune_every", "clean_fraction", "mirror"), "residual": ("residual_prior",)}
+_MODE_NAMES = {"frame": "the per-frame dog encoder (without --window, --completion or --points)",
+               "window": "--window", "completion": "--completion", "points": "--points"}
+_CHECKED = tuple(dict.fromkeys(d for names in MODE_OPTIONS.values() for d in names))
+
 
 def add_encoder_command(subparsers: Any) -> Any:
     """``hgplvm train-encoder MODEL``: add (or replace) the dog encoder of a trained model file."""
@@ -85,11 +106,42 @@ def add_encoder_command(subparsers: Any) -> Any:
     p.add_argument("--seed", type=int, default=0, help="random seed (simulation, initialisation)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
-    p.set_defaults(func=_cmd_train_encoder)
+    p.set_defaults(func=_cmd_train_encoder, option_defaults={d: p.get_default(d) for d in _CHECKED})
     return p
 
 
+def _given(args: Any, names: tuple[str, ...]) -> list[str]:
+    """The options of ``names`` (dest names) given other than the parser's default, as written."""
+    defaults = getattr(args, "option_defaults", {})
+    out = []
+    for d in names:
+        if d in defaults and getattr(args, d, None) != defaults[d]:
+            flag = d.replace("_", "-")
+            out.append(f"--no-{flag}" if getattr(args, d) is False and defaults[d] is True else f"--{flag}")
+    return out
+
+
+def _check_mode_options(args: Any) -> None:
+    """A clear error, before any work, for an option the chosen mode's training does not read (MODE_OPTIONS,
+    READ_ONLY_WITH)."""
+    modes = [m for m in ("window", "completion", "points") if getattr(args, m)]
+    if len(modes) > 1:
+        raise ValueError("--window, --completion and --points: train one at a time")
+    if (args.add_member or args.members is not None) and modes:
+        raise ValueError("--add-member and --members train per-frame dog encoders, not a --window, --completion or "
+                         "--points network")
+    mode = modes[0] if modes else "frame"
+    unread = _given(args, tuple(d for d in _CHECKED if d not in MODE_OPTIONS[mode]))
+    if unread:
+        raise ValueError(f"{', '.join(unread)}: not read by {_MODE_NAMES[mode]} (see hgplvm train-encoder --help)")
+    for flag, names in READ_ONLY_WITH.items():
+        unread = _given(args, names) if mode == "frame" and not getattr(args, flag) else []
+        if unread:
+            raise ValueError(f"{', '.join(unread)}: not read with --no-{flag} (see hgplvm train-encoder --help)")
+
+
 def _cmd_train_encoder(args: Any) -> int:
+    _check_mode_options(args)  # before loading anything
     import torch
 
     from .dog import DogModel, read_motions
@@ -105,11 +157,6 @@ def _cmd_train_encoder(args: Any) -> int:
         raise ValueError(f"--hidden must be integers a,b,..., got {args.hidden!r}") from None
     dm = DogModel.load(args.model)
     motions = read_motions(args.clips, progress=args.progress) if args.clips else []
-    if sum(map(bool, (args.window, args.completion, args.points))) > 1:
-        raise ValueError("--window, --completion and --points: train one at a time")
-    if (args.add_member or args.members is not None) and (args.window or args.completion or args.points):
-        raise ValueError("--add-member and --members train per-frame dog encoders, not a --window, --completion or "
-                         "--points network")
     if args.completion or args.points:
         return _train_points_network(dm, motions, args)
     if args.window:

@@ -158,6 +158,38 @@ def test_bad_input_is_a_clear_error_on_the_encoder_path(encoded):
         fit_to_joints(dm, np.zeros((2, 27, 3)), init="encoder", free="root")
 
 
+@pytest.mark.parametrize("options, message", [
+    (["--window", "--hidden", "8", "--draws", "2", "--no-residual"],
+     "--hidden, --draws, --no-residual: not read by --window"),
+    (["--window", "--steps", "5", "--tune-lr", "1e-4", "--every", "3", "--mirror", "--clean-fraction", "0"],
+     "--every, --steps, --tune-lr, --mirror, --clean-fraction: not read by --window"),
+    (["--completion", "--residual-prior", "0.3", "--pose-metric", "distance", "--window-steps", "9"],
+     "--residual-prior, --pose-metric, --window-steps: not read by --completion"),
+    (["--points", "--hidden", "8", "--no-online"], "--hidden, --no-online: not read by --points"),
+    (["--window-draws", "2", "--completion-steps", "5"],
+     "--window-draws, --completion-steps: not read by the per-frame dog encoder"),
+    (["--no-online", "--tune-every", "2", "--clean-fraction", "0.2"],
+     "--tune-every, --clean-fraction: not read with --no-online"),
+    (["--no-residual", "--residual-prior", "0.3"], "--residual-prior: not read with --no-residual"),
+])
+def test_cli_option_the_mode_does_not_read_is_an_error(tmp_path, capsys, options, message):
+    # they used to be ignored silently; the check runs before the model file is read
+    assert main(["train-encoder", str(tmp_path / "none.safetensors"), *options]) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("options", [
+    ["--window", "--residual-prior", "0", "--pose-metric", "distance", "--window-steps", "9", "--window-draws", "2"],
+    ["--completion", "--weight-decay", "1.0", "--completion-steps", "5", "--completion-draws", "1"],
+    ["--points", "--weight-decay", "0.5", "--seed", "2", "--threads", "1"],
+    ["--no-online", "--every", "3", "--draws", "2", "--no-residual", "--pose-metric", "distance", "--members", "1"],
+    ["--mirror", "--tune-every", "2", "--clean-fraction", "0", "--residual-prior", "0.3", "--weight-decay", "1e-4"],
+])
+def test_cli_options_the_mode_reads_pass_the_check(tmp_path, capsys, options):
+    assert main(["train-encoder", str(tmp_path / "none.safetensors"), *options]) == 2
+    assert "no model file" in capsys.readouterr().err  # past the check, at loading
+
+
 def test_cli_adds_an_encoder_and_fit_uses_it(tiny_model, sim, tmp_path, capsys):
     path = tmp_path / "m.safetensors"
     tiny_model.save(path)
