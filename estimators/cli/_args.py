@@ -88,6 +88,8 @@ def int_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected integers separated by commas, got {text!r}") from None
     if not out:
         raise argparse.ArgumentTypeError("needs at least one integer")
+    if any(v < 0 for v in out):  # seeds: numpy's SeedSequence takes none below 0 (it failed after the work)
+        raise argparse.ArgumentTypeError(f"expected integers >= 0, got {text!r}")
     return out
 
 

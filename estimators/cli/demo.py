@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ._args import (
+    CLIError,
     add_command,
     add_common,
     check_output,
@@ -70,6 +71,10 @@ def _demo_summary(methods: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+#: the procedural gaits' defaults (without --data)
+GAITS, GAIT_SECONDS = 12, 2.0
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -82,12 +87,19 @@ def run(args: argparse.Namespace) -> int:
     # one thread unless asked: small exact GPs gain nothing from more, and on a busy machine torch's spinning
     # threads made the demo many times slower
     check_output(args.out, "--out", inputs=[args.data] if args.data else [], folder=True)
+    from ..evaluate import METHODS
+
+    bad = [m for m in args.methods if m not in METHODS]
+    if bad:  # before the training, not after it
+        raise CLIError(f"--methods: unknown method(s) {bad}; known: {', '.join(METHODS)}")
+    if args.data and (args.gaits != GAITS or args.gait_seconds != GAIT_SECONDS):
+        raise CLIError("--gaits / --gait-seconds are the procedural gaits' options: not read with --data")
     set_threads(args.threads or 1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     if args.data:
-        motions = read_motions(args.data, progress=True)
+        motions = read_motions(args.data, progress=args.progress)
         if len(motions) < 2:
             raise ValueError("--data needs at least two BVH clips (one is held out for testing)")
         test = motions[4::5] if len(motions) >= 5 else motions[-1:]
@@ -96,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
         source = f"BVH clips in {args.data}: {len(train)} for training, {len(test)} held out"
     else:
         print("generating procedural gaits (walk, trot, canter) ...")
-        train = procedural_motions(args.gaits, duration=args.gait_seconds, seed=args.seed, progress=True)
+        train = procedural_motions(args.gaits, duration=args.gait_seconds, seed=args.seed, progress=args.progress)
         test = demo_held_out_motions(duration=args.gait_seconds, seed=args.seed + 1000)
         every = args.every or 3
         source = (f"procedural gaits: {len(train)} clips for training; held out: {len(test)} clips of gaits in "
@@ -105,11 +117,11 @@ def run(args: argparse.Namespace) -> int:
     print(source)
     print(f"training the 9-node dog H-GPLVM on {args.frames} frames ({args.iters} L-BFGS iterations) ...")
     model = train_dog_model(train, num_frames=args.frames, max_iter=args.iters, latent_dims=args.latent_dims,
-                            seed=args.seed, model_options={"lengthscale_floor": 0.3}, progress=True)
+                            seed=args.seed, model_options={"lengthscale_floor": 0.3}, progress=args.progress)
     model.save(out / "dog_model.safetensors")
     print(f"trained in {model.info['train_seconds']:.1f} s; saved {out / 'dog_model.safetensors'}")
-    methods = default_methods(model, args.methods, baseline_iter=args.iters, progress=True)
-    res = evaluate(methods, test, every=every, seeds=args.seeds, progress=True)
+    methods = default_methods(model, args.methods, baseline_iter=args.iters, progress=args.progress)
+    res = evaluate(methods, test, every=every, seeds=args.seeds, progress=args.progress)
     res["source"] = source
     table = format_table(res)
     print(table)
@@ -149,8 +161,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     d.add_argument("--frames", type=int_at_least(2), default=300, help="training frames")
     d.add_argument("--iters", type=int_at_least(0), default=80, help="L-BFGS iterations")
     d.add_argument("--latent-dims", type=int_at_least(1, 64), default=3, help="q of every node")
-    d.add_argument("--gaits", type=int_at_least(1, 1000), default=12, help="procedural training clips")
-    d.add_argument("--gait-seconds", type=float_at_least(0.1, hi=600.0), default=2.0,
+    d.add_argument("--gaits", type=int_at_least(1, 1000), default=GAITS, help="procedural training clips")
+    d.add_argument("--gait-seconds", type=float_at_least(0.1, hi=600.0), default=GAIT_SECONDS,
                    help="length of each procedural clip (s)")
     d.add_argument("--every", type=int_at_least(1), default=None,
                    help="test on every k-th frame (default 3 for gaits, 20 for BVH)")

@@ -21,6 +21,34 @@ from ._args import (
     tree_arg,
 )
 
+#: options read only in some ways of training (dest names), checked against the parser's defaults
+CONDITIONAL = ("latent_dims", "frames", "gaits", "gait_seconds", "lengthscale_floor", "dynamics")
+
+
+def check_training_options(args: argparse.Namespace) -> None:
+    """A clear error for an option this way of training does not read (they used to be ignored): the
+    procedural gaits' options with BVH clips, ``--frames`` with ``--every`` (without ``--run``),
+    ``--latent-dims`` with a JSON tree (its spec gives every q), and a flag that ``--options`` overrides."""
+    d = getattr(args, "train_defaults", {})
+
+    def given(name: str) -> bool:
+        return name in d and getattr(args, name, d[name]) != d[name]
+
+    unused = []
+    if getattr(args, "data", None):
+        unused += [f for f, n in (("--gaits", "gaits"), ("--gait-seconds", "gait_seconds")) if given(n)]
+    if getattr(args, "every", None) is not None and getattr(args, "run", None) is None and given("frames"):
+        unused.append("--frames (with --every: every k-th frame of each clip, however many)")
+    if isinstance(getattr(args, "tree", None), dict) and given("latent_dims"):
+        unused.append("--latent-dims (a JSON tree gives each node's latent_dim)")
+    if unused:
+        raise CLIError(f"{'; '.join(unused)}: not read in this way of training")
+    opts = getattr(args, "options", None) or {}
+    clash = [f"--{n.replace('_', '-')}" for n in ("lengthscale_floor", "dynamics")
+             if n in opts and (given(n) if n == "lengthscale_floor" else getattr(args, n, None) is not None)]
+    if clash:
+        raise CLIError(f"{', '.join(clash)}: given twice, as a flag and in --options; give one")
+
 
 def _training_motions(args: argparse.Namespace) -> list[Any]:
     from ..dog import procedural_motions, read_motions
@@ -76,6 +104,7 @@ def default_encoder(args: argparse.Namespace) -> bool:
 
 def run(args: argparse.Namespace) -> int:
     check_output(args.out, "--out", inputs=args.data)
+    check_training_options(args)
     from ..dog import train_dog_model
 
     tree: Any = args.tree
@@ -186,5 +215,5 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
     add_model_error_training_options(t, int_at_least)
     add_common(t)
-    t.set_defaults(func=run)
+    t.set_defaults(func=run, train_defaults={n: t.get_default(n) for n in CONDITIONAL})
     return t

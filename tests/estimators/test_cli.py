@@ -72,6 +72,7 @@ def test_version_and_all_commands_on_a_bad_command(capsys):
     (["fit", "--model", "m", "--joints", "j", "--out", "o", "--fps", "-3"], "--fps: must be a finite number > 0"),
     (["evaluate", "--model", "m", "--clips", "c", "--noise", "{x"], "--noise: not valid JSON"),
     (["evaluate", "--model", "m", "--clips", "c", "--seeds", "a"], "--seeds: expected integers"),
+    (["evaluate", "--model", "m", "--clips", "c", "--seeds", "0,-1"], "--seeds: expected integers >= 0"),
     (["evaluate", "--model", "m", "--clips", "c", "--fit-options", '{"a": '], "--fit-options: not valid JSON"),
 ])
 def test_bad_arguments_are_refused_while_parsing(argv, message, capsys):
@@ -92,6 +93,26 @@ def _no_work(monkeypatch):
     monkeypatch.setattr(estimators.dog, "read_motions", boom)
     monkeypatch.setattr(estimators.dog, "procedural_motions", boom)
     monkeypatch.setattr(estimators.dog.DogModel, "load", boom)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train", "clips", "--gaits", "5"], "--gaits: not read"),
+    (["train", "--every", "4", "--frames", "30"], "--frames (with --every"),
+    (["train", "--tree", '{"nodes": [{"name": "r", "latent_dim": 2, "columns": [0]}]}', "--latent-dims", "7"],
+     "--latent-dims (a JSON tree"),
+    (["train", "--lengthscale-floor", "0.5", "--options", '{"lengthscale_floor": 0.1}'], "given twice"),
+    (["demo", "--methods", "hgplvm,nonsense"], "--methods: unknown method(s) ['nonsense']"),
+    (["demo", "--data", "clips", "--gaits", "4"], "--gaits / --gait-seconds"),
+])
+def test_options_this_way_of_training_does_not_read_are_errors_before_any_work(argv, message, tmp_path,
+                                                                                monkeypatch, capsys):
+    """They used to be ignored (or, for the demo's methods, refused after the training)."""
+    _no_work(monkeypatch)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "clips").mkdir()
+    out = ["--out", "m.safetensors"] if argv[0] == "train" else ["--out", "demo"]
+    assert main([*argv, *out]) == 2
+    assert message in capsys.readouterr().err
 
 
 def test_output_paths_and_json_options_checked_before_any_work(tmp_path, monkeypatch, capsys):
