@@ -123,6 +123,7 @@ def build_parser(include: Sequence[str] | None = None) -> argparse.ArgumentParse
 _PLUGIN_OUTPUTS: dict[tuple[str, str | None], tuple[tuple[str, tuple[str, ...]], ...]] = {
     ("sample", None): (("out", ("model", "joints")), ("summary", ("model", "joints", "out")),
                        ("save_model_error", ("model", "joints", "out")), ("hdf5", ("model", "joints", "out"))),
+    ("train-encoder", None): (("out", ("clips",)),),  # --out MODEL itself is its default (replace it)
     ("frontend", "train"): (("out", ("data",)),),
     ("frontend", "predict"): (("output", ("checkpoint", "input")),),
     ("frontend", "render"): (("out", ("data",)),),

@@ -149,6 +149,7 @@ def test_output_paths_and_json_options_checked_before_any_work(tmp_path, monkeyp
         (["demo", "--out", str(a_file)], "not a folder"),
         (["sample", str(model), str(joints), "--out", str(tmp_path)], "is a folder"),
         (["sample", str(model), str(joints), "--out", str(joints)], "is also an input"),
+        (["train-encoder", str(model), "--out", str(tmp_path)], "is a folder"),  # not after the training
     ]
     for argv, message in cases:
         assert main(argv) == 2, argv
