@@ -19,7 +19,7 @@ from safetensors import safe_open
 
 from .._files import atomic_write
 
-__all__ = ["FORMAT", "CheckpointFile", "save_checkpoint", "read_checkpoint"]
+__all__ = ["FORMAT", "CheckpointFile", "save_checkpoint", "read_checkpoint", "read_settings"]
 
 FORMAT = "hgplvm-frontend-hourglass/1"
 
@@ -79,19 +79,32 @@ def save_checkpoint(
         save_file(tensors, str(tmp), metadata=meta)
 
 
-def read_checkpoint(path: str | Path) -> CheckpointFile:
-    """Read a file written by :func:`save_checkpoint` (``ValueError`` naming the file if it is not one)."""
+def _open(path: str | Path, tensors: bool) -> tuple[dict[str, str], dict[str, torch.Tensor]]:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"load_checkpoint: no file {path}")
     try:
         with safe_open(str(path), framework="pt", device="cpu") as f:
             meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+            values = {k: f.get_tensor(k) for k in f.keys()} if tensors else {}
     except Exception as err:  # safetensors raises its own error types
         raise ValueError(f"load_checkpoint: {path} is not a safetensors file: {err}") from err
     if meta.get("format") != FORMAT:
         raise ValueError(f"load_checkpoint: {path} is not a frontend checkpoint (format {meta.get('format')!r})")
+    return meta, values
+
+
+def read_settings(path: str | Path) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """The network config (a dict) and the optimiser's settings (``{"type", "param_groups"}``, or None
+    without an optimiser state) of a checkpoint, read from its metadata without loading any tensor."""
+    meta, _ = _open(path, tensors=False)
+    opt = json.loads(meta["optimiser"]) if "optimiser" in meta else None
+    return json.loads(meta["config"]), None if opt is None else {"type": opt["type"], "param_groups": opt["param_groups"]}
+
+
+def read_checkpoint(path: str | Path) -> CheckpointFile:
+    """Read a file written by :func:`save_checkpoint` (``ValueError`` naming the file if it is not one)."""
+    meta, tensors = _open(path, tensors=True)
     state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
     opt_state = None
     if "optimiser" in meta:

@@ -134,10 +134,12 @@ class FrontendTrainer:
     data : SyntheticRGBD
         The pose pool and view sampling that batches are rendered from.
     config : TrainConfig
+        When resuming, its ``lr`` replaces the checkpoint's (the rest of the optimiser's state is kept).
     network : HourglassConfig
         Architecture of a fresh network (ignored when resuming; ``num_joints`` is set from the data).
     checkpoint : path, optional
-        Where checkpoints are written; with ``resume`` and an existing file, training continues from it.
+        Where checkpoints are written; with ``resume`` and an existing file, training continues from it
+        (:func:`estimators.frontend.checkpoint.read_settings` reads its architecture and optimiser settings).
     device : "auto", "cpu", "cuda", ...
     normalisation : DepthNormalisation
     validation : TrainingBatch, optional
@@ -192,6 +194,8 @@ class FrontendTrainer:
                     f"FrontendTrainer: checkpoint has a {opt_state['type']} state, the config asks for {config.optimiser}"
                 )
             self.optimiser.load_state_dict({"state": opt_state["state"], "param_groups": opt_state["param_groups"]})
+            for group in self.optimiser.param_groups:  # the config's learning rate, not the checkpoint's
+                group["lr"] = config.lr
         self.extra = {
             "joint_names": list(data.label_names),
             "normalisation": asdict(normalisation),
