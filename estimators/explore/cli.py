@@ -18,6 +18,8 @@ __all__ = ["add_parser", "run", "make_explorer"]
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``explore`` command to the ``hgplvm`` sub-command parsers."""
+    from ..cli._args import int_at_least, threads_arg
+
     p = subparsers.add_parser(
         "explore", help="interactive latent-space explorer in the browser (a local web app)",
         description="Serve an interactive explorer of a trained model's latent spaces on a local web page: one "
@@ -27,13 +29,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--fit", default=None, help="a fit from `hgplvm fit --out FIT.npz`: walk its latents frame by frame")
     p.add_argument("--joints", default=None, help="with --fit: the joints file that was fitted (shown beside the fit)")
     p.add_argument("--clips", default=None, help="folder of BVH clips to project into the model and walk")
-    p.add_argument("--clips-every", type=int, default=4, help="with --clips: every k-th frame (default 4)")
-    p.add_argument("--clips-max-frames", type=int, default=50,
+    p.add_argument("--clips-every", type=int_at_least(1), default=4, help="with --clips: every k-th frame (default 4)")
+    p.add_argument("--clips-max-frames", type=int_at_least(1), default=50,
                    help="with --clips: frames per clip at most (default 50; projecting takes a while)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=8050, help="port (default 8050; 0 picks a free one)")
-    p.add_argument("--grid", type=int, default=40, help="grid points per axis of the shading (default 40)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--port", type=int_at_least(0, 65535), default=8050, help="port (default 8050; 0 picks a free one)")
+    p.add_argument("--grid", type=int_at_least(2, 400), default=40, help="grid points per axis of the shading (default 40)")
+    p.add_argument("--threads", type=threads_arg, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
     p.set_defaults(func=run)
     return p
@@ -44,10 +46,12 @@ def make_explorer(model: str, *, fit: str | None = None, joints: str | None = No
     """The :class:`~estimators.explore.core.Explorer` of a model file with its fit and clips added."""
     from .core import Explorer, clip_sources, fit_source, load_model
 
-    m, layout, info = load_model(model)
-    ex = Explorer(m, layout, info=info, grid_size=grid)
     if joints is not None and fit is None:
         raise ValueError("--joints goes with --fit (the joints that the fit was made from)")
+    if clips is None and (clips_every, clips_max_frames) != (4, 50):
+        raise ValueError("--clips-every / --clips-max-frames go with --clips (the clips to project)")
+    m, layout, info = load_model(model)
+    ex = Explorer(m, layout, info=info, grid_size=grid)
     if fit is not None:
         fit_source(ex, fit, joints)
     if clips is not None:

@@ -202,6 +202,13 @@ def test_cli_errors(tmp_path, capsys):
     assert args.host == "127.0.0.1" and args.port == 0
     assert main(["explore", str(tmp_path / "missing.safetensors")]) == 2
     assert "no model file" in capsys.readouterr().err
+    # checked before the model is read (the port was checked only after the clips were projected)
+    for bad in (["--port", "70000"], ["--grid", "1"], ["--threads", "0"], ["--clips-every", "0"]):
+        with pytest.raises(SystemExit):
+            build_parser(["explore"]).parse_args(["explore", "m.safetensors", *bad])
+        assert bad[0] in capsys.readouterr().err
+    assert main(["explore", str(tmp_path / "missing.safetensors"), "--clips-every", "2"]) == 2
+    assert "--clips-every / --clips-max-frames go with --clips" in capsys.readouterr().err
 
 
 def test_source_with_some_nodes_follows_the_tree(explorer, explore_model):
