@@ -60,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError("fit needs --joints FILE --out FIT.npz (one clip) or INPUT... --out-dir DIR (many)")
     points, num_joints = model_points(model)
     jf = read_joints(args.joints, points, num_joints)
+    _check_footage_rate(model, opts, args.fps or jf.fps)
     if opts.get("sequence") and isinstance(opts.get("sequence_options"), dict) and jf.fps:
         opts["sequence_options"].setdefault("fps", jf.fps)  # --fps, else the joints file's frame rate
     add_hidden_prior(args, model, opts, args.fps or jf.fps or 30.0)
@@ -96,6 +97,20 @@ def _init(args: argparse.Namespace, model: Any, opts: dict) -> tuple[str, dict]:
     if args.fast:  # the fast setting's refine 0, whatever the encoder's default (a legacy one refines 10)
         return init, {"refine": 0}
     return init, ({"refine": args.refine} if init == "encoder" and args.refine is not None else {})
+
+
+def _check_footage_rate(model: Any, opts: dict, fps: float | None) -> None:
+    """The per-frame fit's completion network (``--footage``) reads frames at its own rate (its windows and the
+    footage path's median and filter widths are in those frames): a clip at another rate (``--fps``, else the
+    joints file's) is refused instead of being read at the wrong rate. A clip with no rate is taken as given."""
+    if not fps or float(opts.get("completion", 0) or 0) <= 0 or opts.get("sequence"):
+        return
+    from ..completion import completion
+
+    comp = completion(model)
+    if comp is not None and abs(comp.fps - fps) > 1e-3 * fps:
+        raise CLIError(f"the completion network of --footage reads frames at {comp.fps:g} fps, the clip is at "
+                       f"{fps:g} fps (--fps or the joints file): resample the clip to {comp.fps:g} fps")
 
 
 def _footage(args: argparse.Namespace, opts: dict) -> dict:

@@ -164,6 +164,9 @@ def test_cli_fit_footage_is_the_library_fast_path(with_points, clip_sim, tmp_pat
         np.testing.assert_allclose(f["joints"], lib.joints, atol=1e-9)
     assert main(["fit", "--model", str(path), "--joints", str(npz), "--out", str(out), "--footage", "--sequence"]) == 2
     assert "--footage is the per-frame fast path" in capsys.readouterr().err
+    # a clip at another frame rate than the completion network's is refused (it was read at the wrong rate)
+    assert main(["fit", "--model", str(path), "--joints", str(npz), "--out", str(out), "--footage", "--fps", "60"]) == 2
+    assert "the clip is at 60 fps (--fps or the joints file): resample the clip" in capsys.readouterr().err
 
 
 def test_prediction_of_some_frames_and_the_shared_alignments(with_points, clip_sim):
