@@ -204,6 +204,10 @@ def _check_model_error_options(args: argparse.Namespace) -> None:
                          "one: give one of them")
     if args.model_error_clips and not args.model_error_folds:
         raise ValueError("--model-error-clips are the fold models' clips: they need --model-error-folds")
+    if args.noise != "student_t" and args.df != 4.0:
+        raise ValueError("--df is the Student-t noise's: it needs --noise student_t")
+    if args.free == "root" and args.tree_variance != "exact":
+        raise ValueError("--tree-variance is the internal nodes' (--free all): with --free root they are not sampled")
     if args.save_model_error and not measured:
         raise ValueError("--save-model-error writes a measured model error: it needs --model-error-folds or "
                          "--model-error-from")

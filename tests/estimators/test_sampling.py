@@ -446,6 +446,8 @@ def test_sample_reads_named_points_in_the_models_order(dog, tmp_path) -> None:
     (["--model-error-clips", "c"], "--model-error-clips are the fold models' clips"),
     (["--model-error", "none", "--model-error-from", "c"], "--model-error takes a stored model error"),
     (["--model-error-folds", "f", "--model-error-from", "c"], "two ways to measure the model error"),
+    (["--df", "3"], "--df is the Student-t noise's"),
+    (["--free", "root", "--tree-variance", "map"], "--tree-variance is the internal nodes'"),
 ])
 def test_sample_options_that_would_be_ignored_are_errors(extra, message, capsys) -> None:
     from estimators.sample_cli import main
