@@ -22,13 +22,15 @@ from ._args import (
 )
 
 #: options read only in some ways of training (dest names), checked against the parser's defaults
-CONDITIONAL = ("latent_dims", "frames", "gaits", "gait_seconds", "lengthscale_floor", "dynamics")
+CONDITIONAL = ("latent_dims", "frames", "gaits", "gait_seconds", "lengthscale_floor", "dynamics",
+               "model_error_frames", "model_error_iters", "model_error_every")
 
 
 def check_training_options(args: argparse.Namespace) -> None:
     """A clear error for an option this way of training does not read (they used to be ignored): the
     procedural gaits' options with BVH clips, ``--frames`` with ``--every`` (without ``--run``),
-    ``--latent-dims`` with a JSON tree (its spec gives every q), and a flag that ``--options`` overrides."""
+    ``--latent-dims`` with a JSON tree (its spec gives every q), the model error's fold options with
+    ``--model-error-folds 0``, and a flag that ``--options`` overrides."""
     d = getattr(args, "train_defaults", {})
 
     def given(name: str) -> bool:
@@ -41,6 +43,9 @@ def check_training_options(args: argparse.Namespace) -> None:
         unused.append("--frames (with --every: every k-th frame of each clip, however many)")
     if isinstance(getattr(args, "tree", None), dict) and given("latent_dims"):
         unused.append("--latent-dims (a JSON tree gives each node's latent_dim)")
+    if getattr(args, "model_error_folds", None) == 0:
+        unused += [f"--model-error-{n.split('_')[-1]}" for n in ("model_error_frames", "model_error_iters",
+                                                                 "model_error_every") if given(n)]
     if unused:
         raise CLIError(f"{'; '.join(unused)}: not read in this way of training")
     opts = getattr(args, "options", None) or {}

@@ -101,6 +101,7 @@ def _no_work(monkeypatch):
     (["train", "--tree", '{"nodes": [{"name": "r", "latent_dim": 2, "columns": [0]}]}', "--latent-dims", "7"],
      "--latent-dims (a JSON tree"),
     (["train", "--lengthscale-floor", "0.5", "--options", '{"lengthscale_floor": 0.1}'], "given twice"),
+    (["train", "--model-error-folds", "0", "--model-error-iters", "5"], "--model-error-iters: not read"),
     (["demo", "--methods", "hgplvm,nonsense"], "--methods: unknown method(s) ['nonsense']"),
     (["demo", "--data", "clips", "--gaits", "4"], "--gaits / --gait-seconds"),
 ])
