@@ -127,9 +127,21 @@ def _check_options(opt: FitOptions) -> None:
                          f"{opt.conditional_neighbours}")
     if opt.conditional_weights not in ("latents", "features"):
         raise ValueError(f"conditional_weights must be 'latents' or 'features', got {opt.conditional_weights!r}")
-    if not isinstance(opt.adaptive_axes, (bool, np.bool_)):
-        raise ValueError(f"fit option adaptive_axes must be True or False, got {opt.adaptive_axes!r}")
+    _check_switches(opt)
     _check_option_numbers(opt)
+
+
+def _check_switches(opt: FitOptions) -> None:
+    """The on/off options are booleans, and an option that only another one switches on has it."""
+    for name in ("adaptive_axes", "sequence", "dynamics", "estimate_shape", "scale_latents", "conditional_adaptive"):
+        if not isinstance(getattr(opt, name), (bool, np.bool_)):  # "False" is truthy: it ran as True
+            raise ValueError(f"fit option {name} must be True or False, got {getattr(opt, name)!r}")
+    if opt.conditional_adaptive and not opt.conditional_neighbours:
+        raise ValueError("fit option conditional_adaptive needs conditional_neighbours K > 0 (the K-th nearest "
+                         "particle sets each row's width); it was dropped silently")
+    if isinstance(opt.smoothness, (int, float)) and opt.smoothness > 0 and not opt.sequence:
+        raise ValueError(f"fit option smoothness ({opt.smoothness}) smooths the clip's latents over time: it needs "
+                         "sequence=True (it was ignored per frame)")
 
 
 def _check_option_numbers(opt: FitOptions) -> None:
@@ -138,7 +150,7 @@ def _check_option_numbers(opt: FitOptions) -> None:
                       ("min_visible", 1), ("prune_iter", 0), ("coarse_iter", 0), ("fine_iter", 0),
                       ("smooth_iter", 0), ("shape_rounds", 0), ("encoder_starts", 0), ("adaptive_iter", 0),
                       ("adaptive_axes_iter", 0), ("input_median", 0),
-                      ("point_refine", 0)):
+                      ("point_refine", 0), ("conditional_neighbours", 0)):
         v = getattr(opt, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
             raise ValueError(f"fit option {name} must be an integer >= {low}, got {v!r}")

@@ -106,7 +106,7 @@ class FitOptions:
     Frames and sequences
         ``min_visible``: fewer visible points of positive weight flag the frame. ``sequence``: frames are
         consecutive (neighbour starts); ``smoothness``, ``smooth_iter``: the temporal term and its L-BFGS
-        iterations. ``dynamics``: with ``sequence=True`` and a model with learnt dynamics, fit the whole
+        iterations (``smoothness > 0`` needs ``sequence=True``; it is an error without). ``dynamics``: with ``sequence=True`` and a model with learnt dynamics, fit the whole
         clip jointly with them (:mod:`estimators.sequence`; ``sequence_options``: a mapping of
         :class:`~estimators.sequence.SequenceOptions` fields); False: the smoothing above.
         ``estimate_shape``, ``shape_rounds``: fit the bone lengths with the shape model.

@@ -232,7 +232,7 @@ def _stages(model: DogModel, opt: FitOptions, last_only: bool = False) -> list[S
         return [Stage("rigid", make_decoder(model.prior, "none"), opt.coarse_iter + opt.fine_iter)]
     # a flat GPLVM (one node) takes the all-latent stage on the encoder's path only (its feature residual)
     fine = (opt.free == "all" and (model.kind == "hgplvm" or (last_only and model.kind == "flat"))
-            and opt.fine_iter > 0)
+            and (opt.fine_iter > 0 or last_only))  # the encoder path refines `refine` iterations, not fine_iter
     if not fine:
         root = make_decoder(model.prior, "root", prior_variance=opt.prior_variance, dtype=dt)
         return [Stage("coarse", root, opt.coarse_iter + opt.fine_iter)]

@@ -213,6 +213,15 @@ def test_bad_input_is_a_clear_error(tiny_model):
     rgbd = dogs.rgbd_dog_skeleton()
     with pytest.raises(ValueError, match="not the one the model was trained on"):
         fit_to_joints(tiny_model, X, skeleton=rgbd)
+    # options that were taken wrongly or dropped without a word
+    with pytest.raises(ValueError, match="sequence must be True or False"):
+        fit_to_joints(tiny_model, X, sequence="False")  # a truthy string: it ran the whole-clip path
+    with pytest.raises(ValueError, match="conditional_adaptive needs conditional_neighbours"):
+        fit_to_joints(tiny_model, X, conditional_adaptive=True)
+    with pytest.raises(ValueError, match="conditional_neighbours must be an integer"):
+        fit_to_joints(tiny_model, X, conditional_neighbours=2.7)
+    with pytest.raises(ValueError, match="needs sequence=True"):
+        fit_to_joints(tiny_model, X, smoothness=2.0)
 
 
 def test_a_frame_without_enough_joints_is_flagged_not_nan(tiny_model):

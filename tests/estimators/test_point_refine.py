@@ -196,3 +196,13 @@ def test_prediction_of_some_frames_and_the_shared_alignments(with_points, clip_s
     alone, _ = pts.predict(*args)
     assert torch.equal(cache["alignments"][0], pts.template)
     np.testing.assert_allclose(shared.numpy(), alone.numpy(), atol=1e-9)
+
+
+def test_encoder_path_with_fine_iter_0_is_the_encoder_alone(with_points, clip_sim):
+    """``fine_iter`` counts the multi-start's all-latent iterations; the encoder path refines ``refine`` of them,
+    so ``fine_iter=0`` must not change its decoder (it raised KeyError 'legs': a root-only decoder was built)."""
+    _, dm, _, _ = with_points
+    X, C = clip_sim.joints[:6], clip_sim.confidence[:6]
+    a = fit_to_joints(dm, X, C, init="encoder", refine=0)
+    b = fit_to_joints(dm, X, C, init="encoder", refine=0, fine_iter=0)
+    np.testing.assert_array_equal(a.joints, b.joints)
