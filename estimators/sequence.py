@@ -140,7 +140,9 @@ class SequenceOptions:
     def from_mapping(cls, d: Any) -> SequenceOptions:
         if d is None:
             return cls()
-        if isinstance(d, SequenceOptions):
+        if isinstance(d, SequenceOptions):  # checked as a mapping is (a bad instance passed unchecked)
+            d._check_values()
+            d._check_choices()
             return d
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
@@ -156,6 +158,15 @@ class SequenceOptions:
 
     def _check_values(self) -> None:
         out = self
+        for name in ("fps", "dynamics_weight", "accel", "rot_accel", "smoothness", "joint_accel", "hidden_temporal"):
+            v = getattr(out, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))
+                                   or not math.isfinite(v)):
+                raise ValueError(f"sequence option {name} must be a finite number, got {v!r}")  # NaN passed `< 0`
+        for name in ("iters", "window", "overlap"):
+            v = getattr(out, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))):
+                raise ValueError(f"sequence option {name} must be an integer, got {v!r}")
         if not (out.fps > 0 and math.isfinite(out.fps)):
             raise ValueError(f"fps must be positive, got {out.fps}")
         if out.dynamics_weight < 0 or not out.accel > 0 or not out.rot_accel > 0:
@@ -196,13 +207,17 @@ def has_dynamics(model: Any) -> bool:
 def whole_clip_fit(model: Any, sequence_options: Any) -> bool:
     """Whether ``fit_to_joints(model, ..., sequence=True, sequence_options=...)`` fits the clip jointly
     (:func:`fit_sequence`): a model with learnt dynamics, or a tree / flat H-GPLVM with ``dynamics_weight``
-    0 given; else it fits per frame and smooths."""
+    0 given (in a mapping; a :class:`SequenceOptions` instance says it by its field, 0 by default); else it
+    fits per frame and smooths."""
     if has_dynamics(model):
         return True
-    try:
-        no_dyn = sequence_options is not None and float(dict(sequence_options).get("dynamics_weight", 1.0)) == 0.0
-    except (TypeError, ValueError):
-        return False
+    if isinstance(sequence_options, SequenceOptions):  # an instance: its field (dict() of it raised TypeError)
+        no_dyn = float(sequence_options.dynamics_weight) == 0.0
+    else:
+        try:
+            no_dyn = sequence_options is not None and float(dict(sequence_options).get("dynamics_weight", 1.0)) == 0.0
+        except (TypeError, ValueError):
+            return False
     return no_dyn and getattr(model, "kind", None) in ("hgplvm", "flat")
 
 

@@ -135,7 +135,23 @@ def test_fit_sequence_options_need_the_whole_clip_fit(capsys):
 
 
 def test_sequence_options_are_checked():
-    from estimators.sequence import SequenceOptions
+    from estimators.sequence import SequenceOptions, whole_clip_fit
+
+    # NaN passed every `< 0` check (dynamics_weight=nan acted as 0); a float iters failed later with a TypeError
+    for bad in ({"dynamics_weight": float("nan")}, {"smoothness": float("nan")}, {"joint_accel": float("inf")}):
+        with pytest.raises(ValueError, match="must be a finite number"):
+            SequenceOptions.from_mapping(bad)
+    with pytest.raises(ValueError, match="iters must be an integer"):
+        SequenceOptions.from_mapping({"iters": 2.5})
+    with pytest.raises(ValueError, match="fps must be"):  # an instance is checked too (it passed unchecked)
+        SequenceOptions.from_mapping(SequenceOptions(fps=-1.0))
+
+    class Flat:
+        kind = "flat"
+
+    # an instance with dynamics_weight 0 asks for the whole-clip fit as the mapping does (it fell back per frame)
+    assert whole_clip_fit(Flat(), SequenceOptions(dynamics_weight=0.0)) and whole_clip_fit(Flat(), {"dynamics_weight": 0})
+    assert not whole_clip_fit(Flat(), SequenceOptions(dynamics_weight=1.0))
 
     assert SequenceOptions.from_mapping({"dynamics_variance": "reference"}).dynamics_variance == "reference"
     with pytest.raises(ValueError, match="dynamics_variance"):
