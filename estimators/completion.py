@@ -25,6 +25,7 @@ clip.
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -35,7 +36,7 @@ import torch
 
 from hgplvm.encoder import LatentEncoder, attach_encoder, get_encoder, train_encoder
 
-from .dog_encoder import template_alignments
+from .dog_encoder import _check_fields, template_alignments
 from .window_encoder import DEFAULT_OFFSETS, _Chunks, _simulate_chunks, window_inputs
 
 __all__ = ["Completion", "CompletionOptions", "COMPLETION_NAME", "POINTS_NAME", "POINTS_OPTIONS", "DEFAULT_CONFIDENCE",
@@ -99,18 +100,14 @@ class CompletionOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        offs = [int(o) for o in self.offsets]
-        if 0 not in offs or len(set(offs)) != len(offs):
-            raise ValueError(f"CompletionOptions.offsets must be distinct and contain 0, got {list(self.offsets)}")
-        for name in ("draws", "steps", "batch"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"CompletionOptions.{name} must be >= 1, got {getattr(self, name)!r}")
-        if not (math.isfinite(self.fps) and self.fps > 0 and math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError("CompletionOptions: fps and lr must be positive")
+        _check_fields(self, {"draws": 1, "steps": 1, "batch": 1}, ("fps", "lr"), ("weight_decay",), ("hidden",),
+                      ("standardise",))
+        offs = list(self.offsets) if isinstance(self.offsets, (Sequence, np.ndarray)) and not isinstance(self.offsets, str) else []
+        whole = all(isinstance(o, numbers.Integral) and not isinstance(o, bool) for o in offs)
+        if not (whole and 0 in offs and len(set(offs)) == len(offs)):
+            raise ValueError(f"CompletionOptions.offsets must be distinct integers containing 0, got {self.offsets!r}")
         if not 0 <= self.drop_sites <= 1:
             raise ValueError(f"CompletionOptions.drop_sites must be in [0, 1], got {self.drop_sites!r}")
-        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise ValueError(f"CompletionOptions.weight_decay must be finite and >= 0, got {self.weight_decay!r}")
 
 
 class Completion:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import copy
 import math
+import numbers
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -63,7 +64,7 @@ from .encoder_samples import (
     online_samples,
 )
 from .robust import irls_weight
-from .simulate import NoiseModel
+from .simulate import NOISE_PRESETS, NoiseModel
 
 __all__ = ["DogEncoder", "EncoderTrainOptions", "ENCODER_NAME", "member_name", "DEFAULT_REFINE", "REFINE_ITERATIONS",
            "DEFAULT_MEMBERS", "train_dog_encoder", "dog_encoder", "robust_yaw_align", "template_alignments", "pose_loss",
@@ -296,11 +297,11 @@ class EncoderTrainOptions:
         (``online=False``: the session-5 recipe; stage 1 always uses those).
     tune_every
         With ``online``, stage 2's pose pool is the model's frames and every ``tune_every``-th frame of
-        the extra ``motions`` (stage 2 needs no latent targets: default 1, every frame); without
-        ``online`` unused (stage 2 then trains on stage 1's every ``every``-th frame).
+        the extra ``motions`` (stage 2 needs no latent targets: default 1, every frame); another value
+        without ``online`` is an error (stage 2 then trains on stage 1's every ``every``-th frame).
     mirror
-        With ``online``, half of stage 2's poses are mirrored left-right (:func:`mirror_points`: a
-        vertical plane, left and right points swapped) before the simulation.
+        With ``online`` (an error without it), half of stage 2's poses are mirrored left-right
+        (:func:`mirror_points`: a vertical plane, left and right points swapped) before the simulation.
     weight_decay
         AdamW's decoupled weight decay in stage 2.
     residual
@@ -311,17 +312,17 @@ class EncoderTrainOptions:
         by each leaf GP's noise standard deviation. The fit starts from it where its decoder has a residual
         (``FitOptions.residual > 0``, the default) and drops it otherwise.
     residual_prior
-        With ``residual``: the weight of the fit's own residual prior in stage 2's loss (:func:`pose_loss`;
-        1 = the fit's balance of data and residual prior). Without it (0) the predicted residual is larger
-        than the fit's prior allows and a refinement from it first shrinks it, worsening the pose.
+        With ``residual`` (> 0 without it: an error, as a file would record it): the weight of the fit's residual
+        prior in stage 2's loss (:func:`pose_loss`; 1 = the fit's balance of data and residual prior). Without it
+        (0) the predicted residual is larger than the fit's prior allows and a refinement from it first shrinks it.
     pose_metric
         Stage 2's per-point error: ``"squared"`` (the mean squared joint error) or ``"distance"`` (the mean
         joint distance, the MPJPE itself: the conditional median rather than the mean where the pose is
         ambiguous, e.g. a hidden leg).
     clean_fraction
-        With ``online`` (unused without it): the fraction of stage 2's samples simulated without measurement noise and outliers
-        (:func:`~estimators.encoder_samples.exact_points`: the rigid transform and the occlusion kept), so
-        that the encoder also sees exact points where a detector is exact (default 0.5, session 11).
+        With ``online`` (not 0.5 without it: an error): the fraction of stage 2's samples simulated without noise
+        and outliers (:func:`~estimators.encoder_samples.exact_points`: the rigid transform and the occlusion
+        kept), so that the encoder also sees exact points where a detector is exact (default 0.5, session 11).
 
     Notes
     -----
@@ -364,23 +365,35 @@ class EncoderTrainOptions:
     clean_fraction: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("draws", "steps", "batch", "tune_batch", "every", "heads"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"EncoderTrainOptions.{name} must be >= 1, got {getattr(self, name)!r}")
-        if self.tune_steps < 0:
-            raise ValueError(f"EncoderTrainOptions.tune_steps must be >= 0, got {self.tune_steps!r}")
-        if int(self.tune_every) < 1:
-            raise ValueError(f"EncoderTrainOptions.tune_every must be >= 1, got {self.tune_every!r}")
-        if self.mirror and not self.online:
-            raise ValueError("EncoderTrainOptions: mirror needs online=True (the stage-2 pool is simulated per batch)")
+        _check_fields(self, {"draws": 1, "steps": 1, "batch": 1, "tune_batch": 1, "every": 1, "heads": 1, "tune_steps": 0,
+                             "tune_every": 1}, ("lr", "tune_lr"), ("residual_prior", "weight_decay"), ("hidden",),
+                      ("fit_targets", "online", "mirror", "residual"))
+        if not (isinstance(self.noise, NoiseModel) or (isinstance(self.noise, str) and self.noise in NOISE_PRESETS)):
+            raise ValueError(f"EncoderTrainOptions.noise must be a NoiseModel or one of {list(NOISE_PRESETS)}, got {self.noise!r}")
         if self.pose_metric not in POSE_METRICS:
             raise ValueError(f"EncoderTrainOptions.pose_metric must be one of {POSE_METRICS}, got {self.pose_metric!r}")
-        if not (math.isfinite(self.residual_prior) and self.residual_prior >= 0):
-            raise ValueError(f"EncoderTrainOptions.residual_prior must be finite and >= 0, got {self.residual_prior!r}")
-        if not (isinstance(self.clean_fraction, (int, float)) and 0.0 <= self.clean_fraction <= 1.0):
+        if not (isinstance(cf := self.clean_fraction, (int, float)) and not isinstance(cf, bool) and 0.0 <= cf <= 1.0):
             raise ValueError(f"EncoderTrainOptions.clean_fraction must be in [0, 1], got {self.clean_fraction!r}")
-        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise ValueError(f"EncoderTrainOptions.weight_decay must be finite and >= 0, got {self.weight_decay!r}")
+        for name, need in (("mirror", "online"), ("tune_every", "online"), ("clean_fraction", "online"), ("residual_prior", "residual")):
+            if not getattr(self, need) and getattr(self, name) != type(self).__dataclass_fields__[name].default:
+                raise ValueError(f"EncoderTrainOptions.{name} needs {need}=True, got {getattr(self, name)!r}")
+
+
+def _check_fields(o: Any, counts: dict[str, int], positive: Sequence[str], amounts: Sequence[str], widths: Sequence[str],
+                  flags: Sequence[str]) -> None:
+    """A ValueError naming the field of options ``o`` and its value unless ``counts`` (name: minimum) are integers (no
+    bools) >= that, ``positive`` finite > 0, ``amounts`` finite >= 0, ``widths`` non-empty integers >= 1, ``flags`` bools."""
+    whole = lambda v, k=1: isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= k  # noqa: E731
+    real = lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(float(v))  # noqa: E731
+    wide = lambda v: isinstance(v, (Sequence, np.ndarray)) and not isinstance(v, str) and len(v) > 0 and all(map(whole, v))  # noqa: E731
+    checks = [(n, whole(getattr(o, n), k), f"an integer >= {k}") for n, k in counts.items()]
+    checks += [(n, real(getattr(o, n)) and getattr(o, n) > 0, "a finite number > 0") for n in positive]
+    checks += [(n, real(getattr(o, n)) and getattr(o, n) >= 0, "a finite number >= 0") for n in amounts]
+    checks += [(n, wide(getattr(o, n)), "a non-empty sequence of integers >= 1") for n in widths]
+    checks += [(n, isinstance(getattr(o, n), bool), "True or False") for n in flags]
+    for n, ok, what in checks:
+        if not ok:
+            raise ValueError(f"{type(o).__name__}.{n} must be {what}, got {getattr(o, n)!r}")
 
 
 def train_dog_encoder(

@@ -383,6 +383,37 @@ def test_online_stage_two_from_a_trained_start_and_the_options_errors(encoded, g
             EncoderTrainOptions(**bad)
 
 
+@pytest.mark.parametrize(("bad", "match"), [
+    (dict(lr=-1e-3), "lr must be a finite number > 0, got -0.001"), (dict(lr=0.0), r"\.lr must be"),
+    (dict(lr=float("nan")), r"\.lr must be .* got nan"), (dict(tune_lr=0.0), "tune_lr must be"),
+    (dict(tune_lr=-1.0), "tune_lr must be"), (dict(tune_lr=float("inf")), "tune_lr must be .* got inf"),
+    (dict(tune_steps=float("nan")), "tune_steps must be an integer >= 0, got nan"),
+    (dict(heads=2.5), "heads must be an integer >= 1, got 2.5"), (dict(heads=True), "heads must be an integer"),
+    (dict(steps=100.0), "steps must be an integer"), (dict(noise="bogus"), "noise must be .* got 'bogus'"),
+    (dict(noise=3), "noise must be"), (dict(hidden=(-5,)), r"hidden must be .* got \(-5,\)"),
+    (dict(hidden=()), "hidden must be"), (dict(hidden="512"), "hidden must be"), (dict(hidden=(8, 2.5)), "hidden"),
+    (dict(online=1), "online must be True or False, got 1"), (dict(residual="no"), "residual must be True or False"),
+    (dict(residual=False, residual_prior=0.3), "residual_prior needs residual=True, got 0.3"),
+    (dict(online=False, clean_fraction=0.2), "clean_fraction needs online=True, got 0.2"),
+    (dict(online=False, tune_every=3), "tune_every needs online=True, got 3"),
+    (dict(clean_fraction=True), "clean_fraction must be in"),
+])
+def test_encoder_train_options_refuse_bad_values(bad, match):
+    """Each bad field is a ValueError naming it and its value, before any training (they passed, or were
+    truncated, or were ignored and recorded: a residual prior without the head read as a legacy encoder); the
+    defaults and the combinations the callers pass stay valid."""
+    from estimators.dog_encoder import EncoderTrainOptions
+    from estimators.simulate import NOISE_PRESETS
+
+    with pytest.raises(ValueError, match=match):
+        EncoderTrainOptions(**bad)
+    EncoderTrainOptions()
+    EncoderTrainOptions(online=False, residual=False)  # the CLI's --no-online --no-residual: the defaults passed
+    EncoderTrainOptions(online=False, residual=False, residual_prior=0.0, tune_every=1, clean_fraction=0.5)
+    EncoderTrainOptions(hidden=[np.int64(8)], steps=np.int64(3), tune_steps=0, noise=NOISE_PRESETS["clean"])
+    EncoderTrainOptions(residual=True, residual_prior=0.3, online=True, tune_every=3, mirror=True, clean_fraction=0.0)
+
+
 def test_residual_head_predicts_the_pose_off_the_mean_manifold(tiny_model, sim, tmp_path):
     """``residual=True``: the network also predicts the decoder's feature residual, trained in stage 2 from a
     zero start; the fit decodes GP means + residual (dropped where the decoder has none); saved and loaded."""

@@ -208,6 +208,25 @@ def test_completion_weight_decay_shrinks_the_weights_and_is_recorded(tiny_model,
         CompletionOptions(weight_decay=-1.0)
 
 
+@pytest.mark.parametrize(("bad", "match"), [
+    (dict(hidden=()), r"CompletionOptions\.hidden must be .* got \(\)"), (dict(hidden=(-1,)), r"hidden .* got \(-1,\)"),
+    (dict(hidden=(64, 0)), "hidden must be"), (dict(hidden=(64.5,)), "hidden must be"),
+    (dict(offsets=(0, 1.6, -1.2)), r"offsets must be distinct integers containing 0, got \(0, 1\.6, -1\.2\)"),
+    (dict(offsets=(0, True)), "offsets must be"), (dict(offsets=(0, "1")), "offsets must be"),
+    (dict(draws=1.5), "draws must be an integer >= 1, got 1.5"), (dict(steps=True), "steps must be an integer"),
+    (dict(standardise="no"), "standardise must be True or False, got 'no'"), (dict(standardise=0), "standardise"),
+    (dict(fps=0.0), "fps must be a finite number > 0, got 0.0"), (dict(lr=float("nan")), r"\.lr must be .* got nan"),
+])
+def test_completion_options_refuse_bad_values(bad, match):
+    """Each bad field is a ValueError naming it and its value (they passed, or offsets were truncated to ints)."""
+    from estimators.completion import POINTS_OPTIONS, CompletionOptions
+
+    assert CompletionOptions().standardise is True and POINTS_OPTIONS.weight_decay == 1.0  # the defaults stay valid
+    CompletionOptions(offsets=np.arange(-2, 3), hidden=[np.int64(8)], draws=np.int64(2))
+    with pytest.raises(ValueError, match=match):
+        CompletionOptions(**bad)
+
+
 def test_per_frame_fit_with_completion_fills_the_input_first(completed, clip_sim, tiny_model):
     _, dm, _, _ = completed
     X, C = clip_sim.joints, clip_sim.confidence
