@@ -51,7 +51,7 @@ import math
 import os
 import time
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from itertools import pairwise
 from typing import TYPE_CHECKING, Any
 
@@ -245,6 +245,30 @@ def _stages(model: DogModel, opt: FitOptions, last_only: bool = False) -> list[S
                                              missing=opt.missing, conditional=_conditional(opt)),
                         opt.fine_iter))
     return stages
+
+
+def _check_unread_sequence_options(opt: FitOptions) -> None:
+    """Before a per-frame fit (with or without the smoothing): ``sequence_options`` that only the whole-clip fit
+    reads are an error (they were ignored)."""
+    unread = _unread_sequence_options(opt.sequence_options) if opt.sequence_options is not None else []
+    if unread and opt.sequence and opt.dynamics:
+        raise ValueError(f"sequence_options {unread} belong to the whole-clip fit, which this model (no learnt "
+                         "dynamics) runs only with dynamics_weight=0 in sequence_options; without it sequence=True "
+                         "fits per frame and smooths (FitOptions.smoothness)")
+    if unread:
+        raise ValueError(f"sequence_options {unread} belong to the whole-clip fit: they need sequence=True (and "
+                         "dynamics=True); the per-frame fit reads none of them")
+
+
+def _unread_sequence_options(options: Any) -> list[str]:
+    """The fields of ``options`` (checked as :class:`~estimators.sequence.SequenceOptions`: unknown keys and bad
+    values are errors) that only the whole-clip fit reads, given other than their defaults: all but ``fps``
+    and ``completion`` 0 (off), which the per-frame paths accept from any caller."""
+    from .sequence import SequenceOptions
+
+    so, default = SequenceOptions.from_mapping(options), SequenceOptions()
+    return [f.name for f in fields(SequenceOptions) if f.name != "fps" and getattr(so, f.name) != getattr(default, f.name)
+            and not (f.name == "completion" and so.completion == 0)]
 
 
 def _conditional(opt: FitOptions) -> dict[str, Any]:
@@ -607,18 +631,12 @@ def fit_to_joints(
     encoder, init, refine = _encoder_option(model, init, refine)
     opt = _resolve_options(options, overrides)
     if opt.sequence and opt.dynamics:
-        from .sequence import SequenceOptions, fit_sequence, whole_clip_fit
+        from .sequence import fit_sequence, whole_clip_fit
 
         if whole_clip_fit(model, opt.sequence_options):
             check_per_frame_only(opt)
             return fit_sequence(model, joints, confidence, skeleton=skeleton, options=opt, progress=progress)
-        so = SequenceOptions.from_mapping(opt.sequence_options)
-        whole_only = [k for k, given in (("completion", bool(so.completion)), ("hidden_prior", so.hidden_prior is not None),
-                                         ("start", so.start != "starts")) if given]
-        if whole_only:  # they would be ignored by the per-frame fit with smoothing
-            raise ValueError(f"sequence_options {whole_only} belong to the whole-clip fit, which this model "
-                             "(no learnt dynamics) runs only with dynamics_weight=0 in sequence_options; without "
-                             "it sequence=True fits per frame and smooths")
+    _check_unread_sequence_options(opt)
     sk_base = _check_skeleton(model.skeleton, skeleton)
     sk = sk_base
     X, C = _check_input(joints, confidence, sk)

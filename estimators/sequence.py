@@ -253,7 +253,8 @@ def sequence_start(model: Any, joints: Any, confidence: Any = None, *, skeleton:
 
     opt = options or F.FitOptions()
     so = SequenceOptions.from_mapping(opt.sequence_options)
-    init_opt = replace(opt, dynamics=False, smoothness=0.0, sequence=True, **dict(so.init))  # no smoothing yet
+    init_opt = replace(opt, dynamics=False, smoothness=0.0, sequence=True, sequence_options=None,  # no smoothing
+                       **dict(so.init))  # yet; the windows' options are not the per-frame start's
     if so.start in ("encoder", "window_encoder"):
         if so.start == "window_encoder":
             from .window_encoder import window_encoder

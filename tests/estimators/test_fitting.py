@@ -222,6 +222,10 @@ def test_bad_input_is_a_clear_error(tiny_model):
         fit_to_joints(tiny_model, X, conditional_neighbours=2.7)
     with pytest.raises(ValueError, match="needs sequence=True"):
         fit_to_joints(tiny_model, X, smoothness=2.0)
+    with pytest.raises(ValueError, match=r"sequence_options \['window'\] belong to the whole-clip fit"):
+        fit_to_joints(tiny_model, X, sequence_options={"window": 60})  # ignored per frame before
+    with pytest.raises(ValueError, match="unknown sequence options"):
+        fit_to_joints(tiny_model, X, sequence_options={"windw": 60})
 
 
 def test_a_frame_without_enough_joints_is_flagged_not_nan(tiny_model):
