@@ -107,6 +107,8 @@ def _check_options(opt: FitOptions) -> None:
     check_loss(opt.loss, opt.loss_scale)
     if opt.starts < 1 or opt.candidates < 1:
         raise ValueError(f"starts and candidates must be >= 1, got {opt.starts}, {opt.candidates}")
+    if opt.starts > opt.candidates:  # the starts are the best of the candidates: it ran `candidates` of them
+        raise ValueError(f"starts ({opt.starts}) are chosen among candidates ({opt.candidates}): starts <= candidates")
     if opt.prior_weight < 0 or opt.smoothness < 0:
         raise ValueError("prior_weight and smoothness must be >= 0")
     for name in ("dtype", "gp_dtype"):

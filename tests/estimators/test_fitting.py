@@ -226,6 +226,8 @@ def test_bad_input_is_a_clear_error(tiny_model):
         fit_to_joints(tiny_model, X, sequence_options={"window": 60})  # ignored per frame before
     with pytest.raises(ValueError, match="unknown sequence options"):
         fit_to_joints(tiny_model, X, sequence_options={"windw": 60})
+    with pytest.raises(ValueError, match="starts <= candidates"):
+        fit_to_joints(tiny_model, X, starts=32, candidates=16)  # ran 16 starts
 
 
 def test_a_frame_without_enough_joints_is_flagged_not_nan(tiny_model):
