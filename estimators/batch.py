@@ -503,13 +503,12 @@ class _FitRecorder:
             self.record(clip, {"error": str(e).removeprefix(f"{clip.path}: ")})
             return None
         opts = dict(self.opts)
-        if jf.fps and float(opts.get("completion", 0) or 0) > 0 and not opts.get("sequence"):
-            from .completion import completion
+        if jf.fps and self.model is not None and float(opts.get("completion", 0) or 0) > 0 and not opts.get("sequence"):
+            from .completion import rate_mismatch
 
-            comp = completion(self.model) if self.model is not None else None
-            if comp is not None and abs(comp.fps - jf.fps) > 1e-3 * jf.fps:  # as one clip's --footage
-                self.record(clip, {"error": f"the completion network reads frames at {comp.fps:g} fps, the clip "
-                                            f"is at {jf.fps:g} fps: resample it"})
+            mismatch = rate_mismatch(self.model, jf.fps)  # as one clip's --footage
+            if mismatch:
+                self.record(clip, {"error": mismatch})
                 return None
         so = opts.get("sequence_options")
         if opts.get("sequence") and isinstance(so, dict) and jf.fps and "fps" not in so:

@@ -36,7 +36,8 @@ import torch
 
 from hgplvm.encoder import LatentEncoder, attach_encoder, get_encoder, train_encoder
 
-from .dog_encoder import _check_fields, template_alignments
+from ._option_checks import check_fields
+from .dog_encoder import template_alignments
 from .window_encoder import DEFAULT_OFFSETS, _Chunks, _simulate_chunks, window_inputs
 
 __all__ = ["Completion", "CompletionOptions", "COMPLETION_NAME", "POINTS_NAME", "POINTS_OPTIONS", "DEFAULT_CONFIDENCE",
@@ -100,7 +101,7 @@ class CompletionOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _check_fields(self, {"draws": 1, "steps": 1, "batch": 1}, ("fps", "lr"), ("weight_decay",), ("hidden",),
+        check_fields(self, {"draws": 1, "steps": 1, "batch": 1}, ("fps", "lr"), ("weight_decay",), ("hidden",),
                       ("standardise",))
         offs = list(self.offsets) if isinstance(self.offsets, (Sequence, np.ndarray)) and not isinstance(self.offsets, str) else []
         whole = all(isinstance(o, numbers.Integral) and not isinstance(o, bool) for o in offs)
@@ -268,6 +269,16 @@ def completion_confidence(model: Any, requested: float | None, fps: float) -> fl
     return DEFAULT_CONFIDENCE if comp is not None and abs(comp.fps - fps) <= 1e-3 * fps else 0.0
 
 
+def rate_mismatch(model: Any, fps: float) -> str | None:
+    """Why the model's completion network cannot read a clip at ``fps`` (it reads frames at its own rate; its
+    windows, and the footage path's median and filter widths, are in those frames), or None when it can or
+    the model has none."""
+    comp = completion(model)
+    if comp is None or abs(comp.fps - fps) <= 1e-3 * fps:
+        return None
+    return f"the completion network reads frames at {comp.fps:g} fps, the clip is at {fps:g} fps: resample the clip"
+
+
 def complete_clip(model: Any, X: np.ndarray, C: np.ndarray | None, confidence: float, opt: Any, fps: float,
                   cache: dict | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """The clip's joints ``X`` (T, P, 3; NaN = missing) and confidences ``C`` (T, P) with every missing point
@@ -282,9 +293,9 @@ def complete_clip(model: Any, X: np.ndarray, C: np.ndarray | None, confidence: f
     if comp is None:
         raise ValueError("completion > 0 (FitOptions or SequenceOptions) needs a model file with a completion network: "
                          "add one with `hgplvm train-encoder MODEL --completion --clips TRAIN`")
-    if abs(comp.fps - fps) > 1e-3 * fps:
-        raise ValueError(f"the completion network reads frames at {comp.fps:g} fps, the clip is at {fps:g} "
-                         "(SequenceOptions.fps): resample the clip")
+    mismatch = rate_mismatch(model, fps)
+    if mismatch:
+        raise ValueError(f"{mismatch} (SequenceOptions.fps)")
     C = np.ones(X.shape[:2]) if C is None else np.asarray(C, dtype=np.float64)
     miss = ~np.isfinite(X).all(-1) | ~(C > 0)
     if not miss.any():

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import copy
 import math
-import numbers
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -53,6 +52,7 @@ from hgplvm.encoder import (
     train_encoder,
 )
 
+from ._option_checks import check_fields
 from .alignment import pair_products, sum3, yaw_align_pairs, yaw_fit_products, yaw_rotation
 from .encoder_samples import (
     _canonical_samples,
@@ -365,7 +365,7 @@ class EncoderTrainOptions:
     clean_fraction: float = 0.5
 
     def __post_init__(self) -> None:
-        _check_fields(self, {"draws": 1, "steps": 1, "batch": 1, "tune_batch": 1, "every": 1, "heads": 1, "tune_steps": 0,
+        check_fields(self, {"draws": 1, "steps": 1, "batch": 1, "tune_batch": 1, "every": 1, "heads": 1, "tune_steps": 0,
                              "tune_every": 1}, ("lr", "tune_lr"), ("residual_prior", "weight_decay"), ("hidden",),
                       ("fit_targets", "online", "mirror", "residual"))
         if not (isinstance(self.noise, NoiseModel) or (isinstance(self.noise, str) and self.noise in NOISE_PRESETS)):
@@ -377,23 +377,6 @@ class EncoderTrainOptions:
         for name, need in (("mirror", "online"), ("tune_every", "online"), ("clean_fraction", "online"), ("residual_prior", "residual")):
             if not getattr(self, need) and getattr(self, name) != type(self).__dataclass_fields__[name].default:
                 raise ValueError(f"EncoderTrainOptions.{name} needs {need}=True, got {getattr(self, name)!r}")
-
-
-def _check_fields(o: Any, counts: dict[str, int], positive: Sequence[str], amounts: Sequence[str], widths: Sequence[str],
-                  flags: Sequence[str]) -> None:
-    """A ValueError naming the field of options ``o`` and its value unless ``counts`` (name: minimum) are integers (no
-    bools) >= that, ``positive`` finite > 0, ``amounts`` finite >= 0, ``widths`` non-empty integers >= 1, ``flags`` bools."""
-    whole = lambda v, k=1: isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= k  # noqa: E731
-    real = lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(float(v))  # noqa: E731
-    wide = lambda v: isinstance(v, (Sequence, np.ndarray)) and not isinstance(v, str) and len(v) > 0 and all(map(whole, v))  # noqa: E731
-    checks = [(n, whole(getattr(o, n), k), f"an integer >= {k}") for n, k in counts.items()]
-    checks += [(n, real(getattr(o, n)) and getattr(o, n) > 0, "a finite number > 0") for n in positive]
-    checks += [(n, real(getattr(o, n)) and getattr(o, n) >= 0, "a finite number >= 0") for n in amounts]
-    checks += [(n, wide(getattr(o, n)), "a non-empty sequence of integers >= 1") for n in widths]
-    checks += [(n, isinstance(getattr(o, n), bool), "True or False") for n in flags]
-    for n, ok, what in checks:
-        if not ok:
-            raise ValueError(f"{type(o).__name__}.{n} must be {what}, got {getattr(o, n)!r}")
 
 
 def train_dog_encoder(

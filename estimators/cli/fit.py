@@ -100,17 +100,16 @@ def _init(args: argparse.Namespace, model: Any, opts: dict) -> tuple[str, dict]:
 
 
 def _check_footage_rate(model: Any, opts: dict, fps: float | None) -> None:
-    """The per-frame fit's completion network (``--footage``) reads frames at its own rate (its windows and the
-    footage path's median and filter widths are in those frames): a clip at another rate (``--fps``, else the
-    joints file's) is refused instead of being read at the wrong rate. A clip with no rate is taken as given."""
+    """``--footage`` (the per-frame fit's completion network) on a clip at another frame rate than the network's
+    (``--fps``, else the joints file's) is refused instead of being read at the wrong rate; a clip with no
+    rate is taken as given."""
     if not fps or float(opts.get("completion", 0) or 0) <= 0 or opts.get("sequence"):
         return
-    from ..completion import completion
+    from ..completion import rate_mismatch
 
-    comp = completion(model)
-    if comp is not None and abs(comp.fps - fps) > 1e-3 * fps:
-        raise CLIError(f"the completion network of --footage reads frames at {comp.fps:g} fps, the clip is at "
-                       f"{fps:g} fps (--fps or the joints file): resample the clip to {comp.fps:g} fps")
+    mismatch = rate_mismatch(model, fps)
+    if mismatch:
+        raise CLIError(f"--footage: {mismatch} (--fps or the joints file)")
 
 
 def _footage(args: argparse.Namespace, opts: dict) -> dict:

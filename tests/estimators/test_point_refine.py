@@ -166,12 +166,13 @@ def test_cli_fit_footage_is_the_library_fast_path(with_points, clip_sim, tmp_pat
     assert "--footage is the per-frame fast path" in capsys.readouterr().err
     # a clip at another frame rate than the completion network's is refused (it was read at the wrong rate)
     assert main(["fit", "--model", str(path), "--joints", str(npz), "--out", str(out), "--footage", "--fps", "60"]) == 2
-    assert "the clip is at 60 fps (--fps or the joints file): resample the clip" in capsys.readouterr().err
+    assert "--footage: the completion network reads frames at 20 fps, the clip is at 60 fps: resample the clip " \
+        "(--fps or the joints file)" in capsys.readouterr().err
     fast = tmp_path / "kp60.npz"  # many clips: that clip fails alone
     np.savez(fast, joints=clip_sim.joints, confidence=clip_sim.confidence, fps=60.0)
     assert main(["fit", "--model", str(path), str(fast), "--out-dir", str(tmp_path / "many"), "--scheduler", "serial",
                  "--footage", "--no-progress"]) == 1
-    assert "the clip is at 60 fps: resample it" in capsys.readouterr().err
+    assert "reads frames at 20 fps, the clip is at 60 fps: resample the clip" in capsys.readouterr().err
 
 
 def test_prediction_of_some_frames_and_the_shared_alignments(with_points, clip_sim):
