@@ -251,13 +251,11 @@ def _check_unread_sequence_options(opt: FitOptions) -> None:
     """Before a per-frame fit (with or without the smoothing): ``sequence_options`` that only the whole-clip fit
     reads are an error (they were ignored)."""
     unread = _unread_sequence_options(opt.sequence_options) if opt.sequence_options is not None else []
-    if unread and opt.sequence and opt.dynamics:
-        raise ValueError(f"sequence_options {unread} belong to the whole-clip fit, which this model (no learnt "
-                         "dynamics) runs only with dynamics_weight=0 in sequence_options; without it sequence=True "
-                         "fits per frame and smooths (FitOptions.smoothness)")
     if unread:
-        raise ValueError(f"sequence_options {unread} belong to the whole-clip fit: they need sequence=True (and "
-                         "dynamics=True); the per-frame fit reads none of them")
+        why = ("which this model (no learnt dynamics) runs only with dynamics_weight=0 in sequence_options; without "
+               "it sequence=True fits per frame and smooths (FitOptions.smoothness)" if opt.sequence and opt.dynamics
+               else "they need sequence=True (and dynamics=True); the per-frame fit reads none of them")
+        raise ValueError(f"sequence_options {unread} belong to the whole-clip fit: {why}")
 
 
 def _unread_sequence_options(options: Any) -> list[str]:

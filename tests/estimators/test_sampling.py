@@ -454,6 +454,11 @@ def test_sample_options_that_would_be_ignored_are_errors(extra, message, capsys)
 
     assert main(["sample", "missing.safetensors", "j.npz", "--out", "s.npz", *extra]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_sample_threads_are_checked_while_parsing(capsys) -> None:
+    from estimators.sample_cli import main
+
     with pytest.raises(SystemExit) as e:  # --threads 0 was ignored, -1 a torch error: now the parser's
         main(["sample", "missing.safetensors", "j.npz", "--out", "s.npz", "--threads", "0"])
     assert e.value.code == 2 and "--threads" in capsys.readouterr().err
